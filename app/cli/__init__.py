@@ -1,0 +1,54 @@
+"""The ``shapespace`` command: one CLI, one module per subcommand.
+
+Each module ``app/cli/<name>.py`` defines ``add_parser(subparsers)``, which registers its
+subcommand and sets ``func`` to a function ``(args) -> int``. Heavy imports happen inside
+those functions so that ``shapespace --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from core import __version__
+from core.errors import ShapespaceError
+
+COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "serve")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="shapespace",
+        description="Latent shape spaces of object categories: complete partial point clouds "
+        "and transfer grasps to novel instances.",
+    )
+    parser.add_argument("--version", action="version", version=f"shapespace {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"app.cli.{name}")
+        except ModuleNotFoundError as exc:  # a subcommand still being written
+            if exc.name != f"app.cli.{name}":
+                raise
+            continue
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ShapespaceError as exc:
+        print(f"shapespace {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"shapespace {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

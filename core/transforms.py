@@ -1,0 +1,123 @@
+"""Rotations and rigid transforms. Quaternions are always ``[w, x, y, z]`` (scalar first).
+
+Conventions: a rigid transform with scale maps points as ``x' = s * R @ x + t``; arrays of
+points are ``(N, 3)`` rows, so in code that is ``s * x @ R.T + t``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.errors import InvalidInputError
+
+
+def normalize_quaternion(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(4,)`` or ``(K, 4)`` with ``w >= 0`` (one of the two equal signs)."""
+    q = np.asarray(q, dtype=float)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(q)) or np.any(n < 1e-12):
+        raise InvalidInputError("quaternion must be finite and non-zero")
+    q = q / n
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix ``(3, 3)`` (or ``(K, 3, 3)``) of quaternion(s) ``[w, x, y, z]``."""
+    w, x, y, z = np.moveaxis(normalize_quaternion(q), -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Quaternion ``[w, x, y, z]`` (``w >= 0``) of rotation matrix/matrices ``(..., 3, 3)``.
+
+    Uses the eigenvector of Bar-Itzhack's symmetric 4x4 matrix, which is stable for every angle
+    (including 180 degrees) and tolerates slightly non-orthogonal input.
+    """
+    R = np.asarray(R, dtype=float)
+    m = R.reshape(-1, 3, 3)
+    r = lambda i, j: m[:, i, j]  # noqa: E731
+    K = np.stack(
+        [
+            np.stack([r(0, 0) - r(1, 1) - r(2, 2), r(1, 0) + r(0, 1), r(2, 0) + r(0, 2),
+                      r(2, 1) - r(1, 2)], -1),
+            np.stack([r(1, 0) + r(0, 1), r(1, 1) - r(0, 0) - r(2, 2), r(2, 1) + r(1, 2),
+                      r(0, 2) - r(2, 0)], -1),
+            np.stack([r(2, 0) + r(0, 2), r(2, 1) + r(1, 2), r(2, 2) - r(0, 0) - r(1, 1),
+                      r(1, 0) - r(0, 1)], -1),
+            np.stack([r(2, 1) - r(1, 2), r(0, 2) - r(2, 0), r(1, 0) - r(0, 1),
+                      r(0, 0) + r(1, 1) + r(2, 2)], -1),
+        ],
+        -2,
+    ) / 3.0
+    _, vecs = np.linalg.eigh(K)
+    xyzw = vecs[:, :, -1]
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=-1)
+    q = normalize_quaternion(q)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation ``(3, 3)`` by ``angle`` radians about ``axis`` ``(3,)`` (Rodrigues)."""
+    a = np.asarray(axis, dtype=float)
+    n = np.linalg.norm(a)
+    if n < 1e-12:
+        return np.eye(3)
+    a = a / n
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def rotation_angle(R: np.ndarray) -> np.ndarray:
+    """Angle in radians of rotation(s) ``(..., 3, 3)``, in ``[0, pi]``."""
+    tr = np.trace(np.asarray(R, dtype=float), axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def quaternion_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Angle in radians between the rotations of two quaternions (sign-invariant)."""
+    d = np.abs(np.sum(normalize_quaternion(q1) * normalize_quaternion(q2), axis=-1))
+    return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
+
+
+def nearest_rotation(A: np.ndarray) -> np.ndarray:
+    """The rotation closest to ``A`` ``(..., 3, 3)`` in Frobenius norm (polar decomposition).
+
+    ``det = +1`` is enforced, so a reflecting ``A`` maps to the nearest proper rotation.
+    """
+    U, _, Vt = np.linalg.svd(np.asarray(A, dtype=float))
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros(U.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    return U @ D @ Vt
+
+
+def random_unit_vector(rng: np.random.Generator, size: int | None = None) -> np.ndarray:
+    """Uniformly distributed unit vector(s) on the sphere: ``(3,)`` or ``(size, 3)``."""
+    v = rng.normal(size=(1 if size is None else size, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return v[0] if size is None else v
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly distributed random rotation ``(3, 3)``."""
+    q = rng.normal(size=4)
+    return quaternion_to_matrix(q / np.linalg.norm(q))
+
+
+def apply_rigid(
+    points: np.ndarray, rotation: np.ndarray, translation: np.ndarray, scale: float = 1.0
+) -> np.ndarray:
+    """``s * R @ x + t`` for every row of ``points`` ``(N, 3)``; ``rotation`` is ``(3, 3)``."""
+    return scale * np.asarray(points, dtype=float) @ np.asarray(rotation).T + np.asarray(
+        translation, dtype=float
+    )
