@@ -14,15 +14,19 @@ The warping of grasps through a deformation field lives here too (``warp_poses``
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from core.errors import InvalidInputError
+from core.errors import ConflictError, InvalidInputError
 from core.transforms import normalize_quaternion
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_. -]{1,64}$")
@@ -132,3 +136,164 @@ def pose_to_json(pose: Pose) -> dict[str, Any]:
 def grasps_to_json(grasps: Sequence[Grasp]) -> list[dict[str, Any]]:
     """The JSON list form of ``grasps`` (without the version wrapper)."""
     return [{"name": g.name, "poses": [pose_to_json(p) for p in g.poses]} for g in grasps]
+
+
+# --------------------------------------------------------------------------------------------
+# Grasp files: versioned, atomic, optimistic concurrency
+
+GRASP_FILE_FORMAT_KEYS = {"version", "grasps"}
+
+
+def read_grasp_file(path: str | os.PathLike) -> tuple[int, tuple[Grasp, ...]]:
+    """``(version, grasps)`` of a grasp file; a missing file is version 0 with no grasps.
+
+    Raises :class:`InvalidInputError` for a file that is not a valid grasp file.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return 0, ()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{p.name}: cannot read grasp file: {exc}") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(f"{p.name}: not valid JSON: {exc}") from None
+    if not isinstance(obj, Mapping):
+        raise InvalidInputError(f"{p.name}: expected an object with 'version' and 'grasps'")
+    version = obj.get("version", 1)
+    if not isinstance(version, int) or isinstance(version, bool) or version < 0:
+        raise InvalidInputError(f"{p.name}: 'version' must be a non-negative integer")
+    return version, grasps_from_json(obj)
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path):
+    """An exclusive ``flock`` on ``folder`` for the read-compare-write of a grasp file.
+
+    ``flock`` locks belong to the open file description, so two threads (each opening the
+    folder) exclude each other as well as two processes do; no lock file is left behind.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: fall back to no inter-process lock
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def write_grasp_file(
+    path: str | os.PathLike, grasps: Sequence[Grasp], expected_version: int
+) -> int:
+    """Save ``grasps`` if the file is still at ``expected_version``; returns the new version.
+
+    Optimistic concurrency: a client reads ``(version, grasps)``, edits, and writes back with
+    the version it read. If someone saved in between, :class:`ConflictError` is raised and the
+    file is unchanged. The compare and the write happen under an exclusive lock so that two
+    writers with the same ``expected_version`` cannot both win. Writes are atomic (temp file +
+    ``os.replace``). A missing file has version 0, so the first save is ``expected_version=0``
+    and yields version 1.
+    """
+    from core.io import atomic_write_text
+
+    p = Path(path)
+    if not isinstance(expected_version, int) or isinstance(expected_version, bool):
+        raise InvalidInputError("expected_version must be an integer")
+    # validate before taking the lock: a bad payload never touches the file
+    payload = grasps_to_json(grasps_from_json(grasps_to_json(grasps)))
+    if not p.parent.is_dir():
+        raise InvalidInputError(f"folder of {p.name} does not exist")
+    with _folder_lock(p.parent):
+        current, _ = read_grasp_file(p)
+        if current != expected_version:
+            raise ConflictError(
+                f"{p.name} is at version {current}, not {expected_version}: reload and retry"
+            )
+        new_version = current + 1
+        text = json.dumps({"version": new_version, "grasps": payload}, indent=2)
+        atomic_write_text(p, text + "\n")
+    return new_version
+
+
+# --------------------------------------------------------------------------------------------
+# Warping through a deformation field (METHOD.md §4)
+
+# Pose parameters that are lengths across the gripper's closing axis: scaled by the local
+# stretch of the field along that axis (times the rigid scale).
+LENGTH_PARAMS = ("opening", "width")
+
+
+def _is_length_param(key: str) -> bool:
+    k = key.lower()
+    return any(k == p or k.startswith(p + "_") or k.endswith("_" + p) for p in LENGTH_PARAMS)
+
+
+def warp_poses(
+    model,
+    latent: np.ndarray,
+    grasps: Sequence[Grasp],
+    rotation: np.ndarray = (1.0, 0.0, 0.0, 0.0),
+    translation: np.ndarray = (0.0, 0.0, 0.0),
+    scale: float = 1.0,
+) -> tuple[Grasp, ...]:
+    """Grasps of the canonical shape transferred to the instance ``latent`` (and a pose).
+
+    Gripper convention (each pose's frame, columns of its rotation matrix): x = the closing
+    direction (the fingers move along ±x), y = the finger width direction, z = the approach
+    direction (pointing from the hand towards the object).
+
+    * position: ``p' = s R (p + v(p)) + t`` with ``v = shape_space.displacement``;
+    * orientation: the frame ``F`` (3, 3) maps to ``nearest_rotation(J F)`` with the field
+      Jacobian ``J = I + ∂v/∂p`` at ``p`` (polar decomposition: the paper's
+      "orthonormalise the warped quaternions"), then ``R ·``;
+    * parameters named ``opening``/``width`` (or ``*_opening``, ``opening_*``, ...) are
+      multiplied by the local stretch ``|J x̂|`` along the closing axis ``x̂``, times ``s``;
+      other parameters are copied.
+
+    ``rotation`` ``(4,)`` wxyz, ``translation`` ``(3,)`` metres and ``scale`` are the rigid
+    transform of an :class:`~core.inference.InferenceResult` (model frame -> observation);
+    the defaults leave the instance in the model's canonical frame (slider use).
+    """
+    from core import shape_space
+    from core.transforms import matrix_to_quaternion, nearest_rotation, quaternion_to_matrix
+
+    grasps = tuple(grasps)
+    poses = [p for g in grasps for p in g.poses]
+    if not poses:
+        return grasps
+    s = float(scale)
+    if not math.isfinite(s) or s <= 0:
+        raise InvalidInputError("scale must be a positive finite number")
+    Rg = quaternion_to_matrix(np.asarray(rotation, dtype=float))
+    t = np.asarray(translation, dtype=float).reshape(-1)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise InvalidInputError("translation must be 3 finite numbers")
+
+    P = np.stack([p.position for p in poses])  # (K, 3)
+    F = quaternion_to_matrix(np.stack([p.quaternion for p in poses]))  # (K, 3, 3)
+    moved = P + shape_space.displacement(model, latent, P)
+    J = shape_space.field_jacobian(model, latent, P)  # (K, 3, 3)
+    JF = J @ F
+    F_new = Rg[None] @ nearest_rotation(JF)
+    stretch = np.linalg.norm(JF[:, :, 0], axis=1)  # |J x̂|, x̂ = F[:, :, 0]
+    positions = s * moved @ Rg.T + t
+    quats = matrix_to_quaternion(F_new)
+
+    out, k = [], 0
+    for g in grasps:
+        new_poses = []
+        for pose in g.poses:
+            params = {
+                key: float(v * stretch[k] * s) if _is_length_param(key) else float(v)
+                for key, v in pose.params.items()
+            }
+            new_poses.append(Pose(pose.name, positions[k].copy(), quats[k].copy(), params))
+            k += 1
+        out.append(Grasp(g.name, tuple(new_poses)))
+    return tuple(out)

@@ -1,0 +1,139 @@
+"""``shapespace complete MODEL CLOUD``: infer the full shape and the grasps of a partial cloud.
+
+``MODEL`` is a model folder, or the name of a shipped model (``mug``, ``drill`` ->
+``models/<name>``). ``CLOUD`` is a point-cloud file (PLY, PCD, XYZ/TXT, NPY), metres.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "complete",
+        help="fit a model to a (partial) cloud: completed shape, pose, latent and grasps",
+        description="Fit latent shape and rigid pose of MODEL to CLOUD; print the fit and the "
+        "grasps warped into the cloud's frame.",
+    )
+    p.add_argument("model", metavar="MODEL", help="model folder or shipped model name")
+    p.add_argument("cloud", metavar="CLOUD", help="point cloud file (ply, pcd, xyz, txt, npy)")
+    p.add_argument("--out", metavar="FILE", help="write the completed shape (format from suffix)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--starts", type=int, default=8, help="starting rotations (default 8)")
+    p.add_argument("--no-scale", action="store_true", help="do not estimate a uniform scale")
+    p.add_argument(
+        "--energy",
+        choices=("cpd", "paper"),
+        default="cpd",
+        help="sum order of the energy (default cpd)",
+    )
+    p.add_argument("--max-iterations", type=int, default=100, help="EM iterations (default 100)")
+    p.add_argument(
+        "--full-rotations",
+        action="store_true",
+        help="also start from tilted rotations (for clouds that are not upright)",
+    )
+    p.set_defaults(func=run)
+
+
+def resolve_model(value: str) -> Path:
+    """A model folder from a path, or from a shipped model name (never joined unchecked)."""
+    from core.errors import NotFoundError
+
+    p = Path(value)
+    if p.is_dir():
+        return p
+    if MODEL_NAME.match(value):
+        shipped = (
+            {d.name: d for d in SHIPPED_MODELS.iterdir() if d.is_dir()}
+            if (SHIPPED_MODELS.is_dir())
+            else {}
+        )
+        if value in shipped:
+            return shipped[value]
+        raise NotFoundError(
+            f"no model folder {value!r} and no shipped model of that name "
+            f"(shipped: {', '.join(sorted(shipped)) or 'none'})"
+        )
+    raise NotFoundError(f"model folder {value!r} does not exist")
+
+
+def result_json(result, grasps) -> dict:
+    """The JSON object printed by ``--json`` (also used by tests)."""
+    from core.grasps import grasps_to_json
+
+    return {
+        "latent": [float(v) for v in result.latent],
+        "rotation": [float(v) for v in result.rotation],
+        "translation": [float(v) for v in result.translation],
+        "scale": float(result.scale),
+        "energy": float(result.energy),
+        "sigma2": float(result.sigma2),
+        "fit_quality": float(result.fit_quality),
+        "iterations": int(result.iterations),
+        "seconds": float(result.seconds),
+        "start": result.start,
+        "grasps": grasps_to_json(grasps),
+        "notes": list(result.notes),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import math
+
+    from core.errors import InvalidInputError
+    from core.grasps import warp_poses
+    from core.inference import InferenceParams, infer
+    from core.io import read_cloud, write_cloud
+    from core.shape_space import load_model
+
+    if args.starts < 1 or args.max_iterations < 1:
+        raise InvalidInputError("--starts and --max-iterations must be at least 1")
+    model = load_model(resolve_model(args.model))
+    cloud = read_cloud(args.cloud)
+    params = InferenceParams(
+        energy=args.energy,
+        starts=args.starts,
+        estimate_scale=not args.no_scale,
+        max_iterations=args.max_iterations,
+        rotations="full" if args.full_rotations else "yaw",
+    )
+    result = infer(model, cloud, params)
+    grasps = warp_poses(
+        model, result.latent, model.grasps, result.rotation, result.translation, result.scale
+    )
+    if args.out:
+        write_cloud(args.out, result.completed)
+    if args.json:
+        print(json.dumps(result_json(result, grasps), indent=2))
+        return 0
+    angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(result.rotation[0])))))
+    print(f"model        {model.name} ({model.category}), {len(cloud)} observed points")
+    print(
+        f"fit quality  {result.fit_quality:.3f}   sigma {1000 * math.sqrt(result.sigma2):.2f} mm"
+        f"   energy {result.energy:.4g}"
+    )
+    print(
+        f"pose         rotation {angle:.1f} deg (start {result.start}), translation "
+        f"{[round(float(v), 4) for v in result.translation]} m, scale {result.scale:.3f}"
+    )
+    print("latent       " + " ".join(f"{v:+.3g}" for v in result.latent))
+    print(f"time         {1000 * result.seconds:.0f} ms, {result.iterations} iterations")
+    for g in grasps:
+        for p in g.poses:
+            print(
+                f"grasp        {g.name}/{p.name}: position "
+                f"{[round(float(v), 4) for v in p.position]}"
+            )
+    if args.out:
+        print(f"completed    {len(result.completed)} points -> {args.out}")
+    for note in result.notes:
+        print(f"note         {note}")
+    return 0

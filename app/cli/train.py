@@ -1,0 +1,213 @@
+"""``shapespace train MESH_DIR --out MODEL_DIR``: learn a category's latent shape space."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+MESH_EXTENSIONS = ("obj", "stl", "off", "glb", "gltf")
+CLOUD_EXTENSIONS = ("pcd", "xyz", "txt", "npy")
+# PLY may hold a mesh or a bare cloud; decided per file.
+MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a latent shape space from a folder of meshes or clouds of one category",
+        description="Register a canonical instance to every instance with non-rigid CPD and "
+        "learn the latent shape space (PCA-EM of the CPD weights). Inputs must be in the "
+        "category's canonical frame, in metres.",
+    )
+    p.add_argument(
+        "mesh_dir",
+        metavar="MESH_DIR",
+        help="folder of meshes (OBJ/PLY/STL/OFF/GLB) "
+        "or clouds (PLY/PCD/XYZ/TXT/NPY) of one category",
+    )
+    p.add_argument("--out", required=True, metavar="MODEL_DIR", help="model folder to write")
+    p.add_argument("--points", type=int, default=1000, help="canonical points M (default 1000)")
+    p.add_argument("--beta", type=float, default=1.0, help="CPD kernel width (normalised frame)")
+    p.add_argument("--lam", type=float, default=3.0, help="CPD regularisation weight")
+    p.add_argument("--w", type=float, default=0.0, help="CPD outlier weight in [0, 1)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "--variance",
+        type=float,
+        default=0.95,
+        help="keep the fewest components explaining this fraction (default 0.95)",
+    )
+    group.add_argument(
+        "--components", type=int, default=None, metavar="K", help="keep exactly K components"
+    )
+    p.add_argument(
+        "--canonical",
+        default="auto",
+        metavar="NAME|auto",
+        help="canonical instance (file name without extension), or 'auto'",
+    )
+    p.add_argument("--name", default=None, help="model name (default: the output folder's name)")
+    p.add_argument(
+        "--category",
+        default=None,
+        help="category (default: the common file-name prefix, else the model name)",
+    )
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the PCA-EM initial guess")
+    p.add_argument("--max-iterations", type=int, default=150, help="CPD iterations per instance")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _input_files(folder: Path) -> list[Path]:
+    files = []
+    for path in sorted(folder.iterdir()):
+        if not path.is_file() or path.name.startswith("."):
+            continue
+        ext = path.suffix.lower().lstrip(".")
+        if ext in MESH_EXTENSIONS + CLOUD_EXTENSIONS + ("ply",):
+            files.append(path)
+    return files
+
+
+def _load_instance(job: tuple[str, int]):
+    """``(name, cloud (N, 3), how)`` for one input file (top level: runs in worker processes)."""
+    path_str, n_points = job
+    from core.errors import InvalidInputError
+    from core.io import load_mesh, read_cloud
+    from core.sampling import full_view
+
+    path = Path(path_str)
+    ext = path.suffix.lower().lstrip(".")
+    if ext in CLOUD_EXTENSIONS:
+        return path.stem, read_cloud(path), "cloud"
+    if ext == "ply":
+        try:
+            mesh = load_mesh(path)
+        except InvalidInputError:  # no faces: a bare cloud
+            return path.stem, read_cloud(path), "cloud"
+    else:
+        mesh = load_mesh(path)
+    return path.stem, full_view(mesh, n_points=n_points), "mesh"
+
+
+def load_instances(files: list[Path], n_points: int, workers: int, progress: bool):
+    """``{name: (N, 3)}`` from input files; meshes sampled with ``full_view``."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from core.errors import InvalidInputError
+
+    jobs = [(str(f), n_points) for f in files]
+    if workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            results = list(
+                tqdm(
+                    pool.map(_load_instance, jobs),
+                    total=len(jobs),
+                    desc="sampling",
+                    unit="file",
+                    disable=not progress,
+                    leave=False,
+                )
+            )
+    else:
+        results = [
+            _load_instance(j)
+            for j in tqdm(jobs, desc="sampling", unit="file", disable=not progress, leave=False)
+        ]
+    clouds = {}
+    for name, cloud, _ in results:
+        if name in clouds:
+            raise InvalidInputError(f"two input files are both named {name!r}")
+        clouds[name] = cloud
+    return clouds, {name: how for name, _, how in results}
+
+
+def _category_guess(names: list[str]) -> str | None:
+    prefixes = {re.sub(r"[_-]?\d+$", "", n) for n in names}
+    if len(prefixes) == 1:
+        prefix = prefixes.pop()
+        return prefix or None
+    return None
+
+
+def run(args: argparse.Namespace) -> int:
+    import os
+    import time
+
+    from core.errors import InvalidInputError, NotFoundError
+    from core.grasps import grasps_from_json
+    from core.shape_space import TrainParams, save_model, train
+
+    folder = Path(args.mesh_dir)
+    if not folder.is_dir():
+        raise NotFoundError(f"{folder}: no such folder")
+    out = Path(args.out)
+    name = args.name or out.name
+    if not MODEL_NAME.match(name):
+        raise InvalidInputError(
+            f"model name {name!r}: use 1-64 lower-case letters, digits, '_' or '-' (use --name)"
+        )
+    files = _input_files(folder)
+    if len(files) < 2:
+        raise InvalidInputError(
+            f"{folder}: needs at least 2 mesh or cloud files, found {len(files)}"
+        )
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise InvalidInputError("--workers must be at least 1")
+    params = TrainParams(
+        points=args.points,
+        beta=args.beta,
+        lam=args.lam,
+        w=args.w,
+        variance=args.variance,
+        components=args.components,
+        canonical=args.canonical,
+        workers=workers,
+        seed=args.seed,
+        max_iterations=args.max_iterations,
+    )
+    progress = not args.quiet
+    t0 = time.perf_counter()
+    n_sample = int(round(params.instance_points * params.points))
+    clouds, kinds = load_instances(files, n_sample, workers, progress)
+    t_sample = time.perf_counter() - t0
+    print(
+        f"read {len(clouds)} instances from {folder} "
+        f"({sum(v == 'mesh' for v in kinds.values())} meshes sampled with full_view, "
+        f"{sum(v == 'cloud' for v in kinds.values())} clouds) in {t_sample:.1f} s"
+    )
+    category = args.category or _category_guess(list(clouds)) or name
+
+    # The canonical instance's grasp annotations travel with it (``<name>.grasps.json``).
+    def grasps_for(canonical: str):
+        path = folder / f"{canonical}.grasps.json"
+        if not path.is_file():
+            return ()
+        import json
+
+        try:
+            return grasps_from_json(json.loads(path.read_text(encoding="utf-8")))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InvalidInputError(f"{path}: not valid JSON ({exc})") from None
+
+    t1 = time.perf_counter()
+    model = train(clouds, params, name=name, category=category, progress=progress, log=print)
+    grasps = grasps_for(model.card["canonical_instance"])
+    t_train = time.perf_counter() - t1
+    save_model(model, out, grasps=grasps)
+    card = model.card
+    ve = card["variance_explained"]
+    print(
+        f"canonical {card['canonical_instance']}: M = {model.points} points; "
+        f"q = {model.q} components explain {100 * ve['total']:.1f}% of the variance"
+    )
+    print(
+        f"trained in {t_train:.1f} s (+ {t_sample:.1f} s sampling) with {workers} workers; "
+        f"{len(grasps)} canonical grasps; wrote {out}"
+    )
+    return 0

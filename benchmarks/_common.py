@@ -1,0 +1,82 @@
+"""Small helpers shared by the benchmark scripts: timing, peak memory, Markdown tables.
+
+- ``measure(fn, *args, **kwargs) -> Measured``: wall seconds and the peak of memory allocated
+  by Python/numpy during the call (``tracemalloc``; C++ allocations such as k-d trees are not
+  counted), plus the process's peak RSS so far.
+- ``markdown_table(header, rows) -> str``; ``write_result(path, text)`` (atomic).
+- ``fmt_seconds``, ``fmt_ratio``: consistent number formatting.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as ``python benchmarks/x.py`` from anywhere
+    sys.path.insert(0, str(ROOT))
+
+
+@dataclass(frozen=True)
+class Measured:
+    """One timed call: its ``value``, ``seconds``, traced peak MiB and process peak RSS MiB."""
+
+    value: Any
+    seconds: float
+    peak_mib: float
+    max_rss_mib: float
+
+
+def max_rss_mib() -> float:
+    """Peak resident set size of this process so far (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def measure(fn: Callable[..., Any], *args: Any, trace_memory: bool = True, **kwargs: Any
+            ) -> Measured:
+    """Call ``fn(*args, **kwargs)`` once and measure it (see module docstring)."""
+    if trace_memory:
+        tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        value = fn(*args, **kwargs)
+        seconds = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1] / 2**20 if trace_memory else float("nan")
+    finally:
+        if trace_memory:
+            tracemalloc.stop()
+    return Measured(value, seconds, peak, max_rss_mib())
+
+
+def fmt_seconds(s: float | None) -> str:
+    if s is None:
+        return "–"
+    return f"{s:.2f}" if s < 100 else f"{s:.0f}"
+
+
+def fmt_ratio(a: float | None, b: float | None) -> str:
+    """``b / a`` as ``"12.3×"`` (how many times faster ``a`` is than ``b``)."""
+    if a is None or b is None or a <= 0:
+        return "–"
+    return f"{b / a:.1f}×"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_result(path: str | Path, text: str) -> Path:
+    """Write ``text`` atomically (``core.io.atomic_write_text``), creating the folder."""
+    from core.io import atomic_write_text
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write_text(path, text)

@@ -1,0 +1,558 @@
+"""Shape inference for a novel instance (METHOD.md §3): fit latent + rigid transform to a cloud.
+
+Model: ``obs ≈ s R D(x) + t`` with ``D(x) = C + B0 + Σ_k x_k B_k`` (the deformed canonical,
+linear in the latent ``x``). The fit maximises a Gaussian-mixture likelihood with a uniform
+outlier term (plus a Gaussian prior on ``x``) by EM with closed-form M-steps:
+
+* E-step: posterior ``P`` ``(M, N)`` between deformed canonical points and observed points.
+  ``energy="cpd"`` normalises each column (every observed point is explained by the mixture of
+  the M deformed canonical points, or by the outlier term): occluded canonical points simply
+  get no weight, so partial views are fine. ``energy="paper"`` is the paper's Eq. 11 with the
+  sign fixed: every canonical point is explained by the mixture of the observed points (rows
+  normalised), which asks occluded parts to lie near observed points too.
+* M-step (generalised EM: each sub-step minimises the expected energy exactly, so the energy
+  never increases): (a) pose given ``x`` by weighted Procrustes with scale (Umeyama);
+  (b) ``x`` given the pose by a ``q x q`` weighted linear least-squares solve with the prior;
+  (c) ``σ²`` in closed form.
+
+Everything runs in the model's normalised frame (unit RMS radius) for conditioning; a cheap
+multi-start over rotations about the up axis (coarse subsets of both clouds) picks the basin,
+then the best start is refined on larger subsets. All canonical points are only needed for the
+output ``completed`` shape, since the shape is fully determined by ``x``.
+
+Energies reported are per point (divided by the number of points outside the log), in the
+normalised frame, so they are comparable between runs of one model and one energy order.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from core.errors import InvalidInputError
+from core.transforms import axis_angle_to_matrix, matrix_to_quaternion
+
+ENERGIES = ("cpd", "paper")
+MIN_POINTS = 10
+# Clouds above this size are randomly thinned before the voxel filter: the voxel filter's
+# bisection over 10^7 points would cost seconds for no gain in a fit of a few hundred points.
+PRETHIN_POINTS = 50_000
+SIGMA2_FLOOR = 1e-8  # normalised units² (RMS radius 1): far below any sensor noise
+
+
+@dataclass(frozen=True)
+class InferenceParams:
+    """Options of :func:`infer`.
+
+    ``energy``: ``"cpd"`` (default, occlusion tolerant) or ``"paper"``. ``w``: outlier weight in
+    ``[0, 1)``. ``prior``: weight of the Gaussian prior ``prior/2 · Σ (x_k / latent_std_k)²``
+    (1 = the plain Gaussian MAP prior, 0 = maximum likelihood). ``starts``: starting rotations
+    (about ``up`` when ``rotations="yaw"``; a deterministic SO(3) set when ``"full"``).
+    ``max_points``: observed points kept for the fit (voxel-downsampled); ``model_points``:
+    canonical points used in the fit (farthest-point subset; ``None`` = all). ``coarse_points``
+    and ``start_iterations`` size the cheap multi-start. ``quality_distance``: metres for
+    ``fit_quality`` (``None`` = 5% of the model's RMS radius, a few millimetres for a mug).
+    ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
+    annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
+    ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
+    """
+
+    energy: str = "cpd"
+    w: float = 0.1
+    max_iterations: int = 100
+    tolerance: float = 1e-6
+    starts: int = 8
+    estimate_scale: bool = True
+    max_points: int = 2000
+    prior: float = 1.0
+    model_points: int | None = 400
+    fit_points: int = 400
+    coarse_points: int = 150
+    start_iterations: int = 15
+    rotations: str = "yaw"
+    scale_bounds: tuple[float, float] = (0.5, 2.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    quality_distance: float | None = None
+    sigma_floor: float = 0.0005
+    start_sigma: float | None = 0.3
+    upright_starts: bool = True
+    start_latent: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class InferenceResult:
+    """The fit. The transform maps the model's canonical frame to the observation:
+    ``obs ≈ scale · R(rotation) · deform(model, latent) + translation``."""
+
+    latent: np.ndarray  # (q,)
+    rotation: np.ndarray  # (4,) wxyz
+    translation: np.ndarray  # (3,) metres
+    scale: float
+    energy: float
+    sigma2: float  # metres²
+    fit_quality: float  # fraction of observed points within quality_distance of `completed`
+    iterations: int
+    seconds: float
+    start: str
+    completed: np.ndarray  # (M, 3) metres, observation frame
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+# ----------------------------------------------------------------------------- pure pieces
+
+
+def squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(K, L)`` squared Euclidean distances between rows of ``a`` ``(K, 3)`` and ``b`` ``(L, 3)``."""
+    return np.maximum(np.dot(_augment_left(a), _augment_right(b)), 0.0)
+
+
+def _augment_left(a: np.ndarray) -> np.ndarray:
+    """``[a, |a|², 1]`` ``(K, 5)``: with :func:`_augment_right` one matrix product gives all
+    squared distances (one pass over the ``(K, L)`` array instead of three)."""
+    return np.concatenate([a, (a * a).sum(1, keepdims=True), np.ones((len(a), 1))], axis=1)
+
+
+def _augment_right(b: np.ndarray) -> np.ndarray:
+    """``[-2b, 1, |b|²]ᵀ`` ``(5, L)``, contiguous (a transposed view makes BLAS much slower)."""
+    return np.ascontiguousarray(
+        np.concatenate([-2.0 * b, np.ones((len(b), 1)), (b * b).sum(1, keepdims=True)], 1).T
+    )
+
+
+def e_step(
+    T: np.ndarray,
+    Y: np.ndarray,
+    sigma2: float,
+    w: float,
+    energy: str = "cpd",
+    Y_aug: np.ndarray | None = None,
+) -> tuple[np.ndarray, float]:
+    """Posterior ``P`` ``(M, N)`` and the data energy (negative log-likelihood, summed).
+
+    ``T`` ``(M, 3)``: transformed deformed canonical; ``Y`` ``(N, 3)``: observed (``Y_aug``:
+    its precomputed :func:`_augment_right`). For ``"cpd"`` the mixture is
+    ``p(y_n) = (1-w)/M Σ_m N(y_n; T_m, σ²) + w/N`` (CPD's uniform term, so the outlier constant
+    is ``c = (2πσ²)^{3/2} w/(1-w) M/N``); for ``"paper"`` the roles swap:
+    ``p(T_m) = (1-w)/N Σ_n N(T_m; y_n, σ²) + w/M``. With ``w > 0`` the denominator never
+    vanishes (``c > 0``), so the plain exponentials are safe; with ``w = 0`` a log-sum-exp
+    shift keeps far points finite.
+    """
+    M, N = len(T), len(Y)
+    d2 = np.dot(_augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+    np.maximum(d2, 0.0, out=d2)  # rounding can make tiny distances negative
+    axis, K, L = (0, M, N) if energy == "cpd" else (1, N, M)
+    log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
+    inv = -0.5 / sigma2
+    if w > 0:
+        c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
+        np.multiply(d2, inv, out=d2)
+        P = np.exp(d2, out=d2)
+        den = P.sum(axis=axis, keepdims=True) + c
+        log_den = np.log(den)
+        P *= 1.0 / den
+    else:
+        dmin = d2.min(axis=axis, keepdims=True)
+        d2 -= dmin
+        np.multiply(d2, inv, out=d2)
+        P = np.exp(d2, out=d2)
+        S = P.sum(axis=axis, keepdims=True)
+        P *= 1.0 / S
+        log_den = np.log(S) + dmin * inv
+    # -Σ log p = -Σ log_den - L·log((1-w)/K) + L·(3/2)log(2πσ²)
+    nll = float(-log_den.sum() - L * math.log((1.0 - w) / K) + L * log_norm)
+    return P, nll
+
+
+def weighted_procrustes(
+    D: np.ndarray,
+    PY: np.ndarray,
+    P1: np.ndarray,
+    *,
+    estimate_scale: bool = True,
+    scale_bounds: tuple[float, float] = (0.0, math.inf),
+    about: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(R (3, 3), t (3,), s)`` minimising ``Σ_mn p_mn |y_n - (s R d_m + t)|²``.
+
+    Needs only the sufficient statistics ``PY = P @ Y`` ``(M, 3)`` and ``P1 = P.sum(1)`` ``(M,)``
+    (Umeyama 1991 with weights, as in rigid CPD). The scale is clamped to ``scale_bounds``
+    (the objective is quadratic in ``s`` for fixed ``R``, so the clamp is the constrained optimum).
+    ``about=(R0 (3, 3), axis (3,))`` restricts the rotation to ``Rot(axis, θ) @ R0`` (the
+    closed-form optimal θ): used while the multi-start must keep its up axis.
+    """
+    Np = float(P1.sum())
+    mu_d = P1 @ D / Np
+    mu_y = PY.sum(0) / Np
+    Dc = D - mu_d
+    A = (PY - P1[:, None] * mu_y).T @ Dc  # Σ p (y - μy)(d - μd)ᵀ, (3, 3)
+    if about is None:
+        U, S, Vt = np.linalg.svd(A)
+        c = np.ones(3)
+        c[2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+        R = U @ np.diag(c) @ Vt
+        trace = float((S * c).sum())
+    else:
+        # maximise tr(Rᵀ A) over R = Rot(k, θ) R0: with B = A R0ᵀ and Rodrigues' formula,
+        # tr(Rot(k,θ)ᵀ B) = kᵀBk + cosθ (tr B - kᵀBk) + sinθ (k · axial(B - Bᵀ))
+        R0, k = about
+        k = k / np.linalg.norm(k)
+        B = A @ R0.T
+        kBk = float(k @ B @ k)
+        a = float(np.trace(B)) - kBk
+        b = float(k @ np.array([B[2, 1] - B[1, 2], B[0, 2] - B[2, 0], B[1, 0] - B[0, 1]]))
+        theta = math.atan2(b, a)
+        R = axis_angle_to_matrix(k, theta) @ R0
+        trace = float(np.trace(R.T @ A))
+    if estimate_scale:
+        denom = float(P1 @ (Dc * Dc).sum(1))
+        s = float(np.clip(trace / max(denom, 1e-300), *scale_bounds))
+    else:
+        s = 1.0
+    return R, mu_y - s * R @ mu_d, s
+
+
+def solve_latent(
+    base: np.ndarray,
+    basis: np.ndarray,
+    PY: np.ndarray,
+    P1: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    s: float,
+    sigma2: float,
+    prior_precision: np.ndarray,
+) -> np.ndarray:
+    """Latent ``x`` ``(q,)`` minimising the expected energy given the pose.
+
+    ``Σ_mn p_mn |y_n - s R (base_m + Σ_k x_k basis_km) - t|² / 2σ² + ½ xᵀ Λ x`` with
+    ``base = C + B0`` ``(M, 3)``, ``basis`` ``(q, M, 3)``, ``Λ = diag(prior_precision)`` ``(q,)``.
+    Writing ``P1_m u_m = Rᵀ(PY_m - P1_m t)/s`` (targets pulled back to the model frame) makes it a
+    ``q x q`` linear system with no division by small ``P1_m``.
+    """
+    q = basis.shape[0]
+    if q == 0:
+        return np.zeros(0)
+    P1u = ((PY - P1[:, None] * t) @ R) / s  # rows are Rᵀ(...)/s
+    r = P1u - P1[:, None] * base  # P1_m (u_m - base_m), (M, 3)
+    Bf = basis.reshape(q, -1)
+    Bw = Bf * np.repeat(P1, 3)[None, :]
+    k = s * s / sigma2
+    H = k * (Bw @ Bf.T) + np.diag(prior_precision)
+    g = k * (Bf @ r.reshape(-1))
+    try:
+        return np.linalg.solve(H, g)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(H, g, rcond=None)[0]
+
+
+def update_sigma2(Y: np.ndarray, T: np.ndarray, P: np.ndarray, PY: np.ndarray, P1: np.ndarray) -> float:
+    """Closed-form ``σ² = Σ p_mn |y_n - T_m|² / (3 Σ p)``."""
+    Pt1 = P.sum(0)
+    Np = float(P1.sum())
+    num = Pt1 @ (Y * Y).sum(1) - 2.0 * float((PY * T).sum()) + P1 @ (T * T).sum(1)
+    return max(float(num) / (3.0 * Np), SIGMA2_FLOOR)
+
+
+def initial_sigma2(T: np.ndarray, Y: np.ndarray) -> float:
+    """CPD's initial ``σ² = Σ_mn |y_n - T_m|² / (3MN)`` (in closed form, no ``(M, N)`` array)."""
+    M, N = len(T), len(Y)
+    v = (N * (T * T).sum() + M * (Y * Y).sum() - 2.0 * T.sum(0) @ Y.sum(0)) / (3.0 * M * N)
+    return max(float(v), SIGMA2_FLOOR)
+
+
+def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices ``(k,)`` of a farthest-point subset of ``points`` ``(M, 3)`` (deterministic:
+    starts from the point farthest from the centroid). Keeps thin parts such as handles.
+    ``k >= M`` orders all points (every prefix is then a farthest-point subset)."""
+    M = len(points)
+    k = min(k, M)
+    idx = np.empty(k, dtype=int)
+    idx[0] = int(np.argmax(((points - points.mean(0)) ** 2).sum(1)))
+    d = ((points - points[idx[0]]) ** 2).sum(1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(d))
+        np.minimum(d, ((points - points[idx[i]]) ** 2).sum(1), out=d)
+    return idx
+
+
+def start_rotations(n: int, mode: str = "yaw", up: np.ndarray = np.array([0.0, 0.0, 1.0])):
+    """``[(label, R (3, 3))]``: ``n`` rotations about ``up`` (``"yaw"``) or, for ``"full"``,
+    ``n`` yaw angles combined with tilts of 0/±45/90/180° about a horizontal axis (deterministic)."""
+    yaws = [360.0 * i / n for i in range(n)]
+    out = [(f"yaw={a:g}deg", axis_angle_to_matrix(up, math.radians(a))) for a in yaws]
+    if mode == "full":
+        h = np.cross(up, [1.0, 0.0, 0.0])
+        if np.linalg.norm(h) < 1e-6:
+            h = np.cross(up, [0.0, 1.0, 0.0])
+        for tilt in (45.0, -45.0, 90.0, -90.0, 180.0):
+            Rt = axis_angle_to_matrix(h, math.radians(tilt))
+            out += [
+                (f"yaw={a:g}deg,tilt={tilt:g}deg", axis_angle_to_matrix(up, math.radians(a)) @ Rt)
+                for a in yaws
+            ]
+    return out
+
+
+# ----------------------------------------------------------------------------- the EM loop
+
+
+@dataclass(frozen=True)
+class _State:
+    x: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    sigma2: float
+    energy: float = math.inf
+    iterations: int = 0
+
+
+def _energy_total(nll: float, x: np.ndarray, prior_precision: np.ndarray) -> float:
+    return nll + 0.5 * float(x @ (prior_precision * x))
+
+
+def run_em(
+    Y: np.ndarray,
+    base: np.ndarray,
+    basis: np.ndarray,
+    state: _State,
+    params: InferenceParams,
+    prior_precision: np.ndarray,
+    max_iterations: int,
+    tolerance: float,
+    history: list[tuple[float, float]] | None = None,
+    inner: int = 2,
+    sigma2_floor: float = SIGMA2_FLOOR,
+    upright: tuple[np.ndarray, np.ndarray] | None = None,
+    fit_latent: bool = True,
+) -> _State:
+    """EM iterations from ``state`` until the relative energy change is below ``tolerance``.
+
+    ``Y`` ``(N, 3)`` normalised observation, ``base`` ``(M, 3)`` = C + B0 on the chosen canonical
+    subset, ``basis`` ``(q, M, 3)``. Each iteration is one E-step followed by ``inner`` rounds of
+    the (pose, latent) M-steps (cheap next to the E-step; more rounds approach the joint
+    M-step) and the σ² update. The returned state's ``energy`` is that of its own parameters.
+    ``history`` receives ``(energy, σ²)`` of every E-step.
+    """
+    x, R, t, s, sigma2 = state.x, state.R, state.t, state.s, state.sigma2
+    q = basis.shape[0]
+    Y_aug = _augment_right(Y)
+    Bf = basis.reshape(q, -1)
+    n_out = len(Y) if params.energy == "cpd" else len(base)
+    prev = math.inf
+    energy = math.inf
+    it = 0
+    converged = False
+    while True:
+        D = base + (Bf.T @ x).reshape(-1, 3) if q else base
+        T = s * D @ R.T + t
+        P, nll = e_step(T, Y, sigma2, params.w, params.energy, Y_aug)
+        energy = _energy_total(nll, x, prior_precision)
+        if history is not None:
+            history.append((energy, sigma2))
+        P1 = P.sum(1)
+        converged = (
+            abs(prev - energy) <= tolerance * max(abs(energy), n_out)
+            or float(P1.sum()) < 1e-9  # everything explained by the outlier term
+        )
+        if converged or it >= max_iterations:
+            break
+        it += 1
+        prev = energy
+        PY = P @ Y
+        for _ in range(inner):
+            R, t, s = weighted_procrustes(
+                D, PY, P1, estimate_scale=params.estimate_scale, scale_bounds=params.scale_bounds,
+                about=upright,
+            )
+            if q and fit_latent:
+                x = solve_latent(base, basis, PY, P1, R, t, s, sigma2, prior_precision)
+                D = base + (Bf.T @ x).reshape(-1, 3)
+        T = s * D @ R.T + t
+        sigma2 = max(update_sigma2(Y, T, P, PY, P1), sigma2_floor)
+    return _State(x, R, t, s, sigma2, energy, state.iterations + it)
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+def validate_observation(observed: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` float64 copy of ``observed``, or :class:`InvalidInputError` with a reason."""
+    try:
+        Y = np.asarray(observed, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"observed cloud is not numeric: {exc}") from None
+    if Y.ndim != 2 or Y.shape[1] != 3:
+        raise InvalidInputError(f"observed cloud must be (N, 3), got shape {Y.shape}")
+    if len(Y) == 0:
+        raise InvalidInputError("observed cloud is empty")
+    if len(Y) < MIN_POINTS:
+        raise InvalidInputError(f"observed cloud has {len(Y)} points; at least {MIN_POINTS} needed")
+    if not np.isfinite(Y).all():
+        raise InvalidInputError("observed cloud contains NaN or infinite coordinates")
+    extent = float(np.ptp(Y, axis=0).max())
+    if extent < 1e-9:
+        raise InvalidInputError("observed cloud has zero extent (all points are equal)")
+    return Y
+
+
+def validate_params(params: InferenceParams) -> None:
+    if params.energy not in ENERGIES:
+        raise InvalidInputError(f"energy must be one of {ENERGIES}, got {params.energy!r}")
+    if not 0.0 <= params.w < 1.0:
+        raise InvalidInputError("w (outlier weight) must be in [0, 1)")
+    if params.starts < 1 or params.max_iterations < 1:
+        raise InvalidInputError("starts and max_iterations must be at least 1")
+    if params.max_points < MIN_POINTS or params.fit_points < MIN_POINTS:
+        raise InvalidInputError(f"max_points and fit_points must be at least {MIN_POINTS}")
+    if params.prior < 0 or not math.isfinite(params.prior):
+        raise InvalidInputError("prior must be a finite non-negative weight")
+    if params.rotations not in ("yaw", "full"):
+        raise InvalidInputError("rotations must be 'yaw' or 'full'")
+    lo, hi = params.scale_bounds
+    if not 0 < lo <= 1.0 <= hi:
+        raise InvalidInputError("scale_bounds must satisfy 0 < low <= 1 <= high")
+
+
+def reduce_observation(
+    Y: np.ndarray, max_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, list[str]]:
+    """At most ``max_points`` points: random pre-thinning of huge clouds, then a voxel filter."""
+    from core.sampling import voxel_downsample
+
+    notes: list[str] = []
+    n0 = len(Y)
+    if n0 > PRETHIN_POINTS:
+        Y = Y[rng.choice(n0, PRETHIN_POINTS, replace=False)]
+    if len(Y) > max_points:
+        Y = voxel_downsample(Y, max_points)
+        if len(Y) > max_points:  # the bisection may land slightly above: subsample the rest
+            Y = Y[rng.choice(len(Y), max_points, replace=False)]
+    if len(Y) < n0:
+        notes.append(f"downsampled {n0} observed points to {len(Y)} for the fit")
+    return Y, notes
+
+
+# ----------------------------------------------------------------------------- infer
+
+
+def infer(model, observed: np.ndarray, params: InferenceParams = InferenceParams()) -> InferenceResult:
+    """Fit latent and rigid transform of ``model`` to ``observed`` ``(N, 3)`` metres.
+
+    Raises :class:`InvalidInputError` for empty, too small (< 10 points), non-finite or
+    zero-extent clouds. Clouds larger than ``params.max_points`` are voxel-downsampled (noted).
+    ``fit_quality`` = fraction of the (downsampled) observed points that lie within
+    ``quality_distance`` of the completed shape: near 1 for a good fit, low when the shape or
+    pose is wrong or the cloud is not of this category.
+    """
+    t0 = time.perf_counter()
+    validate_params(params)
+    Y_m = validate_observation(observed)
+    rng = np.random.default_rng(params.seed)
+    Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
+
+    center = np.asarray(model.center, dtype=float)
+    mscale = float(model.scale)
+    canonical = np.asarray(model.canonical, dtype=float)
+    base_full = canonical + np.asarray(model.basis0, dtype=float)
+    basis_full = np.asarray(model.basis, dtype=float)
+    q = basis_full.shape[0]
+    std = np.asarray(model.latent_std, dtype=float)
+    std = np.where(std > 1e-12, std, 1.0)
+    prior_precision = params.prior / std**2 if q else np.zeros(0)
+
+    # normalised observation: same unit as the model, centred on its own centroid
+    y_c = Y_fit.mean(0)
+    Yn = (Y_fit - y_c) / mscale
+    extent_ratio = float(np.sqrt((Yn**2).sum(1).mean()))
+    if not 0.05 < extent_ratio < 20:
+        notes.append(
+            f"observed RMS radius is {extent_ratio:.3g}x the model's: check units (metres?)"
+        )
+
+    # subsets: coarse for the multi-start, finer for the refinement (a farthest-point prefix
+    # is itself a farthest-point subset, so one pass gives both)
+    fit_idx, coarse_idx = _nested_subsets(base_full, params.model_points, params.coarse_points)
+    y_fit_idx, y_coarse_idx = _nested_subsets(Yn, params.fit_points, params.coarse_points)
+    Y_ref, Y_coarse = Yn[y_fit_idx], Yn[y_coarse_idx]
+
+    # multi-start: centroid alignment + starting rotations
+    up = np.asarray(params.up, dtype=float)
+    s2_floor = max((params.sigma_floor / mscale) ** 2, SIGMA2_FLOOR)
+    base_c, basis_c = base_full[coarse_idx], basis_full[:, coarse_idx]
+    candidates = []
+    for label, R0 in start_rotations(params.starts, params.rotations, up):
+        t_init = Y_coarse.mean(0) - R0 @ base_c.mean(0)
+        T = base_c @ R0.T + t_init
+        s2 = initial_sigma2(T, Y_coarse) if params.start_sigma is None else params.start_sigma**2
+        st = _State(np.zeros(q), R0, t_init, 1.0, s2)
+        st = run_em(
+            Y_coarse, base_c, basis_c, st, params, prior_precision, params.start_iterations,
+            0.0, sigma2_floor=s2_floor,
+            upright=(R0, R0 @ up) if params.upright_starts else None,
+            fit_latent=params.start_latent,
+        )
+        candidates.append((label, st))
+    # compare starts at one common σ² (energies at different σ² are not comparable): the
+    # smallest one reached, where the energy is most selective about the pose
+    s2_common = float(min(st.sigma2 for _, st in candidates))
+    scored = []
+    for label, st in candidates:
+        D = base_c + np.tensordot(st.x, basis_c, axes=1) if q else base_c
+        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
+        scored.append((_energy_total(nll, st.x, prior_precision), label, st))
+    _, best_label, best = min(scored, key=lambda v: v[0])
+    import os
+    if os.environ.get("INFDBG"): print([(round(e, 1), lb, round(math.sqrt(st.sigma2), 3), round(math.degrees(float(np.arccos(np.clip((np.trace(st.R) - 1) / 2, -1, 1)))), 1)) for e, lb, st in scored], s2_common)
+
+    # refinement on the finer subsets
+    base_f, basis_f = base_full[fit_idx], basis_full[:, fit_idx]
+    best = run_em(
+        Y_ref, base_f, basis_f, best, params, prior_precision, params.max_iterations,
+        params.tolerance, sigma2_floor=s2_floor,
+    )
+
+    # back to metres: obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
+    R, s = best.R, best.s
+    translation = mscale * best.t + y_c - s * R @ center
+    D_n = base_full + np.tensordot(best.x, basis_full, axes=1) if q else base_full
+    completed = mscale * (s * D_n @ R.T + best.t) + y_c
+    tau = params.quality_distance if params.quality_distance is not None else 0.05 * mscale
+    fit_quality = _fit_quality(Y_fit, completed, tau)
+    n_fit = len(Y_ref)
+    return InferenceResult(
+        latent=best.x.copy(),
+        rotation=matrix_to_quaternion(R),
+        translation=translation,
+        scale=float(s),
+        energy=best.energy / (n_fit if params.energy == "cpd" else len(fit_idx)),
+        sigma2=float(best.sigma2 * mscale**2),
+        fit_quality=fit_quality,
+        iterations=int(best.iterations),
+        seconds=time.perf_counter() - t0,
+        start=best_label,
+        completed=completed,
+        notes=tuple(notes),
+    )
+
+
+def _nested_subsets(points: np.ndarray, fine: int | None, coarse: int):
+    """Indices of a fine subset (``None`` or ``>= len``: all points) and of a coarse
+    farthest-point subset ``(<= coarse,)`` of ``points`` ``(K, 3)``."""
+    K = len(points)
+    if fine is None or fine >= K:
+        return np.arange(K), farthest_point_indices(points, min(coarse, K))
+    idx = farthest_point_indices(points, max(fine, coarse))
+    return idx[:fine], idx[: min(coarse, fine)]
+
+
+def _fit_quality(Y: np.ndarray, completed: np.ndarray, tau: float) -> float:
+    """Fraction of rows of ``Y`` ``(N, 3)`` within ``tau`` metres of ``completed`` ``(M, 3)``."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(completed).query(Y, k=1)
+    return float((d <= tau).mean())

@@ -1,0 +1,319 @@
+"""Coherent Point Drift: against pycpd, closed-form rigid truths, real pairs, fast vs dense."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from core import cpd
+from core.errors import InvalidInputError
+from core.transforms import axis_angle_to_matrix
+from tests.conftest import shared_path
+
+pycpd = pytest.importorskip("pycpd")
+
+
+def _smooth_pair(rng: np.random.Generator, n: int, dim: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A source on a wavy surface patch and a smoothly deformed, resampled target."""
+    uv = rng.uniform(-1.0, 1.0, size=(n, 2))
+    src = np.column_stack([uv, 0.3 * np.sin(2 * uv[:, 0]) * np.cos(uv[:, 1])])[:, :dim]
+    uv2 = rng.uniform(-1.0, 1.0, size=(n, 2))
+    tgt = np.column_stack([uv2, 0.3 * np.sin(2 * uv2[:, 0]) * np.cos(uv2[:, 1])])[:, :dim]
+    bend = 0.15 * np.column_stack([np.sin(tgt[:, 1]), np.cos(tgt[:, 0]), tgt[:, 0] * tgt[:, 1]])
+    return src, tgt + bend[:, :dim]
+
+
+# ----------------------------------------------------------------------------- vs pycpd
+
+
+@pytest.mark.parametrize(
+    ("beta", "lam", "w", "tol"), [(2.0, 2.0, 0.0, 1e-3), (1.0, 3.0, 0.1, 1e-5)]
+)
+def test_nonrigid_matches_pycpd_on_fish(beta, lam, w, tol):
+    X = np.loadtxt(shared_path("data", "cpd", "fish_target.txt"))
+    Y = np.loadtxt(shared_path("data", "cpd", "fish_source.txt"))
+    reg = pycpd.DeformableRegistration(X=X, Y=Y, alpha=lam, beta=beta, w=w, tolerance=tol,
+                                       max_iterations=150)
+    ty, (_, W) = reg.register()
+    r = cpd.nonrigid_cpd(Y, X, beta=beta, lam=lam, w=w, tolerance=tol, max_iterations=150,
+                         normalize=False, method="dense")
+    assert r.iterations == reg.iteration
+    np.testing.assert_allclose(r.deformed, ty, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(r.weights, W, atol=1e-6 * np.abs(W).max(), rtol=0)
+    assert r.sigma2 == pytest.approx(reg.sigma2, rel=1e-6)
+
+
+def test_nonrigid_matches_pycpd_3d_with_outliers(rng):
+    Y, X = _smooth_pair(rng, 120)
+    X = np.vstack([X[:100], rng.uniform(-1.5, 1.5, size=(30, 3))])  # N != M, with outliers
+    reg = pycpd.DeformableRegistration(X=X, Y=Y, alpha=3.0, beta=1.0, w=0.2, tolerance=1e-6,
+                                       max_iterations=40)
+    ty, _ = reg.register()
+    r = cpd.nonrigid_cpd(Y, X, beta=1.0, lam=3.0, w=0.2, tolerance=1e-6, max_iterations=40,
+                         normalize=False, method="dense")
+    assert r.iterations == reg.iteration
+    np.testing.assert_allclose(r.deformed, ty, atol=1e-6, rtol=0)
+
+
+def test_rigid_matches_pycpd_with_scale(rng):
+    Y = rng.normal(size=(150, 3)) * [1.0, 0.6, 0.3]
+    R = axis_angle_to_matrix(np.array([0.2, 1.0, -0.4]), 0.5)
+    X = 0.8 * Y @ R.T + [0.3, -0.2, 0.1] + 0.01 * rng.normal(size=Y.shape)
+    reg = pycpd.RigidRegistration(X=X, Y=Y, tolerance=1e-8, max_iterations=200)
+    ty, (s, _, t) = reg.register()
+    r = cpd.rigid_cpd(Y, X, scale=True, tolerance=1e-8, max_iterations=200, normalize=False,
+                      method="dense")
+    assert r.iterations == reg.iteration
+    np.testing.assert_allclose(r.transformed, ty, atol=1e-8)
+    assert r.scale == pytest.approx(s, rel=1e-8)
+    np.testing.assert_allclose(r.translation, np.ravel(t), atol=1e-8)
+
+
+# ----------------------------------------------------------------------------- rigid truths
+
+
+@pytest.mark.parametrize("with_scale", [True, False])
+def test_rigid_recovers_known_transform_3d(rng, with_scale):
+    Y = rng.normal(size=(300, 3)) * [1.0, 2.0, 3.0]
+    R = axis_angle_to_matrix(rng.normal(size=3), 0.9)  # CPD's basin: well under 90 degrees
+    s = 1.7 if with_scale else 1.0
+    t = np.array([0.3, -2.0, 5.0])
+    X = s * Y @ R.T + t
+    r = cpd.rigid_cpd(Y, X, scale=with_scale, tolerance=1e-10, max_iterations=300)
+    np.testing.assert_allclose(r.rotation, R, atol=1e-6)
+    np.testing.assert_allclose(r.translation, t, atol=1e-6)
+    assert r.scale == pytest.approx(s, rel=1e-6)
+    np.testing.assert_allclose(r.apply(Y), X, atol=1e-6)
+    assert np.linalg.det(r.rotation) == pytest.approx(1.0)
+
+
+def test_rigid_recovers_known_transform_2d(rng):
+    Y = rng.normal(size=(200, 2)) * [2.0, 0.7]
+    a = 0.6
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    X = 0.5 * Y @ R.T + [4.0, -1.0]
+    r = cpd.rigid_cpd(Y, X, scale=True, tolerance=1e-10, max_iterations=300)
+    np.testing.assert_allclose(r.rotation, R, atol=1e-6)
+    np.testing.assert_allclose(r.translation, [4.0, -1.0], atol=1e-6)
+    assert r.scale == pytest.approx(0.5, rel=1e-6)
+
+
+@pytest.mark.parametrize("method", ["dense", "fast"])
+def test_bunny_rigid_pair(method):
+    Y = np.loadtxt(shared_path("data", "cpd", "bunny_source.txt"))
+    X = np.loadtxt(shared_path("data", "cpd", "bunny_target.txt"))
+    r = cpd.rigid_cpd(Y, X, scale=False, method=method)
+    np.testing.assert_allclose(r.translation, [-1.0, -1.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(r.rotation, np.eye(3), atol=1e-6)
+    np.testing.assert_allclose(r.transformed, Y - 1.0, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- non-rigid
+
+
+def test_fish_registers():
+    X = np.loadtxt(shared_path("data", "cpd", "fish_target.txt"))
+    Y = np.loadtxt(shared_path("data", "cpd", "fish_source.txt"))
+    before = cpd.mean_nn_error(Y, X)
+    r = cpd.nonrigid_cpd(Y, X, beta=2.0, lam=2.0, max_iterations=150)
+    after = cpd.mean_nn_error(r.deformed, X)
+    assert after < 0.1 * before
+    # the fish pair is point-for-point: most points land on their partner
+    assert np.median(np.linalg.norm(r.deformed - X, axis=1)) < 0.05 * np.ptp(X, axis=0).max()
+
+
+def test_normalised_frame_reports_input_units(rng):
+    Y, X = _smooth_pair(rng, 150)
+    r1 = cpd.nonrigid_cpd(Y, X, method="dense")
+    k, c = 40.0, np.array([100.0, -50.0, 7.0])
+    r2 = cpd.nonrigid_cpd(k * Y + c, k * X + c, method="dense")
+    # β, λ act in the normalised frame: a change of units changes nothing but the units
+    np.testing.assert_allclose(r2.deformed, k * r1.deformed + c, atol=1e-6 * k)
+    assert r2.sigma2 == pytest.approx(k * k * r1.sigma2, rel=1e-6)
+    assert r2.iterations == r1.iterations
+
+
+def test_warp_equals_direct_formula(rng):
+    Y, X = _smooth_pair(rng, 120)
+    Y = 3.0 * Y + 10.0  # non-trivial normalisation
+    X = 3.0 * X + 10.0
+    r = cpd.nonrigid_cpd(Y, X, beta=0.8, lam=2.0, method="dense")
+    query = rng.uniform(5.0, 15.0, size=(37, 3))
+    qn = (query - r.center) / r.scale
+    g = np.exp(-((qn[:, None, :] - r.control[None, :, :]) ** 2).sum(-1) / (2 * 0.8**2))
+    expected = query + r.scale * np.einsum("km,md->kd", g, r.weights)
+    np.testing.assert_allclose(r.warp(query), expected, atol=1e-12)
+    np.testing.assert_allclose(r.warp(Y), r.deformed, atol=1e-9)
+    np.testing.assert_allclose(r.control, (Y - r.center) / r.scale)
+
+
+def test_gaussian_kernel_formula(rng):
+    a, b = rng.normal(size=(5, 3)), rng.normal(size=(7, 3))
+    expected = np.exp(-np.array([[np.sum((p - q) ** 2) for q in b] for p in a]) / (2 * 1.5**2))
+    np.testing.assert_allclose(cpd.gaussian_kernel(a, b, 1.5), expected, rtol=1e-13)
+
+
+def test_lowrank_kernel_nystrom_matches_exact(rng):
+    pts = rng.uniform(-1, 1, size=(600, 3))
+    G = cpd.gaussian_kernel(pts, pts, 1.0)
+    Q, ev = cpd.lowrank_kernel(pts, 1.0, landmarks=250)  # Nyström path
+    assert ev.size < 250
+    np.testing.assert_allclose(Q.T @ Q, np.eye(ev.size), atol=1e-8)
+    exact = np.linalg.eigvalsh(G)[::-1][: ev.size]
+    np.testing.assert_allclose(ev[:20], exact[:20], rtol=1e-6)
+    np.testing.assert_allclose((Q * ev) @ Q.T, G, atol=1e-6 * ev[0])
+
+
+def test_truncated_estep_matches_dense(rng):
+    Y, X = _smooth_pair(rng, 400)
+    TY = Y + 0.02 * rng.normal(size=Y.shape)
+    sigma2, w = 0.004, 0.1
+    c = cpd._outlier_constant(sigma2, w, 3, len(TY), len(X))
+    dense = cpd._estep_dense(TY, X, sigma2, c)
+    trunc = cpd._estep_truncated(TY, cpd._Truncator(X), sigma2, c)
+    for name in ("P1", "Pt1", "PX"):
+        np.testing.assert_allclose(getattr(trunc, name), getattr(dense, name), atol=1e-5)
+    assert trunc.Np == pytest.approx(dense.Np, rel=1e-6)
+
+
+def test_fast_matches_dense(rng):
+    Y, X = _smooth_pair(rng, 700)
+    X = X[:650]
+    kw = dict(beta=1.0, lam=3.0, w=0.05, tolerance=1e-5, max_iterations=100)
+    dense = cpd.nonrigid_cpd(Y, X, method="dense", **kw)
+    # Nyström low-rank G (landmarks < M) and the truncated E-step, as at scale
+    fast = cpd.nonrigid_cpd(Y, X, method="fast", landmarks=300, **kw)
+    assert fast.method == "fast" and fast.rank < 300
+    spread = np.ptp(X, axis=0).max()
+    assert np.abs(fast.deformed - dense.deformed).max() < 1e-3 * spread
+    e_dense = cpd.mean_nn_error(dense.deformed, X)
+    e_fast = cpd.mean_nn_error(fast.deformed, X)
+    assert abs(e_fast - e_dense) <= 0.05 * e_dense
+    np.testing.assert_allclose(fast.warp(Y), fast.deformed, atol=1e-6 * spread)
+
+
+def test_fast_with_coarse_start_stays_close(rng):
+    Y, X = _smooth_pair(rng, 1000)
+    kw = dict(beta=1.0, lam=3.0, tolerance=1e-5, max_iterations=100)
+    dense = cpd.nonrigid_cpd(Y, X, method="dense", **kw)
+    fast = cpd.nonrigid_cpd(Y, X, method="fast", coarse_above=1e5, coarse_points=300, **kw)
+    assert fast.coarse_iterations > 0
+    e_dense = cpd.mean_nn_error(dense.deformed, X)
+    e_fast = cpd.mean_nn_error(fast.deformed, X)
+    assert abs(e_fast - e_dense) <= 0.05 * e_dense
+    # the two may slide differently along the surface, but move the source alike
+    rms = lambda a, b: np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1)))  # noqa: E731
+    assert rms(fast.deformed, dense.deformed) < 0.4 * rms(Y, dense.deformed)
+
+
+def test_auto_picks_dense_small(rng):
+    Y, X = _smooth_pair(rng, 100)
+    assert cpd.nonrigid_cpd(Y, X).method == "dense"
+
+
+def test_likelihood_criterion_converges(rng):
+    Y, X = _smooth_pair(rng, 150)
+    r = cpd.nonrigid_cpd(Y, X, criterion="likelihood", tolerance=1e-6, max_iterations=300)
+    assert r.converged and r.iterations < 300
+    by_sigma2 = cpd.nonrigid_cpd(Y, X, tolerance=1e-5, max_iterations=300)
+    assert cpd.mean_nn_error(r.deformed, X) < 1.05 * cpd.mean_nn_error(by_sigma2.deformed, X)
+    assert cpd.mean_nn_error(r.deformed, X) < 0.75 * cpd.mean_nn_error(Y, X)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("source", "target"),
+    [
+        (np.array([[0.0, 0.0, np.nan], [1.0, 0.0, 0.0]]), np.ones((5, 3))),
+        (np.ones((5, 3)), np.array([[np.inf, 0.0, 0.0], [1.0, 1.0, 1.0]])),
+        (np.zeros((0, 3)), np.ones((5, 3))),
+        (np.ones((5, 3)), np.zeros((0, 3))),
+        (np.ones((5, 3)), np.ones((5, 2))),
+        (np.ones((1, 3)), np.ones((5, 3))),
+        (np.ones((5, 4)), np.ones((5, 4))),
+        (np.ones(5), np.ones((5, 3))),
+        ([["a", "b", "c"], ["d", "e", "f"]], np.ones((5, 3))),
+    ],
+)
+def test_bad_inputs_raise(source, target):
+    with pytest.raises(InvalidInputError):
+        cpd.nonrigid_cpd(source, target)
+    with pytest.raises(InvalidInputError):
+        cpd.rigid_cpd(source, target)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"beta": 0.0}, {"lam": -1.0}, {"w": 1.0}, {"w": -0.1}, {"max_iterations": -1},
+     {"tolerance": float("nan")}, {"method": "gpu"}, {"criterion": "objective"}],
+)
+def test_bad_parameters_raise(rng, kwargs):
+    Y, X = _smooth_pair(rng, 20)
+    with pytest.raises(InvalidInputError):
+        cpd.nonrigid_cpd(Y, X, **kwargs)
+
+
+def test_identical_source_points_raise():
+    with pytest.raises(InvalidInputError):
+        cpd.nonrigid_cpd(np.ones((5, 3)), np.random.default_rng(0).normal(size=(5, 3)))
+
+
+def test_warp_rejects_bad_query(rng):
+    Y, X = _smooth_pair(rng, 30)
+    r = cpd.nonrigid_cpd(Y, X, max_iterations=5)
+    with pytest.raises(InvalidInputError):
+        r.warp(np.ones((3, 2)))
+    with pytest.raises(InvalidInputError):
+        r.warp(np.array([[np.nan, 0.0, 0.0]]))
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_round_trip_json(tmp_path, rng, capsys):
+    from app.cli import main
+    from core.io import read_cloud, write_cloud
+
+    Y, X = _smooth_pair(rng, 150)
+    write_cloud(tmp_path / "src.ply", Y)
+    np.savetxt(tmp_path / "tgt.txt", X)
+    out = tmp_path / "warped.ply"
+    code = main(["cpd", str(tmp_path / "src.ply"), str(tmp_path / "tgt.txt"), "--out", str(out),
+                 "--beta", "1.0", "--lam", "3", "--method", "dense", "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    direct = cpd.nonrigid_cpd(Y, X, beta=1.0, lam=3.0, method="dense")
+    warped = read_cloud(out)
+    np.testing.assert_allclose(warped, direct.deformed, atol=1e-9)
+    assert summary["iterations"] == direct.iterations
+    assert summary["sigma2"] == pytest.approx(direct.sigma2)
+    assert summary["mean_nn_error"] == pytest.approx(cpd.mean_nn_error(warped, X))
+    assert summary["seconds"] > 0
+
+
+def test_cli_rigid_2d_text(tmp_path, capsys):
+    from app.cli import main
+
+    src = shared_path("data", "cpd", "fish_source.txt")
+    Y = np.loadtxt(src)
+    X = Y + [0.5, -0.25]
+    np.savetxt(tmp_path / "tgt.txt", X)
+    out = tmp_path / "moved.txt"
+    assert main(["cpd", str(src), str(tmp_path / "tgt.txt"), "--rigid", "--out", str(out),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    np.testing.assert_allclose(summary["translation"], [0.5, -0.25], atol=1e-6)
+    np.testing.assert_allclose(np.loadtxt(out), X, atol=1e-6)
+
+
+def test_cli_bad_file_is_clear_error(tmp_path, capsys):
+    from app.cli import main
+
+    (tmp_path / "a.txt").write_text("1 2 nan\n3 4 5\n")
+    (tmp_path / "b.txt").write_text("1 2 3\n3 4 5\n")
+    assert main(["cpd", str(tmp_path / "a.txt"), str(tmp_path / "b.txt")]) == 2
+    assert "error" in capsys.readouterr().err

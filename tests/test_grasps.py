@@ -1,0 +1,239 @@
+"""Tests of the grasp-file IO and the warping of grasps through a deformation field."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+
+from core import shape_space as ss
+from core.errors import ConflictError, InvalidInputError
+from core.grasps import (
+    Grasp,
+    Pose,
+    grasps_to_json,
+    read_grasp_file,
+    warp_poses,
+    write_grasp_file,
+)
+from core.transforms import (
+    axis_angle_to_matrix,
+    matrix_to_quaternion,
+    quaternion_angle,
+    quaternion_to_matrix,
+    random_rotation,
+)
+
+# ---------------------------------------------------------------------------------------------
+# helpers and independent references
+
+
+def hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Quaternion product ``a ⊗ b`` (wxyz), written out (independent of core.transforms)."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+def sphere(m: int, rng: np.random.Generator) -> np.ndarray:
+    v = rng.standard_normal((m, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def make_model(rng, *, beta=1.0, symmetric=False, m=80, n=6) -> ss.ShapeModel:
+    """A real ShapeModel from smooth random CPD weights (no CPD run needed).
+
+    ``symmetric``: the instances come in ± pairs, so the mean weights are exactly 0 and the
+    field at latent 0 vanishes (the field-free case).
+    """
+    canonical = sphere(m, rng)
+    modes = rng.standard_normal((3, m, 3)) * np.array([1.0, 0.5, 0.25])[:, None, None]
+    coeffs = rng.standard_normal((n // 2 if symmetric else n, 3))
+    weights = 0.02 * np.tensordot(coeffs, modes, axes=1)
+    if symmetric:
+        weights = np.concatenate([weights, -weights])
+    params = ss.TrainParams(points=m, beta=beta, components=2)
+    return ss.fit_shape_space(
+        weights, canonical, center=np.array([0.01, -0.02, 0.05]), scale=0.05, params=params
+    )
+
+
+def sample_grasps(rng, k: int = 4) -> tuple[Grasp, ...]:
+    poses = tuple(
+        Pose(
+            f"p{i}",
+            np.array([0.01, -0.02, 0.05]) + 0.04 * rng.standard_normal(3),
+            matrix_to_quaternion(random_rotation(rng)),
+            {"opening": 0.06, "speed": 0.5},
+        )
+        for i in range(k)
+    )
+    return (Grasp("handle", poses[:2]), Grasp("rim", poses[2:]))
+
+
+# ---------------------------------------------------------------------------------------------
+# grasp files
+
+
+def test_grasp_file_versions_and_conflict(tmp_path, rng):
+    path = tmp_path / "grasps.json"
+    assert read_grasp_file(path) == (0, ())
+    grasps = sample_grasps(rng)
+    assert write_grasp_file(path, grasps, expected_version=0) == 1
+    version, back = read_grasp_file(path)
+    assert version == 1
+    assert grasps_to_json(back) == grasps_to_json(grasps)
+    on_disk = json.loads(path.read_text())
+    assert on_disk["version"] == 1 and len(on_disk["grasps"]) == 2
+
+    before = path.read_bytes()
+    with pytest.raises(ConflictError):
+        write_grasp_file(path, grasps[:1], expected_version=0)  # stale
+    assert path.read_bytes() == before  # unchanged
+    assert write_grasp_file(path, grasps[:1], expected_version=1) == 2
+    version, back = read_grasp_file(path)
+    assert version == 2 and [g.name for g in back] == ["handle"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grasps.json"]  # no temp/lock files
+
+
+def test_grasp_file_two_threads_only_one_wins(tmp_path, rng):
+    path = tmp_path / "grasps.json"
+    write_grasp_file(path, sample_grasps(rng), 0)
+    for _ in range(20):
+        version, _ = read_grasp_file(path)
+        barrier = threading.Barrier(2)
+        results: list[object] = []
+
+        def save(name: str, version=version, barrier=barrier, results=results) -> None:
+            g = (Grasp(name, (Pose("p", np.zeros(3), np.array([1.0, 0, 0, 0])),)),)
+            barrier.wait()
+            try:
+                results.append(write_grasp_file(path, g, version))
+            except ConflictError as exc:
+                results.append(exc)
+
+        threads = [threading.Thread(target=save, args=(n,)) for n in ("a", "b")]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        wins = [r for r in results if isinstance(r, int)]
+        assert wins == [version + 1]
+        assert sum(isinstance(r, ConflictError) for r in results) == 1
+        assert read_grasp_file(path)[0] == version + 1
+
+
+def test_grasp_file_bad_content(tmp_path):
+    path = tmp_path / "grasps.json"
+    path.write_text("{not json")
+    with pytest.raises(InvalidInputError):
+        read_grasp_file(path)
+    path.write_text(json.dumps({"version": "x", "grasps": []}))
+    with pytest.raises(InvalidInputError):
+        read_grasp_file(path)
+    with pytest.raises(InvalidInputError):
+        write_grasp_file(tmp_path / "missing" / "grasps.json", (), 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# warping
+
+
+def test_field_free_warp_is_the_rigid_transform_exactly(rng):
+    model = make_model(rng, symmetric=True)
+    assert np.abs(model.weights_mean).max() < 1e-12  # the field at latent 0 is zero
+    grasps = sample_grasps(rng)
+    R = random_rotation(rng)
+    q_rigid = matrix_to_quaternion(R)
+    t = np.array([0.3, -0.1, 0.2])
+    s = 1.3
+    warped = warp_poses(model, np.zeros(model.q), grasps, q_rigid, t, s)
+    for g0, g1 in zip(grasps, warped, strict=True):
+        assert g1.name == g0.name
+        for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+            np.testing.assert_allclose(p1.position, s * R @ p0.position + t, atol=1e-12)
+            expected_q = hamilton(q_rigid, p0.quaternion)
+            assert quaternion_angle(p1.quaternion, expected_q) < 1e-6
+            assert p1.params["opening"] == pytest.approx(0.06 * s, rel=1e-12)
+            assert p1.params["speed"] == 0.5
+
+
+def test_constant_field_translates_only(rng):
+    """With a huge beta the kernel is ~1 everywhere: v(p) = scale * Σ_m W_m, J = I."""
+    model = make_model(rng, beta=1e4)
+    latent = np.array([1.5, -0.7]) * model.latent_std
+    W = ss.latent_to_weights(model, latent)
+    shift = model.scale * W.sum(0)
+    grasps = sample_grasps(rng)
+    warped = warp_poses(model, latent, grasps)
+    for g0, g1 in zip(grasps, warped, strict=True):
+        for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+            np.testing.assert_allclose(p1.position, p0.position + shift, atol=1e-8)
+            assert quaternion_angle(p1.quaternion, p0.quaternion) < 1e-5
+            assert p1.params["opening"] == pytest.approx(0.06, rel=1e-6)
+
+
+def test_warp_matches_finite_difference_frames_and_stays_orthonormal(rng):
+    """Reference: the images of short axis segments (the paper's alternative to J)."""
+    model = make_model(rng)
+    grasps = sample_grasps(rng, k=6)
+    eps = 1e-6
+    for _ in range(5):
+        latent = rng.standard_normal(model.q) * model.latent_std * 2.0
+        warped = warp_poses(model, latent, grasps)
+        for g0, g1 in zip(grasps, warped, strict=True):
+            for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+                F = quaternion_to_matrix(p0.quaternion)
+                warp = lambda x, lat=latent: x + ss.displacement(model, lat, x[None])[0]  # noqa: E731
+                base = warp(p0.position)
+                np.testing.assert_allclose(p1.position, base, atol=1e-12)
+                images = np.stack(
+                    [(warp(p0.position + eps * F[:, j]) - base) / eps for j in range(3)], axis=1
+                )
+                U, _, Vt = np.linalg.svd(images)
+                ref = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+                F1 = quaternion_to_matrix(p1.quaternion)
+                np.testing.assert_allclose(F1.T @ F1, np.eye(3), atol=1e-9)
+                assert np.linalg.det(F1) == pytest.approx(1.0, abs=1e-9)
+                np.testing.assert_allclose(F1, ref, atol=1e-5)
+                stretch = np.linalg.norm(images[:, 0])
+                assert p1.params["opening"] == pytest.approx(0.06 * stretch, rel=1e-5)
+
+
+def test_warp_composes_with_rigid_transform(rng):
+    model = make_model(rng)
+    grasps = sample_grasps(rng)
+    latent = rng.standard_normal(model.q) * model.latent_std
+    R = axis_angle_to_matrix([0.2, 0.5, 1.0], 2.5)
+    t, s = np.array([0.5, 0.0, -0.3]), 0.8
+    local = warp_poses(model, latent, grasps)
+    world = warp_poses(model, latent, grasps, matrix_to_quaternion(R), t, s)
+    for g0, g1 in zip(local, world, strict=True):
+        for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+            np.testing.assert_allclose(p1.position, s * R @ p0.position + t, atol=1e-12)
+            np.testing.assert_allclose(
+                quaternion_to_matrix(p1.quaternion), R @ quaternion_to_matrix(p0.quaternion),
+                atol=1e-9,
+            )
+            assert p1.params["opening"] == pytest.approx(s * p0.params["opening"])
+
+
+def test_warp_rejects_bad_arguments(rng):
+    model = make_model(rng)
+    grasps = sample_grasps(rng)
+    with pytest.raises(InvalidInputError):
+        warp_poses(model, np.zeros(model.q), grasps, scale=0.0)
+    with pytest.raises(InvalidInputError):
+        warp_poses(model, np.zeros(model.q), grasps, translation=(0.0, np.nan, 0.0))
+    with pytest.raises(InvalidInputError):
+        warp_poses(model, np.zeros(model.q + 1), grasps)
+    assert warp_poses(model, np.zeros(model.q), ()) == ()
