@@ -10,8 +10,10 @@ version, existing model name), 413 (body over the limit), 415 (unknown cloud/mes
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
+import weakref
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -182,6 +184,7 @@ class CompleteJSON(_Strict):
     starts: int | None = Field(None, ge=1, le=64)
     max_iterations: int | None = Field(None, ge=1, le=1000)
     energy: Literal["cpd", "paper"] | None = None
+    rotations: Literal["yaw", "full"] | None = None
 
 
 class CompleteOut(BaseModel):
@@ -419,9 +422,20 @@ def create_app(
         max_upload_bytes=max_body_bytes,
         **service_kwargs,
     )
-    # fits wait here (asynchronously, holding no thread) for one of the service's workers
-    fit_slots = anyio.Semaphore(svc.max_concurrent_fits)
-    fit_threads = anyio.CapacityLimiter(svc.max_concurrent_fits)
+    # Fits wait here (asynchronously, holding no thread) for one of the service's workers.
+    # One semaphore + thread limiter per event loop: asyncio primitives bind to a loop, and a
+    # test may serve one app from several loops. The service's own queue is the global bound.
+    per_loop: weakref.WeakKeyDictionary[Any, tuple[anyio.Semaphore, anyio.CapacityLimiter]] = (
+        weakref.WeakKeyDictionary()
+    )
+
+    def fit_gates() -> tuple[anyio.Semaphore, anyio.CapacityLimiter]:
+        loop = asyncio.get_running_loop()
+        gates = per_loop.get(loop)
+        if gates is None:
+            n = svc.max_concurrent_fits
+            gates = per_loop[loop] = (anyio.Semaphore(n), anyio.CapacityLimiter(n))
+        return gates
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -461,10 +475,12 @@ def create_app(
     )
     app.state.service = svc
     app.state.viewer_port = None
+    app.state.viewer = None
     app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
     _install_error_handlers(app)
 
     async def run_fit(fn: Any, *args: Any) -> Any:
+        fit_slots, fit_threads = fit_gates()
         try:
             with anyio.fail_after(svc.queue_timeout_s):
                 await fit_slots.acquire()
@@ -582,24 +598,32 @@ def create_app(
         max_iterations: Annotated[
             int | None, Query(ge=1, le=1000, description="EM iterations per start")
         ] = None,
-        energy: Annotated[Literal["cpd", "paper"] | None, Query()] = None,
+        energy: Annotated[
+            Literal["cpd", "paper"] | None,
+            Query(description="energy order: cpd (default, occlusion tolerant) or paper"),
+        ] = None,
+        rotations: Annotated[
+            Literal["yaw", "full"] | None,
+            Query(
+                description="starting rotations about the up axis (yaw, default) or over "
+                "all orientations (full, ~6x slower)"
+            ),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
             "estimate_scale": estimate_scale,
             "starts": starts,
             "max_iterations": max_iterations,
             "energy": energy,
+            "rotations": rotations,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype == "application/json" or ctype.endswith("+json"):
             raw = await request.body()
-            doc = await anyio.to_thread.run_sync(_load_json, raw)
-            try:
-                body = CompleteJSON.model_validate(doc)
-            except Exception as exc:  # pydantic.ValidationError
-                raise InvalidInputError(_pydantic_message(exc)) from None
-            for k in ("estimate_scale", "starts", "max_iterations", "energy"):
+            # parsing and validating megabytes of JSON must not block the event loop
+            body = await anyio.to_thread.run_sync(_complete_json, raw)
+            for k in ("estimate_scale", "starts", "max_iterations", "energy", "rotations"):
                 if getattr(body, k) is not None:
                     options[k] = getattr(body, k)
             result = await run_fit(svc.complete, name, body.points, options)
@@ -768,6 +792,15 @@ def _load_json(raw: bytes) -> Any:
         return json.loads(raw, parse_constant=_reject_constant)
     except (ValueError, RecursionError) as exc:
         raise InvalidInputError(f"the body is not valid JSON: {exc}") from None
+
+
+def _complete_json(raw: bytes) -> CompleteJSON:
+    from pydantic import ValidationError
+
+    try:
+        return CompleteJSON.model_validate(_load_json(raw))
+    except ValidationError as exc:
+        raise InvalidInputError(_pydantic_message(exc)) from None
 
 
 def _reject_constant(name: str) -> float:

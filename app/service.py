@@ -94,13 +94,16 @@ class CompleteOptions:
     """Per-request options of ``complete``; ``None`` keeps the ``InferenceParams`` default.
 
     ``estimate_scale``: fit a uniform scale too; ``starts``: number of starting rotations;
-    ``max_iterations``: per start; ``energy``: ``"cpd"`` or ``"paper"``.
+    ``max_iterations``: per start; ``energy``: ``"cpd"`` or ``"paper"``; ``rotations``:
+    ``"yaw"`` (starts about the up axis: the object stands upright) or ``"full"`` (starts over
+    all of SO(3), for clouds in any orientation; about 6x slower).
     """
 
     estimate_scale: bool | None = None
     starts: int | None = None
     max_iterations: int | None = None
     energy: str | None = None
+    rotations: str | None = None
 
     def validated(self) -> CompleteOptions:
         if self.estimate_scale is not None and not isinstance(self.estimate_scale, bool):
@@ -113,6 +116,8 @@ class CompleteOptions:
                 raise InvalidInputError(f"{key} must be an integer in [{lo}, {hi}]")
         if self.energy is not None and self.energy not in ("cpd", "paper"):
             raise InvalidInputError("energy must be 'cpd' or 'paper'")
+        if self.rotations is not None and self.rotations not in ("yaw", "full"):
+            raise InvalidInputError("rotations must be 'yaw' or 'full'")
         return self
 
     def as_params(self) -> dict[str, Any]:
@@ -246,6 +251,27 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
     if np.ptp(arr, axis=0).max() <= 1e-9:
         raise InvalidInputError(f"{where}: all points coincide")
     return arr
+
+
+def _scalar(value: Any, where: str) -> float:
+    """A finite real number (Python or numpy; never a boolean) as ``float``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise InvalidInputError(f"{where}: expected a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InvalidInputError(f"{where}: expected a finite number")
+    return v
+
+
+def _check_pose_bounds(poses: Sequence[Any], where: str) -> None:
+    """Positions within ``MAX_COORD_ABS`` and parameters within 1e9, so warps stay finite."""
+    for i, p in enumerate(poses):
+        if np.abs(p.position).max() > MAX_COORD_ABS:
+            raise InvalidInputError(f"{where}[{i}].position: beyond {MAX_COORD_ABS:g} m")
+        if any(abs(v) > 1e9 for v in p.params.values()):
+            raise InvalidInputError(f"{where}[{i}].params: values beyond 1e9")
 
 
 def _finite_or_raise(arr: np.ndarray, what: str) -> np.ndarray:
@@ -645,12 +671,7 @@ class Service:
         from core.shape_space import interpolate as core_interpolate
 
         e = self._entry(name)
-        if (
-            isinstance(alpha, bool)
-            or not isinstance(alpha, (int, float))
-            or not math.isfinite(alpha)
-        ):
-            raise InvalidInputError("alpha must be a finite number")
+        alpha = _scalar(alpha, "alpha")
         if abs(alpha) > MAX_ALPHA_ABS:
             raise InvalidInputError(f"alpha must be within ±{MAX_ALPHA_ABS:g}")
 
@@ -686,6 +707,8 @@ class Service:
         if isinstance(expected_version, bool) or not isinstance(expected_version, int):
             raise InvalidInputError("version must be an integer")
         grasps = grasps_from_json(grasps_json)
+        for i, g in enumerate(grasps):
+            _check_pose_bounds(g.poses, f"grasps[{i}].poses")
         with e.lock:
             if expected_version != e.grasps_version:
                 raise ConflictError(
@@ -717,21 +740,16 @@ class Service:
         if not isinstance(poses, (list, tuple)) or not 1 <= len(poses) <= MAX_POSES:
             raise InvalidInputError(f"poses: expected a list of 1-{MAX_POSES} poses")
         parsed = tuple(pose_from_json(p, f"poses[{i}]") for i, p in enumerate(poses))
-        for i, p in enumerate(parsed):
-            if np.abs(p.position).max() > MAX_COORD_ABS:
-                raise InvalidInputError(f"poses[{i}].position: beyond {MAX_COORD_ABS:g} m")
+        _check_pose_bounds(parsed, "poses")
         q = _numbers(rotation, "rotation")
         if q.shape != (4,) or np.linalg.norm(q) < 1e-9:
             raise InvalidInputError("rotation: expected a non-zero quaternion [w, x, y, z]")
         t = _numbers(translation, "translation")
         if t.shape != (3,) or np.abs(t).max() > MAX_COORD_ABS:
             raise InvalidInputError("translation: expected 3 finite numbers (metres)")
-        if (
-            isinstance(scale, bool)
-            or not isinstance(scale, (int, float))
-            or not (math.isfinite(scale) and 1e-6 < scale < 1e6)
-        ):
-            raise InvalidInputError("scale: expected a positive finite number")
+        scale = _scalar(scale, "scale")
+        if not 1e-6 < scale < 1e6:
+            raise InvalidInputError("scale: expected a positive number in (1e-6, 1e6)")
         with np.errstate(all="ignore"):
             (g,) = warp_poses(
                 e.model,

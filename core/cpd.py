@@ -13,12 +13,18 @@ Non-rigid: ``T(Y) = Y + G W`` with ``G_ij = exp(-|y_i - y_j|² / 2β²)``; the M
 Two numerical paths give the same algorithm:
 
 - ``method="dense"``: exact ``G`` and a full LU solve (O(M³)) per iteration; the E-step is
-  evaluated in column blocks so memory stays at ``M × chunk`` (never ``M × N × D``).
+  evaluated in cache-sized column blocks (one GEMM each), so memory stays at ``M × chunk``
+  (never ``M × N × D``).
 - ``method="fast"``: ``G ≈ Q Λ Qᵀ`` with the few hundred leading eigenpairs (Nyström on
   farthest-point landmarks, never an M×M eigendecomposition), the M-step by the Woodbury
   identity (O(M K²)), and, once σ is small enough that few pairs lie within ``√(2 ln 1/ε)·σ``,
-  a truncated E-step over k-d tree pairs (sparse P). Before that the blocked dense E-step is
-  used, so the result matches the dense one closely.
+  a truncated E-step over k-d tree pairs (sparse P; the pair list is reused while the sources
+  move less than its margin). Before that the blocked dense E-step is used, so the result
+  matches the dense one closely (≈1e-8 relative at a few thousand points). For very large
+  ``M·N`` (``coarse_above``, default 3e7: the 8k bunny, the 24k face) the large-σ iterations,
+  where every pair interacts, first run on 2000-point farthest-point subsets; the full clouds
+  take over from the coarse deformation field once the truncated E-step is cheap. That start
+  is an approximation (a nearby optimum, not the dense path).
 
 ``method="auto"`` picks ``"fast"`` above :data:`AUTO_FAST_POINTS` points. Everything runs in
 float64. Stopping rule (``criterion="sigma2"``, as pycpd): stop when ``|σ²_k - σ²_{k-1}| ≤
@@ -45,8 +51,10 @@ Criterion = Literal["sigma2", "likelihood", "objective"]
 
 #: ``method="auto"`` uses the fast path when the source or the target has more points.
 AUTO_FAST_POINTS = 1200
-#: Elements of one E-step block (``M × chunk``); 2²² doubles = 32 MiB.
-_BLOCK_ELEMENTS = 1 << 22
+#: Elements of one E-step block (``M × chunk``): 2¹⁷ doubles = 1 MiB, cache-resident.
+_BLOCK_ELEMENTS = 1 << 17
+#: Elements of one block of G(query, control) in warps (32 MiB).
+_KERNEL_BLOCK = 1 << 22
 #: Truncation: pairs whose Gaussian term is below this (relative to 1) are dropped.
 _TRUNCATION_EPS = 1e-6
 #: Use the truncated E-step when the estimated pair count is below this fraction of M·N
@@ -131,7 +139,7 @@ def gaussian_kernel(a: np.ndarray, b: np.ndarray, beta: float) -> np.ndarray:
 def _kernel_apply(a: np.ndarray, b: np.ndarray, beta: float, v: np.ndarray) -> np.ndarray:
     """``G(a, b) @ v`` ``(K, D')`` in row blocks, so memory stays at ``block × M``."""
     out = np.empty((a.shape[0], v.shape[1]))
-    step = max(1, _BLOCK_ELEMENTS // max(1, b.shape[0]))
+    step = max(1, _KERNEL_BLOCK // max(1, b.shape[0]))
     for s in range(0, a.shape[0], step):
         out[s:s + step] = gaussian_kernel(a[s:s + step], b, beta) @ v
     return out
@@ -225,19 +233,36 @@ def _outlier_constant(sigma2: float, w: float, D: int, M: int, N: int) -> float:
 
 
 def _estep_dense(TY: np.ndarray, X: np.ndarray, sigma2: float, c: float) -> _EStats:
-    """Exact E-step in column blocks of the target: memory ``M × chunk``."""
+    """Exact E-step in column blocks of the target: memory ``M × chunk``, cache-sized blocks.
+
+    The exponent ``-|x_n - y_m|²/2σ²`` of a whole block is one GEMM of augmented coordinates,
+    ``[y/σ², -|y|²/2σ², 1] · [x, 1, -|x|²/2σ²]ᵀ`` (the clouds are centred, so rounding is
+    ~1e-16·|y|²/σ² — negligible), and the normalisation is folded into the right-hand side:
+    ``P1 = K (1/den)``, ``PX = K (X / den)``, ``Pt1 = (den - c)/den``.
+    """
     M, D = TY.shape
     N = X.shape[0]
-    chunk = max(1, _BLOCK_ELEMENTS // M)
+    a = 1.0 / sigma2
+    Ya = np.empty((M, D + 2))
+    Ya[:, :D] = TY * a
+    Ya[:, D] = -0.5 * a * np.sum(TY * TY, axis=1)
+    Ya[:, D + 1] = 1.0
+    Xa = np.empty((N, D + 2))
+    Xa[:, :D] = X
+    Xa[:, D] = 1.0
+    Xa[:, D + 1] = -0.5 * a * np.sum(X * X, axis=1)
+    chunk = max(16, _BLOCK_ELEMENTS // M)
     P1 = np.zeros(M)
     Pt1 = np.empty(N)
     PX = np.zeros((M, D))
     log_den = 0.0
     tiny = np.finfo(float).eps
+    rhs = np.empty((min(chunk, N), D + 1))
+    block = np.empty((M, min(chunk, N)))
     for s in range(0, N, chunk):
-        Xc = X[s:s + chunk]
-        K = cdist(TY, Xc, "sqeuclidean")
-        K *= -0.5 / sigma2
+        e = min(N, s + chunk)
+        K = block[:, : e - s]
+        np.matmul(Ya, Xa[s:e].T, out=K)
         # exp() is ~4x slower on arguments that underflow; e^-700 ≈ 1e-304 is as good as 0.
         np.maximum(K, _EXP_FLOOR, out=K)
         np.exp(K, out=K)
@@ -245,10 +270,14 @@ def _estep_dense(TY: np.ndarray, X: np.ndarray, sigma2: float, c: float) -> _ESt
         den[den == 0] = tiny  # as the reference implementations: avoid 0/0
         den += c
         log_den += float(np.log(den).sum())
-        K /= den
-        Pt1[s:s + chunk] = K.sum(axis=0)
-        P1 += K.sum(axis=1)
-        PX += K @ Xc
+        inv = 1.0 / den
+        Pt1[s:e] = (den - c) * inv
+        r = rhs[: e - s]
+        r[:, 0] = inv
+        r[:, 1:] = X[s:e] * inv[:, None]
+        acc = K @ r
+        P1 += acc[:, 0]
+        PX += acc[:, 1:]
     return _EStats(P1, Pt1, PX, float(P1.sum()), log_den, "dense")
 
 

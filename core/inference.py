@@ -54,7 +54,7 @@ class InferenceParams:
     ``max_points``: observed points kept for the fit (voxel-downsampled); ``model_points``:
     canonical points used in the fit (farthest-point subset; ``None`` = all). ``coarse_points``
     and ``start_iterations`` size the cheap multi-start. ``quality_distance``: metres for
-    ``fit_quality`` (``None`` = 5% of the model's RMS radius, a few millimetres for a mug).
+    ``fit_quality`` (``None`` = 10% of the model's RMS radius, ~6 mm for a mug).
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -63,7 +63,7 @@ class InferenceParams:
     energy: str = "cpd"
     w: float = 0.1
     max_iterations: int = 100
-    tolerance: float = 1e-6
+    tolerance: float = 1e-5
     starts: int = 8
     estimate_scale: bool = True
     max_points: int = 2000
@@ -80,6 +80,9 @@ class InferenceParams:
     start_sigma: float | None = 0.3
     upright_starts: bool = True
     start_latent: bool = True
+    rotation_prior: float = 0.0
+    accelerate: bool = True
+    inner_iterations: int = 1
     seed: int = 0
 
 
@@ -270,12 +273,25 @@ def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
     ``k >= M`` orders all points (every prefix is then a farthest-point subset)."""
     M = len(points)
     k = min(k, M)
+    # one contiguous array per coordinate and in-place ufuncs: ~6x faster than row arithmetic
+    X, Y, Z = (np.ascontiguousarray(points[:, j], dtype=float) for j in range(3))
+    c = points.mean(0)
+    d = (X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2
     idx = np.empty(k, dtype=int)
-    idx[0] = int(np.argmax(((points - points.mean(0)) ** 2).sum(1)))
-    d = ((points - points[idx[0]]) ** 2).sum(1)
-    for i in range(1, k):
-        idx[i] = int(np.argmax(d))
-        np.minimum(d, ((points - points[idx[i]]) ** 2).sum(1), out=d)
+    tmp, tmp2 = np.empty(M), np.empty(M)
+    d_min = np.full(M, np.inf)
+    for j in range(k):
+        i = int(d.argmax()) if j == 0 else int(d_min.argmax())
+        idx[j] = i
+        np.subtract(X, X[i], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        np.subtract(Y, Y[i], out=tmp2)
+        np.multiply(tmp2, tmp2, out=tmp2)
+        tmp += tmp2
+        np.subtract(Z, Z[i], out=tmp2)
+        np.multiply(tmp2, tmp2, out=tmp2)
+        tmp += tmp2
+        np.minimum(d_min, tmp, out=d_min)
     return idx
 
 
@@ -315,6 +331,70 @@ def _energy_total(nll: float, x: np.ndarray, prior_precision: np.ndarray) -> flo
     return nll + 0.5 * float(x @ (prior_precision * x))
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """The fixed data of one EM run (see :func:`run_em`)."""
+
+    Y: np.ndarray
+    Y_aug: np.ndarray
+    base: np.ndarray
+    basis: np.ndarray
+    Bf: np.ndarray
+    params: InferenceParams
+    prior_precision: np.ndarray
+    inner: int
+    sigma2_floor: float
+    upright: tuple[np.ndarray, np.ndarray] | None
+    fit_latent: bool
+
+    def deformed(self, x: np.ndarray) -> np.ndarray:
+        return self.base + (self.Bf.T @ x).reshape(-1, 3) if len(x) else self.base
+
+
+def _em_map(pb: _Problem, st: _State) -> tuple[_State, float, bool]:
+    """One EM iteration: ``(next state, energy of st, usable)``; ``usable`` is False when the
+    outlier term explains everything (no M-step possible)."""
+    x, R, t, s, sigma2 = st.x, st.R, st.t, st.s, st.sigma2
+    params = pb.params
+    D = pb.deformed(x)
+    P, nll = e_step(s * D @ R.T + t, pb.Y, sigma2, params.w, params.energy, pb.Y_aug)
+    energy = _energy_total(nll, x, pb.prior_precision)
+    P1 = P.sum(1)
+    if float(P1.sum()) < 1e-9:
+        return st, energy, False
+    PY = P @ pb.Y
+    for _ in range(pb.inner):
+        R, t, s = weighted_procrustes(
+            D, PY, P1, estimate_scale=params.estimate_scale, scale_bounds=params.scale_bounds,
+            about=pb.upright,
+        )
+        if len(x) and pb.fit_latent:
+            x = solve_latent(pb.base, pb.basis, PY, P1, R, t, s, sigma2, pb.prior_precision)
+            D = pb.deformed(x)
+    sigma2 = max(update_sigma2(pb.Y, s * D @ R.T + t, P, PY, P1), pb.sigma2_floor)
+    return _State(x, R, t, s, sigma2, energy, st.iterations + 1), energy, True
+
+
+def _pack(st: _State) -> np.ndarray:
+    """Parameter vector ``(q + 8,)``: latent, rotation vector, translation, log s, log σ²."""
+    qw = matrix_to_quaternion(st.R)
+    v = qw[1:]
+    n = float(np.linalg.norm(v))
+    rotvec = v * (2.0 * math.atan2(n, qw[0]) / n) if n > 1e-15 else 2.0 * v
+    return np.concatenate([st.x, rotvec, st.t, [math.log(st.s), math.log(st.sigma2)]])
+
+
+def _unpack(vec: np.ndarray, pb: _Problem, iterations: int) -> _State:
+    q = len(vec) - 8
+    rv = vec[q : q + 3]
+    angle = float(np.linalg.norm(rv))
+    R = axis_angle_to_matrix(rv / angle, angle) if angle > 1e-15 else np.eye(3)
+    lo, hi = pb.params.scale_bounds
+    s = float(np.clip(math.exp(vec[q + 6]), lo, hi)) if pb.params.estimate_scale else 1.0
+    sigma2 = max(math.exp(vec[q + 7]), pb.sigma2_floor)
+    return _State(vec[:q].copy(), R, vec[q + 3 : q + 6].copy(), s, sigma2, math.inf, iterations)
+
+
 def run_em(
     Y: np.ndarray,
     base: np.ndarray,
@@ -329,52 +409,62 @@ def run_em(
     sigma2_floor: float = SIGMA2_FLOOR,
     upright: tuple[np.ndarray, np.ndarray] | None = None,
     fit_latent: bool = True,
+    accelerate: bool = False,
 ) -> _State:
-    """EM iterations from ``state`` until the relative energy change is below ``tolerance``.
+    """EM iterations from ``state`` until the energy changes by less than
+    ``tolerance · max(|E|, n)``, or ``max_iterations`` E-steps.
 
     ``Y`` ``(N, 3)`` normalised observation, ``base`` ``(M, 3)`` = C + B0 on the chosen canonical
     subset, ``basis`` ``(q, M, 3)``. Each iteration is one E-step followed by ``inner`` rounds of
     the (pose, latent) M-steps (cheap next to the E-step; more rounds approach the joint
-    M-step) and the σ² update. The returned state's ``energy`` is that of its own parameters.
-    ``history`` receives ``(energy, σ²)`` of every E-step.
+    M-step) and the σ² update. ``accelerate``: SQUAREM (Varadhan & Roland 2008) on the
+    parameter vector: two EM steps give a secant extrapolation, which is kept only if its
+    energy is no worse than that of the second state, else plain EM continues — so the
+    accepted energies still never increase. The returned state's ``energy`` is that of its
+    own parameters; ``history`` receives ``(energy, σ²)`` of every accepted state.
     """
-    x, R, t, s, sigma2 = state.x, state.R, state.t, state.s, state.sigma2
     q = basis.shape[0]
-    Y_aug = _augment_right(Y)
-    Bf = basis.reshape(q, -1)
+    pb = _Problem(Y, _augment_right(Y), base, basis, basis.reshape(q, -1), params,
+                  prior_precision, inner, sigma2_floor, upright, fit_latent)
     n_out = len(Y) if params.energy == "cpd" else len(base)
+    start_iterations = state.iterations
+    st = state
     prev = math.inf
-    energy = math.inf
-    it = 0
-    converged = False
+
+    def done(energy: float) -> bool:
+        return abs(prev - energy) <= tolerance * max(abs(energy), n_out)
+
     while True:
-        D = base + (Bf.T @ x).reshape(-1, 3) if q else base
-        T = s * D @ R.T + t
-        P, nll = e_step(T, Y, sigma2, params.w, params.energy, Y_aug)
-        energy = _energy_total(nll, x, prior_precision)
+        used = st.iterations - start_iterations
+        nxt, energy, ok = _em_map(pb, st)
         if history is not None:
-            history.append((energy, sigma2))
-        P1 = P.sum(1)
-        converged = (
-            abs(prev - energy) <= tolerance * max(abs(energy), n_out)
-            or float(P1.sum()) < 1e-9  # everything explained by the outlier term
-        )
-        if converged or it >= max_iterations:
-            break
-        it += 1
+            history.append((energy, st.sigma2))
+        if not ok or done(energy) or used >= max_iterations:
+            return replace(st, energy=energy)
         prev = energy
-        PY = P @ Y
-        for _ in range(inner):
-            R, t, s = weighted_procrustes(
-                D, PY, P1, estimate_scale=params.estimate_scale, scale_bounds=params.scale_bounds,
-                about=upright,
-            )
-            if q and fit_latent:
-                x = solve_latent(base, basis, PY, P1, R, t, s, sigma2, prior_precision)
-                D = base + (Bf.T @ x).reshape(-1, 3)
-        T = s * D @ R.T + t
-        sigma2 = max(update_sigma2(Y, T, P, PY, P1), sigma2_floor)
-    return _State(x, R, t, s, sigma2, energy, state.iterations + it)
+        if not accelerate or used + 3 > max_iterations:
+            st = nxt
+            continue
+        # SQUAREM: θ1 = F(θ0) (= nxt), θ2 = F(θ1), extrapolate, evaluate F at the result
+        nxt2, e1, ok = _em_map(pb, nxt)
+        if history is not None:
+            history.append((e1, nxt.sigma2))
+        if not ok or done(e1):
+            return replace(nxt, energy=e1)
+        prev = e1
+        t0, t1, t2 = _pack(st), _pack(nxt), _pack(nxt2)
+        r, v = t1 - t0, t2 - 2.0 * t1 + t0
+        nv = float(np.linalg.norm(v))
+        alpha = min(-float(np.linalg.norm(r)) / nv, -1.0) if nv > 1e-300 else -1.0
+        trial = _unpack(t0 - 2.0 * alpha * r + alpha * alpha * v, pb, nxt2.iterations)
+        after, ep, ok = _em_map(pb, trial)
+        if ok and math.isfinite(ep) and ep <= e1:
+            if history is not None:
+                history.append((ep, trial.sigma2))
+            prev = ep
+            st = after
+        else:  # extrapolation overshot: plain EM (F(θ1) has energy <= e1 by EM's guarantee)
+            st = replace(nxt2, iterations=nxt2.iterations + 1)  # the wasted E-step counts
 
 
 # ----------------------------------------------------------------------------- input checks
@@ -492,7 +582,7 @@ def infer(model, observed: np.ndarray, params: InferenceParams = InferenceParams
         st = _State(np.zeros(q), R0, t_init, 1.0, s2)
         st = run_em(
             Y_coarse, base_c, basis_c, st, params, prior_precision, params.start_iterations,
-            0.0, sigma2_floor=s2_floor,
+            0.0, inner=params.inner_iterations, sigma2_floor=s2_floor,
             upright=(R0, R0 @ up) if params.upright_starts else None,
             fit_latent=params.start_latent,
         )
@@ -504,16 +594,19 @@ def infer(model, observed: np.ndarray, params: InferenceParams = InferenceParams
     for label, st in candidates:
         D = base_c + np.tensordot(st.x, basis_c, axes=1) if q else base_c
         _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
-        scored.append((_energy_total(nll, st.x, prior_precision), label, st))
+        # weak preference for the canonical orientation: decides between starts that explain
+        # the cloud equally well (a mug seen from behind its handle is symmetric)
+        cos = (float(np.trace(st.R)) - 1.0) / 2.0
+        penalty = params.rotation_prior * (1.0 - cos) / 2.0
+        scored.append((_energy_total(nll, st.x, prior_precision) + penalty, label, st))
     _, best_label, best = min(scored, key=lambda v: v[0])
-    import os
-    if os.environ.get("INFDBG"): print([(round(e, 1), lb, round(math.sqrt(st.sigma2), 3), round(math.degrees(float(np.arccos(np.clip((np.trace(st.R) - 1) / 2, -1, 1)))), 1)) for e, lb, st in scored], s2_common)
 
     # refinement on the finer subsets
     base_f, basis_f = base_full[fit_idx], basis_full[:, fit_idx]
     best = run_em(
         Y_ref, base_f, basis_f, best, params, prior_precision, params.max_iterations,
-        params.tolerance, sigma2_floor=s2_floor,
+        params.tolerance, inner=params.inner_iterations, sigma2_floor=s2_floor,
+        accelerate=params.accelerate,
     )
 
     # back to metres: obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
@@ -521,7 +614,7 @@ def infer(model, observed: np.ndarray, params: InferenceParams = InferenceParams
     translation = mscale * best.t + y_c - s * R @ center
     D_n = base_full + np.tensordot(best.x, basis_full, axes=1) if q else base_full
     completed = mscale * (s * D_n @ R.T + best.t) + y_c
-    tau = params.quality_distance if params.quality_distance is not None else 0.05 * mscale
+    tau = params.quality_distance if params.quality_distance is not None else 0.1 * mscale
     fit_quality = _fit_quality(Y_fit, completed, tau)
     n_fit = len(Y_ref)
     return InferenceResult(

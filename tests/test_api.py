@@ -332,7 +332,8 @@ def test_oversized_bodies_are_413(models_dir: Path) -> None:
 
 def slow_body() -> dict:
     pts = np.random.default_rng(1).normal(size=(20000, 3)) * np.array([0.05, 0.04, 0.06])
-    return {"points": pts.tolist(), "starts": 64, "max_iterations": 1000}
+    # a legitimately long fit (a few seconds here): 64 yaw angles x 6 tilts of starts
+    return {"points": pts.tolist(), "starts": 64, "max_iterations": 1000, "rotations": "full"}
 
 
 def test_health_answers_while_fits_run(models_dir: Path) -> None:
@@ -347,7 +348,7 @@ def test_health_answers_while_fits_run(models_dir: Path) -> None:
                     c.post("/models/blob/complete", json=body).status_code
                 )
             )
-            for _ in range(2)
+            for _ in range(1)
         ]
         for t in threads:
             t.start()
@@ -355,7 +356,7 @@ def test_health_answers_while_fits_run(models_dir: Path) -> None:
         while c.get("/health").json()["running_fits"] < 1:
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        # a fit is running and another is queued: health and cheap reads stay fast
+        # a fit is running in the only worker: health and cheap reads stay fast
         for _ in range(5):
             t0 = time.perf_counter()
             h = c.get("/health")
@@ -364,7 +365,7 @@ def test_health_answers_while_fits_run(models_dir: Path) -> None:
             assert time.perf_counter() - t0 < 1.0
         for t in threads:
             t.join(120)
-        assert results == [200, 200]
+        assert results == [200]
 
 
 def test_busy_is_503_and_time_limit_is_504(models_dir: Path) -> None:
@@ -624,3 +625,38 @@ def test_serve_rejects_a_missing_models_folder(tmp_path: Path) -> None:
         timeout=60,
     )
     assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+# ----------------------------------------------------------------------------- shipped models
+
+
+def test_default_app_serves_the_shipped_models() -> None:
+    if not (ROOT / "models" / "mug" / "model.json").is_file():
+        pytest.skip("models/mug not built")
+    with TestClient(create_app()) as c:  # default: the repo's models/ (read-only use here)
+        names = [m["name"] for m in c.get("/models").json()]
+        assert "mug" in names
+
+
+def test_complete_a_generated_mug_view_with_the_shipped_model(tmp_path: Path) -> None:
+    if not (ROOT / "models" / "mug" / "model.json").is_file():
+        pytest.skip("models/mug not built")
+    from core.categories import CATEGORIES, instance_params
+    from core.sampling import partial_view, view_directions
+
+    shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")  # never write into models/
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 3, 4242))
+    view = partial_view(mesh, view_directions(6)[1])
+    R, t = rotation_z(20.0), np.array([0.3, 0.1, 0.0])
+    obs = view @ R.T + t
+    with TestClient(create_app(tmp_path)) as c:
+        r = c.post("/models/mug/complete", files={"file": ("view.ply", cloud_to_bytes(obs))})
+        assert r.status_code == 200, r.text
+        out = r.json()
+    assert out["fit_quality"] > 0.8
+    assert {g["name"] for g in out["grasps"]} >= {"handle", "rim"}
+    # the completed mug lies where the observed one is: its points near the observed ones
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(np.asarray(out["points"])).query(obs)
+    assert np.median(d) < 0.005

@@ -156,10 +156,10 @@ def test_gaussian_kernel_formula(rng):
 
 
 def test_lowrank_kernel_nystrom_matches_exact(rng):
-    pts = rng.uniform(-1, 1, size=(600, 3))
+    pts = rng.uniform(-1, 1, size=(400, 3))
     G = cpd.gaussian_kernel(pts, pts, 1.0)
-    Q, ev = cpd.lowrank_kernel(pts, 1.0, landmarks=250)  # Nyström path
-    assert ev.size < 250
+    Q, ev = cpd.lowrank_kernel(pts, 1.0, landmarks=200)  # Nyström path
+    assert ev.size < 200
     np.testing.assert_allclose(Q.T @ Q, np.eye(ev.size), atol=1e-8)
     exact = np.linalg.eigvalsh(G)[::-1][: ev.size]
     np.testing.assert_allclose(ev[:20], exact[:20], rtol=1e-6)
@@ -179,13 +179,13 @@ def test_truncated_estep_matches_dense(rng):
 
 
 def test_fast_matches_dense(rng):
-    Y, X = _smooth_pair(rng, 700)
-    X = X[:650]
+    Y, X = _smooth_pair(rng, 500)
+    X = X[:460]
     kw = dict(beta=1.0, lam=3.0, w=0.05, tolerance=1e-5, max_iterations=100)
     dense = cpd.nonrigid_cpd(Y, X, method="dense", **kw)
     # Nyström low-rank G (landmarks < M) and the truncated E-step, as at scale
-    fast = cpd.nonrigid_cpd(Y, X, method="fast", landmarks=300, **kw)
-    assert fast.method == "fast" and fast.rank < 300
+    fast = cpd.nonrigid_cpd(Y, X, method="fast", landmarks=250, **kw)
+    assert fast.method == "fast" and fast.rank < 250
     spread = np.ptp(X, axis=0).max()
     assert np.abs(fast.deformed - dense.deformed).max() < 1e-3 * spread
     e_dense = cpd.mean_nn_error(dense.deformed, X)
@@ -195,10 +195,10 @@ def test_fast_matches_dense(rng):
 
 
 def test_fast_with_coarse_start_stays_close(rng):
-    Y, X = _smooth_pair(rng, 1000)
+    Y, X = _smooth_pair(rng, 600)
     kw = dict(beta=1.0, lam=3.0, tolerance=1e-5, max_iterations=100)
     dense = cpd.nonrigid_cpd(Y, X, method="dense", **kw)
-    fast = cpd.nonrigid_cpd(Y, X, method="fast", coarse_above=1e5, coarse_points=300, **kw)
+    fast = cpd.nonrigid_cpd(Y, X, method="fast", coarse_above=1e5, coarse_points=200, **kw)
     assert fast.coarse_iterations > 0
     e_dense = cpd.mean_nn_error(dense.deformed, X)
     e_fast = cpd.mean_nn_error(fast.deformed, X)

@@ -163,7 +163,8 @@ def test_farthest_point_subset_is_spread(rng):
 
 @pytest.mark.parametrize("energy", ["cpd", "paper"])
 @pytest.mark.parametrize("scale", [True, False])
-def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale):
+@pytest.mark.parametrize("accelerate", [False, True])
+def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale, accelerate):
     model = mug_model
     x = 1.5 * model.latent_std * rng.standard_normal(model.q)
     R = axis_angle_to_matrix([0.1, 0.2, 1.0], 0.5)
@@ -176,9 +177,9 @@ def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale):
                 initial_sigma2(base, Yn))
     history: list[tuple[float, float]] = []
     prior = params.prior / model.latent_std**2
-    run_em(Yn, base, model.basis, st, params, prior, 60, 0.0, history)
+    run_em(Yn, base, model.basis, st, params, prior, 60, 0.0, history, accelerate=accelerate)
     E = np.array([e for e, _ in history])
-    assert len(E) == 61
+    assert len(E) >= 40 if accelerate else len(E) == 61
     assert np.all(np.diff(E) <= 1e-9 * np.abs(E[:-1])), np.diff(E).max()
     assert E[-1] < E[0] - 100  # and it actually moved
 

@@ -396,7 +396,8 @@ def slow_cloud() -> np.ndarray:
     return rng.normal(size=(20000, 3)) * np.array([0.05, 0.04, 0.06])
 
 
-SLOW = {"starts": 64, "max_iterations": 1000}
+# a legitimately long fit (a few seconds here): 64 yaw angles x 6 tilts of starting rotations
+SLOW = {"starts": 64, "max_iterations": 1000, "rotations": "full"}
 
 
 def test_fit_time_limit_kills_the_worker_and_recovers(models_dir: Path) -> None:
@@ -424,7 +425,7 @@ def test_busy_workers_give_a_clear_error(models_dir: Path) -> None:
         def slow() -> None:
             started.set()
             try:
-                result.append(svc.complete("blob", slow_cloud(), {"starts": 16}))
+                result.append(svc.complete("blob", slow_cloud(), SLOW))
             except Exception as exc:  # noqa: BLE001 - recorded for the assert
                 result.append(exc)
 
@@ -507,3 +508,28 @@ def test_training_job_reports_unreadable_meshes(svc: Service) -> None:
     assert "b" in j["error"]
     assert "broken2" not in svc.model_names()
     assert not (svc.models_dir / "broken2").exists()
+
+
+def test_grasp_and_warp_bounds_keep_results_finite(svc: Service) -> None:
+    far = [{"name": "g", "poses": [{"name": "p", "position": [1e7, 0.0, 0.0]}]}]
+    with pytest.raises(InvalidInputError):
+        svc.put_grasps("blob", far, svc.get_grasps("blob")[0])
+    huge = [
+        {"name": "g", "poses": [{"name": "p", "position": [0, 0, 0], "params": {"opening": 1e300}}]}
+    ]
+    with pytest.raises(InvalidInputError):
+        svc.put_grasps("blob", huge, svc.get_grasps("blob")[0])
+    q = svc.model_info("blob")["q"]
+    with pytest.raises(InvalidInputError):
+        svc.warp("blob", [0.0] * q, far[0]["poses"])
+    # numpy scalars and arrays are accepted (the viewer passes them)
+    out = svc.warp(
+        "blob",
+        np.zeros(q),
+        GRASPS[0]["poses"],
+        rotation=np.array([1.0, 0, 0, 0]),
+        translation=np.zeros(3),
+        scale=np.float32(1.0),
+    )
+    assert len(out) == 2
+    assert svc.interpolate("blob", "blob_001", "blob_002", np.float32(0.5))["alpha"] == 0.5

@@ -80,13 +80,18 @@ def framing(points: np.ndarray) -> Framing:
     radius = float(max(np.linalg.norm(hi - lo) / 2.0, 1e-3))
     direction = np.array([0.55, -1.0, 0.55])
     direction /= np.linalg.norm(direction)
-    # 2.6 radii keeps the object at about half the height of a 50 degree field of view.
-    return Framing(center, radius, center + 2.6 * radius * direction)
+    # 2.2 radii: the whole bounding sphere within a 50 degree field of view, with a margin.
+    return Framing(center, radius, center + 2.2 * radius * direction)
 
 
-def point_size(radius: float) -> float:
-    """Point size in metres for a cloud of bounding radius ``radius``."""
-    return float(np.clip(0.012 * radius, 1e-4, 0.05))
+def point_size(radius: float, n_points: int) -> float:
+    """Point size in metres for ``n_points`` spread over an object of bounding ``radius``.
+
+    About the spacing of ``n_points`` on a sphere of that radius (3.5 r / sqrt(N)) times 0.2,
+    so a sparse model still reads as a surface and a dense one does not turn into a blob.
+    """
+    spacing = 3.5 * radius / np.sqrt(max(int(n_points), 1))
+    return float(np.clip(0.2 * spacing, 2e-4, 0.05))
 
 
 def pose_arrays(grasps: Sequence[Grasp]) -> tuple[np.ndarray, np.ndarray]:

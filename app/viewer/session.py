@@ -14,6 +14,7 @@ followed by exactly one recompute.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import threading
@@ -67,6 +68,7 @@ class TabSession:
         self._suspended = [0]
         self._gizmo_generation = 0
         self._fitting = False
+        self._saving = False
         self._closed = False
 
         # observable state (tests read these)
@@ -254,7 +256,8 @@ class TabSession:
         self._set_gripper(np.zeros((0, 2, 3)))
 
     def _point_size(self) -> float:
-        return drawing.point_size(self._radius)
+        n = len(self._canonical) if self._canonical is not None else 1000
+        return drawing.point_size(self._radius, min(n, self.max_display_points))
 
     def _set_axes(self, wxyz: np.ndarray, positions: np.ndarray) -> None:
         """The warped grasp frames: one batched-axes node (re-made when the count changes)."""
@@ -262,9 +265,9 @@ class TabSession:
         if n == 0:
             wxyz, positions = np.array([[1.0, 0, 0, 0]]), np.zeros((1, 3))
         if n != self._axes_count or self._axes_node is None:
-            length = 0.3 * self._radius
+            length = 0.2 * self._radius
             self._axes_node = self.client.scene.add_batched_axes(
-                "/grasps/axes", wxyz, positions, axes_length=length, axes_radius=0.06 * length
+                "/grasps/axes", wxyz, positions, axes_length=length, axes_radius=0.05 * length
             )
             self._axes_count = n
         else:
@@ -373,8 +376,9 @@ class TabSession:
                 dd.value = initial
             self.view_source.options = [NEW_INSTANCE, *instances]
             size = self._point_size()
-            for pc in (self.canonical_pc, self.shape_pc, self.observed_pc):
+            for pc in (self.shape_pc, self.observed_pc):
                 pc.point_size = size
+            self.canonical_pc.point_size = 0.8 * size  # the template shows through
             self._axes_count = -1  # re-make with this model's axis length
             self._segment_count = -1
             self._draw_canonical()
@@ -386,7 +390,8 @@ class TabSession:
             f"M = {model.points} points, {len(instances)} training instances."
         )
         self.say(f"Model **{name}** loaded.")
-        self._frame_camera(canonical)
+        poses = [p["position"] for g in self.grasps_json for p in g["poses"]]
+        self._frame_camera(np.vstack([canonical, np.reshape(poses, (-1, 3))]))
         self.request_update()
         self._apply_visibility()
 
@@ -461,7 +466,7 @@ class TabSession:
 
         with self._lock:
             model, x, frame, name = self.model, self.latent.copy(), self.frame, self.model_name
-            grasps_json = [dict(g) for g in self.grasps_json]
+            grasps_json = copy.deepcopy(self.grasps_json)
         if model is None:
             return
         points = frame.apply(deform(model, x))
@@ -553,8 +558,14 @@ class TabSession:
             self.result = None
             self.frame = Rigid()
         shown = drawing.subsample(pts, self.max_display_points)
+        radius = drawing.framing(shown).radius
         with self.client.atomic():
             self.observed_pc.points = shown.astype(np.float32)
+            # sized for its own density (an upload may be far denser than the model)
+            self.observed_pc.point_size = min(
+                drawing.point_size(radius, len(shown)), self._point_size()
+            )
+            self.observed_pc.visible = self.show_observed.value
             self._draw_canonical()
             self.complete_button.disabled = self.model is None
             self.download_button.disabled = True
@@ -765,7 +776,7 @@ class TabSession:
         if gi is None or not self.show_gizmos.value or self.model is None:
             return
         generation = self._gizmo_generation
-        scale = 0.35 * self._radius
+        scale = 0.6 * self._radius
         for j, p in enumerate(self.grasps_json[gi]["poses"]):
             pos, q = self.frame.apply_pose(p["position"], p["quaternion"])
             tc = self.client.scene.add_transform_controls(
@@ -969,8 +980,11 @@ class TabSession:
     def save_grasps(self, expected_version: int) -> None:
         """Save through the service (same path as PUT /models/{name}/grasps)."""
         name = self.model_name
+        with self._lock:
+            doc = {"grasps": copy.deepcopy(self.grasps_json)}
+        self._saving = True  # our own save notifies the listener too
         try:
-            version = self.service.put_grasps(name, {"grasps": self.grasps_json}, expected_version)
+            version = self.service.put_grasps(name, doc, expected_version)
         except ConflictError:
             current, _ = self.service.get_grasps(name)
             with self._lock:
@@ -984,6 +998,8 @@ class TabSession:
                 where=self.annotate_info,
             )
             return
+        finally:
+            self._saving = False
         with self._lock:
             self.grasps_version = int(version)
             self.grasps_dirty = False
@@ -1027,7 +1043,7 @@ class TabSession:
                     self.model_dropdown.value = current
                 if self.model is None and names:
                     self.select_model(names[0])
-            elif event == "grasps" and name == self.model_name:
+            elif event == "grasps" and name == self.model_name and not self._saving:
                 version, _ = self.service.get_grasps(name)
                 if version == self.grasps_version:
                     return  # our own save
