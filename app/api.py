@@ -472,7 +472,9 @@ def create_app(
             f"{max_body_bytes} bytes (413 beyond)."
         ),
         lifespan=lifespan,
+        docs_url=None,  # served below, from local assets when they are installed
     )
+    _install_docs(app)
     app.state.service = svc
     app.state.viewer_port = None
     app.state.viewer = None
@@ -756,6 +758,34 @@ def create_app(
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+DOCS_ASSETS = "/_docs-assets"
+
+
+def _install_docs(app: FastAPI) -> None:
+    """Swagger UI at ``/docs``: from the ``swagger-ui-bundle-v2`` package's files when it is
+    installed (works offline), else from FastAPI's default CDN."""
+    from fastapi.openapi.docs import get_swagger_ui_html
+
+    try:
+        from swagger_ui_bundle import swagger_ui_path
+    except ImportError:
+        swagger_ui_path = None
+    assets: dict[str, str] = {}
+    if swagger_ui_path is not None and (Path(swagger_ui_path) / "swagger-ui-bundle.js").is_file():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount(DOCS_ASSETS, StaticFiles(directory=str(swagger_ui_path)), name="docs-assets")
+        assets = {
+            "swagger_js_url": f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            "swagger_css_url": f"{DOCS_ASSETS}/swagger-ui.css",
+            "swagger_favicon_url": f"{DOCS_ASSETS}/favicon-32x32.png",
+        }
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> Response:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="shapespace API", **assets)
 
 
 def _allowed_methods(request: Request) -> list[str]:

@@ -1009,7 +1009,10 @@ class Service:
                         mesh = load_mesh(path)
                     except ShapespaceError as exc:
                         raise InvalidInputError(f"mesh {inst!r}: {exc}") from exc
-                    clouds[inst] = np.asarray(full_view(mesh, n_points=opts.points), dtype=float)
+                    # about twice M: train() reduces instance clouds to ~1.5 M points
+                    clouds[inst] = np.asarray(
+                        full_view(mesh, n_points=2 * opts.points), dtype=float
+                    )
                     self._set_job(job, progress=0.3 * (i + 1) / len(paths))
                 self._set_job(job, stage="registering and PCA", progress=0.3)
                 known = {f.name for f in fields(TrainParams)}
@@ -1046,35 +1049,29 @@ class Service:
                     raise InvalidInputError("invalid model name")
                 save_model(model, target)  # atomic: the model appears whole or not at all
                 self._add_folder(target)
-                self._set_job(
-                    job,
-                    state="done",
-                    stage="done",
-                    progress=1.0,
-                    finished=time.time(),
-                    result={
+                final: dict[str, Any] = {
+                    "state": "done",
+                    "stage": "done",
+                    "progress": 1.0,
+                    "result": {
                         "model": job.name,
                         "category": job.category,
                         "instances": len(model.instances),
                         "q": int(model.q),
                         "points": int(model.points),
                     },
-                )
+                }
         except ShapespaceError as exc:
-            self._set_job(job, state="failed", stage="failed", error=str(exc), finished=time.time())
+            final = {"state": "failed", "stage": "failed", "error": str(exc)}
         except Exception as exc:  # report, never kill the server
             log.exception("training job %s failed", job.id)
-            self._set_job(
-                job,
-                state="failed",
-                stage="failed",
-                error=f"internal error: {exc}",
-                finished=time.time(),
-            )
+            final = {"state": "failed", "stage": "failed", "error": f"internal error: {exc}"}
         finally:
+            # clean up first: a job that reads as finished has left nothing behind
+            shutil.rmtree(folder, ignore_errors=True)
             with self._lock:
                 self._reserved.discard(job.name)
-            shutil.rmtree(folder, ignore_errors=True)
+        self._set_job(job, finished=time.time(), **final)
 
     def _prune_jobs(self) -> None:
         finished = sorted(

@@ -63,7 +63,11 @@ VARIANTS = {
     "paper": {"energy": "paper"},
     "no-prior": {"prior": 0.0},
     "prior10": {"prior": 10.0},
+    "prior3": {"prior": 3.0},
+    "prior30": {"prior": 30.0},
+    "prior100": {"prior": 100.0},
     "no-scale": {"estimate_scale": False},
+    "rotprior": {"rotation_prior": 20.0},
     "starts16": {"starts": 16},
     "fit250": {"fit_points": 250, "model_points": 250},
     "fit600": {"fit_points": 600, "model_points": 600},
@@ -105,7 +109,7 @@ def run_category(category: str, args) -> dict:
     yaw_rows: list[dict] = []
     cases = list(views_of(category, args, 0))
     t_start = time.perf_counter()
-    for k, (i, v, _mesh, raw, gt, grasps, rng) in enumerate(cases):
+    for k, (_i, _v, _mesh, raw, gt, grasps, rng) in enumerate(cases):
         R = random_axis_rotation(args.rotation, rng)
         t = random_translation(args.translation, rng)
         observed, gt_obs, grasps_obs = perturb(raw, gt, grasps, R, t, args.noise, rng)
@@ -138,7 +142,7 @@ def run_category(category: str, args) -> dict:
     if args.progress:
         print(file=sys.stderr)
     # yaw sweep on the first views of each instance (same noise, no other misalignment)
-    for i, v, _mesh, raw, gt, grasps, rng in cases:
+    for i, v, _mesh, raw, gt, grasps, _rng in cases:
         if v >= args.yaw_views:
             continue
         for yaw in args.yaw:

@@ -35,6 +35,7 @@ change of the negative log-likelihood instead.
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -100,12 +101,12 @@ def _check_pair(source: object, target: object) -> tuple[np.ndarray, np.ndarray]
 
 def _check_common(w: float, max_iterations: int, tolerance: float, method: str,
                   criterion: str) -> None:
-    if not (isinstance(w, int | float) and 0.0 <= float(w) < 1.0):
+    if not (isinstance(w, numbers.Real) and 0.0 <= float(w) < 1.0):
         raise InvalidInputError(f"w must be in [0, 1), got {w!r}")
     if isinstance(max_iterations, bool) or not isinstance(max_iterations, int | np.integer) \
             or max_iterations < 0:
         raise InvalidInputError(f"max_iterations must be an integer >= 0, got {max_iterations!r}")
-    if not (isinstance(tolerance, int | float) and math.isfinite(tolerance) and tolerance >= 0):
+    if not (isinstance(tolerance, numbers.Real) and math.isfinite(tolerance) and tolerance >= 0):
         raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
     if method not in ("auto", "dense", "fast"):
         raise InvalidInputError(f"method must be 'auto', 'dense' or 'fast', got {method!r}")
@@ -116,7 +117,7 @@ def _check_common(w: float, max_iterations: int, tolerance: float, method: str,
 
 
 def _positive(value: float, name: str) -> float:
-    if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+    if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
         raise InvalidInputError(f"{name} must be a finite number > 0, got {value!r}")
     return float(value)
 

@@ -109,7 +109,7 @@ class InferenceResult:
 
 
 def squared_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(K, L)`` squared Euclidean distances between rows of ``a`` ``(K, 3)`` and ``b`` ``(L, 3)``."""
+    """``(K, L)`` squared distances between the rows of ``a`` ``(K, 3)`` and ``b`` ``(L, 3)``."""
     return np.maximum(np.dot(_augment_left(a), _augment_right(b)), 0.0)
 
 
@@ -252,7 +252,9 @@ def solve_latent(
         return np.linalg.lstsq(H, g, rcond=None)[0]
 
 
-def update_sigma2(Y: np.ndarray, T: np.ndarray, P: np.ndarray, PY: np.ndarray, P1: np.ndarray) -> float:
+def update_sigma2(
+    Y: np.ndarray, T: np.ndarray, P: np.ndarray, PY: np.ndarray, P1: np.ndarray
+) -> float:
     """Closed-form ``σ² = Σ p_mn |y_n - T_m|² / (3 Σ p)``."""
     Pt1 = P.sum(0)
     Np = float(P1.sum())
@@ -295,9 +297,12 @@ def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
     return idx
 
 
-def start_rotations(n: int, mode: str = "yaw", up: np.ndarray = np.array([0.0, 0.0, 1.0])):
+def start_rotations(
+    n: int, mode: str = "yaw", up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+) -> list[tuple[str, np.ndarray]]:
     """``[(label, R (3, 3))]``: ``n`` rotations about ``up`` (``"yaw"``) or, for ``"full"``,
-    ``n`` yaw angles combined with tilts of 0/±45/90/180° about a horizontal axis (deterministic)."""
+    ``n`` yaw angles combined with tilts of 0/±45/90/180° about a horizontal axis."""
+    up = np.asarray(up, dtype=float)
     yaws = [360.0 * i / n for i in range(n)]
     out = [(f"yaw={a:g}deg", axis_angle_to_matrix(up, math.radians(a))) for a in yaws]
     if mode == "full":
@@ -530,7 +535,9 @@ def reduce_observation(
 # ----------------------------------------------------------------------------- infer
 
 
-def infer(model, observed: np.ndarray, params: InferenceParams = InferenceParams()) -> InferenceResult:
+def infer(
+    model, observed: np.ndarray, params: InferenceParams = InferenceParams()
+) -> InferenceResult:
     """Fit latent and rigid transform of ``model`` to ``observed`` ``(N, 3)`` metres.
 
     Raises :class:`InvalidInputError` for empty, too small (< 10 points), non-finite or

@@ -58,6 +58,14 @@ def client(models_dir: Path):
         yield c
 
 
+@pytest.fixture(scope="module")
+def ro_client(trained_dir: Path):
+    """One app (and its warm fit workers) for the tests that only read and fit."""
+    app = create_app(trained_dir, fit_timeout_s=60, queue_timeout_s=60)
+    with TestClient(app) as c:
+        yield c
+
+
 def stored(models_dir: Path) -> dict[str, np.ndarray]:
     with np.load(models_dir / "blob" / "arrays.npz", allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
@@ -79,7 +87,8 @@ def detail(r: httpx.Response) -> str:
 # ----------------------------------------------------------------------------- read endpoints
 
 
-def test_health_models_and_index(client: TestClient, models_dir: Path) -> None:
+def test_health_models_and_index(ro_client: TestClient, trained_dir: Path) -> None:
+    client, models_dir = ro_client, trained_dir
     h = client.get("/health").json()
     assert h["status"] == "ok" and h["models"] == 1 and h["viewer_port"] is None
     a = stored(models_dir)
@@ -103,7 +112,8 @@ def test_health_models_and_index(client: TestClient, models_dir: Path) -> None:
     assert "/models/{name}/complete" in schema["paths"]
 
 
-def test_unknown_things_are_404(client: TestClient) -> None:
+def test_unknown_things_are_404(ro_client: TestClient) -> None:
+    client = ro_client
     for path in (
         "/models/nope",
         "/models/nope/canonical",
@@ -120,7 +130,8 @@ def test_unknown_things_are_404(client: TestClient) -> None:
     assert r.status_code == 404
 
 
-def test_canonical_shape_and_interpolate(client: TestClient, models_dir: Path) -> None:
+def test_canonical_shape_and_interpolate(ro_client: TestClient, trained_dir: Path) -> None:
+    client, models_dir = ro_client, trained_dir
     a = stored(models_dir)
     q = a["components"].shape[0]
     can = client.get("/models/blob/canonical").json()
@@ -159,13 +170,14 @@ def test_canonical_shape_and_interpolate(client: TestClient, models_dir: Path) -
         ("/models/blob/interpolate", {"a": "blob_001", "b": [0.0], "alpha": 0.5}),
     ],
 )
-def test_bad_shape_requests_are_422(client: TestClient, path: str, body: dict) -> None:
-    r = client.post(path, json=body)
+def test_bad_shape_requests_are_422(ro_client: TestClient, path: str, body: dict) -> None:
+    r = ro_client.post(path, json=body)
     assert r.status_code == 422, r.text
     assert detail(r)
 
 
-def test_malformed_json_is_422(client: TestClient) -> None:
+def test_malformed_json_is_422(ro_client: TestClient) -> None:
+    client = ro_client
     r = client.post(
         "/models/blob/shape", content=b"{not json", headers={"content-type": "application/json"}
     )
@@ -221,7 +233,10 @@ def test_complete_json_multipart_and_raw(client: TestClient, models_dir: Path) -
     check_fit(r.json(), obs, m)
 
 
-def test_complete_ply_download_has_the_summary_header(client: TestClient, models_dir: Path) -> None:
+def test_complete_ply_download_has_the_summary_header(
+    ro_client: TestClient, trained_dir: Path
+) -> None:
+    client, models_dir = ro_client, trained_dir
     a = stored(models_dir)
     obs = observation(client, a["training_latents"][1], -20.0, [0.0, 0.3, 0.0])
     r = client.post("/models/blob/complete?output=ply&starts=8", json={"points": obs.tolist()})
@@ -235,7 +250,8 @@ def test_complete_ply_download_has_the_summary_header(client: TestClient, models
     check_fit({**summary, "points": pts.tolist()}, obs, a["canonical"].shape[0])
 
 
-def test_complete_errors(client: TestClient) -> None:
+def test_complete_errors(ro_client: TestClient) -> None:
+    client = ro_client
     ok = np.random.default_rng(0).normal(size=(40, 3)) * 0.05
     cases = [
         # (kwargs, status)
@@ -428,7 +444,8 @@ def test_grasps_roundtrip_and_conflict(client: TestClient, models_dir: Path) -> 
     assert client.put("/models/nope/grasps", json={"version": 0, "grasps": []}).status_code == 404
 
 
-def test_warp_pose_and_poses(client: TestClient, models_dir: Path) -> None:
+def test_warp_pose_and_poses(ro_client: TestClient, trained_dir: Path) -> None:
+    client, models_dir = ro_client, trained_dir
     a = stored(models_dir)
     q = a["components"].shape[0]
     x = (0.5 * a["latent_std"]).tolist()
@@ -660,3 +677,15 @@ def test_complete_a_generated_mug_view_with_the_shipped_model(tmp_path: Path) ->
 
     d, _ = cKDTree(np.asarray(out["points"])).query(obs)
     assert np.median(d) < 0.005
+
+
+def test_docs_are_served_from_local_assets_when_installed(ro_client: TestClient) -> None:
+    page = ro_client.get("/docs")
+    assert page.status_code == 200 and "swagger-ui" in page.text
+    try:
+        import swagger_ui_bundle  # noqa: F401
+    except ImportError:
+        pytest.skip("swagger-ui-bundle-v2 not installed: /docs loads Swagger UI from a CDN")
+    assert 'src="/_docs-assets/swagger-ui-bundle.js"' in page.text
+    js = ro_client.get("/_docs-assets/swagger-ui-bundle.js")
+    assert js.status_code == 200 and len(js.content) > 100_000

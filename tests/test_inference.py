@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from core import shape_space as ss
@@ -26,7 +25,6 @@ from core.inference import (
 )
 from core.transforms import (
     axis_angle_to_matrix,
-    matrix_to_quaternion,
     quaternion_to_matrix,
     random_rotation,
     rotation_angle,

@@ -68,6 +68,14 @@ def svc(models_dir: Path):
     s.close()
 
 
+@pytest.fixture(scope="module")
+def ro_svc(trained_dir: Path):
+    """One service (and its warm fit workers) for the tests that only read and fit."""
+    s = Service(trained_dir, fit_timeout_s=60, queue_timeout_s=30)
+    yield s
+    s.close()
+
+
 def arrays(models_dir: Path, name: str = "blob") -> dict[str, np.ndarray]:
     with np.load(models_dir / name / "arrays.npz", allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
@@ -340,12 +348,13 @@ def test_complete_recovers_a_known_transform(svc: Service, models_dir: Path) -> 
         "points",
     ],
 )
-def test_complete_rejects_unusable_clouds(svc: Service, points) -> None:
+def test_complete_rejects_unusable_clouds(ro_svc: Service, points) -> None:
     with pytest.raises(InvalidInputError):
-        svc.complete("blob", points)
+        ro_svc.complete("blob", points)
 
 
-def test_complete_rejects_bad_options(svc: Service) -> None:
+def test_complete_rejects_bad_options(ro_svc: Service) -> None:
+    svc = ro_svc
     obs = np.random.default_rng(0).normal(size=(50, 3)) * 0.05
     for bad in (
         {"starts": 0},
@@ -360,9 +369,10 @@ def test_complete_rejects_bad_options(svc: Service) -> None:
 
 
 @pytest.mark.parametrize("fmt", ["ply", "pcd", "xyz", "npy"])
-def test_complete_bytes_reads_every_format(svc: Service, models_dir: Path, fmt: str) -> None:
+def test_complete_bytes_reads_every_format(ro_svc: Service, trained_dir: Path, fmt: str) -> None:
     from core.io import cloud_to_bytes
 
+    svc, models_dir = ro_svc, trained_dir
     a = arrays(models_dir)
     obs = exact_observation(svc, a["training_latents"][1], rotation_z(-15.0), np.array([0, 0.1, 0]))
     data = cloud_to_bytes(obs, fmt)

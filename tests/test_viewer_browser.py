@@ -202,6 +202,13 @@ def number_box(page, label: str):
     return page.locator(f"[id='{cid}']").locator("xpath=..").locator("input[inputmode]")
 
 
+def text_box(page, label: str):
+    """The input of a text control: viser 1.1.1 gives it its own id (the label's ``for``
+    points nowhere), so take the input in the label's row."""
+    lab = page.locator("label", has_text=label).first
+    return lab.locator("xpath=ancestor::div[.//input][1]").locator("input").first
+
+
 def choose(page, label: str, option: str) -> None:
     """Pick ``option`` in the dropdown labelled ``label``."""
     page.locator(f"[id='{control_id(page, label)}']").click()
@@ -548,8 +555,19 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
             moved = True
             break
     assert size is not None
-    if not moved:  # dragging is not deterministic in software WebGL: use the numeric inputs
-        pytest.xfail("the gizmo drag did not reach the server")
+    if not moved:  # a drag in software WebGL can miss the handle: use the numeric inputs
+        print("the gizmo drag did not reach the server; moving the pose numerically")
+        choose(page, "Pose", session.grasps_json[gi]["poses"][0]["name"])
+        cid = control_id(page, "Position (m)")
+        x_box = page.locator(f"[id='{cid}']").locator("xpath=..").locator("input").first
+        x_box.fill(f"{pose_before[0] + 0.01:.4f}")
+        x_box.press("Enter")
+        wait_for(
+            lambda: abs(session.grasps_json[gi]["poses"][0]["position"][0] - pose_before[0]) > 5e-3,
+            5,
+            "the numeric move",
+        )
+    print(f"pose moved by the gizmo drag: {moved}")
     dragged = np.array(session.grasps_json[gi]["poses"][0]["position"])
     shot(page, "04_annotate_dragged")
     button(page, "Save grasps").click()
@@ -575,6 +593,54 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
         k0 = sum(len(g["poses"]) for g in session.grasps_json[:gi])
         got = np.asarray(session._axes_node.batched_positions)[k0 : k0 + len(want)]
         np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
+    page, session, _ = browser_page
+    api, _, _ = app_server
+    tab(page, "Annotate")
+    button(page, "Reload grasps").click()
+    wait_for(lambda: not session.grasps_dirty, 5, "reload")
+    n_grasps = len(session.grasps_json)
+    button(page, "Add grasp").click()
+    wait_for(lambda: len(session.grasps_json) == n_grasps + 1, 5, "the new grasp")
+    new = session.grasps_json[-1]["name"]
+    assert session.grasp_dropdown.value == new
+    name_box = text_box(page, "Grasp name")
+    name_box.fill("lift")
+    name_box.press("Enter")
+    wait_for(lambda: session.grasps_json[-1]["name"] == "lift", 5, "the rename")
+    button(page, "Add pose").click()  # after the selected (only) pose
+    wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "a second pose")
+    second = session.grasps_json[-1]["poses"][1]["name"]
+    assert session.pose_dropdown.value == second
+    pose_box = text_box(page, "Pose name")
+    pose_box.fill("approach")
+    pose_box.press("Enter")
+    wait_for(lambda: session.grasps_json[-1]["poses"][1]["name"] == "approach", 5, "pose name")
+    button(page, "Move pose up").click()
+    wait_for(lambda: session.grasps_json[-1]["poses"][0]["name"] == "approach", 5, "the move")
+    button(page, "Add pose").click()
+    wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 3, 5, "a third pose")
+    button(page, "Remove pose").click()
+    wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "the removal")
+    bad = text_box(page, "Pose name")
+    bad.fill("../etc")  # names are never paths: refused in the panel
+    bad.press("Enter")
+    page.get_by_text("pose name '../etc'").first.wait_for(timeout=5000)
+    page.wait_for_timeout(500)
+    # the boxes show the names in effect, not the refused edit
+    assert text_box(page, "Pose name").input_value() == session.pose_dropdown.value
+    assert text_box(page, "Grasp name").input_value() == "lift"
+    # the new grasp's frames are drawn (one axis per pose of every grasp)
+    n_poses = sum(len(g["poses"]) for g in session.grasps_json)
+    wait_for(lambda: session._axes_count == n_poses, 5, "the frames of the new grasp")
+    button(page, "Save grasps").click()
+    wait_for(lambda: not session.grasps_dirty, 10, "the save")
+    body = api.get(f"/models/{MODEL}/grasps").json()
+    lift = next(g for g in body["grasps"] if g["name"] == "lift")
+    assert [p["name"] for p in lift["poses"]] == ["approach", "grasp"]
+    shot(page, "04b_annotate_new_grasp")
 
 
 def test_pose_edited_numerically_and_conflict_reported(browser_page, app_server):

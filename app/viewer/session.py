@@ -106,6 +106,8 @@ class TabSession:
         names = service.model_names()
         if names:
             self.select_model(names[0])
+        else:
+            self.say("No models are loaded: train one (`shapespace train`) or POST /models.")
 
     # ------------------------------------------------------------------ panel
 
@@ -554,7 +556,6 @@ class TabSession:
         """Show an observed cloud (blue); the model goes back to its own frame."""
         pts = np.asarray(points, dtype=float)
         with self._lock:
-            self.observed = pts
             self.result = None
             self.frame = Rigid()
         shown = drawing.subsample(pts, self.max_display_points)
@@ -569,6 +570,8 @@ class TabSession:
             self._draw_canonical()
             self.complete_button.disabled = self.model is None
             self.download_button.disabled = True
+        with self._lock:
+            self.observed = pts  # after the display: observers see a finished state
         self.request_update()
         self._apply_visibility()
         note = "" if len(shown) == len(pts) else f" (showing {len(shown)})"
@@ -723,7 +726,7 @@ class TabSession:
             self.grasp_dropdown.options = names or [NONE]
             self.grasp_dropdown.value = grasp if grasp in names else (names or [NONE])[0]
             gi = self._selected_grasp()
-            self.grasp_name.value = names[gi] if gi is not None else ""
+            self._sync_text(self.grasp_name, names[gi] if gi is not None else "")
             poses = self.grasps_json[gi]["poses"] if gi is not None else []
             pnames = [p["name"] for p in poses]
             self.pose_dropdown.options = pnames or [NONE]
@@ -751,12 +754,21 @@ class TabSession:
             return
         p = self.grasps_json[gi]["poses"][pi]
         with _counting(self._suspended):
-            self.pose_name.value = p["name"]
+            self._sync_text(self.pose_name, p["name"])
             self.pose_opening.value = float(p.get("params", {}).get("opening", 0.08))
             self.pose_position.value = tuple(float(v) for v in p["position"])
             self.pose_rpy.value = tuple(
                 round(float(v), 3) for v in drawing.quaternion_to_rpy(p["quaternion"])
             )
+
+    def _sync_text(self, handle: Any, value: str) -> None:
+        """Set a text input and make sure the browser shows it: viser sends nothing when the
+        value is unchanged on the server, while the browser may still show a refused or a
+        stale edit."""
+        with _counting(self._suspended):
+            if handle.value == value:
+                handle.value = value + " "
+            handle.value = value
 
     def _show_version(self, extra: str = "") -> None:
         state = "unsaved changes" if self.grasps_dirty else "saved"
@@ -851,10 +863,14 @@ class TabSession:
             return
         gi = self._selected_grasp()
         new = self.grasp_name.value.strip()
-        if gi is None or new == self.grasps_json[gi]["name"] or not self._valid_name(new, "grasp"):
+        if gi is None or new == self.grasps_json[gi]["name"]:
+            return
+        if not self._valid_name(new, "grasp"):
+            self._sync_text(self.grasp_name, self.grasps_json[gi]["name"])
             return
         if new in [g["name"] for g in self.grasps_json]:
             self.say(f"a grasp named {new!r} exists already", error=True, where=self.annotate_info)
+            self._sync_text(self.grasp_name, self.grasps_json[gi]["name"])
             return
         with self._lock:
             self.grasps_json[gi]["name"] = new
@@ -868,7 +884,17 @@ class TabSession:
         if gi is None or pi is None:
             return
         name = self.pose_name.value.strip()
+        current = self.grasps_json[gi]["poses"][pi]["name"]
         if not self._valid_name(name, "pose"):
+            self._sync_text(self.pose_name, current)
+            return
+        if name != current and name in [p["name"] for p in self.grasps_json[gi]["poses"]]:
+            self.say(
+                f"this grasp has a pose named {name!r} already",
+                error=True,
+                where=self.annotate_info,
+            )
+            self._sync_text(self.pose_name, current)
             return
         with self._lock:
             p = self.grasps_json[gi]["poses"][pi]
