@@ -59,8 +59,8 @@ _KERNEL_BLOCK = 1 << 22
 #: Truncation: pairs whose Gaussian term is below this (relative to 1) are dropped.
 _TRUNCATION_EPS = 1e-6
 #: Use the truncated E-step when the estimated pair count is below this fraction of M·N
-#: (a k-d tree pair costs about 15× a dense kernel entry).
-_TRUNCATION_FRACTION = 0.06
+#: (a listed pair costs about 5× a dense kernel entry, a k-d tree search about 15×).
+_TRUNCATION_FRACTION = 0.1
 #: Targets with no source within the truncation radius are given their nearest sources.
 _FALLBACK_NEIGHBOURS = 8
 #: Exponents are clamped here before exp(): e^-700 ≈ 1e-304 is numerically zero, and exp() is

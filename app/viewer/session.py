@@ -406,7 +406,7 @@ class TabSession:
         with self.latent_folder:
             for k in range(self.model.q):
                 step = float(f"{6.0 * max(float(std[k]), 1e-9) / SLIDER_STEPS:.2g}")
-                lim = step * SLIDER_STEPS / 2  # a whole number of steps each side of 0
+                lim = float(f"{step * SLIDER_STEPS / 2:.6g}")  # whole steps each side of 0
                 s = self.client.gui.add_slider(
                     f"PC{k + 1} ({100 * ev[k]:.1f}%)",
                     -lim,
