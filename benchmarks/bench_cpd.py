@@ -19,6 +19,7 @@ The Markdown table is printed and written to ``benchmarks/results/cpd.md``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 from dataclasses import dataclass
@@ -102,6 +103,19 @@ def shared_pairs(names: list[str]) -> list[Pair]:
     return pairs
 
 
+def _goal(pair: Pair, t_ss: float, t_py: float | None, err_ss: float,
+          err_py: float | None) -> str:
+    """The goals: ≥ 25× pycpd at 4000 points within 5% error; the face in < 60 s."""
+    M = len(pair.source)
+    if M >= 4000 and t_py is not None and err_py:
+        ok = t_py / t_ss >= 25 and abs(err_ss - err_py) <= 0.05 * err_py
+        return (f"- {pair.name}: {t_py / t_ss:.1f}× pycpd, error {err_ss / err_py:.3f}× pycpd's "
+                f"(goal ≥ 25×, within 5%): {'met' if ok else 'NOT met'}")
+    if pair.name == "face":
+        return f"- face: {t_ss:.1f} s (goal < 60 s): {'met' if t_ss < 60 else 'NOT met'}"
+    return ""
+
+
 def run_pycpd(pair: Pair, params: dict) -> tuple[np.ndarray, int]:
     from pycpd import DeformableRegistration
 
@@ -132,10 +146,13 @@ def main(argv: list[str] | None = None) -> int:
     params = dict(beta=args.beta, lam=args.lam, w=args.w, tolerance=args.tolerance,
                   max_iterations=args.max_iterations)
 
+    load_before = os.getloadavg()[0]
     pairs = mug_pairs(args.sizes, args.seed) + shared_pairs(args.shared)
     header = ["pair", "M", "N", "shapespace s", "pycpd s", "speed-up", "iterations (ss / pycpd)",
-              "NN error ss", "NN error pycpd", "error ss / pycpd", "ss peak MiB", "ss path"]
+              "NN error ss", "NN error pycpd", "error ss / pycpd", "ss peak MiB",
+              "process max RSS MiB", "ss path"]
     rows = []
+    goals: list[str] = []
     for pair in pairs:
         M, N = len(pair.source), len(pair.target)
         print(f"{pair.name}: M={M} N={N} ...", flush=True)
@@ -160,8 +177,10 @@ def main(argv: list[str] | None = None) -> int:
             fmt_ratio(ss.seconds, t_py),
             f"{r.iterations} / {it_py if it_py is not None else '–'}",
             f"{err_ss:.5f}", f"{err_py:.5f}" if err_py is not None else "–",
-            f"{err_ss / err_py:.3f}" if err_py else "–", f"{ss.peak_mib:.0f}", path,
+            f"{err_ss / err_py:.3f}" if err_py else "–", f"{ss.peak_mib:.0f}",
+            f"{ss.max_rss_mib:.0f}", path,
         ])
+        goals.append(_goal(pair, ss.seconds, t_py, err_ss, err_py))
 
     table = markdown_table(header, rows)
     text = (
@@ -169,11 +188,16 @@ def main(argv: list[str] | None = None) -> int:
         f"Command: `python benchmarks/bench_cpd.py {' '.join(argv or sys.argv[1:])}`".rstrip()
         + f"\n\nParameters (normalised frame): β={args.beta}, λ={args.lam}, w={args.w}, "
         f"tolerance={args.tolerance} (|Δσ²|, pycpd's rule), max iterations "
-        f"{args.max_iterations}; method={args.method}. Machine: {platform.processor() or '?'}, "
-        f"Python {platform.python_version()}, numpy {np.__version__}. NN error = mean distance "
-        "from each warped source point to its nearest target point (normalised units). "
-        "Peak MiB = tracemalloc peak of numpy/Python allocations during the shapespace call.\n\n"
-        + table
+        f"{args.max_iterations}; method={args.method}. Machine: {os.cpu_count()} CPUs "
+        f"({platform.machine()}), shared with other jobs: 1-min load average "
+        f"{load_before:.2f} at the start, {os.getloadavg()[0]:.2f} at the end. Python "
+        f"{platform.python_version()}, numpy {np.__version__}. shapespace caps OpenBLAS at 1 "
+        "thread during its calls (its default, `blas_threads=1`); pycpd runs with the default "
+        "OpenBLAS threads. NN error = mean distance from each warped source point to its "
+        "nearest target point (normalised units). Peak MiB = tracemalloc peak of numpy/Python "
+        "allocations during the shapespace call; process max RSS = the benchmark process's "
+        "peak resident memory so far (includes earlier rows).\n\n"
+        + table + "\n" + "\n".join(g for g in goals if g) + "\n"
     )
     print()
     print(table)

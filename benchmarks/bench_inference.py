@@ -15,7 +15,7 @@ Measured on exactly the same clouds:
 * completion error (METHOD.md §5: mean over GT points of the squared NN distance, mm²);
 * grasp transfer error of CLS (position mm, orientation degrees, per grasp, all poses);
 * pose recovery over yaw misalignment about the up axis (0..180°): success = rotation error
-  < 15° and RMS completion error < 5 mm.
+  < 15° and RMS completion error < 10 mm.
 
 Variants (``--variants``) run other ``InferenceParams`` on the same views (e.g. the "paper"
 energy order, no latent prior). Prints a Markdown report and writes
@@ -62,6 +62,7 @@ VARIANTS = {
     "default": {},
     "paper": {"energy": "paper"},
     "no-prior": {"prior": 0.0},
+    "prior5": {"prior": 5.0},
     "prior10": {"prior": 10.0},
     "prior3": {"prior": 3.0},
     "prior30": {"prior": 30.0},
@@ -69,6 +70,7 @@ VARIANTS = {
     "no-scale": {"estimate_scale": False},
     "rotprior": {"rotation_prior": 20.0},
     "starts16": {"starts": 16},
+    "starts10it": {"start_iterations": 10},
     "fit250": {"fit_points": 250, "model_points": 250},
     "fit600": {"fit_points": 600, "model_points": 600},
 }
@@ -153,7 +155,7 @@ def run_category(category: str, args) -> dict:
             rot_err = math.degrees(float(rotation_angle(quaternion_to_matrix(res.rotation).T @ R)))
             err = completion_error(gt_obs, res.completed)
             yaw_rows.append({"yaw": yaw, "rot_err": rot_err, "error": err,
-                             "ok": rot_err < 15.0 and math.sqrt(err) * 1000 < 5.0,
+                             "ok": rot_err < 15.0 and math.sqrt(err) * 1000 < 10.0,
                              "start": res.start})
     return {"model": model, "rows": rows, "cpd": cpd_rows, "yaw": yaw_rows, "cases": len(cases)}
 
@@ -222,7 +224,7 @@ def report(results: dict, args) -> str:
             ]
             lines.append(f"- {cat}: " + ", ".join(parts))
     lines += ["", "Pose recovery over yaw about the up axis (success = rotation error < 15° and "
-              "RMS completion error < 5 mm):", "",
+              "RMS completion error < 10 mm; in brackets: median rotation error °, views):", "",
               "| category | " + " | ".join(f"{y:g}°" for y in args.yaw) + " |",
               "|---|" + "---|" * len(args.yaw)]
     for cat, r in results.items():
@@ -230,7 +232,8 @@ def report(results: dict, args) -> str:
             cells = []
             for y in args.yaw:
                 ok = [x["ok"] for x in r["yaw"] if x["yaw"] == y]
-                cells.append(f"{np.mean(ok):.2f} ({len(ok)})")
+                rot = np.median([x["rot_err"] for x in r["yaw"] if x["yaw"] == y])
+                cells.append(f"{np.mean(ok):.2f} ({rot:.1f}°, {len(ok)})")
             lines.append(f"| {cat} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -34,9 +34,13 @@ change of the negative log-likelihood instead.
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import math
 import numbers
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -144,6 +148,77 @@ def _kernel_apply(a: np.ndarray, b: np.ndarray, beta: float, v: np.ndarray) -> n
     for s in range(0, a.shape[0], step):
         out[s:s + step] = gaussian_kernel(a[s:s + step], b, beta) @ v
     return out
+
+
+# ----------------------------------------------------------------------------- BLAS threads
+
+
+class _BlasThreads:
+    """Limit OpenBLAS threads (numpy's and scipy's bundled copies) while CPD runs.
+
+    CPD's per-iteration BLAS/LAPACK calls are small (a K×K Cholesky, M×K GEMMs); with the
+    cores shared, OpenBLAS's worker threads spin and the same run took 31 s instead of 4 s
+    (4000 points, 2 busy cores). The limit is process-wide, so it is reference-counted:
+    the first caller sets it, the last one restores the previous counts.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._saved: list[tuple[ctypes.CDLL, str, int]] = []
+        self._libs: list[tuple[ctypes.CDLL, str]] | None = None
+
+    def _find(self) -> list[tuple[ctypes.CDLL, str]]:
+        found = []
+        try:
+            with open("/proc/self/maps") as fh:
+                paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
+                                and ln.split()[-1].startswith("/")})
+        except OSError:  # not Linux: leave BLAS alone
+            return found
+        for path in paths:
+            try:
+                lib = ctypes.CDLL(path)
+            except OSError:
+                continue
+            for stem in ("scipy_openblas", "openblas"):
+                for suffix in ("64_", ""):
+                    name = f"{stem}_set_num_threads{suffix}"
+                    if hasattr(lib, name) and hasattr(lib, f"{stem}_get_num_threads{suffix}"):
+                        found.append((lib, f"{stem}_%s_num_threads{suffix}"))
+                        break
+                else:
+                    continue
+                break
+        return found
+
+    @contextlib.contextmanager
+    def limit(self, n: int | None) -> Iterator[None]:
+        if n is None:
+            yield
+            return
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+            raise InvalidInputError(f"blas_threads must be an integer >= 1 or None, got {n!r}")
+        with self._lock:
+            if self._libs is None:
+                self._libs = self._find()
+            if self._depth == 0:
+                self._saved = []
+                for lib, pattern in self._libs:
+                    self._saved.append((lib, pattern, int(getattr(lib, pattern % "get")())))
+                    getattr(lib, pattern % "set")(int(n))
+            self._depth += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._depth -= 1
+                if self._depth == 0:
+                    for lib, pattern, prev in self._saved:
+                        getattr(lib, pattern % "set")(prev)
+
+
+_BLAS = _BlasThreads()
 
 
 # ----------------------------------------------------------------------------- results
@@ -471,6 +546,7 @@ def nonrigid_cpd(
     landmarks: int = 1000,
     coarse_above: float = 3.0e7,
     coarse_points: int = 2000,
+    blas_threads: int | None = 1,
     progress: bool = False,
 ) -> NonrigidResult:
     """Non-rigid CPD of ``source (M, D)`` onto ``target (N, D)``, D ∈ {2, 3}.
@@ -484,8 +560,18 @@ def nonrigid_cpd(
     G, see :func:`lowrank_kernel`); ``coarse_above``/``coarse_points`` (when ``M·N`` exceeds
     ``coarse_above``, the large-σ iterations run on ``coarse_points``-point farthest-point
     subsets first; ``result.coarse_iterations`` counts them, ``result.iterations`` the
-    full-resolution ones).
+    full-resolution ones). ``blas_threads`` caps OpenBLAS's threads during the call (``None``:
+    leave them as they are); see :class:`_BlasThreads`.
     """
+    with _BLAS.limit(blas_threads):
+        return _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance,
+                             normalize, method, sigma2, criterion, max_rank, rank_tolerance,
+                             landmarks, coarse_above, coarse_points, progress)
+
+
+def _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance, normalize,
+                  method, sigma2, criterion, max_rank, rank_tolerance, landmarks,
+                  coarse_above, coarse_points, progress) -> NonrigidResult:
     t0 = time.perf_counter()
     Y_in, X_in = _check_pair(source, target)
     beta = _positive(beta, "beta")
@@ -523,6 +609,9 @@ def nonrigid_cpd(
     TY, W, s2, iteration, diff = _em_nonrigid(Y, X, TY, kernel, trunc, s2, cfg, bar)
     if bar is not None:
         bar.close()
+    if iteration == 0 and coarse_iterations:
+        # no full-resolution step was taken: weights that reproduce the coarse field
+        W = kernel.Q @ ((kernel.Q.T @ (TY - Y)) / kernel.ev[:, None])
     if kernel.Q is not None:
         # Project W onto span(Q): then the exact kernel reproduces the low-rank deformation,
         # G Q Qᵀ W ≈ Q Λ Qᵀ W, so warp(source) == deformed up to the truncated spectrum.
@@ -593,7 +682,7 @@ def _em_nonrigid(Y: np.ndarray, X: np.ndarray, TY: np.ndarray, kernel: _Kernel,
                  switch=None) -> tuple[np.ndarray, np.ndarray, float, int, float]:
     """EM iterations from centroids ``TY (M, D)`` and variance ``s2``.
 
-    Returns ``(TY, W, σ², iterations, last change)``. ``switch(TY, σ²) -> bool`` ends the run
+    Returns ``(TY, W, σ², iterations, last change)``. ``switch(TY, W, σ²) -> bool`` ends the run
     early (used by the coarse stage).
     """
     M, D = Y.shape
@@ -651,8 +740,8 @@ def _coarse_stage(Y: np.ndarray, X: np.ndarray, trunc: _Truncator, s2: float, be
     Yc = Y[ys]
     kernel = _Kernel.lowrank(Yc, beta, **lowrank_options)
     budget = min(_TRUNCATION_FRACTION * M * X.shape[0], _SWITCH_PAIRS)
-    probe = np.linspace(0, M - 1, num=min(M, 256)).astype(np.intp)
-    G_probe = gaussian_kernel(Y[probe], Yc, beta)  # (256, m): full sources near the probe
+    probe = np.linspace(0, M - 1, num=min(M, 128)).astype(np.intp)
+    G_probe = gaussian_kernel(Y[probe], Yc, beta)  # (128, m): moves the probe sources
 
     def switch(TYc: np.ndarray, Wc: np.ndarray, s2c: float) -> bool:
         ty_probe = Y[probe] + G_probe @ Wc
@@ -697,6 +786,7 @@ def rigid_cpd(
     normalize: bool = True,
     method: Method = "auto",
     criterion: Criterion = "objective",
+    blas_threads: int | None = 1,
     progress: bool = False,
 ) -> RigidResult:
     """Rigid CPD (Myronenko & Song 2010, Fig. 2): ``target ≈ s R source + t``.
@@ -709,8 +799,15 @@ def rigid_cpd(
     Stopping rule ``criterion="objective"`` (default, as pycpd): the absolute change of the EM
     objective ``Q = (Σ p|x - T(y)|²)/2σ² + Np·D/2·log σ²`` ≤ ``tolerance``. ``|Δσ²|`` alone
     would stop early when an outlier-free start first shrinks the scale (σ² stalls while the
-    scale recovers).
+    scale recovers). ``blas_threads`` as in :func:`nonrigid_cpd`.
     """
+    with _BLAS.limit(blas_threads):
+        return _rigid_cpd(source, target, scale, w, max_iterations, tolerance, normalize,
+                          method, criterion, progress)
+
+
+def _rigid_cpd(source, target, scale, w, max_iterations, tolerance, normalize, method,
+               criterion, progress) -> RigidResult:
     t0 = time.perf_counter()
     Y_in, X_in = _check_pair(source, target)
     _check_common(w, max_iterations, tolerance, method, criterion)

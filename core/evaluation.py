@@ -67,7 +67,7 @@ PI = math.pi
 CSV_COLUMNS = (
     "model", "instance", "method", "view", "view_type", "perturbation", "level",
     "error", "chamfer", "rms_mm", "success", "grasp_position_mm", "grasp_orientation_deg",
-    "seconds", "observed_points", "start", "failed",
+    "grasp_final_mm", "grasp_final_deg", "seconds", "observed_points", "start", "failed",
 )  # fmt: skip
 
 # Colours/styles of the paper's Fig. 7 (CLS dotted blue, CPD red) plus the variants.
@@ -116,13 +116,18 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def grasp_errors(
-    predicted: Sequence[Grasp], truth: Sequence[Grasp], *, orientation: bool = True
+    predicted: Sequence[Grasp],
+    truth: Sequence[Grasp],
+    *,
+    orientation: bool = True,
+    last_only: bool = False,
 ) -> tuple[float, float]:
     """Mean position error (mm) and mean orientation error (degrees) over matched poses.
 
     Grasps are matched by name, their poses by index (both must have the same number of
-    poses). ``InvalidInputError`` if no grasp name is shared. With ``orientation=False`` the
-    second value is ``nan``.
+    poses); ``last_only`` uses only the last pose of each grasp (the grasp itself, after
+    approach / pre-grasp poses). ``InvalidInputError`` if no grasp name is shared. With
+    ``orientation=False`` the second value is ``nan``.
     """
     by_name = {g.name: g for g in truth}
     pos, ang = [], []
@@ -134,7 +139,8 @@ def grasp_errors(
             raise InvalidInputError(
                 f"grasp {g.name!r}: {len(g.poses)} predicted poses but {len(t.poses)} true"
             )
-        for p, q in zip(g.poses, t.poses, strict=True):
+        pairs = list(zip(g.poses, t.poses, strict=True))
+        for p, q in pairs[-1:] if last_only else pairs:
             pos.append(float(np.linalg.norm(np.asarray(p.position) - np.asarray(q.position))))
             if orientation:
                 ang.append(float(quaternion_angle(p.quaternion, q.quaternion)))
@@ -256,8 +262,9 @@ class EvalParams:
     ``occlusion``: fraction of the view kept. ``max_points``: observed clouds are voxel-
     downsampled to about this many points (the same cloud for every method); ``gt_points``:
     size of the ground-truth full view. ``cpd_w``: CPD's outlier weight (CLS uses
-    ``inference.w``). ``success_rms_mm``: a fit "recovers the shape" when
-    ``sqrt(error) ≤`` this. ``workers``: processes (``None`` = ``os.cpu_count()``).
+    ``inference.w``); ``cpd_method``: ``core.cpd`` path ("fast" matches "dense" to ~1e-8
+    relative here and is about 3x faster at M = 1000). ``success_rms_mm``: a fit "recovers
+    the shape" when ``sqrt(error) ≤`` this. ``workers``: processes (``None`` = ``os.cpu_count()``).
     """
 
     methods: tuple[str, ...] = ("cls", "cls-paper", "cpd", "cpd+rigid")
@@ -275,6 +282,7 @@ class EvalParams:
     cpd_lam: float = 3.0
     cpd_w: float = 0.1
     cpd_max_iterations: int = 100
+    cpd_method: str = "fast"
     inference: Any = None  # core.inference.InferenceParams; None = its defaults
     success_rms_mm: float = 5.0
     seed: int = 0
@@ -554,7 +562,7 @@ def fit(method: str, ctx: _Context, observed: np.ndarray) -> Fit:
         source = rig.transformed
     res = nonrigid_cpd(
         source, observed, beta=p.cpd_beta, lam=p.cpd_lam, w=p.cpd_w,
-        max_iterations=p.cpd_max_iterations, normalize=True,
+        max_iterations=p.cpd_max_iterations, normalize=True, method=p.cpd_method,
     )
     seconds = time.perf_counter() - t0
     warped = _warp_grasps(grasps, res.warp, R, s, t, h) if grasps else ()
@@ -590,7 +598,11 @@ def _row(ctx: _Context, case: Case, method: str) -> dict[str, Any]:
     truth_names = {g.name for g in case.gt_grasps}
     if f.grasps and truth_names & {g.name for g in f.grasps}:
         mm, deg = grasp_errors(f.grasps, case.gt_grasps, orientation=f.orientation)
-        row.update(grasp_position_mm=mm, grasp_orientation_deg=deg)
+        mm_last, deg_last = grasp_errors(
+            f.grasps, case.gt_grasps, orientation=f.orientation, last_only=True
+        )
+        row.update(grasp_position_mm=mm, grasp_orientation_deg=deg, grasp_final_mm=mm_last,
+                   grasp_final_deg=deg_last)
     return row
 
 
@@ -846,9 +858,16 @@ def summary_markdown(
             L.append(f"| {_level_label(kind, lv)} | " + " | ".join(cells) + " |")
         L.append("")
 
-    # grasps per sweep
+    # grasps per condition group
     if any(r.get("grasp_position_mm") is not None for r in rows):
-        L.append("## Grasp errors per condition group: position mm / orientation °\n")
+        L.append(
+            "## Grasp transfer errors per condition group\n\nMean position error (mm) / "
+            "orientation error (°), over all poses of every grasp (approach and pre-grasp "
+            "poses included) and, after the bar, over the final grasp pose of each grasp only. "
+            "CLS: `warp_poses` with the fit's latent and transform; CPD: its displacement "
+            "field (`NonrigidResult.warp`), frames through the field's Jacobian (central "
+            "differences) and the nearest rotation, after the rigid step for `cpd+rigid`.\n"
+        )
         L.append("| view | condition | " + " | ".join(methods) + " |")
         L.append("|" + "---|" * (2 + len(methods)))
         for vt in view_types:
@@ -858,10 +877,27 @@ def summary_markdown(
                     sel = _select(rows, view_type=vt, perturbation=kind, method=m)
                     cells.append(
                         f"{_num(_mean(sel, 'grasp_position_mm'))} / "
-                        f"{_num(_mean(sel, 'grasp_orientation_deg'))}"
+                        f"{_num(_mean(sel, 'grasp_orientation_deg'))} ‖ "
+                        f"{_num(_mean(sel, 'grasp_final_mm'))} / "
+                        f"{_num(_mean(sel, 'grasp_final_deg'))}"
                     )
                 L.append(f"| {vt} | {label} | " + " | ".join(cells) + " |")
         L.append("")
+        ref = info.get("grasp_reference") or {}
+        if ref:
+            L.append(
+                "Reference without shape adaptation (the model's canonical grasps placed at "
+                "the true pose, against each instance's ground truth), all poses ‖ final "
+                "pose:\n"
+            )
+            L.append("| instance | position (mm) | orientation (°) | final position (mm) | "
+                     "final orientation (°) |")
+            L.append("|---|---|---|---|---|")
+            for name, (a, b, c, d) in ref.items():
+                L.append(f"| {name} | {_num(a)} | {_num(b)} | {_num(c)} | {_num(d)} |")
+            vals = np.array(list(ref.values()))
+            L.append("| mean | " + " | ".join(_num(float(v)) for v in vals.mean(0)) + " |")
+            L.append("")
 
     failed = [r for r in rows if r.get("failed")]
     if failed:
@@ -932,6 +968,17 @@ def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> byte
 # the run
 
 
+def _grasp_reference(model, paths: Sequence[Path]) -> dict[str, tuple[float, ...]]:
+    """Per instance: errors of the unwarped canonical grasps against its ground truth."""
+    mine = tuple(getattr(model, "grasps", ()) or ())
+    out = {}
+    for p in paths:
+        truth = _ground_truth_grasps(p)
+        if mine and {g.name for g in mine} & {g.name for g in truth}:
+            out[p.stem] = grasp_errors(mine, truth) + grasp_errors(mine, truth, last_only=True)
+    return out
+
+
 @dataclass(frozen=True)
 class EvalReport:
     """What :func:`evaluate` wrote: rows (dicts with :data:`CSV_COLUMNS` keys) and paths."""
@@ -971,6 +1018,7 @@ def evaluate(
         "instances": [p.stem for p in paths],
         "seconds": seconds,
         "workers": workers,
+        "grasp_reference": _grasp_reference(model, paths),
     }
     csv_path = atomic_write_text(out / "fits.csv", rows_to_csv(rows))
     summary_path = atomic_write_text(out / "summary.md", summary_markdown(rows, params, info))

@@ -67,7 +67,7 @@ class InferenceParams:
     starts: int = 8
     estimate_scale: bool = True
     max_points: int = 2000
-    prior: float = 1.0
+    prior: float = 5.0
     model_points: int | None = 400
     fit_points: int = 400
     coarse_points: int = 150
@@ -83,6 +83,7 @@ class InferenceParams:
     rotation_prior: float = 0.0
     accelerate: bool = True
     inner_iterations: int = 1
+    finalists: int = 1
     seed: int = 0
 
 
@@ -153,6 +154,7 @@ def e_step(
     if w > 0:
         c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
         np.multiply(d2, inv, out=d2)
+        np.maximum(d2, -700.0, out=d2)  # exp(-700) ~ 1e-304: never a (slow) subnormal
         P = np.exp(d2, out=d2)
         den = P.sum(axis=axis, keepdims=True) + c
         log_den = np.log(den)
@@ -161,6 +163,7 @@ def e_step(
         dmin = d2.min(axis=axis, keepdims=True)
         d2 -= dmin
         np.multiply(d2, inv, out=d2)
+        np.maximum(d2, -700.0, out=d2)
         P = np.exp(d2, out=d2)
         S = P.sum(axis=axis, keepdims=True)
         P *= 1.0 / S
@@ -300,21 +303,26 @@ def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
 def start_rotations(
     n: int, mode: str = "yaw", up: tuple[float, float, float] = (0.0, 0.0, 1.0)
 ) -> list[tuple[str, np.ndarray]]:
-    """``[(label, R (3, 3))]``: ``n`` rotations about ``up`` (``"yaw"``) or, for ``"full"``,
-    ``n`` yaw angles combined with tilts of 0/±45/90/180° about a horizontal axis."""
+    """``[(label, R (3, 3))]``: ``n`` spins about ``up`` (``"yaw"``); for ``"full"`` the same
+    ``n`` spins about the model's own up axis, with that axis pointed at 10 directions (up,
+    tilted by 45° and 90° towards 4 azimuths, and upside down): ``10 n`` starts."""
     up = np.asarray(up, dtype=float)
-    yaws = [360.0 * i / n for i in range(n)]
-    out = [(f"yaw={a:g}deg", axis_angle_to_matrix(up, math.radians(a))) for a in yaws]
-    if mode == "full":
-        h = np.cross(up, [1.0, 0.0, 0.0])
-        if np.linalg.norm(h) < 1e-6:
-            h = np.cross(up, [0.0, 1.0, 0.0])
-        for tilt in (45.0, -45.0, 90.0, -90.0, 180.0):
-            Rt = axis_angle_to_matrix(h, math.radians(tilt))
-            out += [
-                (f"yaw={a:g}deg,tilt={tilt:g}deg", axis_angle_to_matrix(up, math.radians(a)) @ Rt)
-                for a in yaws
-            ]
+    up = up / np.linalg.norm(up)
+    spins = [360.0 * i / n for i in range(n)]
+    yaw = [(f"yaw={a:g}deg", axis_angle_to_matrix(up, math.radians(a))) for a in spins]
+    if mode != "full":
+        return yaw
+    h = np.cross(up, [1.0, 0.0, 0.0])
+    if np.linalg.norm(h) < 1e-6:
+        h = np.cross(up, [0.0, 1.0, 0.0])
+    h /= np.linalg.norm(h)
+    out = list(yaw)
+    tilts = [(t, az) for t in (45.0, 90.0) for az in (0.0, 90.0, 180.0, 270.0)] + [(180.0, 0.0)]
+    for tilt, az in tilts:
+        # tilt about a horizontal axis (h turned by the azimuth about up), after the spin
+        axis = axis_angle_to_matrix(up, math.radians(az)) @ h
+        Rt = axis_angle_to_matrix(axis, math.radians(tilt))
+        out += [(f"tilt={tilt:g}deg,azimuth={az:g}deg,{lb}", Rt @ R) for lb, R in yaw]
     return out
 
 
@@ -472,6 +480,107 @@ def run_em(
             st = replace(nxt2, iterations=nxt2.iterations + 1)  # the wasted E-step counts
 
 
+def _rodrigues(k: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Rotations ``(S, 3, 3)`` by ``theta`` ``(S,)`` about unit axes ``k`` ``(S, 3)``."""
+    K = np.zeros((len(k), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3)[None] + s * K + (1.0 - c) * (K @ K)
+
+
+def run_starts(
+    Y: np.ndarray,
+    base: np.ndarray,
+    basis: np.ndarray,
+    R0: np.ndarray,
+    t0: np.ndarray,
+    sigma2: float,
+    params: InferenceParams,
+    prior_precision: np.ndarray,
+    iterations: int,
+    sigma2_floor: float = SIGMA2_FLOOR,
+    axes: np.ndarray | None = None,
+    fit_latent: bool = True,
+) -> list[_State]:
+    """``iterations`` EM updates of all starts at once (one ``(S, M, N)`` E-step per iteration).
+
+    The same algebra as :func:`run_em` (``inner=1``, no acceleration), batched over the ``S``
+    starting rotations ``R0`` ``(S, 3, 3)`` and translations ``t0`` ``(S, 3)`` so that the
+    multi-start costs a few array passes instead of ``S`` Python loops. ``axes`` ``(S, 3)``:
+    keep each rotation of the form ``Rot(axis, θ) @ R0`` (upright starts); ``None``: free.
+    """
+    S, q = len(R0), basis.shape[0]
+    M, N = len(base), len(Y)
+    Bf = basis.reshape(q, -1)
+    x = np.zeros((S, q))
+    R, t = R0.copy(), t0.copy()
+    s = np.ones(S)
+    s2 = np.full(S, float(sigma2))
+    yy = (Y * Y).sum(1)
+    cpd = params.energy == "cpd"
+    K, L = (M, N) if cpd else (N, M)
+    w = params.w
+    lo, hi = params.scale_bounds
+    for _ in range(iterations):
+        D = base[None] + (x @ Bf).reshape(S, M, 3) if q else np.broadcast_to(base, (S, M, 3))
+        T = s[:, None, None] * (D @ R.transpose(0, 2, 1)) + t[:, None, :]
+        d2 = (T * T).sum(2)[:, :, None] + yy[None, None, :] - 2.0 * (T @ Y.T)
+        np.maximum(d2, 0.0, out=d2)
+        d2 *= (-0.5 / s2)[:, None, None]
+        np.maximum(d2, -700.0, out=d2)
+        P = np.exp(d2, out=d2)
+        if w > 0:
+            c = np.exp(1.5 * np.log(2.0 * np.pi * s2) + math.log(w / (1.0 - w)) + math.log(K / L))
+        else:
+            c = np.full(S, 1e-300)
+        axis = 1 if cpd else 2
+        P /= P.sum(axis=axis, keepdims=True) + c[:, None, None]
+        P1 = P.sum(2)  # (S, M)
+        Pt1 = P.sum(1)  # (S, N)
+        Np = P1.sum(1)
+        PY = P @ Y  # (S, M, 3)
+        # pose (weighted Procrustes, Umeyama), batched
+        mu_d = np.einsum("sm,smk->sk", P1, D) / Np[:, None]
+        mu_y = PY.sum(1) / Np[:, None]
+        Dc = D - mu_d[:, None, :]
+        A = np.einsum("smi,smj->sij", PY - P1[:, :, None] * mu_y[:, None, :], Dc)
+        if axes is None:
+            U, _, Vt = np.linalg.svd(A)
+            d = np.sign(np.linalg.det(U @ Vt))
+            d[d == 0] = 1.0
+            U[:, :, 2] *= d[:, None]
+            R = U @ Vt
+        else:
+            B = A @ R0.transpose(0, 2, 1)
+            kBk = np.einsum("si,sij,sj->s", axes, B, axes)
+            a = np.trace(B, axis1=1, axis2=2) - kBk
+            ax = np.stack([B[:, 2, 1] - B[:, 1, 2], B[:, 0, 2] - B[:, 2, 0],
+                           B[:, 1, 0] - B[:, 0, 1]], 1)
+            R = _rodrigues(axes, np.arctan2((axes * ax).sum(1), a)) @ R0
+        if params.estimate_scale:
+            trace = np.einsum("sij,sij->s", R, A)
+            denom = np.einsum("sm,smk->s", P1, Dc * Dc)
+            s = np.clip(trace / np.maximum(denom, 1e-300), lo, hi)
+        t = mu_y - s[:, None] * np.einsum("sij,sj->si", R, mu_d)
+        # latent given the pose, batched q x q solves
+        if q and fit_latent:
+            P1u = np.einsum("smi,sij->smj", PY - P1[:, :, None] * t[:, None, :], R)
+            P1u /= s[:, None, None]
+            r = (P1u - P1[:, :, None] * base[None]).reshape(S, -1)
+            k = s * s / s2
+            Wt = np.repeat(P1, 3, axis=1)  # (S, 3M)
+            H = k[:, None, None] * np.einsum("qa,sa,pa->sqp", Bf, Wt, Bf) + np.diag(prior_precision)
+            g = k[:, None] * (r @ Bf.T)
+            x = np.linalg.solve(H, g[:, :, None])[:, :, 0]
+            D = base[None] + (x @ Bf).reshape(S, M, 3)
+        T = s[:, None, None] * (D @ R.transpose(0, 2, 1)) + t[:, None, :]
+        num = (Pt1 * yy[None]).sum(1) - 2.0 * (PY * T).sum((1, 2)) + (P1 * (T * T).sum(2)).sum(1)
+        s2 = np.maximum(num / (3.0 * Np), sigma2_floor)
+    return [_State(x[i].copy(), R[i].copy(), t[i].copy(), float(s[i]), float(s2[i]),
+                   math.inf, iterations) for i in range(S)]
+
+
 # ----------------------------------------------------------------------------- input checks
 
 
@@ -581,19 +690,19 @@ def infer(
     up = np.asarray(params.up, dtype=float)
     s2_floor = max((params.sigma_floor / mscale) ** 2, SIGMA2_FLOOR)
     base_c, basis_c = base_full[coarse_idx], basis_full[:, coarse_idx]
-    candidates = []
-    for label, R0 in start_rotations(params.starts, params.rotations, up):
-        t_init = Y_coarse.mean(0) - R0 @ base_c.mean(0)
-        T = base_c @ R0.T + t_init
-        s2 = initial_sigma2(T, Y_coarse) if params.start_sigma is None else params.start_sigma**2
-        st = _State(np.zeros(q), R0, t_init, 1.0, s2)
-        st = run_em(
-            Y_coarse, base_c, basis_c, st, params, prior_precision, params.start_iterations,
-            0.0, inner=params.inner_iterations, sigma2_floor=s2_floor,
-            upright=(R0, R0 @ up) if params.upright_starts else None,
-            fit_latent=params.start_latent,
-        )
-        candidates.append((label, st))
+    starts = start_rotations(params.starts, params.rotations, up)
+    R0s = np.stack([R for _, R in starts])
+    t0s = Y_coarse.mean(0)[None] - R0s @ base_c.mean(0)
+    if params.start_sigma is None:
+        s2_start = initial_sigma2(base_c @ R0s[0].T + t0s[0], Y_coarse)
+    else:
+        s2_start = params.start_sigma**2
+    states = run_starts(
+        Y_coarse, base_c, basis_c, R0s, t0s, s2_start, params, prior_precision,
+        params.start_iterations, s2_floor,
+        axes=(R0s @ up) if params.upright_starts else None, fit_latent=params.start_latent,
+    )
+    candidates = [(label, st) for (label, _), st in zip(starts, states, strict=True)]
     # compare starts at one common σ² (energies at different σ² are not comparable): the
     # smallest one reached, where the energy is most selective about the pose
     s2_common = float(min(st.sigma2 for _, st in candidates))
@@ -606,15 +715,30 @@ def infer(
         cos = (float(np.trace(st.R)) - 1.0) / 2.0
         penalty = params.rotation_prior * (1.0 - cos) / 2.0
         scored.append((_energy_total(nll, st.x, prior_precision) + penalty, label, st))
-    _, best_label, best = min(scored, key=lambda v: v[0])
+    scored.sort(key=lambda v: v[0])
+    # finalists: the best start plus the next ones whose rotation differs by > 30°; each is
+    # refined and the lowest final energy (same objective, σ² included) wins
+    finalists = [scored[0]]
+    for cand in scored[1:]:
+        if len(finalists) >= params.finalists:
+            break
+        if all(_angle(cand[2].R, f[2].R) > math.radians(30.0) for f in finalists):
+            finalists.append(cand)
 
     # refinement on the finer subsets
     base_f, basis_f = base_full[fit_idx], basis_full[:, fit_idx]
-    best = run_em(
-        Y_ref, base_f, basis_f, best, params, prior_precision, params.max_iterations,
-        params.tolerance, inner=params.inner_iterations, sigma2_floor=s2_floor,
-        accelerate=params.accelerate,
-    )
+    refined = []
+    for _, label, st in finalists:
+        st = run_em(
+            Y_ref, base_f, basis_f, st, params, prior_precision, params.max_iterations,
+            params.tolerance, inner=params.inner_iterations, sigma2_floor=s2_floor,
+            accelerate=params.accelerate,
+        )
+        refined.append((st.energy, label, st))
+    _, best_label, best = min(refined, key=lambda v: v[0])
+    if len(refined) > 1:
+        notes.append(f"refined {len(refined)} starts: " + ", ".join(
+            f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _ in refined))
 
     # back to metres: obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
     R, s = best.R, best.s
@@ -638,6 +762,11 @@ def infer(
         completed=completed,
         notes=tuple(notes),
     )
+
+
+def _angle(A: np.ndarray, B: np.ndarray) -> float:
+    """Angle (radians) between rotations ``A`` and ``B`` ``(3, 3)``."""
+    return math.acos(max(-1.0, min(1.0, (float(np.trace(A.T @ B)) - 1.0) / 2.0)))
 
 
 def _nested_subsets(points: np.ndarray, fine: int | None, coarse: int):

@@ -452,7 +452,7 @@ def reduce_cloud(points: np.ndarray, n_target: int) -> np.ndarray:
     return farthest_point_subset(reduced, n_target)
 
 
-def _register(job: tuple) -> tuple[str, np.ndarray, float]:
+def _register(job: tuple) -> tuple[str, np.ndarray, float, int]:
     """One CPD run (top level so that worker processes can import it)."""
     name, source, target, beta, lam, w, max_iterations, tolerance, method = job
     from core.cpd import nonrigid_cpd
@@ -469,7 +469,9 @@ def _register(job: tuple) -> tuple[str, np.ndarray, float]:
         method=method,
     )
     deformed = source + _kernel(source, source, beta) @ res.weights
-    return name, np.asarray(res.weights, dtype=float), _fit_error(target, deformed)
+    return name, np.asarray(res.weights, dtype=float), _fit_error(target, deformed), int(
+        res.iterations
+    )
 
 
 def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
@@ -480,29 +482,55 @@ def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
     return float(np.mean(d * d))
 
 
+def _single_threaded_blas() -> None:
+    """Limit OpenBLAS to one thread in a worker process (best effort, Linux only).
+
+    One BLAS thread per worker process: with ``workers`` processes each also running
+    multi-threaded BLAS, a 2-core machine oversubscribes and busy-waits (measured: the
+    10-instance drill trained in 32.9 s with 2 workers x 2 BLAS threads, 2.3 s with 2 x 1).
+    """
+    import ctypes
+
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as f:
+            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and "/" in ln})
+    except OSError:
+        return
+    names = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+             "openblas_set_num_threads64_", "openblas_set_num_threads")
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for sym in names:
+            fn = getattr(lib, sym, None)
+            if fn is not None:
+                fn(ctypes.c_int(1))
+                break
+
+
 def _run_jobs(
     jobs: Sequence[tuple], workers: int, desc: str, progress: bool
-) -> dict[str, tuple[np.ndarray, float]]:
-    """Run CPD jobs, in parallel when ``workers > 1``; results keyed by job name."""
+) -> dict[str, tuple[np.ndarray, float, int]]:
+    """Run CPD jobs in ``workers`` processes; results keyed by job name (order-free)."""
     from tqdm import tqdm
 
-    out: dict[str, tuple[np.ndarray, float]] = {}
+    out: dict[str, tuple[np.ndarray, float, int]] = {}
     bar = tqdm(total=len(jobs), desc=desc, unit="cpd", disable=not progress, leave=False)
     try:
-        if workers <= 1 or len(jobs) <= 1:
-            for job in jobs:
-                name, weights, err = _register(job)
-                out[name] = (weights, err)
-                bar.update()
-        else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+        # Always in worker processes, even for one worker: every run then sees the same
+        # single-threaded BLAS, so results do not depend on the worker count (bit for bit).
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-                futures = [pool.submit(_register, job) for job in jobs]
-                for fut in as_completed(futures):
-                    name, weights, err = fut.result()
-                    out[name] = (weights, err)
-                    bar.update()
+        with ProcessPoolExecutor(
+            max_workers=max(1, min(workers, len(jobs))), initializer=_single_threaded_blas
+        ) as pool:
+            futures = [pool.submit(_register, job) for job in jobs]
+            for fut in as_completed(futures):
+                name, weights, err, iterations = fut.result()
+                out[name] = (weights, err, iterations)
+                bar.update()
     finally:
         bar.close()
     return out
@@ -545,7 +573,7 @@ def select_canonical(
     ]
     results = _run_jobs(jobs, _workers(params), "canonical selection", progress)
     energy = dict.fromkeys(names, 0.0)
-    for key, (_, err) in results.items():
+    for key, (_, err, _) in results.items():
         energy[key.split("\0")[0]] += err
     winner = min(names, key=lambda k: (energy[k], k))
     return winner, energy
@@ -643,6 +671,7 @@ def train(
     results = _run_jobs(jobs, _workers(params), f"registering {len(names)} instances", progress)
     weights = np.stack([results[k][0] for k in names])  # (n, M, 3)
     fit = {k: results[k][1] for k in names}
+    iterations = {k: results[k][2] for k in names}
 
     model = fit_shape_space(
         weights,
@@ -665,6 +694,7 @@ def train(
                 "description": "mean squared distance (normalised frame) from each instance "
                 "point to the registered canonical",
                 "per_instance": fit,
+                "cpd_iterations": iterations,
             },
         }
     )

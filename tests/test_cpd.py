@@ -316,3 +316,14 @@ def test_cli_bad_file_is_clear_error(tmp_path, capsys):
     (tmp_path / "b.txt").write_text("1 2 3\n3 4 5\n")
     assert main(["cpd", str(tmp_path / "a.txt"), str(tmp_path / "b.txt")]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_blas_thread_limit_is_restored(rng):
+    libs = cpd._BLAS._find()
+    before = [getattr(lib, pattern % "get")() for lib, pattern in libs]
+    Y, X = _smooth_pair(rng, 40)
+    cpd.nonrigid_cpd(Y, X, max_iterations=3)
+    assert [getattr(lib, pattern % "get")() for lib, pattern in libs] == before
+    with pytest.raises(InvalidInputError):
+        cpd.nonrigid_cpd(Y, X, blas_threads=0)
+    assert [getattr(lib, pattern % "get")() for lib, pattern in libs] == before

@@ -120,6 +120,10 @@ def test_grasp_errors_known_offset_and_angle(rng):
     assert mm2 == pytest.approx(3.0) and math.isnan(deg2)
     with pytest.raises(InvalidInputError):
         grasp_errors((_grasp("rim", P0, R0),), truth)
+    # only the last pose off by 8 mm: 4 mm over both poses, 8 mm for the final pose alone
+    shifted = (_grasp("handle", P0 + np.array([[0, 0, 0], [0, 0.008, 0]]), R0),)
+    assert grasp_errors(shifted, truth)[0] == pytest.approx(4.0)
+    assert grasp_errors(shifted, truth, last_only=True) == pytest.approx((8.0, 0.0), abs=1e-9)
 
 
 # ------------------------------------------------------------------------------ perturbations
@@ -336,8 +340,10 @@ def test_tiny_run_writes_csv_summary_and_figures(tiny, tmp_path):
         # generated mugs carry ground-truth grasps, and so does the model: both methods
         assert 0 <= float(r["grasp_position_mm"]) < 200
         assert 0 <= float(r["grasp_orientation_deg"]) <= 180
+        assert 0 <= float(r["grasp_final_mm"]) < 200
     text = rep.summary_path.read_text()
     assert "## Headline" in text and "| partial | clean |" in text and "CLS/CPD" in text
+    assert "Reference without shape adaptation" in text
     assert [p.name for p in rep.figures] == ["fig7_sweeps.png", "beyond_occlusion_yaw.png"]
     for p in rep.figures:
         data = p.read_bytes()

@@ -19,6 +19,7 @@ from core.inference import (
     infer,
     initial_sigma2,
     run_em,
+    run_starts,
     solve_latent,
     update_sigma2,
     weighted_procrustes,
@@ -182,6 +183,35 @@ def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale, accele
     assert E[-1] < E[0] - 100  # and it actually moved
 
 
+@pytest.mark.parametrize("energy", ["cpd", "paper"])
+@pytest.mark.parametrize("upright", [True, False])
+def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright):
+    """run_starts (all starts in one array) is the same algorithm as run_em, start by start."""
+    model = mug_model
+    x = model.latent_std * rng.standard_normal(model.q)
+    obs, _ = synthetic_view(model, x, axis_angle_to_matrix([0, 0, 1], 2.0), np.zeros(3))
+    Yn = (obs - obs.mean(0)) / model.scale
+    base = model.canonical + model.basis0
+    params = InferenceParams(energy=energy)
+    prior = params.prior / model.latent_std**2
+    starts = [axis_angle_to_matrix([0, 0, 1], a) for a in (0.0, 1.5, 3.0)]
+    R0 = np.stack(starts)
+    t0 = Yn.mean(0)[None] - R0 @ base.mean(0)
+    up = np.array([0.0, 0.0, 1.0])
+    batched = run_starts(Yn, base, model.basis, R0, t0, 0.09, params, prior, 12,
+                         axes=(R0 @ up) if upright else None)
+    for i, R in enumerate(starts):
+        st = _State(np.zeros(model.q), R, t0[i], 1.0, 0.09)
+        ref = run_em(Yn, base, model.basis, st, params, prior, 12, 0.0, inner=1,
+                     upright=(R, R @ up) if upright else None)
+        np.testing.assert_allclose(batched[i].R, ref.R, atol=1e-8)
+        np.testing.assert_allclose(batched[i].t, ref.t, atol=1e-8)
+        tol = 1e-6 * model.latent_std.max()
+        np.testing.assert_allclose(batched[i].x, ref.x, rtol=1e-6, atol=tol)
+        assert batched[i].sigma2 == pytest.approx(ref.sigma2, rel=1e-8)
+        assert batched[i].s == pytest.approx(ref.s, rel=1e-10)
+
+
 # ---------------------------------------------------------------------------------------------
 # recovery
 
@@ -231,6 +261,15 @@ def test_far_yaw_is_recovered_by_the_multistart(mug_model, rng, yaw):
     # a single start from identity cannot get there: the multi-start is what does it
     single = infer(model, obs, InferenceParams(starts=1))
     assert rms(single.completed, full) > rms(res.completed, full)
+
+
+def test_full_rotation_starts_recover_a_tipped_over_cloud(mug_model, rng):
+    model = mug_model
+    R = axis_angle_to_matrix([1, 0, 0], math.radians(90)) @ axis_angle_to_matrix([0, 0, 1], 0.7)
+    obs, full = synthetic_view(model, np.zeros(model.q), R, np.zeros(3), direction=(1, 0.4, 0.3))
+    res = infer(model, obs, InferenceParams(rotations="full", starts=8))
+    assert math.degrees(rotation_angle(quaternion_to_matrix(res.rotation).T @ R)) < 5.0
+    assert "tilt" in res.start and rms(res.completed, full) < 0.003
 
 
 def test_paper_energy_order_runs_on_a_full_view(mug_model, rng):

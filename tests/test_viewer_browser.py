@@ -667,6 +667,7 @@ def test_pose_edited_numerically_and_conflict_reported(browser_page, app_server)
     button(page, "Save grasps").click()
     page.get_by_text(f"someone else saved version {theirs}").first.wait_for(timeout=10_000)
     assert session.grasps_dirty  # the edit is kept, not lost
+    page.get_by_text(f"someone else saved version {theirs}").first.scroll_into_view_if_needed()
     shot(page, "06_annotate_conflict")
     button(page, "Overwrite").click()
     wait_for(lambda: not session.grasps_dirty, 10, "the overwrite")
