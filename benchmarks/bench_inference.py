@@ -73,6 +73,8 @@ VARIANTS = {
     "starts10it": {"start_iterations": 10},
     "fit250": {"fit_points": 250, "model_points": 250},
     "fit600": {"fit_points": 600, "model_points": 600},
+    "coarse100": {"coarse_points": 100},
+    "fast": {"coarse_points": 100, "fit_points": 300, "model_points": 300},
 }
 
 
