@@ -87,6 +87,9 @@ def views_of(category: str, args, rng_seed: int):
         mesh = module.make_mesh(params)
         gt = full_view(mesh, n_points=2000)
         grasps = module.ground_truth_grasps(params)
+        if args.full_view:  # the full shape itself (one "view" per instance)
+            yield i, 0, mesh, gt, gt, grasps, np.random.default_rng([rng_seed, i, 0])
+            continue
         for v, d in enumerate(dirs):
             raw = partial_view(mesh, d)
             if len(raw) > args.max_points:
@@ -167,11 +170,12 @@ def pct(values, q):
 
 
 def report(results: dict, args) -> str:
+    views = "the full view" if args.full_view else f"{args.views} partial views"
     lines = [
         "# Inference benchmark (CLS vs non-rigid CPD)",
         "",
         f"Held-out instances: {args.instances} per category (seed {args.seed}, index 0 "
-        f"skipped), {args.views} partial views each (≤ {args.max_points} points), noise σ = "
+        f"skipped), {views} each (≤ {args.max_points} points), noise σ = "
         f"{1000 * args.noise:g} mm, misalignment: random axis {math.degrees(args.rotation):.1f}° "
         f"+ {1000 * args.translation:g} mm. CPD: canonical → view, β=1, λ=3, w=0.1, "
         "≤ 100 iterations. Error = mean over GT points of the squared NN distance (mm²).",
@@ -257,6 +261,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cpd", action="store_true")
     ap.add_argument("--models-dir", default=str(ROOT / "models"))
     ap.add_argument("--quick", action="store_true", help="2 instances x 3 views")
+    ap.add_argument("--full-view", action="store_true",
+                    help="fit the (noisy, misaligned) full view instead of partial views")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "inference.md"))
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)

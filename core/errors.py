@@ -6,7 +6,7 @@ class ShapespaceError(Exception):
 
 
 class InvalidInputError(ShapespaceError, ValueError):
-    """The input is readable but unusable (empty, too few points, NaN/inf, wrong shape). HTTP 422."""
+    """Readable but unusable input (empty, too few points, NaN/inf, wrong shape). HTTP 422."""
 
 
 class UnsupportedFormatError(InvalidInputError):

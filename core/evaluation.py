@@ -20,7 +20,8 @@ the same axis / direction / noise pattern at every level (common random numbers)
 shows the effect of the level and not of a new random draw.
 
 Methods, all on exactly the same clouds: ``cls`` (:func:`core.inference.infer` with default
-parameters), ``cls-paper`` / ``cls-cpd`` (the other energy order), ``cpd`` (plain non-rigid CPD
+parameters), ``cls-paper`` / ``cls-cpd`` (the other energy order), ``cls-so3`` (CLS with
+starting rotations over SO(3), ``rotations="full"``, instead of about the up axis), ``cpd`` (plain non-rigid CPD
 of the canonical shape onto the observation, the paper's baseline, β = 1, λ = 3 in the shared
 normalised frame) and ``cpd+rigid`` (rigid CPD with scale first, then non-rigid CPD).
 
@@ -59,7 +60,7 @@ from core.transforms import (
     random_unit_vector,
 )
 
-METHODS = ("cls", "cls-paper", "cls-cpd", "cpd", "cpd+rigid")
+METHODS = ("cls", "cls-paper", "cls-cpd", "cls-so3", "cpd", "cpd+rigid")
 SWEEPS = ("noise", "translation", "rotation", "occlusion", "yaw")
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
 PI = math.pi
@@ -75,6 +76,7 @@ STYLE = {
     "cls": dict(color="tab:blue", linestyle=":", marker="o", linewidth=2.2),
     "cls-paper": dict(color="tab:cyan", linestyle="-.", marker="^", linewidth=1.6),
     "cls-cpd": dict(color="tab:cyan", linestyle="-.", marker="^", linewidth=1.6),
+    "cls-so3": dict(color="navy", linestyle=(0, (1, 3)), marker="v", linewidth=1.6),
     "cpd": dict(color="tab:red", linestyle="-", marker="s", linewidth=2.0),
     "cpd+rigid": dict(color="darkorange", linestyle="--", marker="D", linewidth=1.6),
 }
@@ -263,11 +265,11 @@ class EvalParams:
     downsampled to about this many points (the same cloud for every method); ``gt_points``:
     size of the ground-truth full view. ``cpd_w``: CPD's outlier weight (CLS uses
     ``inference.w``); ``cpd_method``: ``core.cpd`` path ("fast" matches "dense" to ~1e-8
-    relative here and is about 3x faster at M = 1000). ``success_rms_mm``: a fit "recovers
-    the shape" when ``sqrt(error) ≤`` this. ``workers``: processes (``None`` = ``os.cpu_count()``).
+    relative here and is about 3x faster at M = 1000). ``success_fraction``: a fit "recovers
+    the shape" when ``sqrt(error) ≤`` this fraction of the ground truth's RMS radius. ``workers``: processes (``None`` = ``os.cpu_count()``).
     """
 
-    methods: tuple[str, ...] = ("cls", "cls-paper", "cpd", "cpd+rigid")
+    methods: tuple[str, ...] = ("cls", "cls-paper", "cls-so3", "cpd", "cpd+rigid")
     instances: int | None = None
     full_view: bool = True
     partial_views: int = 6
@@ -284,7 +286,7 @@ class EvalParams:
     cpd_max_iterations: int = 100
     cpd_method: str = "fast"
     inference: Any = None  # core.inference.InferenceParams; None = its defaults
-    success_rms_mm: float = 5.0
+    success_fraction: float = 0.1
     seed: int = 0
     workers: int | None = None
     progress: bool = True
@@ -528,6 +530,8 @@ def _inference_params(params: EvalParams, method: str):
         return replace(base, energy="paper")
     if method == "cls-cpd":
         return replace(base, energy="cpd")
+    if method == "cls-so3":
+        return replace(base, rotations="full")
     return base
 
 
@@ -587,11 +591,12 @@ def _row(ctx: _Context, case: Case, method: str) -> dict[str, Any]:
         row.update({"failed": f"{type(exc).__name__}: {exc}"[:200]})
         return row
     err = completion_error(case.gt, f.predicted)
+    radius = math.sqrt(float(((case.gt - case.gt.mean(0)) ** 2).sum(1).mean()))
     row.update(
         error=err,
         chamfer=chamfer(case.gt, f.predicted),
         rms_mm=1000.0 * math.sqrt(err),
-        success=int(1000.0 * math.sqrt(err) <= ctx.params.success_rms_mm),
+        success=int(math.sqrt(err) <= ctx.params.success_fraction * radius),
         seconds=f.seconds,
         start=f.start,
     )
@@ -731,6 +736,22 @@ def _select(rows, **kw) -> list[Mapping[str, Any]]:
     return [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
 
 
+def _kept_rate(rows: Sequence[Mapping[str, Any]], sel: Sequence[Mapping[str, Any]]) -> float:
+    """Fraction of ``sel`` whose error is at most twice that of the clean fit of the same
+    instance, view and method."""
+    clean = {
+        (r["instance"], r["view"], r["method"]): r.get("error")
+        for r in rows
+        if r.get("perturbation") == "none"
+    }
+    ok = []
+    for r in sel:
+        e0, e = clean.get((r["instance"], r["view"], r["method"])), r.get("error")
+        if isinstance(e0, float) and isinstance(e, float):
+            ok.append(e <= 2.0 * e0)
+    return float(np.mean(ok)) if ok else math.nan
+
+
 def summary_markdown(
     rows: Sequence[Mapping[str, Any]], params: EvalParams, info: Mapping[str, Any]
 ) -> str:
@@ -752,10 +773,23 @@ def summary_markdown(
         "Error = the paper's E (mean over the noiseless full ground truth of the squared "
         "distance to the nearest predicted point), shown in **mm²** (1 mm² = 1e-6 m²; "
         "√E is an RMS distance in mm). Noise level = per-coordinate standard deviation σ "
-        "in metres (the paper's \"noise factor\"). Success = √E ≤ "
-        f"{params.success_rms_mm:g} mm. CPD: β={params.cpd_beta:g}, λ={params.cpd_lam:g}, "
-        f"w={params.cpd_w:g}, in the shared normalised frame (source centroid, RMS radius).\n"
+        "in metres (the paper's \"noise factor\"). Success (\"recovers the shape\") = √E ≤ "
+        f"{100 * params.success_fraction:g}% of the ground truth's RMS radius. CPD: "
+        f"β={params.cpd_beta:g}, λ={params.cpd_lam:g}, w={params.cpd_w:g}, in the shared "
+        "normalised frame (source centroid, RMS radius), canonical shape in metres as source; "
+        "`cpd+rigid`: rigid CPD with scale first.\n"
     )
+    floor = info.get("floor") or {}
+    if floor:
+        vals = np.array([v for v, _ in floor.values()])
+        rad = np.array([r for _, r in floor.values()])
+        L.append(
+            f"Sampling floor: a perfect prediction of M = {info.get('points')} points still "
+            f"scores E ≈ {_num(float(vals.mean()) * mm2)} mm² (mean over instances: the ground "
+            "truth against itself voxel-downsampled to M points). Ground-truth RMS radius: "
+            f"{_num(float(rad.mean()) * 1000)} mm, so success means √E ≤ "
+            f"{_num(float(rad.mean()) * 1000 * params.success_fraction)} mm.\n"
+        )
 
     # headline
     L.append("## Headline: mean error (mm²) [median] per condition group\n")
@@ -785,8 +819,8 @@ def summary_markdown(
     # all fits of a view type, and success rates
     L.append("## Over all conditions: mean error (mm²), success rate, seconds per fit\n")
     L.append("| view | method | mean error | median error | success | grasp pos. (mm) | "
-             "grasp orient. (°) | s/fit (mean) |")
-    L.append("|---|---|---|---|---|---|---|---|")
+             "grasp orient. (°) | final pose (mm / °) | s/fit (mean) |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
     for vt in view_types:
         for m in methods:
             sel = _select(rows, view_type=vt, method=m)
@@ -794,7 +828,9 @@ def summary_markdown(
                 f"| {vt} | {m} | {_num(_mean(sel, 'error', mm2))} | "
                 f"{_num(_median(sel, 'error', mm2))} | {_num(_mean(sel, 'success'), 2)} | "
                 f"{_num(_mean(sel, 'grasp_position_mm'))} | "
-                f"{_num(_mean(sel, 'grasp_orientation_deg'))} | {_num(_mean(sel, 'seconds'))} |"
+                f"{_num(_mean(sel, 'grasp_orientation_deg'))} | "
+                f"{_num(_mean(sel, 'grasp_final_mm'))} / {_num(_mean(sel, 'grasp_final_deg'))} | "
+                f"{_num(_mean(sel, 'seconds'))} |"
             )
     L.append("")
 
@@ -820,23 +856,27 @@ def summary_markdown(
                 f"- Clean full views (the paper: CPD wins): CLS {_num(c * mm2)} mm² vs CPD "
                 f"{_num(p * mm2)} mm² (CLS/CPD = {_num(c / p, 2)})."
             )
-        rot = _select(rows, perturbation="rotation")
-        if rot:
+        for kind in ("rotation", "yaw"):
+            if not _select(rows, perturbation=kind):
+                continue
             L.append(
-                "- Rotation misalignment, success rate (√E ≤ "
-                f"{params.success_rms_mm:g} mm) per angle, full and partial views together:"
+                f"- {kind.capitalize()} misalignment per angle: success rate (√E ≤ "
+                f"{100 * params.success_fraction:g}% of the RMS radius) ‖ rate of fits that "
+                "keep their quality (E ≤ 2 × the same method's E on the same view unrotated):"
             )
             L.append("")
-            L.append("| angle | " + " | ".join(methods) + " |")
-            L.append("|" + "---|" * (1 + len(methods)))
-            for lv in params.rotation:
-                sel = _select(rot, level=float(lv))
-                L.append(
-                    f"| {_level_label('rotation', lv)} | "
-                    + " | ".join(_num(_mean(_select(sel, method=m), "success"), 2)
-                                 for m in methods)
-                    + " |"
-                )
+            L.append("| view | angle | " + " | ".join(methods) + " |")
+            L.append("|" + "---|" * (2 + len(methods)))
+            for vt in view_types:
+                for lv in params.levels(kind):
+                    cells = []
+                    for m in methods:
+                        sel = _select(rows, view_type=vt, method=m, perturbation=kind,
+                                      level=float(lv))
+                        cells.append(f"{_num(_mean(sel, 'success'), 2)} ‖ "
+                                     f"{_num(_kept_rate(rows, sel), 2)}")
+                    L.append(f"| {vt} | {_level_label(kind, lv)} | " + " | ".join(cells) + " |")
+            L.append("")
         L.append("")
 
     # per sweep
@@ -968,6 +1008,21 @@ def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> byte
 # the run
 
 
+def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float, float]]:
+    """Per instance: E of its ground truth against itself downsampled to ``m_points`` (what a
+    perfect M-point prediction scores), and the ground truth's RMS radius (metres)."""
+    from core.sampling import voxel_downsample
+
+    out = {}
+    for c in cases:
+        if c.instance in out or c.perturbation != "none":
+            continue
+        sub = voxel_downsample(c.gt, m_points) if len(c.gt) > m_points else c.gt
+        radius = math.sqrt(float(((c.gt - c.gt.mean(0)) ** 2).sum(1).mean()))
+        out[c.instance] = (completion_error(c.gt, sub), radius)
+    return out
+
+
 def _grasp_reference(model, paths: Sequence[Path]) -> dict[str, tuple[float, ...]]:
     """Per instance: errors of the unwarped canonical grasps against its ground truth."""
     mine = tuple(getattr(model, "grasps", ()) or ())
@@ -1019,6 +1074,8 @@ def evaluate(
         "seconds": seconds,
         "workers": workers,
         "grasp_reference": _grasp_reference(model, paths),
+        "floor": _floors(cases, model.points),
+        "points": model.points,
     }
     csv_path = atomic_write_text(out / "fits.csv", rows_to_csv(rows))
     summary_path = atomic_write_text(out / "summary.md", summary_markdown(rows, params, info))

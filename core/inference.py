@@ -620,6 +620,19 @@ def validate_params(params: InferenceParams) -> None:
     lo, hi = params.scale_bounds
     if not 0 < lo <= 1.0 <= hi:
         raise InvalidInputError("scale_bounds must satisfy 0 < low <= 1 <= high")
+    if params.model_points is not None and params.model_points < MIN_POINTS:
+        raise InvalidInputError(f"model_points must be None or at least {MIN_POINTS}")
+    if params.coarse_points < MIN_POINTS or params.start_iterations < 0:
+        raise InvalidInputError(f"coarse_points >= {MIN_POINTS}, start_iterations >= 0 needed")
+    if params.finalists < 1 or params.inner_iterations < 1:
+        raise InvalidInputError("finalists and inner_iterations must be at least 1")
+    if not (params.sigma_floor >= 0 and params.rotation_prior >= 0 and params.tolerance >= 0):
+        raise InvalidInputError("sigma_floor, rotation_prior and tolerance must be >= 0")
+    if params.start_sigma is not None and not params.start_sigma > 0:
+        raise InvalidInputError("start_sigma must be positive (or None)")
+    up = np.asarray(params.up, dtype=float)
+    if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
+        raise InvalidInputError("up must be a finite non-zero 3-vector")
 
 
 def reduce_observation(
@@ -637,7 +650,7 @@ def reduce_observation(
         if len(Y) > max_points:  # the bisection may land slightly above: subsample the rest
             Y = Y[rng.choice(len(Y), max_points, replace=False)]
     if len(Y) < n0:
-        notes.append(f"downsampled {n0} observed points to {len(Y)} for the fit")
+        notes.append(f"downsampled {n0} observed points to {len(Y)} (voxel filter)")
     return Y, notes
 
 
@@ -685,6 +698,11 @@ def infer(
     fit_idx, coarse_idx = _nested_subsets(base_full, params.model_points, params.coarse_points)
     y_fit_idx, y_coarse_idx = _nested_subsets(Yn, params.fit_points, params.coarse_points)
     Y_ref, Y_coarse = Yn[y_fit_idx], Yn[y_coarse_idx]
+    if len(Y_ref) < len(Y_fit) or len(fit_idx) < len(base_full):
+        notes.append(
+            f"EM on farthest-point subsets: {len(Y_ref)} of {len(Y_fit)} observed and "
+            f"{len(fit_idx)} of {len(base_full)} canonical points"
+        )
 
     # multi-start: centroid alignment + starting rotations
     up = np.asarray(params.up, dtype=float)

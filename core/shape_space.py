@@ -906,7 +906,9 @@ def save_model(
     try:
         _write_file(tmp / ARRAYS_FILE, _npz_bytes(model_arrays(model)))
         _write_file(tmp / CARD_FILE, (json.dumps(card, indent=2) + "\n").encode())
-        grasp_doc = {"version": 1, "grasps": grasps_to_json(grasp_list)}
+        payload = grasps_to_json(grasp_list)
+        version = _next_grasp_version(parent / folder.name / GRASPS_FILE, payload)
+        grasp_doc = {"version": version, "grasps": payload}
         _write_file(tmp / GRASPS_FILE, (json.dumps(grasp_doc, indent=2) + "\n").encode())
         os.chmod(tmp, 0o755)
         target = parent / folder.name
@@ -946,8 +948,10 @@ def _read_card(folder: Path) -> dict[str, Any]:
     for key, kind in (("name", str), ("category", str), ("instances", list)):
         if not isinstance(card.get(key), kind):
             raise ModelFormatError(f"{path}: missing or invalid {key!r}")
-    if not all(isinstance(v, str) for v in card["instances"]):
-        raise ModelFormatError(f"{path}: 'instances' must be names")
+    if not all(isinstance(v, str) for v in card["instances"]) or len(
+        set(card["instances"])
+    ) != len(card["instances"]):
+        raise ModelFormatError(f"{path}: 'instances' must be distinct names")
     params = card.get("parameters")
     if not isinstance(params, dict):
         raise ModelFormatError(f"{path}: missing 'parameters'")
@@ -1007,14 +1011,26 @@ def _check_arrays(path: Path, arrays: Mapping[str, np.ndarray], card: Mapping) -
 
 
 def _read_grasps(folder: Path) -> tuple[Grasp, ...]:
+    from core.grasps import read_grasp_file
+
     path = folder / GRASPS_FILE
-    if not path.exists():
-        return ()
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-        return grasps_from_json(doc)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, InvalidInputError) as exc:
+        return read_grasp_file(path)[1]  # a missing file: no grasps
+    except InvalidInputError as exc:
         raise ModelFormatError(f"{path}: broken grasp file ({exc})") from None
+
+
+def _next_grasp_version(path: Path, payload: list) -> int:
+    """Version for a rewritten grasp file: unchanged content keeps its version (so rebuilds
+    are byte-identical), changed content gets the next one (clients holding the old version
+    then see a conflict instead of silently overwriting)."""
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+        version = int(old["version"])
+        same = grasps_to_json(grasps_from_json(old)) == payload
+    except Exception:  # absent or unreadable: start afresh
+        return 1
+    return version if same else version + 1
 
 
 def load_model(folder: str | os.PathLike) -> ShapeModel:

@@ -369,6 +369,23 @@ def test_cli_complete_json(mug_model, tmp_path, capsys, rng):
     assert "no shipped model" in capsys.readouterr().err
     write_cloud(tmp_path / "tiny.xyz", np.zeros((3, 3)) + [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
     assert main(["complete", str(folder), str(tmp_path / "tiny.xyz")]) == 2
+    capsys.readouterr()
+
+
+def test_cli_complete_shipped_model_by_name(tmp_path, capsys):
+    from app.cli import main
+    from app.cli.complete import SHIPPED_MODELS
+    from core.io import write_cloud
+
+    if not (SHIPPED_MODELS / "mug" / "model.json").exists():
+        pytest.skip("shipped mug model not built yet")
+    model = ss.load_model(SHIPPED_MODELS / "mug")
+    obs, _ = synthetic_view(model, np.zeros(model.q), np.eye(3), np.zeros(3))
+    write_cloud(tmp_path / "view.npy", obs)
+    assert main(["complete", "mug", str(tmp_path / "view.npy"), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert len(result["latent"]) == model.q and result["fit_quality"] > 0.9
+    assert main(["complete", "no such/model!", str(tmp_path / "view.npy")]) == 2
 
 
 # ---------------------------------------------------------------------------------------------

@@ -304,6 +304,11 @@ def test_model_round_trip(rng, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp leftovers
     with np.load(folder / "arrays.npz", allow_pickle=False) as npz:
         assert all(npz[k].dtype == np.float64 for k in npz.files)
+    # Same grasps keep their version; changed grasps get the next one.
+    assert json.loads((folder / "grasps.json").read_text())["version"] == 1
+    ss.save_model(loaded, folder, grasps=())
+    assert json.loads((folder / "grasps.json").read_text()) == {"version": 2, "grasps": []}
+    assert ss.load_model(folder).grasps == ()
 
 
 def _broken(tmp_path: Path, model: ss.ShapeModel, how: str) -> Path:
@@ -324,6 +329,9 @@ def _broken(tmp_path: Path, model: ss.ShapeModel, how: str) -> Path:
         card_path.write_text(json.dumps(card))
     elif how == "bad_beta":
         card["parameters"]["beta"] = "wide"
+        card_path.write_text(json.dumps(card))
+    elif how == "duplicate_instances":
+        card["instances"][1] = card["instances"][0]
         card_path.write_text(json.dumps(card))
     elif how == "instances_mismatch":
         card["instances"] = card["instances"][:-1]
@@ -361,8 +369,9 @@ def _broken(tmp_path: Path, model: ss.ShapeModel, how: str) -> Path:
 @pytest.mark.parametrize(
     "how",
     ["no_card", "garbage_card", "card_list", "foreign_card", "wrong_version", "bad_beta",
-     "instances_mismatch", "no_arrays", "truncated_arrays", "garbage_arrays", "missing_array",
-     "shape_mismatch", "wrong_dtype", "nan", "object_array", "bad_grasps"],
+     "instances_mismatch", "duplicate_instances", "no_arrays", "truncated_arrays",
+     "garbage_arrays", "missing_array", "shape_mismatch", "wrong_dtype", "nan", "object_array",
+     "bad_grasps"],
 )
 def test_broken_model_folders_are_refused(rng, tmp_path, how):
     model, _ = synthetic_model(rng)
@@ -544,3 +553,28 @@ def test_cli_train_clouds_auto_canonical_and_errors(tmp_path, capsys, ellipsoids
                  "--quiet", "--workers", "1"]) == 2
     assert main(["info", str(tmp_path / "nothing")]) == 2
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_cli_train_on_a_tiny_generated_category(tmp_path, capsys):
+    pytest.importorskip("core.cpd")
+    categories = pytest.importorskip("core.categories")
+    from app.cli import main
+
+    data = tmp_path / "drills"
+    categories.generate("drill", 4, 7, data)
+    out = tmp_path / "drill"
+    rc = main(["train", str(data), "--out", str(out), "--points", "80", "--canonical",
+               "drill_000", "--workers", "2", "--quiet", "--max-iterations", "40"])
+    assert rc == 0
+    capsys.readouterr()
+    assert main(["info", str(out), "--json"]) == 0
+    card = json.loads(capsys.readouterr().out)
+    assert card["category"] == "drill" and card["instances"] == [f"drill_{i:03d}" for i in range(4)]
+    model = ss.load_model(out)
+    truth = json.loads((data / "drill_000.grasps.json").read_text())
+    assert [g.name for g in model.grasps] == [g["name"] for g in truth["grasps"]]
+    # Every training instance's latent shape stays the size of a drill (no blow-up).
+    canon = np.ptp(ss.canonical_shape(model), axis=0)
+    for name in model.instances:
+        shape = ss.deform(model, ss.instance_latent(model, name))
+        assert np.all(np.abs(np.ptp(shape, axis=0) / canon - 1.0) < 0.5)
