@@ -254,7 +254,8 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.002)
     ap.add_argument("--rotation", type=float, default=math.pi / 8)
     ap.add_argument("--translation", type=float, default=0.02)
-    ap.add_argument("--yaw", type=float, nargs="+", default=[0, 45, 90, 135, 180])
+    ap.add_argument("--yaw", type=float, nargs="+", default=[0, 30, 60, 100, 140, 180],
+                    help="degrees; off the 45° start grid on purpose")
     ap.add_argument("--yaw-views", type=int, default=2, help="views per instance in the yaw sweep")
     ap.add_argument("--variants", nargs="+", default=["default", "paper", "no-prior"],
                     choices=sorted(VARIANTS))

@@ -35,10 +35,8 @@ change of the negative log-likelihood instead.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
 import numbers
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -48,6 +46,7 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
+from threadpoolctl import threadpool_limits
 
 from core.errors import InvalidInputError
 
@@ -153,72 +152,21 @@ def _kernel_apply(a: np.ndarray, b: np.ndarray, beta: float, v: np.ndarray) -> n
 # ----------------------------------------------------------------------------- BLAS threads
 
 
-class _BlasThreads:
-    """Limit OpenBLAS threads (numpy's and scipy's bundled copies) while CPD runs.
+@contextlib.contextmanager
+def blas_thread_limit(n: int | None) -> Iterator[None]:
+    """Cap BLAS/LAPACK threads at ``n`` while CPD runs (``None``: leave them alone).
 
-    CPD's per-iteration BLAS/LAPACK calls are small (a K×K Cholesky, M×K GEMMs); with the
-    cores shared, OpenBLAS's worker threads spin and the same run took 31 s instead of 4 s
-    (4000 points, 2 busy cores). The limit is process-wide, so it is reference-counted:
-    the first caller sets it, the last one restores the previous counts.
+    CPD's per-iteration BLAS calls are small (a K×K Cholesky, M×K GEMMs); with the cores
+    shared, OpenBLAS's worker threads spin, and the same run took 31 s instead of 4 s
+    (4000 points, 2 busy cores).
     """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._depth = 0
-        self._saved: list[tuple[ctypes.CDLL, str, int]] = []
-        self._libs: list[tuple[ctypes.CDLL, str]] | None = None
-
-    def _find(self) -> list[tuple[ctypes.CDLL, str]]:
-        found = []
-        try:
-            with open("/proc/self/maps") as fh:
-                paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower()
-                                and ln.split()[-1].startswith("/")})
-        except OSError:  # not Linux: leave BLAS alone
-            return found
-        for path in paths:
-            try:
-                lib = ctypes.CDLL(path)
-            except OSError:
-                continue
-            for stem in ("scipy_openblas", "openblas"):
-                for suffix in ("64_", ""):
-                    name = f"{stem}_set_num_threads{suffix}"
-                    if hasattr(lib, name) and hasattr(lib, f"{stem}_get_num_threads{suffix}"):
-                        found.append((lib, f"{stem}_%s_num_threads{suffix}"))
-                        break
-                else:
-                    continue
-                break
-        return found
-
-    @contextlib.contextmanager
-    def limit(self, n: int | None) -> Iterator[None]:
-        if n is None:
-            yield
-            return
-        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
-            raise InvalidInputError(f"blas_threads must be an integer >= 1 or None, got {n!r}")
-        with self._lock:
-            if self._libs is None:
-                self._libs = self._find()
-            if self._depth == 0:
-                self._saved = []
-                for lib, pattern in self._libs:
-                    self._saved.append((lib, pattern, int(getattr(lib, pattern % "get")())))
-                    getattr(lib, pattern % "set")(int(n))
-            self._depth += 1
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._depth -= 1
-                if self._depth == 0:
-                    for lib, pattern, prev in self._saved:
-                        getattr(lib, pattern % "set")(prev)
-
-
-_BLAS = _BlasThreads()
+    if n is None:
+        yield
+        return
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+        raise InvalidInputError(f"blas_threads must be an integer >= 1 or None, got {n!r}")
+    with threadpool_limits(limits=int(n), user_api="blas"):
+        yield
 
 
 # ----------------------------------------------------------------------------- results
@@ -563,7 +511,7 @@ def nonrigid_cpd(
     full-resolution ones). ``blas_threads`` caps OpenBLAS's threads during the call (``None``:
     leave them as they are); see :class:`_BlasThreads`.
     """
-    with _BLAS.limit(blas_threads):
+    with blas_thread_limit(blas_threads):
         return _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance,
                              normalize, method, sigma2, criterion, max_rank, rank_tolerance,
                              landmarks, coarse_above, coarse_points, progress)
@@ -801,7 +749,7 @@ def rigid_cpd(
     would stop early when an outlier-free start first shrinks the scale (σ² stalls while the
     scale recovers). ``blas_threads`` as in :func:`nonrigid_cpd`.
     """
-    with _BLAS.limit(blas_threads):
+    with blas_thread_limit(blas_threads):
         return _rigid_cpd(source, target, scale, w, max_iterations, tolerance, normalize,
                           method, criterion, progress)
 

@@ -21,9 +21,10 @@ shows the effect of the level and not of a new random draw.
 
 Methods, all on exactly the same clouds: ``cls`` (:func:`core.inference.infer` with default
 parameters), ``cls-paper`` / ``cls-cpd`` (the other energy order), ``cls-so3`` (CLS with
-starting rotations over SO(3), ``rotations="full"``, instead of about the up axis), ``cpd`` (plain non-rigid CPD
-of the canonical shape onto the observation, the paper's baseline, β = 1, λ = 3 in the shared
-normalised frame) and ``cpd+rigid`` (rigid CPD with scale first, then non-rigid CPD).
+starting rotations over SO(3), ``rotations="full"``, instead of about the up axis), ``cpd``
+(plain non-rigid CPD of the canonical shape onto the observation, the paper's baseline,
+β = 1, λ = 3 in the shared normalised frame) and ``cpd+rigid`` (rigid CPD with scale first,
+then non-rigid CPD).
 
 Metrics: the paper's error (mean over the ground truth of the squared distance to the nearest
 predicted point, m²), symmetric Chamfer (sum of both directed mean squared distances, m²), the
@@ -266,7 +267,8 @@ class EvalParams:
     size of the ground-truth full view. ``cpd_w``: CPD's outlier weight (CLS uses
     ``inference.w``); ``cpd_method``: ``core.cpd`` path ("fast" matches "dense" to ~1e-8
     relative here and is about 3x faster at M = 1000). ``success_fraction``: a fit "recovers
-    the shape" when ``sqrt(error) ≤`` this fraction of the ground truth's RMS radius. ``workers``: processes (``None`` = ``os.cpu_count()``).
+    the shape" when ``sqrt(error) ≤`` this fraction of the ground truth's RMS radius.
+    ``workers``: processes (``None`` = ``os.cpu_count()``).
     """
 
     methods: tuple[str, ...] = ("cls", "cls-paper", "cls-so3", "cpd", "cpd+rigid")

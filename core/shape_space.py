@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from core import __version__
 from core.errors import InvalidInputError, ModelFormatError, NotFoundError
@@ -483,31 +484,13 @@ def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
 
 
 def _single_threaded_blas() -> None:
-    """Limit OpenBLAS to one thread in a worker process (best effort, Linux only).
+    """Limit BLAS to one thread in a worker process.
 
-    One BLAS thread per worker process: with ``workers`` processes each also running
-    multi-threaded BLAS, a 2-core machine oversubscribes and busy-waits (measured: the
-    10-instance drill trained in 32.9 s with 2 workers x 2 BLAS threads, 2.3 s with 2 x 1).
+    With ``workers`` processes each also running multi-threaded BLAS, a 2-core machine
+    oversubscribes and busy-waits (measured: the 10-instance drill trained in 32.9 s with
+    2 workers x 2 BLAS threads, 2.3 s with 2 x 1).
     """
-    import ctypes
-
-    try:
-        with open("/proc/self/maps", encoding="utf-8") as f:
-            libs = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and "/" in ln})
-    except OSError:
-        return
-    names = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
-             "openblas_set_num_threads64_", "openblas_set_num_threads")
-    for path in libs:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for sym in names:
-            fn = getattr(lib, sym, None)
-            if fn is not None:
-                fn(ctypes.c_int(1))
-                break
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def _run_jobs(

@@ -319,11 +319,19 @@ def test_cli_bad_file_is_clear_error(tmp_path, capsys):
 
 
 def test_blas_thread_limit_is_restored(rng):
-    libs = cpd._BLAS._find()
-    before = [getattr(lib, pattern % "get")() for lib, pattern in libs]
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    before = blas_threads()
     Y, X = _smooth_pair(rng, 40)
+    with cpd.blas_thread_limit(1):
+        assert all(n == 1 for n in blas_threads())
+        cpd.nonrigid_cpd(Y, X, max_iterations=3)
+    assert blas_threads() == before
     cpd.nonrigid_cpd(Y, X, max_iterations=3)
-    assert [getattr(lib, pattern % "get")() for lib, pattern in libs] == before
+    assert blas_threads() == before
     with pytest.raises(InvalidInputError):
         cpd.nonrigid_cpd(Y, X, blas_threads=0)
-    assert [getattr(lib, pattern % "get")() for lib, pattern in libs] == before
+    assert blas_threads() == before

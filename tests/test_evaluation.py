@@ -205,6 +205,18 @@ def test_cpd_grasp_warp_uses_the_field_jacobian(rng):
         np.testing.assert_allclose(quaternion_to_matrix(pose.quaternion), want, atol=1e-7)
 
 
+def test_kept_rate_compares_with_the_same_clean_fit():
+    from core.evaluation import _kept_rate
+
+    def row(view, kind, err):
+        return {"instance": "a", "view": view, "method": "cls", "perturbation": kind,
+                "error": err}
+
+    rows = [row("full", "none", 1.0), row("p", "none", 10.0),
+            row("full", "rotation", 1.9), row("full", "rotation", 2.1), row("p", "rotation", 15.0)]
+    assert _kept_rate(rows, rows[2:]) == pytest.approx(2 / 3)
+
+
 # ---------------------------------------------------------------------------------- the cases
 
 
@@ -306,7 +318,7 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 def _small_params(**kw) -> EvalParams:
     base = dict(
         TINY,
-        methods=("cls", "cls-paper", "cpd", "cpd+rigid"),
+        methods=("cls", "cls-paper", "cls-so3", "cpd", "cpd+rigid"),
         translation=(0.03,),
         rotation=(PI / 8,),
         cpd_max_iterations=30,
@@ -344,6 +356,7 @@ def test_tiny_run_writes_csv_summary_and_figures(tiny, tmp_path):
     text = rep.summary_path.read_text()
     assert "## Headline" in text and "| partial | clean |" in text and "CLS/CPD" in text
     assert "Reference without shape adaptation" in text
+    assert "Sampling floor" in text and "keep their quality" in text
     assert [p.name for p in rep.figures] == ["fig7_sweeps.png", "beyond_occlusion_yaw.png"]
     for p in rep.figures:
         data = p.read_bytes()
