@@ -787,7 +787,7 @@ def summary_markdown(
         rad = np.array([r for _, r in floor.values()])
         L.append(
             f"Sampling floor: a perfect prediction of M = {info.get('points')} points still "
-            f"scores E ≈ {_num(float(vals.mean()) * mm2)} mm² (mean over instances: the ground "
+            f"scores E ≈ {_num(float(np.mean(vals)) * mm2)} mm² (mean over instances: the ground "
             "truth against itself voxel-downsampled to M points). Ground-truth RMS radius: "
             f"{_num(float(rad.mean()) * 1000)} mm, so success means √E ≤ "
             f"{_num(float(rad.mean()) * 1000 * params.success_fraction)} mm.\n"
@@ -960,6 +960,17 @@ _SWEEP_AXIS = {
 }
 
 
+def _plain_log_labels(ax) -> None:
+    """Log y axis labelled 20, 50, 100 (not 2×10¹); minor labels only on short ranges."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    fmt = FuncFormatter(lambda v, _pos: f"{v:g}")
+    ax.yaxis.set_major_formatter(fmt)
+    lo, hi = ax.get_ylim()
+    short = lo > 0 and hi / lo < 30
+    ax.yaxis.set_minor_formatter(fmt if short else NullFormatter())
+
+
 def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> bytes:
     """A grid: rows = full / partial views, columns = ``sweeps``; mean error vs level."""
     import matplotlib
@@ -990,6 +1001,7 @@ def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> byte
                 if xs:
                     ax.plot(xs, ys, label=m, markersize=4, **STYLE[m])
             ax.set_yscale("log")
+            _plain_log_labels(ax)
             ax.set_xlabel(label)
             ax.set_ylabel("mean error E (mm²)")
             ax.set_title(f"{'full' if vt == 'full' else 'partial'} views: {s}")
@@ -1019,9 +1031,13 @@ def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float, floa
     for c in cases:
         if c.instance in out or c.perturbation != "none":
             continue
-        sub = voxel_downsample(c.gt, m_points) if len(c.gt) > m_points else c.gt
+        # no floor to measure when the ground truth is not denser than the prediction
+        floor = (
+            completion_error(c.gt, voxel_downsample(c.gt, m_points))
+            if len(c.gt) > m_points else math.nan
+        )
         radius = math.sqrt(float(((c.gt - c.gt.mean(0)) ** 2).sum(1).mean()))
-        out[c.instance] = (completion_error(c.gt, sub), radius)
+        out[c.instance] = (floor, radius)
     return out
 
 

@@ -650,7 +650,10 @@ def reduce_observation(
         if len(Y) > max_points:  # the bisection may land slightly above: subsample the rest
             Y = Y[rng.choice(len(Y), max_points, replace=False)]
     if len(Y) < n0:
-        notes.append(f"downsampled {n0} observed points to {len(Y)} (voxel filter)")
+        how = "voxel filter"
+        if n0 > PRETHIN_POINTS:
+            how = f"random {PRETHIN_POINTS}, then voxel filter"
+        notes.append(f"downsampled {n0} observed points to {len(Y)} ({how})")
     return Y, notes
 
 

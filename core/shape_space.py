@@ -2,9 +2,18 @@
 
 A canonical shape C ``(M, 3)`` is registered to every training instance with non-rigid CPD,
 giving one weight matrix W_i ``(M, 3)`` per instance (the deformation is ``C + G W``, with the
-Gaussian kernel ``G`` ``(M, M)`` of the canonical points). The flattened, standardised weights
-are reduced by PCA (EM algorithm, Roweis 1998) to ``q`` components; a latent vector ``x (q,)``
-stands for the weights ``W(x) = reshape(mu + s * (L x))``.
+Gaussian kernel ``G`` ``(M, M)`` of the canonical points). PCA (EM algorithm, Roweis 1998)
+reduces them to ``q`` components; a latent vector ``x (q,)`` stands for the weights
+``W(x) = reshape(mu + s * (A x))``. Two feature choices (``TrainParams.features``):
+
+- ``"displacement"`` (default): PCA of the displacements ``vec(G W_i)``, centred. Each
+  principal direction is a combination of training displacements, so the same combination of
+  the training W gives its weights ``A_k`` exactly (no inverse of the ill-conditioned G);
+  ``s = 1``. On held-out generated mugs it represents CPD's own deformation 3.4x better with
+  a quarter of the components (docs/DESIGN.md, "features").
+- ``"weights"``: the paper's literal recipe, PCA of the standardised ``vec(W_i)``; ``A = L``.
+  W is G^-1 of a smooth field, so it carries large, inconsistent high-frequency parts
+  (points sliding along the surface) that standardisation then weights like signal.
 
 Frames: everything inside a model lives in one normalised frame per category, the canonical
 cloud's centroid and RMS radius: ``x_m = center + scale * x_n``. CPD's ``beta`` and ``lam``
@@ -96,6 +105,7 @@ class TrainParams:
     pca_tolerance: float = 1e-12
     seed: int = 0  # initial guess of the PCA-EM; the result does not depend on it
     method: str = "auto"  # CPD method ("auto" | "dense" | "fast")
+    features: str = "displacement"  # what PCA sees: "displacement" (G W) or "weights" (W)
 
 
 @dataclass(frozen=True)
@@ -103,9 +113,11 @@ class ShapeModel:
     """A trained latent shape space. Arrays are in the normalised frame unless said otherwise.
 
     ``canonical (M, 3)``, ``center (3,)`` and ``scale`` (metres: ``x_m = center + scale*x_n``),
-    ``weights_mean``/``weights_std`` ``(M, 3)`` (per-feature standardisation of the CPD
-    weights), ``components (q, M, 3)`` (orthonormal over the 3M features), ``basis0 (M, 3)``
-    ``= G mu``, ``basis (q, M, 3)`` ``= G (s * L_k)``, ``explained_variance (q,)`` (ratio per
+    ``weights_mean``/``weights_std`` ``(M, 3)`` (mean and per-feature scale of the CPD
+    weights), ``components (q, M, 3)`` (the weight directions A_k; orthonormal over the 3M
+    features when ``features == "weights"``), ``basis0 (M, 3)`` ``= G mu``, ``basis (q, M, 3)``
+    ``= G (s * A_k)`` (orthonormal when ``features == "displacement"``), ``features`` (what
+    the PCA was run on), ``explained_variance (q,)`` (ratio per
     component), ``latent_std (q,)`` (spread of the training latents), ``training_latents
     (n, q)``, ``instances`` (n names), ``card`` (the JSON card), ``grasps`` (canonical grasps).
     """
@@ -128,6 +140,7 @@ class ShapeModel:
     instances: tuple[str, ...]
     card: Mapping[str, Any] = field(default_factory=dict)
     grasps: tuple[Grasp, ...] = ()
+    features: str = "weights"
 
     @property
     def q(self) -> int:
@@ -264,10 +277,15 @@ def field_jacobian(model: ShapeModel, latent: Any, query: Any) -> np.ndarray:
 
 
 def project(model: ShapeModel, weights: Any) -> np.ndarray:
-    """The latent ``x = L^T ((vec W - mu) / s)`` ``(q,)`` of CPD weights ``(M, 3)``."""
+    """The latent ``(q,)`` of CPD weights ``(M, 3)``: the orthogonal projection onto the
+    principal directions in the space the PCA was run on (``L^T ((vec W - mu) / s)`` for
+    ``"weights"``, ``B^T vec(G (W - mu))`` for ``"displacement"``)."""
     w = np.asarray(weights, dtype=float)
     if w.shape != model.canonical.shape or not np.all(np.isfinite(w)):
         raise InvalidInputError(f"weights: expected finite shape {model.canonical.shape}")
+    if model.features == "displacement":
+        g = _kernel(model.canonical, model.canonical, model.beta)
+        return np.tensordot(model.basis, g @ (w - model.weights_mean), axes=([1, 2], [0, 1]))
     y = (w - model.weights_mean) / model.weights_std
     return np.tensordot(model.components, y, axes=([1, 2], [0, 1]))
 
@@ -575,6 +593,8 @@ def _validate_params(params: TrainParams, n: int) -> None:
             raise InvalidInputError(f"{key}: expected a positive number")
     if not 0.0 <= params.w < 1.0:
         raise InvalidInputError("w: expected a number in [0, 1)")
+    if params.features not in ("displacement", "weights"):
+        raise InvalidInputError("features: expected 'displacement' or 'weights'")
     if params.components is None:
         if not 0.0 < params.variance <= 1.0:
             raise InvalidInputError("variance: expected a fraction in (0, 1]")
@@ -715,7 +735,14 @@ def fit_shape_space(
         raise InvalidInputError("weights must be (n >= 2, M, 3) matching the canonical (M, 3)")
     names = tuple(instances) if instances is not None else tuple(f"instance_{i}" for i in range(n))
     _validate_params(params, n)
-    Y, mu, s = standardise(weights)
+    if params.features == "displacement":
+        g = _kernel(canonical, canonical, params.beta)
+        flat_w = weights.reshape(n, -1)
+        mu = flat_w.mean(axis=0)
+        s = np.ones_like(mu)
+        Y = np.einsum("ij,njk->nik", g, weights - mu.reshape(m, 3)).reshape(n, -1)
+    else:
+        Y, mu, s = standardise(weights)
     total = float(np.sum(Y * Y))
     if not total > 0.0:
         raise InvalidInputError("the training instances do not differ: nothing to learn")
@@ -733,6 +760,11 @@ def fit_shape_space(
     else:
         q = params.components
     L, X, ratio = L[:, :q], X[:, :q], ratio[:q]
+    if params.features == "displacement":
+        # L_k = Y^T X_k / |X_k|^2 (X = Y L, L orthonormal, inside the row space of Y), and
+        # Y = G (W - mu), so the weights of direction k are (W - mu)^T X_k / |X_k|^2.
+        coeff = X / np.sum(X * X, axis=0)
+        L = ((weights.reshape(n, -1) - mu).T @ coeff)
     components = np.ascontiguousarray(L.T.reshape(q, m, 3))
     weights_mean, weights_std = mu.reshape(m, 3), s.reshape(m, 3)
     basis0, basis = compute_basis(canonical, params.beta, weights_mean, weights_std, components)
@@ -767,6 +799,7 @@ def fit_shape_space(
         instances=names,
         card=card,
         grasps=grasps,
+        features=params.features,
     )
 
 
@@ -800,6 +833,7 @@ def _make_card(
             "tolerance": float(params.tolerance),
             "instance_points": float(params.instance_points),
             "cpd_method": params.method,
+            "features": params.features,
         },
         "points": int(points),
         "q": int(ratio.shape[0]),
@@ -1026,6 +1060,9 @@ def load_model(folder: str | os.PathLike) -> ShapeModel:
     _check_arrays(folder / ARRAYS_FILE, arrays, card)
     params = card["parameters"]
     beta = float(params["beta"])
+    features = params.get("features", "weights")  # models from before the choice existed
+    if features not in ("displacement", "weights"):
+        raise ModelFormatError(f"{folder}: unknown features {features!r} in the card")
     canonical = arrays["canonical"]
     basis0, basis = compute_basis(
         canonical, beta, arrays["weights_mean"], arrays["weights_std"], arrays["components"]
@@ -1048,5 +1085,6 @@ def load_model(folder: str | os.PathLike) -> ShapeModel:
         training_latents=arrays["training_latents"],
         instances=tuple(card["instances"]),
         card=card,
+        features=features,
         grasps=_read_grasps(folder),
     )

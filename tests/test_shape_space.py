@@ -39,7 +39,11 @@ def sphere_points(m: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def synthetic_model(
-    rng: np.random.Generator, m: int = 60, n: int = 8, components: int | None = None
+    rng: np.random.Generator,
+    m: int = 60,
+    n: int = 8,
+    components: int | None = None,
+    features: str = "displacement",
 ) -> tuple[ss.ShapeModel, np.ndarray]:
     """A model from random smooth weights (no CPD): returns it and the weights ``(n, M, 3)``."""
     canonical = sphere_points(m, rng)
@@ -48,7 +52,9 @@ def synthetic_model(
     coeffs = rng.standard_normal((n, 4))
     weights = 0.05 * (np.tensordot(coeffs, modes, axes=1) + 0.01 * rng.standard_normal((n, m, 3)))
     weights[:, 0, 0] = 0.02  # one constant feature: its std is guarded
-    params = ss.TrainParams(points=m, beta=0.8, lam=3.0, components=components)
+    params = ss.TrainParams(
+        points=m, beta=0.8, lam=3.0, components=components, features=features
+    )
     model = ss.fit_shape_space(
         weights,
         canonical,
@@ -117,34 +123,48 @@ def test_pca_em_rejects_bad_q(rng):
 # Fitting and reconstruction
 
 
-def test_full_rank_model_reconstructs_training_weights_exactly(rng):
-    model, weights = synthetic_model(rng, components=7)  # n - 1 = 7
-    assert model.q == 7
+@pytest.mark.parametrize("features", ["displacement", "weights"])
+def test_full_rank_model_reconstructs_training_weights_exactly(rng, features):
+    model, weights = synthetic_model(rng, components=7, features=features)  # n - 1 = 7
+    assert model.q == 7 and model.features == features
     for i, name in enumerate(model.instances):
         x = ss.instance_latent(model, name)
-        np.testing.assert_allclose(ss.latent_to_weights(model, x), weights[i], atol=1e-12)
-        np.testing.assert_allclose(ss.project(model, weights[i]), x, atol=1e-10)
+        np.testing.assert_allclose(ss.latent_to_weights(model, x), weights[i], atol=1e-9)
+        np.testing.assert_allclose(ss.project(model, weights[i]), x, atol=1e-9)
 
 
-def test_truncated_model_error_is_the_unexplained_variance(rng):
-    model, weights = synthetic_model(rng)  # 95 % rule
+def _feature_map(model: ss.ShapeModel, w: np.ndarray) -> np.ndarray:
+    """The centred feature the PCA saw, computed independently of the model's own code."""
+    if model.features == "displacement":
+        d2 = np.sum((model.canonical[:, None] - model.canonical[None]) ** 2, axis=-1)
+        return np.exp(-d2 / (2 * model.beta**2)) @ (w - model.weights_mean)
+    return (w - model.weights_mean) / model.weights_std
+
+
+@pytest.mark.parametrize("features", ["displacement", "weights"])
+def test_truncated_model_error_is_the_unexplained_variance(rng, features):
+    model, weights = synthetic_model(rng, features=features)  # 95 % rule
     ratio = model.explained_variance
     assert 1 <= model.q < 7
     assert ratio.sum() >= 0.95 and (model.q == 1 or ratio[:-1].sum() < 0.95)
     assert np.all(np.diff(ratio) <= 1e-15)  # ordered by variance
-    s = model.weights_std
     err = 0.0
     total = 0.0
     for i, name in enumerate(model.instances):
         x = ss.project(model, weights[i])
         np.testing.assert_allclose(x, ss.instance_latent(model, name), atol=1e-10)
         rec = ss.latent_to_weights(model, x)
-        err += np.sum(((rec - weights[i]) / s) ** 2)
-        total += np.sum(((weights[i] - model.weights_mean) / s) ** 2)
+        err += np.sum((_feature_map(model, rec) - _feature_map(model, weights[i])) ** 2)
+        total += np.sum(_feature_map(model, weights[i]) ** 2)
     assert err / total == pytest.approx(1.0 - ratio.sum(), abs=1e-10)
     np.testing.assert_allclose(model.latent_std, model.training_latents.std(axis=0))
-    # The constant feature is standardised with s = 1, not divided by zero.
-    assert model.weights_std[0, 0] == 1.0 and np.all(np.isfinite(model.components))
+    if features == "weights":
+        # The constant feature is standardised with s = 1, not divided by zero.
+        assert model.weights_std[0, 0] == 1.0
+    else:  # the displacement basis is orthonormal over the 3M features
+        B = model.basis.reshape(model.q, -1)
+        np.testing.assert_allclose(B @ B.T, np.eye(model.q), atol=1e-10)
+    assert np.all(np.isfinite(model.components))
 
 
 def test_fit_rejects_identical_instances(rng):

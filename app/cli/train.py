@@ -56,6 +56,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("--seed", type=int, default=0, help="seed of the PCA-EM initial guess")
     p.add_argument("--max-iterations", type=int, default=150, help="CPD iterations per instance")
+    p.add_argument(
+        "--features",
+        choices=("displacement", "weights"),
+        default="displacement",
+        help="what the PCA sees: the displacement field G W (default; generalises better) or "
+        "the paper's standardised CPD weights W",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -170,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
         workers=workers,
         seed=args.seed,
         max_iterations=args.max_iterations,
+        features=args.features,
     )
     progress = not args.quiet
     t0 = time.perf_counter()
