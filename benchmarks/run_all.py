@@ -13,7 +13,13 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ("bench_cpd.py", "bench_shape_space.py", "bench_inference.py", "bench_load.py")
+BENCHMARKS = (
+    "bench_cpd.py",
+    "bench_shape_space.py",
+    "bench_features.py",
+    "bench_inference.py",
+    "bench_load.py",
+)
 
 
 def main() -> int:

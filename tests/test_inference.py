@@ -373,8 +373,7 @@ def test_cli_complete_json(mug_model, tmp_path, capsys, rng):
 
 
 def test_cli_complete_shipped_model_by_name(tmp_path, capsys):
-    from app.cli import main
-    from app.cli.complete import SHIPPED_MODELS
+    from app.cli import SHIPPED_MODELS, main
     from core.io import write_cloud
 
     if not (SHIPPED_MODELS / "mug" / "model.json").exists():

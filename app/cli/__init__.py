@@ -9,12 +9,39 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
+from pathlib import Path
 
 from core import __version__
-from core.errors import ShapespaceError
+from core.errors import NotFoundError, ShapespaceError
 
 COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "serve")
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
+MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+
+
+def resolve_model(value: str) -> Path:
+    """A model folder from a path, or from a shipped model's name (``mug`` -> models/mug).
+
+    The name is looked up among the shipped folders, never joined into a path unchecked.
+    """
+    p = Path(value)
+    if p.is_dir():
+        return p
+    if MODEL_NAME.match(value):
+        shipped = (
+            {d.name: d for d in SHIPPED_MODELS.iterdir() if d.is_dir()}
+            if SHIPPED_MODELS.is_dir()
+            else {}
+        )
+        if value in shipped:
+            return shipped[value]
+        raise NotFoundError(
+            f"no model folder {value!r} and no shipped model of that name "
+            f"(shipped: {', '.join(sorted(shipped)) or 'none'})"
+        )
+    raise NotFoundError(f"model folder {value!r} does not exist")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,11 +7,6 @@
 from __future__ import annotations
 
 import argparse
-import re
-from pathlib import Path
-
-MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
-SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 
 
 def add_parser(subparsers) -> None:
@@ -40,28 +35,6 @@ def add_parser(subparsers) -> None:
         help="also start from tilted rotations (for clouds that are not upright)",
     )
     p.set_defaults(func=run)
-
-
-def resolve_model(value: str) -> Path:
-    """A model folder from a path, or from a shipped model name (never joined unchecked)."""
-    from core.errors import NotFoundError
-
-    p = Path(value)
-    if p.is_dir():
-        return p
-    if MODEL_NAME.match(value):
-        shipped = (
-            {d.name: d for d in SHIPPED_MODELS.iterdir() if d.is_dir()}
-            if (SHIPPED_MODELS.is_dir())
-            else {}
-        )
-        if value in shipped:
-            return shipped[value]
-        raise NotFoundError(
-            f"no model folder {value!r} and no shipped model of that name "
-            f"(shipped: {', '.join(sorted(shipped)) or 'none'})"
-        )
-    raise NotFoundError(f"model folder {value!r} does not exist")
 
 
 def result_json(result, grasps) -> dict:
@@ -96,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.starts < 1 or args.max_iterations < 1:
         raise InvalidInputError("--starts and --max-iterations must be at least 1")
+    from app.cli import resolve_model
+
     model = load_model(resolve_model(args.model))
     cloud = read_cloud(args.cloud)
     params = InferenceParams(

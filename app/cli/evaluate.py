@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import re
-from pathlib import Path
-
-SHIPPED = Path(__file__).resolve().parents[2] / "models"
-NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
 
 def add_parser(subparsers) -> None:
@@ -40,22 +35,8 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def resolve_model(arg: str) -> Path:
-    """A model folder: ``arg`` itself when it is a folder, else a shipped model by name."""
-    from core.errors import NotFoundError
-
-    path = Path(arg)
-    if path.is_dir():
-        return path
-    if NAME.match(arg):
-        # look the name up among the shipped folders; never join user input into a path
-        shipped = {p.name: p for p in SHIPPED.iterdir() if p.is_dir()} if SHIPPED.is_dir() else {}
-        if arg in shipped:
-            return shipped[arg]
-    raise NotFoundError(f"{arg!r} is neither a model folder nor a shipped model")
-
-
 def run(args: argparse.Namespace) -> int:
+    from app.cli import resolve_model
     from core.errors import InvalidInputError
     from core.evaluation import EvalParams, evaluate, held_out, mesh_files_in, quick_params
     from core.shape_space import load_model

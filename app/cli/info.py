@@ -7,7 +7,7 @@ import argparse
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("info", help="print a model's card (q, variance, instances, ...)")
-    p.add_argument("model", metavar="MODEL", help="model folder")
+    p.add_argument("model", metavar="MODEL", help="model folder or shipped model name")
     p.add_argument("--json", action="store_true", help="print the card as JSON")
     p.set_defaults(func=run)
 
@@ -50,9 +50,10 @@ def format_card(card: dict, grasps: int) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from app.cli import resolve_model
     from core.shape_space import load_model
 
-    model = load_model(args.model)
+    model = load_model(resolve_model(args.model))
     card = dict(model.card)
     if args.json:
         print(json.dumps(card, indent=2))
