@@ -782,15 +782,15 @@ def summary_markdown(
         "`cpd+rigid`: rigid CPD with scale first.\n"
     )
     floor = info.get("floor") or {}
+    vals = [v for v, _ in floor.values() if isinstance(v, float) and math.isfinite(v)]
     if floor:
-        vals = np.array([v for v, _ in floor.values()])
-        rad = np.array([r for _, r in floor.values()])
+        rad = float(np.mean([r for _, r in floor.values()]))
         L.append(
-            f"Sampling floor: a perfect prediction of M = {info.get('points')} points still "
-            f"scores E ≈ {_num(float(np.mean(vals)) * mm2)} mm² (mean over instances: the ground "
-            "truth against itself voxel-downsampled to M points). Ground-truth RMS radius: "
-            f"{_num(float(rad.mean()) * 1000)} mm, so success means √E ≤ "
-            f"{_num(float(rad.mean()) * 1000 * params.success_fraction)} mm.\n"
+            (f"Sampling floor: a perfect prediction of M = {info.get('points')} points still "
+             f"scores E ≈ {_num(float(np.mean(vals)) * mm2)} mm² (mean over instances: the "
+             "ground truth against itself voxel-downsampled to M points). " if vals else "")
+            + f"Ground-truth RMS radius: {_num(rad * 1000)} mm, so success means √E ≤ "
+            f"{_num(rad * 1000 * params.success_fraction)} mm.\n"
         )
 
     # headline
@@ -818,11 +818,29 @@ def summary_markdown(
             L.append(line)
     L.append("")
 
+    L.append(
+        "Symmetric Chamfer (mm², mean): unlike E it also charges predicted points far from "
+        "the object (a handle on the wrong side, say), which E from the ground truth hardly "
+        "sees when the true handle is small.\n"
+    )
+    L.append("| view | condition | " + " | ".join(methods) + " |")
+    L.append("|" + "---|" * (2 + len(methods)))
+    for vt in view_types:
+        for label, kind in groups:
+            cells = [
+                _num(_mean(_select(rows, view_type=vt, perturbation=kind, method=m), "chamfer",
+                           mm2))
+                for m in methods
+            ]
+            L.append(f"| {vt} | {label} | " + " | ".join(cells) + " |")
+    L.append("")
+
     # all fits of a view type, and success rates
     L.append("## Over all conditions: mean error (mm²), success rate, seconds per fit\n")
     L.append("| view | method | mean error | median error | success | grasp pos. (mm) | "
-             "grasp orient. (°) | final pose (mm / °) | s/fit (mean) |")
-    L.append("|---|---|---|---|---|---|---|---|---|")
+             "grasp orient. (°) | final pose (mm / °) | final pose, median (mm / °) | "
+             "s/fit (mean) |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|")
     for vt in view_types:
         for m in methods:
             sel = _select(rows, view_type=vt, method=m)
@@ -832,7 +850,8 @@ def summary_markdown(
                 f"{_num(_mean(sel, 'grasp_position_mm'))} | "
                 f"{_num(_mean(sel, 'grasp_orientation_deg'))} | "
                 f"{_num(_mean(sel, 'grasp_final_mm'))} / {_num(_mean(sel, 'grasp_final_deg'))} | "
-                f"{_num(_mean(sel, 'seconds'))} |"
+                f"{_num(_median(sel, 'grasp_final_mm'))} / "
+                f"{_num(_median(sel, 'grasp_final_deg'))} | {_num(_mean(sel, 'seconds'))} |"
             )
     L.append("")
 
@@ -1022,7 +1041,7 @@ def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> byte
 # the run
 
 
-def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float, float]]:
+def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float | None, float]]:
     """Per instance: E of its ground truth against itself downsampled to ``m_points`` (what a
     perfect M-point prediction scores), and the ground truth's RMS radius (metres)."""
     from core.sampling import voxel_downsample
@@ -1034,7 +1053,7 @@ def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float, floa
         # no floor to measure when the ground truth is not denser than the prediction
         floor = (
             completion_error(c.gt, voxel_downsample(c.gt, m_points))
-            if len(c.gt) > m_points else math.nan
+            if len(c.gt) > m_points else None
         )
         radius = math.sqrt(float(((c.gt - c.gt.mean(0)) ** 2).sum(1).mean()))
         out[c.instance] = (floor, radius)
@@ -1071,7 +1090,7 @@ def evaluate(
 ) -> EvalReport:
     """Run the experiments on ``test_meshes`` and write ``fits.csv``, ``summary.md`` and
     ``fig7_sweeps.png`` / ``beyond_occlusion_yaw.png`` into ``out_dir``."""
-    from core.io import atomic_write_bytes, atomic_write_text
+    from core.io import atomic_write_text
     from core.shape_space import canonical_shape
 
     _validate(params)
@@ -1096,14 +1115,75 @@ def evaluate(
         "points": model.points,
     }
     csv_path = atomic_write_text(out / "fits.csv", rows_to_csv(rows))
+    run = {"params": _params_to_json(params), "info": info}
+    atomic_write_text(out / "run.json", json.dumps(run, indent=1) + "\n")
+    summary_path, figs = write_report(rows, params, info, out)
+    return EvalReport(tuple(rows), Path(csv_path), summary_path, figs, seconds)
+
+
+def write_report(
+    rows: Sequence[Mapping[str, Any]], params: EvalParams, info: Mapping[str, Any], out: Path
+) -> tuple[Path, tuple[Path, ...]]:
+    """``summary.md`` and the PNG figures of ``rows`` into ``out``."""
+    from core.io import atomic_write_bytes, atomic_write_text
+
+    out = Path(out)
     summary_path = atomic_write_text(out / "summary.md", summary_markdown(rows, params, info))
     figs = []
     main = [s for s in ("noise", "translation", "rotation") if params.levels(s)]
     extra = [s for s in ("occlusion", "yaw") if params.levels(s)]
+    name_ = info.get("model", "")
     for name, sweeps, title in (
-        ("fig7_sweeps.png", main, f"{model.name}: CLS vs CPD (paper Fig. 7)"),
-        ("beyond_occlusion_yaw.png", extra, f"{model.name}: occlusion and yaw"),
+        ("fig7_sweeps.png", main, f"{name_}: CLS vs CPD (paper Fig. 7)"),
+        ("beyond_occlusion_yaw.png", extra, f"{name_}: occlusion and yaw"),
     ):
         if sweeps:
             figs.append(atomic_write_bytes(out / name, _figure(rows, params, sweeps, title)))
-    return EvalReport(tuple(rows), Path(csv_path), Path(summary_path), tuple(figs), seconds)
+    return Path(summary_path), tuple(Path(f) for f in figs)
+
+
+def _params_to_json(params: EvalParams) -> dict[str, Any]:
+    d = {f: getattr(params, f) for f in EvalParams.__dataclass_fields__}
+    d["inference"] = None if params.inference is None else repr(params.inference)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+_FLOAT_COLUMNS = ("level", "error", "chamfer", "rms_mm", "grasp_position_mm",
+                  "grasp_orientation_deg", "grasp_final_mm", "grasp_final_deg", "seconds")
+
+
+def rows_from_csv(text: str) -> list[dict[str, Any]]:
+    """Rows of a ``fits.csv`` with numbers parsed (empty cells are left out)."""
+    rows = []
+    for r in csv.DictReader(io.StringIO(text)):
+        row: dict[str, Any] = {}
+        for k, v in r.items():
+            if v == "":
+                continue
+            if k in _FLOAT_COLUMNS:
+                row[k] = float(v)
+            elif k in ("success", "observed_points"):
+                row[k] = int(v)
+            else:
+                row[k] = v
+        rows.append(row)
+    return rows
+
+
+def rewrite_report(out_dir: str | os.PathLike) -> EvalReport:
+    """Redo ``summary.md`` and the figures of a finished run from its ``fits.csv`` and
+    ``run.json`` (no fitting), e.g. after a change of the report's layout."""
+    out = Path(out_dir)
+    try:
+        rows = rows_from_csv((out / "fits.csv").read_text(encoding="utf-8"))
+        run = json.loads((out / "run.json").read_text(encoding="utf-8"))
+        fields = dict(run["params"])
+        fields["inference"] = None  # only the fits need it
+        params = EvalParams(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in fields.items()})
+        info = run["info"]
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{out}: not a finished evaluation ({exc})") from None
+    summary_path, figs = write_report(rows, params, info, out)
+    return EvalReport(tuple(rows), out / "fits.csv", summary_path, figs,
+                      float(info.get("seconds", 0.0)))

@@ -241,6 +241,9 @@ def warp_poses(
     rotation: np.ndarray = (1.0, 0.0, 0.0, 0.0),
     translation: np.ndarray = (0.0, 0.0, 0.0),
     scale: float = 1.0,
+    orientation: str = "local",
+    radius: float = 0.5,
+    carry: str = "anchor",
 ) -> tuple[Grasp, ...]:
     """Grasps of the canonical shape transferred to the instance ``latent`` (and a pose).
 
@@ -249,12 +252,24 @@ def warp_poses(
     direction (pointing from the hand towards the object).
 
     * position: ``p' = s R (p + v(p)) + t`` with ``v = shape_space.displacement``;
-    * orientation: the frame ``F`` (3, 3) maps to ``nearest_rotation(J F)`` with the field
-      Jacobian ``J = I + ∂v/∂p`` at ``p`` (polar decomposition: the paper's
+    * orientation, ``"jacobian"``: the frame ``F`` (3, 3) maps to ``nearest_rotation(J F)``
+      with the field Jacobian ``J = I + ∂v/∂p`` at ``p`` (polar decomposition: the paper's
       "orthonormalise the warped quaternions"), then ``R ·``;
+    * orientation, ``"local"`` (default): ``F`` maps to ``R_loc F`` with ``R_loc`` the rotation
+      that best carries the canonical points near ``p`` onto their deformed positions
+      (Kabsch, Gaussian weights of width ``radius`` × the model's RMS radius), then ``R ·``.
+      It is the Jacobian's rotation averaged over a gripper-sized patch: the point-wise
+      Jacobian of the smooth CPD field rotates frames by 10-17° where the true grasps do not
+      rotate at all (generated mugs), the patch fit by a few degrees (docs/DESIGN.md);
     * parameters named ``opening``/``width`` (or ``*_opening``, ``opening_*``, ...) are
       multiplied by the local stretch ``|J x̂|`` along the closing axis ``x̂``, times ``s``;
       other parameters are copied.
+
+    * ``carry="anchor"`` (default): in each grasp only the *anchor* pose (the one nearest to
+      the canonical surface: the grasp itself) goes through the field; the other poses
+      (approach, pre-grasp, ...) keep their offset and relative orientation to it in the
+      anchor's warped frame. The smooth field extrapolates poorly centimetres away from the
+      surface, where approach poses live. ``carry="field"`` warps every pose independently.
 
     ``rotation`` ``(4,)`` wxyz, ``translation`` ``(3,)`` metres and ``scale`` are the rigid
     transform of an :class:`~core.inference.InferenceResult` (model frame -> observation);
@@ -280,7 +295,19 @@ def warp_poses(
     moved = P + shape_space.displacement(model, latent, P)
     J = shape_space.field_jacobian(model, latent, P)  # (K, 3, 3)
     JF = J @ F
-    F_new = Rg[None] @ nearest_rotation(JF)
+    if orientation == "jacobian":
+        R_loc = nearest_rotation(JF) @ np.transpose(F, (0, 2, 1))
+    elif orientation == "local":
+        R_loc = _patch_rotations(model, latent, P, radius)
+    else:
+        raise InvalidInputError("orientation must be 'local' or 'jacobian'")
+    if carry == "anchor":
+        anchors = _anchor_indices(model, grasps)
+        moved = moved[anchors] + np.einsum("kij,kj->ki", R_loc[anchors], P - P[anchors])
+        R_loc = R_loc[anchors]
+    elif carry != "field":
+        raise InvalidInputError("carry must be 'anchor' or 'field'")
+    F_new = Rg[None] @ R_loc @ F
     stretch = np.linalg.norm(JF[:, :, 0], axis=1)  # |J x̂|, x̂ = F[:, :, 0]
     positions = s * moved @ Rg.T + t
     quats = matrix_to_quaternion(F_new)
@@ -297,3 +324,39 @@ def warp_poses(
             k += 1
         out.append(Grasp(g.name, tuple(new_poses)))
     return tuple(out)
+
+
+def _patch_rotations(model, latent: np.ndarray, P: np.ndarray, radius: float) -> np.ndarray:
+    """Rotations ``(K, 3, 3)`` carrying the canonical points around each of ``P`` ``(K, 3)``
+    onto their deformed positions: weighted Kabsch with weights
+    ``exp(-|c - p|² / 2 (radius·scale)²)`` (scale = the model's RMS radius, metres)."""
+    from core import shape_space
+    from core.transforms import nearest_rotation
+
+    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
+        raise InvalidInputError("radius must be a positive number")
+    C = shape_space.canonical_shape(model)  # (M, 3) metres
+    D = C + shape_space.deformation(model, latent)  # (M, 3)
+    d2 = ((P[:, None, :] - C[None]) ** 2).sum(-1)  # (K, M)
+    logw = -d2 / (2.0 * (radius * float(model.scale)) ** 2)
+    w = np.exp(logw - logw.max(axis=1, keepdims=True))  # far poses: nearest points dominate
+    w /= w.sum(axis=1, keepdims=True)
+    mc, md = w @ C, w @ D  # (K, 3) weighted centroids
+    H = np.einsum("km,kmi,kmj->kij", w, D[None] - md[:, None], C[None] - mc[:, None])
+    return nearest_rotation(H)
+
+
+def _anchor_indices(model, grasps: Sequence[Grasp]) -> np.ndarray:
+    """For every pose (flattened over ``grasps``) the flat index of its grasp's anchor: the
+    pose nearest to the canonical points."""
+    from scipy.spatial import cKDTree
+
+    from core import shape_space
+
+    tree = cKDTree(shape_space.canonical_shape(model))
+    out, start = [], 0
+    for g in grasps:
+        dist, _ = tree.query(np.stack([p.position for p in g.poses]))
+        out += [start + int(np.argmin(dist))] * len(g.poses)
+        start += len(g.poses)
+    return np.asarray(out, dtype=int)

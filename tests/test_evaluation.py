@@ -28,6 +28,7 @@ from core.evaluation import (
     make_cases,
     make_perturbation,
     mesh_files_in,
+    rewrite_report,
     transform_grasps,
 )
 from core.grasps import Grasp, Pose
@@ -361,6 +362,13 @@ def test_tiny_run_writes_csv_summary_and_figures(tiny, tmp_path):
     for p in rep.figures:
         data = p.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    # the report can be redone from fits.csv + run.json alone, to the same text
+    (tmp_path / "rep" / "summary.md").unlink()
+    again = rewrite_report(tmp_path / "rep")
+    assert again.summary_path.read_text() == text
+    assert len(again.rows) == len(rows)
+    with pytest.raises(InvalidInputError):
+        rewrite_report(tmp_path)
 
 
 def test_parallel_run_repeats_the_serial_one(tiny, tmp_path):

@@ -189,7 +189,7 @@ def test_warp_matches_finite_difference_frames_and_stays_orthonormal(rng):
     eps = 1e-6
     for _ in range(5):
         latent = rng.standard_normal(model.q) * model.latent_std * 2.0
-        warped = warp_poses(model, latent, grasps)
+        warped = warp_poses(model, latent, grasps, orientation="jacobian", carry="field")
         for g0, g1 in zip(grasps, warped, strict=True):
             for p0, p1 in zip(g0.poses, g1.poses, strict=True):
                 F = quaternion_to_matrix(p0.quaternion)
@@ -207,6 +207,62 @@ def test_warp_matches_finite_difference_frames_and_stays_orthonormal(rng):
                 np.testing.assert_allclose(F1, ref, atol=1e-5)
                 stretch = np.linalg.norm(images[:, 0])
                 assert p1.params["opening"] == pytest.approx(0.06 * stretch, rel=1e-5)
+
+
+def test_local_orientation_is_the_weighted_kabsch_of_the_patch(rng):
+    """Reference: scipy's weighted Wahba solver on the canonical/deformed point pairs."""
+    from scipy.spatial.transform import Rotation
+
+    model = make_model(rng)
+    grasps = sample_grasps(rng, k=6)
+    latent = rng.standard_normal(model.q) * model.latent_std * 2.0
+    warped = warp_poses(model, latent, grasps, orientation="local", carry="field")
+    C = ss.canonical_shape(model)
+    D = ss.deform(model, latent)
+    for g0, g1 in zip(grasps, warped, strict=True):
+        for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+            w = np.exp(-np.sum((C - p0.position) ** 2, 1) / (2 * (0.5 * model.scale) ** 2))
+            w /= w.sum()
+            a = D - w @ D
+            b = C - w @ C
+            R_ref, _ = Rotation.align_vectors(a, b, weights=w)
+            F_ref = R_ref.as_matrix() @ quaternion_to_matrix(p0.quaternion)
+            np.testing.assert_allclose(quaternion_to_matrix(p1.quaternion), F_ref, atol=1e-8)
+            np.testing.assert_allclose(
+                p1.position, p0.position + ss.displacement(model, latent, p0.position[None])[0],
+                atol=1e-12,
+            )
+
+
+def test_anchor_carry_keeps_offsets_and_relative_frames(rng):
+    model = make_model(rng)
+    grasps = sample_grasps(rng, k=6)
+    latent = rng.standard_normal(model.q) * model.latent_std * 2.0
+    s, q, t = 1.3, matrix_to_quaternion(random_rotation(rng)), np.array([0.2, -0.1, 0.4])
+    warped = warp_poses(model, latent, grasps, q, t, s, carry="anchor")
+    field = warp_poses(model, latent, grasps, q, t, s, carry="field")
+    C = ss.canonical_shape(model)
+    for g0, g1, gf in zip(grasps, warped, field, strict=True):
+        d = [np.min(np.linalg.norm(C - p.position, axis=1)) for p in g0.poses]
+        a = int(np.argmin(d))
+        # the anchor itself goes through the field exactly as with carry="field"
+        np.testing.assert_allclose(g1.poses[a].position, gf.poses[a].position, atol=1e-12)
+        Fa0 = quaternion_to_matrix(g0.poses[a].quaternion)
+        Fa1 = quaternion_to_matrix(g1.poses[a].quaternion)
+        for p0, p1 in zip(g0.poses, g1.poses, strict=True):
+            F0, F1 = quaternion_to_matrix(p0.quaternion), quaternion_to_matrix(p1.quaternion)
+            np.testing.assert_allclose(Fa1.T @ F1, Fa0.T @ F0, atol=1e-9)  # relative frame
+            off0 = Fa0.T @ (p0.position - g0.poses[a].position)  # offset in the anchor frame
+            off1 = Fa1.T @ (p1.position - g1.poses[a].position) / s
+            np.testing.assert_allclose(off1, off0, atol=1e-9)
+
+
+def test_warp_rejects_unknown_modes(rng):
+    model = make_model(rng)
+    with pytest.raises(InvalidInputError):
+        warp_poses(model, np.zeros(model.q), sample_grasps(rng), orientation="euler")
+    with pytest.raises(InvalidInputError):
+        warp_poses(model, np.zeros(model.q), sample_grasps(rng), carry="rigid")
 
 
 def test_warp_composes_with_rigid_transform(rng):
