@@ -155,6 +155,13 @@ class WarpIn(_Strict):
     rotation: Quat = Field([1.0, 0.0, 0.0, 0.0], description="rigid rotation [w, x, y, z]")
     translation: Vec3 = Field([0.0, 0.0, 0.0], description="rigid translation, metres")
     scale: float = Field(1.0, description="uniform scale of the rigid transform")
+    carry: Literal["anchor", "field"] = Field(
+        "anchor",
+        description="anchor (default): the poses are one grasp motion; the pose nearest to "
+        "the canonical surface goes through the field and the others keep their offset and "
+        "relative orientation to it (as in the grasps of /complete and /shape); field: every "
+        "pose goes through the field on its own",
+    )
 
     model_config = ConfigDict(
         strict=True,
@@ -701,6 +708,7 @@ def create_app(
             rotation=body.rotation,
             translation=body.translation,
             scale=body.scale,
+            carry=body.carry,
         )
         return {"poses": out}
 

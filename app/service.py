@@ -729,9 +729,14 @@ class Service:
         rotation: Any = (1.0, 0.0, 0.0, 0.0),
         translation: Any = (0.0, 0.0, 0.0),
         scale: Any = 1.0,
+        carry: str = "anchor",
     ) -> list[dict[str, Any]]:
         """Warp canonical-frame poses (a list of pose objects) through the deformation of
-        ``latent`` and then the rigid transform ``x' = s R x + t``; returns the poses."""
+        ``latent`` and then the rigid transform ``x' = s R x + t``; returns the poses.
+
+        ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
+        everywhere else), ``"field"`` warps each pose on its own (``core.grasps.warp_poses``).
+        """
         from core.grasps import Grasp, grasps_to_json, pose_from_json, warp_poses
         from core.transforms import normalize_quaternion
 
@@ -758,6 +763,7 @@ class Service:
                 rotation=normalize_quaternion(q),
                 translation=t,
                 scale=float(scale),
+                carry=carry,
             )
         out = grasps_to_json((g,))[0]["poses"]
         _finite_or_raise(np.asarray(_flatten_grasps([{"poses": out}]), dtype=float), "a pose")

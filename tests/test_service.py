@@ -254,6 +254,7 @@ def test_warp_matches_the_field_and_rigid_transform(svc: Service, models_dir: Pa
         rotation=matrix_to_quaternion(R).tolist(),
         translation=t.tolist(),
         scale=s,
+        carry="field",
     )
     p = np.array([pp["position"] for pp in poses])
     expected = s * reference_field(a, beta, x, p) @ R.T + t
