@@ -20,6 +20,7 @@ BENCHMARKS = (
     "bench_inference.py",
     "bench_load.py",
 )
+HAS_QUICK = {"bench_features.py", "bench_inference.py", "bench_load.py"}
 
 
 def main() -> int:
@@ -29,7 +30,8 @@ def main() -> int:
     args = parser.parse_args()
     failed = []
     for name in args.names or BENCHMARKS:
-        cmd = [sys.executable, str(HERE / name)] + (["--quick"] if args.quick else [])
+        cmd = [sys.executable, str(HERE / name)]
+        cmd += ["--quick"] if args.quick and name in HAS_QUICK else []
         print(f"\n=== {' '.join(cmd)}", flush=True)
         if subprocess.call(cmd) != 0:
             failed.append(name)
