@@ -624,10 +624,20 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 3, 5, "a third pose")
     button(page, "Remove pose").click()
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "the removal")
+    # the removal re-syncs the name box; typing before that lands would race with it
+    wait_for(
+        lambda: text_box(page, "Pose name").input_value() == session.pose_dropdown.value,
+        5,
+        "the pose editor to show the selected pose",
+    )
+    page.wait_for_timeout(300)
     bad = text_box(page, "Pose name")
     bad.fill("../etc")  # names are never paths: refused in the panel
     bad.press("Enter")
-    page.get_by_text("pose name '../etc'").first.wait_for(timeout=5000)
+    wait_for(
+        lambda: any("pose name '../etc'" in m for m in session.messages), 10, "the refusal"
+    )
+    page.get_by_text("pose name '../etc'").first.wait_for(timeout=10000)
     page.wait_for_timeout(500)
     # the boxes show the names in effect, not the refused edit
     assert text_box(page, "Pose name").input_value() == session.pose_dropdown.value

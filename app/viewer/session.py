@@ -39,13 +39,23 @@ NONE = "(none)"
 SLIDER_STEPS = 300  # steps over the ±3σ range of one slider
 
 
+class _Suspension(threading.local):
+    """A per-thread depth counter. viser fires ``on_update`` in the thread that sets a value,
+    so a per-thread flag suppresses exactly the callbacks of our own programmatic sets, never
+    a client's edit that another pool thread handles at the same moment (a shared counter
+    dropped such edits now and then)."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+
+
 @contextmanager
-def _counting(counter: list[int]) -> Iterator[None]:
-    counter[0] += 1
+def _counting(counter: _Suspension) -> Iterator[None]:
+    counter.depth += 1
     try:
         yield
     finally:
-        counter[0] -= 1
+        counter.depth -= 1
 
 
 class TabSession:
@@ -65,7 +75,7 @@ class TabSession:
         self._update_lock = threading.Lock()
         self._dirty = False
         self._updating = False
-        self._suspended = [0]
+        self._suspended = _Suspension()
         self._gizmo_generation = 0
         self._fitting = False
         self._saving = False
@@ -338,7 +348,7 @@ class TabSession:
     # ------------------------------------------------------------------ model
 
     def _on_model_dropdown(self) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         name = self.model_dropdown.value
         if name != self.model_name and name not in (NO_MODELS,):
@@ -423,7 +433,7 @@ class TabSession:
         return float(np.clip(value, s.min, s.max))
 
     def _on_slider(self, k: int, slider: Any) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         with self._lock:
             if k >= len(self.latent) or abs(slider.value - self._clip(k, self.latent[k])) < 1e-12:
@@ -531,7 +541,7 @@ class TabSession:
         self.set_latent(project(self.model, np.zeros((self.model.points, 3))))
 
     def on_interpolate(self) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         a, b = self.interp_a.value, self.interp_b.value
         if self.model is None or NONE in (a, b):
@@ -833,7 +843,7 @@ class TabSession:
         self.request_update()
 
     def _on_grasp_selected(self) -> None:
-        if not self._suspended[0]:
+        if not self._suspended.depth:
             self._enable_gizmos()
             self._refresh_grasp_editor(self.grasp_dropdown.value)
 
@@ -844,7 +854,7 @@ class TabSession:
                 self.show_gizmos.value = True
 
     def _on_pose_selected(self) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         self._fill_pose_inputs()
 
@@ -859,7 +869,7 @@ class TabSession:
         return True
 
     def _on_grasp_renamed(self) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         gi = self._selected_grasp()
         new = self.grasp_name.value.strip()
@@ -878,7 +888,7 @@ class TabSession:
         self._refresh_grasp_editor(new, self.pose_dropdown.value)
 
     def _on_pose_edited(self) -> None:
-        if self._suspended[0]:
+        if self._suspended.depth:
             return
         gi, pi = self._selected_grasp(), self._selected_pose()
         if gi is None or pi is None:
