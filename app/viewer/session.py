@@ -238,32 +238,17 @@ class TabSession:
 
     def _build_scene(self) -> None:
         scene = self.client.scene
-        empty = np.zeros((1, 3))
-        self.canonical_pc = scene.add_point_cloud(
-            "/canonical",
-            empty,
-            drawing.RED,
-            point_size=0.002,
-            point_shape="circle",
-            precision="float32",
-        )
-        self.shape_pc = scene.add_point_cloud(
-            "/shape",
-            empty,
-            drawing.GREEN,
-            point_size=0.002,
-            point_shape="circle",
-            precision="float32",
-        )
-        self.observed_pc = scene.add_point_cloud(
-            "/observed",
-            empty,
-            drawing.BLUE,
-            point_size=0.002,
-            point_shape="circle",
-            precision="float32",
-            visible=False,
-        )
+
+        def cloud(name: str, color: tuple, visible: bool = True):
+            # one placeholder point; float32 because float16 (viser's default) is too coarse
+            return scene.add_point_cloud(
+                name, np.zeros((1, 3)), color, point_size=0.002, point_shape="circle",
+                precision="float32", visible=visible,
+            )
+
+        self.canonical_pc = cloud("/canonical", drawing.RED)
+        self.shape_pc = cloud("/shape", drawing.GREEN)
+        self.observed_pc = cloud("/observed", drawing.BLUE, visible=False)
         self._set_axes(np.zeros((0, 4)), np.zeros((0, 3)))
         self._set_gripper(np.zeros((0, 2, 3)))
 
