@@ -207,6 +207,14 @@ class CompleteOut(BaseModel):
     seconds: float
     start: str = Field(description="which starting rotation won")
     notes: list[str]
+    ambiguous: bool = Field(
+        description="the view does not determine the pose: another pose > 30° away explains "
+        "it almost as well (e.g. a mug seen from the side away from its handle)"
+    )
+    energy_gap: float | None = Field(
+        description="energy per point by which the best alternative pose is worse (small = "
+        "ambiguous); null when no distinct alternative was refined"
+    )
     grasps: list[GraspModel] = Field(description="grasps warped into the observation's frame")
     points: list[list[float]] = Field(description="completed shape (M, 3), observation frame")
     observed_points: int
@@ -735,10 +743,10 @@ def create_app(
         category: Annotated[str, Form(examples=["cup"])],
         points: Annotated[int, Form(ge=50, le=5000, description="canonical points M")] = 500,
         canonical: Annotated[str, Form(description="'auto' or an instance (file stem)")] = "auto",
-        variance: Annotated[float, Form(gt=0, le=1)] = 0.95,
+        variance: Annotated[float, Form(gt=0, le=1)] = TrainingOptions.variance,
         components: Annotated[int | None, Form(ge=1, le=256)] = None,
-        beta: Annotated[float, Form(gt=0, le=100)] = 1.0,
-        lam: Annotated[float, Form(gt=0, le=1e6)] = 3.0,
+        beta: Annotated[float, Form(gt=0, le=100)] = TrainingOptions.beta,
+        lam: Annotated[float, Form(gt=0, le=1e6)] = TrainingOptions.lam,
         max_iterations: Annotated[int, Form(ge=1, le=1000)] = 150,
     ) -> JSONResponse:
         """Train a new model from uploaded meshes as a background job; poll `GET /jobs/{id}`.

@@ -55,6 +55,7 @@ from core.errors import (
     ShapespaceError,
     UnsupportedFormatError,
 )
+from core.shape_space import TrainParams
 
 log = logging.getLogger("shapespace.service")
 
@@ -133,10 +134,10 @@ class TrainingOptions:
 
     points: int = 500
     canonical: str = "auto"
-    variance: float = 0.95
+    variance: float = TrainParams.variance
     components: int | None = None
-    beta: float = 1.0
-    lam: float = 3.0
+    beta: float = TrainParams.beta
+    lam: float = TrainParams.lam
     max_iterations: int = 150
 
     def validated(self) -> TrainingOptions:
@@ -328,6 +329,8 @@ def _fit_worker_main(conn: Any) -> None:
                     "seconds": float(r.seconds),
                     "start": str(r.start),
                     "notes": [str(n) for n in r.notes],
+                    "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
+                    "ambiguous": bool(r.ambiguous),
                     "completed": np.asarray(r.completed, dtype=float),
                 },
             )
@@ -468,10 +471,12 @@ class Service:
         jobs_dir: Path | str | None = None,
         queue_timeout_s: float = 10.0,
         max_training_jobs: int = 1,
+        default_model: str | None = "mug",
     ) -> None:
         if max_concurrent_fits < 1:
             raise ValueError("max_concurrent_fits must be >= 1")
         self.models_dir = Path(models_dir).resolve()
+        self.default_model = default_model  # what a new viewer tab shows first, if loaded
         self.max_concurrent_fits = int(max_concurrent_fits)
         self.fit_timeout_s = float(fit_timeout_s)
         self.max_upload_bytes = int(max_upload_bytes)
@@ -592,6 +597,13 @@ class Service:
     def model_names(self) -> list[str]:
         with self._lock:
             return sorted(self._models)
+
+    def default_model_name(self) -> str | None:
+        """``default_model`` if it is loaded, else the first model by name (None: no models)."""
+        names = self.model_names()
+        if self.default_model in names:
+            return self.default_model
+        return names[0] if names else None
 
     def list_models(self) -> list[dict[str, Any]]:
         """``[{name, category, instances, q, points}]`` sorted by name."""
@@ -811,7 +823,8 @@ class Service:
         """Fit the model to an observed cloud ``(N, 3)`` (metres, any pose).
 
         Returns ``{model, latent (q,), rotation [w,x,y,z], translation (3,), scale, energy,
-        sigma2, fit_quality, iterations, seconds, start, notes, points (M, 3) completed shape in
+        sigma2, fit_quality, iterations, seconds, start, notes, ambiguous, energy_gap (see
+        ``core.inference.InferenceResult``), points (M, 3) completed shape in
         the observation's frame, grasps (warped into the observation's frame),
         observed_points, wait_seconds}``.
         """
@@ -871,6 +884,8 @@ class Service:
             "seconds": r["seconds"],
             "start": r["start"],
             "notes": r["notes"],
+            "ambiguous": r["ambiguous"],
+            "energy_gap": r["energy_gap"],
             "grasps": grasps_to_json(grasps),
             "points": _rows(r["completed"]),
             "observed_points": int(len(observed)),

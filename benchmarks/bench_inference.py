@@ -13,7 +13,9 @@ Measured on exactly the same clouds:
 * latency of ``core.inference.infer`` (p50/p95, ms, multi-start included) and of
   ``core.cpd.nonrigid_cpd`` (canonical -> view, β=1, λ=3, w=0.1), and their ratio;
 * completion error (METHOD.md §5: mean over GT points of the squared NN distance, mm²);
-* grasp transfer error of CLS (position mm, orientation degrees, per grasp, all poses);
+* grasp transfer error of CLS (position mm, orientation degrees, per grasp: mean over all
+  poses of the grasp, and of the grasp pose alone);
+* the ``ambiguous`` flag, against whether the first grasp's region is in view;
 * pose recovery over yaw misalignment about the up axis (0..180°): success = rotation error
   < 15° and RMS completion error < 10 mm.
 
@@ -70,11 +72,17 @@ VARIANTS = {
     "no-scale": {"estimate_scale": False},
     "rotprior": {"rotation_prior": 20.0},
     "starts16": {"starts": 16},
-    "starts10it": {"start_iterations": 10},
     "fit250": {"fit_points": 250, "model_points": 250},
     "fit600": {"fit_points": 600, "model_points": 600},
     "coarse100": {"coarse_points": 100},
     "fast": {"coarse_points": 100, "fit_points": 300, "model_points": 300},
+    "fit300": {"fit_points": 300, "model_points": 300},
+    "starts15it": {"start_iterations": 15},
+    "finalists1": {"finalists": 1},
+    "finalists3": {"finalists": 3},
+    # no coarse-level refinement: the finalists go straight to the fine subsets, with the
+    # tighter tolerance that needed (the schedule before; it had one finalist, 15 start its.)
+    "single-level": {"coarse_iterations": 0, "tolerance": 1e-5},
 }
 
 
@@ -120,6 +128,11 @@ def run_category(category: str, args) -> dict:
         R = random_axis_rotation(args.rotation, rng)
         t = random_translation(args.translation, rng)
         observed, gt_obs, grasps_obs = perturb(raw, gt, grasps, R, t, args.noise, rng)
+        # is the first grasp's region in view? >= 10 raw points within 10 mm of the surface
+        # patch nearest to the grasp (the grasp itself may sit inside a handle)
+        anchor = np.asarray(grasps[0].poses[-1].position)
+        reach = float(np.linalg.norm(gt - anchor, axis=1).min()) + 0.010
+        visible = int((np.linalg.norm(raw - anchor, axis=1) < reach).sum()) >= 10
         for name, params in variants.items():
             res = infer(model, observed, params)
             warped = warp_poses(model, res.latent, model.grasps, res.rotation, res.translation,
@@ -131,11 +144,14 @@ def run_category(category: str, args) -> dict:
                     float(rotation_angle(quaternion_to_matrix(res.rotation).T @ R))),
                 "fit_quality": res.fit_quality,
                 "points": len(observed),
+                "ambiguous": res.ambiguous,
+                "visible": visible,
             }
             for g in grasps_obs:
                 mine = [w for w in warped if w.name == g.name]
                 if mine:
                     row[f"{g.name}_mm"], row[f"{g.name}_deg"] = grasp_errors(mine, [g])
+                    row[f"{g.name}_last_mm"], _ = grasp_errors(mine, [g], last_only=True)
             rows[name].append(row)
         if not args.no_cpd:
             t0 = time.perf_counter()
@@ -161,7 +177,7 @@ def run_category(category: str, args) -> dict:
             err = completion_error(gt_obs, res.completed)
             yaw_rows.append({"yaw": yaw, "rot_err": rot_err, "error": err,
                              "ok": rot_err < 15.0 and math.sqrt(err) * 1000 < 10.0,
-                             "start": res.start})
+                             "start": res.start, "ambiguous": res.ambiguous})
     return {"model": model, "rows": rows, "cpd": cpd_rows, "yaw": yaw_rows, "cases": len(cases)}
 
 
@@ -181,7 +197,8 @@ def report(results: dict, args) -> str:
         "≤ 100 iterations. Error = mean over GT points of the squared NN distance (mm²).",
         "",
         "| category | method | M | latency p50 ms | p95 ms | completion err mm² (mean / "
-        "median) | rot err ° (median) | fit quality | grasp errors mm / ° (median) |",
+        "median) | rot err ° (median) | fit quality | grasp errors mm / ° (median; in brackets: "
+        "mm of the grasp pose alone) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for cat, r in results.items():
@@ -191,10 +208,11 @@ def report(results: dict, args) -> str:
         for name, rows in r["rows"].items():
             ms = [1000 * x["seconds"] for x in rows]
             err = [1e6 * x["error"] for x in rows]
-            grasp_names = sorted({k[:-3] for x in rows for k in x if k.endswith("_mm")})
+            grasp_names = sorted({k[:-8] for x in rows for k in x if k.endswith("_last_mm")})
             g = "; ".join(
                 f"{n} {np.median([x[n + '_mm'] for x in rows]):.1f} / "
-                f"{np.median([x[n + '_deg'] for x in rows]):.1f}"
+                f"{np.median([x[n + '_deg'] for x in rows]):.1f} "
+                f"({np.median([x[n + '_last_mm'] for x in rows]):.1f})"
                 for n in grasp_names
             )
             lines.append(
@@ -223,23 +241,50 @@ def report(results: dict, args) -> str:
     for cat, r in results.items():
         if r and "default" in r["rows"]:
             rows = r["rows"]["default"]
-            names = sorted({k[:-3] for x in rows for k in x if k.endswith("_mm")})
-            parts = [
-                f"{n} {np.mean([x[n + '_mm'] <= 5 and x[n + '_deg'] <= 10 for x in rows]):.2f}"
-                for n in names
-            ]
+            names = sorted({k[:-8] for x in rows for k in x if k.endswith("_last_mm")})
+            def ok(n: str, key: str, rows: list = rows) -> float:
+                return float(np.mean([x[key] <= 5 and x[n + "_deg"] <= 10 for x in rows]))
+
+            parts = [f"{n} {ok(n, n + '_mm'):.2f} (grasp pose alone {ok(n, n + '_last_mm'):.2f})"
+                     for n in names]
             lines.append(f"- {cat}: " + ", ".join(parts))
+    lines += ["", "Ambiguity flag (default CLS): views flagged `ambiguous`, split by whether the "
+              "first grasp's region is in view (>= 10 points within 10 mm of its nearest "
+              "surface patch); grasp errors (median mm / °, all poses; grasp pose alone in "
+              "brackets) on the views *not* flagged:", ""]
+    for cat, r in results.items():
+        if r and "default" in r["rows"]:
+            rows = r["rows"]["default"]
+            hid = [x for x in rows if not x["visible"]]
+            vis = [x for x in rows if x["visible"]]
+            kept = [x for x in rows if not x["ambiguous"]]
+            names = sorted({k[:-8] for x in rows for k in x if k.endswith("_last_mm")})
+            g = "; ".join(
+                f"{n} {np.median([x[n + '_mm'] for x in kept]):.1f} / "
+                f"{np.median([x[n + '_deg'] for x in kept]):.1f} "
+                f"({np.median([x[n + '_last_mm'] for x in kept]):.1f})"
+                for n in names) if kept else "–"
+            lines.append(
+                f"- {cat}: flagged {sum(x['ambiguous'] for x in hid)} of {len(hid)} views with "
+                f"the grasp region hidden, {sum(x['ambiguous'] for x in vis)} of {len(vis)} with "
+                f"it in view; unflagged views ({len(kept)}): {g}")
     lines += ["", "Pose recovery over yaw about the up axis (success = rotation error < 15° and "
-              "RMS completion error < 10 mm; in brackets: median rotation error °, views):", "",
+              "RMS completion error < 10 mm; in brackets: median rotation error °, views; success "
+              "among the views not flagged `ambiguous`; failures that were flagged):", "",
               "| category | " + " | ".join(f"{y:g}°" for y in args.yaw) + " |",
               "|---|" + "---|" * len(args.yaw)]
     for cat, r in results.items():
         if r and r["yaw"]:
             cells = []
             for y in args.yaw:
-                ok = [x["ok"] for x in r["yaw"] if x["yaw"] == y]
-                rot = np.median([x["rot_err"] for x in r["yaw"] if x["yaw"] == y])
-                cells.append(f"{np.mean(ok):.2f} ({rot:.1f}°, {len(ok)})")
+                at = [x for x in r["yaw"] if x["yaw"] == y]
+                ok = [x["ok"] for x in at]
+                rot = np.median([x["rot_err"] for x in at])
+                clear = [x["ok"] for x in at if not x["ambiguous"]]
+                flagged = sum(x["ambiguous"] for x in at if not x["ok"])
+                cells.append(f"{np.mean(ok):.2f} ({rot:.1f}°, {len(ok)}; unflagged "
+                             f"{np.mean(clear) if clear else float('nan'):.2f}, failures "
+                             f"flagged {flagged}/{len(ok) - sum(ok)})")
             lines.append(f"| {cat} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -55,6 +55,11 @@ class InferenceParams:
     canonical points used in the fit (farthest-point subset; ``None`` = all). ``coarse_points``
     and ``start_iterations`` size the cheap multi-start. ``quality_distance``: metres for
     ``fit_quality`` (``None`` = 10% of the model's RMS radius, ~6 mm for a mug).
+    ``finalists``: the best starts (> 90° apart) refined to convergence on the coarse
+    subsets; the lowest energy goes on to the fine subsets, and the energy gap to the
+    runner-up (if it converged > 30° away) is reported: below ``ambiguity_gap`` (energy per
+    point) the result is flagged ``ambiguous``. ``coarse_iterations``: that coarse-level
+    refinement (0: none; finalists are then all refined on the fine subsets).
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -63,7 +68,7 @@ class InferenceParams:
     energy: str = "cpd"
     w: float = 0.1
     max_iterations: int = 100
-    tolerance: float = 1e-5
+    tolerance: float = 1e-4
     starts: int = 8
     estimate_scale: bool = True
     max_points: int = 2000
@@ -71,7 +76,7 @@ class InferenceParams:
     model_points: int | None = 400
     fit_points: int = 400
     coarse_points: int = 150
-    start_iterations: int = 15
+    start_iterations: int = 10
     rotations: str = "yaw"
     scale_bounds: tuple[float, float] = (0.5, 2.0)
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
@@ -83,7 +88,9 @@ class InferenceParams:
     rotation_prior: float = 0.0
     accelerate: bool = True
     inner_iterations: int = 1
-    finalists: int = 1
+    finalists: int = 2
+    coarse_iterations: int = 100
+    ambiguity_gap: float = 0.15
     seed: int = 0
 
 
@@ -104,6 +111,11 @@ class InferenceResult:
     start: str
     completed: np.ndarray  # (M, 3) metres, observation frame
     notes: tuple[str, ...] = field(default_factory=tuple)
+    # energy per point by which the best distinct alternative pose (a finalist that converged
+    # > 30° away) is worse; None when there was none. Below ``ambiguity_gap`` the view does
+    # not determine the pose (a mug seen from the side away from its handle): ``ambiguous``.
+    energy_gap: float | None = None
+    ambiguous: bool = False
 
 
 # ----------------------------------------------------------------------------- pure pieces
@@ -146,20 +158,23 @@ def e_step(
     shift keeps far points finite.
     """
     M, N = len(T), len(Y)
-    d2 = np.dot(_augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
-    np.maximum(d2, 0.0, out=d2)  # rounding can make tiny distances negative
     axis, K, L = (0, M, N) if energy == "cpd" else (1, N, M)
     log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
     inv = -0.5 / sigma2
     if w > 0:
         c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
-        np.multiply(d2, inv, out=d2)
-        np.maximum(d2, -700.0, out=d2)  # exp(-700) ~ 1e-304: never a (slow) subnormal
+        # -d²/2σ² straight from the product (the factor folded into the small left operand);
+        # clip: rounding can make tiny distances negative, and exp(-700) ~ 1e-304 is never a
+        # (slow) subnormal
+        d2 = np.dot(inv * _augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+        np.clip(d2, -700.0, 0.0, out=d2)
         P = np.exp(d2, out=d2)
         den = P.sum(axis=axis, keepdims=True) + c
         log_den = np.log(den)
         P *= 1.0 / den
     else:
+        d2 = np.dot(_augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+        np.maximum(d2, 0.0, out=d2)
         dmin = d2.min(axis=axis, keepdims=True)
         d2 -= dmin
         np.multiply(d2, inv, out=d2)
@@ -171,6 +186,44 @@ def e_step(
     # -Σ log p = -Σ log_den - L·log((1-w)/K) + L·(3/2)log(2πσ²)
     nll = float(-log_den.sum() - L * math.log((1.0 - w) / K) + L * log_norm)
     return P, nll
+
+
+def e_step_stats(
+    T: np.ndarray,
+    Y: np.ndarray,
+    sigma2: float,
+    w: float,
+    energy: str = "cpd",
+    Y_aug: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The E-step's sufficient statistics ``(P1 (M,), Pt1 (N,), PY (M, 3), nll)`` =
+    ``(P.sum(1), P.sum(0), P @ Y, energy)`` of :func:`e_step`, without forming ``P``.
+
+    The normaliser is applied inside one product (``E @ [Y/den, 1/den]`` for ``"cpd"``), so
+    the ``(M, N)`` array is touched by five passes instead of eight: this is the inner loop.
+    """
+    if w <= 0:  # the log-sum-exp path (rare: w = 0 only when asked for)
+        P, nll = e_step(T, Y, sigma2, w, energy, Y_aug)
+        return P.sum(1), P.sum(0), P @ Y, nll
+    M, N = len(T), len(Y)
+    cpd = energy == "cpd"
+    K, L = (M, N) if cpd else (N, M)
+    log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
+    c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
+    E = np.dot((-0.5 / sigma2) * _augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+    np.clip(E, -700.0, 0.0, out=E)
+    np.exp(E, out=E)
+    if cpd:
+        den = E.sum(axis=0) + c  # (N,)
+        inv = 1.0 / den
+        R = E @ np.concatenate([Y * inv[:, None], inv[:, None]], axis=1)  # (M, 4)
+        PY, P1, Pt1 = R[:, :3], R[:, 3], (den - c) * inv
+    else:
+        den = E.sum(axis=1) + c  # (M,)
+        inv = 1.0 / den
+        PY, P1, Pt1 = (E @ Y) * inv[:, None], (den - c) * inv, inv @ E
+    nll = float(-np.log(den).sum() - L * math.log((1.0 - w) / K) + L * log_norm)
+    return P1, Pt1, PY, nll
 
 
 def weighted_procrustes(
@@ -231,13 +284,16 @@ def solve_latent(
     s: float,
     sigma2: float,
     prior_precision: np.ndarray,
+    gram: np.ndarray | None = None,
 ) -> np.ndarray:
     """Latent ``x`` ``(q,)`` minimising the expected energy given the pose.
 
     ``Σ_mn p_mn |y_n - s R (base_m + Σ_k x_k basis_km) - t|² / 2σ² + ½ xᵀ Λ x`` with
     ``base = C + B0`` ``(M, 3)``, ``basis`` ``(q, M, 3)``, ``Λ = diag(prior_precision)`` ``(q,)``.
     Writing ``P1_m u_m = Rᵀ(PY_m - P1_m t)/s`` (targets pulled back to the model frame) makes it a
-    ``q x q`` linear system with no division by small ``P1_m``.
+    ``q x q`` linear system with no division by small ``P1_m``. ``gram`` ``(M, q*q)``: the
+    per-point ``Σ_i basis[:, m, i] basis[:, m, i]ᵀ`` (see :func:`basis_gram`), which turns the
+    Hessian into one ``(M,) @ (M, q²)`` product (it is solved every EM iteration).
     """
     q = basis.shape[0]
     if q == 0:
@@ -245,9 +301,10 @@ def solve_latent(
     P1u = ((PY - P1[:, None] * t) @ R) / s  # rows are Rᵀ(...)/s
     r = P1u - P1[:, None] * base  # P1_m (u_m - base_m), (M, 3)
     Bf = basis.reshape(q, -1)
-    Bw = Bf * np.repeat(P1, 3)[None, :]
+    if gram is None:
+        gram = basis_gram(basis)
     k = s * s / sigma2
-    H = k * (Bw @ Bf.T) + np.diag(prior_precision)
+    H = k * (P1 @ gram).reshape(q, q) + np.diag(prior_precision)
     g = k * (Bf @ r.reshape(-1))
     try:
         return np.linalg.solve(H, g)
@@ -255,11 +312,24 @@ def solve_latent(
         return np.linalg.lstsq(H, g, rcond=None)[0]
 
 
+def basis_gram(basis: np.ndarray) -> np.ndarray:
+    """``(M, q*q)``: row m is ``vec(Σ_i basis[:, m, i] basis[:, m, i]ᵀ)`` for ``basis``
+    ``(q, M, 3)``, so that ``Σ_m P1_m B_mᵀB_m = P1 @ gram``."""
+    q, M, _ = basis.shape
+    return np.einsum("kmi,lmi->mkl", basis, basis).reshape(M, q * q)
+
+
 def update_sigma2(
     Y: np.ndarray, T: np.ndarray, P: np.ndarray, PY: np.ndarray, P1: np.ndarray
 ) -> float:
     """Closed-form ``σ² = Σ p_mn |y_n - T_m|² / (3 Σ p)``."""
-    Pt1 = P.sum(0)
+    return sigma2_from_stats(Y, T, P.sum(0), PY, P1)
+
+
+def sigma2_from_stats(
+    Y: np.ndarray, T: np.ndarray, Pt1: np.ndarray, PY: np.ndarray, P1: np.ndarray
+) -> float:
+    """:func:`update_sigma2` from the sufficient statistics (``Pt1 = P.sum(0)`` ``(N,)``)."""
     Np = float(P1.sum())
     num = Pt1 @ (Y * Y).sum(1) - 2.0 * float((PY * T).sum()) + P1 @ (T * T).sum(1)
     return max(float(num) / (3.0 * Np), SIGMA2_FLOOR)
@@ -359,6 +429,7 @@ class _Problem:
     sigma2_floor: float
     upright: tuple[np.ndarray, np.ndarray] | None
     fit_latent: bool
+    gram: np.ndarray
 
     def deformed(self, x: np.ndarray) -> np.ndarray:
         return self.base + (self.Bf.T @ x).reshape(-1, 3) if len(x) else self.base
@@ -370,42 +441,48 @@ def _em_map(pb: _Problem, st: _State) -> tuple[_State, float, bool]:
     x, R, t, s, sigma2 = st.x, st.R, st.t, st.s, st.sigma2
     params = pb.params
     D = pb.deformed(x)
-    P, nll = e_step(s * D @ R.T + t, pb.Y, sigma2, params.w, params.energy, pb.Y_aug)
+    P1, Pt1, PY, nll = e_step_stats(s * D @ R.T + t, pb.Y, sigma2, params.w, params.energy,
+                                    pb.Y_aug)
     energy = _energy_total(nll, x, pb.prior_precision)
-    P1 = P.sum(1)
     if float(P1.sum()) < 1e-9:
         return st, energy, False
-    PY = P @ pb.Y
     for _ in range(pb.inner):
         R, t, s = weighted_procrustes(
             D, PY, P1, estimate_scale=params.estimate_scale, scale_bounds=params.scale_bounds,
             about=pb.upright,
         )
         if len(x) and pb.fit_latent:
-            x = solve_latent(pb.base, pb.basis, PY, P1, R, t, s, sigma2, pb.prior_precision)
+            x = solve_latent(pb.base, pb.basis, PY, P1, R, t, s, sigma2, pb.prior_precision,
+                             pb.gram)
             D = pb.deformed(x)
-    sigma2 = max(update_sigma2(pb.Y, s * D @ R.T + t, P, PY, P1), pb.sigma2_floor)
+    sigma2 = max(sigma2_from_stats(pb.Y, s * D @ R.T + t, Pt1, PY, P1), pb.sigma2_floor)
     return _State(x, R, t, s, sigma2, energy, st.iterations + 1), energy, True
 
 
 def _pack(st: _State) -> np.ndarray:
-    """Parameter vector ``(q + 8,)``: latent, rotation vector, translation, log s, log σ²."""
-    qw = matrix_to_quaternion(st.R)
-    v = qw[1:]
-    n = float(np.linalg.norm(v))
-    rotvec = v * (2.0 * math.atan2(n, qw[0]) / n) if n > 1e-15 else 2.0 * v
-    return np.concatenate([st.x, rotvec, st.t, [math.log(st.s), math.log(st.sigma2)]])
+    """Parameter vector ``(q + 14,)``: latent, rotation matrix entries, translation, log s,
+    log σ². The rotation is extrapolated entry-wise and projected back onto SO(3) in
+    :func:`_unpack` (cheaper than a log map, and SQUAREM keeps a step only if it lowers the
+    energy anyway)."""
+    return np.concatenate([st.x, st.R.ravel(), st.t, [math.log(st.s), math.log(st.sigma2)]])
 
 
 def _unpack(vec: np.ndarray, pb: _Problem, iterations: int) -> _State:
-    q = len(vec) - 8
-    rv = vec[q : q + 3]
-    angle = float(np.linalg.norm(rv))
-    R = axis_angle_to_matrix(rv / angle, angle) if angle > 1e-15 else np.eye(3)
+    q = len(vec) - 14
+    R = _nearest_rotation(vec[q : q + 9].reshape(3, 3))
     lo, hi = pb.params.scale_bounds
-    s = float(np.clip(math.exp(vec[q + 6]), lo, hi)) if pb.params.estimate_scale else 1.0
-    sigma2 = max(math.exp(vec[q + 7]), pb.sigma2_floor)
-    return _State(vec[:q].copy(), R, vec[q + 3 : q + 6].copy(), s, sigma2, math.inf, iterations)
+    s = float(np.clip(math.exp(vec[q + 12]), lo, hi)) if pb.params.estimate_scale else 1.0
+    sigma2 = max(math.exp(vec[q + 13]), pb.sigma2_floor)
+    return _State(vec[:q].copy(), R, vec[q + 9 : q + 12].copy(), s, sigma2, math.inf,
+                  iterations)
+
+
+def _nearest_rotation(A: np.ndarray) -> np.ndarray:
+    """Closest proper rotation to one ``(3, 3)`` matrix (polar decomposition)."""
+    U, _, Vt = np.linalg.svd(A)
+    if np.linalg.det(U @ Vt) < 0:
+        U[:, 2] *= -1.0
+    return U @ Vt
 
 
 def run_em(
@@ -438,7 +515,7 @@ def run_em(
     """
     q = basis.shape[0]
     pb = _Problem(Y, _augment_right(Y), base, basis, basis.reshape(q, -1), params,
-                  prior_precision, inner, sigma2_floor, upright, fit_latent)
+                  prior_precision, inner, sigma2_floor, upright, fit_latent, basis_gram(basis))
     n_out = len(Y) if params.energy == "cpd" else len(base)
     start_iterations = state.iterations
     st = state
@@ -513,33 +590,53 @@ def run_starts(
     S, q = len(R0), basis.shape[0]
     M, N = len(base), len(Y)
     Bf = basis.reshape(q, -1)
+    gram = basis_gram(basis)
     x = np.zeros((S, q))
     R, t = R0.copy(), t0.copy()
     s = np.ones(S)
     s2 = np.full(S, float(sigma2))
     yy = (Y * Y).sum(1)
+    w = params.w
+    # float32 for the (S, M, N) arrays when the outlier term bounds the denominator: at the
+    # multi-start's large σ the float32 exponents are exact to ~1e-6 (the refinement, where σ
+    # reaches sensor noise, stays float64: there the cancellation in |t|² + |y|² - 2t·y would
+    # cost float32 ~1e-3 in the exponents). ~20 % faster.
+    single = w > 0
+    dt = np.float32 if single else np.float64
+    lo_exp = -80.0 if single else -700.0  # exp(lo_exp) stays a normal number in dt
+    Y_aug = _augment_right(Y).astype(dt)  # (5, N)
     cpd = params.energy == "cpd"
     K, L = (M, N) if cpd else (N, M)
-    w = params.w
     lo, hi = params.scale_bounds
     for _ in range(iterations):
         D = base[None] + (x @ Bf).reshape(S, M, 3) if q else np.broadcast_to(base, (S, M, 3))
         T = s[:, None, None] * (D @ R.transpose(0, 2, 1)) + t[:, None, :]
-        d2 = (T * T).sum(2)[:, :, None] + yy[None, None, :] - 2.0 * (T @ Y.T)
-        np.maximum(d2, 0.0, out=d2)
-        d2 *= (-0.5 / s2)[:, None, None]
-        np.maximum(d2, -700.0, out=d2)
-        P = np.exp(d2, out=d2)
+        # -|T_m - y_n|² / 2σ² in one batched product: the scale is folded into the (S, M, 5)
+        # left factor, so the (S, M, N) array is only touched by clip, exp, one sum, one
+        # scaling and the two products below (the multi-start's cost is these passes)
+        left = np.concatenate([T, (T * T).sum(2, keepdims=True), np.ones((S, M, 1))], axis=2)
+        left *= (-0.5 / s2)[:, None, None]
+        P = left.astype(dt) @ Y_aug
+        np.clip(P, lo_exp, 0.0, out=P)  # distances >= 0; never a (slow) subnormal exponential
+        np.exp(P, out=P)
         if w > 0:
             c = np.exp(1.5 * np.log(2.0 * np.pi * s2) + math.log(w / (1.0 - w)) + math.log(K / L))
         else:
             c = np.full(S, 1e-300)
-        axis = 1 if cpd else 2
-        P /= P.sum(axis=axis, keepdims=True) + c[:, None, None]
-        P1 = P.sum(2)  # (S, M)
-        Pt1 = P.sum(1)  # (S, N)
+        # the normaliser goes into the products (see e_step_stats), P itself stays unscaled
+        if cpd:  # columns normalised
+            den = P.sum(axis=1, dtype=float) + c[:, None]  # (S, N)
+            inv = 1.0 / den
+            rhs = np.concatenate([Y[None] * inv[:, :, None], inv[:, :, None]], axis=2)
+            stats = (P @ rhs.astype(dt)).astype(float)  # (S, M, 4)
+            PY, P1, Pt1 = stats[:, :, :3], stats[:, :, 3], (den - c[:, None]) * inv
+        else:
+            den = P.sum(axis=2, dtype=float) + c[:, None]  # (S, M)
+            inv = 1.0 / den
+            PY = (P @ Y.astype(dt)).astype(float) * inv[:, :, None]
+            P1 = (den - c[:, None]) * inv
+            Pt1 = (inv[:, None, :].astype(dt) @ P)[:, 0, :].astype(float)  # (S, N)
         Np = P1.sum(1)
-        PY = P @ Y  # (S, M, 3)
         # pose (weighted Procrustes, Umeyama), batched
         mu_d = np.einsum("sm,smk->sk", P1, D) / Np[:, None]
         mu_y = PY.sum(1) / Np[:, None]
@@ -569,8 +666,7 @@ def run_starts(
             P1u /= s[:, None, None]
             r = (P1u - P1[:, :, None] * base[None]).reshape(S, -1)
             k = s * s / s2
-            Wt = np.repeat(P1, 3, axis=1)  # (S, 3M)
-            H = k[:, None, None] * np.einsum("qa,sa,pa->sqp", Bf, Wt, Bf) + np.diag(prior_precision)
+            H = k[:, None, None] * (P1 @ gram).reshape(S, q, q) + np.diag(prior_precision)
             g = k[:, None] * (r @ Bf.T)
             x = np.linalg.solve(H, g[:, :, None])[:, :, 0]
             D = base[None] + (x @ Bf).reshape(S, M, 3)
@@ -626,6 +722,8 @@ def validate_params(params: InferenceParams) -> None:
         raise InvalidInputError(f"coarse_points >= {MIN_POINTS}, start_iterations >= 0 needed")
     if params.finalists < 1 or params.inner_iterations < 1:
         raise InvalidInputError("finalists and inner_iterations must be at least 1")
+    if params.coarse_iterations < 0 or not params.ambiguity_gap >= 0:
+        raise InvalidInputError("coarse_iterations and ambiguity_gap must be >= 0")
     if not (params.sigma_floor >= 0 and params.rotation_prior >= 0 and params.tolerance >= 0):
         raise InvalidInputError("sigma_floor, rotation_prior and tolerance must be >= 0")
     if params.start_sigma is not None and not params.start_sigma > 0:
@@ -698,7 +796,8 @@ def infer(
 
     # subsets: coarse for the multi-start, finer for the refinement (a farthest-point prefix
     # is itself a farthest-point subset, so one pass gives both)
-    fit_idx, coarse_idx = _nested_subsets(base_full, params.model_points, params.coarse_points)
+    fit_idx, coarse_idx = _nested_subsets(base_full, params.model_points, params.coarse_points,
+                                          order=getattr(model, "point_order", None))
     y_fit_idx, y_coarse_idx = _nested_subsets(Yn, params.fit_points, params.coarse_points)
     Y_ref, Y_coarse = Yn[y_fit_idx], Yn[y_coarse_idx]
     if len(Y_ref) < len(Y_fit) or len(fit_idx) < len(base_full):
@@ -737,24 +836,52 @@ def infer(
         penalty = params.rotation_prior * (1.0 - cos) / 2.0
         scored.append((_energy_total(nll, st.x, prior_precision) + penalty, label, st))
     scored.sort(key=lambda v: v[0])
-    # finalists: the best start plus the next ones whose rotation differs by > 30°; each is
+    # finalists: the best start plus the next ones whose rotation differs by > 90° (far apart,
+    # so that on a symmetric view they stay apart and the energy gap shows the ambiguity); each is
     # refined and the lowest final energy (same objective, σ² included) wins
     finalists = [scored[0]]
     for cand in scored[1:]:
         if len(finalists) >= params.finalists:
             break
-        if all(_angle(cand[2].R, f[2].R) > math.radians(30.0) for f in finalists):
+        if all(_angle(cand[2].R, f[2].R) > math.radians(90.0) for f in finalists):
             finalists.append(cand)
 
-    # refinement on the finer subsets
+    # refinement: every finalist to convergence on the coarse subsets (cheap; the converged
+    # energies, σ² included, compare like for like), then the best one on the finer subsets
+    em = {"inner": params.inner_iterations, "sigma2_floor": s2_floor,
+          "accelerate": params.accelerate}
+    if params.coarse_iterations:
+        converged = [
+            (st.energy, label, st)
+            for _, label, st0 in finalists
+            for st in [run_em(Y_coarse, base_c, basis_c, st0, params, prior_precision,
+                              params.coarse_iterations, params.tolerance, **em)]
+        ]
+    else:
+        converged = [(0.0, label, st) for _, label, st in finalists]
+    energy_gap = None
+    if len(converged) > 1 and params.coarse_iterations:
+        converged.sort(key=lambda v: v[0])
+        notes.append(f"refined {len(converged)} starts (coarse level): " + ", ".join(
+            f"{lb} E={e / len(Y_coarse):.4g}" for e, lb, _ in converged))
+        e_best, best_st = converged[0][0], converged[0][2]
+        distinct = [e for e, _, st in converged[1:]
+                    if _angle(st.R, best_st.R) > math.radians(30.0)]
+        if distinct:
+            energy_gap = (min(distinct) - e_best) / len(Y_coarse)
+        converged = converged[:1]
+    ambiguous = energy_gap is not None and energy_gap < params.ambiguity_gap
+    if ambiguous:
+        notes.append(
+            f"pose ambiguous: a pose more than 30 degrees away explains the view almost as "
+            f"well (energy gap {energy_gap:.3g} per point < {params.ambiguity_gap:g}); the "
+            "view may hide what fixes the orientation (e.g. a mug's handle): look again "
+            "from another side")
     base_f, basis_f = base_full[fit_idx], basis_full[:, fit_idx]
     refined = []
-    for _, label, st in finalists:
-        st = run_em(
-            Y_ref, base_f, basis_f, st, params, prior_precision, params.max_iterations,
-            params.tolerance, inner=params.inner_iterations, sigma2_floor=s2_floor,
-            accelerate=params.accelerate,
-        )
+    for _, label, st in converged:
+        st = run_em(Y_ref, base_f, basis_f, st, params, prior_precision, params.max_iterations,
+                    params.tolerance, **em)
         refined.append((st.energy, label, st))
     _, best_label, best = min(refined, key=lambda v: v[0])
     if len(refined) > 1:
@@ -782,6 +909,8 @@ def infer(
         start=best_label,
         completed=completed,
         notes=tuple(notes),
+        energy_gap=None if energy_gap is None else float(energy_gap),
+        ambiguous=bool(ambiguous),
     )
 
 
@@ -790,13 +919,20 @@ def _angle(A: np.ndarray, B: np.ndarray) -> float:
     return math.acos(max(-1.0, min(1.0, (float(np.trace(A.T @ B)) - 1.0) / 2.0)))
 
 
-def _nested_subsets(points: np.ndarray, fine: int | None, coarse: int):
+def _nested_subsets(
+    points: np.ndarray, fine: int | None, coarse: int, order: np.ndarray | None = None
+):
     """Indices of a fine subset (``None`` or ``>= len``: all points) and of a coarse
-    farthest-point subset ``(<= coarse,)`` of ``points`` ``(K, 3)``."""
+    farthest-point subset ``(<= coarse,)`` of ``points`` ``(K, 3)``. ``order``: a precomputed
+    full farthest-point ordering of ``points`` (the model's), whose prefixes are used."""
     K = len(points)
+    if order is not None and len(order) != K:
+        order = None
     if fine is None or fine >= K:
-        return np.arange(K), farthest_point_indices(points, min(coarse, K))
-    idx = farthest_point_indices(points, max(fine, coarse))
+        coarse_idx = order[: min(coarse, K)] if order is not None else farthest_point_indices(
+            points, min(coarse, K))
+        return np.arange(K), coarse_idx
+    idx = order if order is not None else farthest_point_indices(points, max(fine, coarse))
     return idx[:fine], idx[: min(coarse, fine)]
 
 

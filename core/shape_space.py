@@ -40,6 +40,7 @@ import zipfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -89,10 +90,13 @@ class TrainParams:
     """
 
     points: int = 1000
-    beta: float = 1.0
+    # β = 1.5 (smoother fields than CPD's usual 1) and 99 % of the variance: chosen on
+    # validation instances (seed 2000) of both categories; a mug handle's correspondence is
+    # 1.7 mm median at β = 1.5 against 3.4 mm at β = 1 (docs/DESIGN.md)
+    beta: float = 1.5
     lam: float = 3.0
     w: float = 0.0
-    variance: float = 0.95
+    variance: float = 0.99
     components: int | None = None
     canonical: str = "auto"
     max_iterations: int = 150
@@ -151,6 +155,14 @@ class ShapeModel:
     def points(self) -> int:
         """Number of canonical points M."""
         return int(self.canonical.shape[0])
+
+    @cached_property
+    def point_order(self) -> np.ndarray:
+        """Farthest-point ordering ``(M,)`` of the mean shape ``C + B0``: every prefix is a
+        farthest-point subset (what inference fits on). Computed once per model object."""
+        from core.inference import farthest_point_indices
+
+        return farthest_point_indices(self.canonical + self.basis0, self.points)
 
 
 # --------------------------------------------------------------------------------------------

@@ -36,6 +36,10 @@ HELD_OUT_SEED = 1000
 POINTS = 1000
 # category -> number of generated instances (canonical + others), as in the paper.
 MODELS = {"mug": 22, "drill": 10}
+# q fixed rather than by variance: 8 components (β = 1.5, the TrainParams default) gave the
+# lowest completion and handle-grasp errors of β ∈ {1, 1.5, 2, 2.5} × q ∈ {5, 6, 8} on
+# validation instances (seed 2000, not the held-out test seed) of both categories
+COMPONENTS = 8
 DEFAULT_EPOCH = 1767225600  # 2026-01-01T00:00:00Z, used when SOURCE_DATE_EPOCH is unset
 
 
@@ -50,7 +54,8 @@ def build(category: str, out_dir: Path, *, workers: int, progress: bool) -> dict
 
     count = MODELS[category]
     epoch = int(os.environ.get("SOURCE_DATE_EPOCH", DEFAULT_EPOCH))
-    params = TrainParams(points=POINTS, canonical=f"{category}_000", workers=workers)
+    params = TrainParams(points=POINTS, canonical=f"{category}_000", components=COMPONENTS,
+                         workers=workers)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix=f"shapespace-{category}-") as tmp:
         files = generate(category, count, TRAINING_SEED, Path(tmp))

@@ -143,7 +143,8 @@ def test_canonical_shape_and_interpolate(ro_client: TestClient, trained_dir: Pat
     # linear in x: shape(x) - shape(0) = scale * Σ x_k G (s ⊙ L_k)
     from scipy.spatial.distance import cdist
 
-    G = np.exp(-cdist(a["canonical"], a["canonical"], "sqeuclidean") / 2.0)  # β = 1
+    beta = json.loads((models_dir / "blob" / "model.json").read_text())["parameters"]["beta"]
+    G = np.exp(-cdist(a["canonical"], a["canonical"], "sqeuclidean") / (2.0 * beta**2))
     delta = a["scale"] * G @ (a["weights_std"] * np.tensordot(x, a["components"], axes=1))
     np.testing.assert_allclose(sx - s0, delta, atol=1e-9)
     mid = client.post(

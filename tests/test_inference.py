@@ -15,6 +15,7 @@ from core.inference import (
     InferenceParams,
     _State,
     e_step,
+    e_step_stats,
     farthest_point_indices,
     infer,
     initial_sigma2,
@@ -46,7 +47,11 @@ def mug_model():
     for i in range(6):
         mesh = mug.make_mesh(instance_params("mug", i, 0))
         clouds[f"mug_{i:03d}"] = full_view(mesh, n_points=400, subdivisions=1)
-    params = ss.TrainParams(points=200, canonical="mug_000", max_iterations=60, workers=1)
+    # β = 1 and q = 4 of the 5 that 6 instances allow: in this tiny space a smoother field or
+    # a full-rank latent holds a near-pure size change, which a fitted scale then trades
+    # against point for point (the recovery tests compare points by index)
+    params = ss.TrainParams(points=200, canonical="mug_000", max_iterations=60, workers=1,
+                            beta=1.0, components=4)
     grasps = mug.ground_truth_grasps(instance_params("mug", 0, 0))
     return ss.train(clouds, params, name="tiny-mug", category="mug", progress=False,
                     grasps=grasps)
@@ -88,6 +93,23 @@ def test_e_step_matches_the_mixture_density(rng, energy, w):
     assert nll == pytest.approx(-np.log(mix).sum(), rel=1e-10)
     post = (1 - w) / K * dens / mix  # (K, L) posterior of each centre
     np.testing.assert_allclose(P, post if energy == "cpd" else post.T, rtol=1e-9, atol=1e-14)
+
+
+@pytest.mark.parametrize("energy", ["cpd", "paper"])
+@pytest.mark.parametrize("w", [0.0, 0.2])
+def test_e_step_stats_are_the_sums_of_the_mixture_posterior(rng, energy, w):
+    T = rng.normal(size=(30, 3))
+    Y = rng.normal(size=(40, 3))
+    comp, data = (T, Y) if energy == "cpd" else (Y, T)
+    dens = np.stack([multivariate_normal(c, 0.3 * np.eye(3)).pdf(data) for c in comp])
+    mix = (1 - w) / len(comp) * dens.sum(0) + w / len(data)
+    post = (1 - w) / len(comp) * dens / mix
+    P = post if energy == "cpd" else post.T  # (30, 40): rows are T's points
+    P1, Pt1, PY, nll = e_step_stats(T, Y, 0.3, w, energy)
+    np.testing.assert_allclose(P1, P.sum(1), rtol=1e-9)
+    np.testing.assert_allclose(Pt1, P.sum(0), rtol=1e-9)
+    np.testing.assert_allclose(PY, P @ Y, rtol=1e-9, atol=1e-13)
+    assert nll == pytest.approx(-np.log(mix).sum(), rel=1e-10)
 
 
 def test_e_step_is_finite_for_far_points_and_tiny_sigma(rng):
@@ -185,14 +207,18 @@ def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale, accele
 
 @pytest.mark.parametrize("energy", ["cpd", "paper"])
 @pytest.mark.parametrize("upright", [True, False])
-def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright):
-    """run_starts (all starts in one array) is the same algorithm as run_em, start by start."""
+@pytest.mark.parametrize("w", [0.1, 0.0])
+def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright, w):
+    """run_starts (all starts in one array) is the same algorithm as run_em, start by start.
+    With w > 0 its (S, M, N) arrays are float32: equal to float32 rounding; w = 0 is float64
+    on both sides: equal to float64 rounding."""
     model = mug_model
     x = model.latent_std * rng.standard_normal(model.q)
     obs, _ = synthetic_view(model, x, axis_angle_to_matrix([0, 0, 1], 2.0), np.zeros(3))
     Yn = (obs - obs.mean(0)) / model.scale
     base = model.canonical + model.basis0
-    params = InferenceParams(energy=energy)
+    params = InferenceParams(energy=energy, w=w)
+    k = 1.0 if w == 0 else 1e3  # float32 rounding, amplified by 12 iterations
     prior = params.prior / model.latent_std**2
     starts = [axis_angle_to_matrix([0, 0, 1], a) for a in (0.0, 1.5, 3.0)]
     R0 = np.stack(starts)
@@ -204,12 +230,12 @@ def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright):
         st = _State(np.zeros(model.q), R, t0[i], 1.0, 0.09)
         ref = run_em(Yn, base, model.basis, st, params, prior, 12, 0.0, inner=1,
                      upright=(R, R @ up) if upright else None)
-        np.testing.assert_allclose(batched[i].R, ref.R, atol=1e-8)
-        np.testing.assert_allclose(batched[i].t, ref.t, atol=1e-8)
-        tol = 1e-6 * model.latent_std.max()
-        np.testing.assert_allclose(batched[i].x, ref.x, rtol=1e-6, atol=tol)
-        assert batched[i].sigma2 == pytest.approx(ref.sigma2, rel=1e-8)
-        assert batched[i].s == pytest.approx(ref.s, rel=1e-10)
+        np.testing.assert_allclose(batched[i].R, ref.R, atol=k * 1e-8)
+        np.testing.assert_allclose(batched[i].t, ref.t, atol=k * 1e-8)
+        tol = k * 1e-6 * model.latent_std.max()
+        np.testing.assert_allclose(batched[i].x, ref.x, rtol=k * 1e-6, atol=tol)
+        assert batched[i].sigma2 == pytest.approx(ref.sigma2, rel=k * 1e-8)
+        assert batched[i].s == pytest.approx(ref.s, rel=k * 1e-10)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -414,3 +440,26 @@ def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
     assert dist[0] < 0.01, (grasp, dist)
     assert grasp[0] > 0.0465
     assert res.fit_quality > 0.8
+    assert not res.ambiguous
+
+
+@pytest.mark.parametrize("handle_side", [True, False])
+def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
+    """A mug seen from the side away from its handle is a rotationally symmetric body: its yaw
+    is undetermined, and the fit must say so; seen from the handle's side it is determined."""
+    from pathlib import Path
+
+    from core.categories import CATEGORIES, instance_params
+    from core.sampling import partial_view
+
+    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
+    if not (folder / "model.json").exists():
+        pytest.skip("shipped mug model not built yet")
+    model = ss.load_model(folder)
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # held out
+    d = np.array([0.9, 0.44, 0.3])  # the handle points to +x
+    view = partial_view(mesh, d if handle_side else -d * [1, 1, -1])
+    res = infer(model, view)
+    assert res.energy_gap is not None
+    assert res.ambiguous is (not handle_side)
+    assert any(n.startswith("pose ambiguous") for n in res.notes) is (not handle_side)

@@ -306,6 +306,8 @@ def test_complete_recovers_a_known_transform(svc: Service, models_dir: Path) -> 
         "seconds",
         "start",
         "notes",
+        "ambiguous",
+        "energy_gap",
         "grasps",
         "points",
         "observed_points",
@@ -544,3 +546,12 @@ def test_grasp_and_warp_bounds_keep_results_finite(svc: Service) -> None:
     )
     assert len(out) == 2
     assert svc.interpolate("blob", "blob_001", "blob_002", np.float32(0.5))["alpha"] == 0.5
+
+
+def test_default_model_is_the_configured_one_if_loaded_else_the_first(models_dir: Path) -> None:
+    shutil.copytree(models_dir / "blob", models_dir / "zeta")
+    with Service(models_dir, default_model="zeta") as s:
+        assert s.model_names() == ["blob", "zeta"]
+        assert s.default_model_name() == "zeta"
+    with Service(models_dir) as s:  # the default, "mug", is not in this folder
+        assert s.default_model_name() == "blob"

@@ -143,10 +143,11 @@ def _feature_map(model: ss.ShapeModel, w: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("features", ["displacement", "weights"])
 def test_truncated_model_error_is_the_unexplained_variance(rng, features):
-    model, weights = synthetic_model(rng, features=features)  # 95 % rule
+    model, weights = synthetic_model(rng, features=features)  # the default variance rule
     ratio = model.explained_variance
+    v = ss.TrainParams().variance
     assert 1 <= model.q < 7
-    assert ratio.sum() >= 0.95 and (model.q == 1 or ratio[:-1].sum() < 0.95)
+    assert ratio.sum() >= v and (model.q == 1 or ratio[:-1].sum() < v)
     assert np.all(np.diff(ratio) <= 1e-15)  # ordered by variance
     err = 0.0
     total = 0.0
@@ -439,8 +440,9 @@ def ellipsoids() -> dict[str, np.ndarray]:
 
 def test_train_reconstructs_its_cpd_weights(ellipsoids):
     cpd = pytest.importorskip("core.cpd")
+    # β = 1: the residual bound below was set for CPD's usual kernel width
     params = ss.TrainParams(points=80, canonical="e0", components=4, workers=1,
-                            max_iterations=60)
+                            max_iterations=60, beta=1.0)
     model = ss.train(ellipsoids, params, name="ell", category="ellipsoid", progress=False)
     assert model.points == 80 and model.q == 4
     assert model.card["canonical_instance"] == "e0"
@@ -536,9 +538,9 @@ def test_cli_train_and_info(tmp_path, capsys):
     assert card["name"] == "ell-model" and card["category"] == "ell"
     assert card["canonical_instance"] == "ell_0" and card["points"] == 60
     assert card["instances"] == [f"ell_{i}" for i in range(5)]
-    assert card["q"] >= 1 and card["variance_explained"]["total"] >= 0.95
+    assert card["q"] >= 1 and card["variance_explained"]["total"] >= ss.TrainParams().variance
     assert len(card["variance_explained"]["per_component"]) == card["q"]
-    assert card["units"] == "m" and card["parameters"]["beta"] == 1.0
+    assert card["units"] == "m" and card["parameters"]["beta"] == ss.TrainParams().beta
     model = ss.load_model(out)
     assert model.grasps[0].name == "side"
     # The human-readable form has the essentials too.

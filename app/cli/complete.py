@@ -52,6 +52,8 @@ def result_json(result, grasps) -> dict:
         "iterations": int(result.iterations),
         "seconds": float(result.seconds),
         "start": result.start,
+        "ambiguous": bool(result.ambiguous),
+        "energy_gap": result.energy_gap,
         "grasps": grasps_to_json(grasps),
         "notes": list(result.notes),
     }

@@ -19,6 +19,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8000, help="API port (default 8000; 0 = any)")
     p.add_argument("--viewer-port", type=int, default=8080, help="viewer port (default 8080)")
     p.add_argument("--no-viewer", action="store_true", help="do not start the viewer")
+    p.add_argument("--default-model", default="mug", metavar="NAME",
+                   help="model a new viewer tab shows (default mug; the first by name if absent)")
     p.add_argument("--fits", type=int, default=2, help="concurrent fit workers (default 2)")
     p.add_argument("--fit-timeout", type=float, default=30.0, help="seconds per fit (default 30)")
     p.add_argument(
@@ -79,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         max_concurrent_fits=args.fits,
         fit_timeout_s=args.fit_timeout,
         queue_timeout_s=args.queue_timeout,
+        default_model=args.default_model,
         on_started=announce,
     )
     config = uvicorn.Config(

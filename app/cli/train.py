@@ -13,6 +13,8 @@ MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
 
 def add_parser(subparsers) -> None:
+    from core.shape_space import TrainParams
+
     p = subparsers.add_parser(
         "train",
         help="train a latent shape space from a folder of meshes or clouds of one category",
@@ -27,16 +29,20 @@ def add_parser(subparsers) -> None:
         "or clouds (PLY/PCD/XYZ/TXT/NPY) of one category",
     )
     p.add_argument("--out", required=True, metavar="MODEL_DIR", help="model folder to write")
-    p.add_argument("--points", type=int, default=1000, help="canonical points M (default 1000)")
-    p.add_argument("--beta", type=float, default=1.0, help="CPD kernel width (normalised frame)")
-    p.add_argument("--lam", type=float, default=3.0, help="CPD regularisation weight")
-    p.add_argument("--w", type=float, default=0.0, help="CPD outlier weight in [0, 1)")
+    d = TrainParams()  # the defaults live in core
+    p.add_argument("--points", type=int, default=d.points,
+                   help=f"canonical points M (default {d.points})")
+    p.add_argument("--beta", type=float, default=d.beta,
+                   help=f"CPD kernel width, normalised frame (default {d.beta:g})")
+    p.add_argument("--lam", type=float, default=d.lam,
+                   help=f"CPD regularisation weight (default {d.lam:g})")
+    p.add_argument("--w", type=float, default=d.w, help="CPD outlier weight in [0, 1)")
     group = p.add_mutually_exclusive_group()
     group.add_argument(
         "--variance",
         type=float,
-        default=0.95,
-        help="keep the fewest components explaining this fraction (default 0.95)",
+        default=d.variance,
+        help=f"keep the fewest components explaining this fraction (default {d.variance:g})",
     )
     group.add_argument(
         "--components", type=int, default=None, metavar="K", help="keep exactly K components"

@@ -113,9 +113,9 @@ class TabSession:
         self._build_panel()
         self._build_scene()
         self._unlisten = service.add_listener(self._on_service_event)
-        names = service.model_names()
-        if names:
-            self.select_model(names[0])
+        first = service.default_model_name()
+        if first is not None:
+            self.select_model(first)
         else:
             self.say("No models are loaded: train one (`shapespace train`) or POST /models.")
 
@@ -681,7 +681,11 @@ class TabSession:
             f"energy {out['energy']:.4g}, σ² {out['sigma2']:.3g}, {out['iterations']} "
             f"iterations, start {out['start']}, scale {out['scale']:.3f}.{notes}"
         )
-        self.say("Completion done: observed (blue), completed (green), canonical (red).")
+        if out.get("ambiguous"):
+            self.say("Completion done, but the pose is ambiguous from this view (see the "
+                     "notes): check the grasps, or look from another side.")
+        else:
+            self.say("Completion done: observed (blue), completed (green), canonical (red).")
 
     def result_files(self) -> tuple[bytes, bytes]:
         """The completed cloud as PLY and the full result as JSON."""
@@ -1062,8 +1066,9 @@ class TabSession:
                 self.model_dropdown.options = names
                 if current in names:
                     self.model_dropdown.value = current
-                if self.model is None and names:
-                    self.select_model(names[0])
+                first = self.service.default_model_name()
+                if self.model is None and first is not None:
+                    self.select_model(first)
             elif event == "grasps" and name == self.model_name and not self._saving:
                 version, _ = self.service.get_grasps(name)
                 if version == self.grasps_version:
