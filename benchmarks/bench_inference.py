@@ -79,6 +79,7 @@ VARIANTS = {
     "fit300": {"fit_points": 300, "model_points": 300},
     "starts15it": {"start_iterations": 15},
     "finalists1": {"finalists": 1},
+    "no-retry": {"retry_quality": None},
     "finalists3": {"finalists": 3},
     # no coarse-level refinement: the finalists go straight to the fine subsets, with the
     # tighter tolerance that needed (the schedule before; it had one finalist, 15 start its.)

@@ -19,6 +19,7 @@ BENCHMARKS = (
     "bench_features.py",
     "bench_inference.py",
     "bench_load.py",
+    "bench_retry.py",
 )
 HAS_QUICK = {"bench_features.py", "bench_inference.py", "bench_load.py"}
 

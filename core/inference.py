@@ -60,6 +60,12 @@ class InferenceParams:
     runner-up (if it converged > 30° away) is reported: below ``ambiguity_gap`` (energy per
     point) the result is flagged ``ambiguous``. ``coarse_iterations``: that coarse-level
     refinement (0: none; finalists are then all refined on the fine subsets).
+    ``retry_quality``: with ``rotations="yaw"``, a fit that explains fewer than this fraction
+    of the observed points (within ``quality_distance``, or 3 × the cloud's own noise level if
+    that is larger, see :func:`noise_estimate`) is retried with ``rotations="full"`` (the
+    object may be tilted); the tilted fit is kept only
+    if its energy is lower by more than ``retry_margin`` per point, with a note (``None``:
+    never retry).
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -91,6 +97,8 @@ class InferenceParams:
     finalists: int = 2
     coarse_iterations: int = 100
     ambiguity_gap: float = 0.15
+    retry_quality: float | None = 0.8
+    retry_margin: float = 0.2
     seed: int = 0
 
 
@@ -722,6 +730,10 @@ def validate_params(params: InferenceParams) -> None:
         raise InvalidInputError(f"coarse_points >= {MIN_POINTS}, start_iterations >= 0 needed")
     if params.finalists < 1 or params.inner_iterations < 1:
         raise InvalidInputError("finalists and inner_iterations must be at least 1")
+    if params.retry_quality is not None and not 0.0 <= params.retry_quality <= 1.0:
+        raise InvalidInputError("retry_quality must be None or in [0, 1]")
+    if not (math.isfinite(params.retry_margin) and params.retry_margin >= 0):
+        raise InvalidInputError("retry_margin must be a finite number >= 0")
     if params.coarse_iterations < 0 or not params.ambiguity_gap >= 0:
         raise InvalidInputError("coarse_iterations and ambiguity_gap must be >= 0")
     if not (params.sigma_floor >= 0 and params.rotation_prior >= 0 and params.tolerance >= 0):
@@ -774,7 +786,27 @@ def infer(
     Y_m = validate_observation(observed)
     rng = np.random.default_rng(params.seed)
     Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
+    res = _fit(model, Y_fit, params, list(notes))
+    if (params.rotations == "yaw" and params.retry_quality is not None
+            and _quality_beyond_noise(model, Y_fit, res, params) < params.retry_quality):
+        # the yaw starts assume the object is roughly upright; a poor fit may be a tilted
+        # one: try the tilted starts too and keep the lower energy (same data, same objective)
+        alt = _fit(model, Y_fit, replace(params, rotations="full"), list(notes))
+        # a tilted pose must explain the view clearly better: among 80 starts some wrong pose
+        # (an upside-down mug, say) often scores a little lower on a noisy or partial view
+        better = alt.energy < res.energy - params.retry_margin
+        kept, other = (alt, res) if better else (res, alt)
+        res = replace(kept, notes=kept.notes + (
+            f"yaw starts explained {res.fit_quality:.2f} of the points (< retry_quality "
+            f"{params.retry_quality:g}): retried with tilted starts; kept the "
+            f"{'tilted' if kept is alt else 'yaw'} fit (E {kept.energy:.4g} vs "
+            f"{other.energy:.4g})",))
+    return replace(res, seconds=time.perf_counter() - t0)
 
+
+def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) -> InferenceResult:
+    """One multi-start fit of ``model`` to the reduced observation ``Y_fit`` ``(N, 3)`` metres
+    (see :func:`infer`); ``seconds`` is left for the caller to set."""
     center = np.asarray(model.center, dtype=float)
     mscale = float(model.scale)
     canonical = np.asarray(model.canonical, dtype=float)
@@ -905,13 +937,42 @@ def infer(
         sigma2=float(best.sigma2 * mscale**2),
         fit_quality=fit_quality,
         iterations=int(best.iterations),
-        seconds=time.perf_counter() - t0,
+        seconds=0.0,
         start=best_label,
         completed=completed,
         notes=tuple(notes),
         energy_gap=None if energy_gap is None else float(energy_gap),
         ambiguous=bool(ambiguous),
     )
+
+
+def noise_estimate(points: np.ndarray, k: int = 40) -> float:
+    """Median out-of-plane spread (metres) of the ``k``-neighbourhoods of ``points`` ``(N, 3)``:
+    the square root of the smallest eigenvalue of each neighbourhood's covariance, a sensor
+    noise level that needs no model. Rough: on mug views of 2000 points it reads ~1.9 mm at
+    2 mm of noise (curvature adds) and ~4.8 mm at 8 mm (the plane blurs)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx]  # (N, k, 3)
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb) / k
+    return float(np.median(np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, 0], 0.0))))
+
+
+def _quality_beyond_noise(model, Y: np.ndarray, res: InferenceResult,
+                          params: InferenceParams) -> float:
+    """``fit_quality`` at a distance of at least 3 × the cloud's own noise: a correct fit of a
+    very noisy cloud leaves many points beyond the usual few millimetres, a wrong pose leaves
+    them beyond any noise level."""
+    if res.fit_quality >= (params.retry_quality or 0.0):
+        return res.fit_quality
+    tau = params.quality_distance if params.quality_distance is not None else 0.1 * model.scale
+    # neighbourhoods of ~2 % of the cloud: local on sparse clouds too (where 40 neighbours
+    # would span the object and read its curvature as noise)
+    tau_noise = 3.0 * noise_estimate(Y, k=int(np.clip(len(Y) // 50, 6, 40)))
+    return res.fit_quality if tau_noise <= tau else _fit_quality(Y, res.completed, tau_noise)
 
 
 def _angle(A: np.ndarray, B: np.ndarray) -> float:

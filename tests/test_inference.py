@@ -298,6 +298,35 @@ def test_full_rotation_starts_recover_a_tipped_over_cloud(mug_model, rng):
     assert "tilt" in res.start and rms(res.completed, full) < 0.003
 
 
+def test_noise_estimate_reads_the_noise_of_a_plane(rng):
+    from core.inference import noise_estimate
+
+    xy = rng.uniform(-0.5, 0.5, (3000, 2))
+    plane = np.column_stack([xy, 0.2 * xy[:, 0]])  # tilted: the estimate must not care
+    normal = np.array([-0.2, 0.0, 1.0]) / math.hypot(0.2, 1.0)
+    assert noise_estimate(plane) < 1e-9
+    for sigma in (0.001, 0.004):
+        noisy = plane + rng.normal(0, sigma, (len(plane), 1)) * normal
+        assert noise_estimate(noisy) == pytest.approx(sigma, rel=0.15)
+
+
+def test_a_poor_yaw_fit_is_retried_with_tilted_starts(mug_model, rng):
+    """The default (yaw starts) cannot reach a tipped-over mug; the retry on low fit quality
+    can, and says so. Without the retry the same cloud is fitted wrongly."""
+    model = mug_model
+    R = axis_angle_to_matrix([1, 0, 0], math.radians(90)) @ axis_angle_to_matrix([0, 0, 1], 0.7)
+    obs, full = synthetic_view(model, np.zeros(model.q), R, np.zeros(3), direction=(1, 0.4, 0.3))
+    plain = infer(model, obs, InferenceParams(retry_quality=None))
+    assert plain.fit_quality < 0.8 and rms(plain.completed, full) > 0.01
+    res = infer(model, obs)
+    assert math.degrees(rotation_angle(quaternion_to_matrix(res.rotation).T @ R)) < 5.0
+    assert "tilt" in res.start and rms(res.completed, full) < 0.003
+    assert any("retried with tilted starts" in n for n in res.notes)
+    # a good upright fit is not retried
+    upright = infer(model, synthetic_view(model, np.zeros(model.q), np.eye(3), np.zeros(3))[0])
+    assert not any("retried" in n for n in upright.notes) and upright.start.startswith("yaw=")
+
+
 def test_paper_energy_order_runs_on_a_full_view(mug_model, rng):
     model = mug_model
     x = 0.5 * model.latent_std * rng.standard_normal(model.q)
