@@ -63,9 +63,8 @@ class InferenceParams:
     ``retry_quality``: with ``rotations="yaw"``, a fit that explains fewer than this fraction
     of the observed points (within ``quality_distance``, or 3 × the cloud's own noise level if
     that is larger, see :func:`noise_estimate`) is retried with ``rotations="full"`` (the
-    object may be tilted); the tilted fit is kept only
-    if its energy is lower by more than ``retry_margin`` per point, with a note (``None``:
-    never retry).
+    object may be tilted); the tilted fit is kept only if its energy is lower by more than
+    ``retry_margin`` per point, with a note (``None``: never retry).
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -606,9 +605,9 @@ def run_starts(
     yy = (Y * Y).sum(1)
     w = params.w
     # float32 for the (S, M, N) arrays when the outlier term bounds the denominator: at the
-    # multi-start's large σ the float32 exponents are exact to ~1e-6 (the refinement, where σ
+    # multi-start's large σ the float32 exponents are exact to ~1e-5 (the refinement, where σ
     # reaches sensor noise, stays float64: there the cancellation in |t|² + |y|² - 2t·y would
-    # cost float32 ~1e-3 in the exponents). ~20 % faster.
+    # cost float32 ~1e-3 in the exponents). The multi-start went 11.9 -> 10.0 ms per fit.
     single = w > 0
     dt = np.float32 if single else np.float64
     lo_exp = -80.0 if single else -700.0  # exp(lo_exp) stays a normal number in dt
