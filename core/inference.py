@@ -54,7 +54,7 @@ class InferenceParams:
     ``max_points``: observed points kept for the fit (voxel-downsampled); ``model_points``:
     canonical points used in the fit (farthest-point subset; ``None`` = all). ``coarse_points``
     and ``start_iterations`` size the cheap multi-start. ``quality_distance``: metres for
-    ``fit_quality`` (``None`` = 10% of the model's RMS radius, ~6 mm for a mug).
+    ``fit_quality`` (``None`` = 10% of the model's RMS radius, ~5 mm for a mug).
     ``finalists``: the best starts (> 90° apart) refined to convergence on the coarse
     subsets; the lowest energy goes on to the fine subsets, and the energy gap to the
     runner-up (if it converged > 30° away) is reported: below ``ambiguity_gap`` (energy per
