@@ -192,6 +192,7 @@ class CompleteJSON(_Strict):
     max_iterations: int | None = Field(None, ge=1, le=1000)
     energy: Literal["cpd", "paper"] | None = None
     rotations: Literal["yaw", "full"] | None = None
+    retry: bool | None = None
 
 
 class CompleteOut(BaseModel):
@@ -626,6 +627,11 @@ def create_app(
                 "all orientations (full, ~6x slower)"
             ),
         ] = None,
+        retry: Annotated[
+            bool | None,
+            Query(description="with yaw starts, redo a fit that explains < 80 % of the points "
+                  "with tilted starts (default true)"),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
             "estimate_scale": estimate_scale,
@@ -633,6 +639,7 @@ def create_app(
             "max_iterations": max_iterations,
             "energy": energy,
             "rotations": rotations,
+            "retry": retry,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -640,7 +647,8 @@ def create_app(
             raw = await request.body()
             # parsing and validating megabytes of JSON must not block the event loop
             body = await anyio.to_thread.run_sync(_complete_json, raw)
-            for k in ("estimate_scale", "starts", "max_iterations", "energy", "rotations"):
+            for k in ("estimate_scale", "starts", "max_iterations", "energy", "rotations",
+                      "retry"):
                 if getattr(body, k) is not None:
                     options[k] = getattr(body, k)
             result = await run_fit(svc.complete, name, body.points, options)

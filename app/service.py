@@ -97,7 +97,9 @@ class CompleteOptions:
     ``estimate_scale``: fit a uniform scale too; ``starts``: number of starting rotations;
     ``max_iterations``: per start; ``energy``: ``"cpd"`` or ``"paper"``; ``rotations``:
     ``"yaw"`` (starts about the up axis: the object stands upright) or ``"full"`` (starts over
-    all of SO(3), for clouds in any orientation; about 6x slower).
+    all of SO(3), for clouds in any orientation; about 6x slower); ``retry``: with yaw starts,
+    redo a poor fit with tilted starts (default true; false bounds the latency of objects
+    known to stand upright).
     """
 
     estimate_scale: bool | None = None
@@ -105,10 +107,13 @@ class CompleteOptions:
     max_iterations: int | None = None
     energy: str | None = None
     rotations: str | None = None
+    retry: bool | None = None
 
     def validated(self) -> CompleteOptions:
-        if self.estimate_scale is not None and not isinstance(self.estimate_scale, bool):
-            raise InvalidInputError("estimate_scale must be true or false")
+        for key in ("estimate_scale", "retry"):
+            v = getattr(self, key)
+            if v is not None and not isinstance(v, bool):
+                raise InvalidInputError(f"{key} must be true or false")
         for key, lo, hi in (("starts", 1, 64), ("max_iterations", 1, 1000)):
             v = getattr(self, key)
             if v is not None and (
@@ -123,9 +128,13 @@ class CompleteOptions:
 
     def as_params(self) -> dict[str, Any]:
         """The ``InferenceParams`` overrides (only the options that were set)."""
-        return {
-            f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None
+        out = {
+            f.name: getattr(self, f.name) for f in fields(self)
+            if getattr(self, f.name) is not None and f.name != "retry"
         }
+        if self.retry is False:
+            out["retry_quality"] = None
+        return out
 
 
 @dataclass(frozen=True)

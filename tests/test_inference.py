@@ -327,6 +327,24 @@ def test_a_poor_yaw_fit_is_retried_with_tilted_starts(mug_model, rng):
     assert not any("retried" in n for n in upright.notes) and upright.start.startswith("yaw=")
 
 
+def test_cli_no_retry_switches_the_retry_off(mug_model, tmp_path, capsys):
+    from app.cli import main
+    from core.io import write_cloud
+
+    folder = tmp_path / "tiny"
+    ss.save_model(mug_model, folder)
+    R = axis_angle_to_matrix([1, 0, 0], math.radians(90)) @ axis_angle_to_matrix([0, 0, 1], 0.7)
+    obs, _ = synthetic_view(mug_model, np.zeros(mug_model.q), R, np.zeros(3),
+                            direction=(1, 0.4, 0.3))
+    write_cloud(tmp_path / "tipped.ply", obs)
+    notes = {}
+    for flags in ([], ["--no-retry"]):
+        assert main(["complete", str(folder), str(tmp_path / "tipped.ply"), "--json", *flags]) == 0
+        notes[bool(flags)] = json.loads(capsys.readouterr().out)["notes"]
+    assert any("retried" in n for n in notes[False])
+    assert not any("retried" in n for n in notes[True])
+
+
 def test_paper_energy_order_runs_on_a_full_view(mug_model, rng):
     model = mug_model
     x = 0.5 * model.latent_std * rng.standard_normal(model.q)

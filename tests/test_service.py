@@ -365,10 +365,25 @@ def test_complete_rejects_bad_options(ro_svc: Service) -> None:
         {"starts": 2.5},
         {"energy": "x"},
         {"estimate_scale": 1},
+        {"retry": "no"},
         {"bogus": 1},
     ):
         with pytest.raises(InvalidInputError):
             svc.complete("blob", obs, bad)
+
+
+def test_retry_option_maps_to_the_inference_parameter() -> None:
+    from dataclasses import replace
+
+    from app.service import CompleteOptions
+    from core.inference import InferenceParams
+
+    assert CompleteOptions(retry=False).validated().as_params() == {"retry_quality": None}
+    assert CompleteOptions(retry=True).validated().as_params() == {}
+    assert CompleteOptions(starts=4).as_params() == {"starts": 4}
+    # the overrides are real InferenceParams fields (the fit worker applies them by name)
+    params = replace(InferenceParams(), **CompleteOptions(retry=False).as_params())
+    assert params.retry_quality is None
 
 
 @pytest.mark.parametrize("fmt", ["ply", "pcd", "xyz", "npy"])

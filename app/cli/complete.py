@@ -34,6 +34,11 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="also start from tilted rotations (for clouds that are not upright)",
     )
+    p.add_argument(
+        "--no-retry",
+        action="store_true",
+        help="do not redo a poor yaw-start fit with tilted starts (bounds the latency)",
+    )
     p.set_defaults(func=run)
 
 
@@ -81,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         estimate_scale=not args.no_scale,
         max_iterations=args.max_iterations,
         rotations="full" if args.full_rotations else "yaw",
+        retry_quality=None if args.no_retry else InferenceParams.retry_quality,
     )
     result = infer(model, cloud, params)
     grasps = warp_poses(
