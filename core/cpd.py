@@ -49,6 +49,7 @@ from scipy.spatial.distance import cdist
 from threadpoolctl import threadpool_limits
 
 from core.errors import InvalidInputError
+from core.sampling import farthest_point_indices
 
 Method = Literal["auto", "dense", "fast"]
 Criterion = Literal["sigma2", "likelihood", "objective"]
@@ -414,17 +415,6 @@ def _sigma2_floor(tolerance: float) -> float:
 # ----------------------------------------------------------------------------- low-rank G
 
 
-def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
-    """Indices ``(k,)`` of a deterministic farthest-point sample (starts at the first point)."""
-    idx = np.empty(k, dtype=np.intp)
-    idx[0] = 0
-    d2 = np.sum((points - points[0]) ** 2, axis=1)
-    for i in range(1, k):
-        idx[i] = int(np.argmax(d2))
-        np.minimum(d2, np.sum((points - points[idx[i]]) ** 2, axis=1), out=d2)
-    return idx
-
-
 def lowrank_kernel(points: np.ndarray, beta: float, *, max_rank: int = 400,
                    rank_tolerance: float = 1e-11, landmarks: int = 1000
                    ) -> tuple[np.ndarray, np.ndarray]:
@@ -439,7 +429,7 @@ def lowrank_kernel(points: np.ndarray, beta: float, *, max_rank: int = 400,
     if M <= landmarks:
         lam, Q = np.linalg.eigh(gaussian_kernel(points, points, beta))
     else:
-        L = _farthest_points(points, landmarks)
+        L = farthest_point_indices(points, landmarks, start=0)
         Kml = gaussian_kernel(points, points[L], beta)  # (M, m)
         e, U = np.linalg.eigh(Kml[L])
         keep = e > rank_tolerance * 1e-2 * e[-1]
@@ -683,8 +673,8 @@ def _coarse_stage(Y: np.ndarray, X: np.ndarray, trunc: _Truncator, s2: float, be
     coarse run has converged). Returns ``(TY (M, D), σ², coarse iterations)``.
     """
     M = Y.shape[0]
-    ys = _farthest_points(Y, points)
-    xs = _farthest_points(X, points)
+    ys = farthest_point_indices(Y, points, start=0)
+    xs = farthest_point_indices(X, points, start=0)
     Yc = Y[ys]
     kernel = _Kernel.lowrank(Yc, beta, **lowrank_options)
     budget = min(_TRUNCATION_FRACTION * M * X.shape[0], _SWITCH_PAIRS)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from core.errors import InvalidInputError
+from core.sampling import farthest_point_indices
 from core.transforms import axis_angle_to_matrix, matrix_to_quaternion
 
 ENERGIES = ("cpd", "paper")
@@ -347,34 +348,6 @@ def initial_sigma2(T: np.ndarray, Y: np.ndarray) -> float:
     M, N = len(T), len(Y)
     v = (N * (T * T).sum() + M * (Y * Y).sum() - 2.0 * T.sum(0) @ Y.sum(0)) / (3.0 * M * N)
     return max(float(v), SIGMA2_FLOOR)
-
-
-def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
-    """Indices ``(k,)`` of a farthest-point subset of ``points`` ``(M, 3)`` (deterministic:
-    starts from the point farthest from the centroid). Keeps thin parts such as handles.
-    ``k >= M`` orders all points (every prefix is then a farthest-point subset)."""
-    M = len(points)
-    k = min(k, M)
-    # one contiguous array per coordinate and in-place ufuncs: ~6x faster than row arithmetic
-    X, Y, Z = (np.ascontiguousarray(points[:, j], dtype=float) for j in range(3))
-    c = points.mean(0)
-    d = (X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2
-    idx = np.empty(k, dtype=int)
-    tmp, tmp2 = np.empty(M), np.empty(M)
-    d_min = np.full(M, np.inf)
-    for j in range(k):
-        i = int(d.argmax()) if j == 0 else int(d_min.argmax())
-        idx[j] = i
-        np.subtract(X, X[i], out=tmp)
-        np.multiply(tmp, tmp, out=tmp)
-        np.subtract(Y, Y[i], out=tmp2)
-        np.multiply(tmp2, tmp2, out=tmp2)
-        tmp += tmp2
-        np.subtract(Z, Z[i], out=tmp2)
-        np.multiply(tmp2, tmp2, out=tmp2)
-        tmp += tmp2
-        np.minimum(d_min, tmp, out=d_min)
-    return idx
 
 
 def start_rotations(

@@ -196,6 +196,39 @@ def _voxel_keys(
     return np.unique(idx, axis=0, return_inverse=True)[1].reshape(-1)
 
 
+def farthest_point_indices(points: np.ndarray, k: int, start: int | None = None) -> np.ndarray:
+    """Indices ``(min(k, M),)`` of a farthest-point sample of ``points`` ``(M, D)``, in the
+    order chosen (so every prefix is itself a farthest-point sample; ``k >= M`` orders all
+    points). Deterministic: starts at index ``start``, by default the point farthest from the
+    centroid. Keeps thin parts such as handles, which a random or voxel subset thins out.
+    """
+    P = np.asarray(points, dtype=float)
+    M = len(P)
+    k = min(k, M)
+    # one contiguous array per coordinate and in-place ufuncs: ~6x faster than row arithmetic
+    cols = [np.ascontiguousarray(P[:, j]) for j in range(P.shape[1])]
+    tmp, tmp2 = np.empty(M), np.empty(M)
+
+    def sq_dist_to(values: list[float]) -> np.ndarray:
+        np.subtract(cols[0], values[0], out=tmp)
+        np.multiply(tmp, tmp, out=tmp)
+        for col, v in zip(cols[1:], values[1:], strict=True):
+            np.subtract(col, v, out=tmp2)
+            np.multiply(tmp2, tmp2, out=tmp2)
+            np.add(tmp, tmp2, out=tmp)
+        return tmp
+
+    if start is None:
+        start = int(sq_dist_to(list(P.mean(axis=0))).argmax())
+    idx = np.empty(k, dtype=np.intp)
+    d_min = np.full(M, np.inf)
+    for j in range(k):
+        i = start if j == 0 else int(d_min.argmax())
+        idx[j] = i
+        np.minimum(d_min, sq_dist_to([c[i] for c in cols]), out=d_min)
+    return idx
+
+
 def _check_points(points: np.ndarray) -> np.ndarray:
     p = np.asarray(points, dtype=float)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:

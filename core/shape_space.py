@@ -160,7 +160,7 @@ class ShapeModel:
     def point_order(self) -> np.ndarray:
         """Farthest-point ordering ``(M,)`` of the mean shape ``C + B0``: every prefix is a
         farthest-point subset (what inference fits on). Computed once per model object."""
-        from core.inference import farthest_point_indices
+        from core.sampling import farthest_point_indices
 
         return farthest_point_indices(self.canonical + self.basis0, self.points)
 
@@ -451,16 +451,12 @@ def farthest_point_subset(points: np.ndarray, k: int) -> np.ndarray:
 
     Starts at the point nearest the centroid; keeps the original order of the chosen points.
     """
-    n = points.shape[0]
-    if k >= n:
+    from core.sampling import farthest_point_indices
+
+    if k >= points.shape[0]:
         return points.copy()
-    chosen = np.empty(k, dtype=np.intp)
-    chosen[0] = int(np.argmin(np.sum((points - points.mean(axis=0)) ** 2, axis=1)))
-    dist = np.sum((points - points[chosen[0]]) ** 2, axis=1)
-    for i in range(1, k):
-        chosen[i] = int(np.argmax(dist))
-        np.minimum(dist, np.sum((points - points[chosen[i]]) ** 2, axis=1), out=dist)
-    return points[np.sort(chosen)]
+    start = int(np.argmin(np.sum((points - points.mean(axis=0)) ** 2, axis=1)))
+    return points[np.sort(farthest_point_indices(points, k, start=start))]
 
 
 def reduce_cloud(points: np.ndarray, n_target: int) -> np.ndarray:

@@ -16,7 +16,6 @@ from core.inference import (
     _State,
     e_step,
     e_step_stats,
-    farthest_point_indices,
     infer,
     initial_sigma2,
     run_em,
@@ -165,17 +164,6 @@ def test_update_sigma2_closed_form(rng):
     ref = (P * ((T[:, None] - Y[None]) ** 2).sum(2)).sum() / (3 * P.sum())
     assert update_sigma2(Y, T, P, P @ Y, P.sum(1)) == pytest.approx(ref)
     assert initial_sigma2(T, Y) == pytest.approx(((T[:, None] - Y[None]) ** 2).sum() / (3 * 120))
-
-
-def test_farthest_point_subset_is_spread(rng):
-    pts = rng.normal(size=(300, 3))
-    idx = farthest_point_indices(pts, 30)
-    assert len(set(idx.tolist())) == 30
-    # every point is closer to the subset than the subset's own minimum spacing (FPS property)
-    sub = pts[idx]
-    d_all = np.sqrt(((pts[:, None] - sub[None]) ** 2).sum(2)).min(1).max()
-    d_sub = np.sqrt(((sub[:, None] - sub[None]) ** 2).sum(2) + np.eye(30) * 1e9).min()
-    assert d_all <= d_sub + 1e-12
 
 
 # ---------------------------------------------------------------------------------------------

@@ -215,3 +215,21 @@ def test_views_of_real_mug_scan():
     assert np.sum((np.linalg.norm(side[:, :2], axis=1) < 0.02) & (side[:, 2] < 0.03)) == 0
     # the handle (+x) is hidden from a camera at -x
     assert side[:, 0].max() < 0.05 < full[:, 0].max()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_farthest_point_sample_is_spread(dim):
+    pts = np.random.default_rng(3).normal(size=(300, dim))
+    idx = S.farthest_point_indices(pts, 30)
+    assert len(set(idx.tolist())) == 30
+    # every point is closer to the subset than the subset's own minimum spacing (FPS property)
+    sub = pts[idx]
+    d_all = np.sqrt(((pts[:, None] - sub[None]) ** 2).sum(2)).min(1).max()
+    d_sub = np.sqrt(((sub[:, None] - sub[None]) ** 2).sum(2) + np.eye(30) * 1e9).min()
+    assert d_all <= d_sub + 1e-12
+    # the default start is the point farthest from the centroid; an explicit one is honoured
+    assert idx[0] == np.argmax(((pts - pts.mean(0)) ** 2).sum(1))
+    assert S.farthest_point_indices(pts, 5, start=7)[0] == 7
+    # prefixes are samples themselves, and k >= M orders every point once
+    np.testing.assert_array_equal(S.farthest_point_indices(pts, 10), idx[:10])
+    assert sorted(S.farthest_point_indices(pts, 500).tolist()) == list(range(300))
