@@ -62,7 +62,6 @@ log = logging.getLogger("shapespace.service")
 MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 MESH_EXTENSIONS = ("obj", "ply", "stl", "off", "glb")
-MIN_POINTS = 10
 MAX_LATENT_ABS = 1e4  # far beyond any sensible latent; keeps deformations finite
 MAX_ALPHA_ABS = 100.0
 MAX_COORD_ABS = 1e6  # metres; rejects absurd inputs before they overflow
@@ -238,10 +237,15 @@ def _numbers(value: Any, where: str) -> np.ndarray:
 
 
 def validate_points(points: Any, where: str = "points") -> np.ndarray:
-    """``(N, 3)`` finite float64 with ``N >= MIN_POINTS`` from a list of triples or an array."""
-    if isinstance(points, np.ndarray):
-        arr = np.asarray(points, dtype=float)
-    else:
+    """``(N, 3)`` finite float64 (at least 10 points) from a list of triples or an array.
+
+    Checked here, before a fit worker is taken: the fit's own checks
+    (``core.inference.validate_observation``: shape, size, finite, extent) plus JSON's list
+    form and a bound on the coordinates.
+    """
+    from core.inference import validate_observation
+
+    if not isinstance(points, np.ndarray):
         if not isinstance(points, (list, tuple)) or not all(
             isinstance(p, (list, tuple))
             and len(p) == 3
@@ -249,17 +253,12 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
             for p in points
         ):
             raise InvalidInputError(f"{where}: expected a list of [x, y, z] number triples")
-        arr = np.asarray(points, dtype=float).reshape(-1, 3)
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InvalidInputError(f"{where}: expected shape (N, 3), got {arr.shape}")
-    if len(arr) < MIN_POINTS:
-        raise InvalidInputError(f"{where}: need at least {MIN_POINTS} points, got {len(arr)}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{where}: coordinates must be finite (no NaN or inf)")
+    try:
+        arr = validate_observation(points)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{where}: {exc}") from None
     if np.abs(arr).max() > MAX_COORD_ABS:
         raise InvalidInputError(f"{where}: coordinates beyond {MAX_COORD_ABS:g} m")
-    if np.ptp(arr, axis=0).max() <= 1e-9:
-        raise InvalidInputError(f"{where}: all points coincide")
     return arr
 
 
