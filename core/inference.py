@@ -938,7 +938,7 @@ def _quality_beyond_noise(model, Y: np.ndarray, res: InferenceResult,
     """``fit_quality`` at a distance of at least 3 × the cloud's own noise: a correct fit of a
     very noisy cloud leaves many points beyond the usual few millimetres, a wrong pose leaves
     them beyond any noise level."""
-    if res.fit_quality >= (params.retry_quality or 0.0):
+    if res.fit_quality >= params.retry_quality:
         return res.fit_quality
     tau = params.quality_distance if params.quality_distance is not None else 0.1 * model.scale
     # neighbourhoods of ~2 % of the cloud: local on sparse clouds too (where 40 neighbours
@@ -959,8 +959,6 @@ def _nested_subsets(
     farthest-point subset ``(<= coarse,)`` of ``points`` ``(K, 3)``. ``order``: a precomputed
     full farthest-point ordering of ``points`` (the model's), whose prefixes are used."""
     K = len(points)
-    if order is not None and len(order) != K:
-        order = None
     if fine is None or fine >= K:
         coarse_idx = order[: min(coarse, K)] if order is not None else farthest_point_indices(
             points, min(coarse, K))

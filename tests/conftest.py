@@ -23,3 +23,14 @@ def shared_path(*parts: str) -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def trained_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A models folder holding the tiny ``blob`` model, trained once per session. Read only:
+    tests that write (grasps, new models) work on a copy."""
+    from tests._service_models import train_blob
+
+    root = tmp_path_factory.mktemp("blob-models")
+    train_blob(root)
+    return root

@@ -25,7 +25,7 @@ from fastapi.testclient import TestClient
 
 from app.api import create_app
 from core.io import cloud_to_bytes, parse_cloud
-from tests._service_models import blob_meshes, mesh_bytes, rotation_z, train_blob
+from tests._service_models import blob_meshes, mesh_bytes, rotation_z
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE = {
@@ -35,13 +35,6 @@ POSE = {
     "params": {"opening": 0.08},
 }
 GRASPS = [{"name": "side", "poses": [POSE]}]
-
-
-@pytest.fixture(scope="module")
-def trained_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("api-models")
-    train_blob(root)
-    return root
 
 
 @pytest.fixture

@@ -17,13 +17,12 @@ from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from app.api import create_app
-from tests._service_models import train_blob
 
 
 @pytest.fixture(scope="module")
-def fuzz_app(tmp_path_factory: pytest.TempPathFactory):
-    root = tmp_path_factory.mktemp("fuzz-models")
-    train_blob(root)
+def fuzz_app(tmp_path_factory: pytest.TempPathFactory, trained_dir):
+    root = tmp_path_factory.mktemp("fuzz-models")  # a copy: the fuzzer writes grasps
+    shutil.copytree(trained_dir / "blob", root / "blob")
     shutil.copytree(root / "blob", root / "blob-b")  # a second model, for listing
     app = create_app(root, fit_timeout_s=20, queue_timeout_s=20, max_body_bytes=2 * 1024 * 1024)
     with TestClient(app):  # runs the lifespan (and stops the fit workers after the module)

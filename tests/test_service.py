@@ -25,7 +25,7 @@ from app.service import (
 )
 from core.errors import ConflictError, InvalidInputError, NotFoundError, UnsupportedFormatError
 from core.transforms import matrix_to_quaternion, quaternion_to_matrix
-from tests._service_models import blob_meshes, mesh_bytes, rotation_z, train_blob
+from tests._service_models import blob_meshes, mesh_bytes, rotation_z
 
 GRASPS = [
     {
@@ -41,13 +41,6 @@ GRASPS = [
         ],
     }
 ]
-
-
-@pytest.fixture(scope="session")
-def trained_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("service-models")
-    train_blob(root)
-    return root
 
 
 @pytest.fixture
