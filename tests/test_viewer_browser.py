@@ -503,12 +503,17 @@ def _project(session, point: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.array([width / 2 * (1 + x / (z * t * aspect)), height / 2 * (1 - y / (z * t))])
 
 
-def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
-    page, session, _ = browser_page
-    api, _, _ = app_server
+def open_annotate(page, session) -> None:
+    """The Annotate tab, with the saved grasps freshly loaded (no edits left from a test)."""
     tab(page, "Annotate")
     button(page, "Reload grasps").click()
     wait_for(lambda: not session.grasps_dirty, 5, "reload")
+
+
+def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
+    page, session, _ = browser_page
+    api, _, _ = app_server
+    open_annotate(page, session)
     version0 = api.get(f"/models/{MODEL}/grasps").json()["version"]
     # the Reset frame: the model frame, so the gizmo sits at the canonical pose
     tab(page, "Explore")
@@ -598,9 +603,7 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
 def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     page, session, _ = browser_page
     api, _, _ = app_server
-    tab(page, "Annotate")
-    button(page, "Reload grasps").click()
-    wait_for(lambda: not session.grasps_dirty, 5, "reload")
+    open_annotate(page, session)
     n_grasps = len(session.grasps_json)
     button(page, "Add grasp").click()
     wait_for(lambda: len(session.grasps_json) == n_grasps + 1, 5, "the new grasp")
@@ -656,9 +659,7 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
 def test_pose_edited_numerically_and_conflict_reported(browser_page, app_server):
     page, session, _ = browser_page
     api, _, _ = app_server
-    tab(page, "Annotate")
-    button(page, "Reload grasps").click()
-    wait_for(lambda: not session.grasps_dirty, 5, "reload")
+    open_annotate(page, session)
     current = api.get(f"/models/{MODEL}/grasps").json()
     # edit the opening in the page (not saved yet)
     box = number_box(page, "Opening (m)")
