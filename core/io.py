@@ -174,22 +174,23 @@ def _finish(points: np.ndarray, where: str, notes: list[str], drop_nonfinite: bo
 # PLY
 
 
-def _read_header(data: bytes, end_marker: bytes, where: str, limit: int = 1 << 16):
-    """Split ``data`` after the header line ``end_marker``; returns (header lines, body)."""
-    m = re.search(rb"^" + re.escape(end_marker) + rb"[ \t]*\r?\n", data[:limit], re.MULTILINE)
+def _read_header(data: bytes, end_line: bytes, where: str, what: str, limit: int = 1 << 16):
+    """Split ``data`` after the header's last line, the regex ``end_line`` (PLY's
+    ``end_header``, PCD's ``DATA <mode>``); returns (header lines, that line's match, body)."""
+    m = re.search(rb"^" + end_line + rb"[ \t]*\r?\n", data[:limit], re.MULTILINE)
     if m is None:
-        raise InvalidInputError(f"{where}: header has no '{end_marker.decode()}' line")
+        raise InvalidInputError(f"{where}: header has no {what} line")
     try:
         text = data[: m.start()].decode("ascii")
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{where}: the header is not ASCII text") from exc
-    return text.splitlines(), data[m.end():]
+    return text.splitlines(), m, data[m.end():]
 
 
 def _parse_ply(data: bytes, where: str) -> np.ndarray:
     if not re.match(rb"ply\r?\n", data):
         raise InvalidInputError(f"{where}: not a PLY file (no 'ply' magic)")
-    lines, body = _read_header(data, b"end_header", where)
+    lines, _, body = _read_header(data, rb"end_header", where, "'end_header'")
     encoding = None
     elements: list[list] = []  # [name, count, [(prop name, dtype or None if list)]]
     for raw in lines[1:]:
@@ -387,17 +388,10 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("
 
 
 def _parse_pcd(data: bytes, where: str) -> np.ndarray:
-    m = re.search(rb"^DATA[ \t]+(\S+)[ \t]*\r?\n", data[: 1 << 16], re.MULTILINE)
-    if m is None:
-        raise InvalidInputError(f"{where}: PCD header has no DATA line")
-    try:
-        header_text = data[: m.start()].decode("ascii")
-    except UnicodeDecodeError as exc:
-        raise InvalidInputError(f"{where}: the PCD header is not ASCII text") from exc
+    lines, m, body = _read_header(data, rb"DATA[ \t]+(\S+)", where, "DATA")
     mode = m.group(1).decode("ascii", "replace").lower()
-    body = data[m.end():]
     h: dict[str, list[str]] = {}
-    for raw in header_text.splitlines():
+    for raw in lines:
         tok = raw.split()
         if not tok or tok[0].startswith("#"):
             continue
