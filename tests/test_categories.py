@@ -78,6 +78,28 @@ def test_cli_generate(tmp_path, capsys):
     assert cli_main(["generate", "mug", "--count", "0", "--out", str(tmp_path)]) == 2
 
 
+def test_cli_generate_views_are_partial_views_of_the_mesh(tmp_path, capsys):
+    from core.io import load_mesh, read_cloud
+
+    out = tmp_path / "set"
+    assert cli_main(["generate", "mug", "--count", "1", "--seed", "3", "--start", "1",
+                     "--views", "2", "--noise", "0", "--out", str(out), "--quiet"]) == 0
+    assert "wrote 2 partial views" in capsys.readouterr().out
+    views = sorted((out / "views").iterdir())
+    assert [p.name for p in views] == ["mug_001_view0.ply", "mug_001_view1.ply"]
+    mesh = load_mesh(out / "mug_001.ply")
+    clouds = [read_cloud(p) for p in views]
+    for cloud in clouds:
+        # noiseless: every point is on the mesh surface; a single view: only part of it
+        _, dist, _ = mesh.nearest.on_surface(cloud[::10])
+        assert dist.max() < 1e-6 and len(cloud) > 100
+        assert np.ptp(cloud, axis=0).min() < np.ptp(mesh.vertices, axis=0).max()
+    assert not np.allclose(clouds[0].mean(0), clouds[1].mean(0), atol=1e-3)  # different sides
+    # the views stay out of the instance folder that train/evaluate read
+    assert sorted(p.name for p in out.iterdir() if p.is_file())[0] == "mug_001.grasps.json"
+    assert cli_main(["generate", "mug", "--views", "-1", "--out", str(out)]) == 2
+
+
 def test_bad_requests():
     with pytest.raises(NotFoundError):
         C.generate("teapot", 1, 0, "/tmp/never")
