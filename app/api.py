@@ -193,6 +193,10 @@ class CompleteJSON(_Strict):
     energy: Literal["cpd", "paper"] | None = None
     rotations: Literal["yaw", "full"] | None = None
     retry: bool | None = None
+    occlusion: bool | None = None
+    viewpoint: Vec3 | None = Field(
+        None, description="sensor position in the cloud's frame, metres ([0, 0, 0] for camera "
+        "coordinates); default: estimated from the fit")
 
 
 class CompleteOut(BaseModel):
@@ -632,6 +636,18 @@ def create_app(
             Query(description="with yaw starts, redo a fit that explains < 80 % of the points "
                   "with tilted starts (default true)"),
         ] = None,
+        occlusion: Annotated[
+            bool | None,
+            Query(description="on a partial view, leave the shape's points hidden behind the "
+                  "observed surface out of the refinement (default true)"),
+        ] = None,
+        viewpoint: Annotated[
+            list[float] | None,
+            Query(min_length=3, max_length=3,
+                  description="sensor position in the cloud's frame, metres, as three values "
+                  "(?viewpoint=0&viewpoint=0&viewpoint=0 for camera coordinates); default: "
+                  "estimated from the fit"),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
             "estimate_scale": estimate_scale,
@@ -640,6 +656,8 @@ def create_app(
             "energy": energy,
             "rotations": rotations,
             "retry": retry,
+            "occlusion": occlusion,
+            "viewpoint": viewpoint,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -648,7 +666,7 @@ def create_app(
             # parsing and validating megabytes of JSON must not block the event loop
             body = await anyio.to_thread.run_sync(_complete_json, raw)
             for k in ("estimate_scale", "starts", "max_iterations", "energy", "rotations",
-                      "retry"):
+                      "retry", "occlusion", "viewpoint"):
                 if getattr(body, k) is not None:
                     options[k] = getattr(body, k)
             result = await run_fit(svc.complete, name, body.points, options)

@@ -98,7 +98,10 @@ class CompleteOptions:
     ``"yaw"`` (starts about the up axis: the object stands upright) or ``"full"`` (starts over
     all of SO(3), for clouds in any orientation; about 6x slower); ``retry``: with yaw starts,
     redo a poor fit with tilted starts (default true; false bounds the latency of objects
-    known to stand upright).
+    known to stand upright); ``occlusion``: on a partial view, leave the shape's points hidden
+    behind the observed surface out of the refinement (default true); ``viewpoint``: the
+    sensor's position in the cloud's frame, metres (``[0, 0, 0]`` for camera coordinates;
+    default: estimated from the fit).
     """
 
     estimate_scale: bool | None = None
@@ -107,9 +110,20 @@ class CompleteOptions:
     energy: str | None = None
     rotations: str | None = None
     retry: bool | None = None
+    occlusion: bool | None = None
+    viewpoint: tuple[float, float, float] | None = None
 
     def validated(self) -> CompleteOptions:
-        for key in ("estimate_scale", "retry"):
+        if self.viewpoint is not None:
+            try:
+                vp = np.asarray(self.viewpoint, dtype=float)
+            except (TypeError, ValueError):
+                vp = np.zeros(0)
+            if vp.shape != (3,) or not np.isfinite(vp).all() or np.abs(vp).max() > MAX_COORD_ABS:
+                raise InvalidInputError(
+                    f"viewpoint must be 3 finite numbers (metres, |x| <= {MAX_COORD_ABS:g})")
+            object.__setattr__(self, "viewpoint", tuple(float(v) for v in vp))
+        for key in ("estimate_scale", "retry", "occlusion"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):
                 raise InvalidInputError(f"{key} must be true or false")

@@ -80,6 +80,8 @@ VARIANTS = {
     "starts15it": {"start_iterations": 15},
     "finalists1": {"finalists": 1},
     "no-retry": {"retry_quality": None},
+    # the refinement keeps the canonical points hidden behind the observed surface (before)
+    "no-occlusion": {"occlusion": False},
     "finalists3": {"finalists": 3},
     # no coarse-level refinement: the finalists go straight to the fine subsets, with the
     # tighter tolerance that needed (the schedule before; it had one finalist, 15 start its.)

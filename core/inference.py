@@ -66,6 +66,15 @@ class InferenceParams:
     that is larger, see :func:`noise_estimate`) is retried with ``rotations="full"`` (the
     object may be tilted); the tilted fit is kept only if its energy is lower by more than
     ``retry_margin`` per point, with a note (``None``: never retry).
+    ``occlusion``: on a partial view (the coarse fit brings fewer than ``occlusion_coverage``
+    of the canonical points near the observation), the refinement leaves out the canonical
+    points hidden behind the observed surface (:func:`core.sampling.unoccluded_indices`,
+    ``occlusion_margin`` × the model's RMS radius deep): otherwise the observed front
+    surface pulls on the shape's back (a mug's inner wall, the far side at the silhouette)
+    and the whole shape drifts a few millimetres towards the camera. ``viewpoint``: where the
+    sensor was, metres, in the cloud's frame (``(0, 0, 0)`` for a cloud in camera
+    coordinates); ``None``: estimated from the coarse fit (the direction from the model's
+    centre to its observed part, from far away).
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -99,6 +108,10 @@ class InferenceParams:
     ambiguity_gap: float = 0.15
     retry_quality: float | None = 0.8
     retry_margin: float = 0.2
+    occlusion: bool = True
+    occlusion_margin: float = 0.08
+    occlusion_coverage: float = 0.7
+    viewpoint: tuple[float, float, float] | None = None
     seed: int = 0
 
 
@@ -712,6 +725,12 @@ def validate_params(params: InferenceParams) -> None:
         raise InvalidInputError("sigma_floor, rotation_prior and tolerance must be >= 0")
     if params.start_sigma is not None and not params.start_sigma > 0:
         raise InvalidInputError("start_sigma must be positive (or None)")
+    if not (0 < params.occlusion_margin < math.inf and 0 < params.occlusion_coverage <= 1):
+        raise InvalidInputError("occlusion_margin must be > 0 and occlusion_coverage in (0, 1]")
+    if params.viewpoint is not None:
+        vp = np.asarray(params.viewpoint, dtype=float)
+        if vp.shape != (3,) or not np.isfinite(vp).all():
+            raise InvalidInputError("viewpoint must be 3 finite numbers (metres) or None")
     up = np.asarray(params.up, dtype=float)
     if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
         raise InvalidInputError("up must be a finite non-zero 3-vector")
@@ -881,11 +900,16 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
             f"well (energy gap {energy_gap:.3g} per point < {params.ambiguity_gap:g}); the "
             "view may hide what fixes the orientation (e.g. a mug's handle): look again "
             "from another side")
-    base_f, basis_f = base_full[fit_idx], basis_full[:, fit_idx]
     refined = []
     for _, label, st in converged:
-        st = run_em(Y_ref, base_f, basis_f, st, params, prior_precision, params.max_iterations,
-                    params.tolerance, **em)
+        sub = fit_idx
+        if params.occlusion:
+            sub, note = _unoccluded_subset(base_full, basis_full, fit_idx, st, Y_ref, params,
+                                           y_c, mscale)
+            if note:
+                notes.append(note)
+        st = run_em(Y_ref, base_full[sub], basis_full[:, sub], st, params, prior_precision,
+                    params.max_iterations, params.tolerance, **em)
         refined.append((st.energy, label, st))
     _, best_label, best = min(refined, key=lambda v: v[0])
     if len(refined) > 1:
@@ -916,6 +940,46 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         energy_gap=None if energy_gap is None else float(energy_gap),
         ambiguous=bool(ambiguous),
     )
+
+
+def _unoccluded_subset(
+    base: np.ndarray, basis: np.ndarray, fit_idx: np.ndarray, st: _State, Y: np.ndarray,
+    params: InferenceParams, y_c: np.ndarray, mscale: float,
+) -> tuple[np.ndarray, str]:
+    """``fit_idx`` less the canonical points that the state ``st`` puts behind the observed
+    surface ``Y`` (normalised frame), and a note; ``fit_idx`` unchanged (no note) on a view
+    that covers most of the shape. See ``InferenceParams.occlusion``."""
+    from scipy.spatial import cKDTree
+
+    from core.sampling import unoccluded_indices
+
+    D = base + np.tensordot(st.x, basis, axes=1) if len(st.x) else base
+    T = st.s * D @ st.R.T + st.t  # (M, 3) the whole shape, normalised observation frame
+    near = cKDTree(Y).query(T)[0] < 2.0 * math.sqrt(st.sigma2)
+    coverage = float(near.mean())
+    if coverage >= params.occlusion_coverage or not near.any():
+        return fit_idx, ""
+    if params.viewpoint is not None:
+        eye = (np.asarray(params.viewpoint, dtype=float) - y_c) / mscale
+        how = "given viewpoint"
+    else:
+        # the observed part of a shape lies towards the sensor; 20 RMS radii away (a mug:
+        # ~1 m) the lines of sight are nearly parallel, so the distance hardly matters
+        toward = T[near].mean(0) - T.mean(0)
+        norm = float(np.linalg.norm(toward))
+        if norm < 1e-9:
+            return fit_idx, ""
+        eye = T.mean(0) + 20.0 * toward / norm
+        how = "estimated view direction"
+    try:
+        keep = unoccluded_indices(T[fit_idx], Y, eye, params.occlusion_margin)
+    except InvalidInputError:  # a viewpoint inside the shape: no occlusion reasoning
+        return fit_idx, ""
+    if len(keep) < MIN_POINTS:
+        return fit_idx, ""
+    return fit_idx[keep], (
+        f"partial view ({coverage:.0%} of the shape near the points): refined on the "
+        f"{len(keep)} of {len(fit_idx)} canonical points not hidden behind it ({how})")
 
 
 def noise_estimate(points: np.ndarray, k: int = 40) -> float:

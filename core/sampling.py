@@ -328,3 +328,35 @@ def misalign(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray) 
     p = np.asarray(points, dtype=float)
     c = p.mean(axis=0)
     return (p - c) @ np.asarray(rotation, dtype=float).T + c + np.asarray(translation, float)
+
+
+def unoccluded_indices(
+    points: np.ndarray, observed: np.ndarray, eye: np.ndarray, margin: float, k: int = 4
+) -> np.ndarray:
+    """Indices of the ``points`` ``(M, 3)`` not hidden behind the ``observed`` surface
+    ``(N, 3)`` as seen from ``eye`` ``(3,)``.
+
+    A point is hidden when its line of sight from ``eye`` passes through the observation
+    (within 3 × the observation's median angular spacing of an observed point) and it lies
+    more than ``margin`` further from ``eye`` than the median range of the ``k`` observed points
+    nearest to that line of sight. Points off the observed silhouette are kept. The depth
+    image is the observation itself, so no mesh is needed: what it removes is the back of
+    a shape whose front was seen (a mug's inner wall behind its outer wall, the far side at
+    the silhouette).
+    """
+    from scipy.spatial import cKDTree
+
+    rel_p = np.asarray(points, dtype=float) - np.asarray(eye, dtype=float)
+    rel_o = np.asarray(observed, dtype=float) - np.asarray(eye, dtype=float)
+    range_p = np.linalg.norm(rel_p, axis=1)
+    range_o = np.linalg.norm(rel_o, axis=1)
+    if len(rel_o) < 2 or range_p.min() < 1e-12 or range_o.min() < 1e-12:
+        raise InvalidInputError("the eye must lie off the points, with >= 2 observed points")
+    tree = cKDTree(rel_o / range_o[:, None])  # observed lines of sight (unit vectors)
+    spacing = float(np.median(tree.query(tree.data, k=2)[0][:, 1]))
+    k = min(k, len(rel_o))
+    dist, idx = tree.query(rel_p / range_p[:, None], k=k)
+    dist, idx = dist.reshape(len(rel_p), k), idx.reshape(len(rel_p), k)
+    covered = dist[:, 0] < 3.0 * spacing
+    hidden = covered & (range_p > np.median(range_o[idx], axis=1) + margin)
+    return np.flatnonzero(~hidden)

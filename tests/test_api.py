@@ -671,6 +671,44 @@ def test_complete_a_generated_mug_view_with_the_shipped_model(tmp_path: Path) ->
 
     d, _ = cKDTree(np.asarray(out["points"])).query(obs)
     assert np.median(d) < 0.005
+    # a partial view: the refinement left out the points hidden behind it
+    assert any("not hidden behind it" in n for n in out["notes"])
+
+
+def test_complete_takes_the_viewpoint_as_json_field_or_query(tmp_path: Path) -> None:
+    if not (ROOT / "models" / "mug" / "model.json").is_file():
+        pytest.skip("models/mug not built")
+    from core.categories import CATEGORIES, instance_params
+    from core.sampling import partial_view
+
+    shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 3, 4242))
+    d = np.array([0.94, -0.27, 0.22])
+    eye = mesh.centroid + 0.4 * d / np.linalg.norm(d)
+    obs = partial_view(mesh, d, distance=0.4) - eye  # camera coordinates: the eye at 0
+    with TestClient(create_app(tmp_path)) as c:
+        a = c.post("/models/mug/complete",
+                   json={"points": obs.tolist(), "viewpoint": [0.0, 0.0, 0.0]})
+        b = c.post("/models/mug/complete?viewpoint=0&viewpoint=0&viewpoint=0",
+                   files={"file": ("view.ply", cloud_to_bytes(obs))})
+        off = c.post("/models/mug/complete?occlusion=false",
+                     files={"file": ("view.ply", cloud_to_bytes(obs))})
+        bad = [
+            c.post("/models/mug/complete", json={"points": obs.tolist(), "viewpoint": [0, 0]}),
+            c.post("/models/mug/complete",
+                   json={"points": obs.tolist(), "viewpoint": [0, 0, "x"]}),
+            c.post("/models/mug/complete?viewpoint=0&viewpoint=1",
+                   files={"file": ("view.ply", cloud_to_bytes(obs))}),
+            c.post("/models/mug/complete",
+                   json={"points": obs.tolist(), "viewpoint": [0, 0, 1e300]}),
+        ]
+    for r in (a, b, off):
+        assert r.status_code == 200, r.text
+    for r in (a, b):
+        assert any("(given viewpoint)" in n for n in r.json()["notes"])
+    np.testing.assert_allclose(a.json()["points"], b.json()["points"], atol=1e-9)
+    assert not any("hidden" in n for n in off.json()["notes"])
+    assert [r.status_code for r in bad] == [422, 422, 422, 422], [r.text for r in bad]
 
 
 def test_docs_are_served_from_local_assets_when_installed(ro_client: TestClient) -> None:

@@ -498,3 +498,64 @@ def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
     assert res.energy_gap is not None
     assert res.ambiguous is (not handle_side)
     assert any(n.startswith("pose ambiguous") for n in res.notes) is (not handle_side)
+
+
+def _shipped_mug():
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
+    if not (folder / "model.json").exists():
+        pytest.skip("shipped mug model not built yet")
+    return ss.load_model(folder)
+
+
+def test_occlusion_removes_the_drift_towards_the_camera():
+    """A partial view pulls on the shape's hidden back (inner wall, far side at the silhouette)
+    unless those points are left out: the fitted shape then sits millimetres too close to the
+    camera. Truth: the mesh the views were ray-cast from (held-out mugs, seed 1000)."""
+    from core.categories import CATEGORIES, instance_params
+    from core.sampling import full_view, partial_view
+
+    model = _shipped_mug()
+    drift = {True: [], False: []}
+    for i, d in [(1, (0.36, 0.93, -0.12)), (2, (0.94, -0.27, 0.22)), (3, (-0.48, 0.79, 0.38))]:
+        mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", i, 1000))
+        d = np.asarray(d) / np.linalg.norm(d)
+        view = partial_view(mesh, d)
+        centre = full_view(mesh, n_points=1000).mean(0)
+        for occlusion in (True, False):
+            res = infer(model, view, InferenceParams(occlusion=occlusion))
+            drift[occlusion].append(float((res.completed.mean(0) - centre) @ d))
+            noted = any("not hidden behind it" in n for n in res.notes)
+            assert noted is occlusion
+    # the bias is real (4.5-8.6 mm towards the camera on these noiseless views) and the
+    # occlusion step removes most of it, on every view (measured 2.2-2.7 mm left)
+    assert np.mean(drift[False]) > 0.004
+    assert all(a < b - 0.0015 for a, b in zip(drift[True], drift[False], strict=True))
+    assert np.mean(drift[False]) - np.mean(drift[True]) > 0.002
+
+
+def test_occlusion_uses_a_given_viewpoint_and_skips_full_views():
+    from core.categories import CATEGORIES, instance_params
+    from core.sampling import full_view, partial_view
+
+    model = _shipped_mug()
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))
+    d = np.array([0.94, -0.27, 0.22])
+    eye = mesh.centroid + 0.4 * d / np.linalg.norm(d)
+    view = partial_view(mesh, d, distance=0.4)
+    res = infer(model, view, InferenceParams(viewpoint=tuple(eye)))
+    assert any("(given viewpoint)" in n for n in res.notes)
+    # the same view in camera coordinates (eye at the origin) gives the same fit
+    shifted = infer(model, view - eye, InferenceParams(viewpoint=(0.0, 0.0, 0.0)))
+    np.testing.assert_allclose(shifted.completed + eye, res.completed, atol=1e-6)
+    # a full view covers the shape: nothing is left out, the fit is the one without occlusion
+    full = full_view(mesh, n_points=1500)
+    a, b = infer(model, full), infer(model, full, InferenceParams(occlusion=False))
+    assert not any("hidden" in n for n in a.notes)
+    np.testing.assert_array_equal(a.completed, b.completed)
+    for bad in ((0.0, 1.0), (0.0, math.nan, 1.0)):
+        with pytest.raises(InvalidInputError, match="viewpoint"):
+            infer(model, view, InferenceParams(viewpoint=bad))
+    with pytest.raises(InvalidInputError, match="occlusion_margin"):
+        infer(model, view, InferenceParams(occlusion_margin=0.0))

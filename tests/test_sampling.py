@@ -233,3 +233,30 @@ def test_farthest_point_sample_is_spread(dim):
     # prefixes are samples themselves, and k >= M orders every point once
     np.testing.assert_array_equal(S.farthest_point_indices(pts, 10), idx[:10])
     assert sorted(S.farthest_point_indices(pts, 500).tolist()) == list(range(300))
+
+
+def test_unoccluded_indices_drops_what_lies_behind_the_observed_surface():
+    """Seen from +z, a plate observed at z = 0 hides a plate 10 mm behind it; the part of the
+    back plate outside the observed silhouette, and the front plate itself, stay."""
+    g = np.linspace(-0.05, 0.05, 21)
+    xx, yy = np.meshgrid(g, g)
+    front = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    observed = front + [0.0025, 0.0025, 0.0]  # other samples of the same surface
+    behind = front + [0.0, 0.0, -0.010]
+    beside = behind + [0.2, 0.0, 0.0]  # behind in depth, but off the observed silhouette
+    points = np.vstack([front, behind, beside])
+    keep = S.unoccluded_indices(points, observed, eye=np.array([0.0, 0.0, 1.0]), margin=0.004)
+    n = len(front)
+    kept = np.zeros(len(points), bool)
+    kept[keep] = True
+    assert kept[:n].all()  # the observed surface itself
+    assert not kept[n:2 * n].any()  # 10 mm behind it (> the 4 mm margin)
+    assert kept[2 * n:].all()
+    # within the margin nothing is hidden
+    shallow = front + [0.0, 0.0, -0.003]
+    assert len(S.unoccluded_indices(shallow, observed, np.array([0.0, 0.0, 1.0]), 0.004)) == n
+    # seen from behind, the roles swap: the front plate is hidden behind the back one
+    keep_back = S.unoccluded_indices(front, behind, np.array([0.0, 0.0, -1.0]), 0.004)
+    assert len(keep_back) == 0
+    with pytest.raises(InvalidInputError):
+        S.unoccluded_indices(front, observed, eye=front[0], margin=0.004)

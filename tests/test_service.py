@@ -359,6 +359,10 @@ def test_complete_rejects_bad_options(ro_svc: Service) -> None:
         {"energy": "x"},
         {"estimate_scale": 1},
         {"retry": "no"},
+        {"occlusion": "yes"},
+        {"viewpoint": [0.0, 0.0]},
+        {"viewpoint": [0.0, float("nan"), 0.0]},
+        {"viewpoint": "origin"},
         {"bogus": 1},
     ):
         with pytest.raises(InvalidInputError):
@@ -377,6 +381,9 @@ def test_retry_option_maps_to_the_inference_parameter() -> None:
     # the overrides are real InferenceParams fields (the fit worker applies them by name)
     params = replace(InferenceParams(), **CompleteOptions(retry=False).as_params())
     assert params.retry_quality is None
+    opts = CompleteOptions(occlusion=False, viewpoint=[1, 2, 3]).validated()
+    params = replace(InferenceParams(), **opts.as_params())
+    assert params.occlusion is False and params.viewpoint == (1.0, 2.0, 3.0)
 
 
 @pytest.mark.parametrize("fmt", ["ply", "pcd", "xyz", "npy"])

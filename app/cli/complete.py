@@ -39,6 +39,20 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="do not redo a poor yaw-start fit with tilted starts (bounds the latency)",
     )
+    p.add_argument(
+        "--viewpoint",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="sensor position in the cloud's frame, metres (0 0 0 for a cloud in camera "
+        "coordinates); default: estimated from the fit",
+    )
+    p.add_argument(
+        "--no-occlusion",
+        action="store_true",
+        help="on a partial view, keep the shape's points hidden behind the observed surface "
+        "in the refinement",
+    )
     p.set_defaults(func=run)
 
 
@@ -87,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
         max_iterations=args.max_iterations,
         rotations="full" if args.full_rotations else "yaw",
         retry_quality=None if args.no_retry else InferenceParams.retry_quality,
+        occlusion=not args.no_occlusion,
+        viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
     result = infer(model, cloud, params)
     grasps = warp_poses(
