@@ -962,6 +962,11 @@ def _unoccluded_subset(
     if params.viewpoint is not None:
         eye = (np.asarray(params.viewpoint, dtype=float) - y_c) / mscale
         how = "given viewpoint"
+        reach = float(np.sqrt(((T - T.mean(0)) ** 2).sum(1).max()))
+        if np.linalg.norm(eye - T.mean(0)) < reach:  # a sensor inside the object: wrong frame?
+            return fit_idx, (
+                "viewpoint ignored: it lies within the fitted shape's extent (is it in the "
+                "cloud's frame?)")
     else:
         # the observed part of a shape lies towards the sensor; 20 RMS radii away (a mug:
         # ~1 m) the lines of sight are nearly parallel, so the distance hardly matters
@@ -973,7 +978,7 @@ def _unoccluded_subset(
         how = "estimated view direction"
     try:
         keep = unoccluded_indices(T[fit_idx], Y, eye, params.occlusion_margin)
-    except InvalidInputError:  # a viewpoint inside the shape: no occlusion reasoning
+    except InvalidInputError:  # the eye on a point (estimated eyes never are)
         return fit_idx, ""
     if len(keep) < MIN_POINTS:
         return fit_idx, ""

@@ -554,6 +554,9 @@ def test_occlusion_uses_a_given_viewpoint_and_skips_full_views():
     a, b = infer(model, full), infer(model, full, InferenceParams(occlusion=False))
     assert not any("hidden" in n for n in a.notes)
     np.testing.assert_array_equal(a.completed, b.completed)
+    # a viewpoint inside the object (a cloud in another frame than the viewpoint's) is ignored
+    inside = infer(model, view, InferenceParams(viewpoint=tuple(mesh.centroid)))
+    assert any(n.startswith("viewpoint ignored") for n in inside.notes)
     for bad in ((0.0, 1.0), (0.0, math.nan, 1.0)):
         with pytest.raises(InvalidInputError, match="viewpoint"):
             infer(model, view, InferenceParams(viewpoint=bad))
