@@ -904,17 +904,25 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
     for _, label, st in converged:
         sub = fit_idx
         if params.occlusion:
-            sub, note = _unoccluded_subset(base_full, basis_full, fit_idx, st, Y_ref, params,
-                                           y_c, mscale)
+            order = getattr(model, "point_order", None)
+            if order is None:
+                order = farthest_point_indices(base_full, len(base_full))
+            visible, note = _unoccluded_subset(base_full, basis_full, order, st, Y_ref, params,
+                                               y_c, mscale)
+            if visible is not None:
+                # the fine level's point budget goes to the side that was seen: the first
+                # visible points of the farthest-point order (not the visible part of the
+                # usual subset, which would leave ~half of them)
+                sub = visible[: params.model_points] if params.model_points else visible
             if note:
                 notes.append(note)
         st = run_em(Y_ref, base_full[sub], basis_full[:, sub], st, params, prior_precision,
                     params.max_iterations, params.tolerance, **em)
-        refined.append((st.energy, label, st))
-    _, best_label, best = min(refined, key=lambda v: v[0])
+        refined.append((st.energy, label, st, len(sub)))
+    _, best_label, best, n_model = min(refined, key=lambda v: v[0])
     if len(refined) > 1:
         notes.append(f"refined {len(refined)} starts: " + ", ".join(
-            f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _ in refined))
+            f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _, _ in refined))
 
     # back to metres: obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
     R, s = best.R, best.s
@@ -929,7 +937,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         rotation=matrix_to_quaternion(R),
         translation=translation,
         scale=float(s),
-        energy=best.energy / (n_fit if params.energy == "cpd" else len(fit_idx)),
+        energy=best.energy / (n_fit if params.energy == "cpd" else n_model),
         sigma2=float(best.sigma2 * mscale**2),
         fit_quality=fit_quality,
         iterations=int(best.iterations),
@@ -943,12 +951,13 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
 
 
 def _unoccluded_subset(
-    base: np.ndarray, basis: np.ndarray, fit_idx: np.ndarray, st: _State, Y: np.ndarray,
+    base: np.ndarray, basis: np.ndarray, candidates: np.ndarray, st: _State, Y: np.ndarray,
     params: InferenceParams, y_c: np.ndarray, mscale: float,
-) -> tuple[np.ndarray, str]:
-    """``fit_idx`` less the canonical points that the state ``st`` puts behind the observed
-    surface ``Y`` (normalised frame), and a note; ``fit_idx`` unchanged (no note) on a view
-    that covers most of the shape. See ``InferenceParams.occlusion``."""
+) -> tuple[np.ndarray | None, str]:
+    """The ``candidates`` (canonical indices, order kept) that the state ``st`` does not put
+    behind the observed surface ``Y`` (normalised frame), and a note; ``None`` on a view that
+    covers most of the shape (no note), or when the occlusion test cannot be used (a note
+    may say why). See ``InferenceParams.occlusion``."""
     from scipy.spatial import cKDTree
 
     from core.sampling import unoccluded_indices
@@ -958,13 +967,13 @@ def _unoccluded_subset(
     near = cKDTree(Y).query(T)[0] < 2.0 * math.sqrt(st.sigma2)
     coverage = float(near.mean())
     if coverage >= params.occlusion_coverage or not near.any():
-        return fit_idx, ""
+        return None, ""
     if params.viewpoint is not None:
         eye = (np.asarray(params.viewpoint, dtype=float) - y_c) / mscale
         how = "given viewpoint"
         reach = float(np.sqrt(((T - T.mean(0)) ** 2).sum(1).max()))
         if np.linalg.norm(eye - T.mean(0)) < reach:  # a sensor inside the object: wrong frame?
-            return fit_idx, (
+            return None, (
                 "viewpoint ignored: it lies within the fitted shape's extent (is it in the "
                 "cloud's frame?)")
     else:
@@ -973,18 +982,18 @@ def _unoccluded_subset(
         toward = T[near].mean(0) - T.mean(0)
         norm = float(np.linalg.norm(toward))
         if norm < 1e-9:
-            return fit_idx, ""
+            return None, ""
         eye = T.mean(0) + 20.0 * toward / norm
         how = "estimated view direction"
     try:
-        keep = unoccluded_indices(T[fit_idx], Y, eye, params.occlusion_margin)
+        keep = unoccluded_indices(T[candidates], Y, eye, params.occlusion_margin)
     except InvalidInputError:  # the eye on a point (estimated eyes never are)
-        return fit_idx, ""
+        return None, ""
     if len(keep) < MIN_POINTS:
-        return fit_idx, ""
-    return fit_idx[keep], (
-        f"partial view ({coverage:.0%} of the shape near the points): refined on the "
-        f"{len(keep)} of {len(fit_idx)} canonical points not hidden behind it ({how})")
+        return None, ""
+    return candidates[keep], (
+        f"partial view ({coverage:.0%} of the shape near the points): refined on canonical "
+        f"points not hidden behind it ({len(keep)} of {len(candidates)}; {how})")
 
 
 def noise_estimate(points: np.ndarray, k: int = 40) -> float:

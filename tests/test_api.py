@@ -705,7 +705,7 @@ def test_complete_takes_the_viewpoint_as_json_field_or_query(tmp_path: Path) -> 
     for r in (a, b, off):
         assert r.status_code == 200, r.text
     for r in (a, b):
-        assert any("(given viewpoint)" in n for n in r.json()["notes"])
+        assert any("given viewpoint)" in n for n in r.json()["notes"])
     np.testing.assert_allclose(a.json()["points"], b.json()["points"], atol=1e-9)
     assert not any("hidden" in n for n in off.json()["notes"])
     assert [r.status_code for r in bad] == [422, 422, 422, 422], [r.text for r in bad]

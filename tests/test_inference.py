@@ -529,7 +529,7 @@ def test_occlusion_removes_the_drift_towards_the_camera():
             noted = any("not hidden behind it" in n for n in res.notes)
             assert noted is occlusion
     # the bias is real (4.5-8.6 mm towards the camera on these noiseless views) and the
-    # occlusion step removes most of it, on every view (measured 2.2-2.7 mm left)
+    # occlusion step removes most of it, on every view (measured 1.5-3.3 mm left)
     assert np.mean(drift[False]) > 0.004
     assert all(a < b - 0.0015 for a, b in zip(drift[True], drift[False], strict=True))
     assert np.mean(drift[False]) - np.mean(drift[True]) > 0.002
@@ -545,7 +545,7 @@ def test_occlusion_uses_a_given_viewpoint_and_skips_full_views():
     eye = mesh.centroid + 0.4 * d / np.linalg.norm(d)
     view = partial_view(mesh, d, distance=0.4)
     res = infer(model, view, InferenceParams(viewpoint=tuple(eye)))
-    assert any("(given viewpoint)" in n for n in res.notes)
+    assert any("given viewpoint)" in n for n in res.notes)
     # the same view in camera coordinates (eye at the origin) gives the same fit
     shifted = infer(model, view - eye, InferenceParams(viewpoint=(0.0, 0.0, 0.0)))
     np.testing.assert_allclose(shifted.completed + eye, res.completed, atol=1e-6)
