@@ -82,6 +82,7 @@ VARIANTS = {
     "no-retry": {"retry_quality": None},
     # the refinement keeps the canonical points hidden behind the observed surface (before)
     "no-occlusion": {"occlusion": False},
+    "tol1e-4": {"tolerance": 1e-4},  # the convergence tolerance before the occlusion step
     "finalists3": {"finalists": 3},
     # no coarse-level refinement: the finalists go straight to the fine subsets, with the
     # tighter tolerance that needed (the schedule before; it had one finalist, 15 start its.)

@@ -83,7 +83,7 @@ class InferenceParams:
     energy: str = "cpd"
     w: float = 0.1
     max_iterations: int = 100
-    tolerance: float = 1e-4
+    tolerance: float = 2e-4
     starts: int = 8
     estimate_scale: bool = True
     max_points: int = 2000
