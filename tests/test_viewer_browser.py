@@ -403,6 +403,8 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     page.get_by_text("Completed").first.wait_for(timeout=5000)
     print(f"upload -> completed in the page: {time.perf_counter() - t0:.1f} s")
     res = session.result
+    assert session.observed_viewpoint is None  # an upload: the fit estimates the sensor
+    assert not any("given viewpoint" in n for n in res["notes"])
     # the green cloud (the latent shape in the fit's frame) is the service's completed shape
     np.testing.assert_allclose(session.shape_points, np.asarray(res["points"]), atol=1e-6)
     np.testing.assert_allclose(session.latent, res["latent"], atol=1e-12)
@@ -734,6 +736,16 @@ def test_make_view_from_a_training_and_a_new_instance(browser_page, app_server):
     wait_for(lambda: session.observed is not old, 20, "the view")
     assert len(session.observed) < session.model.points
     shot(page, "07_simulated_view")
+    # the simulated sensor goes with the view (moved by the same misalignment): outside the
+    # cloud, and the completion uses it instead of estimating it
+    eye = session.observed_viewpoint
+    assert eye is not None and np.all(np.isfinite(eye))
+    reach = np.linalg.norm(session.observed - session.observed.mean(0), axis=1).max()
+    assert np.linalg.norm(eye - session.observed.mean(0)) > 2.0 * reach
+    button(page, "Complete shape").click()
+    wait_for(lambda: session.result is not None, 60, "the completion")
+    notes = session.result["notes"]
+    assert any("given viewpoint)" in n for n in notes), notes
 
 
 def test_model_dropdown_switches_model(browser_page, app_server):

@@ -89,6 +89,9 @@ class TabSession:
         self.latent = np.zeros(0)
         self.frame = Rigid()
         self.observed: np.ndarray | None = None
+        # where the sensor of a simulated view was, in the observed cloud's frame (passed to
+        # the fit); None for uploads, whose sensor the fit estimates
+        self.observed_viewpoint: np.ndarray | None = None
         self.result: dict[str, Any] | None = None
         self.grasps_json: list[dict[str, Any]] = []
         self.grasps_version = 0
@@ -547,12 +550,16 @@ class TabSession:
 
     # ------------------------------------------------------------------ complete
 
-    def set_observed(self, points: np.ndarray, label: str) -> None:
-        """Show an observed cloud (blue); the model goes back to its own frame."""
+    def set_observed(
+        self, points: np.ndarray, label: str, viewpoint: np.ndarray | None = None
+    ) -> None:
+        """Show an observed cloud (blue); the model goes back to its own frame. ``viewpoint``
+        ``(3,)``: the sensor position of a simulated view, in the cloud's frame."""
         pts = np.asarray(points, dtype=float)
         with self._lock:
             self.result = None
             self.frame = Rigid()
+            self.observed_viewpoint = None if viewpoint is None else np.asarray(viewpoint, float)
         shown = drawing.subsample(pts, self.max_display_points)
         radius = drawing.framing(shown).radius
         with self.client.atomic():
@@ -612,22 +619,29 @@ class TabSession:
                     f"no generator for category {self.model.category!r}; use a training instance"
                 )
             mesh = category.make_mesh(category.sample_params(rng))
-            points = partial_view(mesh, direction)
+            radius = float(np.linalg.norm(mesh.vertices - mesh.centroid, axis=1).max())
+            eye = mesh.centroid + 4.0 * radius * direction
+            points = partial_view(mesh, direction, distance=4.0 * radius)
             label = f"new {self.model.category} (seed {seed})"
         else:
             cloud = deform(self.model, self.info["training_latents"][source])
             center = cloud.mean(axis=0)
             radius = float(np.linalg.norm(cloud - center, axis=1).max())
-            points = visible_points(cloud, center + 4.0 * radius * direction)
+            eye = center + 4.0 * radius * direction
+            points = visible_points(cloud, eye)
             label = f"{source} (model reconstruction)"
         points = add_noise(points, self.view_noise.value / 1000.0, rng)
         rotation = random_axis_rotation(np.radians(self.view_tilt.value), rng)
-        points = misalign(points, rotation, random_translation(self.view_shift.value / 100, rng))
+        shift = random_translation(self.view_shift.value / 100, rng)
+        center = points.mean(axis=0)  # misalign rotates about it; the sensor moves along
+        points = misalign(points, rotation, shift)
+        eye = rotation @ (eye - center) + center + shift
         self.set_observed(
             points,
             f"{label}, view ({self.view_azimuth.value:g}°, {self.view_elevation.value:g}°), "
             f"noise {self.view_noise.value:g} mm, shift {self.view_shift.value:g} cm, "
             f"tilt {self.view_tilt.value:g}°",
+            viewpoint=eye,
         )
 
     def on_complete(self) -> None:
@@ -635,8 +649,11 @@ class TabSession:
             if self._fitting or self.observed is None or self.model is None:
                 return
             self._fitting = True
-            observed, name = self.observed, self.model_name
-        options = {"energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
+            observed, name, viewpoint = self.observed, self.model_name, self.observed_viewpoint
+        options: dict[str, Any] = {
+            "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
+        if viewpoint is not None:  # a simulated view: its sensor is known
+            options["viewpoint"] = [float(v) for v in viewpoint]
         stop = threading.Event()
         t0 = time.perf_counter()
 
