@@ -665,8 +665,7 @@ def create_app(
             raw = await request.body()
             # parsing and validating megabytes of JSON must not block the event loop
             body = await anyio.to_thread.run_sync(_complete_json, raw)
-            for k in ("estimate_scale", "starts", "max_iterations", "energy", "rotations",
-                      "retry", "occlusion", "viewpoint"):
+            for k in options:  # a JSON field overrides the query parameter of the same name
                 if getattr(body, k) is not None:
                     options[k] = getattr(body, k)
             result = await run_fit(svc.complete, name, body.points, options)

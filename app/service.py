@@ -115,14 +115,13 @@ class CompleteOptions:
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
-            try:
-                vp = np.asarray(self.viewpoint, dtype=float)
-            except (TypeError, ValueError):
-                vp = np.zeros(0)
-            if vp.shape != (3,) or not np.isfinite(vp).all() or np.abs(vp).max() > MAX_COORD_ABS:
-                raise InvalidInputError(
-                    f"viewpoint must be 3 finite numbers (metres, |x| <= {MAX_COORD_ABS:g})")
-            object.__setattr__(self, "viewpoint", tuple(float(v) for v in vp))
+            from core.inference import validate_viewpoint
+
+            vp = validate_viewpoint(self.viewpoint)
+            if max(abs(v) for v in vp) > MAX_COORD_ABS:
+                raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
+            if vp != self.viewpoint:
+                return replace(self, viewpoint=vp).validated()
         for key in ("estimate_scale", "retry", "occlusion"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):

@@ -178,35 +178,53 @@ def e_step(
     vanishes (``c > 0``), so the plain exponentials are safe; with ``w = 0`` a log-sum-exp
     shift keeps far points finite.
     """
-    M, N = len(T), len(Y)
-    axis, K, L = (0, M, N) if energy == "cpd" else (1, N, M)
-    log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
-    inv = -0.5 / sigma2
+    axis = 0 if energy == "cpd" else 1
     if w > 0:
-        c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
-        # -d²/2σ² straight from the product (the factor folded into the small left operand);
-        # clip: rounding can make tiny distances negative, and exp(-700) ~ 1e-304 is never a
-        # (slow) subnormal
-        d2 = np.dot(inv * _augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
-        np.clip(d2, -700.0, 0.0, out=d2)
-        P = np.exp(d2, out=d2)
+        P, c, K, L = _kernel(T, Y, sigma2, w, energy, Y_aug)
         den = P.sum(axis=axis, keepdims=True) + c
-        log_den = np.log(den)
         P *= 1.0 / den
-    else:
-        d2 = np.dot(_augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
-        np.maximum(d2, 0.0, out=d2)
-        dmin = d2.min(axis=axis, keepdims=True)
-        d2 -= dmin
-        np.multiply(d2, inv, out=d2)
-        np.maximum(d2, -700.0, out=d2)
-        P = np.exp(d2, out=d2)
-        S = P.sum(axis=axis, keepdims=True)
-        P *= 1.0 / S
-        log_den = np.log(S) + dmin * inv
-    # -Σ log p = -Σ log_den - L·log((1-w)/K) + L·(3/2)log(2πσ²)
-    nll = float(-log_den.sum() - L * math.log((1.0 - w) / K) + L * log_norm)
-    return P, nll
+        return P, _nll(float(np.log(den).sum()), K, L, w, sigma2)
+    M, N = len(T), len(Y)
+    K, L = (M, N) if energy == "cpd" else (N, M)
+    inv = -0.5 / sigma2
+    d2 = np.dot(_augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+    np.maximum(d2, 0.0, out=d2)
+    dmin = d2.min(axis=axis, keepdims=True)
+    d2 -= dmin
+    np.multiply(d2, inv, out=d2)
+    np.maximum(d2, -700.0, out=d2)
+    P = np.exp(d2, out=d2)
+    S = P.sum(axis=axis, keepdims=True)
+    P *= 1.0 / S
+    log_den = np.log(S) + dmin * inv
+    return P, _nll(float(log_den.sum()), K, L, w, sigma2)
+
+
+def _nll(sum_log_den: float, K: int, L: int, w: float, sigma2: float) -> float:
+    """The data energy ``-Σ log p`` from ``Σ log den`` (den: the posterior's normaliser in
+    units of the unnormalised kernel): ``-Σ log den - L·log((1-w)/K) + L·(3/2)log(2πσ²)``."""
+    log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
+    return float(-sum_log_den - L * math.log((1.0 - w) / K) + L * log_norm)
+
+
+def _kernel(
+    T: np.ndarray, Y: np.ndarray, sigma2: float, w: float, energy: str,
+    Y_aug: np.ndarray | None,
+) -> tuple[np.ndarray, float, int, int]:
+    """For ``w > 0``: the unnormalised kernel ``exp(-|T_m - y_n|²/2σ²)`` ``(M, N)``, the
+    outlier constant ``c``, and the mixture's ``K`` components and ``L`` data points (see
+    :func:`e_step`)."""
+    M, N = len(T), len(Y)
+    K, L = (M, N) if energy == "cpd" else (N, M)
+    c = math.exp(1.5 * math.log(2.0 * math.pi * sigma2) + math.log(w / (1.0 - w))
+                 + math.log(K / L))
+    # -d²/2σ² straight from the product (the factor folded into the small left operand);
+    # clip: rounding can make tiny distances negative, and exp(-700) ~ 1e-304 is never a
+    # (slow) subnormal
+    E = np.dot((-0.5 / sigma2) * _augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
+    np.clip(E, -700.0, 0.0, out=E)
+    np.exp(E, out=E)
+    return E, c, K, L
 
 
 def e_step_stats(
@@ -226,15 +244,8 @@ def e_step_stats(
     if w <= 0:  # the log-sum-exp path (rare: w = 0 only when asked for)
         P, nll = e_step(T, Y, sigma2, w, energy, Y_aug)
         return P.sum(1), P.sum(0), P @ Y, nll
-    M, N = len(T), len(Y)
-    cpd = energy == "cpd"
-    K, L = (M, N) if cpd else (N, M)
-    log_norm = 1.5 * math.log(2.0 * math.pi * sigma2)
-    c = math.exp(log_norm + math.log(w / (1.0 - w)) + math.log(K / L))
-    E = np.dot((-0.5 / sigma2) * _augment_left(T), _augment_right(Y) if Y_aug is None else Y_aug)
-    np.clip(E, -700.0, 0.0, out=E)
-    np.exp(E, out=E)
-    if cpd:
+    E, c, K, L = _kernel(T, Y, sigma2, w, energy, Y_aug)
+    if energy == "cpd":
         den = E.sum(axis=0) + c  # (N,)
         inv = 1.0 / den
         R = E @ np.concatenate([Y * inv[:, None], inv[:, None]], axis=1)  # (M, 4)
@@ -243,8 +254,7 @@ def e_step_stats(
         den = E.sum(axis=1) + c  # (M,)
         inv = 1.0 / den
         PY, P1, Pt1 = (E @ Y) * inv[:, None], (den - c) * inv, inv @ E
-    nll = float(-np.log(den).sum() - L * math.log((1.0 - w) / K) + L * log_norm)
-    return P1, Pt1, PY, nll
+    return P1, Pt1, PY, _nll(float(np.log(den).sum()), K, L, w, sigma2)
 
 
 def weighted_procrustes(
@@ -693,6 +703,17 @@ def validate_observation(observed: np.ndarray) -> np.ndarray:
     return Y
 
 
+def validate_viewpoint(viewpoint: object) -> tuple[float, float, float]:
+    """``viewpoint`` as 3 floats (metres), or :class:`InvalidInputError`."""
+    try:
+        vp = np.asarray(viewpoint, dtype=float)
+    except (TypeError, ValueError):
+        vp = np.zeros(0)
+    if vp.shape != (3,) or not np.isfinite(vp).all():
+        raise InvalidInputError("viewpoint must be 3 finite numbers (metres) or None")
+    return (float(vp[0]), float(vp[1]), float(vp[2]))
+
+
 def validate_params(params: InferenceParams) -> None:
     if params.energy not in ENERGIES:
         raise InvalidInputError(f"energy must be one of {ENERGIES}, got {params.energy!r}")
@@ -728,9 +749,7 @@ def validate_params(params: InferenceParams) -> None:
     if not (0 < params.occlusion_margin < math.inf and 0 < params.occlusion_coverage <= 1):
         raise InvalidInputError("occlusion_margin must be > 0 and occlusion_coverage in (0, 1]")
     if params.viewpoint is not None:
-        vp = np.asarray(params.viewpoint, dtype=float)
-        if vp.shape != (3,) or not np.isfinite(vp).all():
-            raise InvalidInputError("viewpoint must be 3 finite numbers (metres) or None")
+        validate_viewpoint(params.viewpoint)
     up = np.asarray(params.up, dtype=float)
     if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
         raise InvalidInputError("up must be a finite non-zero 3-vector")
@@ -901,12 +920,13 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
             "view may hide what fixes the orientation (e.g. a mug's handle): look again "
             "from another side")
     refined = []
+    if params.occlusion:  # candidates of the occlusion step: all points, farthest-point order
+        order = getattr(model, "point_order", None)
+        if order is None:
+            order = farthest_point_indices(base_full, len(base_full))
     for _, label, st in converged:
         sub = fit_idx
         if params.occlusion:
-            order = getattr(model, "point_order", None)
-            if order is None:
-                order = farthest_point_indices(base_full, len(base_full))
             visible, note = _unoccluded_subset(base_full, basis_full, order, st, Y_ref, params,
                                                y_c, mscale)
             if visible is not None:
