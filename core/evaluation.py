@@ -754,6 +754,23 @@ def _kept_rate(rows: Sequence[Mapping[str, Any]], sel: Sequence[Mapping[str, Any
     return float(np.mean(ok)) if ok else math.nan
 
 
+def _group_table(
+    rows: Sequence[Mapping[str, Any]], view_types: Sequence[str],
+    groups: Sequence[tuple[str, str]], methods: Sequence[str],
+    cell: Callable[[list[Mapping[str, Any]]], str],
+) -> list[str]:
+    """Markdown lines of a view × condition-group table, one column per method; ``cell``
+    formats the rows of one (view, group, method)."""
+    lines = ["| view | condition | " + " | ".join(methods) + " |",
+             "|" + "---|" * (2 + len(methods))]
+    for vt in view_types:
+        for label, kind in groups:
+            cells = [cell(_select(rows, view_type=vt, perturbation=kind, method=m))
+                     for m in methods]
+            lines.append(f"| {vt} | {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def summary_markdown(
     rows: Sequence[Mapping[str, Any]], params: EvalParams, info: Mapping[str, Any]
 ) -> str:
@@ -823,16 +840,8 @@ def summary_markdown(
         "the object (a handle on the wrong side, say), which E from the ground truth hardly "
         "sees when the true handle is small.\n"
     )
-    L.append("| view | condition | " + " | ".join(methods) + " |")
-    L.append("|" + "---|" * (2 + len(methods)))
-    for vt in view_types:
-        for label, kind in groups:
-            cells = [
-                _num(_mean(_select(rows, view_type=vt, perturbation=kind, method=m), "chamfer",
-                           mm2))
-                for m in methods
-            ]
-            L.append(f"| {vt} | {label} | " + " | ".join(cells) + " |")
+    L += _group_table(rows, view_types, groups, methods,
+                      lambda sel: _num(_mean(sel, "chamfer", mm2)))
     L.append("")
 
     # all fits of a view type, and success rates
@@ -929,20 +938,12 @@ def summary_markdown(
             "field (`NonrigidResult.warp`), frames through the field's Jacobian (central "
             "differences) and the nearest rotation, after the rigid step for `cpd+rigid`.\n"
         )
-        L.append("| view | condition | " + " | ".join(methods) + " |")
-        L.append("|" + "---|" * (2 + len(methods)))
-        for vt in view_types:
-            for label, kind in groups:
-                cells = []
-                for m in methods:
-                    sel = _select(rows, view_type=vt, perturbation=kind, method=m)
-                    cells.append(
-                        f"{_num(_mean(sel, 'grasp_position_mm'))} / "
-                        f"{_num(_mean(sel, 'grasp_orientation_deg'))} ‖ "
-                        f"{_num(_mean(sel, 'grasp_final_mm'))} / "
-                        f"{_num(_mean(sel, 'grasp_final_deg'))}"
-                    )
-                L.append(f"| {vt} | {label} | " + " | ".join(cells) + " |")
+        L += _group_table(
+            rows, view_types, groups, methods,
+            lambda sel: (f"{_num(_mean(sel, 'grasp_position_mm'))} / "
+                         f"{_num(_mean(sel, 'grasp_orientation_deg'))} ‖ "
+                         f"{_num(_mean(sel, 'grasp_final_mm'))} / "
+                         f"{_num(_mean(sel, 'grasp_final_deg'))}"))
         L.append("")
         ref = info.get("grasp_reference") or {}
         if ref:
