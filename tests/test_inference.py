@@ -452,18 +452,22 @@ def test_cli_complete_shipped_model_by_name(tmp_path, capsys):
 # a real scan with the shipped model
 
 
-def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
+def _shipped_mug():
     from pathlib import Path
 
+    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
+    if not (folder / "model.json").exists():
+        pytest.skip("shipped mug model not built yet")
+    return ss.load_model(folder)
+
+
+def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
     from core.grasps import warp_poses
     from core.io import load_mesh
     from core.sampling import partial_view
 
     mesh_path = shared_path("data", "ycb", "mug_025.ply")
-    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
-    if not (folder / "model.json").exists():
-        pytest.skip("shipped mug model not built yet")
-    model = ss.load_model(folder)
+    model = _shipped_mug()
     mesh = load_mesh(mesh_path)
     view = partial_view(mesh, np.array([1.0, -0.6, 0.5]))
     res = infer(model, view)
@@ -482,15 +486,11 @@ def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
 def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
     """A mug seen from the side away from its handle is a rotationally symmetric body: its yaw
     is undetermined, and the fit must say so; seen from the handle's side it is determined."""
-    from pathlib import Path
 
     from core.categories import CATEGORIES, instance_params
     from core.sampling import partial_view
 
-    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
-    if not (folder / "model.json").exists():
-        pytest.skip("shipped mug model not built yet")
-    model = ss.load_model(folder)
+    model = _shipped_mug()
     mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # held out
     d = np.array([0.9, 0.44, 0.3])  # the handle points to +x
     view = partial_view(mesh, d if handle_side else -d * [1, 1, -1])
@@ -498,15 +498,6 @@ def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
     assert res.energy_gap is not None
     assert res.ambiguous is (not handle_side)
     assert any(n.startswith("pose ambiguous") for n in res.notes) is (not handle_side)
-
-
-def _shipped_mug():
-    from pathlib import Path
-
-    folder = Path(__file__).resolve().parents[1] / "models" / "mug"
-    if not (folder / "model.json").exists():
-        pytest.skip("shipped mug model not built yet")
-    return ss.load_model(folder)
 
 
 def test_occlusion_removes_the_drift_towards_the_camera():
