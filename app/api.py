@@ -25,10 +25,7 @@ from fastapi import FastAPI, File, Form, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
-
-from app.service import (
+from shapespace.app.service import (
     FitFailedError,
     FitTimeoutError,
     PayloadTooLargeError,
@@ -36,8 +33,8 @@ from app.service import (
     ServiceBusyError,
     TrainingOptions,
 )
-from core import __version__
-from core.errors import (
+from shapespace.core import __version__
+from shapespace.core.errors import (
     ConflictError,
     InvalidInputError,
     ModelFormatError,
@@ -45,6 +42,8 @@ from core.errors import (
     ShapespaceError,
     UnsupportedFormatError,
 )
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 log = logging.getLogger("shapespace.api")
 
@@ -684,7 +683,7 @@ def create_app(
             result = await run_fit(svc.complete_bytes, name, data, filename, format, options)
         if output == "json":
             return JSONResponse(result)
-        from core.io import cloud_to_bytes
+        from shapespace.core.io import cloud_to_bytes
 
         payload = await anyio.to_thread.run_sync(cloud_to_bytes, result["points"], output)
         summary = {k: v for k, v in result.items() if k not in ("points", "grasps")}
@@ -844,13 +843,13 @@ def _allowed_methods(request: Request) -> list[str]:
 def _viewer_starter() -> Any:
     """``app.viewer.start_viewer``, or ``None`` while that module does not exist yet."""
     try:
-        from app.viewer import start_viewer
+        from shapespace.app.viewer import start_viewer
     except ModuleNotFoundError as exc:
-        if exc.name != "app.viewer":
+        if exc.name != "shapespace.app.viewer":
             raise
         return None
     except ImportError:
-        import app.viewer as viewer_pkg
+        import shapespace.app.viewer as viewer_pkg
 
         if getattr(viewer_pkg, "__file__", None) is None:  # a bare namespace folder
             return None

@@ -46,8 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from core.errors import (
+from shapespace.core.errors import (
     ConflictError,
     InvalidInputError,
     ModelFormatError,
@@ -55,7 +54,7 @@ from core.errors import (
     ShapespaceError,
     UnsupportedFormatError,
 )
-from core.shape_space import TrainParams
+from shapespace.core.shape_space import TrainParams
 
 log = logging.getLogger("shapespace.service")
 
@@ -115,7 +114,7 @@ class CompleteOptions:
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
-            from core.inference import validate_viewpoint
+            from shapespace.core.inference import validate_viewpoint
 
             vp = validate_viewpoint(self.viewpoint)
             if max(abs(v) for v in vp) > MAX_COORD_ABS:
@@ -256,7 +255,7 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
     (``core.inference.validate_observation``: shape, size, finite, extent) plus JSON's list
     form and a bound on the coordinates.
     """
-    from core.inference import validate_observation
+    from shapespace.core.inference import validate_observation
 
     if not isinstance(points, np.ndarray):
         if not isinstance(points, (list, tuple)) or not all(
@@ -314,8 +313,8 @@ def _fit_worker_main(conn: Any) -> None:
 
     Loaded models are cached by folder and file stamp, so a worker loads each model once.
     """
-    from core.inference import InferenceParams, infer
-    from core.shape_space import load_model
+    from shapespace.core.inference import InferenceParams, infer
+    from shapespace.core.shape_space import load_model
 
     cache: dict[str, tuple[float, Any]] = {}
     known = {f.name for f in fields(InferenceParams)}
@@ -402,10 +401,6 @@ class _Worker:
 
         ours, theirs = socket.socketpair()
         env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = os.pathsep.join(
-            [root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])]
-        )
         env.setdefault("OMP_NUM_THREADS", "1")  # one fit per core; no oversubscription
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         env.setdefault("MKL_NUM_THREADS", "1")
@@ -414,7 +409,7 @@ class _Worker:
                 [
                     sys.executable,
                     "-c",
-                    "import sys; from app.service import _fit_worker_entry; "
+                    "import sys; from shapespace.app.service import _fit_worker_entry; "
                     "_fit_worker_entry(int(sys.argv[1]))",
                     str(theirs.fileno()),
                 ],
@@ -539,8 +534,8 @@ class Service:
                 log.warning("skipping model folder %s: %s", folder, exc)
 
     def _add_folder(self, folder: Path, *, notify: bool = True) -> str:
-        from core.grasps import read_grasp_file
-        from core.shape_space import load_model
+        from shapespace.core.grasps import read_grasp_file
+        from shapespace.core.shape_space import load_model
 
         model = load_model(folder)
         gpath = folder / GRASPS_FILE
@@ -671,8 +666,8 @@ class Service:
 
     def canonical(self, name: str) -> dict[str, Any]:
         """``{name, points (M, 3), grasps}``: the canonical shape in metres."""
-        from core.grasps import grasps_to_json
-        from core.shape_space import canonical_shape
+        from shapespace.core.grasps import grasps_to_json
+        from shapespace.core.shape_space import canonical_shape
 
         e = self._entry(name)
         return {
@@ -682,8 +677,8 @@ class Service:
         }
 
     def _shape_of(self, e: _Entry, x: np.ndarray) -> dict[str, Any]:
-        from core.grasps import grasps_to_json, warp_poses
-        from core.shape_space import deform
+        from shapespace.core.grasps import grasps_to_json, warp_poses
+        from shapespace.core.shape_space import deform
 
         with np.errstate(all="ignore"):
             points = _finite_or_raise(np.asarray(deform(e.model, x), dtype=float), "the shape")
@@ -700,8 +695,8 @@ class Service:
 
     def interpolate(self, name: str, a: Any, b: Any, alpha: Any) -> dict[str, Any]:
         """Shape at ``(1 - alpha) a + alpha b``; ``a``/``b`` are instance names or latents."""
-        from core.shape_space import instance_latent
-        from core.shape_space import interpolate as core_interpolate
+        from shapespace.core.shape_space import instance_latent
+        from shapespace.core.shape_space import interpolate as core_interpolate
 
         e = self._entry(name)
         alpha = _scalar(alpha, "alpha")
@@ -725,7 +720,7 @@ class Service:
 
     def get_grasps(self, name: str) -> tuple[int, list[dict[str, Any]]]:
         """``(version, grasps_json)`` of the model's canonical grasps (version 0: none saved)."""
-        from core.grasps import grasps_to_json
+        from shapespace.core.grasps import grasps_to_json
 
         e = self._entry(name)
         with e.lock:
@@ -734,7 +729,7 @@ class Service:
     def put_grasps(self, name: str, grasps_json: Any, expected_version: Any) -> int:
         """Validate and save grasps atomically; ``ConflictError`` if ``expected_version`` is
         not the current version. Returns the new version."""
-        from core.grasps import grasps_from_json, write_grasp_file
+        from shapespace.core.grasps import grasps_from_json, write_grasp_file
 
         e = self._entry(name)
         if isinstance(expected_version, bool) or not isinstance(expected_version, int):
@@ -770,8 +765,8 @@ class Service:
         ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
         everywhere else), ``"field"`` warps each pose on its own (``core.grasps.warp_poses``).
         """
-        from core.grasps import Grasp, grasps_to_json, pose_from_json, warp_poses
-        from core.transforms import normalize_quaternion
+        from shapespace.core.grasps import Grasp, grasps_to_json, pose_from_json, warp_poses
+        from shapespace.core.transforms import normalize_quaternion
 
         e = self._entry(name)
         x = self._latent(e.model, latent)
@@ -810,7 +805,7 @@ class Service:
         """Decode an uploaded cloud (PLY, PCD, XYZ, NPY) after checking its size.
 
         Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped."""
-        from core.io import parse_cloud_with_notes
+        from shapespace.core.io import parse_cloud_with_notes
 
         if len(data) > self.max_upload_bytes:
             raise PayloadTooLargeError(
@@ -849,7 +844,7 @@ class Service:
         the observation's frame, grasps (warped into the observation's frame),
         observed_points, wait_seconds}``.
         """
-        from core.grasps import grasps_to_json, warp_poses
+        from shapespace.core.grasps import grasps_to_json, warp_poses
 
         e = self._entry(name)
         opts = _options(options)
@@ -1038,9 +1033,9 @@ class Service:
     def _train_job(
         self, job: _Job, paths: list[tuple[str, Path]], opts: TrainingOptions, folder: Path
     ) -> None:
-        from core.io import load_mesh
-        from core.sampling import full_view
-        from core.shape_space import TrainParams, save_model, train
+        from shapespace.core.io import load_mesh
+        from shapespace.core.sampling import full_view
+        from shapespace.core.shape_space import TrainParams, save_model, train
 
         try:
             with self._training_slots:

@@ -29,6 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from shapespace.core.cpd import mean_nn_error, nonrigid_cpd  # noqa: E402
+
 from benchmarks._common import (  # noqa: E402
     ROOT,
     fmt_ratio,
@@ -37,7 +39,6 @@ from benchmarks._common import (  # noqa: E402
     measure,
     write_result,
 )
-from core.cpd import mean_nn_error, nonrigid_cpd  # noqa: E402
 
 SHARED_CPD = ROOT.parent / "shared" / "data" / "cpd"
 
@@ -56,7 +57,7 @@ def _normalise(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.n
 
 
 def _exact_size(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    from core.sampling import voxel_downsample
+    from shapespace.core.sampling import voxel_downsample
 
     p = voxel_downsample(points, int(n * 1.03))  # a little above n: voxel counts are ≈ n
     if len(p) < n:
@@ -69,8 +70,8 @@ def _exact_size(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndar
 def mug_pairs(sizes: list[int], seed: int) -> list[Pair]:
     """Canonical mug vs one sampled mug, full views of exactly each size."""
     try:
-        from core.categories import mug
-        from core.sampling import full_view
+        from shapespace.core.categories import mug
+        from shapespace.core.sampling import full_view
     except ImportError as exc:
         print(f"note: mug pairs skipped (core.categories/core.sampling missing: {exc})")
         return []

@@ -22,13 +22,19 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
+from shapespace.core.categories import generate
+from shapespace.core.cpd import nonrigid_cpd
+from shapespace.core.io import load_mesh
+from shapespace.core.sampling import full_view
+from shapespace.core.shape_space import (
+    TrainParams,
+    deform,
+    fit_shape_space,
+    load_model,
+    project,
+    reduce_cloud,
+)
 from threadpoolctl import threadpool_limits
-
-from core.categories import generate
-from core.cpd import nonrigid_cpd
-from core.io import load_mesh
-from core.sampling import full_view
-from core.shape_space import TrainParams, deform, fit_shape_space, load_model, project, reduce_cloud
 
 
 def _register(job: tuple) -> tuple[np.ndarray, np.ndarray]:

@@ -38,18 +38,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.categories import CATEGORIES, instance_params  # noqa: E402
-from core.cpd import nonrigid_cpd  # noqa: E402
-from core.evaluation import (  # noqa: E402
+from shapespace.core.categories import CATEGORIES, instance_params  # noqa: E402
+from shapespace.core.cpd import nonrigid_cpd  # noqa: E402
+from shapespace.core.evaluation import (  # noqa: E402
     Perturbation,
     apply_perturbation,
     completion_error,
     grasp_errors,
     transform_grasps,
 )
-from core.grasps import warp_poses  # noqa: E402
-from core.inference import InferenceParams, infer  # noqa: E402
-from core.sampling import (  # noqa: E402
+from shapespace.core.grasps import warp_poses  # noqa: E402
+from shapespace.core.inference import InferenceParams, infer  # noqa: E402
+from shapespace.core.sampling import (  # noqa: E402
     full_view,
     partial_view,
     random_axis_rotation,
@@ -57,8 +57,8 @@ from core.sampling import (  # noqa: E402
     view_directions,
     voxel_downsample,
 )
-from core.shape_space import canonical_shape, load_model  # noqa: E402
-from core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle  # noqa: E402
+from shapespace.core.shape_space import canonical_shape, load_model  # noqa: E402
+from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle  # noqa: E402
 
 VARIANTS = {
     "default": {},
@@ -322,7 +322,7 @@ def main(argv=None) -> int:
     text = report(results, args)
     print(text)
     if args.out:
-        from core.io import atomic_write_text
+        from shapespace.core.io import atomic_write_text
 
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.out, text)

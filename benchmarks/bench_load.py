@@ -49,8 +49,8 @@ from benchmarks._common import markdown_table, write_result  # noqa: E402
 
 def make_views(category: str, n: int, seed: int) -> list[np.ndarray]:
     """``n`` partial views of held-out instances: 1 mm noise, π/8 rotation, 2 cm shift."""
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import (
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import (
         add_noise,
         misalign,
         partial_view,
@@ -79,9 +79,9 @@ def ensure_model(models: Path, name: str, category: str) -> tuple[Path, str]:
     """``models`` if it holds ``name``; else a small model trained into a temp folder."""
     if (models / name / "model.json").is_file():
         return models, f"shipped `{models / name}`"
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import full_view
-    from core.shape_space import TrainParams, save_model, train
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import full_view
+    from shapespace.core.shape_space import TrainParams, save_model, train
 
     print(f"{models / name} not found: training a small {category} model (8 instances)...")
     module = CATEGORIES[category]
@@ -107,7 +107,7 @@ def start_server(models: Path, fits: int) -> tuple[subprocess.Popen, int]:
     cmd = [
         sys.executable,
         "-m",
-        "app.cli",
+        "shapespace.app.cli",
         "serve",
         "--models",
         str(models),
@@ -302,9 +302,9 @@ def main() -> int:
         args.clients, args.calls, args.views, args.peer = 20, 100, 8, 6
     category = args.category or args.model
 
-    from core.inference import infer
-    from core.io import cloud_to_bytes
-    from core.shape_space import load_model
+    from shapespace.core.inference import infer
+    from shapespace.core.io import cloud_to_bytes
+    from shapespace.core.shape_space import load_model
 
     models, model_note = ensure_model(args.models, args.model, category)
     print(f"model: {model_note}")

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core import shape_space as ss  # noqa: E402
+from shapespace.core import shape_space as ss  # noqa: E402
 
 
 def _median_seconds(fn, repeats: int) -> float:
@@ -81,8 +81,8 @@ def bench_latent(rows: list, m: int = 2000, n: int = 22) -> None:
 
 
 def _mug_clouds(count: int, workers: int):
-    from app.cli.train import load_instances
-    from core.categories import generate
+    from shapespace.app.cli.train import load_instances
+    from shapespace.core.categories import generate
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -121,8 +121,8 @@ def bench_training(rows: list, serial: bool) -> None:
 
 
 def bench_auto(rows: list) -> None:
-    from app.cli.train import load_instances
-    from core.categories import generate
+    from shapespace.app.cli.train import load_instances
+    from shapespace.core.categories import generate
 
     workers = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:

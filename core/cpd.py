@@ -46,10 +46,9 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.sampling import farthest_point_indices
 from threadpoolctl import threadpool_limits
-
-from core.errors import InvalidInputError
-from core.sampling import farthest_point_indices
 
 Method = Literal["auto", "dense", "fast"]
 Criterion = Literal["sigma2", "likelihood", "objective"]

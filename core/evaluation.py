@@ -49,10 +49,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from core.errors import InvalidInputError
-from core.grasps import Grasp, Pose, grasps_from_json
-from core.transforms import (
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.grasps import Grasp, Pose, grasps_from_json
+from shapespace.core.transforms import (
     axis_angle_to_matrix,
     matrix_to_quaternion,
     nearest_rotation,
@@ -183,7 +182,7 @@ class Perturbation:
 
 def make_perturbation(kind: str, level: float, rng: np.random.Generator) -> Perturbation:
     """The perturbation ``kind`` at ``level``; random parts (axis, direction) drawn from ``rng``."""
-    from core.sampling import random_axis_rotation, random_translation
+    from shapespace.core.sampling import random_axis_rotation, random_translation
 
     level = float(level)
     if kind == "none":
@@ -224,7 +223,7 @@ def apply_perturbation(
 
     Order: crop, noise (drawn from ``rng``), rigid map about the clean cloud's centroid.
     """
-    from core.sampling import add_noise
+    from shapespace.core.sampling import add_noise
 
     p = np.asarray(points, dtype=float)
     center = p.mean(axis=0)
@@ -318,7 +317,7 @@ def quick_params(**overrides: Any) -> EvalParams:
 
 def default_methods(inference_params: Any = None) -> tuple[str, ...]:
     """``cls``, the other CLS energy order (``cls-paper`` / ``cls-cpd``), ``cpd``, ``cpd+rigid``."""
-    from core.inference import InferenceParams
+    from shapespace.core.inference import InferenceParams
 
     ip = inference_params or InferenceParams()
     other = "cls-paper" if ip.energy == "cpd" else "cls-cpd"
@@ -406,7 +405,7 @@ def _ground_truth_grasps(mesh_path: Path) -> tuple[Grasp, ...]:
 
 def _views(mesh, params: EvalParams) -> tuple[np.ndarray, list[tuple[str, np.ndarray]]]:
     """Ground truth ``(K, 3)`` and the named views, each at most ``max_points`` points."""
-    from core.sampling import full_view, partial_view, view_directions, voxel_downsample
+    from shapespace.core.sampling import full_view, partial_view, view_directions, voxel_downsample
 
     gt = full_view(mesh, n_points=params.gt_points)
 
@@ -437,9 +436,8 @@ def make_cases(
     mesh_paths: Sequence[Path], params: EvalParams, progress: bool = False
 ) -> list[Case]:
     """Every observation of the run (deterministic for ``params.seed``)."""
+    from shapespace.core.io import load_mesh
     from tqdm import tqdm
-
-    from core.io import load_mesh
 
     cases = []
     for ii, path in enumerate(tqdm(mesh_paths, desc="views", disable=not progress)):
@@ -525,7 +523,7 @@ class _Context:
 
 
 def _inference_params(params: EvalParams, method: str):
-    from core.inference import InferenceParams
+    from shapespace.core.inference import InferenceParams
 
     base = params.inference or InferenceParams()
     if method == "cls-paper":
@@ -543,21 +541,21 @@ def fit(method: str, ctx: _Context, observed: np.ndarray) -> Fit:
     grasps = tuple(getattr(model, "grasps", ()) or ())
     h = 1e-3 * float(model.scale)  # finite-difference step: far below the field's scale β
     if method.startswith("cls"):
-        from core.inference import infer
+        from shapespace.core.inference import infer
 
         t0 = time.perf_counter()
         r = infer(model, observed, _inference_params(p, method))
         seconds = time.perf_counter() - t0
         warped: tuple[Grasp, ...] = ()
         if grasps:
-            from core.grasps import warp_poses
+            from shapespace.core.grasps import warp_poses
 
             warped = tuple(
                 warp_poses(model, r.latent, grasps, rotation=r.rotation,
                            translation=r.translation, scale=r.scale)
             )
         return Fit(r.completed, warped, True, seconds, r.start)
-    from core.cpd import nonrigid_cpd, rigid_cpd
+    from shapespace.core.cpd import nonrigid_cpd, rigid_cpd
 
     t0 = time.perf_counter()
     source = ctx.canonical_m
@@ -1045,7 +1043,7 @@ def _figure(rows, params: EvalParams, sweeps: Sequence[str], title: str) -> byte
 def _floors(cases: Sequence[Case], m_points: int) -> dict[str, tuple[float | None, float]]:
     """Per instance: E of its ground truth against itself downsampled to ``m_points`` (what a
     perfect M-point prediction scores), and the ground truth's RMS radius (metres)."""
-    from core.sampling import voxel_downsample
+    from shapespace.core.sampling import voxel_downsample
 
     out = {}
     for c in cases:
@@ -1091,8 +1089,8 @@ def evaluate(
 ) -> EvalReport:
     """Run the experiments on ``test_meshes`` and write ``fits.csv``, ``summary.md`` and
     ``fig7_sweeps.png`` / ``beyond_occlusion_yaw.png`` into ``out_dir``."""
-    from core.io import atomic_write_text
-    from core.shape_space import canonical_shape
+    from shapespace.core.io import atomic_write_text
+    from shapespace.core.shape_space import canonical_shape
 
     _validate(params)
     t0 = time.perf_counter()
@@ -1126,7 +1124,7 @@ def write_report(
     rows: Sequence[Mapping[str, Any]], params: EvalParams, info: Mapping[str, Any], out: Path
 ) -> tuple[Path, tuple[Path, ...]]:
     """``summary.md`` and the PNG figures of ``rows`` into ``out``."""
-    from core.io import atomic_write_bytes, atomic_write_text
+    from shapespace.core.io import atomic_write_bytes, atomic_write_text
 
     out = Path(out)
     summary_path = atomic_write_text(out / "summary.md", summary_markdown(rows, params, info))

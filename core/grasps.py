@@ -25,9 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from core.errors import ConflictError, InvalidInputError
-from core.transforms import normalize_quaternion
+from shapespace.core.errors import ConflictError, InvalidInputError
+from shapespace.core.transforms import normalize_quaternion
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_. -]{1,64}$")
 MAX_GRASPS = 256
@@ -200,7 +199,7 @@ def write_grasp_file(
     ``os.replace``). A missing file has version 0, so the first save is ``expected_version=0``
     and yields version 1.
     """
-    from core.io import atomic_write_text
+    from shapespace.core.io import atomic_write_text
 
     p = Path(path)
     if not isinstance(expected_version, int) or isinstance(expected_version, bool):
@@ -275,8 +274,12 @@ def warp_poses(
     transform of an :class:`~core.inference.InferenceResult` (model frame -> observation);
     the defaults leave the instance in the model's canonical frame (slider use).
     """
-    from core import shape_space
-    from core.transforms import matrix_to_quaternion, nearest_rotation, quaternion_to_matrix
+    from shapespace.core import shape_space
+    from shapespace.core.transforms import (
+        matrix_to_quaternion,
+        nearest_rotation,
+        quaternion_to_matrix,
+    )
 
     grasps = tuple(grasps)
     poses = [p for g in grasps for p in g.poses]
@@ -330,8 +333,8 @@ def _patch_rotations(model, latent: np.ndarray, P: np.ndarray, radius: float) ->
     """Rotations ``(K, 3, 3)`` carrying the canonical points around each of ``P`` ``(K, 3)``
     onto their deformed positions: weighted Kabsch with weights
     ``exp(-|c - p|² / 2 (radius·scale)²)`` (scale = the model's RMS radius, metres)."""
-    from core import shape_space
-    from core.transforms import nearest_rotation
+    from shapespace.core import shape_space
+    from shapespace.core.transforms import nearest_rotation
 
     if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
         raise InvalidInputError("radius must be a positive number")
@@ -350,8 +353,7 @@ def _anchor_indices(model, grasps: Sequence[Grasp]) -> np.ndarray:
     """For every pose (flattened over ``grasps``) the flat index of its grasp's anchor: the
     pose nearest to the canonical points."""
     from scipy.spatial import cKDTree
-
-    from core import shape_space
+    from shapespace.core import shape_space
 
     tree = cKDTree(shape_space.canonical_shape(model))
     out, start = [], 0

@@ -31,10 +31,9 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-
-from core.errors import InvalidInputError
-from core.sampling import farthest_point_indices
-from core.transforms import axis_angle_to_matrix, matrix_to_quaternion
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.sampling import farthest_point_indices
+from shapespace.core.transforms import axis_angle_to_matrix, matrix_to_quaternion
 
 ENERGIES = ("cpd", "paper")
 MIN_POINTS = 10
@@ -759,7 +758,7 @@ def reduce_observation(
     Y: np.ndarray, max_points: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, list[str]]:
     """At most ``max_points`` points: random pre-thinning of huge clouds, then a voxel filter."""
-    from core.sampling import voxel_downsample
+    from shapespace.core.sampling import voxel_downsample
 
     notes: list[str] = []
     n0 = len(Y)
@@ -979,8 +978,7 @@ def _unoccluded_subset(
     covers most of the shape (no note), or when the occlusion test cannot be used (a note
     may say why). See ``InferenceParams.occlusion``."""
     from scipy.spatial import cKDTree
-
-    from core.sampling import unoccluded_indices
+    from shapespace.core.sampling import unoccluded_indices
 
     D = base + np.tensordot(st.x, basis, axes=1) if len(st.x) else base
     T = st.s * D @ st.R.T + st.t  # (M, 3) the whole shape, normalised observation frame

@@ -25,8 +25,7 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-
-from core.errors import InvalidInputError, UnsupportedFormatError
+from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 
 MESH_FORMATS = ("obj", "ply", "stl", "off", "glb", "gltf")
 CLOUD_FORMATS = ("ply", "pcd", "xyz", "txt", "npy")

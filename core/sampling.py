@@ -14,9 +14,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from core.errors import InvalidInputError
-from core.transforms import axis_angle_to_matrix, random_unit_vector
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.transforms import axis_angle_to_matrix, random_unit_vector
 
 # --------------------------------------------------------------------------------------------
 # cameras and ray casting

@@ -45,11 +45,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from shapespace.core import __version__
+from shapespace.core.errors import InvalidInputError, ModelFormatError, NotFoundError
+from shapespace.core.grasps import Grasp, grasps_from_json, grasps_to_json
 from threadpoolctl import threadpool_limits
-
-from core import __version__
-from core.errors import InvalidInputError, ModelFormatError, NotFoundError
-from core.grasps import Grasp, grasps_from_json, grasps_to_json
 
 FORMAT = "shapespace-model"
 FORMAT_VERSION = 1
@@ -160,7 +159,7 @@ class ShapeModel:
     def point_order(self) -> np.ndarray:
         """Farthest-point ordering ``(M,)`` of the mean shape ``C + B0``: every prefix is a
         farthest-point subset (what inference fits on). Computed once per model object."""
-        from core.sampling import farthest_point_indices
+        from shapespace.core.sampling import farthest_point_indices
 
         return farthest_point_indices(self.canonical + self.basis0, self.points)
 
@@ -451,7 +450,7 @@ def farthest_point_subset(points: np.ndarray, k: int) -> np.ndarray:
 
     Starts at the point nearest the centroid; keeps the original order of the chosen points.
     """
-    from core.sampling import farthest_point_indices
+    from shapespace.core.sampling import farthest_point_indices
 
     if k >= points.shape[0]:
         return points.copy()
@@ -467,7 +466,7 @@ def reduce_cloud(points: np.ndarray, n_target: int) -> np.ndarray:
     """
     if points.shape[0] <= n_target:
         return points.copy()
-    from core.sampling import voxel_downsample
+    from shapespace.core.sampling import voxel_downsample
 
     reduced = voxel_downsample(points, n_target)
     if reduced.shape[0] == n_target:
@@ -482,7 +481,7 @@ def reduce_cloud(points: np.ndarray, n_target: int) -> np.ndarray:
 def _register(job: tuple) -> tuple[str, np.ndarray, float, int]:
     """One CPD run (top level so that worker processes can import it)."""
     name, source, target, beta, lam, w, max_iterations, tolerance, method = job
-    from core.cpd import nonrigid_cpd
+    from shapespace.core.cpd import nonrigid_cpd
 
     res = nonrigid_cpd(
         source,
@@ -1036,7 +1035,7 @@ def _check_arrays(path: Path, arrays: Mapping[str, np.ndarray], card: Mapping) -
 
 
 def _read_grasps(folder: Path) -> tuple[Grasp, ...]:
-    from core.grasps import read_grasp_file
+    from shapespace.core.grasps import read_grasp_file
 
     path = folder / GRASPS_FILE
     try:

@@ -7,8 +7,7 @@ points are ``(N, 3)`` rows, so in code that is ``s * x @ R.T + t``.
 from __future__ import annotations
 
 import numpy as np
-
-from core.errors import InvalidInputError
+from shapespace.core.errors import InvalidInputError
 
 
 def normalize_quaternion(q: np.ndarray) -> np.ndarray:

@@ -47,10 +47,10 @@ def build(category: str, out_dir: Path, *, workers: int, progress: bool) -> dict
     """Generate, sample, train and save one shipped model; returns a summary."""
     import json
 
-    from app.cli.train import load_instances
-    from core.categories import generate
-    from core.grasps import grasps_from_json
-    from core.shape_space import TrainParams, save_model, train
+    from shapespace.app.cli.train import load_instances
+    from shapespace.core.categories import generate
+    from shapespace.core.grasps import grasps_from_json
+    from shapespace.core.shape_space import TrainParams, save_model, train
 
     count = MODELS[category]
     epoch = int(os.environ.get("SOURCE_DATE_EPOCH", DEFAULT_EPOCH))

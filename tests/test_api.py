@@ -22,9 +22,9 @@ import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from shapespace.app.api import create_app
+from shapespace.core.io import cloud_to_bytes, parse_cloud
 
-from app.api import create_app
-from core.io import cloud_to_bytes, parse_cloud
 from tests._service_models import blob_meshes, mesh_bytes, rotation_z
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -447,7 +447,7 @@ def test_warp_pose_and_poses(ro_client: TestClient, trained_dir: Path) -> None:
     c11 = (a["center"] + a["scale"] * a["canonical"][11]).tolist()
     shape = np.asarray(client.post("/models/blob/shape", json={"latent": x}).json()["points"])
     R, t, s = rotation_z(90.0), np.array([1.0, 2.0, 3.0]), 0.5
-    from core.transforms import matrix_to_quaternion
+    from shapespace.core.transforms import matrix_to_quaternion
 
     r = client.post(
         "/models/blob/warp",
@@ -533,8 +533,8 @@ def test_training_job_end_to_end(client: TestClient, models_dir: Path) -> None:
 
 
 def test_lifespan_starts_and_stops_the_viewer(models_dir: Path) -> None:
-    pytest.importorskip("app.viewer")
-    from app.api import _viewer_starter
+    pytest.importorskip("shapespace.app.viewer")
+    from shapespace.app.api import _viewer_starter
 
     if _viewer_starter() is None:
         pytest.skip("app.viewer.start_viewer not written yet")
@@ -554,7 +554,7 @@ def free_port() -> int:
 
 
 def test_shapespace_serve_starts_and_answers(models_dir: Path) -> None:
-    from app.api import _viewer_starter
+    from shapespace.app.api import _viewer_starter
 
     with_viewer = _viewer_starter() is not None
     viewer_args = ["--viewer-port", str(free_port())] if with_viewer else ["--no-viewer"]
@@ -563,7 +563,7 @@ def test_shapespace_serve_starts_and_answers(models_dir: Path) -> None:
         [
             sys.executable,
             "-m",
-            "app.cli",
+            "shapespace.app.cli",
             "serve",
             "--models",
             str(models_dir),
@@ -622,7 +622,7 @@ def test_serve_rejects_a_missing_models_folder(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "app.cli",
+            "shapespace.app.cli",
             "serve",
             "--models",
             str(tmp_path / "none"),
@@ -652,8 +652,8 @@ def test_default_app_serves_the_shipped_models() -> None:
 def test_complete_a_generated_mug_view_with_the_shipped_model(tmp_path: Path) -> None:
     if not (ROOT / "models" / "mug" / "model.json").is_file():
         pytest.skip("models/mug not built")
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import partial_view, view_directions
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view, view_directions
 
     shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")  # never write into models/
     mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 3, 4242))
@@ -678,8 +678,8 @@ def test_complete_a_generated_mug_view_with_the_shipped_model(tmp_path: Path) ->
 def test_complete_takes_the_viewpoint_as_json_field_or_query(tmp_path: Path) -> None:
     if not (ROOT / "models" / "mug" / "model.json").is_file():
         pytest.skip("models/mug not built")
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import partial_view
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view
 
     shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")
     mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 3, 4242))

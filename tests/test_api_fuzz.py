@@ -15,8 +15,7 @@ import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
-
-from app.api import create_app
+from shapespace.app.api import create_app
 
 
 @pytest.fixture(scope="module")

@@ -7,15 +7,14 @@ import json
 
 import numpy as np
 import pytest
-
-from app.cli import main as cli_main
-from core import categories as C
-from core import sampling as S
-from core.categories import drill, mug
-from core.errors import InvalidInputError, NotFoundError
-from core.grasps import grasps_from_json
-from core.io import load_mesh
-from core.transforms import quaternion_to_matrix
+from shapespace.app.cli import main as cli_main
+from shapespace.core import categories as C
+from shapespace.core import sampling as S
+from shapespace.core.categories import drill, mug
+from shapespace.core.errors import InvalidInputError, NotFoundError
+from shapespace.core.grasps import grasps_from_json
+from shapespace.core.io import load_mesh
+from shapespace.core.transforms import quaternion_to_matrix
 
 
 def _params(category, seeds=range(1, 6)):
@@ -79,7 +78,7 @@ def test_cli_generate(tmp_path, capsys):
 
 
 def test_cli_generate_views_are_partial_views_of_the_mesh(tmp_path, capsys):
-    from core.io import load_mesh, read_cloud
+    from shapespace.core.io import load_mesh, read_cloud
 
     out = tmp_path / "set"
     assert cli_main(["generate", "mug", "--count", "1", "--seed", "3", "--start", "1",

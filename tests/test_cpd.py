@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
+from shapespace.core import cpd
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.transforms import axis_angle_to_matrix
 
-from core import cpd
-from core.errors import InvalidInputError
-from core.transforms import axis_angle_to_matrix
 from tests.conftest import shared_path
 
 pycpd = pytest.importorskip("pycpd")
@@ -274,8 +274,8 @@ def test_warp_rejects_bad_query(rng):
 
 
 def test_cli_round_trip_json(tmp_path, rng, capsys):
-    from app.cli import main
-    from core.io import read_cloud, write_cloud
+    from shapespace.app.cli import main
+    from shapespace.core.io import read_cloud, write_cloud
 
     Y, X = _smooth_pair(rng, 150)
     write_cloud(tmp_path / "src.ply", Y)
@@ -295,7 +295,7 @@ def test_cli_round_trip_json(tmp_path, rng, capsys):
 
 
 def test_cli_rigid_2d_text(tmp_path, capsys):
-    from app.cli import main
+    from shapespace.app.cli import main
 
     src = shared_path("data", "cpd", "fish_source.txt")
     Y = np.loadtxt(src)
@@ -310,7 +310,7 @@ def test_cli_rigid_2d_text(tmp_path, capsys):
 
 
 def test_cli_bad_file_is_clear_error(tmp_path, capsys):
-    from app.cli import main
+    from shapespace.app.cli import main
 
     (tmp_path / "a.txt").write_text("1 2 nan\n3 4 5\n")
     (tmp_path / "b.txt").write_text("1 2 3\n3 4 5\n")

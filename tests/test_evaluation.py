@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-
-from core.errors import InvalidInputError
-from core.evaluation import (
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.evaluation import (
     CSV_COLUMNS,
     SWEEPS,
     EvalParams,
@@ -31,8 +30,8 @@ from core.evaluation import (
     rewrite_report,
     transform_grasps,
 )
-from core.grasps import Grasp, Pose
-from core.transforms import (
+from shapespace.core.grasps import Grasp, Pose
+from shapespace.core.transforms import (
     axis_angle_to_matrix,
     matrix_to_quaternion,
     nearest_rotation,
@@ -207,7 +206,7 @@ def test_cpd_grasp_warp_uses_the_field_jacobian(rng):
 
 
 def test_kept_rate_compares_with_the_same_clean_fit():
-    from core.evaluation import _kept_rate
+    from shapespace.core.evaluation import _kept_rate
 
     def row(view, kind, err):
         return {"instance": "a", "view": view, "method": "cls", "perturbation": kind,
@@ -288,11 +287,11 @@ def test_bad_parameters_and_folders(tmp_path):
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """A small mug model (M = 120) trained on 4 generated mugs, and 2 held-out test mugs."""
-    from core.categories import generate
-    from core.grasps import read_grasp_file
-    from core.io import load_mesh
-    from core.sampling import full_view
-    from core.shape_space import TrainParams, save_model, train
+    from shapespace.core.categories import generate
+    from shapespace.core.grasps import read_grasp_file
+    from shapespace.core.io import load_mesh
+    from shapespace.core.sampling import full_view
+    from shapespace.core.shape_space import TrainParams, save_model, train
 
     root = tmp_path_factory.mktemp("tiny")
     train_paths = generate("mug", 4, 0, root / "train")
@@ -330,7 +329,7 @@ def _small_params(**kw) -> EvalParams:
 
 
 def test_tiny_run_writes_csv_summary_and_figures(tiny, tmp_path):
-    from core.inference import InferenceParams
+    from shapespace.core.inference import InferenceParams
 
     model, _, test_paths = tiny
     params = _small_params(
@@ -387,7 +386,7 @@ def test_parallel_run_repeats_the_serial_one(tiny, tmp_path):
 
 
 def test_cli_quick_on_a_model_folder(tiny, tmp_path, capsys):
-    from app.cli import main
+    from shapespace.app.cli import main
 
     _, folder, test_paths = tiny
     out = tmp_path / "cli"

@@ -7,10 +7,9 @@ import threading
 
 import numpy as np
 import pytest
-
-from core import shape_space as ss
-from core.errors import ConflictError, InvalidInputError
-from core.grasps import (
+from shapespace.core import shape_space as ss
+from shapespace.core.errors import ConflictError, InvalidInputError
+from shapespace.core.grasps import (
     Grasp,
     Pose,
     grasps_to_json,
@@ -18,7 +17,7 @@ from core.grasps import (
     warp_poses,
     write_grasp_file,
 )
-from core.transforms import (
+from shapespace.core.transforms import (
     axis_angle_to_matrix,
     matrix_to_quaternion,
     quaternion_angle,

@@ -8,10 +8,9 @@ import math
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
-
-from core import shape_space as ss
-from core.errors import InvalidInputError
-from core.inference import (
+from shapespace.core import shape_space as ss
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.inference import (
     InferenceParams,
     _State,
     e_step,
@@ -24,12 +23,13 @@ from core.inference import (
     update_sigma2,
     weighted_procrustes,
 )
-from core.transforms import (
+from shapespace.core.transforms import (
     axis_angle_to_matrix,
     quaternion_to_matrix,
     random_rotation,
     rotation_angle,
 )
+
 from tests.conftest import shared_path
 
 # ---------------------------------------------------------------------------------------------
@@ -38,8 +38,8 @@ from tests.conftest import shared_path
 
 @pytest.fixture(scope="module")
 def mug_model():
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import full_view
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import full_view
 
     mug = CATEGORIES["mug"]
     clouds = {}
@@ -287,7 +287,7 @@ def test_full_rotation_starts_recover_a_tipped_over_cloud(mug_model, rng):
 
 
 def test_noise_estimate_reads_the_noise_of_a_plane(rng):
-    from core.inference import noise_estimate
+    from shapespace.core.inference import noise_estimate
 
     xy = rng.uniform(-0.5, 0.5, (3000, 2))
     plane = np.column_stack([xy, 0.2 * xy[:, 0]])  # tilted: the estimate must not care
@@ -316,8 +316,8 @@ def test_a_poor_yaw_fit_is_retried_with_tilted_starts(mug_model, rng):
 
 
 def test_cli_no_retry_switches_the_retry_off(mug_model, tmp_path, capsys):
-    from app.cli import main
-    from core.io import write_cloud
+    from shapespace.app.cli import main
+    from shapespace.core.io import write_cloud
 
     folder = tmp_path / "tiny"
     ss.save_model(mug_model, folder)
@@ -401,8 +401,8 @@ def test_huge_cloud_is_downsampled_with_a_note(mug_model, rng):
 
 
 def test_cli_complete_json(mug_model, tmp_path, capsys, rng):
-    from app.cli import main
-    from core.io import read_cloud, write_cloud
+    from shapespace.app.cli import main
+    from shapespace.core.io import read_cloud, write_cloud
 
     folder = tmp_path / "tiny"
     ss.save_model(mug_model, folder)
@@ -434,8 +434,8 @@ def test_cli_complete_json(mug_model, tmp_path, capsys, rng):
 
 
 def test_cli_complete_shipped_model_by_name(tmp_path, capsys):
-    from app.cli import SHIPPED_MODELS, main
-    from core.io import write_cloud
+    from shapespace.app.cli import SHIPPED_MODELS, main
+    from shapespace.core.io import write_cloud
 
     if not (SHIPPED_MODELS / "mug" / "model.json").exists():
         pytest.skip("shipped mug model not built yet")
@@ -462,9 +462,9 @@ def _shipped_mug():
 
 
 def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
-    from core.grasps import warp_poses
-    from core.io import load_mesh
-    from core.sampling import partial_view
+    from shapespace.core.grasps import warp_poses
+    from shapespace.core.io import load_mesh
+    from shapespace.core.sampling import partial_view
 
     mesh_path = shared_path("data", "ycb", "mug_025.ply")
     model = _shipped_mug()
@@ -487,8 +487,8 @@ def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
     """A mug seen from the side away from its handle is a rotationally symmetric body: its yaw
     is undetermined, and the fit must say so; seen from the handle's side it is determined."""
 
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import partial_view
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view
 
     model = _shipped_mug()
     mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # held out
@@ -504,8 +504,8 @@ def test_occlusion_removes_the_drift_towards_the_camera():
     """A partial view pulls on the shape's hidden back (inner wall, far side at the silhouette)
     unless those points are left out: the fitted shape then sits millimetres too close to the
     camera. Truth: the mesh the views were ray-cast from (held-out mugs, seed 1000)."""
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import full_view, partial_view
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import full_view, partial_view
 
     model = _shipped_mug()
     drift = {True: [], False: []}
@@ -527,8 +527,8 @@ def test_occlusion_removes_the_drift_towards_the_camera():
 
 
 def test_occlusion_uses_a_given_viewpoint_and_skips_full_views():
-    from core.categories import CATEGORIES, instance_params
-    from core.sampling import full_view, partial_view
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import full_view, partial_view
 
     model = _shipped_mug()
     mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))

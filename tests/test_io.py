@@ -7,9 +7,9 @@ import struct
 import numpy as np
 import pytest
 import trimesh
+from shapespace.core import io
+from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 
-from core import io
-from core.errors import InvalidInputError, UnsupportedFormatError
 from tests.conftest import shared_path
 
 ENCODINGS = [

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from shapespace.core import io
+from shapespace.core import sampling as S
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.transforms import rotation_angle
 
-from core import io
-from core import sampling as S
-from core.errors import InvalidInputError
-from core.transforms import rotation_angle
 from tests.conftest import shared_path
 
 R = 0.05

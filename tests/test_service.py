@@ -15,16 +15,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from app.service import (
+from shapespace.app.service import (
     FitTimeoutError,
     PayloadTooLargeError,
     Service,
     ServiceBusyError,
     TrainingOptions,
 )
-from core.errors import ConflictError, InvalidInputError, NotFoundError, UnsupportedFormatError
-from core.transforms import matrix_to_quaternion, quaternion_to_matrix
+from shapespace.core.errors import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    UnsupportedFormatError,
+)
+from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
+
 from tests._service_models import blob_meshes, mesh_bytes, rotation_z
 
 GRASPS = [
@@ -372,8 +377,8 @@ def test_complete_rejects_bad_options(ro_svc: Service) -> None:
 def test_retry_option_maps_to_the_inference_parameter() -> None:
     from dataclasses import replace
 
-    from app.service import CompleteOptions
-    from core.inference import InferenceParams
+    from shapespace.app.service import CompleteOptions
+    from shapespace.core.inference import InferenceParams
 
     assert CompleteOptions(retry=False).validated().as_params() == {"retry_quality": None}
     assert CompleteOptions(retry=True).validated().as_params() == {}
@@ -388,7 +393,7 @@ def test_retry_option_maps_to_the_inference_parameter() -> None:
 
 @pytest.mark.parametrize("fmt", ["ply", "pcd", "xyz", "npy"])
 def test_complete_bytes_reads_every_format(ro_svc: Service, trained_dir: Path, fmt: str) -> None:
-    from core.io import cloud_to_bytes
+    from shapespace.core.io import cloud_to_bytes
 
     svc, models_dir = ro_svc, trained_dir
     a = arrays(models_dir)

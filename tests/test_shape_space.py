@@ -12,10 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
-
-from core import shape_space as ss
-from core.errors import InvalidInputError, ModelFormatError, NotFoundError
-from core.grasps import Grasp, Pose
+from shapespace.core import shape_space as ss
+from shapespace.core.errors import InvalidInputError, ModelFormatError, NotFoundError
+from shapespace.core.grasps import Grasp, Pose
 
 # ---------------------------------------------------------------------------------------------
 # Independent references
@@ -194,7 +193,7 @@ def test_deform_equals_canonical_plus_kernel_times_weights(rng):
         ss.deformation(model, x), ss.deform(model, x) - ss.canonical_shape(model), atol=1e-12
     )
     # The same with the CPD module's kernel, the one the registration used.
-    cpd = pytest.importorskip("core.cpd")
+    cpd = pytest.importorskip("shapespace.core.cpd")
     g = cpd.gaussian_kernel(c, c, model.beta)
     np.testing.assert_allclose(ss.deform(model, x), model.center + model.scale * (c + g @ w),
                                atol=1e-12)
@@ -439,7 +438,7 @@ def ellipsoids() -> dict[str, np.ndarray]:
 
 
 def test_train_reconstructs_its_cpd_weights(ellipsoids):
-    cpd = pytest.importorskip("core.cpd")
+    cpd = pytest.importorskip("shapespace.core.cpd")
     # β = 1: the residual bound below was set for CPD's usual kernel width
     params = ss.TrainParams(points=80, canonical="e0", components=4, workers=1,
                             max_iterations=60, beta=1.0)
@@ -467,7 +466,7 @@ def test_train_reconstructs_its_cpd_weights(ellipsoids):
 
 
 def test_train_parallel_equals_serial_and_auto_canonical(ellipsoids):
-    pytest.importorskip("core.cpd")
+    pytest.importorskip("shapespace.core.cpd")
     base = ss.TrainParams(points=60, canonical="auto", selection_points=40,
                           selection_iterations=20, max_iterations=40)
     messages: list[str] = []
@@ -521,8 +520,8 @@ def _write_ellipsoid_meshes(folder: Path) -> None:
 
 
 def test_cli_train_and_info(tmp_path, capsys):
-    pytest.importorskip("core.cpd")
-    from app.cli import main
+    pytest.importorskip("shapespace.core.cpd")
+    from shapespace.app.cli import main
 
     meshes = tmp_path / "meshes"
     _write_ellipsoid_meshes(meshes)
@@ -550,9 +549,9 @@ def test_cli_train_and_info(tmp_path, capsys):
 
 
 def test_cli_train_clouds_auto_canonical_and_errors(tmp_path, capsys, ellipsoids):
-    pytest.importorskip("core.cpd")
-    from app.cli import main
-    from core.io import write_cloud
+    pytest.importorskip("shapespace.core.cpd")
+    from shapespace.app.cli import main
+    from shapespace.core.io import write_cloud
 
     clouds = tmp_path / "clouds"
     clouds.mkdir()
@@ -578,9 +577,9 @@ def test_cli_train_clouds_auto_canonical_and_errors(tmp_path, capsys, ellipsoids
 
 
 def test_cli_train_on_a_tiny_generated_category(tmp_path, capsys):
-    pytest.importorskip("core.cpd")
-    categories = pytest.importorskip("core.categories")
-    from app.cli import main
+    pytest.importorskip("shapespace.core.cpd")
+    categories = pytest.importorskip("shapespace.core.categories")
+    from shapespace.app.cli import main
 
     data = tmp_path / "drills"
     categories.generate("drill", 4, 7, data)

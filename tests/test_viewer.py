@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from app.viewer import drawing
-from app.viewer.frames import Rigid, visible_points
-from core.errors import InvalidInputError
-from core.grasps import Grasp, Pose
-from core.transforms import (
+from shapespace.app.viewer import drawing
+from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.grasps import Grasp, Pose
+from shapespace.core.transforms import (
     apply_rigid,
     matrix_to_quaternion,
     quaternion_angle,

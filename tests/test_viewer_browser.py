@@ -74,9 +74,9 @@ def settle(session, quiet: float = 0.6, timeout: float = 10.0) -> int:
 
 def _tiny_model(folder: Path) -> None:
     """Train a small mug model when no shipped one exists (about 20 s)."""
-    from core.categories import CATEGORIES
-    from core.sampling import full_view
-    from core.shape_space import TrainParams, save_model, train
+    from shapespace.core.categories import CATEGORIES
+    from shapespace.core.sampling import full_view
+    from shapespace.core.shape_space import TrainParams, save_model, train
 
     cat = CATEGORIES["mug"]
     rng = np.random.default_rng(0)
@@ -119,8 +119,7 @@ def _free_port() -> int:
 def app_server(models_dir):
     """The real FastAPI app (uvicorn in a thread) whose lifespan starts the viewer."""
     import uvicorn
-
-    from app.api import create_app
+    from shapespace.app.api import create_app
 
     app = create_app(models_dir, viewer_port=0)
     port = _free_port()
@@ -364,9 +363,9 @@ def test_interpolation_reaches_each_end(browser_page, app_server):
 
 def _partial_view_ply(tmp_path: Path) -> tuple[Path, np.ndarray]:
     """A partial, noisy, shifted view of a held-out mug, as a binary PLY file."""
-    from core.categories import CATEGORIES
-    from core.io import cloud_to_bytes
-    from core.sampling import add_noise, partial_view
+    from shapespace.core.categories import CATEGORIES
+    from shapespace.core.io import cloud_to_bytes
+    from shapespace.core.sampling import add_noise, partial_view
 
     cat = CATEGORIES["mug"]
     rng = np.random.default_rng(7)
@@ -441,7 +440,7 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
         d.path()  # waits for the file
     page.remove_listener("download", downloads.append)
     files = {d.suggested_filename: Path(d.path()).read_bytes() for d in downloads}
-    from core.io import parse_cloud
+    from shapespace.core.io import parse_cloud
 
     got = parse_cloud(files["completed.ply"], "completed.ply")
     np.testing.assert_allclose(got, res["points"], atol=1e-6)
@@ -537,7 +536,7 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
     shot(page, "04_annotate_gizmo")
     size = page.viewport_size
     canvas = page.locator("canvas").first.bounding_box()
-    from core.transforms import quaternion_to_matrix
+    from shapespace.core.transforms import quaternion_to_matrix
 
     axis_x = quaternion_to_matrix(np.asarray(tc.wxyz))[:, 0]
     moved = False
@@ -769,7 +768,7 @@ def test_model_dropdown_switches_model(browser_page, app_server):
 
 
 def test_large_upload_is_subsampled_for_display_only(browser_page, tmp_path):
-    from core.io import cloud_to_bytes
+    from shapespace.core.io import cloud_to_bytes
 
     page, session, _ = browser_page
     set_checkbox(page, session.show_observed, "Observed (blue)", True)

@@ -13,8 +13,8 @@ import re
 import sys
 from pathlib import Path
 
-from core import __version__
-from core.errors import NotFoundError, ShapespaceError
+from shapespace.core import __version__
+from shapespace.core.errors import NotFoundError, ShapespaceError
 
 COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "serve")
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
@@ -54,9 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
         try:
-            module = importlib.import_module(f"app.cli.{name}")
+            module = importlib.import_module(f"shapespace.app.cli.{name}")
         except ModuleNotFoundError as exc:  # a subcommand still being written
-            if exc.name != f"app.cli.{name}":
+            if exc.name != f"shapespace.app.cli.{name}":
                 raise
             continue
         module.add_parser(sub)

@@ -1,5 +1,5 @@
 import sys
 
-from app.cli import main
+from shapespace.app.cli import main
 
 sys.exit(main())

@@ -58,7 +58,7 @@ def add_parser(subparsers) -> None:
 
 def result_json(result, grasps) -> dict:
     """The JSON object printed by ``--json`` (also used by tests)."""
-    from core.grasps import grasps_to_json
+    from shapespace.core.grasps import grasps_to_json
 
     return {
         "latent": [float(v) for v in result.latent],
@@ -82,15 +82,15 @@ def run(args: argparse.Namespace) -> int:
     import json
     import math
 
-    from core.errors import InvalidInputError
-    from core.grasps import warp_poses
-    from core.inference import InferenceParams, infer
-    from core.io import read_cloud, write_cloud
-    from core.shape_space import load_model
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.grasps import warp_poses
+    from shapespace.core.inference import InferenceParams, infer
+    from shapespace.core.io import read_cloud, write_cloud
+    from shapespace.core.shape_space import load_model
 
     if args.starts < 1 or args.max_iterations < 1:
         raise InvalidInputError("--starts and --max-iterations must be at least 1")
-    from app.cli import resolve_model
+    from shapespace.app.cli import resolve_model
 
     model = load_model(resolve_model(args.model))
     cloud = read_cloud(args.cloud)

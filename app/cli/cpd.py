@@ -34,9 +34,8 @@ def _read(path: str):
     from pathlib import Path
 
     import numpy as np
-
-    from core.errors import InvalidInputError
-    from core.io import read_cloud
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.io import read_cloud
 
     try:
         return read_cloud(path)
@@ -53,8 +52,8 @@ def _read(path: str):
 
 
 def _write(path: str, points) -> None:
-    from core.errors import InvalidInputError
-    from core.io import atomic_write_text, write_cloud
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.io import atomic_write_text, write_cloud
 
     if points.shape[1] == 3:
         write_cloud(path, points)
@@ -67,7 +66,7 @@ def _write(path: str, points) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from core import cpd
+    from shapespace.core import cpd
 
     source = _read(args.source)
     target = _read(args.target)

@@ -36,10 +36,16 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.cli import resolve_model
-    from core.errors import InvalidInputError
-    from core.evaluation import EvalParams, evaluate, held_out, mesh_files_in, quick_params
-    from core.shape_space import load_model
+    from shapespace.app.cli import resolve_model
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.evaluation import (
+        EvalParams,
+        evaluate,
+        held_out,
+        mesh_files_in,
+        quick_params,
+    )
+    from shapespace.core.shape_space import load_model
 
     model = load_model(resolve_model(args.model))
     meshes, skipped = held_out(mesh_files_in(args.test_dir))

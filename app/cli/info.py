@@ -50,8 +50,8 @@ def format_card(card: dict, grasps: int) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from app.cli import resolve_model
-    from core.shape_space import load_model
+    from shapespace.app.cli import resolve_model
+    from shapespace.core.shape_space import load_model
 
     model = load_model(resolve_model(args.model))
     card = dict(model.card)

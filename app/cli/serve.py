@@ -40,9 +40,8 @@ def run(args: argparse.Namespace) -> int:
     import socket
 
     import uvicorn
-
-    from app.api import DEFAULT_MODELS_DIR, create_app
-    from core.errors import InvalidInputError
+    from shapespace.app.api import DEFAULT_MODELS_DIR, create_app
+    from shapespace.core.errors import InvalidInputError
 
     models = args.models if args.models is not None else DEFAULT_MODELS_DIR
     if not models.is_dir():

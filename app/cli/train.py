@@ -13,7 +13,7 @@ MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
 
 def add_parser(subparsers) -> None:
-    from core.shape_space import TrainParams
+    from shapespace.core.shape_space import TrainParams
 
     p = subparsers.add_parser(
         "train",
@@ -87,9 +87,9 @@ def _input_files(folder: Path) -> list[Path]:
 def _load_instance(job: tuple[str, int]):
     """``(name, cloud (N, 3), how)`` for one input file (top level: runs in worker processes)."""
     path_str, n_points = job
-    from core.errors import InvalidInputError
-    from core.io import load_mesh, read_cloud
-    from core.sampling import full_view
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.io import load_mesh, read_cloud
+    from shapespace.core.sampling import full_view
 
     path = Path(path_str)
     ext = path.suffix.lower().lstrip(".")
@@ -109,9 +109,8 @@ def load_instances(files: list[Path], n_points: int, workers: int, progress: boo
     """``{name: (N, 3)}`` from input files; meshes sampled with ``full_view``."""
     from concurrent.futures import ProcessPoolExecutor
 
+    from shapespace.core.errors import InvalidInputError
     from tqdm import tqdm
-
-    from core.errors import InvalidInputError
 
     jobs = [(str(f), n_points) for f in files]
     if workers > 1 and len(jobs) > 1:
@@ -151,9 +150,9 @@ def run(args: argparse.Namespace) -> int:
     import os
     import time
 
-    from core.errors import InvalidInputError, NotFoundError
-    from core.grasps import grasps_from_json
-    from core.shape_space import TrainParams, save_model, train
+    from shapespace.core.errors import InvalidInputError, NotFoundError
+    from shapespace.core.grasps import grasps_from_json
+    from shapespace.core.shape_space import TrainParams, save_model, train
 
     folder = Path(args.mesh_dir)
     if not folder.is_dir():

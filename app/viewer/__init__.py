@@ -12,8 +12,8 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.viewer.drawing import MAX_DISPLAY_POINTS
-from app.viewer.session import TabSession
+from shapespace.app.viewer.drawing import MAX_DISPLAY_POINTS
+from shapespace.app.viewer.session import TabSession
 
 log = logging.getLogger("shapespace.viewer")
 

@@ -9,9 +9,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from core.grasps import Grasp
-from core.transforms import matrix_to_quaternion, quaternion_to_matrix
+from shapespace.core.grasps import Grasp
+from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
 # The paper's colours: canonical red, observation blue, inferred (completed) shape green.
 RED = (220, 40, 40)

@@ -10,9 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
-
-from core.errors import InvalidInputError
-from core.transforms import matrix_to_quaternion, quaternion_to_matrix
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
 
 @dataclass(frozen=True)

@@ -25,11 +25,10 @@ from typing import Any
 
 import numpy as np
 import viser
-
-from app.viewer import drawing
-from app.viewer.frames import Rigid, visible_points
-from core.errors import ConflictError, NotFoundError, ShapespaceError
-from core.grasps import NAME_PATTERN, Grasp, grasps_from_json
+from shapespace.app.viewer import drawing
+from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.core.errors import ConflictError, NotFoundError, ShapespaceError
+from shapespace.core.grasps import NAME_PATTERN, Grasp, grasps_from_json
 
 log = logging.getLogger("shapespace.viewer")
 
@@ -344,7 +343,7 @@ class TabSession:
 
     def select_model(self, name: str) -> None:
         """Show model ``name``: its canonical, sliders at the mean, its saved grasps."""
-        from core.shape_space import canonical_shape
+        from shapespace.core.shape_space import canonical_shape
 
         model = self.service.get_model(name)
         info = self.service.model_info(name)
@@ -462,7 +461,7 @@ class TabSession:
             raise
 
     def _recompute(self) -> None:
-        from core.shape_space import deform
+        from shapespace.core.shape_space import deform
 
         with self._lock:
             model, x, frame, name = self.model, self.latent.copy(), self.frame, self.model_name
@@ -511,7 +510,7 @@ class TabSession:
             self.set_latent(np.zeros(self.model.q))
 
     def on_random(self) -> None:
-        from core.shape_space import sample_latents
+        from shapespace.core.shape_space import sample_latents
 
         if self.model is not None:
             rng = np.random.default_rng()
@@ -519,7 +518,7 @@ class TabSession:
 
     def on_reset(self) -> None:
         """The canonical's own latent (no deformation), in the model frame."""
-        from core.shape_space import project
+        from shapespace.core.shape_space import project
 
         if self.model is None:
             return
@@ -593,14 +592,14 @@ class TabSession:
         self.set_observed(points, f"{f.name}{extra}")
 
     def on_make_view(self) -> None:
-        from core.sampling import (
+        from shapespace.core.sampling import (
             add_noise,
             misalign,
             partial_view,
             random_axis_rotation,
             random_translation,
         )
-        from core.shape_space import deform
+        from shapespace.core.shape_space import deform
 
         if self.model is None:
             return
@@ -611,7 +610,7 @@ class TabSession:
         )
         source = self.view_source.value
         if source == NEW_INSTANCE:
-            from core.categories import CATEGORIES
+            from shapespace.core.categories import CATEGORIES
 
             category = CATEGORIES.get(self.model.category)
             if category is None:
@@ -706,7 +705,7 @@ class TabSession:
 
     def result_files(self) -> tuple[bytes, bytes]:
         """The completed cloud as PLY and the full result as JSON."""
-        from core.io import cloud_to_bytes
+        from shapespace.core.io import cloud_to_bytes
 
         if self.result is None:
             raise NotFoundError("nothing completed yet")
@@ -836,7 +835,7 @@ class TabSession:
         self, gi: int, j: int, position: np.ndarray, wxyz: np.ndarray, *, from_frame: bool
     ) -> None:
         """Set pose ``j`` of grasp ``gi`` (given in the displayed frame if ``from_frame``)."""
-        from core.transforms import normalize_quaternion
+        from shapespace.core.transforms import normalize_quaternion
 
         if from_frame:
             position, wxyz = self.frame.invert_pose(position, wxyz)
@@ -1107,6 +1106,6 @@ class TabSession:
 
 
 def _approach_axis(wxyz: Sequence[float]) -> np.ndarray:
-    from core.transforms import quaternion_to_matrix
+    from shapespace.core.transforms import quaternion_to_matrix
 
     return quaternion_to_matrix(np.asarray(wxyz, dtype=float))[:, 2]

@@ -21,9 +21,8 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
-
-from core.categories import drill, mug
-from core.errors import InvalidInputError, NotFoundError
+from shapespace.core.categories import drill, mug
+from shapespace.core.errors import InvalidInputError, NotFoundError
 
 CATEGORIES: dict[str, ModuleType] = {"mug": mug, "drill": drill}
 MAX_COUNT = 1000  # names have three digits
@@ -76,8 +75,8 @@ def generate(
     instance 0, e.g. for a held-out test set). Deterministic for ``(category, seed)``; files
     are written atomically.
     """
-    from core.grasps import grasps_to_json
-    from core.io import atomic_write_bytes, atomic_write_text
+    from shapespace.core.grasps import grasps_to_json
+    from shapespace.core.io import atomic_write_bytes, atomic_write_text
 
     module = get_category(category)
     if not isinstance(count, int) or not 1 <= count <= MAX_COUNT:

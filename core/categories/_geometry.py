@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-
-from core.grasps import Grasp, Pose
-from core.transforms import matrix_to_quaternion
+from shapespace.core.grasps import Grasp, Pose
+from shapespace.core.transforms import matrix_to_quaternion
 
 PRE_GRASP_DISTANCE = 0.08  # metres back along the approach
 PRE_GRASP_CLEARANCE = 0.03  # metres of extra jaw opening before closing

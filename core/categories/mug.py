@@ -17,10 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
-
-from core.categories._geometry import approach_grasp, revolve_profile, tube
-from core.errors import InvalidInputError
-from core.grasps import Grasp
+from shapespace.core.categories._geometry import approach_grasp, revolve_profile, tube
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.grasps import Grasp
 
 NAME = "mug"
 HANDLE_SHAPES = ("round", "d", "square")
