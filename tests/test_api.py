@@ -1,4 +1,4 @@
-"""app/api.py through HTTP: every endpoint, every documented error, concurrency, ``serve``.
+"""app/api/ through HTTP: every endpoint, every documented error, concurrency, ``serve``.
 
 The app runs for real (``with TestClient(app)`` runs the lifespan; fits run in the service's
 worker processes); reference values come from the stored model arrays and known transforms.
@@ -532,17 +532,56 @@ def test_training_job_end_to_end(client: TestClient, models_dir: Path) -> None:
 # ----------------------------------------------------------------------------- viewer, serve
 
 
-def test_lifespan_starts_and_stops_the_viewer(models_dir: Path) -> None:
-    pytest.importorskip("shapespace.app.viewer")
-    from shapespace.app.api import _viewer_starter
+def test_the_api_does_not_import_the_viewer() -> None:
+    # the front ends meet only in app.service; serve wires them (a fresh interpreter: other
+    # tests may have imported the viewer into this one)
+    code = (
+        "import sys, shapespace.app.api, shapespace.app.api.factory; "
+        "bad = sorted(m for m in sys.modules if m.startswith(('shapespace.app.viewer', 'viser'))); "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
 
-    if _viewer_starter() is None:
-        pytest.skip("app.viewer.start_viewer not written yet")
-    app = create_app(models_dir, viewer_port=0)
+
+def test_companions_run_beside_the_app_in_order(models_dir: Path) -> None:
+    from contextlib import contextmanager
+
+    events: list[str] = []
+
+    def companion(tag: str):
+        @contextmanager
+        def run(app, service):
+            assert service is app.state.service and service.model_names() == ["blob"]
+            events.append(f"start {tag}")
+            try:
+                yield
+            finally:
+                events.append(f"stop {tag}")
+
+        return run
+
+    app = create_app(
+        models_dir,
+        companions=[companion("a"), companion("b")],
+        on_started=lambda app: events.append("started"),
+    )
+    with TestClient(app) as c:
+        assert c.get("/health").json()["viewer_port"] is None
+        assert events == ["start a", "start b", "started"]
+    assert events == ["start a", "start b", "started", "stop b", "stop a"]
+
+
+def test_serve_app_starts_and_stops_the_viewer(models_dir: Path) -> None:
+    from shapespace.app.cli.serve import create_serving_app
+
+    app = create_serving_app(models_dir, viewer_port=0)
+    assert app.state.viewer is None and app.state.viewer_port is None
     with TestClient(app) as c:
         port = c.get("/health").json()["viewer_port"]
-        assert isinstance(port, int) and port > 0
+        assert isinstance(port, int) and port > 0 and app.state.viewer.port == port
         assert httpx.get(f"http://127.0.0.1:{port}/", timeout=10).status_code == 200
+    assert app.state.viewer is None and app.state.viewer_port is None
     with pytest.raises(httpx.HTTPError):
         httpx.get(f"http://127.0.0.1:{port}/", timeout=2)
 
@@ -554,10 +593,7 @@ def free_port() -> int:
 
 
 def test_shapespace_serve_starts_and_answers(models_dir: Path) -> None:
-    from shapespace.app.api import _viewer_starter
-
-    with_viewer = _viewer_starter() is not None
-    viewer_args = ["--viewer-port", str(free_port())] if with_viewer else ["--no-viewer"]
+    viewer_args = ["--viewer-port", str(free_port())]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [
@@ -599,11 +635,11 @@ def test_shapespace_serve_starts_and_answers(models_dir: Path) -> None:
             except httpx.ConnectError:
                 time.sleep(0.1)
         assert h.json()["status"] == "ok" and h.json()["models"] == 1
-        if with_viewer:  # the lifespan started the viewer on the port it printed
-            vport = h.json()["viewer_port"]
-            out = proc.stdout.readline()
-            assert f"shapespace viewer: http://127.0.0.1:{vport}/" in out, out
-            assert httpx.get(f"http://127.0.0.1:{vport}/", timeout=10).status_code == 200
+        # serve started the viewer beside the API, on the port it printed
+        vport = h.json()["viewer_port"]
+        out = proc.stdout.readline()
+        assert f"shapespace viewer: http://127.0.0.1:{vport}/" in out, out
+        assert httpx.get(f"http://127.0.0.1:{vport}/", timeout=10).status_code == 200
         assert "shapespace" in httpx.get(f"{base}/", timeout=5).text
         assert httpx.get(f"{base}/models/blob", timeout=5).json()["name"] == "blob"
     finally:

@@ -1,9 +1,22 @@
-"""``shapespace serve``: the REST API (uvicorn) and the viser viewer in one process."""
+"""``shapespace serve``: the REST API (uvicorn) and the viser viewer in one process.
+
+The API and the viewer do not know each other (they meet only in ``app.service``); this command
+wires them: one Service, the FastAPI app over it, and the viewer as a companion of the app's
+lifespan (started after the service, stopped on shutdown before the service closes).
+"""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+    from shapespace.app.api import Companion
+    from shapespace.app.service import Service
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -36,11 +49,51 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def viewer_companion(host: str = "127.0.0.1", port: int = 8080) -> Companion:
+    """A ``create_app`` companion that runs the viser viewer on ``host:port`` (0 = any free
+    port) over the app's service for the app's lifetime. While it runs,
+    ``app.state.viewer_port`` is the bound port (reported by ``/health``) and
+    ``app.state.viewer`` the ``ViewerHandle`` (its tab sessions); both are ``None`` after."""
+
+    @contextmanager
+    def run_viewer(app: FastAPI, service: Service) -> Iterator[Any]:
+        from shapespace.app.viewer import start_viewer
+
+        handle = start_viewer(service, host=host, port=port)
+        app.state.viewer_port = int(handle.port)
+        app.state.viewer = handle
+        try:
+            yield handle
+        finally:
+            handle.stop()
+            app.state.viewer_port = None
+            app.state.viewer = None
+
+    return run_viewer
+
+
+def create_serving_app(
+    models_dir: Path | str | None = None,
+    *,
+    viewer_port: int | None = 8080,
+    viewer_host: str = "127.0.0.1",
+    **app_kwargs: Any,
+) -> FastAPI:
+    """What ``shapespace serve`` runs: ``create_app(models_dir, **app_kwargs)`` with the viewer
+    beside it on ``viewer_host:viewer_port`` (``None``: no viewer)."""
+    from shapespace.app.api import create_app
+
+    companions = [] if viewer_port is None else [viewer_companion(viewer_host, viewer_port)]
+    app = create_app(models_dir, companions=companions, **app_kwargs)
+    app.state.viewer = None
+    return app
+
+
 def run(args: argparse.Namespace) -> int:
     import socket
 
     import uvicorn
-    from shapespace.app.api import DEFAULT_MODELS_DIR, create_app
+    from shapespace.app.api import DEFAULT_MODELS_DIR
     from shapespace.core.errors import InvalidInputError
 
     models = args.models if args.models is not None else DEFAULT_MODELS_DIR
@@ -72,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             print("shapespace viewer: not running", flush=True)
 
-    app = create_app(
+    app = create_serving_app(
         models,
         viewer_port=None if args.no_viewer else args.viewer_port,
         viewer_host=args.host,

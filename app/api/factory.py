@@ -1,0 +1,101 @@
+"""``create_app``: the FastAPI app over one :class:`app.service.Service`, assembled from the
+route modules, the body-limit middleware and the error handlers.
+
+The API knows no other front end. Whatever should run beside it for the app's lifetime (the
+``serve`` command's viewer) comes in as a *companion*: a callable ``(app, service)`` returning
+a context manager, entered at startup and exited at shutdown, before the service closes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import AbstractContextManager, ExitStack, asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from shapespace.app.api import (
+    routes_complete,
+    routes_grasps,
+    routes_models,
+    routes_pages,
+    routes_training,
+)
+from shapespace.app.api.errors import install_error_handlers
+from shapespace.app.api.fit_gate import FitGate
+from shapespace.app.api.middleware import DEFAULT_MAX_BODY, BodyLimitMiddleware
+from shapespace.app.api.paths import DEFAULT_MODELS_DIR
+from shapespace.app.service import Service
+from shapespace.core import __version__
+
+Companion = Callable[[FastAPI, Service], AbstractContextManager[Any]]
+
+
+def create_app(
+    models_dir: Path | str | None = None,
+    *,
+    service: Service | None = None,
+    max_body_bytes: int = DEFAULT_MAX_BODY,
+    companions: Sequence[Companion] = (),
+    on_started: Callable[[FastAPI], None] | None = None,
+    **service_kwargs: Any,
+) -> FastAPI:
+    """The FastAPI app over ``service`` (or a new ``Service(models_dir, **service_kwargs)``).
+
+    ``max_body_bytes``: the request body limit (413 beyond it). ``companions``: entered in
+    order at startup, exited in reverse at shutdown (a companion that runs a viewer sets
+    ``app.state.viewer_port``, which ``/health`` reports; ``None`` otherwise).
+    ``on_started(app)`` runs at the end of startup, after the companions. On shutdown the
+    fit workers stop, and a service this function created is closed.
+    """
+    own_service = service is None
+    svc = service or Service(
+        Path(models_dir) if models_dir is not None else DEFAULT_MODELS_DIR,
+        max_upload_bytes=max_body_bytes,
+        **service_kwargs,
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        stack = ExitStack()
+        try:
+            for companion in companions:
+                stack.enter_context(companion(app, svc))
+            if on_started is not None:
+                on_started(app)
+            yield
+        finally:
+            try:
+                stack.close()
+            finally:
+                if own_service:
+                    svc.close()
+                else:
+                    svc.stop_workers()
+
+    app = FastAPI(
+        title="shapespace",
+        version=__version__,
+        description=(
+            "Category-level latent shape spaces: complete partial point clouds and transfer "
+            "grasps to novel instances. Lengths in metres, quaternions [w, x, y, z]. Every "
+            'error answers `{"detail": "..."}`. Request bodies are limited to '
+            f"{max_body_bytes} bytes (413 beyond)."
+        ),
+        lifespan=lifespan,
+        docs_url=None,  # served by routes_pages, from local assets when they are installed
+    )
+    routes_pages.install_docs(app)
+    app.state.service = svc
+    app.state.viewer_port = None
+    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
+    install_error_handlers(app)
+
+    # the order of the routes is the order of the OpenAPI paths
+    gate = FitGate(svc)
+    routes_pages.install(app, svc)
+    routes_models.install(app, svc)
+    routes_complete.install(app, svc, gate.run)
+    routes_grasps.install(app, svc)
+    routes_training.install(app, svc)
+    return app

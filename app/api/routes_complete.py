@@ -1,0 +1,179 @@
+"""``POST /models/{name}/complete``: fit the model to an observed cloud sent as a multipart
+file, a raw body or JSON; answer JSON or the completed cloud as a file."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any, Literal
+
+import anyio
+import anyio.to_thread
+from fastapi import FastAPI, Query, Request
+from fastapi.responses import JSONResponse, Response
+from shapespace.app.api.bodies import complete_json
+from shapespace.app.api.errors import error_responses
+from shapespace.app.api.schemas import CompleteOut
+from shapespace.app.service import Service
+from shapespace.core.errors import InvalidInputError
+
+COMPLETE_DESCRIPTION = """
+Fit the model to an observed (partial, noisy, misaligned) cloud: returns the latent, the rigid
+transform (obs ≈ s R shape + t, quaternion [w, x, y, z]), energy, σ², fit quality, the completed
+shape (M, 3) in the observation's frame and the model's grasps warped into that frame.
+
+The cloud can be sent three ways:
+- **multipart/form-data** with the file in field `file` (PLY, PCD, XYZ/TXT, NPY; the format
+  comes from `format`, else the file name's extension, else the content);
+- a raw **application/octet-stream** body (the file's bytes; `format` or content sniffing);
+- **application/json** `{"points": [[x, y, z], ...], "starts": 8, ...}` (JSON fields override
+  the query options).
+
+`output=json` (default) answers JSON; `output=ply|pcd|xyz|npy` answers the completed cloud as a
+file download (`application/octet-stream`) with the fit summary (everything except `points` and
+`grasps`) as JSON in the `X-Shapespace-Fit` response header. Bodies over the limit give 413.
+"""
+
+CLOUD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary"}},
+                }
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            "application/json": {
+                "schema": {"$ref": "#/components/schemas/CompleteJSON"},
+                "example": {
+                    "points": [[0.01 * i, 0.002 * i * i % 0.05, 0.003 * i] for i in range(12)],
+                    "starts": 4,
+                },
+            },
+        },
+    },
+}
+
+
+def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) -> None:
+    """The completion route; ``run_fit(fn, *args)`` runs a fit under a fit slot (FitGate.run)."""
+
+    @app.post(
+        "/models/{name}/complete",
+        response_model=CompleteOut,
+        responses={
+            200: {
+                "description": "the fit (JSON), or the completed cloud file when `output` "
+                "is not json",
+                "content": {
+                    "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}
+                },
+            },
+            **error_responses(404, 413, 415, 422, 503, 504),
+        },
+        openapi_extra=CLOUD_BODY,
+        description=COMPLETE_DESCRIPTION,
+        tags=["completion"],
+    )
+    async def complete(
+        name: str,
+        request: Request,
+        format: Annotated[
+            str | None,
+            Query(
+                description="cloud format of the upload: ply, pcd, xyz, txt or npy (default: "
+                "from the file name, else the content); anything else gives 415",
+                examples=["ply"],
+                max_length=16,
+            ),
+        ] = None,
+        output: Annotated[
+            Literal["json", "ply", "pcd", "xyz", "npy"],
+            Query(description="json, or a cloud file format for the completed shape"),
+        ] = "json",
+        estimate_scale: Annotated[bool | None, Query(description="fit a uniform scale")] = None,
+        starts: Annotated[int | None, Query(ge=1, le=64, description="starting rotations")] = None,
+        max_iterations: Annotated[
+            int | None, Query(ge=1, le=1000, description="EM iterations per start")
+        ] = None,
+        energy: Annotated[
+            Literal["cpd", "paper"] | None,
+            Query(description="energy order: cpd (default, occlusion tolerant) or paper"),
+        ] = None,
+        rotations: Annotated[
+            Literal["yaw", "full"] | None,
+            Query(
+                description="starting rotations about the up axis (yaw, default) or over "
+                "all orientations (full, ~6x slower)"
+            ),
+        ] = None,
+        retry: Annotated[
+            bool | None,
+            Query(description="with yaw starts, redo a fit that explains < 80 % of the points "
+                  "with tilted starts (default true)"),
+        ] = None,
+        occlusion: Annotated[
+            bool | None,
+            Query(description="on a partial view, leave the shape's points hidden behind the "
+                  "observed surface out of the refinement (default true)"),
+        ] = None,
+        viewpoint: Annotated[
+            list[float] | None,
+            Query(min_length=3, max_length=3,
+                  description="sensor position in the cloud's frame, metres, as three values "
+                  "(?viewpoint=0&viewpoint=0&viewpoint=0 for camera coordinates); default: "
+                  "estimated from the fit"),
+        ] = None,
+    ) -> Response:
+        options: dict[str, Any] = {
+            "estimate_scale": estimate_scale,
+            "starts": starts,
+            "max_iterations": max_iterations,
+            "energy": energy,
+            "rotations": rotations,
+            "retry": retry,
+            "occlusion": occlusion,
+            "viewpoint": viewpoint,
+        }
+        svc.get_model(name)  # 404 before reading a large body
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype == "application/json" or ctype.endswith("+json"):
+            raw = await request.body()
+            # parsing and validating megabytes of JSON must not block the event loop
+            body = await anyio.to_thread.run_sync(complete_json, raw)
+            for k in options:  # a JSON field overrides the query parameter of the same name
+                if getattr(body, k) is not None:
+                    options[k] = getattr(body, k)
+            result = await run_fit(svc.complete, name, body.points, options)
+        else:
+            if ctype == "multipart/form-data":
+                form = await request.form(max_files=1, max_fields=16)
+                upload = form.get("file")
+                if upload is None or isinstance(upload, str):
+                    raise InvalidInputError("multipart upload: put the cloud file in field 'file'")
+                data = await upload.read()
+                filename = upload.filename
+                await form.close()
+            else:
+                data = await request.body()
+                filename = None
+            result = await run_fit(svc.complete_bytes, name, data, filename, format, options)
+        if output == "json":
+            return JSONResponse(result)
+        from shapespace.core.io import cloud_to_bytes
+
+        payload = await anyio.to_thread.run_sync(cloud_to_bytes, result["points"], output)
+        summary = {k: v for k, v in result.items() if k not in ("points", "grasps")}
+        return Response(
+            payload,
+            media_type="application/octet-stream",
+            headers={
+                "Content-Disposition": f'attachment; filename="{name}-completed.{output}"',
+                "X-Shapespace-Fit": json.dumps(summary, separators=(",", ":"), ensure_ascii=True),
+            },
+        )
+
+    # ------------------------------------------------------------------ grasps

@@ -1,0 +1,189 @@
+"""The request and response bodies of the REST API (pydantic models; their JSON schemas are the
+OpenAPI components). Request bodies are strict: no booleans or strings as numbers, unknown
+fields are errors. Quaternions are ``[w, x, y, z]``; lengths are metres.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ErrorBody(BaseModel):
+    """The body of every error response."""
+
+    detail: str = Field(examples=["unknown model 'kettle'"])
+
+
+class _Strict(BaseModel):
+    # strict: no booleans as numbers, no strings as numbers; unknown fields are errors
+    model_config = ConfigDict(strict=True, extra="forbid")
+
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Quat = Annotated[list[float], Field(min_length=4, max_length=4)]
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    version: str
+    models: int
+    running_fits: int
+    max_concurrent_fits: int
+    viewer_port: int | None = Field(description="port of the viser viewer, null when not running")
+
+
+class ModelSummary(BaseModel):
+    name: str = Field(examples=["mug"])
+    category: str = Field(examples=["mug"])
+    instances: int = Field(description="number of training instances", examples=[22])
+    q: int = Field(description="latent dimension", examples=[5])
+    points: int = Field(description="canonical points M", examples=[1000])
+
+
+class ModelInfo(BaseModel):
+    name: str
+    category: str
+    q: int
+    points: int
+    instances: list[str]
+    latent_std: list[float] = Field(description="spread of each latent component (q,)")
+    explained_variance: list[float] = Field(description="variance ratio per component (q,)")
+    training_latents: dict[str, list[float]] = Field(description="instance name -> latent (q,)")
+    grasps_version: int
+    card: dict[str, Any] = Field(description="the model card (model.json)")
+
+
+class PoseModel(_Strict):
+    name: str = Field("pose", examples=["grasp"])
+    position: Vec3 = Field(description="metres", examples=[[0.06, 0.0, 0.05]])
+    quaternion: Quat = Field(
+        [1.0, 0.0, 0.0, 0.0], description="unit quaternion [w, x, y, z]", examples=[[1, 0, 0, 0]]
+    )
+    params: dict[str, float] = Field(default_factory=dict, examples=[{"opening": 0.08}])
+
+
+class GraspModel(_Strict):
+    name: str = Field(examples=["handle"])
+    poses: list[PoseModel] = Field(min_length=1, max_length=64)
+
+
+class ShapeOut(BaseModel):
+    latent: list[float] | None = Field(None, description="(q,); absent for the canonical")
+    points: list[list[float]] = Field(description="(M, 3) metres, canonical frame")
+    grasps: list[GraspModel] = Field(description="the model's grasps warped onto this shape")
+    alpha: float | None = None
+
+
+class ShapeIn(_Strict):
+    latent: list[float] = Field(description="latent vector (q,)", examples=[[0.0, 0.0]])
+
+
+class InterpolateIn(_Strict):
+    a: str | list[float] = Field(description="instance name or latent (q,)", examples=["mug_001"])
+    b: str | list[float] = Field(description="instance name or latent (q,)", examples=["mug_002"])
+    alpha: float = Field(description="0 gives a, 1 gives b; may leave [0, 1]", examples=[0.5])
+
+
+class GraspsOut(BaseModel):
+    version: int = Field(description="increases by one on every save; 0 = none saved yet")
+    grasps: list[GraspModel]
+
+
+class GraspsIn(_Strict):
+    version: int = Field(description="the version the edit is based on (from GET)")
+    grasps: list[GraspModel] = Field(max_length=256)
+
+
+class VersionOut(BaseModel):
+    version: int
+
+
+class WarpIn(_Strict):
+    latent: list[float] = Field(description="latent vector (q,)")
+    pose: PoseModel | None = Field(None, description="one canonical-frame pose")
+    poses: list[PoseModel] | None = Field(None, description="several canonical-frame poses")
+    rotation: Quat = Field([1.0, 0.0, 0.0, 0.0], description="rigid rotation [w, x, y, z]")
+    translation: Vec3 = Field([0.0, 0.0, 0.0], description="rigid translation, metres")
+    scale: float = Field(1.0, description="uniform scale of the rigid transform")
+    carry: Literal["anchor", "field"] = Field(
+        "anchor",
+        description="anchor (default): the poses are one grasp motion; the pose nearest to "
+        "the canonical surface goes through the field and the others keep their offset and "
+        "relative orientation to it (as in the grasps of /complete and /shape); field: every "
+        "pose goes through the field on its own",
+    )
+
+    model_config = ConfigDict(
+        strict=True,
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "latent": [0.5, -0.2],
+                    "pose": {
+                        "name": "grasp",
+                        "position": [0.06, 0.0, 0.05],
+                        "quaternion": [1, 0, 0, 0],
+                    },
+                }
+            ]
+        },
+    )
+
+
+class WarpOut(BaseModel):
+    poses: list[PoseModel] = Field(description="warped poses: x' = s R (p + v(p)) + t")
+
+
+class CompleteJSON(_Strict):
+    points: list[Vec3] = Field(description="observed cloud (N, 3), metres, N >= 10")
+    estimate_scale: bool | None = None
+    starts: int | None = Field(None, ge=1, le=64)
+    max_iterations: int | None = Field(None, ge=1, le=1000)
+    energy: Literal["cpd", "paper"] | None = None
+    rotations: Literal["yaw", "full"] | None = None
+    retry: bool | None = None
+    occlusion: bool | None = None
+    viewpoint: Vec3 | None = Field(
+        None, description="sensor position in the cloud's frame, metres ([0, 0, 0] for camera "
+        "coordinates); default: estimated from the fit")
+
+
+class CompleteOut(BaseModel):
+    model: str
+    latent: list[float] = Field(description="fitted latent (q,)")
+    rotation: list[float] = Field(description="[w, x, y, z]; obs ≈ s R (shape) + t")
+    translation: list[float]
+    scale: float
+    energy: float
+    sigma2: float
+    fit_quality: float = Field(description="0..1, share of observed points near the shape")
+    iterations: int
+    seconds: float
+    start: str = Field(description="which starting rotation won")
+    notes: list[str]
+    ambiguous: bool = Field(
+        description="the view does not determine the pose: another pose > 30° away explains "
+        "it almost as well (e.g. a mug seen from the side away from its handle)"
+    )
+    energy_gap: float | None = Field(
+        description="energy per point by which the best alternative pose is worse (small = "
+        "ambiguous); null when no distinct alternative was refined"
+    )
+    grasps: list[GraspModel] = Field(description="grasps warped into the observation's frame")
+    points: list[list[float]] = Field(description="completed shape (M, 3), observation frame")
+    observed_points: int
+    wait_seconds: float = Field(description="time queued for a free fit worker")
+
+
+class JobOut(BaseModel):
+    id: str
+    name: str
+    category: str
+    state: Literal["queued", "running", "done", "failed"]
+    progress: float = Field(ge=0, le=1)
+    stage: str
+    result: dict[str, Any] | None
+    error: str | None
