@@ -1,0 +1,86 @@
+"""core.perception: depth frame → observation (viewpoint, up) → a fit in the camera frame,
+checked against the renderer's known object pose."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shapespace.core import depth_sim, perception
+from shapespace.core.camera import back_project, look_at
+from shapespace.core.categories import CATEGORIES
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.transforms import quaternion_to_matrix, rotation_angle
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+
+
+@pytest.fixture(scope="module")
+def mug_model():
+    from shapespace.core.shape_space import load_model
+
+    return load_model(MODELS / "mug")
+
+
+def _scene(eye, seed=1001):
+    mug = CATEGORIES["mug"]
+    mesh = mug.make_mesh(mug.sample_params(np.random.default_rng(seed)))  # never trained on
+    placed, obj_to_world = depth_sim.place_on_table(mesh, xy=(0.01, -0.02))
+    pose = look_at(eye, (0.0, 0.0, 0.05))
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(seed))
+    return frame, np.linalg.inv(pose) @ obj_to_world
+
+
+def test_upright_rotation_takes_up_to_z():
+    rng = np.random.default_rng(0)
+    for up in [*rng.normal(size=(20, 3)), np.array([0, 0, -1.0]), np.array([0, 0, 1.0])]:
+        G = perception.upright_rotation(up)
+        np.testing.assert_allclose(G @ (up / np.linalg.norm(up)), [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(G @ G.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(G) > 0
+    with pytest.raises(InvalidInputError):
+        perception.upright_rotation([0, 0, 0])
+
+
+def test_up_comes_from_the_pose_then_the_plane():
+    frame, _ = _scene((0.6, 0.2, 0.35))
+    true_up = frame.camera_pose[:3, :3].T @ [0, 0, 1]
+    with_pose = perception.observe_depth(frame.depth, frame.intrinsics,
+                                         camera_pose=frame.camera_pose)
+    assert with_pose.up_source == "camera pose"
+    np.testing.assert_allclose(with_pose.up, true_up, atol=1e-12)
+    np.testing.assert_allclose(with_pose.viewpoint, 0.0)
+    from_plane = perception.observe_depth(frame.depth, frame.intrinsics)
+    assert from_plane.up_source == "support plane"
+    assert from_plane.up @ true_up > np.cos(np.radians(1.0))
+    given = perception.observe_depth(frame.depth, frame.intrinsics, up=[0, -1, 0])
+    assert given.up_source == "given"
+    np.testing.assert_allclose(given.up, [0, -1, 0])
+
+
+def test_a_mask_gives_the_back_projected_pixels():
+    frame, _ = _scene((0.6, 0.2, 0.35))
+    truth = frame.object_mask & np.isfinite(frame.depth) & ~frame.flying
+    obs = perception.observe_depth(frame.depth, frame.intrinsics, mask=truth)
+    ref, _ = back_project(frame.depth, frame.intrinsics, truth)
+    assert len(obs.points) >= 0.99 * len(ref)  # all but specks cut off from the object
+    assert np.isin(obs.points.view("f8,f8,f8"), ref.view("f8,f8,f8")).all()
+
+
+@pytest.mark.parametrize(("eye", "known"), [((0.02, 0.0, 0.65), "pose"),
+                                            ((0.02, 0.0, 0.65), "plane"),
+                                            ((0.4, -0.4, 0.5), "pose")])
+def test_top_down_and_oblique_views_fit_the_true_pose(mug_model, eye, known):
+    """Looking into the opening from above: with the up direction known (camera pose or
+    support plane) the fit is upright and within a few degrees of the true pose."""
+    frame, obj_to_cam = _scene(eye)
+    obs = perception.observe_depth(frame.depth, frame.intrinsics,
+                                   camera_pose=frame.camera_pose if known == "pose" else None)
+    res = perception.infer_upright(mug_model, obs.points, obs.up, viewpoint=obs.viewpoint)
+    err = np.degrees(rotation_angle(quaternion_to_matrix(res.rotation).T @ obj_to_cam[:3, :3]))
+    assert err < 15.0
+    assert res.fit_quality > 0.9
+    # the completed shape is in the camera frame, around the observed points
+    assert np.linalg.norm(res.completed.mean(0) - obs.points.mean(0)) < 0.05
