@@ -113,3 +113,34 @@ def test_direction_from_angles_is_unit():
     d = drawing.direction_from_angles(90.0, 0.0)
     np.testing.assert_allclose(d, [0.0, 1.0, 0.0], atol=1e-12)
     assert np.linalg.norm(drawing.direction_from_angles(33.0, 47.0)) == pytest.approx(1.0)
+
+
+def test_slider_range_is_three_sigma_in_whole_steps():
+    from shapespace.app.viewer.explore import SLIDER_STEPS, slider_range
+
+    for std in (0.0123, 1.0, 14.7, 3e-7):
+        lim, step = slider_range(std)
+        assert lim / step == pytest.approx(SLIDER_STEPS / 2, rel=1e-9)  # whole steps
+        assert lim == pytest.approx(3 * std, rel=0.03)  # ±3σ up to the step's rounding
+    assert slider_range(0.0)[1] > 0  # a dead component still gets a usable slider
+
+
+def test_unique_name_and_approach_axis():
+    from shapespace.app.viewer.annotate import approach_axis, unique_name
+
+    assert unique_name("pose", []) == "pose 1"
+    assert unique_name("pose", ["pose 1", "pose 2", "pose 4"]) == "pose 3"
+    # 180° about x: the gripper's +z (approach) points down
+    np.testing.assert_allclose(approach_axis([0.0, 1.0, 0.0, 0.0]), [0, 0, -1], atol=1e-12)
+
+
+def test_result_markdown_names_quality_and_notes():
+    from shapespace.app.viewer.complete import result_markdown
+
+    out = {
+        "seconds": 1.234, "fit_quality": 0.987, "energy": 1.5e-3, "sigma2": 2e-5,
+        "iterations": 42, "start": "yaw=90deg", "scale": 1.01, "notes": ["a note", "b"],
+    }
+    md = result_markdown(out)
+    assert "1.23 s" in md and "fit quality 0.987" in md and "42 iterations" in md
+    assert md.endswith("\n- a note\n- b")

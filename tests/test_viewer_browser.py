@@ -117,11 +117,12 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def app_server(models_dir):
-    """The real FastAPI app (uvicorn in a thread) whose lifespan starts the viewer."""
+    """The app ``shapespace serve`` runs (uvicorn in a thread): the FastAPI app, whose
+    lifespan starts the viewer beside it over the same service."""
     import uvicorn
-    from shapespace.app.api import create_app
+    from shapespace.app.cli.serve import create_serving_app
 
-    app = create_app(models_dir, viewer_port=0)
+    app = create_serving_app(models_dir, viewer_port=0)
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -259,13 +260,10 @@ def test_page_connects_and_renders_canonical(browser_page, app_server):
     assert session.model_name == MODEL
     canonical = np.asarray(api.get(f"/models/{MODEL}/canonical").json()["points"])
     # the red cloud is the canonical of the REST API (float32 for display)
-    np.testing.assert_allclose(displayed(session.canonical_pc), canonical, atol=1e-6)
-    assert session.canonical_pc.visible and session.shape_pc.visible
-    assert tuple(int(c) for c in np.asarray(session.canonical_pc.colors).reshape(-1, 3)[0]) == (
-        220,
-        40,
-        40,
-    )
+    np.testing.assert_allclose(displayed(session.layers.canonical_pc), canonical, atol=1e-6)
+    assert session.layers.canonical_pc.visible and session.layers.shape_pc.visible
+    colors = np.asarray(session.layers.canonical_pc.colors).reshape(-1, 3)
+    assert tuple(int(c) for c in colors[0]) == (220, 40, 40)
     img = session.client.get_render(240, 320)
     red = (img[..., 0] > 150) & (img[..., 1] < 110) & (img[..., 2] < 110)
     green = (img[..., 1] > 120) & (img[..., 0] < 100) & (img[..., 2] < 120)
@@ -279,7 +277,7 @@ def test_slider_changes_displayed_points(browser_page, app_server):
     page, session, _ = browser_page
     api, _, _ = app_server
     tab(page, "Explore")
-    before_points = displayed(session.shape_pc).copy()
+    before_points = displayed(session.layers.shape_pc).copy()
     before = settle(session)
     before_png = page.screenshot()
     thumb = slider_thumb(page, "PC1")
@@ -287,10 +285,10 @@ def test_slider_changes_displayed_points(browser_page, app_server):
     thumb.press("End")
     wait_for(lambda: session.recomputes > before, 5, "a recompute after the slider")
     settle(session)
-    top = session.sliders[0].max
+    top = session.explore.sliders[0].max
     assert session.latent[0] == pytest.approx(top)
     assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(top, rel=1e-3)
-    after_points = displayed(session.shape_pc)
+    after_points = displayed(session.layers.shape_pc)
     assert np.abs(after_points - before_points).max() > 1e-3
     # the displayed shape is the REST API's shape for that latent
     np.testing.assert_allclose(after_points, rest_shape(api, session.latent), atol=1e-5)
@@ -332,10 +330,11 @@ def test_buttons_set_all_sliders_with_one_recompute(browser_page, name):
         assert np.abs(session.latent - old).max() > 0
     thumbs = [
         float(slider_thumb(page, f"PC{k + 1}").get_attribute("aria-valuenow"))
-        for k in range(len(session.sliders))
+        for k in range(len(session.explore.sliders))
     ]
-    clipped = [session._clip(k, v) for k, v in enumerate(session.latent)]
-    np.testing.assert_allclose(thumbs, clipped, atol=2 * max(s.step for s in session.sliders))
+    clipped = [session.explore.clip(k, v) for k, v in enumerate(session.latent)]
+    step = max(s.step for s in session.explore.sliders)
+    np.testing.assert_allclose(thumbs, clipped, atol=2 * step)
 
 
 def test_interpolation_reaches_each_end(browser_page, app_server):
@@ -343,7 +342,7 @@ def test_interpolation_reaches_each_end(browser_page, app_server):
     api, _, _ = app_server
     info = api.get(f"/models/{MODEL}").json()
     a, b = info["instances"][0], info["instances"][-1]
-    assert session.interp_a.value == a and session.interp_b.value == b
+    assert session.explore.interp_a.value == a and session.explore.interp_b.value == b
     box = number_box(page, "alpha")
     for alpha, inst in ((1.0, b), (0.0, a)):
         n = settle(session)
@@ -393,7 +392,7 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
         "the upload",
     )
     np.testing.assert_allclose(session.observed, pts, atol=1e-9)
-    assert session.observed_pc.visible
+    assert session.layers.observed_pc.visible
     t0 = time.perf_counter()
     button(page, "Complete shape").click()
     page.get_by_text("Fitting").first.wait_for(timeout=5000)  # visible progress
@@ -407,7 +406,7 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     # the green cloud (the latent shape in the fit's frame) is the service's completed shape
     np.testing.assert_allclose(session.shape_points, np.asarray(res["points"]), atol=1e-6)
     np.testing.assert_allclose(session.latent, res["latent"], atol=1e-12)
-    for pc in (session.observed_pc, session.shape_pc, session.canonical_pc):
+    for pc in (session.layers.observed_pc, session.layers.shape_pc, session.layers.canonical_pc):
         assert pc.visible
     # the completed shape lies on the observation
     from scipy.spatial import cKDTree
@@ -416,13 +415,13 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     assert np.median(d) < 0.01
     # grasp frames on the completed shape: the service's warped grasps, one axis per pose
     poses = [p for g in res["grasps"] for p in g["poses"]]
-    assert len(poses) > 0 and session._axes_node.visible
+    assert len(poses) > 0 and session.layers.axes_node.visible
     np.testing.assert_allclose(
-        np.asarray(session._axes_node.batched_positions),
+        np.asarray(session.layers.axes_node.batched_positions),
         [p["position"] for p in poses],
         atol=1e-4,
     )
-    assert len(np.asarray(session._gripper_node.points)) == 5 * len(poses)
+    assert len(np.asarray(session.layers.gripper_node.points)) == 5 * len(poses)
     for text in ("fit quality", "energy"):
         assert page.get_by_text(text).first.is_visible()
     page.get_by_text("fit quality").first.scroll_into_view_if_needed()
@@ -450,22 +449,22 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
 
 def test_clouds_toggle_together_or_separately(browser_page):
     page, session, _ = browser_page
-    set_checkbox(page, session.show_observed, "Observed (blue)", False)
-    set_checkbox(page, session.show_shape, "Shape / completed (green)", False)
+    set_checkbox(page, session.layers.show_observed, "Observed (blue)", False)
+    set_checkbox(page, session.layers.show_shape, "Shape / completed (green)", False)
     wait_for(
-        lambda: not session.observed_pc.visible and not session.shape_pc.visible,
+        lambda: not session.layers.observed_pc.visible and not session.layers.shape_pc.visible,
         5,
         "the clouds to hide",
     )
-    assert session.canonical_pc.visible
-    set_checkbox(page, session.show_observed, "Observed (blue)", True)
-    set_checkbox(page, session.show_shape, "Shape / completed (green)", True)
-    set_checkbox(page, session.show_canonical, "Canonical (red)", False)
-    wait_for(lambda: not session.canonical_pc.visible, 5, "the canonical to hide")
-    assert session.observed_pc.visible and session.shape_pc.visible
+    assert session.layers.canonical_pc.visible
+    set_checkbox(page, session.layers.show_observed, "Observed (blue)", True)
+    set_checkbox(page, session.layers.show_shape, "Shape / completed (green)", True)
+    set_checkbox(page, session.layers.show_canonical, "Canonical (red)", False)
+    wait_for(lambda: not session.layers.canonical_pc.visible, 5, "the canonical to hide")
+    assert session.layers.observed_pc.visible and session.layers.shape_pc.visible
     shot(page, "03b_complete_observed_and_completed")
-    set_checkbox(page, session.show_canonical, "Canonical (red)", True)
-    wait_for(lambda: session.canonical_pc.visible, 5, "the canonical")
+    set_checkbox(page, session.layers.show_canonical, "Canonical (red)", True)
+    wait_for(lambda: session.layers.canonical_pc.visible, 5, "the canonical")
 
 
 def test_bad_upload_is_reported_and_page_keeps_working(browser_page, tmp_path):
@@ -520,14 +519,14 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
     tab(page, "Explore")
     button(page, "Reset").click()
     wait_for(lambda: session.frame.is_identity, 5, "the model frame")
-    set_checkbox(page, session.show_observed, "Observed (blue)", False)  # unclutter
+    set_checkbox(page, session.layers.show_observed, "Observed (blue)", False)  # unclutter
     tab(page, "Annotate")
     page.locator(f"[id='{control_id(page, 'Drag poses with gizmos')}']").click()
-    wait_for(lambda: len(session.gizmos) > 0, 5, "the gizmos")
-    gi = session._selected_grasp()
+    wait_for(lambda: len(session.annotate.gizmos) > 0, 5, "the gizmos")
+    gi = session.annotate.selected_grasp()
     pose_before = np.array(session.grasps_json[gi]["poses"][0]["position"])
     # look at the first pose from the front so that the gizmo's x arrow is in clear view
-    tc = session.gizmos[0]
+    tc = session.annotate.gizmos[0]
     centre = np.asarray(tc.position)
     cam = session.client.camera
     cam.position = centre + np.array([0.0, -0.35, 0.12])
@@ -597,7 +596,7 @@ def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
     if r.status_code == 200:
         want = [p["position"] for p in r.json()["poses"]]
         k0 = sum(len(g["poses"]) for g in session.grasps_json[:gi])
-        got = np.asarray(session._axes_node.batched_positions)[k0 : k0 + len(want)]
+        got = np.asarray(session.layers.axes_node.batched_positions)[k0 : k0 + len(want)]
         np.testing.assert_allclose(got, want, atol=1e-4)
 
 
@@ -609,7 +608,7 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     button(page, "Add grasp").click()
     wait_for(lambda: len(session.grasps_json) == n_grasps + 1, 5, "the new grasp")
     new = session.grasps_json[-1]["name"]
-    assert session.grasp_dropdown.value == new
+    assert session.annotate.grasp_dropdown.value == new
     name_box = text_box(page, "Grasp name")
     name_box.fill("lift")
     name_box.press("Enter")
@@ -617,7 +616,7 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     button(page, "Add pose").click()  # after the selected (only) pose
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "a second pose")
     second = session.grasps_json[-1]["poses"][1]["name"]
-    assert session.pose_dropdown.value == second
+    assert session.annotate.pose_dropdown.value == second
     pose_box = text_box(page, "Pose name")
     pose_box.fill("approach")
     pose_box.press("Enter")
@@ -630,7 +629,7 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "the removal")
     # the removal re-syncs the name box; typing before that lands would race with it
     wait_for(
-        lambda: text_box(page, "Pose name").input_value() == session.pose_dropdown.value,
+        lambda: text_box(page, "Pose name").input_value() == session.annotate.pose_dropdown.value,
         5,
         "the pose editor to show the selected pose",
     )
@@ -644,11 +643,11 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     page.get_by_text("pose name '../etc'").first.wait_for(timeout=10000)
     page.wait_for_timeout(500)
     # the boxes show the names in effect, not the refused edit
-    assert text_box(page, "Pose name").input_value() == session.pose_dropdown.value
+    assert text_box(page, "Pose name").input_value() == session.annotate.pose_dropdown.value
     assert text_box(page, "Grasp name").input_value() == "lift"
     # the new grasp's frames are drawn (one axis per pose of every grasp)
     n_poses = sum(len(g["poses"]) for g in session.grasps_json)
-    wait_for(lambda: session._axes_count == n_poses, 5, "the frames of the new grasp")
+    wait_for(lambda: session.layers.axes_count == n_poses, 5, "the frames of the new grasp")
     button(page, "Save grasps").click()
     wait_for(lambda: not session.grasps_dirty, 10, "the save")
     body = api.get(f"/models/{MODEL}/grasps").json()
@@ -667,7 +666,7 @@ def test_pose_edited_numerically_and_conflict_reported(browser_page, app_server)
     box.fill("0.05")
     box.press("Enter")
     wait_for(lambda: session.grasps_dirty, 5, "the edit")
-    gi, pi = session._selected_grasp(), session._selected_pose()
+    gi, pi = session.annotate.selected_grasp(), session.annotate.selected_pose()
     assert session.grasps_json[gi]["poses"][pi]["params"]["opening"] == pytest.approx(0.05)
     # someone else saves meanwhile (another tab, or a program through the REST API)
     r = api.put(
@@ -702,7 +701,7 @@ def test_two_tabs_have_their_own_state(browser_page, app_server):
     other.get_by_text("Connected").wait_for(timeout=20_000)
     before = session.latent.copy()
     n = settle(s2)
-    thumb = slider_thumb(other, "PC2") if len(s2.sliders) > 1 else slider_thumb(other, "PC1")
+    thumb = slider_thumb(other, "PC2" if len(s2.explore.sliders) > 1 else "PC1")
     thumb.focus()
     thumb.press("End")
     wait_for(lambda: s2.recomputes > n, 5, "the second tab's recompute")
@@ -715,21 +714,23 @@ def test_make_view_from_a_training_and_a_new_instance(browser_page, app_server):
     page, session, _ = browser_page
     api, _, _ = app_server
     info = api.get(f"/models/{MODEL}").json()
-    set_checkbox(page, session.show_observed, "Observed (blue)", True)
+    set_checkbox(page, session.layers.show_observed, "Observed (blue)", True)
     tab(page, "Complete")
     inst = info["instances"][1]
     for source in (inst, "new random instance"):
         choose(page, "Source", source)
-        wait_for(lambda source=source: session.view_source.value == source, 5, "the source")
+        wait_for(
+            lambda source=source: session.complete.view_source.value == source, 5, "the source"
+        )
         old = session.observed
         button(page, "Make view").click()
         wait_for(lambda old=old: session.observed is not old, 20, f"a view of {source}")
         n = len(session.observed)
         assert 10 < n and np.all(np.isfinite(session.observed))
-        assert session.observed_pc.visible and session.result is None
+        assert session.layers.observed_pc.visible and session.result is None
     # a partial view of the reconstruction: fewer points than the model has
     choose(page, "Source", inst)
-    wait_for(lambda: session.view_source.value == inst, 5, "the source")
+    wait_for(lambda: session.complete.view_source.value == inst, 5, "the source")
     old = session.observed
     button(page, "Make view").click()
     wait_for(lambda: session.observed is not old, 20, "the view")
@@ -758,9 +759,9 @@ def test_model_dropdown_switches_model(browser_page, app_server):
     choose(page, "Model", "drill")
     wait_for(lambda: session.model_name == "drill", 10, "the drill")
     settle(session)
-    assert len(session.sliders) == info["q"]
+    assert len(session.explore.sliders) == info["q"]
     canonical = np.asarray(api.get("/models/drill/canonical").json()["points"])
-    np.testing.assert_allclose(displayed(session.canonical_pc), canonical, atol=1e-6)
+    np.testing.assert_allclose(displayed(session.layers.canonical_pc), canonical, atol=1e-6)
     page.get_by_text(f"PC{info['q']} (").first.wait_for(timeout=5000)
     shot(page, "08_drill")
     choose(page, "Model", MODEL)
@@ -771,7 +772,7 @@ def test_large_upload_is_subsampled_for_display_only(browser_page, tmp_path):
     from shapespace.core.io import cloud_to_bytes
 
     page, session, _ = browser_page
-    set_checkbox(page, session.show_observed, "Observed (blue)", True)
+    set_checkbox(page, session.layers.show_observed, "Observed (blue)", True)
     tab(page, "Complete")
     pts = np.random.default_rng(3).normal(size=(60_000, 3)) * 0.05
     path = tmp_path / "big.npy"
@@ -783,5 +784,5 @@ def test_large_upload_is_subsampled_for_display_only(browser_page, tmp_path):
         "the large upload",
     )
     np.testing.assert_allclose(session.observed, pts)
-    assert len(np.asarray(session.observed_pc.points)) == 50_000
+    assert len(np.asarray(session.layers.observed_pc.points)) == 50_000
     page.get_by_text("showing 50000").first.wait_for(timeout=5000)

@@ -1,0 +1,241 @@
+"""The Complete tab: an observed partial cloud (uploaded, or a simulated view of a training
+or a new instance), its completion through the service, and the result's download.
+
+Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``).
+A simulated view uses ``core.categories`` (a new instance's mesh) and ``core.sampling``
+(partial view, noise, misalignment); it keeps its sensor position, moved by the same
+misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import viser
+from shapespace.app.viewer import drawing
+from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.app.viewer.tab import Session
+from shapespace.core.errors import NotFoundError, ShapespaceError
+
+NEW_INSTANCE = "new random instance"
+
+
+def result_markdown(out: dict[str, Any]) -> str:
+    """The panel's summary of a completion result (the service's ``complete`` dict)."""
+    notes = "".join(f"\n- {n}" for n in out["notes"])
+    return (
+        f"**Completed** in {out['seconds']:.2f} s: fit quality {out['fit_quality']:.3f}, "
+        f"energy {out['energy']:.4g}, σ² {out['sigma2']:.3g}, {out['iterations']} "
+        f"iterations, start {out['start']}, scale {out['scale']:.3f}.{notes}"
+    )
+
+
+class CompleteTab:
+    """The controls of the Complete tab, built in the current GUI container."""
+
+    def __init__(self, session: Session, gui: Any) -> None:
+        self.s = session
+        self._fitting = False
+        guard = session.guard
+        self.upload = gui.add_upload_button(
+            "Upload partial cloud", icon=viser.Icon.UPLOAD, hint="PLY, PCD, XYZ/TXT or NPY"
+        )
+        self.upload.on_upload(lambda _: guard(self.on_upload))
+        with gui.add_folder("Simulate a view"):
+            self.view_source = gui.add_dropdown("Source", [NEW_INSTANCE])
+            self.view_azimuth = gui.add_slider("Azimuth (deg)", -180, 180, 5, -60)
+            self.view_elevation = gui.add_slider("Elevation (deg)", -10, 80, 5, 30)
+            self.view_noise = gui.add_slider("Noise (mm)", 0.0, 10.0, 0.5, 1.0)
+            self.view_shift = gui.add_slider("Shift (cm)", 0.0, 5.0, 0.5, 1.0)
+            self.view_tilt = gui.add_slider("Tilt (deg)", 0.0, 67.5, 2.5, 11.25)
+            self.view_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
+            self.view_button = gui.add_button("Make view")
+        self.view_button.on_click(lambda _: guard(self.on_make_view))
+        with gui.add_folder("Fit"):
+            self.fit_energy = gui.add_dropdown("Energy", ["cpd", "paper"], initial_value="cpd")
+            self.fit_scale = gui.add_checkbox("Estimate scale", True)
+            self.complete_button = gui.add_button("Complete shape", disabled=True)
+            self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
+            self.fit_info = gui.add_markdown("Upload a cloud or make a view, then complete it.")
+            self.download_button = gui.add_button(
+                "Download result (PLY + JSON)", disabled=True, icon=viser.Icon.DOWNLOAD
+            )
+        self.complete_button.on_click(lambda _: guard(self.on_complete))
+        self.download_button.on_click(lambda _: guard(self.on_download))
+
+    def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
+        """Views of this model's instances; no result to download yet."""
+        self.view_source.options = [NEW_INSTANCE, *model.instances]
+        self.download_button.disabled = True
+
+    # ------------------------------------------------------------------ observed cloud
+
+    def set_observed(
+        self, points: np.ndarray, label: str, viewpoint: np.ndarray | None = None
+    ) -> None:
+        """Show an observed cloud (blue); the model goes back to its own frame. ``viewpoint``
+        ``(3,)``: the sensor position of a simulated view, in the cloud's frame."""
+        s, layers = self.s, self.s.layers
+        pts = np.asarray(points, dtype=float)
+        with s.lock:
+            s.result = None
+            s.frame = Rigid()
+            s.observed_viewpoint = None if viewpoint is None else np.asarray(viewpoint, float)
+        with s.client.atomic():
+            shown = layers.draw_observed(pts)
+            layers.draw_canonical(s.frame)
+            self.complete_button.disabled = s.model is None
+            self.download_button.disabled = True
+        with s.lock:
+            s.observed = pts  # after the display: observers see a finished state
+        s.request_update()
+        s.apply_visibility()
+        note = "" if len(shown) == len(pts) else f" (showing {len(shown)})"
+        self.fit_info.content = f"Observed: {label}, {len(pts)} points{note}."
+        s.say(f"Observed cloud ready: {label}.")
+        both = shown if layers.canonical is None else np.vstack([shown, layers.canonical])
+        layers.frame_camera(both)
+
+    def on_upload(self) -> None:
+        f = self.upload.value
+        try:
+            points, notes = self.s.service.parse_cloud(f.content, f.name)
+        except ShapespaceError as exc:
+            self.s.say(f"could not read {f.name!r}: {exc}", error=True, where=self.fit_info)
+            return
+        extra = f" ({'; '.join(notes)})" if notes else ""
+        self.set_observed(points, f"{f.name}{extra}")
+
+    def on_make_view(self) -> None:
+        from shapespace.core.sampling import (
+            add_noise,
+            misalign,
+            partial_view,
+            random_axis_rotation,
+            random_translation,
+        )
+        from shapespace.core.shape_space import deform
+
+        model = self.s.model
+        if model is None:
+            return
+        seed = int(self.view_seed.value)
+        rng = np.random.default_rng(seed)
+        direction = drawing.direction_from_angles(
+            self.view_azimuth.value, self.view_elevation.value
+        )
+        source = self.view_source.value
+        if source == NEW_INSTANCE:
+            from shapespace.core.categories import CATEGORIES
+
+            category = CATEGORIES.get(model.category)
+            if category is None:
+                raise NotFoundError(
+                    f"no generator for category {model.category!r}; use a training instance"
+                )
+            mesh = category.make_mesh(category.sample_params(rng))
+            radius = float(np.linalg.norm(mesh.vertices - mesh.centroid, axis=1).max())
+            eye = mesh.centroid + 4.0 * radius * direction
+            points = partial_view(mesh, direction, distance=4.0 * radius)
+            label = f"new {model.category} (seed {seed})"
+        else:
+            cloud = deform(model, self.s.info["training_latents"][source])
+            center = cloud.mean(axis=0)
+            radius = float(np.linalg.norm(cloud - center, axis=1).max())
+            eye = center + 4.0 * radius * direction
+            points = visible_points(cloud, eye)
+            label = f"{source} (model reconstruction)"
+        points = add_noise(points, self.view_noise.value / 1000.0, rng)
+        rotation = random_axis_rotation(np.radians(self.view_tilt.value), rng)
+        shift = random_translation(self.view_shift.value / 100, rng)
+        center = points.mean(axis=0)  # misalign rotates about it; the sensor moves along
+        points = misalign(points, rotation, shift)
+        eye = rotation @ (eye - center) + center + shift
+        self.set_observed(
+            points,
+            f"{label}, view ({self.view_azimuth.value:g}°, {self.view_elevation.value:g}°), "
+            f"noise {self.view_noise.value:g} mm, shift {self.view_shift.value:g} cm, "
+            f"tilt {self.view_tilt.value:g}°",
+            viewpoint=eye,
+        )
+
+    # ------------------------------------------------------------------ fit
+
+    def on_complete(self) -> None:
+        s = self.s
+        with s.lock:
+            if self._fitting or s.observed is None or s.model is None:
+                return
+            self._fitting = True
+            observed, name, viewpoint = s.observed, s.model_name, s.observed_viewpoint
+        options: dict[str, Any] = {
+            "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
+        if viewpoint is not None:  # a simulated view: its sensor is known
+            options["viewpoint"] = [float(v) for v in viewpoint]
+        stop = threading.Event()
+        t0 = time.perf_counter()
+
+        def tick() -> None:  # visible progress while the worker process fits
+            while not stop.wait(0.5):
+                self.fit_info.content = f"Fitting… {time.perf_counter() - t0:.1f} s"
+
+        with s.client.atomic():
+            self.complete_button.disabled = True
+            self.progress.visible = True
+            self.progress.value = 100.0
+            self.fit_info.content = "Fitting…"
+        ticker = threading.Thread(target=tick, daemon=True, name="viewer-fit-ticker")
+        ticker.start()
+        try:
+            out = s.service.complete(name, observed, options)
+        except ShapespaceError as exc:
+            stop.set()
+            ticker.join()
+            s.say(f"completion failed: {exc}", error=True, where=self.fit_info)
+            return
+        finally:
+            stop.set()
+            with s.client.atomic():
+                self.progress.visible = False
+                self.complete_button.disabled = False
+            with s.lock:
+                self._fitting = False
+        ticker.join()
+        with s.lock:
+            if s.model_name != name or s.observed is not observed:
+                return  # the user moved on while it ran
+            s.result = out
+            s.frame = Rigid.from_fit(out["rotation"], out["translation"], out["scale"])
+        with s.client.atomic():
+            s.layers.draw_canonical(s.frame)
+            self.download_button.disabled = False
+        s.set_latent(out["latent"])
+        self.fit_info.content = result_markdown(out)
+        if out.get("ambiguous"):
+            s.say("Completion done, but the pose is ambiguous from this view (see the "
+                  "notes): check the grasps, or look from another side.")
+        else:
+            s.say("Completion done: observed (blue), completed (green), canonical (red).")
+
+    # ------------------------------------------------------------------ download
+
+    def result_files(self) -> tuple[bytes, bytes]:
+        """The completed cloud as PLY and the full result as JSON."""
+        from shapespace.core.io import cloud_to_bytes
+
+        result = self.s.result
+        if result is None:
+            raise NotFoundError("nothing completed yet")
+        ply = cloud_to_bytes(np.asarray(result["points"], dtype=float), "ply")
+        doc = dict(result)
+        doc["completed_ply"] = "completed.ply"
+        return ply, (json.dumps(doc, indent=1) + "\n").encode()
+
+    def on_download(self) -> None:
+        ply, doc = self.result_files()
+        self.s.client.send_file_download("completed.ply", ply, save_immediately=True)
+        self.s.client.send_file_download("completion.json", doc, save_immediately=True)
