@@ -1,33 +1,78 @@
 # Common tasks. `make run` sets up and serves the shipped models; `make test` sets up and tests.
+#
+# Everything installs into a virtual environment: the active one ($VIRTUAL_ENV) or else
+# ./.venv, created on first use. Installs come from the locks in requirements/ (the exact
+# versions the tests passed with); pyproject.toml keeps the compatible ranges.
+#   make lock          re-resolve the locks after a dependency change in pyproject.toml
+#                      (keeps the pinned versions that still fit, adds what is new)
+#   make lock-upgrade  re-resolve everything to the newest versions the ranges allow
+#   make test-latest   the tests in a fresh venv against the newest versions (no lock):
+#                      drift shows here before a user meets it
 PYTHON ?= python3
-PIP ?= $(PYTHON) -m pip
+VENV ?= $(or $(VIRTUAL_ENV),.venv)
+VPY := $(VENV)/bin/python
+PIP := $(VPY) -m pip
+LATEST_VENV ?= build/venv-latest
+# The locks are for CPython 3.11 on x86_64 Linux (the project's machines and CI).
+UV_COMPILE = $(VPY) -m uv pip compile pyproject.toml --quiet --python-version 3.11 \
+	--python-platform x86_64-unknown-linux-gnu --custom-compile-command "make lock"
 
-.PHONY: setup setup-dev run test lint bench models browser-deps clean
+.PHONY: venv setup setup-dev run test test-latest lock lock-upgrade lint bench models \
+	figures browser-deps clean
 
-setup:
-	$(PIP) install -q -e .
+$(VPY):
+	$(PYTHON) -m venv $(VENV)
 
-setup-dev:
-	$(PIP) install -q -e ".[dev]"
+venv: $(VPY)
+
+setup: $(VPY)
+	$(PIP) install -q -r requirements/run.lock
+	$(PIP) install -q --no-deps -e .
+
+setup-dev: $(VPY)
+	$(PIP) install -q -r requirements/dev.lock
+	$(PIP) install -q --no-deps -e .
 
 run: setup
-	shapespace serve
+	$(VENV)/bin/shapespace serve
 
 browser-deps:
 	@test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium)
 
 test: setup-dev browser-deps
-	ruff check .
-	$(PYTHON) -m pytest -q
+	$(VENV)/bin/ruff check .
+	$(VPY) -m pytest -q
 
-lint:
-	ruff check .
+test-latest: browser-deps
+	$(PYTHON) -m venv --clear $(LATEST_VENV)
+	$(LATEST_VENV)/bin/python -m pip install -q --upgrade -e ".[dev]"
+	$(LATEST_VENV)/bin/python -m pip list --format=freeze > $(LATEST_VENV)/versions.txt
+	@echo "newest versions: $(LATEST_VENV)/versions.txt (compare: diff with requirements/dev.lock)"
+	$(LATEST_VENV)/bin/ruff check .
+	$(LATEST_VENV)/bin/python -m pytest -q
+
+# dev.lock first; run.lock is resolved within it, so the two never pin different versions
+lock: $(VPY)
+	$(PIP) install -q uv
+	$(UV_COMPILE) --extra dev -o requirements/dev.lock
+	$(UV_COMPILE) --constraint requirements/dev.lock -o requirements/run.lock
+
+lock-upgrade: $(VPY)
+	$(PIP) install -q uv
+	$(UV_COMPILE) --upgrade --extra dev -o requirements/dev.lock
+	$(UV_COMPILE) --constraint requirements/dev.lock -o requirements/run.lock
+
+lint: $(VPY)
+	$(VENV)/bin/ruff check .
 
 bench: setup-dev
-	$(PYTHON) benchmarks/run_all.py
+	$(VPY) benchmarks/run_all.py
 
 models: setup
-	$(PYTHON) scripts/build_models.py
+	$(VPY) scripts/build_models.py
+
+figures: $(VPY)
+	$(VPY) scripts/readme_figures.py
 
 clean:
-	rm -rf build *.egg-info .pytest_cache .ruff_cache
+	rm -rf build dist *.egg-info .pytest_cache .ruff_cache

@@ -44,14 +44,33 @@ def resolve_model(value: str) -> Path:
     raise NotFoundError(f"model folder {value!r} does not exist")
 
 
+class _StrictParser(argparse.ArgumentParser):
+    """A subcommand's parser that rejects what it does not know itself.
+
+    argparse hands a subcommand's leftovers back to the main parser, whose error then shows
+    the main usage; this reports them with the subcommand's usage instead.
+    """
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        namespace, extras = super().parse_known_args(args, namespace)
+        if extras:
+            self.error(f"unrecognized arguments: {' '.join(extras)}")
+        return namespace, extras
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="shapespace",
+        allow_abbrev=False,
         description="Latent shape spaces of object categories: complete partial point clouds "
         "and transfer grasps to novel instances.",
     )
-    parser.add_argument("--version", action="version", version=f"shapespace {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser.add_argument(
+        "-V", "--version", action="version", version=f"shapespace {__version__}"
+    )
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_StrictParser
+    )
     for name in COMMANDS:
         try:
             module = importlib.import_module(f"shapespace.app.cli.{name}")
@@ -60,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.add_parser(sub)
+    # Unknown options fail loudly: every subcommand rejects arguments it does not know
+    # (_StrictParser), and with abbreviations off a prefix (`--view` for `--viewpoint`) is an
+    # error too rather than a silent match.
+    for command in sub.choices.values():
+        command.allow_abbrev = False
     return parser
 
 

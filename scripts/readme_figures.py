@@ -1,0 +1,217 @@
+"""Fill the README's measured figures from the recorded benchmark results.
+
+The README marks each generated region as::
+
+    <!-- figures:NAME -->
+    ...generated, do not edit by hand...
+    <!-- /figures:NAME -->
+
+and this script rewrites the text between the markers from ``benchmarks/results/*.md`` (and
+the shipped model cards), so a figure in the README is always the recorded one. Run it after
+a benchmark rerun::
+
+    python scripts/readme_figures.py           # rewrite README.md
+    python scripts/readme_figures.py --check   # exit 1 if README.md is not up to date
+
+``tests/test_readme.py`` runs the check.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from shapespace.core.io import atomic_write_text
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+REGION = re.compile(
+    r"(<!-- figures:(?P<name>[a-z-]+) -->\n)(?P<body>.*?)(<!-- /figures:(?P=name) -->)", re.S
+)
+
+
+def _tables(text: str) -> list[list[list[str]]]:
+    """Markdown tables in ``text``: each a list of rows (header first), cells stripped."""
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(re.fullmatch(r":?-+:?", c) for c in cells):
+                current.append(cells)
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def _section(text: str, heading: str) -> str:
+    """The text of the ``## heading`` section (up to the next ``## ``)."""
+    start = text.index(f"## {heading}")
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end >= 0 else len(text)]
+
+
+def _render(rows: list[list[str]]) -> str:
+    head, *body = rows
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines) + "\n"
+
+
+def _command(text: str) -> str:
+    m = re.search(r"^Command: `(.+?)`", text, re.M)
+    if not m:
+        raise ValueError("no 'Command: `...`' line in the results file")
+    return m.group(1).strip()
+
+
+def cpd() -> str:
+    text = (RESULTS / "cpd.md").read_text()
+    head, *rows = _tables(text)[0]
+    col = {name: i for i, name in enumerate(head)}
+    out = [["pair", "M = N", "shapespace s", "pycpd s", "speed-up", "NN error shapespace / pycpd"]]
+    for r in rows:
+        err = r[col["NN error ss"]]
+        if r[col["NN error pycpd"]] != "–":
+            err += f" / {r[col['NN error pycpd']]}"
+        out.append([r[col["pair"]], r[col["M"]], r[col["shapespace s"]], r[col["pycpd s"]],
+                    r[col["speed-up"]], err])
+    return f"`{_command(text)}`\n\n" + _render(out)
+
+
+def _shipped_models() -> str:
+    parts, params = [], set()
+    for card_path in sorted((ROOT / "models").glob("*/model.json")):
+        card = json.loads(card_path.read_text())
+        p = card["parameters"]
+        params.add((p["beta"], card["q"]))
+        explained = card["variance_explained"]["total"]
+        kib = sum(f.stat().st_size for f in card_path.parent.iterdir()) / 1024
+        parts.append(f"{card['name']} {100 * explained:.2f} % of the variance, {kib:.0f} KiB")
+    label = ", ".join(f"β = {b:g}, q = {q}" for b, q in sorted(params))
+    return f"| shipped models ({label}) | {'; '.join(parts)} | a few MB | – |"
+
+
+def shape_space() -> str:
+    text = (RESULTS / "shape_space.md").read_text()
+    head, *rows = _tables(text)[0]
+    out = [["what", "measured", "goal", "for comparison (same run)"]]
+    for r in rows:
+        what, time, goal, peer = r[0], r[1], r[2], r[3] if len(r) > 3 else ""
+        if goal in ("—", "-", ""):
+            continue
+        out.append([what.replace("->", "→"), time, goal, peer or "–"])
+    return f"`{_command(text)}`\n\n" + _render(out) + _shipped_models() + "\n"
+
+
+def _partial(text: str) -> str:
+    return _section(text, "1. Partial views")
+
+
+def inference() -> str:
+    text = (RESULTS / "inference.md").read_text()
+    head, *rows = _tables(_partial(text))[0]
+    keep = [i for i, h in enumerate(head) if h != "M"]
+    out = [[head[i] for i in keep]] + [[r[i] for i in keep] for r in rows]
+    return _render(out)
+
+
+YAW_CELL = re.compile(
+    r"(?P<s>[\d.]+) \((?P<med>[\d.]+)°, (?P<n>\d+); unflagged (?P<u>[\d.]+), "
+    r"failures flagged (?P<f>\d+/\d+)\)"
+)
+
+
+def yaw() -> str:
+    """The yaw sweep, each cell as ``success (success unflagged, failures flagged)``."""
+    text = (RESULTS / "inference.md").read_text()
+    head, *rows = _tables(_partial(text))[1]
+    out = [head]
+    for r in rows:
+        cells = [r[0]]
+        for c in r[1:]:
+            m = YAW_CELL.fullmatch(c)
+            if not m:
+                raise ValueError(f"unexpected yaw cell {c!r}")
+            if m["f"] == "0/0" and m["s"] == m["u"]:
+                cells.append(m["s"])
+            else:
+                cells.append(f"{m['s']} ({m['u']}, {m['f']})")
+        out.append(cells)
+    return _render(out)
+
+
+def inference_summary() -> str:
+    """CLS against CPD on partial views: error ratio, speed-up and latency, per category."""
+    text = _partial((RESULTS / "inference.md").read_text())
+    ratio = dict(
+        re.findall(r"^- (\w+): [\d.]+x faster, CPD error / CLS error = ([\d.]+)", text, re.M)
+    )
+    speed = dict(re.findall(r"^- (\w+): ([\d.]+)x faster", text, re.M))
+    head, *rows = _tables(text)[0]
+    col = {h: i for i, h in enumerate(head)}
+    p50 = {r[0]: r[col["latency p50 ms"]] for r in rows if r[col["method"]] == "CLS default"}
+    cats = [c for c in ("mug", "drill") if c in ratio]
+    if not cats:
+        raise ValueError("no speed-up lines in inference.md")
+    return (
+        "CLS completes partial views with "
+        + " and ".join(f"{float(ratio[c]):.0f}× ({c})" for c in cats)
+        + " lower error than CPD and is **"
+        + " / ".join(f"{speed[c]}×" for c in cats)
+        + " faster** (p50 "
+        + " / ".join(p50[c] for c in cats)
+        + " ms; goal ≤ 100 ms and ≥ 10×).\n"
+    )
+
+
+GENERATORS: dict[str, Callable[[], str]] = {
+    "cpd": cpd,
+    "shape-space": shape_space,
+    "inference": inference,
+    "yaw": yaw,
+    "inference-summary": inference_summary,
+}
+
+
+def fill(readme: str) -> str:
+    """``readme`` with every marked region regenerated; KeyError for an unknown region."""
+    seen = set()
+
+    def one(m: re.Match) -> str:
+        name = m["name"]
+        seen.add(name)
+        return m.group(1) + GENERATORS[name]() + m.group(4)
+
+    out = REGION.sub(one, readme)
+    missing = set(GENERATORS) - seen
+    if missing:
+        raise KeyError(f"README.md lacks the regions {sorted(missing)}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if README.md is stale")
+    args = parser.parse_args(argv)
+    old = README.read_text()
+    new = fill(old)
+    if args.check:
+        if new != old:
+            print("README.md figures are stale: run python scripts/readme_figures.py",
+                  file=sys.stderr)
+            return 1
+        return 0
+    if new != old:
+        atomic_write_text(README, new)
+        print("README.md: figures updated")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
