@@ -138,3 +138,66 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     return replace(res, rotation=matrix_to_quaternion(R),
                    translation=G.T @ np.asarray(res.translation, dtype=float),
                    completed=np.asarray(res.completed) @ G)
+
+
+def grasps_to_frame(grasps, transform: np.ndarray) -> tuple:
+    """Grasps moved by a rigid 4×4 ``transform`` (positions and orientations; params kept)."""
+    from dataclasses import replace
+
+    from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
+
+    T = np.asarray(transform, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    return tuple(
+        replace(g, poses=tuple(
+            replace(p, position=R @ np.asarray(p.position, float) + t,
+                    quaternion=matrix_to_quaternion(R @ quaternion_to_matrix(p.quaternion)))
+            for p in g.poses))
+        for g in grasps
+    )
+
+
+@dataclass(frozen=True)
+class DepthCompletion:
+    """A depth frame completed: the ``observation``, the fit ``result`` (camera frame),
+    ``grasps`` in the camera frame and, with a camera pose, ``grasps_base`` and
+    ``completed_base (M, 3)`` in the base frame (else ``None``)."""
+
+    observation: DepthObservation
+    result: object
+    grasps: tuple
+    grasps_base: tuple | None
+    completed_base: np.ndarray | None
+
+
+def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
+                   mask: np.ndarray | None = None,
+                   bbox: tuple[int, int, int, int] | None = None,
+                   seed_pixel: tuple[int, int] | None = None,
+                   camera_pose: np.ndarray | None = None, up: object | None = None,
+                   params=None, segment_params: SegmentParams | None = None,
+                   grasps=None) -> DepthCompletion:
+    """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
+
+    ``grasps`` defaults to the model's own; ``params`` are the
+    :class:`~shapespace.core.inference.InferenceParams` (its viewpoint and up are set here).
+    """
+    from shapespace.core.grasps import warp_poses
+
+    obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
+                        camera_pose=camera_pose, up=up, params=segment_params)
+    res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint)
+    res = replace_notes(res, obs.notes)
+    chosen = model.grasps if grasps is None else grasps
+    warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
+    if obs.camera_pose is None:
+        return DepthCompletion(obs, res, warped, None, None)
+    return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
+                           obs.to_base(res.completed))
+
+
+def replace_notes(result, notes: tuple[str, ...]):
+    """``result`` with ``notes`` put before its own."""
+    from dataclasses import replace
+
+    return replace(result, notes=tuple(notes) + tuple(result.notes))

@@ -2,6 +2,10 @@
 
 ``MODEL`` is a model folder, or the name of a shipped model (``mug``, ``drill`` ->
 ``models/<name>``). ``CLOUD`` is a point-cloud file (PLY, PCD, XYZ/TXT, NPY), metres.
+``shapespace complete MODEL --depth D --intrinsics CAM [--mask M] [--camera-pose P]`` takes a
+depth frame instead: the object is segmented (mask, box, seed pixel, or support plane), the
+fit runs in the camera frame with the camera as viewpoint, and with a camera pose the grasps
+are also given in the base frame.
 """
 
 from __future__ import annotations
@@ -17,7 +21,25 @@ def add_parser(subparsers) -> None:
         "grasps warped into the cloud's frame.",
     )
     p.add_argument("model", metavar="MODEL", help="model folder or shipped model name")
-    p.add_argument("cloud", metavar="CLOUD", help="point cloud file (ply, pcd, xyz, txt, npy)")
+    p.add_argument("cloud", metavar="CLOUD", nargs="?",
+                   help="point cloud file (ply, pcd, xyz, txt, npy); or use --depth")
+    d = p.add_argument_group("depth frame (instead of CLOUD)")
+    d.add_argument("--depth", metavar="FILE",
+                   help="depth image: 16-bit PNG (see --depth-scale) or float .npy/TIFF metres")
+    d.add_argument("--intrinsics", metavar="FILE",
+                   help="camera intrinsics: JSON/YAML (fx fy cx cy, K, ROS CameraInfo) or text")
+    d.add_argument("--depth-scale", type=float, default=0.001,
+                   help="metres per unit of an integer depth image (default 0.001)")
+    d.add_argument("--mask", metavar="FILE", help="object mask image (non-zero = object)")
+    d.add_argument("--bbox", type=int, nargs=4, metavar=("U0", "V0", "U1", "V1"),
+                   help="object bounding box in pixels")
+    d.add_argument("--seed-pixel", type=int, nargs=2, metavar=("U", "V"),
+                   help="a pixel on the object")
+    d.add_argument("--camera-pose", metavar="FILE",
+                   help="camera-to-base pose JSON: 4x4, or position + quaternion [w, x, y, z]")
+    p.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="the up direction in the cloud's (or camera's) frame; with a depth "
+                   "frame it defaults to the camera pose's or the support plane's")
     p.add_argument("--out", metavar="FILE", help="write the completed shape (format from suffix)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--starts", type=int, default=8, help="starting rotations (default 8)")
@@ -78,6 +100,40 @@ def result_json(result, grasps) -> dict:
     }
 
 
+def _depth_completion(args: argparse.Namespace, model, params):
+    """Read the depth-frame files and complete them (core.perception)."""
+    import json
+    from pathlib import Path
+
+    from shapespace.core.camera import parse_camera_pose, parse_intrinsics, read_depth, read_mask
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.perception import complete_depth
+
+    if args.cloud:
+        raise InvalidInputError("give either CLOUD or --depth, not both")
+    if not args.intrinsics:
+        raise InvalidInputError("--depth needs --intrinsics")
+
+    def data(path: str) -> bytes:
+        try:
+            return Path(path).read_bytes()
+        except OSError as exc:
+            raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from exc
+
+    depth = read_depth(data(args.depth), args.depth, args.depth_scale)
+    intr = parse_intrinsics(data(args.intrinsics), args.intrinsics)
+    mask = read_mask(data(args.mask), args.mask) if args.mask else None
+    pose = None
+    if args.camera_pose:
+        try:
+            pose = parse_camera_pose(json.loads(data(args.camera_pose)))
+        except ValueError as exc:
+            raise InvalidInputError(f"{args.camera_pose} is not JSON: {exc}") from exc
+    return complete_depth(model, depth, intr, mask=mask, bbox=args.bbox,
+                          seed_pixel=args.seed_pixel, camera_pose=pose, up=args.up,
+                          params=params)
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import math
@@ -93,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     from shapespace.app.cli import resolve_model
 
     model = load_model(resolve_model(args.model))
-    cloud = read_cloud(args.cloud)
+    if not args.cloud and not args.depth:
+        raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
     params = InferenceParams(
         energy=args.energy,
         starts=args.starts,
@@ -104,17 +161,38 @@ def run(args: argparse.Namespace) -> int:
         occlusion=not args.no_occlusion,
         viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
-    result = infer(model, cloud, params)
-    grasps = warp_poses(
-        model, result.latent, model.grasps, result.rotation, result.translation, result.scale
-    )
+    base = None
+    if args.depth:
+        done = _depth_completion(args, model, params)
+        result, grasps, cloud = done.result, done.grasps, done.observation.points
+        frame = "camera"
+        if done.grasps_base is not None:
+            base = done
+    else:
+        from shapespace.core.perception import infer_upright
+
+        cloud = read_cloud(args.cloud)
+        result = infer(model, cloud, params) if args.up is None else \
+            infer_upright(model, cloud, args.up, params)
+        grasps = warp_poses(
+            model, result.latent, model.grasps, result.rotation, result.translation,
+            result.scale
+        )
+        frame = "cloud"
     if args.out:
         write_cloud(args.out, result.completed)
     if args.json:
-        print(json.dumps(result_json(result, grasps), indent=2))
+        out = result_json(result, grasps)
+        out["frame"] = frame
+        if base is not None:
+            from shapespace.core.grasps import grasps_to_json
+
+            out["base"] = {"frame": "base", "grasps": grasps_to_json(base.grasps_base)}
+        print(json.dumps(out, indent=2))
         return 0
     angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(result.rotation[0])))))
-    print(f"model        {model.name} ({model.category}), {len(cloud)} observed points")
+    print(f"model        {model.name} ({model.category}), {len(cloud)} observed points"
+          f" ({frame} frame)")
     print(
         f"fit quality  {result.fit_quality:.3f}   sigma {1000 * math.sqrt(result.sigma2):.2f} mm"
         f"   energy {result.energy:.4g}"
@@ -131,6 +209,11 @@ def run(args: argparse.Namespace) -> int:
                 f"grasp        {g.name}/{p.name}: position "
                 f"{[round(float(v), 4) for v in p.position]}"
             )
+    if base is not None:
+        for g in base.grasps_base:
+            for p in g.poses:
+                print(f"grasp (base) {g.name}/{p.name}: position "
+                      f"{[round(float(v), 4) for v in p.position]}")
     if args.out:
         print(f"completed    {len(result.completed)} points -> {args.out}")
     for note in result.notes:

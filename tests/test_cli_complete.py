@@ -1,0 +1,67 @@
+"""``shapespace complete`` on a depth frame: files a camera gives, grasps in the base frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from shapespace.app.cli import main
+from shapespace.core import depth_sim
+from shapespace.core.camera import look_at
+from shapespace.core.categories import CATEGORIES
+
+
+@pytest.fixture(scope="module")
+def frame_files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("depth")
+    mug = CATEGORIES["mug"]
+    params = mug.sample_params(np.random.default_rng(1001))
+    placed, obj_to_world = depth_sim.place_on_table(mug.make_mesh(params), xy=(0.02, 0.01))
+    pose = look_at((0.02, 0.0, 0.65), (0.0, 0.0, 0.05))  # top-down, into the opening
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(3))
+    (tmp / "d.png").write_bytes(depth_sim.depth_png(frame.depth))
+    intr = depth_sim.KINECT
+    (tmp / "cam.json").write_text(json.dumps(
+        {"width": intr.width, "height": intr.height, "k": intr.matrix.ravel().tolist()}))
+    (tmp / "pose.json").write_text(json.dumps({"matrix": pose.tolist()}))
+    truth = {g.name: g for g in mug.ground_truth_grasps(params)}
+    return tmp, truth, obj_to_world
+
+
+def _run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(["complete", "mug", *argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_depth_frame_to_base_frame_grasps(frame_files, capsys):
+    tmp, truth, obj_to_world = frame_files
+    code, out, _ = _run(capsys, "--depth", str(tmp / "d.png"), "--intrinsics",
+                        str(tmp / "cam.json"), "--camera-pose", str(tmp / "pose.json"),
+                        "--json")
+    assert code == 0
+    res = json.loads(out)
+    assert res["frame"] == "camera" and res["base"]["frame"] == "base"
+    handle = next(g for g in res["base"]["grasps"] if g["name"] == "handle")
+    grasp = next(p for p in handle["poses"] if p["name"] == "grasp")
+    true = next(p for p in truth["handle"].poses if p.name == "grasp")
+    expected = obj_to_world[:3, :3] @ true.position + obj_to_world[:3, 3]
+    assert np.linalg.norm(np.asarray(grasp["position"]) - expected) < 0.015
+    assert any("camera pose" in n for n in res["notes"])
+
+
+def test_depth_needs_intrinsics_and_not_a_cloud(frame_files, capsys):
+    tmp, _, _ = frame_files
+    code, _, err = _run(capsys, "--depth", str(tmp / "d.png"))
+    assert code == 2 and "--intrinsics" in err
+    code, _, err = _run(capsys, str(tmp / "x.ply"), "--depth", str(tmp / "d.png"),
+                        "--intrinsics", str(tmp / "cam.json"))
+    assert code == 2 and "not both" in err
+    code, _, err = _run(capsys)
+    assert code == 2 and "CLOUD" in err
+    (tmp / "bad.json").write_text('{"fx": 1}')
+    code, _, err = _run(capsys, "--depth", str(tmp / "d.png"), "--intrinsics",
+                        str(tmp / "bad.json"))
+    assert code == 2 and "intrinsics" in err
