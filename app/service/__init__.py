@@ -1,0 +1,317 @@
+"""The service layer: the one object both front ends (REST API, viser viewer) call.
+
+``Service(models_dir)`` loads every model folder under ``models_dir`` once, keeps them in a
+dict keyed by validated name (client input is never joined into a path), and offers:
+
+- ``list_models()``, ``model_info(name)``, ``get_model(name) -> ShapeModel`` (for the viewer's
+  fast in-process slider path), ``canonical(name)``, ``shape(name, latent)``,
+  ``interpolate(name, a, b, alpha)``;
+- ``complete(name, points, options)`` / ``complete_bytes(name, data, filename, fmt, options)``:
+  shape inference in a pool of worker *processes* (``max_concurrent_fits`` of them): at most that
+  many fits run at once, a caller waits at most ``queue_timeout_s`` for a free worker
+  (``ServiceBusyError``), and a fit running past ``fit_timeout_s`` is killed
+  (``FitTimeoutError``) — a killed process cannot leave the server hung;
+- ``get_grasps(name) -> (version, grasps_json)``, ``put_grasps(name, grasps_json,
+  expected_version) -> new_version`` (validated, atomic, ``ConflictError`` when stale),
+  ``warp(name, latent, poses, ...)``;
+- ``start_training(name, category, files, params) -> job_id`` (background thread; uploads are
+  written under generated names such as ``mesh_000.ply``) and ``job(job_id)``;
+- ``add_listener(callback)``: ``callback(event, name)`` for ``"grasps"`` (grasps of model
+  ``name`` changed), ``"model_added"`` (model ``name`` loaded), ``"job"`` (job ``name`` changed
+  state). Called from whatever thread made the change; exceptions in listeners are logged.
+
+Every method returns JSON-ready plain Python (lists of floats, no numpy, no NaN), so the API can
+return it unchanged. Errors are ``core.errors`` types plus those of ``errors.py``.
+
+The package, one resource per module; this facade only composes them and holds the limits
+(``fit_timeout_s``, ``queue_timeout_s``, ``max_upload_bytes``), which it passes on each call so
+that changing them on a running service takes effect at once:
+
+- ``validation``: checks of client input (names, numbers, clouds, latents, poses, sizes) and
+  the limits constants; ``output``: JSON-ready results; ``errors``: the service's error types;
+- ``options``: ``CompleteOptions``, ``TrainingOptions``; ``events``: the listeners;
+- ``models``: the registry of loaded models and the queries on them; ``grasps``: read, save,
+  warp; ``workers``: the fit worker processes and their pool; ``completion``: cloud parsing
+  and fits; ``training``: training jobs.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .completion import Completion, parse_cloud
+from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
+from .events import Listener, Listeners
+from .grasps import Grasps
+from .models import GRASPS_FILE, ModelRegistry
+from .options import CompleteOptions, TrainingOptions
+from .training import TrainingJobs
+from .validation import (
+    JOB_ID,
+    MAX_ALPHA_ABS,
+    MAX_COORD_ABS,
+    MAX_JOBS_KEPT,
+    MAX_LATENT_ABS,
+    MAX_POSES,
+    MAX_TRAINING_FILES,
+    MESH_EXTENSIONS,
+    MODEL_NAME,
+    validate_model_name,
+    validate_points,
+)
+from .workers import FitPool
+
+__all__ = [
+    "GRASPS_FILE",
+    "JOB_ID",
+    "MAX_ALPHA_ABS",
+    "MAX_COORD_ABS",
+    "MAX_JOBS_KEPT",
+    "MAX_LATENT_ABS",
+    "MAX_POSES",
+    "MAX_TRAINING_FILES",
+    "MESH_EXTENSIONS",
+    "MODEL_NAME",
+    "CompleteOptions",
+    "FitFailedError",
+    "FitTimeoutError",
+    "Listener",
+    "PayloadTooLargeError",
+    "Service",
+    "ServiceBusyError",
+    "TrainingOptions",
+    "validate_model_name",
+    "validate_points",
+]
+
+
+class Service:
+    """Loaded shape models plus the operations on them; thread-safe.
+
+    ``models_dir``: a folder of model folders (``<name>/arrays.npz``, ``model.json``,
+    optional ``grasps.json``); folders that fail to load are logged and skipped.
+    ``max_concurrent_fits``: number of fit worker processes; ``queue_timeout_s``: how long a
+    ``complete`` call waits for a free one; ``fit_timeout_s``: per-fit time limit;
+    ``max_upload_bytes``: limit of one uploaded cloud / the sum of a training upload;
+    ``jobs_dir``: where training uploads are staged (a private temp folder by default).
+    """
+
+    def __init__(
+        self,
+        models_dir: Path | str,
+        *,
+        max_concurrent_fits: int = 2,
+        fit_timeout_s: float = 30.0,
+        max_upload_bytes: int = 64 * 1024 * 1024,
+        jobs_dir: Path | str | None = None,
+        queue_timeout_s: float = 10.0,
+        max_training_jobs: int = 1,
+        default_model: str | None = "mug",
+    ) -> None:
+        self._pool = FitPool(max_concurrent_fits)  # first: it checks max_concurrent_fits >= 1
+        self.models_dir = Path(models_dir).resolve()
+        self.default_model = default_model  # what a new viewer tab shows first, if loaded
+        self.max_concurrent_fits = self._pool.size
+        self.fit_timeout_s = float(fit_timeout_s)
+        self.max_upload_bytes = int(max_upload_bytes)
+        self.queue_timeout_s = float(queue_timeout_s)
+        self._own_jobs_dir = jobs_dir is None
+        self.jobs_dir = (
+            Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))
+            if jobs_dir is None
+            else Path(jobs_dir)
+        )
+        self.jobs_dir.mkdir(parents=True, exist_ok=True)
+
+        self._events = Listeners()
+        self._registry = ModelRegistry(self.models_dir, self._events)
+        self._grasps = Grasps(self._registry, self._events)
+        self._completion = Completion(self._registry, self._pool)
+        self._training = TrainingJobs(
+            self._registry, self._events, self.jobs_dir, max_training_jobs
+        )
+        self._registry.load_all()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def warm_up(self) -> None:
+        """Start the fit worker processes now instead of on the first fit."""
+        self._pool.warm_up()
+
+    def stop_workers(self) -> None:
+        """Stop the fit worker processes (they restart on the next fit)."""
+        self._pool.stop()
+
+    def close(self) -> None:
+        """Stop the fit workers and remove the private jobs folder. Idempotent; the service
+        stays usable (workers and the folder are made again when needed)."""
+        self.stop_workers()
+        if self._own_jobs_dir:
+            shutil.rmtree(self.jobs_dir, ignore_errors=True)
+
+    def __enter__(self) -> Service:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def add_listener(self, callback: Listener) -> Callable[[], None]:
+        """Call ``callback(event, name)`` on changes; returns a function that unsubscribes."""
+        return self._events.add(callback)
+
+    # ------------------------------------------------------------------ models
+
+    def get_model(self, name: str) -> Any:
+        """The loaded ``ShapeModel`` (immutable; for fast in-process use by the viewer)."""
+        return self._registry.entry(name).model
+
+    def model_names(self) -> list[str]:
+        return self._registry.names()
+
+    def default_model_name(self) -> str | None:
+        """``default_model`` if it is loaded, else the first model by name (None: no models)."""
+        names = self.model_names()
+        if self.default_model in names:
+            return self.default_model
+        return names[0] if names else None
+
+    def list_models(self) -> list[dict[str, Any]]:
+        """``[{name, category, instances, q, points}]`` sorted by name."""
+        return self._registry.list_models()
+
+    def model_info(self, name: str) -> dict[str, Any]:
+        """Card, latent spreads, explained variance and the training instances' latents."""
+        return self._registry.model_info(name)
+
+    def canonical(self, name: str) -> dict[str, Any]:
+        """``{name, points (M, 3), grasps}``: the canonical shape in metres."""
+        return self._registry.canonical(name)
+
+    def shape(self, name: str, latent: Any) -> dict[str, Any]:
+        """``{latent, points (M, 3), grasps}``: the deformed canonical for ``latent`` ``(q,)``
+        and the model's grasps warped onto it (canonical frame, metres)."""
+        return self._registry.shape(name, latent)
+
+    def interpolate(self, name: str, a: Any, b: Any, alpha: Any) -> dict[str, Any]:
+        """Shape at ``(1 - alpha) a + alpha b``; ``a``/``b`` are instance names or latents."""
+        return self._registry.interpolate(name, a, b, alpha)
+
+    # ------------------------------------------------------------------ grasps
+
+    def get_grasps(self, name: str) -> tuple[int, list[dict[str, Any]]]:
+        """``(version, grasps_json)`` of the model's canonical grasps (version 0: none saved)."""
+        return self._grasps.get(name)
+
+    def put_grasps(self, name: str, grasps_json: Any, expected_version: Any) -> int:
+        """Validate and save grasps atomically; ``ConflictError`` if ``expected_version`` is
+        not the current version. Returns the new version."""
+        return self._grasps.put(name, grasps_json, expected_version)
+
+    def warp(
+        self,
+        name: str,
+        latent: Any,
+        poses: Any,
+        *,
+        rotation: Any = (1.0, 0.0, 0.0, 0.0),
+        translation: Any = (0.0, 0.0, 0.0),
+        scale: Any = 1.0,
+        carry: str = "anchor",
+    ) -> list[dict[str, Any]]:
+        """Warp canonical-frame poses (a list of pose objects) through the deformation of
+        ``latent`` and then the rigid transform ``x' = s R x + t``; returns the poses.
+
+        ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
+        everywhere else), ``"field"`` warps each pose on its own (``core.grasps.warp_poses``).
+        """
+        return self._grasps.warp(
+            name, latent, poses, rotation=rotation, translation=translation, scale=scale,
+            carry=carry,
+        )
+
+    # ------------------------------------------------------------------ completion
+
+    def parse_cloud(
+        self, data: bytes, filename: str | None = None, fmt: str | None = None
+    ) -> tuple[np.ndarray, tuple[str, ...]]:
+        """Decode an uploaded cloud (PLY, PCD, XYZ, NPY) after checking its size.
+
+        Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped."""
+        return parse_cloud(data, filename, fmt, max_upload_bytes=self.max_upload_bytes)
+
+    def complete(
+        self,
+        name: str,
+        points: Any,
+        options: CompleteOptions | Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Fit the model to an observed cloud ``(N, 3)`` (metres, any pose).
+
+        Returns ``{model, latent (q,), rotation [w,x,y,z], translation (3,), scale, energy,
+        sigma2, fit_quality, iterations, seconds, start, notes, ambiguous, energy_gap (see
+        ``core.inference.InferenceResult``), points (M, 3) completed shape in
+        the observation's frame, grasps (warped into the observation's frame),
+        observed_points, wait_seconds}``.
+        """
+        return self._completion.complete(
+            name,
+            points,
+            options,
+            fit_timeout_s=self.fit_timeout_s,
+            queue_timeout_s=self.queue_timeout_s,
+        )
+
+    def complete_bytes(
+        self,
+        name: str,
+        data: bytes,
+        filename: str | None = None,
+        fmt: str | None = None,
+        options: CompleteOptions | Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """``complete`` on an uploaded file's bytes (format from ``fmt``, name or content)."""
+        self._registry.entry(name)  # 404 before parsing a large upload
+        points, notes = self.parse_cloud(data, filename, fmt)
+        out = self.complete(name, points, options)
+        out["notes"] = [*notes, *out["notes"]]
+        return out
+
+    def busy(self) -> dict[str, int]:
+        return {
+            "running_fits": self._pool.running(),
+            "max_concurrent_fits": self.max_concurrent_fits,
+        }
+
+    # ------------------------------------------------------------------ training
+
+    def start_training(
+        self,
+        name: str,
+        category: str,
+        files: Mapping[str, bytes] | Sequence[tuple[str, bytes]],
+        params: TrainingOptions | Mapping[str, Any] | None = None,
+    ) -> str:
+        """Start training model ``name`` from mesh files ``{file name: bytes}`` (or a list of
+        ``(file name, bytes)`` pairs).
+
+        The client's file names give only the extension (format) and a sanitised instance
+        name; files are written as ``mesh_000.<ext>`` in a private job folder. Returns the job
+        id; ``job(id)`` reports progress. The model is saved to ``models_dir/<name>`` (a
+        validated name) and added when done.
+        """
+        return self._training.start(
+            name, category, files, params, max_upload_bytes=self.max_upload_bytes
+        )
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        """``{id, name, category, state, progress (0..1), stage, result, error}``."""
+        return self._training.job(job_id)
+
+    def jobs(self) -> list[dict[str, Any]]:
+        return self._training.jobs()

@@ -1,0 +1,197 @@
+"""The loaded models: one registry keyed by validated name (client input is never joined into
+a path), and the read-only queries on them (list, info, canonical, shape, interpolate)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from shapespace.core.errors import NotFoundError, ShapespaceError
+
+from .events import Listeners
+from .output import finite_or_raise, flatten_grasps, jsonable, rows
+from .validation import is_name, validate_alpha, validate_latent
+
+log = logging.getLogger("shapespace.service")
+
+GRASPS_FILE = "grasps.json"
+
+
+@dataclass
+class ModelEntry:
+    """A loaded model with its folder and its (cached) grasp annotations.
+
+    ``grasps_version`` and ``grasps`` change together under ``lock`` (see ``grasps.py``).
+    """
+
+    model: Any  # core.shape_space.ShapeModel
+    folder: Path
+    grasps_version: int
+    grasps: tuple  # tuple[core.grasps.Grasp, ...]
+    lock: threading.Lock
+
+    def stamp(self) -> float:
+        """Modification time of the model's arrays (0.0 if unreadable): a worker's cache key."""
+        try:
+            return (self.folder / "arrays.npz").stat().st_mtime
+        except OSError:
+            return 0.0
+
+
+class ModelRegistry:
+    """Model folders under ``models_dir`` loaded once, by name. Thread-safe.
+
+    ``load_all()`` loads every valid folder (those that fail are logged and skipped);
+    ``add_folder`` adds one more (a trained model) and notifies ``"model_added"``.
+    """
+
+    def __init__(self, models_dir: Path, events: Listeners) -> None:
+        self.models_dir = models_dir
+        self._events = events
+        self._lock = threading.Lock()
+        self._models: dict[str, ModelEntry] = {}
+
+    # ------------------------------------------------------------------ loading
+
+    def load_all(self) -> None:
+        if not self.models_dir.is_dir():
+            log.warning("models folder %s does not exist; starting with no models", self.models_dir)
+            return
+        for folder in sorted(p for p in self.models_dir.iterdir() if p.is_dir()):
+            if not is_name(folder.name):
+                log.warning("skipping %s: not a valid model name", folder)
+                continue
+            try:
+                self.add_folder(folder, notify=False)
+            except (ShapespaceError, OSError, ValueError) as exc:
+                log.warning("skipping model folder %s: %s", folder, exc)
+
+    def add_folder(self, folder: Path, *, notify: bool = True) -> str:
+        """Load the model folder ``folder`` (and its grasps) under its folder name."""
+        from shapespace.core.grasps import read_grasp_file
+        from shapespace.core.shape_space import load_model
+
+        model = load_model(folder)
+        gpath = folder / GRASPS_FILE
+        version, grasps = read_grasp_file(gpath) if gpath.exists() else (0, ())
+        name = folder.name
+        with self._lock:
+            self._models[name] = ModelEntry(
+                model, folder, int(version), tuple(grasps), threading.Lock()
+            )
+        log.info("loaded model %s (%s, q=%d, M=%d)", name, model.category, model.q, model.points)
+        if notify:
+            self._events.notify("model_added", name)
+        return name
+
+    # ------------------------------------------------------------------ lookup
+
+    def entry(self, name: Any) -> ModelEntry:
+        """The entry of a loaded model; ``NotFoundError`` otherwise."""
+        # an invalid name cannot name a loaded model: same answer as an unknown one
+        with self._lock:
+            entry = self._models.get(name) if isinstance(name, str) else None
+        if entry is None:
+            raise NotFoundError(f"unknown model {name!r}")
+        return entry
+
+    def has(self, name: str) -> bool:
+        with self._lock:
+            return name in self._models
+
+    def names(self) -> list[str]:
+        with self._lock:
+            return sorted(self._models)
+
+    # ------------------------------------------------------------------ queries
+
+    def list_models(self) -> list[dict[str, Any]]:
+        """``[{name, category, instances, q, points}]`` sorted by name."""
+        with self._lock:
+            entries = sorted(self._models.items())
+        return [
+            {
+                "name": name,
+                "category": str(e.model.category),
+                "instances": len(e.model.instances),
+                "q": int(e.model.q),
+                "points": int(e.model.points),
+            }
+            for name, e in entries
+        ]
+
+    def model_info(self, name: str) -> dict[str, Any]:
+        """Card, latent spreads, explained variance and the training instances' latents."""
+        e = self.entry(name)
+        m = e.model
+        return {
+            "name": name,
+            "category": str(m.category),
+            "q": int(m.q),
+            "points": int(m.points),
+            "instances": [str(s) for s in m.instances],
+            "latent_std": [float(v) for v in m.latent_std],
+            "explained_variance": [float(v) for v in m.explained_variance],
+            "training_latents": {
+                str(inst): [float(v) for v in row]
+                for inst, row in zip(m.instances, np.asarray(m.training_latents), strict=False)
+            },
+            "grasps_version": e.grasps_version,
+            "card": jsonable(m.card),
+        }
+
+    def canonical(self, name: str) -> dict[str, Any]:
+        """``{name, points (M, 3), grasps}``: the canonical shape in metres."""
+        from shapespace.core.grasps import grasps_to_json
+        from shapespace.core.shape_space import canonical_shape
+
+        e = self.entry(name)
+        return {
+            "name": name,
+            "points": rows(canonical_shape(e.model)),
+            "grasps": grasps_to_json(e.grasps),
+        }
+
+    def shape(self, name: str, latent: Any) -> dict[str, Any]:
+        """``{latent, points (M, 3), grasps}``: the deformed canonical for ``latent`` ``(q,)``
+        and the model's grasps warped onto it (canonical frame, metres)."""
+        e = self.entry(name)
+        return _shape_of(e, validate_latent(e.model.q, latent))
+
+    def interpolate(self, name: str, a: Any, b: Any, alpha: Any) -> dict[str, Any]:
+        """Shape at ``(1 - alpha) a + alpha b``; ``a``/``b`` are instance names or latents."""
+        from shapespace.core.shape_space import instance_latent
+        from shapespace.core.shape_space import interpolate as core_interpolate
+
+        e = self.entry(name)
+        alpha = validate_alpha(alpha)
+
+        def end(v: Any, key: str) -> np.ndarray:
+            if isinstance(v, str):
+                if v not in e.model.instances:
+                    raise NotFoundError(f"{key}: unknown instance {v!r} of model {name!r}")
+                return np.asarray(instance_latent(e.model, v), dtype=float)
+            return validate_latent(e.model.q, v)
+
+        xa, xb = end(a, "a"), end(b, "b")
+        x = np.asarray(core_interpolate(e.model, xa, xb, float(alpha)), dtype=float)
+        out = _shape_of(e, x)
+        out["alpha"] = float(alpha)
+        return out
+
+
+def _shape_of(e: ModelEntry, x: np.ndarray) -> dict[str, Any]:
+    """``{latent, points (M, 3), grasps}`` of entry ``e`` at latent ``x`` ``(q,)``."""
+    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.shape_space import deform
+
+    with np.errstate(all="ignore"):
+        points = finite_or_raise(np.asarray(deform(e.model, x), dtype=float), "the shape")
+        grasps = warp_poses(e.model, x, e.grasps) if e.grasps else ()
+    out = grasps_to_json(grasps)
+    finite_or_raise(np.asarray(flatten_grasps(out), dtype=float), "a warped grasp")
+    return {"latent": [float(v) for v in x], "points": rows(points), "grasps": out}

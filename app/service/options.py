@@ -1,0 +1,138 @@
+"""Per-request options: ``CompleteOptions`` (a fit) and ``TrainingOptions`` (a training job),
+each validated, and their construction from a JSON object (unknown keys are an error)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.shape_space import TrainParams
+
+from .validation import MAX_COORD_ABS, is_name
+
+
+@dataclass(frozen=True)
+class CompleteOptions:
+    """Per-request options of ``complete``; ``None`` keeps the ``InferenceParams`` default.
+
+    ``estimate_scale``: fit a uniform scale too; ``starts``: number of starting rotations;
+    ``max_iterations``: per start; ``energy``: ``"cpd"`` or ``"paper"``; ``rotations``:
+    ``"yaw"`` (starts about the up axis: the object stands upright) or ``"full"`` (starts over
+    all of SO(3), for clouds in any orientation; about 6x slower); ``retry``: with yaw starts,
+    redo a poor fit with tilted starts (default true; false bounds the latency of objects
+    known to stand upright); ``occlusion``: on a partial view, leave the shape's points hidden
+    behind the observed surface out of the refinement (default true); ``viewpoint``: the
+    sensor's position in the cloud's frame, metres (``[0, 0, 0]`` for camera coordinates;
+    default: estimated from the fit).
+    """
+
+    estimate_scale: bool | None = None
+    starts: int | None = None
+    max_iterations: int | None = None
+    energy: str | None = None
+    rotations: str | None = None
+    retry: bool | None = None
+    occlusion: bool | None = None
+    viewpoint: tuple[float, float, float] | None = None
+
+    def validated(self) -> CompleteOptions:
+        if self.viewpoint is not None:
+            from shapespace.core.inference import validate_viewpoint
+
+            vp = validate_viewpoint(self.viewpoint)
+            if max(abs(v) for v in vp) > MAX_COORD_ABS:
+                raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
+            if vp != self.viewpoint:
+                return replace(self, viewpoint=vp).validated()
+        for key in ("estimate_scale", "retry", "occlusion"):
+            v = getattr(self, key)
+            if v is not None and not isinstance(v, bool):
+                raise InvalidInputError(f"{key} must be true or false")
+        for key, lo, hi in (("starts", 1, 64), ("max_iterations", 1, 1000)):
+            v = getattr(self, key)
+            if v is not None and (
+                isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi
+            ):
+                raise InvalidInputError(f"{key} must be an integer in [{lo}, {hi}]")
+        if self.energy is not None and self.energy not in ("cpd", "paper"):
+            raise InvalidInputError("energy must be 'cpd' or 'paper'")
+        if self.rotations is not None and self.rotations not in ("yaw", "full"):
+            raise InvalidInputError("rotations must be 'yaw' or 'full'")
+        return self
+
+    def as_params(self) -> dict[str, Any]:
+        """The ``InferenceParams`` overrides (only the options that were set)."""
+        out = {
+            f.name: getattr(self, f.name) for f in fields(self)
+            if getattr(self, f.name) is not None and f.name != "retry"
+        }
+        if self.retry is False:
+            out["retry_quality"] = None
+        return out
+
+
+@dataclass(frozen=True)
+class TrainingOptions:
+    """Options of ``start_training`` (a subset of ``core.shape_space.TrainParams``)."""
+
+    points: int = 500
+    canonical: str = "auto"
+    variance: float = TrainParams.variance
+    components: int | None = None
+    beta: float = TrainParams.beta
+    lam: float = TrainParams.lam
+    max_iterations: int = 150
+
+    def validated(self) -> TrainingOptions:
+        def _int(v: Any, lo: int, hi: int, key: str) -> None:
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise InvalidInputError(f"{key} must be an integer in [{lo}, {hi}]")
+
+        def _float(v: Any, lo: float, hi: float, key: str) -> None:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo < v <= hi:
+                raise InvalidInputError(f"{key} must be a number in ({lo}, {hi}]")
+
+        _int(self.points, 50, 5000, "points")
+        _int(self.max_iterations, 1, 1000, "max_iterations")
+        if self.components is not None:
+            _int(self.components, 1, 256, "components")
+        _float(self.variance, 0.0, 1.0, "variance")
+        _float(self.beta, 0.0, 100.0, "beta")
+        _float(self.lam, 0.0, 1e6, "lam")
+        if not isinstance(self.canonical, str) or not (
+            self.canonical == "auto" or is_name(self.canonical)
+        ):
+            raise InvalidInputError("canonical must be 'auto' or an instance name")
+        return self
+
+
+def complete_options(options: CompleteOptions | Mapping[str, Any] | None) -> CompleteOptions:
+    """Validated ``CompleteOptions`` from options, a JSON object or ``None`` (defaults)."""
+    if options is None:
+        return CompleteOptions()
+    if isinstance(options, CompleteOptions):
+        return options.validated()
+    if not isinstance(options, Mapping):
+        raise InvalidInputError("options must be an object")
+    known = {f.name for f in fields(CompleteOptions)}
+    unknown = set(options) - known
+    if unknown:
+        raise InvalidInputError(f"unknown options {sorted(unknown)}")
+    return CompleteOptions(**{k: v for k, v in options.items() if v is not None}).validated()
+
+
+def training_options(params: TrainingOptions | Mapping[str, Any] | None) -> TrainingOptions:
+    """Validated ``TrainingOptions`` from options, a JSON object or ``None`` (defaults)."""
+    if params is None:
+        return TrainingOptions()
+    if isinstance(params, TrainingOptions):
+        return params.validated()
+    if not isinstance(params, Mapping):
+        raise InvalidInputError("params must be an object")
+    known = {f.name for f in fields(TrainingOptions)}
+    unknown = set(params) - known
+    if unknown:
+        raise InvalidInputError(f"unknown training options {sorted(unknown)}")
+    return TrainingOptions(**{k: v for k, v in params.items() if v is not None}).validated()

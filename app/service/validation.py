@@ -1,0 +1,181 @@
+"""Checks of client input before any work is done: names, numbers, clouds, latents, poses,
+sizes; and the limits they enforce.
+
+Every check raises ``core.errors.InvalidInputError`` (``PayloadTooLargeError`` for sizes) with
+a message naming the offending field, so the API can answer 4xx without further handling.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from shapespace.core.errors import InvalidInputError
+
+from .errors import PayloadTooLargeError
+
+MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+JOB_ID = re.compile(r"^[0-9a-f]{32}$")
+MESH_EXTENSIONS = ("obj", "ply", "stl", "off", "glb")
+MAX_LATENT_ABS = 1e4  # far beyond any sensible latent; keeps deformations finite
+MAX_ALPHA_ABS = 100.0
+MAX_COORD_ABS = 1e6  # metres; rejects absurd inputs before they overflow
+MAX_POSES = 4096
+MAX_JOBS_KEPT = 64
+MAX_TRAINING_FILES = 256
+
+
+# ----------------------------------------------------------------------------- names
+
+
+def is_name(value: Any) -> bool:
+    """Whether ``value`` is a string of the model/instance/category name form."""
+    return isinstance(value, str) and MODEL_NAME.match(value) is not None
+
+
+def is_job_id(value: Any) -> bool:
+    """Whether ``value`` has the form of a job id (32 lowercase hex digits)."""
+    return isinstance(value, str) and JOB_ID.match(value) is not None
+
+
+def validate_model_name(name: Any) -> str:
+    """``name`` if it matches ``MODEL_NAME``, else ``InvalidInputError``."""
+    if not is_name(name):
+        raise InvalidInputError(
+            "model name must be 1-64 characters of a-z, 0-9, '_' or '-', starting with a letter "
+            "or digit"
+        )
+    return name
+
+
+def validate_category(category: Any) -> str:
+    """``category`` if it matches ``MODEL_NAME``, else ``InvalidInputError``."""
+    if not is_name(category):
+        raise InvalidInputError("category must be 1-64 characters of a-z, 0-9, '_' or '-'")
+    return category
+
+
+# ----------------------------------------------------------------------------- sizes
+
+
+def check_upload_size(size: int, limit: int, described: str) -> None:
+    """``PayloadTooLargeError("<described>; the limit is <limit>")`` when ``size > limit``."""
+    if size > limit:
+        raise PayloadTooLargeError(f"{described}; the limit is {limit}")
+
+
+# ----------------------------------------------------------------------------- numbers
+
+
+def numbers(value: Any, where: str) -> np.ndarray:
+    """A flat list of finite non-boolean numbers as ``(n,)`` float64."""
+    if isinstance(value, np.ndarray):
+        arr = np.asarray(value, dtype=float).ravel()
+    else:
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+        ):
+            raise InvalidInputError(f"{where}: expected a list of numbers")
+        arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{where}: numbers must be finite")
+    return arr
+
+
+def scalar(value: Any, where: str) -> float:
+    """A finite real number (Python or numpy; never a boolean) as ``float``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise InvalidInputError(f"{where}: expected a number")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InvalidInputError(f"{where}: expected a finite number")
+    return v
+
+
+def validate_points(points: Any, where: str = "points") -> np.ndarray:
+    """``(N, 3)`` finite float64 (at least 10 points) from a list of triples or an array.
+
+    Checked here, before a fit worker is taken: the fit's own checks
+    (``core.inference.validate_observation``: shape, size, finite, extent) plus JSON's list
+    form and a bound on the coordinates.
+    """
+    from shapespace.core.inference import validate_observation
+
+    if not isinstance(points, np.ndarray):
+        if not isinstance(points, (list, tuple)) or not all(
+            isinstance(p, (list, tuple))
+            and len(p) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+            for p in points
+        ):
+            raise InvalidInputError(f"{where}: expected a list of [x, y, z] number triples")
+    try:
+        arr = validate_observation(points)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{where}: {exc}") from None
+    if np.abs(arr).max() > MAX_COORD_ABS:
+        raise InvalidInputError(f"{where}: coordinates beyond {MAX_COORD_ABS:g} m")
+    return arr
+
+
+def validate_latent(q: int, latent: Any) -> np.ndarray:
+    """``(q,)`` float64 latent within ``±MAX_LATENT_ABS`` for a model with ``q`` components."""
+    x = numbers(latent, "latent")
+    if x.shape != (q,):
+        raise InvalidInputError(f"latent: expected {q} numbers, got {x.size}")
+    if np.abs(x).max(initial=0.0) > MAX_LATENT_ABS:
+        raise InvalidInputError(f"latent: values beyond ±{MAX_LATENT_ABS:g}")
+    return x
+
+
+def validate_alpha(alpha: Any) -> float:
+    """An interpolation weight within ``±MAX_ALPHA_ABS``."""
+    a = scalar(alpha, "alpha")
+    if abs(a) > MAX_ALPHA_ABS:
+        raise InvalidInputError(f"alpha must be within ±{MAX_ALPHA_ABS:g}")
+    return a
+
+
+# ----------------------------------------------------------------------------- poses
+
+
+def check_pose_bounds(poses: Sequence[Any], where: str) -> None:
+    """Positions within ``MAX_COORD_ABS`` and parameters within 1e9, so warps stay finite."""
+    for i, p in enumerate(poses):
+        if np.abs(p.position).max() > MAX_COORD_ABS:
+            raise InvalidInputError(f"{where}[{i}].position: beyond {MAX_COORD_ABS:g} m")
+        if any(abs(v) > 1e9 for v in p.params.values()):
+            raise InvalidInputError(f"{where}[{i}].params: values beyond 1e9")
+
+
+def validate_pose_list(poses: Any) -> tuple[Any, ...]:
+    """``tuple[core.grasps.Pose, ...]`` from a JSON list of 1 to ``MAX_POSES`` pose objects."""
+    from shapespace.core.grasps import pose_from_json
+
+    if not isinstance(poses, (list, tuple)) or not 1 <= len(poses) <= MAX_POSES:
+        raise InvalidInputError(f"poses: expected a list of 1-{MAX_POSES} poses")
+    parsed = tuple(pose_from_json(p, f"poses[{i}]") for i, p in enumerate(poses))
+    check_pose_bounds(parsed, "poses")
+    return parsed
+
+
+def validate_rigid(
+    rotation: Any, translation: Any, scale: Any
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(quaternion (4,) [w, x, y, z] not normalised, translation (3,), scale)`` of a
+    similarity ``x' = s R x + t``; the quaternion must be non-zero, the scale in (1e-6, 1e6)."""
+    q = numbers(rotation, "rotation")
+    if q.shape != (4,) or np.linalg.norm(q) < 1e-9:
+        raise InvalidInputError("rotation: expected a non-zero quaternion [w, x, y, z]")
+    t = numbers(translation, "translation")
+    if t.shape != (3,) or np.abs(t).max() > MAX_COORD_ABS:
+        raise InvalidInputError("translation: expected 3 finite numbers (metres)")
+    s = scalar(scale, "scale")
+    if not 1e-6 < s < 1e6:
+        raise InvalidInputError("scale: expected a positive number in (1e-6, 1e6)")
+    return q, t, s

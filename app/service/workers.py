@@ -1,0 +1,262 @@
+"""The fit worker processes and their pool: shape inference outside the server process, at
+most ``size`` fits at once, each under a time limit (a fit past it is killed, so a fit can
+never leave the server hung).
+
+Protocol (one request at a time over a socket pair): the server sends
+``(model folder, file stamp, points (N, 3), InferenceParams overrides)`` and receives
+``("ok", result dict)``, ``("error", core.errors type name, message)`` (bad input) or
+``("crash", traceback)`` (a bug in core); ``None`` asks the worker to exit.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+import traceback
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from shapespace.core.errors import (
+    ConflictError,
+    InvalidInputError,
+    ModelFormatError,
+    NotFoundError,
+    ShapespaceError,
+    UnsupportedFormatError,
+)
+
+from .errors import FitFailedError, FitTimeoutError, ServiceBusyError
+
+log = logging.getLogger("shapespace.service")
+
+# the module a worker process imports: keep in step with this file's place in the package
+_ENTRY_CODE = (
+    "import sys; from shapespace.app.service.workers import _fit_worker_entry; "
+    "_fit_worker_entry(int(sys.argv[1]))"
+)
+
+
+def _fit_worker_main(conn: Any) -> None:
+    """Worker process loop: ``(folder, stamp, points, overrides)`` in, result or error out.
+
+    Loaded models are cached by folder and file stamp, so a worker loads each model once.
+    """
+    from shapespace.core.inference import InferenceParams, infer
+    from shapespace.core.shape_space import load_model
+
+    cache: dict[str, tuple[float, Any]] = {}
+    known = {f.name for f in fields(InferenceParams)}
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return
+        if request is None:
+            return
+        folder, stamp, points, overrides = request
+        try:
+            hit = cache.get(folder)
+            if hit is None or hit[0] != stamp:
+                cache[folder] = (stamp, load_model(Path(folder)))
+            model = cache[folder][1]
+            params = replace(
+                InferenceParams(), **{k: v for k, v in overrides.items() if k in known}
+            )
+            r = infer(model, points, params)
+            reply: tuple = (
+                "ok",
+                {
+                    "latent": np.asarray(r.latent, dtype=float),
+                    "rotation": np.asarray(r.rotation, dtype=float),
+                    "translation": np.asarray(r.translation, dtype=float),
+                    "scale": float(r.scale),
+                    "energy": float(r.energy),
+                    "sigma2": float(r.sigma2),
+                    "fit_quality": float(r.fit_quality),
+                    "iterations": int(r.iterations),
+                    "seconds": float(r.seconds),
+                    "start": str(r.start),
+                    "notes": [str(n) for n in r.notes],
+                    "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
+                    "ambiguous": bool(r.ambiguous),
+                    "completed": np.asarray(r.completed, dtype=float),
+                },
+            )
+        except ShapespaceError as exc:
+            reply = ("error", type(exc).__name__, str(exc))
+        except Exception:  # a bug in core: report it, keep the worker alive
+            reply = ("crash", traceback.format_exc(limit=8))
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+
+
+_ERROR_TYPES: dict[str, type[ShapespaceError]] = {
+    "InvalidInputError": InvalidInputError,
+    "UnsupportedFormatError": UnsupportedFormatError,
+    "NotFoundError": NotFoundError,
+    "ModelFormatError": ModelFormatError,
+    "ConflictError": ConflictError,
+}
+
+
+def _fit_worker_entry(fd: int) -> None:
+    """Entry point of a worker process started by :class:`FitWorker` (``fd``: its socket)."""
+    from multiprocessing.connection import Connection
+
+    os.dup2(2, 1)  # stray prints go to stderr, never into the protocol
+    _fit_worker_main(Connection(fd))
+
+
+def fit_result(reply: tuple, what: str) -> dict[str, Any]:
+    """The result dict of an ``"ok"`` reply; the worker's error re-raised as its
+    ``core.errors`` type, or ``FitFailedError`` for a crash (logged with ``what``)."""
+    if reply[0] == "error":
+        raise _ERROR_TYPES.get(reply[1], InvalidInputError)(reply[2])
+    if reply[0] == "crash":
+        log.error("fit of %s crashed:\n%s", what, reply[1])
+        raise FitFailedError("the fit failed with an internal error (see the server log)")
+    return reply[1]
+
+
+class FitWorker:
+    """One fit worker process (started lazily, killed and replaced after a timeout).
+
+    A plain ``python -c`` subprocess talking over a socket pair, not ``multiprocessing``'s
+    spawn/forkserver: those re-import the parent's ``__main__``, which breaks callers whose
+    script has no ``if __name__ == "__main__"`` guard, and fork is unsafe in a threaded server.
+    Not thread-safe on its own: the pool hands each worker to one caller at a time.
+    """
+
+    def __init__(self) -> None:
+        self._proc: subprocess.Popen | None = None
+        self._conn: Any = None
+
+    def ensure(self) -> None:
+        """Start the process unless it is running."""
+        if self._proc is not None and self._proc.poll() is None:
+            return
+        self.kill()
+        from multiprocessing.connection import Connection
+
+        ours, theirs = socket.socketpair()
+        env = dict(os.environ)
+        env.setdefault("OMP_NUM_THREADS", "1")  # one fit per core; no oversubscription
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        env.setdefault("MKL_NUM_THREADS", "1")
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _ENTRY_CODE, str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),),
+                stdin=subprocess.DEVNULL,
+                env=env,
+                close_fds=True,
+            )
+        finally:
+            theirs.close()
+        self._conn = Connection(ours.detach())
+
+    def run(self, request: tuple, timeout_s: float) -> tuple:
+        """Send one request and wait at most ``timeout_s`` for its reply."""
+        self.ensure()
+        try:
+            self._conn.send(request)
+            if not self._conn.poll(timeout_s):
+                self.kill()
+                raise FitTimeoutError(f"the fit took longer than {timeout_s:g} s and was stopped")
+            return self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self.kill()
+            raise FitFailedError("the fit worker exited unexpectedly") from exc
+
+    def kill(self) -> None:
+        """Kill the process now (it restarts on the next request)."""
+        if self._proc is not None:
+            try:
+                if self._proc.poll() is None:
+                    self._proc.kill()
+                self._proc.wait(timeout=5)
+            except (OSError, subprocess.TimeoutExpired):
+                pass
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+        self._proc = self._conn = None
+
+    def stop(self) -> None:
+        """Ask the process to exit (2 s), then kill it."""
+        if self._proc is not None and self._proc.poll() is None and self._conn is not None:
+            try:
+                self._conn.send(None)
+                self._proc.wait(timeout=2)
+            except (OSError, subprocess.TimeoutExpired):
+                pass
+        self.kill()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None and self._proc.poll() is None else None
+
+
+class FitPool:
+    """``size`` fit workers; a caller takes an idle one or waits for one. Thread-safe."""
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError("max_concurrent_fits must be >= 1")
+        self.size = int(size)
+        self.workers = tuple(FitWorker() for _ in range(self.size))
+        self._idle: queue.Queue[FitWorker] = queue.Queue()
+        for w in self.workers:
+            self._idle.put(w)
+        self._lock = threading.Lock()
+        self._running = 0
+
+    def run(
+        self, request: tuple, *, fit_timeout_s: float, queue_timeout_s: float
+    ) -> tuple[tuple, float]:
+        """``(reply, seconds waited for a worker)``; ``ServiceBusyError`` when no worker came
+        free within ``queue_timeout_s``, ``FitTimeoutError`` past ``fit_timeout_s``."""
+        t0 = time.perf_counter()
+        try:
+            worker = self._idle.get(timeout=queue_timeout_s)
+        except queue.Empty:
+            raise ServiceBusyError(
+                f"all {self.size} fit workers are busy; try again shortly"
+            ) from None
+        waited = time.perf_counter() - t0
+        with self._lock:
+            self._running += 1
+        try:
+            reply = worker.run(request, fit_timeout_s)
+        finally:
+            with self._lock:
+                self._running -= 1
+            self._idle.put(worker)
+        return reply, waited
+
+    def running(self) -> int:
+        """Number of fits running now."""
+        with self._lock:
+            return self._running
+
+    def warm_up(self) -> None:
+        """Start every worker process now instead of on its first fit."""
+        for w in self.workers:
+            w.ensure()
+
+    def stop(self) -> None:
+        """Stop every worker process (each restarts on its next fit)."""
+        for w in self.workers:
+            w.stop()
