@@ -26,6 +26,13 @@ from typing import Any
 
 import numpy as np
 from shapespace.core.errors import ConflictError, InvalidInputError
+from shapespace.core.space import (
+    ShapeModel,
+    canonical_shape,
+    deformation,
+    displacement,
+    field_jacobian,
+)
 from shapespace.core.transforms import normalize_quaternion
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_. -]{1,64}$")
@@ -234,7 +241,7 @@ def _is_length_param(key: str) -> bool:
 
 
 def warp_poses(
-    model,
+    model: ShapeModel,
     latent: np.ndarray,
     grasps: Sequence[Grasp],
     rotation: np.ndarray = (1.0, 0.0, 0.0, 0.0),
@@ -250,7 +257,7 @@ def warp_poses(
     direction (the fingers move along ±x), y = the finger width direction, z = the approach
     direction (pointing from the hand towards the object).
 
-    * position: ``p' = s R (p + v(p)) + t`` with ``v = shape_space.displacement``;
+    * position: ``p' = s R (p + v(p)) + t`` with ``v = space.displacement``;
     * orientation, ``"jacobian"``: the frame ``F`` (3, 3) maps to ``nearest_rotation(J F)``
       with the field Jacobian ``J = I + ∂v/∂p`` at ``p`` (polar decomposition: the paper's
       "orthonormalise the warped quaternions"), then ``R ·``;
@@ -274,7 +281,6 @@ def warp_poses(
     transform of an :class:`~core.inference.InferenceResult` (model frame -> observation);
     the defaults leave the instance in the model's canonical frame (slider use).
     """
-    from shapespace.core import shape_space
     from shapespace.core.transforms import (
         matrix_to_quaternion,
         nearest_rotation,
@@ -295,8 +301,8 @@ def warp_poses(
 
     P = np.stack([p.position for p in poses])  # (K, 3)
     F = quaternion_to_matrix(np.stack([p.quaternion for p in poses]))  # (K, 3, 3)
-    moved = P + shape_space.displacement(model, latent, P)
-    J = shape_space.field_jacobian(model, latent, P)  # (K, 3, 3)
+    moved = P + displacement(model, latent, P)
+    J = field_jacobian(model, latent, P)  # (K, 3, 3)
     JF = J @ F
     if orientation == "jacobian":
         R_loc = nearest_rotation(JF) @ np.transpose(F, (0, 2, 1))
@@ -329,17 +335,18 @@ def warp_poses(
     return tuple(out)
 
 
-def _patch_rotations(model, latent: np.ndarray, P: np.ndarray, radius: float) -> np.ndarray:
+def _patch_rotations(
+    model: ShapeModel, latent: np.ndarray, P: np.ndarray, radius: float
+) -> np.ndarray:
     """Rotations ``(K, 3, 3)`` carrying the canonical points around each of ``P`` ``(K, 3)``
     onto their deformed positions: weighted Kabsch with weights
     ``exp(-|c - p|² / 2 (radius·scale)²)`` (scale = the model's RMS radius, metres)."""
-    from shapespace.core import shape_space
     from shapespace.core.transforms import nearest_rotation
 
     if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
         raise InvalidInputError("radius must be a positive number")
-    C = shape_space.canonical_shape(model)  # (M, 3) metres
-    D = C + shape_space.deformation(model, latent)  # (M, 3)
+    C = canonical_shape(model)  # (M, 3) metres
+    D = C + deformation(model, latent)  # (M, 3)
     d2 = ((P[:, None, :] - C[None]) ** 2).sum(-1)  # (K, M)
     logw = -d2 / (2.0 * (radius * float(model.scale)) ** 2)
     w = np.exp(logw - logw.max(axis=1, keepdims=True))  # far poses: nearest points dominate
@@ -349,13 +356,12 @@ def _patch_rotations(model, latent: np.ndarray, P: np.ndarray, radius: float) ->
     return nearest_rotation(H)
 
 
-def _anchor_indices(model, grasps: Sequence[Grasp]) -> np.ndarray:
+def _anchor_indices(model: ShapeModel, grasps: Sequence[Grasp]) -> np.ndarray:
     """For every pose (flattened over ``grasps``) the flat index of its grasp's anchor: the
     pose nearest to the canonical points."""
     from scipy.spatial import cKDTree
-    from shapespace.core import shape_space
 
-    tree = cKDTree(shape_space.canonical_shape(model))
+    tree = cKDTree(canonical_shape(model))
     out, start = [], 0
     for g in grasps:
         dist, _ = tree.query(np.stack([p.position for p in g.poses]))

@@ -7,7 +7,7 @@ import threading
 
 import numpy as np
 import pytest
-from shapespace.core import shape_space as ss
+from shapespace.core import space
 from shapespace.core.errors import ConflictError, InvalidInputError
 from shapespace.core.grasps import (
     Grasp,
@@ -17,6 +17,7 @@ from shapespace.core.grasps import (
     warp_poses,
     write_grasp_file,
 )
+from shapespace.core.training import TrainParams, fit_shape_space
 from shapespace.core.transforms import (
     axis_angle_to_matrix,
     matrix_to_quaternion,
@@ -48,7 +49,7 @@ def sphere(m: int, rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def make_model(rng, *, beta=1.0, symmetric=False, m=80, n=6) -> ss.ShapeModel:
+def make_model(rng, *, beta=1.0, symmetric=False, m=80, n=6) -> space.ShapeModel:
     """A real ShapeModel from smooth random CPD weights (no CPD run needed).
 
     ``symmetric``: the instances come in ± pairs, so the mean weights are exactly 0 and the
@@ -60,8 +61,8 @@ def make_model(rng, *, beta=1.0, symmetric=False, m=80, n=6) -> ss.ShapeModel:
     weights = 0.02 * np.tensordot(coeffs, modes, axes=1)
     if symmetric:
         weights = np.concatenate([weights, -weights])
-    params = ss.TrainParams(points=m, beta=beta, components=2)
-    return ss.fit_shape_space(
+    params = TrainParams(points=m, beta=beta, components=2)
+    return fit_shape_space(
         weights, canonical, center=np.array([0.01, -0.02, 0.05]), scale=0.05, params=params
     )
 
@@ -170,7 +171,7 @@ def test_constant_field_translates_only(rng):
     """With a huge beta the kernel is ~1 everywhere: v(p) = scale * Σ_m W_m, J = I."""
     model = make_model(rng, beta=1e4)
     latent = np.array([1.5, -0.7]) * model.latent_std
-    W = ss.latent_to_weights(model, latent)
+    W = space.latent_to_weights(model, latent)
     shift = model.scale * W.sum(0)
     grasps = sample_grasps(rng)
     warped = warp_poses(model, latent, grasps)
@@ -192,7 +193,7 @@ def test_warp_matches_finite_difference_frames_and_stays_orthonormal(rng):
         for g0, g1 in zip(grasps, warped, strict=True):
             for p0, p1 in zip(g0.poses, g1.poses, strict=True):
                 F = quaternion_to_matrix(p0.quaternion)
-                warp = lambda x, lat=latent: x + ss.displacement(model, lat, x[None])[0]  # noqa: E731
+                warp = lambda x, lat=latent: x + space.displacement(model, lat, x[None])[0]  # noqa: E731
                 base = warp(p0.position)
                 np.testing.assert_allclose(p1.position, base, atol=1e-12)
                 images = np.stack(
@@ -216,8 +217,8 @@ def test_local_orientation_is_the_weighted_kabsch_of_the_patch(rng):
     grasps = sample_grasps(rng, k=6)
     latent = rng.standard_normal(model.q) * model.latent_std * 2.0
     warped = warp_poses(model, latent, grasps, orientation="local", carry="field")
-    C = ss.canonical_shape(model)
-    D = ss.deform(model, latent)
+    C = space.canonical_shape(model)
+    D = space.deform(model, latent)
     for g0, g1 in zip(grasps, warped, strict=True):
         for p0, p1 in zip(g0.poses, g1.poses, strict=True):
             w = np.exp(-np.sum((C - p0.position) ** 2, 1) / (2 * (0.5 * model.scale) ** 2))
@@ -228,7 +229,7 @@ def test_local_orientation_is_the_weighted_kabsch_of_the_patch(rng):
             F_ref = R_ref.as_matrix() @ quaternion_to_matrix(p0.quaternion)
             np.testing.assert_allclose(quaternion_to_matrix(p1.quaternion), F_ref, atol=1e-8)
             np.testing.assert_allclose(
-                p1.position, p0.position + ss.displacement(model, latent, p0.position[None])[0],
+                p1.position, p0.position + space.displacement(model, latent, p0.position[None])[0],
                 atol=1e-12,
             )
 
@@ -240,7 +241,7 @@ def test_anchor_carry_keeps_offsets_and_relative_frames(rng):
     s, q, t = 1.3, matrix_to_quaternion(random_rotation(rng)), np.array([0.2, -0.1, 0.4])
     warped = warp_poses(model, latent, grasps, q, t, s, carry="anchor")
     field = warp_poses(model, latent, grasps, q, t, s, carry="field")
-    C = ss.canonical_shape(model)
+    C = space.canonical_shape(model)
     for g0, g1, gf in zip(grasps, warped, field, strict=True):
         d = [np.min(np.linalg.norm(C - p.position, axis=1)) for p in g0.poses]
         a = int(np.argmin(d))
