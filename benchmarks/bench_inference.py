@@ -40,15 +40,14 @@ sys.path.insert(0, str(ROOT))
 
 from shapespace.core.categories import CATEGORIES, instance_params  # noqa: E402
 from shapespace.core.cpd import nonrigid_cpd  # noqa: E402
-from shapespace.core.evaluation import (  # noqa: E402
+from shapespace.core.experiments import (  # noqa: E402
     Perturbation,
     apply_perturbation,
-    completion_error,
-    grasp_errors,
     transform_grasps,
 )
 from shapespace.core.grasps import warp_poses  # noqa: E402
 from shapespace.core.inference import InferenceParams, infer  # noqa: E402
+from shapespace.core.metrics import completion_error, grasp_errors  # noqa: E402
 from shapespace.core.sampling import (  # noqa: E402
     full_view,
     partial_view,

@@ -24,8 +24,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_inference as B  # noqa: E402
-from shapespace.core.evaluation import completion_error  # noqa: E402
 from shapespace.core.inference import InferenceParams, infer  # noqa: E402
+from shapespace.core.metrics import completion_error  # noqa: E402
 from shapespace.core.sampling import random_axis_rotation  # noqa: E402
 from shapespace.core.shape_space import load_model  # noqa: E402
 

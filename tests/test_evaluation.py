@@ -1,5 +1,7 @@
-"""core.evaluation and ``shapespace evaluate``: metrics on closed forms, the generated sweeps,
-and a tiny end-to-end run on a small model trained here on generated mugs."""
+"""core.evaluation and ``shapespace evaluate``: a tiny end-to-end run on a small model trained
+here on generated mugs (CSV, summary, figures, the report redone, serial = parallel, the CLI),
+and the facade's re-exports. The pieces have their own tests (test_metrics, test_experiments,
+test_trials, test_report)."""
 
 from __future__ import annotations
 
@@ -7,278 +9,36 @@ import csv
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-import trimesh
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.evaluation import (
     CSV_COLUMNS,
     SWEEPS,
     EvalParams,
-    Perturbation,
-    _warp_grasps,
-    apply_perturbation,
-    chamfer,
-    completion_error,
-    conditions,
-    crop_fraction,
     evaluate,
-    grasp_errors,
-    make_cases,
-    make_perturbation,
-    mesh_files_in,
     rewrite_report,
-    transform_grasps,
-)
-from shapespace.core.grasps import Grasp, Pose
-from shapespace.core.transforms import (
-    axis_angle_to_matrix,
-    matrix_to_quaternion,
-    nearest_rotation,
-    quaternion_angle,
-    quaternion_to_matrix,
-    random_rotation,
-    rotation_angle,
 )
 
-PI = math.pi
+from tests._eval_helpers import PI, TINY
 
 
-def _grid(n: int = 5, spacing: float = 1.0) -> np.ndarray:
-    g = np.arange(n) * spacing
-    return np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+def test_the_facade_re_exports_the_pieces():
+    from shapespace.core import evaluation, experiments, metrics, report, trials
+
+    for mod in (experiments, metrics, report, trials):
+        for name in evaluation.__all__:
+            if hasattr(mod, name) and not name.startswith("_"):
+                assert getattr(evaluation, name) is getattr(mod, name), name
+    assert all(hasattr(evaluation, n) for n in evaluation.__all__)
 
 
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t with b ≈ a R^T + t for corresponding rows (independent of the code under test)."""
-    ca, cb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    return R, cb - ca @ R.T
-
-
-# ------------------------------------------------------------------------------------ metrics
-
-
-def test_completion_error_identical_is_zero():
-    p = _grid()
-    assert completion_error(p, p) == 0.0
-    assert chamfer(p, p) == 0.0
-
-
-def test_completion_error_constant_offset_is_its_square():
-    p = _grid(spacing=1.0)
-    offset = np.array([0.1, -0.2, 0.05])  # far below half the spacing: NN = own point
-    assert completion_error(p, p + offset) == pytest.approx(float(offset @ offset), rel=1e-12)
-
-
-def test_completion_error_is_directed_gt_to_prediction():
-    gt = np.zeros((1, 3))
-    pred = np.array([[1.0, 0, 0], [10.0, 0, 0]])  # a far extra predicted point costs nothing
-    assert completion_error(gt, pred) == pytest.approx(1.0)
-    # the other direction averages over both predicted points: (1 + 100) / 2
-    assert completion_error(pred, gt) == pytest.approx(50.5)
-
-
-def test_chamfer_closed_form_and_symmetry():
-    a = np.zeros((1, 3))
-    b = np.array([[1.0, 0, 0], [3.0, 0, 0]])
-    # a->b: 1; b->a: (1 + 9) / 2 = 5
-    assert chamfer(a, b) == pytest.approx(6.0)
-    assert chamfer(b, a) == pytest.approx(6.0)
-
-
-def test_metrics_reject_bad_clouds():
-    with pytest.raises(InvalidInputError):
-        completion_error(np.zeros((0, 3)), np.zeros((2, 3)))
-    with pytest.raises(InvalidInputError):
-        chamfer(np.full((2, 3), np.nan), np.zeros((2, 3)))
-    with pytest.raises(InvalidInputError):
-        completion_error(np.zeros((3, 2)), np.zeros((2, 3)))
-
-
-def _grasp(name: str, positions, rotations) -> Grasp:
-    poses = tuple(
-        Pose(f"p{i}", np.asarray(p, float), matrix_to_quaternion(R), {})
-        for i, (p, R) in enumerate(zip(positions, rotations, strict=True))
-    )
-    return Grasp(name, poses)
-
-
-def test_grasp_errors_known_offset_and_angle(rng):
-    R0 = [random_rotation(rng) for _ in range(2)]
-    P0 = rng.normal(size=(2, 3)) * 0.05
-    truth = (_grasp("handle", P0, R0),)
-    dR = axis_angle_to_matrix(np.array([0.3, -1.0, 0.2]), math.radians(10.0))
-    dp = np.array([0.003, 0.0, 0.0])  # 3 mm
-    pred = (_grasp("handle", P0 + dp, [R @ dR for R in R0]), _grasp("other", P0, R0))
-    mm, deg = grasp_errors(pred, truth)
-    assert mm == pytest.approx(3.0, rel=1e-9)
-    assert deg == pytest.approx(10.0, rel=1e-6)
-    mm2, deg2 = grasp_errors(pred, truth, orientation=False)
-    assert mm2 == pytest.approx(3.0) and math.isnan(deg2)
-    with pytest.raises(InvalidInputError):
-        grasp_errors((_grasp("rim", P0, R0),), truth)
-    # only the last pose off by 8 mm: 4 mm over both poses, 8 mm for the final pose alone
-    shifted = (_grasp("handle", P0 + np.array([[0, 0, 0], [0, 0.008, 0]]), R0),)
-    assert grasp_errors(shifted, truth)[0] == pytest.approx(4.0)
-    assert grasp_errors(shifted, truth, last_only=True) == pytest.approx((8.0, 0.0), abs=1e-9)
-
-
-# ------------------------------------------------------------------------------ perturbations
-
-
-def test_rotation_angles_are_exact(rng):
-    for angle in (PI / 16, PI / 8, 3 * PI / 16, PI / 4, 3 * PI / 8):
-        p = make_perturbation("rotation", angle, rng)
-        assert rotation_angle(p.rotation) == pytest.approx(angle, abs=1e-12)
-        np.testing.assert_allclose(p.rotation @ p.rotation.T, np.eye(3), atol=1e-12)
-        assert np.all(p.translation == 0) and p.sigma == 0
-
-
-def test_translation_norms_are_exact(rng):
-    dirs = []
-    for d in (0.01, 0.02, 0.03, 0.04, 0.05):
-        p = make_perturbation("translation", d, rng)
-        assert np.linalg.norm(p.translation) == pytest.approx(d, rel=1e-12)
-        np.testing.assert_array_equal(p.rotation, np.eye(3))
-        dirs.append(p.translation / d)
-    assert len({tuple(np.round(v, 6)) for v in dirs}) == 5  # a fresh rng gives new directions
-
-
-def test_noise_std_matches(rng):
-    pts = rng.uniform(-0.05, 0.05, size=(20000, 3))
-    for sigma in (0.002, 0.008):
-        out, _ = apply_perturbation(pts, make_perturbation("noise", sigma, rng), rng)
-        d = out - pts
-        assert np.std(d) == pytest.approx(sigma, rel=0.03)
-        assert abs(np.mean(d)) < 0.1 * sigma
-
-
-def test_yaw_rotates_about_up_axis_through_centroid(rng):
-    pts = rng.normal(size=(300, 3))
-    p = make_perturbation("yaw", PI / 2, rng)
-    out, c = apply_perturbation(pts, p, rng)
-    np.testing.assert_allclose(out[:, 2], pts[:, 2], atol=1e-12)  # heights unchanged
-    np.testing.assert_allclose(out.mean(0), pts.mean(0), atol=1e-12)  # about the centroid
-    assert rotation_angle(p.rotation) == pytest.approx(PI / 2, abs=1e-12)
-
-
-def test_occlusion_keeps_the_fraction_on_one_side(rng):
-    pts = rng.normal(size=(1000, 3))
-    p = make_perturbation("occlusion", 0.6, rng)
-    out, _ = apply_perturbation(pts, p, rng)
-    assert len(out) == 600
-    proj_in, proj_all = out @ p.cut_direction, pts @ p.cut_direction
-    assert proj_in.max() <= np.sort(proj_all)[599] + 1e-12
-    assert len(crop_fraction(pts, 1.0, p.cut_direction)) == 1000
-    with pytest.raises(InvalidInputError):
-        make_perturbation("occlusion", 0.0, rng)
-    with pytest.raises(InvalidInputError):
-        make_perturbation("twist", 1.0, rng)
-
-
-def test_transform_grasps_follows_the_rigid_map(rng):
-    R0 = [random_rotation(rng) for _ in range(3)]
-    P0 = rng.normal(size=(3, 3))
-    g = (_grasp("handle", P0, R0),)
-    p = Perturbation("x", 1.0, rotation=random_rotation(rng), translation=np.array([1.0, 2, 3]))
-    c = np.array([0.5, -0.5, 0.1])
-    (out,) = transform_grasps(g, p, c)
-    for pose, P, R in zip(out.poses, P0, R0, strict=True):
-        np.testing.assert_allclose(pose.position, p.rotation @ (P - c) + c + p.translation)
-        assert quaternion_angle(pose.quaternion, matrix_to_quaternion(p.rotation @ R)) < 1e-9
-
-
-def test_cpd_grasp_warp_uses_the_field_jacobian(rng):
-    """An affine field x -> A x + b: frames become nearest_rotation(A R_pre Q)."""
-    A = np.eye(3) + 0.2 * rng.normal(size=(3, 3))
-    b = np.array([0.01, 0.02, -0.03])
-    R_pre, s, t = random_rotation(rng), 1.3, np.array([0.1, 0.0, -0.2])
-    R0 = [random_rotation(rng) for _ in range(2)]
-    P0 = rng.normal(size=(2, 3)) * 0.1
-    (out,) = _warp_grasps((_grasp("g", P0, R0),), lambda x: x @ A.T + b, R_pre, s, t, 1e-4)
-    for pose, P, R in zip(out.poses, P0, R0, strict=True):
-        np.testing.assert_allclose(pose.position, A @ (s * R_pre @ P + t) + b, atol=1e-12)
-        want = nearest_rotation(A @ R_pre @ R)
-        np.testing.assert_allclose(quaternion_to_matrix(pose.quaternion), want, atol=1e-7)
-
-
-def test_kept_rate_compares_with_the_same_clean_fit():
-    from shapespace.core.evaluation import _kept_rate
-
-    def row(view, kind, err):
-        return {"instance": "a", "view": view, "method": "cls", "perturbation": kind,
-                "error": err}
-
-    rows = [row("full", "none", 1.0), row("p", "none", 10.0),
-            row("full", "rotation", 1.9), row("full", "rotation", 2.1), row("p", "rotation", 15.0)]
-    assert _kept_rate(rows, rows[2:]) == pytest.approx(2 / 3)
-
-
-# ---------------------------------------------------------------------------------- the cases
-
-
-def _box_mesh(tmp_path: Path) -> Path:
-    path = tmp_path / "box_000.ply"
-    trimesh.creation.box(extents=(0.08, 0.05, 0.1)).export(path)
-    return path
-
-
-TINY = dict(
-    partial_views=1,
-    noise=(0.004,),
-    translation=(0.01, 0.05),
-    rotation=(PI / 16, 3 * PI / 8),
-    occlusion=(0.5,),
-    yaw=(PI,),
-    max_points=200,
-    gt_points=300,
-    progress=False,
-)
-
-
-def test_cases_misalign_observation_and_ground_truth_the_same_way(tmp_path):
-    params = EvalParams(**TINY)
-    cases = make_cases([_box_mesh(tmp_path)], params)
-    assert len(cases) == 2 * len(conditions(params))  # full + 1 partial, every condition
-    clean = {c.view: c for c in cases if c.perturbation == "none"}
-    for c in cases:
-        base = clean[c.view]
-        if c.perturbation in ("rotation", "yaw"):
-            R, _ = _kabsch(base.gt, c.gt)
-            assert rotation_angle(R) == pytest.approx(c.level, abs=1e-6)  # arccos near π
-            R2, _ = _kabsch(base.observed, c.observed)  # the observation: the same rotation
-            np.testing.assert_allclose(R2, R, atol=1e-9)
-        elif c.perturbation == "translation":
-            d = c.gt - base.gt
-            np.testing.assert_allclose(d, np.broadcast_to(d[0], d.shape), atol=1e-12)
-            assert np.linalg.norm(d[0]) == pytest.approx(c.level, rel=1e-9)
-            shift = c.observed - base.observed
-            np.testing.assert_allclose(shift, np.broadcast_to(d[0], shift.shape), atol=1e-12)
-        elif c.perturbation == "noise":
-            np.testing.assert_array_equal(c.gt, base.gt)  # the ground truth stays noiseless
-            assert np.std(c.observed - base.observed) == pytest.approx(c.level, rel=0.15)
-        elif c.perturbation == "occlusion":
-            assert len(c.observed) == math.ceil(c.level * len(base.observed))
-    # deterministic for a seed, different for another
-    again = make_cases([_box_mesh(tmp_path)], params)
-    assert all(np.array_equal(a.observed, b.observed) for a, b in zip(cases, again, strict=True))
-    other = make_cases([_box_mesh(tmp_path)], EvalParams(**{**TINY, "seed": 1}))
-    rot = [i for i, c in enumerate(cases) if c.perturbation == "rotation"]
-    assert not np.allclose(cases[rot[0]].observed, other[rot[0]].observed)
-
-
-def test_bad_parameters_and_folders(tmp_path):
+def test_bad_parameters_are_refused_before_any_work(tmp_path):
     with pytest.raises(InvalidInputError):
         evaluate(None, [tmp_path / "x.ply"], EvalParams(methods=("nope",)), tmp_path)
     with pytest.raises(InvalidInputError):
         evaluate(None, [tmp_path / "x.ply"], EvalParams(occlusion=(1.5,)), tmp_path)
     with pytest.raises(InvalidInputError):
-        mesh_files_in(tmp_path)  # empty folder
-    with pytest.raises(InvalidInputError):
-        mesh_files_in(tmp_path / "missing")
+        evaluate(None, [], EvalParams(), tmp_path)
 
 
 # ------------------------------------------------------------------------- end to end (tiny)

@@ -7,223 +7,22 @@ import math
 
 import numpy as np
 import pytest
-from scipy.stats import multivariate_normal
 from shapespace.core import shape_space as ss
 from shapespace.core.errors import InvalidInputError
-from shapespace.core.inference import (
-    InferenceParams,
-    _State,
-    e_step,
-    e_step_stats,
-    infer,
-    initial_sigma2,
-    run_em,
-    run_starts,
-    solve_latent,
-    update_sigma2,
-    weighted_procrustes,
-)
+from shapespace.core.inference import InferenceParams, infer
 from shapespace.core.transforms import (
     axis_angle_to_matrix,
     quaternion_to_matrix,
-    random_rotation,
     rotation_angle,
 )
 
+from tests._tiny_mug import partial, rms, synthetic_view, train_tiny_mug
 from tests.conftest import shared_path
-
-# ---------------------------------------------------------------------------------------------
-# a tiny real model: CPD + PCA-EM on a few generated mugs at small M
 
 
 @pytest.fixture(scope="module")
 def mug_model():
-    from shapespace.core.categories import CATEGORIES, instance_params
-    from shapespace.core.sampling import full_view
-
-    mug = CATEGORIES["mug"]
-    clouds = {}
-    for i in range(6):
-        mesh = mug.make_mesh(instance_params("mug", i, 0))
-        clouds[f"mug_{i:03d}"] = full_view(mesh, n_points=400, subdivisions=1)
-    # β = 1 and q = 4 of the 5 that 6 instances allow: in this tiny space a smoother field or
-    # a full-rank latent holds a near-pure size change, which a fitted scale then trades
-    # against point for point (the recovery tests compare points by index)
-    params = ss.TrainParams(points=200, canonical="mug_000", max_iterations=60, workers=1,
-                            beta=1.0, components=4)
-    grasps = mug.ground_truth_grasps(instance_params("mug", 0, 0))
-    return ss.train(clouds, params, name="tiny-mug", category="mug", progress=False,
-                    grasps=grasps)
-
-
-def partial(points: np.ndarray, direction, keep: float = 0.0) -> np.ndarray:
-    """The points on the side of ``direction`` (a crude, noiseless visibility cut)."""
-    d = np.asarray(direction, float) / np.linalg.norm(direction)
-    return points[(points - points.mean(0)) @ d > keep]
-
-
-def synthetic_view(model, latent, R, t, s=1.0, direction=(1.0, 0.3, 0.5)):
-    """Observation ``s R deform(x) + t`` of the visible side: exactly the model's family."""
-    D = ss.deform(model, latent)
-    return partial(s * D @ R.T + t, R @ np.asarray(direction)), s * D @ R.T + t
-
-
-def rms(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.sqrt(((a - b) ** 2).sum(1).mean()))
-
-
-# ---------------------------------------------------------------------------------------------
-# pure pieces against independent references
-
-
-@pytest.mark.parametrize("energy", ["cpd", "paper"])
-@pytest.mark.parametrize("w", [0.0, 0.2])
-def test_e_step_matches_the_mixture_density(rng, energy, w):
-    T = rng.normal(size=(30, 3))
-    Y = rng.normal(size=(40, 3))
-    sigma2 = 0.3
-    P, nll = e_step(T, Y, sigma2, w, energy)
-    comp, data = (T, Y) if energy == "cpd" else (Y, T)  # mixture centres, explained points
-    K, L = len(comp), len(data)
-    dens = np.stack(
-        [multivariate_normal(c, sigma2 * np.eye(3)).pdf(data) for c in comp]
-    )  # (K, L)
-    mix = (1 - w) / K * dens.sum(0) + w / L
-    assert nll == pytest.approx(-np.log(mix).sum(), rel=1e-10)
-    post = (1 - w) / K * dens / mix  # (K, L) posterior of each centre
-    np.testing.assert_allclose(P, post if energy == "cpd" else post.T, rtol=1e-9, atol=1e-14)
-
-
-@pytest.mark.parametrize("energy", ["cpd", "paper"])
-@pytest.mark.parametrize("w", [0.0, 0.2])
-def test_e_step_stats_are_the_sums_of_the_mixture_posterior(rng, energy, w):
-    T = rng.normal(size=(30, 3))
-    Y = rng.normal(size=(40, 3))
-    comp, data = (T, Y) if energy == "cpd" else (Y, T)
-    dens = np.stack([multivariate_normal(c, 0.3 * np.eye(3)).pdf(data) for c in comp])
-    mix = (1 - w) / len(comp) * dens.sum(0) + w / len(data)
-    post = (1 - w) / len(comp) * dens / mix
-    P = post if energy == "cpd" else post.T  # (30, 40): rows are T's points
-    P1, Pt1, PY, nll = e_step_stats(T, Y, 0.3, w, energy)
-    np.testing.assert_allclose(P1, P.sum(1), rtol=1e-9)
-    np.testing.assert_allclose(Pt1, P.sum(0), rtol=1e-9)
-    np.testing.assert_allclose(PY, P @ Y, rtol=1e-9, atol=1e-13)
-    assert nll == pytest.approx(-np.log(mix).sum(), rel=1e-10)
-
-
-def test_e_step_is_finite_for_far_points_and_tiny_sigma(rng):
-    T = rng.normal(size=(20, 3))
-    Y = np.vstack([T[:5] + 1e-4, [[1e3, 0, 0]]])
-    for w in (0.0, 0.1):
-        P, nll = e_step(T, Y, 1e-8, w)
-        assert np.isfinite(P).all() and math.isfinite(nll)
-    # with w = 0 the far point is still explained (by its nearest centre): log-sum-exp
-    P, _ = e_step(T, Y, 1e-8, 0.0)
-    assert P[:, -1].sum() == pytest.approx(1.0)
-
-
-def test_weighted_procrustes_recovers_a_similarity(rng):
-    D = rng.normal(size=(50, 3))
-    R = random_rotation(rng)
-    t = np.array([0.3, -1.0, 2.0])
-    Y = 1.7 * D @ R.T + t
-    P = np.diag(rng.uniform(0.5, 1.0, 50))  # weights on the true pairs only
-    R1, t1, s1 = weighted_procrustes(D, P @ Y, P.sum(1))
-    np.testing.assert_allclose(R1, R, atol=1e-10)
-    np.testing.assert_allclose(t1, t, atol=1e-10)
-    assert s1 == pytest.approx(1.7)
-    _, _, s2 = weighted_procrustes(D, P @ Y, P.sum(1), scale_bounds=(0.5, 1.5))
-    assert s2 == pytest.approx(1.5)  # clamped
-
-
-def test_solve_latent_is_the_least_squares_solution(rng):
-    M, q = 40, 3
-    base = rng.normal(size=(M, 3))
-    basis = rng.normal(size=(q, M, 3))
-    x_true = rng.normal(size=q)
-    R, t, s = random_rotation(rng), rng.normal(size=3), 0.9
-    Y = s * (base + np.tensordot(x_true, basis, 1)) @ R.T + t
-    P = np.eye(M)
-    x = solve_latent(base, basis, P @ Y, P.sum(1), R, t, s, 0.01, np.zeros(q))
-    np.testing.assert_allclose(x, x_true, atol=1e-10)
-    # with a prior: the normal equations of an explicit stacked least-squares problem
-    lam = np.array([5.0, 1.0, 0.1])
-    Yn = Y + 0.05 * rng.normal(size=Y.shape)
-    sigma2 = 0.02
-    x = solve_latent(base, basis, P @ Yn, P.sum(1), R, t, s, sigma2, lam)
-    A = np.stack([(s * basis[k] @ R.T).ravel() for k in range(q)], 1) / math.sqrt(sigma2)
-    b = (Yn - s * base @ R.T - t).ravel() / math.sqrt(sigma2)
-    A = np.vstack([A, np.diag(np.sqrt(lam))])
-    b = np.concatenate([b, np.zeros(q)])
-    np.testing.assert_allclose(x, np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-10)
-
-
-def test_update_sigma2_closed_form(rng):
-    T, Y = rng.normal(size=(10, 3)), rng.normal(size=(12, 3))
-    P = rng.uniform(size=(10, 12))
-    ref = (P * ((T[:, None] - Y[None]) ** 2).sum(2)).sum() / (3 * P.sum())
-    assert update_sigma2(Y, T, P, P @ Y, P.sum(1)) == pytest.approx(ref)
-    assert initial_sigma2(T, Y) == pytest.approx(((T[:, None] - Y[None]) ** 2).sum() / (3 * 120))
-
-
-# ---------------------------------------------------------------------------------------------
-# EM energy
-
-
-@pytest.mark.parametrize("energy", ["cpd", "paper"])
-@pytest.mark.parametrize("scale", [True, False])
-@pytest.mark.parametrize("accelerate", [False, True])
-def test_em_energy_decreases_monotonically(mug_model, rng, energy, scale, accelerate):
-    model = mug_model
-    x = 1.5 * model.latent_std * rng.standard_normal(model.q)
-    R = axis_angle_to_matrix([0.1, 0.2, 1.0], 0.5)
-    obs, _ = synthetic_view(model, x, R, np.array([0.01, 0.02, -0.01]))
-    obs = obs + rng.normal(0, 0.001, obs.shape)
-    Yn = (obs - obs.mean(0)) / model.scale
-    base = model.canonical + model.basis0
-    params = InferenceParams(energy=energy, estimate_scale=scale)
-    st = _State(np.zeros(model.q), np.eye(3), Yn.mean(0) - base.mean(0), 1.0,
-                initial_sigma2(base, Yn))
-    history: list[tuple[float, float]] = []
-    prior = params.prior / model.latent_std**2
-    run_em(Yn, base, model.basis, st, params, prior, 60, 0.0, history, accelerate=accelerate)
-    E = np.array([e for e, _ in history])
-    assert len(E) >= 40 if accelerate else len(E) == 61
-    assert np.all(np.diff(E) <= 1e-9 * np.abs(E[:-1])), np.diff(E).max()
-    assert E[-1] < E[0] - 100  # and it actually moved
-
-
-@pytest.mark.parametrize("energy", ["cpd", "paper"])
-@pytest.mark.parametrize("upright", [True, False])
-@pytest.mark.parametrize("w", [0.1, 0.0])
-def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright, w):
-    """run_starts (all starts in one array) is the same algorithm as run_em, start by start.
-    With w > 0 its (S, M, N) arrays are float32: equal to float32 rounding; w = 0 is float64
-    on both sides: equal to float64 rounding."""
-    model = mug_model
-    x = model.latent_std * rng.standard_normal(model.q)
-    obs, _ = synthetic_view(model, x, axis_angle_to_matrix([0, 0, 1], 2.0), np.zeros(3))
-    Yn = (obs - obs.mean(0)) / model.scale
-    base = model.canonical + model.basis0
-    params = InferenceParams(energy=energy, w=w)
-    k = 1.0 if w == 0 else 1e3  # float32 rounding, amplified by 12 iterations
-    prior = params.prior / model.latent_std**2
-    starts = [axis_angle_to_matrix([0, 0, 1], a) for a in (0.0, 1.5, 3.0)]
-    R0 = np.stack(starts)
-    t0 = Yn.mean(0)[None] - R0 @ base.mean(0)
-    up = np.array([0.0, 0.0, 1.0])
-    batched = run_starts(Yn, base, model.basis, R0, t0, 0.09, params, prior, 12,
-                         axes=(R0 @ up) if upright else None)
-    for i, R in enumerate(starts):
-        st = _State(np.zeros(model.q), R, t0[i], 1.0, 0.09)
-        ref = run_em(Yn, base, model.basis, st, params, prior, 12, 0.0, inner=1,
-                     upright=(R, R @ up) if upright else None)
-        np.testing.assert_allclose(batched[i].R, ref.R, atol=k * 1e-8)
-        np.testing.assert_allclose(batched[i].t, ref.t, atol=k * 1e-8)
-        tol = k * 1e-6 * model.latent_std.max()
-        np.testing.assert_allclose(batched[i].x, ref.x, rtol=k * 1e-6, atol=tol)
-        assert batched[i].sigma2 == pytest.approx(ref.sigma2, rel=k * 1e-8)
-        assert batched[i].s == pytest.approx(ref.s, rel=k * 1e-10)
+    return train_tiny_mug()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,13 +38,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from shapespace.app.cli import resolve_model
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.evaluation import (
-        EvalParams,
-        evaluate,
-        held_out,
-        mesh_files_in,
-        quick_params,
-    )
+    from shapespace.core.evaluation import evaluate
+    from shapespace.core.experiments import EvalParams, held_out, mesh_files_in, quick_params
     from shapespace.core.shape_space import load_model
 
     model = load_model(resolve_model(args.model))
