@@ -1,9 +1,8 @@
 """Files: meshes (through trimesh), point clouds (PLY, PCD, XYZ/TXT, NPY) and atomic writes.
 
-Cloud readers are written here (not delegated to trimesh) so that every malformed file gives a
-clear :class:`InvalidInputError` / :class:`UnsupportedFormatError` instead of an odd crash, and
-so that PCD, including PCL's ``binary_compressed`` (LZF) encoding, is supported without extra
-dependencies.
+The public cloud API (format choice, sniffing, validation of what a reader returns) is here;
+each format's reader and writer is in :mod:`shapespace.core.io_formats`. Every malformed file
+gives a clear :class:`InvalidInputError` / :class:`UnsupportedFormatError`, never an odd crash.
 
 Policy for non-finite values:
 
@@ -19,25 +18,34 @@ from __future__ import annotations
 import io
 import os
 import re
-import struct
-import tempfile
-import zipfile
+import secrets
 from pathlib import Path
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
+from shapespace.core.io_formats import (
+    LZF_MAX_RATIO,
+    MAX_POINTS,
+    lzf_compress,
+    lzf_decompress,
+    parse_npy,
+    parse_pcd,
+    parse_ply,
+    parse_text,
+    pcd_bytes,
+    ply_bytes,
+    text_rows,
+)
+
+__all__ = [
+    "CLOUD_FORMATS", "LZF_MAX_RATIO", "MAX_POINTS", "MESH_FORMATS", "atomic_write_bytes",
+    "atomic_write_text", "cloud_to_bytes", "load_mesh", "lzf_compress", "lzf_decompress",
+    "parse_cloud", "parse_cloud_with_notes", "parse_mesh", "read_cloud", "sniff_format",
+    "write_cloud",
+]
 
 MESH_FORMATS = ("obj", "ply", "stl", "off", "glb", "gltf")
 CLOUD_FORMATS = ("ply", "pcd", "xyz", "txt", "npy")
-# The largest cloud any reader accepts; guards against headers that claim absurd sizes.
-MAX_POINTS = 50_000_000
-
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -48,11 +56,16 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically: a temp file in the same folder, then ``os.replace``.
 
     A reader never sees a half-written file, and a failed write leaves the old file intact.
-    Missing parent folders are created.
+    Missing parent folders are created. The file gets the mode the umask gives (``0o666 &
+    ~umask``), as any tool's new file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # os.open with 0o666 lets the kernel apply the umask, as for any tool's new file
+    # (mkstemp's 0600 made every written file owner-only); O_EXCL and a random name keep the
+    # temp file private to this call without touching the process-wide umask.
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(8)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -170,404 +183,6 @@ def _finish(points: np.ndarray, where: str, notes: list[str], drop_nonfinite: bo
 
 
 # --------------------------------------------------------------------------------------------
-# PLY
-
-
-def _read_header(data: bytes, end_line: bytes, where: str, what: str, limit: int = 1 << 16):
-    """Split ``data`` after the header's last line, the regex ``end_line`` (PLY's
-    ``end_header``, PCD's ``DATA <mode>``); returns (header lines, that line's match, body)."""
-    m = re.search(rb"^" + end_line + rb"[ \t]*\r?\n", data[:limit], re.MULTILINE)
-    if m is None:
-        raise InvalidInputError(f"{where}: header has no {what} line")
-    try:
-        text = data[: m.start()].decode("ascii")
-    except UnicodeDecodeError as exc:
-        raise InvalidInputError(f"{where}: the header is not ASCII text") from exc
-    return text.splitlines(), m, data[m.end():]
-
-
-def _parse_ply(data: bytes, where: str) -> np.ndarray:
-    if not re.match(rb"ply\r?\n", data):
-        raise InvalidInputError(f"{where}: not a PLY file (no 'ply' magic)")
-    lines, _, body = _read_header(data, rb"end_header", where, "'end_header'")
-    encoding = None
-    elements: list[list] = []  # [name, count, [(prop name, dtype or None if list)]]
-    for raw in lines[1:]:
-        tok = raw.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
-            continue
-        if tok[0] == "format" and len(tok) >= 2:
-            encoding = tok[1]
-        elif tok[0] == "element" and len(tok) == 3:
-            try:
-                count = int(tok[2])
-            except ValueError as exc:
-                raise InvalidInputError(f"{where}: bad element count {tok[2]!r}") from exc
-            if count < 0:
-                raise InvalidInputError(f"{where}: negative element count")
-            elements.append([tok[1], count, []])
-        elif tok[0] == "property" and elements:
-            if len(tok) == 3 and tok[1] in _PLY_TYPES:
-                elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
-            elif len(tok) == 5 and tok[1] == "list":
-                elements[-1][2].append((tok[4], None))
-            else:
-                raise InvalidInputError(f"{where}: bad property line {raw!r}")
-        else:
-            raise InvalidInputError(f"{where}: bad header line {raw!r}")
-    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InvalidInputError(f"{where}: unknown PLY format {encoding!r}")
-    names = [e[0] for e in elements]
-    if "vertex" not in names:
-        raise InvalidInputError(f"{where}: no 'vertex' element")
-    vi = names.index("vertex")
-    _, n, props = elements[vi]
-    pnames = [p[0] for p in props]
-    if not {"x", "y", "z"} <= set(pnames) or any(p[1] is None for p in props):
-        raise InvalidInputError(f"{where}: vertices need scalar x, y, z properties")
-    if n > MAX_POINTS:
-        raise InvalidInputError(f"{where}: {n} vertices is more than the limit {MAX_POINTS}")
-    if n == 0:
-        raise InvalidInputError(f"{where}: the cloud has no points")
-
-    if encoding == "ascii":
-        try:
-            text = body.decode("ascii")
-        except UnicodeDecodeError as exc:
-            raise InvalidInputError(f"{where}: ASCII PLY body is not text") from exc
-        rows = text.splitlines()
-        # Each element instance is one line in ASCII PLY.
-        start = sum(e[1] for e in elements[:vi])
-        rows = rows[start : start + n]
-        if len(rows) < n:
-            raise InvalidInputError(f"{where}: header says {n} vertices, file has {len(rows)}")
-        try:
-            table = np.array([r.split() for r in rows], dtype=np.float64)
-        except ValueError as exc:
-            raise InvalidInputError(f"{where}: vertex rows are not {len(props)} numbers") from exc
-        if table.ndim != 2 or table.shape[1] != len(props):
-            raise InvalidInputError(f"{where}: vertex rows are not {len(props)} numbers")
-        idx = [pnames.index(c) for c in "xyz"]
-        return table[:, idx]
-
-    order = "<" if encoding == "binary_little_endian" else ">"
-    offset = 0
-    for name, count, eprops in elements[:vi]:
-        if any(p[1] is None for p in eprops):
-            raise UnsupportedFormatError(
-                f"{where}: binary PLY with list element {name!r} before the vertices"
-            )
-        offset += count * np.dtype([(p[0], order + p[1]) for p in eprops]).itemsize
-    dtype = np.dtype([(p[0], order + p[1]) for p in props])
-    need = offset + n * dtype.itemsize
-    if len(body) < need:
-        raise InvalidInputError(
-            f"{where}: truncated: header says {n} vertices ({need} bytes), body has {len(body)}"
-        )
-    rec = np.frombuffer(body, dtype=dtype, count=n, offset=offset)
-    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
-
-
-def _ply_bytes(points: np.ndarray, binary: bool) -> bytes:
-    n = len(points)
-    fmt = "binary_little_endian" if binary else "ascii"
-    header = (
-        f"ply\nformat {fmt} 1.0\ncomment shapespace\nelement vertex {n}\n"
-        "property double x\nproperty double y\nproperty double z\nend_header\n"
-    ).encode("ascii")
-    if binary:
-        return header + np.ascontiguousarray(points, dtype="<f8").tobytes()
-    return header + _text_rows(points).encode("ascii")
-
-
-# --------------------------------------------------------------------------------------------
-# LZF (PCL's binary_compressed)
-
-
-def lzf_decompress(data: bytes, expected_size: int) -> bytes:
-    """Decompress an LZF block (liblzf format) whose decompressed size is ``expected_size``.
-
-    Format: a control byte ``c``; ``c < 32`` is a literal run of ``c + 1`` bytes; otherwise a
-    back reference of length ``(c >> 5) + 2`` (``+ next byte`` when ``c >> 5 == 7``) at offset
-    ``((c & 31) << 8) + next byte + 1`` behind the output end. Raises InvalidInputError on a
-    corrupt block.
-    """
-    src = memoryview(data)
-    out = bytearray()
-    i, n = 0, len(src)
-    while i < n:
-        c = src[i]
-        i += 1
-        if c < 32:
-            run = c + 1
-            if i + run > n:
-                raise InvalidInputError("LZF: literal run past the end of the block")
-            out += src[i : i + run]
-            i += run
-            continue
-        length = c >> 5
-        if length == 7:
-            if i >= n:
-                raise InvalidInputError("LZF: truncated back reference")
-            length += src[i]
-            i += 1
-        if i >= n:
-            raise InvalidInputError("LZF: truncated back reference")
-        ref = len(out) - ((c & 0x1F) << 8) - src[i] - 1
-        i += 1
-        length += 2
-        if ref < 0:
-            raise InvalidInputError("LZF: back reference before the start of the output")
-        if ref + length <= len(out):
-            out += out[ref : ref + length]
-        else:  # overlapping copy: the run repeats its own output
-            for k in range(length):
-                out.append(out[ref + k])
-        if len(out) > expected_size:
-            break
-    if len(out) != expected_size:
-        raise InvalidInputError(
-            f"LZF: decompressed {len(out)} bytes, header says {expected_size}"
-        )
-    return bytes(out)
-
-
-def lzf_compress(data: bytes) -> bytes:
-    """Compress ``data`` into an LZF block that :func:`lzf_decompress` (and liblzf) reads.
-
-    A simple greedy compressor: a hash of the next 3 bytes finds a candidate match up to 8 KiB
-    back. Returns a valid block for any input (incompressible data becomes literal runs).
-    """
-    n = len(data)
-    out = bytearray()
-    table: dict[bytes, int] = {}
-    lit_start = 0
-    i = 0
-
-    def flush_literals(end: int) -> None:
-        s = lit_start
-        while s < end:
-            run = min(32, end - s)
-            out.append(run - 1)
-            out.extend(data[s : s + run])
-            s += run
-
-    while i + 2 < n:
-        key = data[i : i + 3]
-        ref = table.get(key)
-        table[key] = i
-        if ref is not None and 0 < i - ref <= 8192:
-            max_len = min(264, n - i)
-            length = 3
-            while length < max_len and data[ref + length] == data[i + length]:
-                length += 1
-            flush_literals(i)
-            off = i - ref - 1
-            ln = length - 2
-            if ln < 7:
-                out.append((ln << 5) | (off >> 8))
-            else:
-                out.append((7 << 5) | (off >> 8))
-                out.append(ln - 7)
-            out.append(off & 0xFF)
-            i += length
-            lit_start = i
-        else:
-            i += 1
-    flush_literals(n)
-    return bytes(out)
-
-
-# --------------------------------------------------------------------------------------------
-# PCD
-
-
-_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4",
-              ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
-
-
-def _parse_pcd(data: bytes, where: str) -> np.ndarray:
-    lines, m, body = _read_header(data, rb"DATA[ \t]+(\S+)", where, "DATA")
-    mode = m.group(1).decode("ascii", "replace").lower()
-    h: dict[str, list[str]] = {}
-    for raw in lines:
-        tok = raw.split()
-        if not tok or tok[0].startswith("#"):
-            continue
-        h[tok[0].upper()] = tok[1:]
-    fields = h.get("FIELDS")
-    if not fields:
-        raise InvalidInputError(f"{where}: PCD header has no FIELDS")
-    k = len(fields)
-    try:
-        sizes = [int(s) for s in h.get("SIZE", ["4"] * k)]
-        types = [t.upper() for t in h.get("TYPE", ["F"] * k)]
-        counts = [int(c) for c in h.get("COUNT", ["1"] * k)]
-        width = int(h.get("WIDTH", ["0"])[0])
-        height = int(h.get("HEIGHT", ["1"])[0])
-        n = int(h["POINTS"][0]) if "POINTS" in h else width * height
-    except (ValueError, IndexError) as exc:
-        raise InvalidInputError(f"{where}: bad number in the PCD header") from exc
-    if not (len(sizes) == len(types) == len(counts) == k):
-        raise InvalidInputError(f"{where}: FIELDS, SIZE, TYPE and COUNT differ in length")
-    if not {"x", "y", "z"} <= set(fields):
-        raise InvalidInputError(f"{where}: PCD has no x, y, z fields")
-    if min(counts) < 1 or n < 0:
-        raise InvalidInputError(f"{where}: bad COUNT or POINTS in the PCD header")
-    if n == 0:
-        raise InvalidInputError(f"{where}: the cloud has no points")
-    if n > MAX_POINTS:
-        raise InvalidInputError(f"{where}: {n} points is more than the limit {MAX_POINTS}")
-    dtypes = []
-    for f, s, t in zip(fields, sizes, types, strict=True):
-        if (t, s) not in _PCD_TYPES:
-            raise InvalidInputError(f"{where}: field {f!r} has unknown TYPE {t} SIZE {s}")
-        dtypes.append(_PCD_TYPES[(t, s)])
-    # Column index of the first element of each field in a flattened row.
-    starts = np.cumsum([0] + counts[:-1])
-    col = {f: int(starts[i]) for i, f in enumerate(fields)}
-
-    if mode == "ascii":
-        try:
-            text = body.decode("ascii")
-        except UnicodeDecodeError as exc:
-            raise InvalidInputError(f"{where}: ASCII PCD body is not text") from exc
-        rows = [r for r in text.splitlines() if r.strip()]
-        if len(rows) < n:
-            raise InvalidInputError(f"{where}: header says {n} points, file has {len(rows)}")
-        try:
-            # PCL writes "nan" for invalid points; numpy parses it.
-            table = np.array([r.split() for r in rows[:n]], dtype=np.float64)
-        except ValueError as exc:
-            raise InvalidInputError(f"{where}: point rows are not {sum(counts)} numbers") from exc
-        if table.ndim != 2 or table.shape[1] != sum(counts):
-            raise InvalidInputError(f"{where}: point rows are not {sum(counts)} numbers")
-        return table[:, [col["x"], col["y"], col["z"]]]
-
-    if mode == "binary":
-        dtype = np.dtype(
-            [(f"f{i}", "<" + d, (c,)) for i, (d, c) in enumerate(zip(dtypes, counts, strict=True))]
-        )
-        if len(body) < n * dtype.itemsize:
-            raise InvalidInputError(
-                f"{where}: truncated: {n} points need {n * dtype.itemsize} bytes, "
-                f"body has {len(body)}"
-            )
-        rec = np.frombuffer(body, dtype=dtype, count=n)
-        return np.stack(
-            [rec[f"f{fields.index(c)}"][:, 0] for c in "xyz"], axis=1
-        ).astype(np.float64)
-
-    if mode == "binary_compressed":
-        if len(body) < 8:
-            raise InvalidInputError(f"{where}: truncated binary_compressed PCD")
-        csize, usize = struct.unpack("<II", body[:8])
-        layout = list(zip(fields, dtypes, sizes, counts, strict=True))
-        row = sum(s * c for _, _, s, c in layout)
-        if usize != n * row:
-            # PCL leaves padding fields ("_") out of the compressed data
-            layout = [f for f in layout if f[0] != "_"]
-            if usize != n * sum(s * c for _, _, s, c in layout):
-                raise InvalidInputError(
-                    f"{where}: uncompressed size {usize} is not {n} points x {row} bytes"
-                )
-        if len(body) < 8 + csize:
-            raise InvalidInputError(f"{where}: compressed block is truncated")
-        raw = lzf_decompress(body[8 : 8 + csize], usize)
-        # PCL stores each field's values for all points together (structure of arrays).
-        out = {}
-        off = 0
-        for f, d, s, c in layout:
-            if f in ("x", "y", "z"):
-                out[f] = np.frombuffer(raw, dtype="<" + d, count=n * c, offset=off)[::c]
-            off += n * s * c
-        return np.stack([out["x"], out["y"], out["z"]], axis=1).astype(np.float64)
-
-    raise InvalidInputError(f"{where}: unknown PCD DATA type {mode!r}")
-
-
-def _pcd_bytes(points: np.ndarray, encoding: str) -> bytes:
-    n = len(points)
-    if encoding not in ("ascii", "binary", "binary_compressed"):
-        raise UnsupportedFormatError(f"unknown PCD encoding {encoding!r}")
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\n"
-        "SIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\n"
-        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {encoding}\n"
-    ).encode("ascii")
-    pts = np.ascontiguousarray(points, dtype="<f8")
-    if encoding == "ascii":
-        return header + _text_rows(pts).encode("ascii")
-    if encoding == "binary":
-        return header + pts.tobytes()
-    raw = np.ascontiguousarray(pts.T).tobytes()  # structure of arrays, as PCL does
-    comp = lzf_compress(raw)
-    return header + struct.pack("<II", len(comp), len(raw)) + comp
-
-
-# --------------------------------------------------------------------------------------------
-# XYZ / TXT and NPY
-
-
-def _text_rows(points: np.ndarray) -> str:
-    if len(points) == 0:
-        return ""
-    # repr-precision: 17 significant digits round-trip float64 exactly.
-    return "\n".join(" ".join(f"{v:.17g}" for v in row) for row in points) + "\n"
-
-
-def _parse_text(data: bytes, where: str) -> np.ndarray:
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise UnsupportedFormatError(f"{where}: not a recognised point cloud format") from exc
-    if "\x00" in text:
-        raise UnsupportedFormatError(f"{where}: not a recognised point cloud format")
-    rows = []
-    for line in text.splitlines():
-        s = line.split("#", 1)[0].strip()
-        if not s or s.startswith("//"):
-            continue
-        rows.append(s.replace(",", " ").replace(";", " ").split())
-    if not rows:
-        raise InvalidInputError(f"{where}: the cloud has no points")
-    # Allow one header line of column names ("x y z").
-    try:
-        float(rows[0][0])
-    except ValueError:
-        rows = rows[1:]
-        if not rows:
-            raise InvalidInputError(f"{where}: the cloud has no points") from None
-    widths = {len(r) for r in rows}
-    if len(widths) != 1:
-        raise InvalidInputError(f"{where}: rows have different numbers of columns {sorted(widths)}")
-    width = widths.pop()
-    if width < 3:
-        raise InvalidInputError(f"{where}: expected at least 3 columns (x y z), got {width}")
-    try:
-        table = np.array(rows, dtype=np.float64)
-    except ValueError as exc:
-        raise InvalidInputError(f"{where}: rows must be numbers: {exc}") from exc
-    return table[:, :3]
-
-
-def _parse_npy(data: bytes, where: str) -> np.ndarray:
-    try:
-        arr = np.load(io.BytesIO(data), allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise InvalidInputError(f"{where}: cannot read NPY: {exc}") from exc
-    if isinstance(arr, np.lib.npyio.NpzFile):
-        raise UnsupportedFormatError(f"{where}: NPZ archives are not clouds; use one .npy array")
-    if arr.dtype.names and {"x", "y", "z"} <= set(arr.dtype.names):
-        arr = np.stack([arr["x"], arr["y"], arr["z"]], axis=-1)
-    if arr.dtype.kind not in "iuf":
-        raise InvalidInputError(f"{where}: NPY array must be numeric, got dtype {arr.dtype}")
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InvalidInputError(f"{where}: expected an (N, 3) array, got shape {arr.shape}")
-    return arr
-
-
-# --------------------------------------------------------------------------------------------
 # public cloud API
 
 
@@ -617,7 +232,7 @@ def parse_cloud_with_notes(
         f = sniff_format(data)
     if not data.strip():
         raise InvalidInputError(f"{where}: the file is empty")
-    parser = {"ply": _parse_ply, "pcd": _parse_pcd, "xyz": _parse_text, "npy": _parse_npy}[f]
+    parser = {"ply": parse_ply, "pcd": parse_pcd, "xyz": parse_text, "npy": parse_npy}[f]
     notes: list[str] = []
     points = _finish(parser(data, where), where, notes, drop_nonfinite=(f == "pcd"))
     return points, tuple(notes)
@@ -660,11 +275,11 @@ def cloud_to_bytes(points: np.ndarray, fmt: str = "ply", encoding: str | None = 
         enc = encoding or "binary"
         if enc not in ("binary", "ascii"):
             raise UnsupportedFormatError(f"unknown PLY encoding {enc!r}")
-        return _ply_bytes(pts, binary=enc == "binary")
+        return ply_bytes(pts, binary=enc == "binary")
     if f == "pcd":
-        return _pcd_bytes(pts, encoding or "binary")
+        return pcd_bytes(pts, encoding or "binary")
     if f == "xyz":
-        return _text_rows(pts).encode("ascii")
+        return text_rows(pts).encode("ascii")
     buf = io.BytesIO()
     np.save(buf, pts, allow_pickle=False)
     return buf.getvalue()

@@ -2,6 +2,16 @@
 
 Conventions: a rigid transform with scale maps points as ``x' = s * R @ x + t``; arrays of
 points are ``(N, 3)`` rows, so in code that is ``s * x @ R.T + t``.
+
+Why not ``scipy.spatial.transform.Rotation`` (checked with scipy 1.17): every function here
+feeds training, inference or evaluation, whose model files and fits must stay bit-identical,
+and scipy's formulas differ in the last bits (quaternion -> matrix, matrix -> quaternion and
+axis-angle -> matrix agree bit for bit on under 8 % of random inputs, up to 1e-15 apart); its
+angle (``2 atan2``) is more accurate near 0 than the trace's ``arccos`` used here, so angles
+differ by up to 1e-12 (1e-9 near 0); ``from_matrix`` rejects ``det < 0`` where
+:func:`nearest_rotation` projects; and ``Rotation.random`` reads its normals in another order
+(another rotation for the same seed).
+``tests/test_transforms.py`` uses scipy as an independent reference instead.
 """
 
 from __future__ import annotations
@@ -62,15 +72,41 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     return q.reshape(R.shape[:-2] + (4,))
 
 
-def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
-    """Rotation ``(3, 3)`` by ``angle`` radians about ``axis`` ``(3,)`` (Rodrigues)."""
+def axis_angle_to_matrix(
+    axis: np.ndarray, angle: float | np.ndarray, *, normalize: bool = True
+) -> np.ndarray:
+    """Rotation(s) ``(..., 3, 3)`` by ``angle`` ``(...)`` radians about ``axis`` ``(..., 3)``.
+
+    Rodrigues' formula; axes and angles broadcast (one axis ``(3,)`` with angles ``(S,)``, or
+    axes ``(S, 3)`` with one angle or ``(S,)`` angles). Axes are scaled to unit length (a zero
+    axis gives the identity); ``normalize=False`` takes them as unit already and leaves them
+    unscaled, bit for bit (dividing by a norm of 1 ± ulp would change the last bits).
+    """
     a = np.asarray(axis, dtype=float)
-    n = np.linalg.norm(a)
-    if n < 1e-12:
-        return np.eye(3)
-    a = a / n
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    if a.ndim == 1 and np.ndim(angle) == 0 and normalize:
+        # The single-rotation path as it always was (bit-identical for existing callers).
+        n = np.linalg.norm(a)
+        if n < 1e-12:
+            return np.eye(3)
+        a = a / n
+        K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+    if a.shape[-1:] != (3,):
+        raise InvalidInputError(f"axis must be (..., 3), got shape {a.shape}")
+    zero = np.zeros(a.shape[:-1], dtype=bool)
+    if normalize:
+        n = np.linalg.norm(a, axis=-1, keepdims=True)
+        zero = n[..., 0] < 1e-12
+        a = a / np.where(zero[..., None], 1.0, n)
+    K = np.zeros(a.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -a[..., 2], a[..., 1], -a[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = a[..., 2], -a[..., 1], a[..., 0]
+    theta = np.asarray(angle, dtype=float)
+    s, c = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
+    R = np.eye(3) + s * K + (1.0 - c) * (K @ K)
+    if zero.any():
+        R = np.where(zero[..., None, None], np.eye(3), R)
+    return R
 
 
 def rotation_angle(R: np.ndarray) -> np.ndarray:
@@ -86,9 +122,11 @@ def quaternion_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
 
 
 def nearest_rotation(A: np.ndarray) -> np.ndarray:
-    """The rotation closest to ``A`` ``(..., 3, 3)`` in Frobenius norm (polar decomposition).
+    """The rotation(s) ``(..., 3, 3)`` closest to ``A`` ``(..., 3, 3)`` in Frobenius norm.
 
-    ``det = +1`` is enforced, so a reflecting ``A`` maps to the nearest proper rotation.
+    SVD projection onto SO(3) (``U diag(1, 1, d) Vᵀ``, ``d = sign det(U Vᵀ)``), batched over the
+    leading axes; ``det = +1`` is enforced, so a reflecting ``A`` maps to the nearest proper
+    rotation.
     """
     U, _, Vt = np.linalg.svd(np.asarray(A, dtype=float))
     d = np.sign(np.linalg.det(U @ Vt))

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from shapespace.core import cpd
+from shapespace.core import cpd, cpd_estep
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.transforms import axis_angle_to_matrix
 
@@ -170,9 +170,9 @@ def test_truncated_estep_matches_dense(rng):
     Y, X = _smooth_pair(rng, 400)
     TY = Y + 0.02 * rng.normal(size=Y.shape)
     sigma2, w = 0.004, 0.1
-    c = cpd._outlier_constant(sigma2, w, 3, len(TY), len(X))
-    dense = cpd._estep_dense(TY, X, sigma2, c)
-    trunc = cpd._estep_truncated(TY, cpd._Truncator(X), sigma2, c)
+    c = cpd_estep._outlier_constant(sigma2, w, 3, len(TY), len(X))
+    dense = cpd_estep._estep_dense(TY, X, sigma2, c)
+    trunc = cpd_estep._estep_truncated(TY, cpd_estep._Truncator(X), sigma2, c)
     for name in ("P1", "Pt1", "PX"):
         np.testing.assert_allclose(getattr(trunc, name), getattr(dense, name), atol=1e-5)
     assert trunc.Np == pytest.approx(dense.Np, rel=1e-6)

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import stat
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -58,6 +61,20 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["x.txt"]
 
 
+@pytest.mark.parametrize("umask,mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_atomic_write_mode_follows_umask(tmp_path, points, umask, mode):
+    old = os.umask(umask)
+    try:
+        written = [io.atomic_write_text(tmp_path / "a.json", "{}"),
+                   io.atomic_write_bytes(tmp_path / "sub" / "b.bin", b"x"),
+                   io.write_cloud(tmp_path / "c.ply", points)]
+        io.atomic_write_text(tmp_path / "a.json", "{} ")  # replacing keeps the umask's mode
+    finally:
+        os.umask(old)
+    for path in written:
+        assert stat.S_IMODE(path.stat().st_mode) == mode, path
+
+
 # ------------------------------------------------------------------ hand-made files
 
 
@@ -87,6 +104,14 @@ def test_mesh_ply_read_as_cloud_gives_vertices():
     np.testing.assert_allclose(io.parse_cloud(data), box.vertices)
 
 
+def test_mesh_ply_with_many_faces_read_as_cloud():
+    # faces after the vertices (the common mesh layout) are skipped quickly, in both encodings
+    sphere = trimesh.creation.icosphere(subdivisions=5)
+    for encoding in ("binary", "ascii"):
+        data = sphere.export(file_type="ply", encoding=encoding)
+        np.testing.assert_allclose(io.parse_cloud(data), sphere.vertices, atol=1e-7)
+
+
 def test_lzf_decompress_hand_encoded_tokens():
     # literal "ab", then a back reference of length 6 at distance 2 (overlapping copy)
     block = bytes([1]) + b"ab" + bytes([(4 << 5) | 0, 1])
@@ -112,6 +137,39 @@ def test_lzf_compress_round_trip(rng):
         comp = io.lzf_compress(data)
         assert io.lzf_decompress(comp, len(data)) == data
     assert len(io.lzf_compress(b"abc" * 1000)) < 100
+
+
+def test_lzf_declared_size_is_capped_before_decoding():
+    # 2**25 bytes claimed for a 7-byte block: rejected at once, nothing allocated
+    block = bytes([1]) + b"ab" + bytes([(4 << 5) | 0, 1])
+    t = time.perf_counter()
+    with pytest.raises(InvalidInputError, match="more than"):
+        io.lzf_decompress(block, 1 << 25)
+    with pytest.raises(InvalidInputError, match="more than"):
+        io.lzf_decompress(block, 1 << 32)
+    assert time.perf_counter() - t < 0.5
+    with pytest.raises(InvalidInputError):
+        io.lzf_decompress(block, 7)  # decodes to more than declared
+    with pytest.raises(InvalidInputError):
+        io.lzf_decompress(block, 9)  # decodes to less than declared
+    with pytest.raises(InvalidInputError):
+        io.lzf_decompress(block, 0)
+    # the densest real block (long back references, ~88x) is within the cap
+    data = b"\0" * 2_000_000
+    comp = io.lzf_compress(data)
+    assert len(data) / len(comp) > 80
+    assert io.lzf_decompress(comp, len(data)) == data
+
+
+def test_pcd_binary_compressed_huge_declared_size_rejected():
+    n = 1 << 21  # 2M points x 12 bytes declared, a 100-byte body
+    header = (
+        b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+        b"WIDTH %d\nHEIGHT 1\nPOINTS %d\nDATA binary_compressed\n" % (n, n)
+    )
+    data = header + struct.pack("<II", 100, 12 * n) + bytes(100)
+    with pytest.raises(InvalidInputError, match="more than"):
+        io.parse_cloud(data)
 
 
 def test_pcd_binary_compressed_by_hand():
@@ -265,6 +323,21 @@ def _npy(arr) -> bytes:
         (b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
          b"POINTS 99999999999\nDATA binary\n", {}, InvalidInputError),
         (b"VERSION .7\nFIELDS x y z\nPOINTS 1\n", {}, InvalidInputError),  # no DATA
+        # ragged ASCII PLY rows (trimesh gives an object array), a bad vertex count
+        (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+         b"property float z\nend_header\n1 2\n3 4 5 6\n", {}, InvalidInputError),
+        (b"ply\nformat ascii 1.0\nelement vertex --2\nproperty float x\nproperty float y\n"
+         b"property float z\nend_header\n1 2 3\n", {}, InvalidInputError),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quad x\nproperty float y\n"
+         b"property float z\nend_header\n1 2 3\n", {}, InvalidInputError),
+        (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n"
+         b"property float y\nproperty float z\nend_header\n" + struct.pack("<ff", 1, 2),
+         {}, InvalidInputError),
+        (b"ply\nformat ascii 1.0\ncomment \xff\nelement vertex 1\nproperty float x\n"
+         b"property float y\nproperty float z\nend_header\n1 2 3\n", {}, InvalidInputError),
+        # a PCD field with more values per point than any descriptor (numpy cannot hold it)
+        (b"VERSION .7\nFIELDS x y z\nSIZE 8 8 8\nTYPE F F F\nCOUNT 3333333333 1 1\n"
+         b"WIDTH 1\nPOINTS 1\nDATA binary\n" + b"\0" * 24, {}, InvalidInputError),
     ],
 )
 def test_bad_clouds(data, kwargs, error):
