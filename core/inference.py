@@ -39,6 +39,7 @@ from shapespace.core.em import EMState, energy_total, run_em, run_starts, start_
 from shapespace.core.em_steps import SIGMA2_FLOOR, e_step, initial_sigma2
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.inference_params import (
+    Hypothesis,
     ENERGIES,
     MIN_POINTS,
     InferenceParams,
@@ -52,7 +53,8 @@ from shapespace.core.sampling import farthest_point_indices
 from shapespace.core.transforms import matrix_to_quaternion, rotation_angle
 
 __all__ = [
-    "ENERGIES", "MIN_POINTS", "PRETHIN_POINTS", "InferenceParams", "InferenceResult", "infer",
+    "ENERGIES", "MIN_POINTS", "PRETHIN_POINTS", "Hypothesis", "InferenceParams",
+    "InferenceResult", "infer",
     "noise_estimate", "reduce_observation", "validate_observation", "validate_params",
     "validate_viewpoint",
 ]  # fmt: skip
@@ -159,6 +161,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
 
     # multi-start: centroid alignment + starting rotations
     up = np.asarray(params.up, dtype=float)
+    up = up / np.linalg.norm(up)  # the upright starts' axes must be unit (validated non-zero)
     s2_floor = max((params.sigma_floor / mscale) ** 2, SIGMA2_FLOOR)
     base_c, basis_c = base_full[coarse_idx], basis_full[:, coarse_idx]
     starts = start_rotations(params.starts, params.rotations, up)
@@ -220,8 +223,13 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
                     if _angle_between(st.R, best_st.R) > math.radians(30.0)]
         if distinct:
             energy_gap = (min(distinct) - e_best) / len(Y_coarse)
+        runners = [(e, lb, st) for e, lb, st in converged[1:]
+                   if _angle_between(st.R, best_st.R) > math.radians(30.0)]
         converged = converged[:1]
     ambiguous = energy_gap is not None and energy_gap < params.ambiguity_gap
+    if ambiguous:  # the alternatives go through the fine level too (listed, not chosen)
+        converged += [r for r in runners if (r[0] - e_best) / len(Y_coarse)
+                      < params.ambiguity_gap]
     if ambiguous:
         notes.append(
             f"pose ambiguous: a pose more than 30 degrees away explains the view almost as "
@@ -248,18 +256,34 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         st = run_em(Y_ref, base_full[sub], basis_full[:, sub], st, params, prior_precision,
                     params.max_iterations, params.tolerance, **em)
         refined.append((st.energy, label, st, len(sub)))
-    _, best_label, best, n_model = min(refined, key=lambda v: v[0])
-    if len(refined) > 1:
-        notes.append(f"refined {len(refined)} starts: " + ", ".join(
-            f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _, _ in refined))
-
-    # back to metres: obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
-    R, s = best.R, best.s
-    translation = mscale * best.t + y_c - s * R @ center
-    D_n = base_full + np.tensordot(best.x, basis_full, axes=1) if q else base_full
-    completed = mscale * (s * D_n @ R.T + best.t) + y_c
+    n_alternatives = len(refined) - 1 if ambiguous and params.coarse_iterations else 0
+    if n_alternatives:
+        # the result is the coarse level's choice; the others are its alternatives, listed in
+        # the coarse level's order
+        _, best_label, best, n_model = refined[0]
+    else:
+        _, best_label, best, n_model = min(refined, key=lambda v: v[0])
+        if len(refined) > 1:
+            notes.append(f"refined {len(refined)} starts: " + ", ".join(
+                f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _, _ in refined))
     tau = params.quality_distance if params.quality_distance is not None else 0.1 * mscale
+
+    def to_metres(st: EMState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
+        t_m = mscale * st.t + y_c - st.s * st.R @ center
+        D_n = base_full + np.tensordot(st.x, basis_full, axes=1) if q else base_full
+        return st.R, t_m, mscale * (st.s * D_n @ st.R.T + st.t) + y_c
+
+    R, translation, completed = to_metres(best)
+    s = best.s
     fit_quality = fraction_within(Y_fit, completed, tau)
+    alternatives = []
+    for k, (_, label, st, _) in enumerate(refined[1:1 + n_alternatives], start=1):
+        R_k, t_k, c_k = to_metres(st)
+        alternatives.append(Hypothesis(
+            latent=st.x.copy(), rotation=matrix_to_quaternion(R_k), translation=t_k,
+            scale=float(st.s), energy_gap=float((converged[k][0] - e_best) / len(Y_coarse)),
+            fit_quality=fraction_within(Y_fit, c_k, tau), start=label, completed=c_k))
     n_fit = len(Y_ref)
     return InferenceResult(
         latent=best.x.copy(),
@@ -276,6 +300,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         notes=tuple(notes),
         energy_gap=None if energy_gap is None else float(energy_gap),
         ambiguous=bool(ambiguous),
+        alternatives=tuple(alternatives),
     )
 
 

@@ -88,6 +88,23 @@ class InferenceParams:
 
 
 @dataclass(frozen=True)
+class Hypothesis:
+    """An alternative explanation of an ambiguous view: a distinct pose (> 30° from the
+    result's) with its own latent, refined like the result. Same conventions as
+    :class:`InferenceResult`; ``energy`` per point on the coarse level, where it was
+    compared with the result's (``energy_gap`` = this − the result's)."""
+
+    latent: np.ndarray  # (q,)
+    rotation: np.ndarray  # (4,) wxyz
+    translation: np.ndarray  # (3,) metres
+    scale: float
+    energy_gap: float
+    fit_quality: float
+    start: str
+    completed: np.ndarray  # (M, 3) metres, observation frame
+
+
+@dataclass(frozen=True)
 class InferenceResult:
     """The fit. The transform maps the model's canonical frame to the observation:
     ``obs ≈ scale · R(rotation) · deform(model, latent) + translation``."""
@@ -109,6 +126,8 @@ class InferenceResult:
     # not determine the pose (a mug seen from the side away from its handle): ``ambiguous``.
     energy_gap: float | None = None
     ambiguous: bool = False
+    # on an ambiguous view, the distinct runner-up poses, best first (empty otherwise)
+    alternatives: tuple[Hypothesis, ...] = ()
 
 
 def validate_observation(observed: np.ndarray) -> np.ndarray:

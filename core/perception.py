@@ -134,10 +134,12 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
     res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)))
-    R = G.T @ quaternion_to_matrix(res.rotation)
-    return replace(res, rotation=matrix_to_quaternion(R),
-                   translation=G.T @ np.asarray(res.translation, dtype=float),
-                   completed=np.asarray(res.completed) @ G)
+    def back(h):  # the same pose and shape in the cloud's own frame
+        return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
+                       translation=G.T @ np.asarray(h.translation, dtype=float),
+                       completed=np.asarray(h.completed) @ G)
+
+    return replace(back(res), alternatives=tuple(back(h) for h in res.alternatives))
 
 
 def grasps_to_frame(grasps, transform: np.ndarray) -> tuple:
@@ -161,13 +163,15 @@ def grasps_to_frame(grasps, transform: np.ndarray) -> tuple:
 class DepthCompletion:
     """A depth frame completed: the ``observation``, the fit ``result`` (camera frame),
     ``grasps`` in the camera frame and, with a camera pose, ``grasps_base`` and
-    ``completed_base (M, 3)`` in the base frame (else ``None``)."""
+    ``completed_base (M, 3)`` in the base frame (else ``None``); ``assessment`` whether
+    the fit is probably wrong (:mod:`shapespace.core.confidence`)."""
 
     observation: DepthObservation
     result: object
     grasps: tuple
     grasps_base: tuple | None
     completed_base: np.ndarray | None
+    assessment: object = None
 
 
 def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
@@ -182,6 +186,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     ``grasps`` defaults to the model's own; ``params`` are the
     :class:`~shapespace.core.inference.InferenceParams` (its viewpoint and up are set here).
     """
+    from shapespace.core.confidence import assess
     from shapespace.core.grasps import warp_poses
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
@@ -190,10 +195,11 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
+    verdict = assess(res, obs.points, float(model.scale))
     if obs.camera_pose is None:
-        return DepthCompletion(obs, res, warped, None, None)
+        return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
-                           obs.to_base(res.completed))
+                           obs.to_base(res.completed), verdict)
 
 
 def replace_notes(result, notes: tuple[str, ...]):

@@ -84,3 +84,34 @@ def test_top_down_and_oblique_views_fit_the_true_pose(mug_model, eye, known):
     assert res.fit_quality > 0.9
     # the completed shape is in the camera frame, around the observed points
     assert np.linalg.norm(res.completed.mean(0) - obs.points.mean(0)) < 0.05
+
+
+def test_an_ambiguous_view_lists_its_alternatives(mug_model):
+    """Seen from the side away from the handle the pose is open: the result says so, is
+    flagged, and offers the other pose (far from the first) as an alternative."""
+    frame, obj_to_cam = _scene((-0.6, 0.0, 0.3))  # the handle is on +x: hidden
+    done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    res = done.result
+    assert res.ambiguous and res.alternatives
+    assert done.assessment.suspect
+    alt = res.alternatives[0]
+    apart = rotation_angle(quaternion_to_matrix(alt.rotation).T
+                           @ quaternion_to_matrix(res.rotation))
+    assert np.degrees(apart) > 30
+    assert 0 <= alt.energy_gap < 0.15
+    assert alt.completed.shape == res.completed.shape
+    # the alternatives are in the camera frame like the result (around the observed points)
+    assert np.linalg.norm(alt.completed.mean(0) - done.observation.points.mean(0)) < 0.05
+    # one of the two is the true pose
+    errs = [np.degrees(rotation_angle(quaternion_to_matrix(h.rotation).T @ obj_to_cam[:3, :3]))
+            for h in (res, *res.alternatives)]
+    assert min(errs) < 20
+
+
+def test_a_clear_view_is_not_suspect(mug_model):
+    frame, _ = _scene((0.6, 0.2, 0.35))  # handle in view
+    done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    assert not done.assessment.suspect, done.assessment.reasons
+    assert done.result.alternatives == ()

@@ -1,0 +1,192 @@
+"""Depth frame → grasps: latency, accuracy and how well "probably wrong" is flagged.
+
+    python benchmarks/bench_depth.py            # writes benchmarks/results/depth.md (+ .csv)
+    python benchmarks/bench_depth.py --quick    # fewer frames
+
+Rendered Kinect-class frames (core.depth_sim: 640×480, depth noise, flying and missing
+pixels, 1 mm quantisation) of held-out instances (procedural mugs and drills at seed 1000,
+never trained on, and the YCB mug scan when ../shared is there) on a table, seen from 8
+azimuths × 3 elevations (top-down into the opening, high, side), upright and tilted by 20°.
+Each frame goes through ``core.perception.complete_depth`` (segmentation, upright fit,
+warped grasps) with the camera pose known, and a subset with only the support plane.
+
+A fit is *wrong* when its rotation is > 15° off the true pose or the completed shape's RMS
+distance to the true surface is > 10 mm. The table reports how often the result's
+``suspect`` flag (see ``core.perception``) is raised on wrong fits (hit rate) and on right
+ones (false alarms). Latency is depth image in memory → grasps, one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, markdown_table, write_result
+from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+from shapespace.core import depth_sim, perception
+from shapespace.core.camera import look_at
+from shapespace.core.categories import CATEGORIES
+from shapespace.core.shape_space import load_model
+from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
+
+YCB_MUG = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
+ELEVATIONS = {"top-down": 80.0, "high": 50.0, "side": 20.0}
+WRONG_DEG = 15.0
+WRONG_RMS = 0.010
+
+
+def _objects(quick: bool):
+    import trimesh
+
+    out = []
+    for cat, n in (("mug", 2 if quick else 4), ("drill", 1 if quick else 2)):
+        mod = CATEGORIES[cat]
+        for i in range(1, n + 1):
+            params = mod.sample_params(np.random.default_rng([1000, i]))
+            out.append((cat, f"{cat}_{i}", mod.make_mesh(params)))
+    if YCB_MUG.exists():
+        out.append(("mug", "ycb_mug", trimesh.load(YCB_MUG, force="mesh")))
+    return out
+
+
+def _eye(azimuth_deg: float, elevation_deg: float, distance: float = 0.7) -> np.ndarray:
+    a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
+    return distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
+def run(quick: bool) -> list[dict]:
+    models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
+    azimuths = range(0, 360, 90 if quick else 45)
+    rows = []
+    objects = _objects(quick)
+    total = len(objects) * len(azimuths) * len(ELEVATIONS) * 2
+    bar = tqdm(total=total, desc="frames")
+    for cat, name, mesh in objects:
+        samples = mesh.sample(5000, seed=0) if "seed" in mesh.sample.__code__.co_varnames \
+            else mesh.sample(5000)
+        for tilted in (False, True):
+            R = axis_angle_to_matrix(np.array([1.0, 0.3, 0.0]), np.radians(20)) if tilted \
+                else np.eye(3)
+            placed, obj_to_world = depth_sim.place_on_table(mesh, R)
+            centre = placed.bounds.mean(axis=0)
+            for az in azimuths:
+                for elev_name, elev in ELEVATIONS.items():
+                    rng = np.random.default_rng([az, int(elev), tilted, len(rows)])
+                    pose = look_at(centre + _eye(az, elev), centre)
+                    frame = depth_sim.render_frame(placed, pose, rng=rng)
+                    for known in ("pose", "plane") if az % 90 == 0 else ("pose",):
+                        rows.append(_one(models[cat], cat, name, frame, obj_to_world,
+                                         samples, known, az, elev_name, tilted))
+                    bar.update(1)
+    bar.close()
+    return rows
+
+
+def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, tilted):
+    obj_to_cam = np.linalg.inv(frame.camera_pose) @ obj_to_world
+    t0 = time.perf_counter()
+    try:
+        done = perception.complete_depth(
+            model, frame.depth, frame.intrinsics,
+            camera_pose=frame.camera_pose if known == "pose" else None)
+        error = ""
+    except Exception as exc:  # a benchmark records failures rather than stopping
+        done, error = None, f"{type(exc).__name__}: {exc}"
+    seconds = time.perf_counter() - t0
+    row = {"category": cat, "object": name, "azimuth": az, "elevation": elev_name,
+           "tilted": tilted, "up_from": known, "seconds": seconds, "error": error}
+    if done is None:
+        row.update(rot_deg=np.nan, rms_mm=np.nan, fit_quality=np.nan, ambiguous=True,
+                   energy_gap=np.nan, suspect=True, coverage=np.nan, points=0)
+        return row
+    res = done.result
+    R = quaternion_to_matrix(res.rotation)
+    true_cam = samples @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
+    d = cKDTree(res.completed).query(true_cam)[0]
+    row.update(
+        rot_deg=float(np.degrees(rotation_angle(R.T @ obj_to_cam[:3, :3]))),
+        rms_mm=float(1000 * np.sqrt(np.mean(d**2))),
+        fit_quality=float(res.fit_quality), ambiguous=bool(res.ambiguous),
+        energy_gap=np.nan if res.energy_gap is None else float(res.energy_gap),
+        suspect=bool(done.assessment.suspect), coverage=float(done.assessment.coverage),
+        points=len(done.observation.points),
+    )
+    return row
+
+
+def _wrong(r) -> bool:
+    return not (r["rot_deg"] <= WRONG_DEG and r["rms_mm"] <= WRONG_RMS * 1000)
+
+
+def summarise(rows: list[dict]) -> str:
+    ok = [r for r in rows if not r["error"]]
+    lat = np.array([r["seconds"] for r in ok]) * 1000
+    out = ["# Depth frame → grasps (rendered Kinect-class frames)\n",
+           "Command: `python benchmarks/bench_depth.py` (one thread). "
+           f"{len(rows)} fits on {len({(r['object'], r['tilted']) for r in rows})} "
+           "object placements; a fit is wrong when > 15° or RMS > 10 mm off.\n"]
+    out.append(f"Latency depth image → grasps: p50 {np.median(lat):.0f} ms, p95 "
+               f"{np.percentile(lat, 95):.0f} ms (segmentation + fit + warp).\n")
+    header = ["subset", "fits", "wrong", "median rot °", "median RMS mm", "flag hits (wrong)",
+              "false alarms (right)", "p50 ms"]
+    table = []
+
+    def line(label, sel):
+        if not sel:
+            return
+        wrong = [r for r in sel if _wrong(r)]
+        right = [r for r in sel if not _wrong(r)]
+        hits = sum(r["suspect"] for r in wrong)
+        fas = sum(r["suspect"] for r in right)
+        table.append([
+            label, len(sel), len(wrong),
+            f"{np.nanmedian([r['rot_deg'] for r in sel]):.1f}",
+            f"{np.nanmedian([r['rms_mm'] for r in sel]):.1f}",
+            f"{hits}/{len(wrong)}" + (f" ({hits / len(wrong):.0%})" if wrong else ""),
+            f"{fas}/{len(right)}" + (f" ({fas / len(right):.0%})" if right else ""),
+            f"{1000 * np.median([r['seconds'] for r in sel]):.0f}",
+        ])
+
+    line("all", rows)
+    for known in ("pose", "plane"):
+        line(f"up from {known}", [r for r in rows if r["up_from"] == known])
+    for elev in ELEVATIONS:
+        line(f"{elev} views", [r for r in rows if r["elevation"] == elev])
+    line("upright", [r for r in rows if not r["tilted"]])
+    line("tilted 20°", [r for r in rows if r["tilted"]])
+    for obj in sorted({r["object"] for r in rows}):
+        line(obj, [r for r in rows if r["object"] == obj])
+    out.append(markdown_table(header, table))
+    errors = [r for r in rows if r["error"]]
+    if errors:
+        out.append(f"\n{len(errors)} frames failed: " + "; ".join(
+            sorted({r['error'][:80] for r in errors})) + "\n")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "depth.md"))
+    args = ap.parse_args()
+    with threadpool_limits(1):
+        rows = run(args.quick)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    write_result(Path(args.out).with_suffix(".csv"), buf.getvalue())
+    text = summarise(rows)
+    write_result(args.out, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

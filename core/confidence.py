@@ -1,0 +1,71 @@
+"""Is a fit probably wrong? A calibrated flag from what the fit itself can see.
+
+Three things make a completion untrustworthy, and each has a measurable symptom:
+
+- *the pose is not determined by the view* (a mug seen from the side away from its handle):
+  a clearly different pose explains the points almost as well — the energy gap to the best
+  distinct alternative is small;
+- *the model does not explain the points* (wrong pose basin, clutter, another category): few
+  observed points lie near the completed surface — low ``fit_quality``;
+- *the view shows too little of the shape* (a tall drill seen from straight above): the
+  completed shape is mostly far from any observed point, so its unseen part is the prior's
+  guess — low coverage.
+
+The thresholds were chosen on rendered depth frames of held-out instances
+(``benchmarks/bench_depth.py``, results in ``benchmarks/results/depth.md``) so that wrong
+fits (rotation > 15° or RMS > 10 mm) are flagged while right ones mostly are not.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+# calibrated on benchmarks/bench_depth.py (see the module docstring and depth.md)
+GAP_SUSPECT = 0.07  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
+QUALITY_SUSPECT = 0.7
+COVERAGE_SUSPECT = 0.37
+COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """``suspect``: the fit is probably wrong; ``reasons`` say why in plain words;
+    ``coverage`` the fraction of the completed shape near an observed point."""
+
+    suspect: bool
+    reasons: tuple[str, ...]
+    coverage: float
+
+
+def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
+    """Fraction of ``completed (M, 3)`` within ``distance`` of some ``observed (N, 3)``."""
+    d, _ = cKDTree(np.asarray(observed, dtype=float)).query(
+        np.asarray(completed, dtype=float), distance_upper_bound=distance)
+    return float(np.isfinite(d).mean())
+
+
+def assess(result, observed: np.ndarray, model_scale: float,
+           gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
+           min_coverage: float = COVERAGE_SUSPECT) -> Assessment:
+    """Judge an :class:`~shapespace.core.inference.InferenceResult` fitted to ``observed``.
+
+    ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
+    scaled by the fitted ``result.scale`` too.
+    """
+    reasons = []
+    if result.energy_gap is not None and result.energy_gap < gap:
+        reasons.append(f"another pose explains the view almost as well (energy gap "
+                       f"{result.energy_gap:.3f} < {gap:g}): the view may hide what fixes "
+                       "the orientation")
+    if result.fit_quality < quality:
+        reasons.append(f"only {result.fit_quality:.0%} of the observed points lie on the "
+                       "completed shape")
+    cov = coverage(result.completed, observed,
+                   COVERAGE_DISTANCE * model_scale * float(result.scale))
+    if cov < min_coverage:
+        reasons.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
+                       "guess")
+    return Assessment(bool(reasons), tuple(reasons), cov)
