@@ -36,8 +36,10 @@ setup-dev: $(VPY)
 run: setup
 	$(VENV)/bin/shapespace serve
 
+# Debian packages the tests need: chromium (browser tests), curl (the README's HTTP block)
 browser-deps:
-	@test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium)
+	@(test -x /usr/bin/chromium && command -v curl >/dev/null) || \
+		(apt-get update -qq && apt-get install -y -qq chromium curl)
 
 test: setup-dev browser-deps
 	$(VENV)/bin/ruff check .

@@ -158,8 +158,10 @@ def test_installed_package_is_the_wheel_not_the_checkout(installed, away):
         "print(shapespace.core.__file__); print(c.SHIPPED_MODELS)",
     ).split()
     for p in where:
-        assert Path(p).resolve().is_relative_to(env_dir.resolve()), where
-        assert not Path(p).resolve().is_relative_to(ROOT), where
+        p = Path(p).resolve()
+        assert p.is_relative_to(env_dir.resolve()), where  # CI's venv may sit in build/
+        for folder in ("core", "app", "models", "static"):
+            assert not p.is_relative_to(ROOT / folder), where
 
 
 def test_load_model_resolves_a_shipped_name(installed, away):
