@@ -1,9 +1,9 @@
 """shapespace core: the registration engine (no web code).
 
-Modules by concept: ``io`` (cloud/mesh files), ``sampling`` (ray-cast views, voxel filter,
-perturbations), ``categories`` (procedural mug and drill), ``transforms`` (quaternions wxyz),
-``cpd`` (Coherent Point Drift), ``shape_space`` (latent shape space), ``inference`` (fitting a
-partial view), ``grasps`` (grasp poses and their warping), ``evaluation`` (the paper's experiments).
+One module per concept; ``docs/ARCHITECTURE.md`` names each with its purpose. The entry
+points a user needs: ``shape_space`` (train, load and explore a latent shape space),
+``inference`` (fit a partial view), ``grasps`` (warp grasp poses), ``perception`` (depth
+frames), ``evaluation`` (the paper's experiments) and ``physics`` (grasp trials in MuJoCo).
 """
 
 __version__ = "0.1.0"
