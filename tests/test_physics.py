@@ -147,6 +147,7 @@ def test_trajectory_records_the_motion(box_mesh, cache):
     np.testing.assert_array_equal(np.array(obj["object_quat"]), r.object_quat)
 
 
+@pytest.mark.slow
 def test_mug_ground_truth_grasps_lift_procedural_mugs(cache):
     for params in (mug.canonical_params(), mug.sample_params(np.random.default_rng(7))):
         mesh = mug.make_mesh(params)

@@ -137,12 +137,13 @@ def test_broken_cache_entry_is_recomputed(tmp_path):
     assert path.read_bytes()[:2] == b"PK"  # rewritten as a zip (npz)
 
 
+@pytest.mark.slow
 def test_mug_handle_and_cavity_stay_open(tmp_path):
     p = mug.canonical_params()
     mesh = mug.make_mesh(p)
-    t = time.perf_counter()
+    t = time.process_time()  # CPU time (all threads): independent of other load
     hulls = collision_hulls(mesh, tmp_path)
-    assert time.perf_counter() - t < 20.0
+    assert time.process_time() - t < 20.0
     _, x0, a = mug._handle_geometry(p)
     zc = 0.5 * (p.handle_top + p.handle_bottom) * p.height
     hole = np.array([[x0 + 0.5 * a, 0.0, zc]])  # between the handle and the body
@@ -163,10 +164,10 @@ def test_mug_handle_and_cavity_stay_open(tmp_path):
 @pytest.mark.slow
 def test_ycb_mug_decomposition_within_20_s_keeps_the_handle_open(tmp_path):
     mesh = trimesh.load(shared_path("data", "ycb", "mug_025.ply"), force="mesh")
-    t = time.perf_counter()
+    t = time.process_time()  # CPU time (all threads): independent of other load
     hulls = collision_hulls(mesh, tmp_path)
-    seconds = time.perf_counter() - t
-    assert seconds < 20.0, f"decomposition took {seconds:.1f} s"
+    seconds = time.process_time() - t
+    assert seconds < 20.0, f"decomposition took {seconds:.1f} s of CPU"
     # the scan's handle (towards +x) spans x 0.061-0.070 at mid height; the hole lies
     # between it and the wall (x ~ 0.043), the cavity around the axis
     assert not inside_hulls(hulls, np.array([[0.053, -0.003, 0.045]])).any()

@@ -3,10 +3,10 @@
 The sequence (simulated time): settle (the object comes to rest on the table, the hand waits
 at the *approach* pose, ``approach_distance`` back along the first pose's approach axis) ->
 travel through the grasp's ordered poses up to its ``grasp`` pose (the last pose named
-``"grasp"``, else the last pose; poses after it are ignored). A pose's ``opening`` (+
-``clearance``; ``MAX_OPENING`` where a pose has none) is the jaw's state *at* that pose: the
-hand starts with the first pose's opening, keeps the opening of the pose it leaves while it
-moves, and at the grasp pose opens/closes to the grasp's opening (``dwell_time``) -> close:
+``"grasp"``, else the last pose; poses after it are ignored). A pose's ``opening`` +
+``clearance`` (at most, and by default, ``MAX_OPENING``) is the jaw's state *at* that pose:
+the hand starts with the first pose's opening, keeps the opening of the pose it leaves while
+it moves, and at the grasp pose opens/closes to the grasp's opening (``dwell_time``) -> close:
 both finger targets move in at ``closing_speed`` past the closed position, so each finger
 stops on the object with the force limit ``grip_force`` -> lift ``lift_height`` along +z ->
 optional shake -> hold ``hold_time``. Hand motions are minimum-jerk in position and slerp in
