@@ -27,14 +27,13 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
-from threadpoolctl import threadpool_limits
-from tqdm import tqdm
-
 from shapespace.core import depth_sim, perception
 from shapespace.core.camera import look_at
 from shapespace.core.categories import CATEGORIES
 from shapespace.core.shape_space import load_model
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 YCB_MUG = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
 ELEVATIONS = {"top-down": 80.0, "high": 50.0, "side": 20.0}

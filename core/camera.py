@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 from shapespace.core.transforms import normalize_quaternion, quaternion_to_matrix
 

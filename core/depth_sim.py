@@ -23,7 +23,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from shapespace.core.camera import Intrinsics, make_intrinsics
 from shapespace.core.errors import InvalidInputError
 

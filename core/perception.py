@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from shapespace.core.camera import Intrinsics, to_frame, up_in_camera
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.segmentation import Plane, SegmentParams, segment

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-
 from shapespace.core.camera import Intrinsics, back_project
 from shapespace.core.errors import InvalidInputError
 

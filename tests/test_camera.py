@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-
 from shapespace.core import camera, depth_sim
 from shapespace.core.camera import (
     back_project,

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from shapespace.app.cli import main
 from shapespace.core import depth_sim
 from shapespace.core.camera import look_at

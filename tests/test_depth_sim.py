@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from shapespace.core import depth_sim
 from shapespace.core.camera import look_at, read_depth
 

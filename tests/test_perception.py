@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from shapespace.core import depth_sim, perception
 from shapespace.core.camera import back_project, look_at
 from shapespace.core.categories import CATEGORIES
