@@ -39,9 +39,9 @@ from shapespace.core.em import EMState, energy_total, run_em, run_starts, start_
 from shapespace.core.em_steps import SIGMA2_FLOOR, e_step, initial_sigma2
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.inference_params import (
-    Hypothesis,
     ENERGIES,
     MIN_POINTS,
+    Hypothesis,
     InferenceParams,
     InferenceResult,
     validate_observation,
