@@ -59,7 +59,7 @@ class Grasp:
 
 
 def _name(value: Any, where: str) -> str:
-    if not isinstance(value, str) or not NAME_PATTERN.match(value):
+    if not isinstance(value, str) or not NAME_PATTERN.fullmatch(value):
         raise InvalidInputError(
             f"{where}: name must be 1-64 characters of letters, digits, space, '_', '-', '.'"
         )

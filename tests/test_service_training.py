@@ -49,7 +49,9 @@ def test_training_job_end_to_end(svc: Service, models_dir: Path) -> None:
     assert info["instances"] == ["blob_000", "blob_002", "blob_003", "passwd"]
     assert (models_dir / "blob2" / "arrays.npz").is_file()
     assert ("model_added", "blob2") in events
-    assert not any(svc.jobs_dir.iterdir())  # staged uploads removed
+    # staged uploads removed; what stays is the job's record and the (empty) uploads folder
+    assert {p.name for p in svc.jobs_dir.iterdir()} == {"owner.pid", "uploads", f"{job_id}.json"}
+    assert not any(svc.uploads_dir.iterdir())
     # the new model works and is loaded by a fresh service too
     with Service(models_dir) as other:
         assert other.model_info("blob2")["q"] == info["q"]

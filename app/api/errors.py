@@ -32,12 +32,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 log = logging.getLogger("shapespace.api")
 
 _DESCRIPTIONS = {
+    401: "missing or wrong token (the service was started with one)",
+    403: "unknown Host header or cross-origin request",
     404: "unknown model or job",
     409: "conflict (stale version, existing name)",
     413: "request body over the size limit",
     415: "unknown file format",
     422: "unusable input (the detail says what is wrong)",
-    503: "all fit workers busy (retry later)",
+    408: "the request body stopped arriving",
+    503: "all fit workers busy, or a fit worker died (retry after Retry-After seconds)",
     504: "the fit ran past the time limit",
 }
 

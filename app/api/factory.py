@@ -23,8 +23,16 @@ from shapespace.app.api import (
 )
 from shapespace.app.api.errors import install_error_handlers
 from shapespace.app.api.fit_gate import FitGate
-from shapespace.app.api.middleware import DEFAULT_MAX_BODY, BodyLimitMiddleware
+from shapespace.app.api.guard import GuardMiddleware
+from shapespace.app.api.middleware import (
+    DEFAULT_BODY_TIMEOUT_S,
+    DEFAULT_MAX_BODY,
+    DEFAULT_MAX_CLOUD_JSON,
+    DEFAULT_MAX_JSON,
+    BodyLimitMiddleware,
+)
 from shapespace.app.api.paths import DEFAULT_MODELS_DIR
+from shapespace.app.api.routing import StrictRoute
 from shapespace.app.service import Service
 from shapespace.core import __version__
 
@@ -36,13 +44,27 @@ def create_app(
     *,
     service: Service | None = None,
     max_body_bytes: int = DEFAULT_MAX_BODY,
+    max_json_bytes: int = DEFAULT_MAX_JSON,
+    max_cloud_json_bytes: int = DEFAULT_MAX_CLOUD_JSON,
+    body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
+    allowed_hosts: Sequence[str] | None = None,
+    allowed_origins: Sequence[str] = (),
+    cors_origins: Sequence[str] = (),
+    token: str | None = None,
     companions: Sequence[Companion] = (),
     on_started: Callable[[FastAPI], None] | None = None,
     **service_kwargs: Any,
 ) -> FastAPI:
     """The FastAPI app over ``service`` (or a new ``Service(models_dir, **service_kwargs)``).
 
-    ``max_body_bytes``: the request body limit (413 beyond it). ``companions``: entered in
+    ``max_body_bytes``: the request body limit (413 beyond it); JSON bodies are bounded far
+    lower (``max_json_bytes``, and ``max_cloud_json_bytes`` for a JSON cloud);
+    ``body_timeout_s``: a body that stops arriving for this long is answered 408.
+    ``allowed_hosts``: the ``Host`` names answered (``None``: any; ``serve`` passes the
+    loopback names when bound to loopback); ``allowed_origins``: origins besides the service's
+    own whose state-changing requests are accepted; ``cors_origins``: origins given CORS
+    headers (none by default: CORS off), accepted too; ``token``: required as
+    ``Authorization: Bearer <token>`` on all but the public pages. ``companions``: entered in
     order at startup, exited in reverse at shutdown (a companion that runs a viewer sets
     ``app.state.viewer_port``, which ``/health`` reports; ``None`` otherwise).
     ``on_started(app)`` runs at the end of startup, after the companions. On shutdown the
@@ -85,10 +107,33 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,  # served by routes_pages, from local assets when they are installed
     )
+    app.router.route_class = StrictRoute  # unknown query parameters: 422; JSON off the loop
     routes_pages.install_docs(app)
     app.state.service = svc
     app.state.viewer_port = None
-    app.add_middleware(BodyLimitMiddleware, max_bytes=max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=max_body_bytes,
+        max_json_bytes=max_json_bytes,
+        max_cloud_json_bytes=max_cloud_json_bytes,
+        body_timeout_s=body_timeout_s,
+    )
+    if cors_origins:
+        from starlette.middleware.cors import CORSMiddleware
+
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(cors_origins),
+            allow_methods=["GET", "POST", "PUT", "DELETE"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    # outermost: a refused request is answered before any body is read
+    app.add_middleware(
+        GuardMiddleware,
+        allowed_hosts=allowed_hosts,
+        allowed_origins=[*allowed_origins, *cors_origins],
+        token=token,
+    )
     install_error_handlers(app)
 
     # the order of the routes is the order of the OpenAPI paths

@@ -4,7 +4,9 @@ file, a raw body or JSON; answer JSON or the completed cloud as a file."""
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Awaitable, Callable
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import anyio
@@ -120,6 +122,13 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             Query(description="on a partial view, leave the shape's points hidden behind the "
                   "observed surface out of the refinement (default true)"),
         ] = None,
+        rescale: Annotated[
+            bool | None,
+            Query(description="a cloud whose size cannot be the category's in metres (e.g. "
+                  "millimetres: RMS radius outside [0.2, 5] x the model's) is rescaled by the "
+                  "power of ten that fits instead of refused with 422; results stay in the "
+                  "cloud's units (default false)"),
+        ] = None,
         viewpoint: Annotated[
             list[float] | None,
             Query(min_length=3, max_length=3,
@@ -137,6 +146,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "retry": retry,
             "occlusion": occlusion,
             "viewpoint": viewpoint,
+            "rescale": rescale,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -149,18 +159,16 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                     options[k] = getattr(body, k)
             result = await run_fit(svc.complete, name, body.points, options)
         else:
-            if ctype == "multipart/form-data":
-                form = await request.form(max_files=1, max_fields=16)
-                upload = form.get("file")
-                if upload is None or isinstance(upload, str):
-                    raise InvalidInputError("multipart upload: put the cloud file in field 'file'")
-                data = await upload.read()
-                filename = upload.filename
-                await form.close()
-            else:
-                data = await request.body()
-                filename = None
-            result = await run_fit(svc.complete_bytes, name, data, filename, format, options)
+            # the upload goes to a temporary file, never whole into memory; the fit worker
+            # reads and decodes it under its time and memory limits
+            path = svc.new_upload_path()
+            try:
+                filename = await _stream_upload(request, ctype, path)
+                result = await run_fit(
+                    svc.complete_file, name, path, filename, format, options
+                )
+            finally:
+                path.unlink(missing_ok=True)
         if output == "json":
             return JSONResponse(result)
         from shapespace.core.io import cloud_to_bytes
@@ -176,4 +184,36 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             },
         )
 
-    # ------------------------------------------------------------------ grasps
+
+
+async def _stream_upload(request: Request, ctype: str, path: Path) -> str | None:
+    """Write the request's cloud (multipart field ``file``, or the raw body) to ``path`` in
+    chunks; returns the client's file name (multipart) or ``None``."""
+    if ctype != "multipart/form-data":
+        with path.open("wb") as fh:
+            async for chunk in request.stream():
+                fh.write(chunk)
+        return None
+    form = await request.form(max_files=1, max_fields=16)
+    try:
+        unknown = sorted(k for k in form.keys() if k != "file")
+        if unknown:
+            raise InvalidInputError(
+                f"unknown multipart fields {unknown[:8]}: send the cloud in field 'file' and "
+                "the options as query parameters"
+            )
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            raise InvalidInputError("multipart upload: put the cloud file in field 'file'")
+        # Starlette spooled it to disk past 1 MiB; copied in chunks, off the event loop
+        await anyio.to_thread.run_sync(_copy_file, upload.file, path)
+        return upload.filename
+    finally:
+        await form.close()
+
+
+def _copy_file(src: Any, path: Path) -> None:
+    src.seek(0)
+    with path.open("wb") as fh:
+        shutil.copyfileobj(src, fh, 1024 * 1024)
+

@@ -1,17 +1,25 @@
-"""Routes of model training: ``POST /models`` (uploaded meshes -> a background job, 202) and
-``GET /jobs/{id}`` (its state, progress, result or error)."""
+"""Routes of model training: ``POST /models`` (uploaded meshes -> a background job, 202),
+``GET /jobs/{id}`` (its state, progress, result or error) and ``DELETE /jobs/{id}`` (cancel)."""
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
 from typing import Annotated, Any
 
 import anyio
 import anyio.to_thread
-from fastapi import FastAPI, File, Form, UploadFile
+from fastapi import FastAPI, File, Form, Request, UploadFile
 from fastapi.responses import JSONResponse
 from shapespace.app.api.errors import error_responses
 from shapespace.app.api.schemas import JobOut
 from shapespace.app.service import Service, TrainingOptions
+from shapespace.core.errors import InvalidInputError
+
+FORM_FIELDS = (
+    "files", "name", "category", "points", "canonical", "variance", "components", "beta", "lam",
+    "max_iterations",
+)
 
 
 def install(app: FastAPI, svc: Service) -> None:
@@ -25,6 +33,7 @@ def install(app: FastAPI, svc: Service) -> None:
         tags=["training"],
     )
     async def train_model(
+        request: Request,
         files: Annotated[
             list[UploadFile],
             File(
@@ -46,8 +55,10 @@ def install(app: FastAPI, svc: Service) -> None:
     ) -> JSONResponse:
         """Train a new model from uploaded meshes as a background job; poll `GET /jobs/{id}`.
         The model appears in `GET /models` when the job is done."""
-        # the client's file names are only labels (extension, instance name), never paths
-        uploads = [(f.filename or "", await f.read()) for f in files]
+        unknown = sorted(set((await request.form()).keys()) - set(FORM_FIELDS))
+        if unknown:
+            raise InvalidInputError(f"unknown form fields {unknown[:8]} (known: "
+                                    f"{', '.join(FORM_FIELDS)})")
         opts = TrainingOptions(
             points=points,
             canonical=canonical,
@@ -57,12 +68,44 @@ def install(app: FastAPI, svc: Service) -> None:
             lam=lam,
             max_iterations=max_iterations,
         )
-        job_id = await anyio.to_thread.run_sync(svc.start_training, name, category, uploads, opts)
+        # the client's file names are only labels (extension, instance name), never paths;
+        # the meshes stay on disk (Starlette spools them), copied in chunks off the loop
+        job_id = await anyio.to_thread.run_sync(_start, svc, name, category, files, opts)
         return JSONResponse(svc.job(job_id), 202, headers={"Location": f"/jobs/{job_id}"})
 
     @app.get(
         "/jobs/{job_id}", response_model=JobOut, responses=error_responses(404), tags=["training"]
     )
     async def job(job_id: str) -> dict[str, Any]:
-        """State (queued, running, done, failed), progress 0..1, result or error of a job."""
+        """State (queued, running, done, failed, cancelled), progress 0..1, result or error of
+        a job."""
         return svc.job(job_id)
+
+    @app.delete(
+        "/jobs/{job_id}", response_model=JobOut, responses=error_responses(404), tags=["training"]
+    )
+    async def cancel_job(job_id: str) -> dict[str, Any]:
+        """Cancel a queued or running job (its process is stopped, no model is saved; the
+        record stays as `cancelled`), or remove a finished job's record."""
+        return await anyio.to_thread.run_sync(svc.cancel_job, job_id)
+
+
+def _start(
+    svc: Service, name: str, category: str, files: list[UploadFile], opts: TrainingOptions
+) -> str:
+    """Copy the uploads to files of their own and start the job (in a worker thread)."""
+    paths: list[Path] = []
+    try:
+        for f in files:
+            p = svc.new_upload_path()
+            paths.append(p)
+            f.file.seek(0)
+            with p.open("wb") as fh:
+                shutil.copyfileobj(f.file, fh, 1024 * 1024)
+        return svc.start_training(
+            name, category, [(f.filename or "", p) for f, p in zip(files, paths, strict=True)],
+            opts,
+        )
+    finally:
+        for p in paths:
+            p.unlink(missing_ok=True)

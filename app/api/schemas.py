@@ -64,9 +64,14 @@ class PoseModel(_Strict):
     params: dict[str, float] = Field(default_factory=dict, examples=[{"opening": 0.08}])
 
 
+MAX_GRASPS = 64  # per model (app.service.validation.MAX_GRASPS)
+MAX_GRASP_POSES = 16  # per grasp
+MAX_WARP_POSES = 256  # per warp request
+
+
 class GraspModel(_Strict):
     name: str = Field(examples=["handle"])
-    poses: list[PoseModel] = Field(min_length=1, max_length=64)
+    poses: list[PoseModel] = Field(min_length=1, max_length=MAX_GRASP_POSES)
 
 
 class ShapeOut(BaseModel):
@@ -93,7 +98,7 @@ class GraspsOut(BaseModel):
 
 class GraspsIn(_Strict):
     version: int = Field(description="the version the edit is based on (from GET)")
-    grasps: list[GraspModel] = Field(max_length=256)
+    grasps: list[GraspModel] = Field(max_length=MAX_GRASPS)
 
 
 class VersionOut(BaseModel):
@@ -103,7 +108,9 @@ class VersionOut(BaseModel):
 class WarpIn(_Strict):
     latent: list[float] = Field(description="latent vector (q,)")
     pose: PoseModel | None = Field(None, description="one canonical-frame pose")
-    poses: list[PoseModel] | None = Field(None, description="several canonical-frame poses")
+    poses: list[PoseModel] | None = Field(
+        None, max_length=MAX_WARP_POSES, description="several canonical-frame poses"
+    )
     rotation: Quat = Field([1.0, 0.0, 0.0, 0.0], description="rigid rotation [w, x, y, z]")
     translation: Vec3 = Field([0.0, 0.0, 0.0], description="rigid translation, metres")
     scale: float = Field(1.0, description="uniform scale of the rigid transform")
@@ -149,6 +156,9 @@ class CompleteJSON(_Strict):
     viewpoint: Vec3 | None = Field(
         None, description="sensor position in the cloud's frame, metres ([0, 0, 0] for camera "
         "coordinates); default: estimated from the fit")
+    rescale: bool | None = Field(
+        None, description="rescale a cloud in the wrong unit (e.g. millimetres) instead of "
+        "refusing it with 422")
 
 
 class CompleteOut(BaseModel):
@@ -182,7 +192,7 @@ class JobOut(BaseModel):
     id: str
     name: str
     category: str
-    state: Literal["queued", "running", "done", "failed"]
+    state: Literal["queued", "running", "done", "failed", "cancelled"]
     progress: float = Field(ge=0, le=1)
     stage: str
     result: dict[str, Any] | None

@@ -46,6 +46,37 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--max-body-mb", type=float, default=64.0, help="request body limit in MiB (default 64)"
     )
     p.add_argument("--log-level", default="info", help="uvicorn log level (default info)")
+    g = p.add_argument_group("trust and bounds (see the README: what the service trusts)")
+    g.add_argument(
+        "--token",
+        default=None,
+        help="require 'Authorization: Bearer TOKEN' on every request but the public pages "
+        "(default: the SHAPESPACE_TOKEN environment variable; required when --host is not "
+        "loopback)",
+    )
+    g.add_argument("--allowed-host", action="append", default=[], metavar="HOST",
+                   help="also answer requests whose Host header is HOST (repeatable)")
+    g.add_argument("--allowed-origin", action="append", default=[], metavar="ORIGIN",
+                   help="also accept state-changing requests from ORIGIN, e.g. "
+                   "http://robot.lan:3000 (repeatable)")
+    g.add_argument("--cors-origin", action="append", default=[], metavar="ORIGIN",
+                   help="send CORS headers to ORIGIN (repeatable; default none: CORS off)")
+    g.add_argument("--viewer-host", default=None,
+                   help="address of the viewer (default: --host when it is loopback, else "
+                   "127.0.0.1: the viewer has no token check)")
+    g.add_argument("--jobs", type=Path, default=None, metavar="DIR",
+                   help="keep training job records in DIR across restarts (default: a private "
+                   "temporary folder)")
+    g.add_argument("--fit-memory-mb", type=int, default=2048,
+                   help="address-space bound of each fit worker in MiB (default 2048)")
+    g.add_argument("--train-timeout", type=float, default=1800.0,
+                   help="seconds per training job (default 1800)")
+    g.add_argument("--train-memory-mb", type=int, default=4096,
+                   help="address-space bound of each training process in MiB (default 4096)")
+    g.add_argument("--head-timeout", type=float, default=10.0,
+                   help="seconds a client has to send a request's head (default 10)")
+    g.add_argument("--body-timeout", type=float, default=30.0,
+                   help="seconds a request body may stall before 408 (default 30)")
     p.set_defaults(func=run)
 
 
@@ -58,8 +89,12 @@ def viewer_companion(host: str = "127.0.0.1", port: int = 8080) -> Companion:
     @contextmanager
     def run_viewer(app: FastAPI, service: Service) -> Iterator[Any]:
         from shapespace.app.viewer import start_viewer
+        from shapespace.app.viewer.origin import install_origin_check
 
         handle = start_viewer(service, host=host, port=port)
+        # the viewer's WebSocket accepts only its own origin (and loopback Host names when
+        # bound to loopback): a web page elsewhere cannot drive it
+        install_origin_check(handle.server, host, int(handle.port))
         app.state.viewer_port = int(handle.port)
         app.state.viewer = handle
         try:
@@ -90,11 +125,24 @@ def create_serving_app(
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
     import socket
 
     import uvicorn
     from shapespace.app.api import DEFAULT_MODELS_DIR
+    from shapespace.app.api.guard import LOOPBACK_HOSTS, is_loopback
+    from shapespace.app.api.transport import uvicorn_config_kwargs
     from shapespace.core.errors import InvalidInputError
+
+    token = args.token or os.environ.get("SHAPESPACE_TOKEN") or None
+    loopback = is_loopback(args.host)
+    if not loopback and not token:
+        raise SystemExit(
+            f"shapespace serve: error: --host {args.host} is reachable from other machines: "
+            "set --token TOKEN (or SHAPESPACE_TOKEN) so that only clients holding it can use "
+            "the API"
+        )
+    viewer_host = args.viewer_host or (args.host if loopback else "127.0.0.1")
 
     models = args.models if args.models is not None else DEFAULT_MODELS_DIR
     if not models.is_dir():
@@ -121,15 +169,28 @@ def run(args: argparse.Namespace) -> int:
         )
         vport = app.state.viewer_port  # type: ignore[attr-defined]
         if vport is not None:
-            print(f"shapespace viewer: http://{shown}:{vport}/", flush=True)
+            vshown = f"[{viewer_host}]" if ":" in viewer_host else viewer_host
+            print(f"shapespace viewer: http://{vshown}:{vport}/", flush=True)
         else:
             print("shapespace viewer: not running", flush=True)
 
     app = create_serving_app(
         models,
         viewer_port=None if args.no_viewer else args.viewer_port,
-        viewer_host=args.host,
+        viewer_host=viewer_host,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
+        body_timeout_s=args.body_timeout,
+        # on loopback only loopback names (DNS rebinding); beyond it the token guards
+        allowed_hosts=[*LOOPBACK_HOSTS, *args.allowed_host] if loopback else (
+            args.allowed_host or None
+        ),
+        allowed_origins=args.allowed_origin,
+        cors_origins=args.cors_origin,
+        token=token,
+        jobs_dir=args.jobs,
+        fit_memory_mb=args.fit_memory_mb,
+        train_timeout_s=args.train_timeout,
+        train_memory_mb=args.train_memory_mb,
         max_concurrent_fits=args.fits,
         fit_timeout_s=args.fit_timeout,
         queue_timeout_s=args.queue_timeout,
@@ -137,7 +198,11 @@ def run(args: argparse.Namespace) -> int:
         on_started=announce,
     )
     config = uvicorn.Config(
-        app, log_level=args.log_level, ws_max_size=64 * 1024 * 1024, timeout_graceful_shutdown=5
+        app,
+        log_level=args.log_level,
+        ws_max_size=64 * 1024 * 1024,
+        timeout_graceful_shutdown=5,
+        **uvicorn_config_kwargs(args.head_timeout),
     )
     server = uvicorn.Server(config)
     server.run(sockets=[sock])

@@ -37,21 +37,23 @@ that changing them on a running service takes effect at once:
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .completion import Completion, parse_cloud
+from .completion import Completion, parse_cloud, safe_upload_name
 from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
 from .events import Listener, Listeners
 from .grasps import Grasps
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
-from .training import TrainingJobs
+from .training import DEFAULT_TRAIN_MEMORY_MB, DEFAULT_TRAIN_TIMEOUT_S, TrainingJobs
 from .validation import (
     JOB_ID,
     MAX_ALPHA_ABS,
@@ -62,10 +64,15 @@ from .validation import (
     MAX_TRAINING_FILES,
     MESH_EXTENSIONS,
     MODEL_NAME,
+    check_upload_size,
     validate_model_name,
     validate_points,
 )
-from .workers import FitPool
+from .workers import DEFAULT_FIT_MEMORY_MB, FitPool
+
+JOBS_PREFIX = "shapespace-jobs-"
+OWNER_FILE = "owner.pid"
+STALE_UNOWNED_S = 3600.0  # a private jobs folder without an owner file, older than this
 
 __all__ = [
     "GRASPS_FILE",
@@ -99,7 +106,11 @@ class Service:
     ``max_concurrent_fits``: number of fit worker processes; ``queue_timeout_s``: how long a
     ``complete`` call waits for a free one; ``fit_timeout_s``: per-fit time limit;
     ``max_upload_bytes``: limit of one uploaded cloud / the sum of a training upload;
-    ``jobs_dir``: where training uploads are staged (a private temp folder by default).
+    ``jobs_dir``: where training uploads are staged and job records kept (JSON files: a
+    service restarted on the same folder still answers for its jobs); by default a private
+    temp folder, removed on close (and, if the process was killed, by the next service).
+    ``fit_memory_mb``: address-space bound of each fit worker; ``train_timeout_s`` and
+    ``train_memory_mb``: time limit and address-space bound of each training process.
     """
 
     def __init__(
@@ -113,8 +124,12 @@ class Service:
         queue_timeout_s: float = 10.0,
         max_training_jobs: int = 1,
         default_model: str | None = "mug",
+        fit_memory_mb: int = DEFAULT_FIT_MEMORY_MB,
+        train_timeout_s: float = DEFAULT_TRAIN_TIMEOUT_S,
+        train_memory_mb: int = DEFAULT_TRAIN_MEMORY_MB,
     ) -> None:
-        self._pool = FitPool(max_concurrent_fits)  # first: it checks max_concurrent_fits >= 1
+        # first: it checks max_concurrent_fits >= 1
+        self._pool = FitPool(max_concurrent_fits, fit_memory_mb)
         self.models_dir = Path(models_dir).resolve()
         self.default_model = default_model  # what a new viewer tab shows first, if loaded
         self.max_concurrent_fits = self._pool.size
@@ -122,19 +137,28 @@ class Service:
         self.max_upload_bytes = int(max_upload_bytes)
         self.queue_timeout_s = float(queue_timeout_s)
         self._own_jobs_dir = jobs_dir is None
-        self.jobs_dir = (
-            Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))
-            if jobs_dir is None
-            else Path(jobs_dir)
-        )
+        if jobs_dir is None:
+            remove_stale_job_folders()
+            self.jobs_dir = Path(tempfile.mkdtemp(prefix=JOBS_PREFIX))
+            (self.jobs_dir / OWNER_FILE).write_text(str(os.getpid()))
+        else:
+            self.jobs_dir = Path(jobs_dir)
         self.jobs_dir.mkdir(parents=True, exist_ok=True)
+        self.uploads_dir = self.jobs_dir / "uploads"  # uploads streamed to disk
+        shutil.rmtree(self.uploads_dir, ignore_errors=True)  # left by a killed server
+        self.uploads_dir.mkdir(exist_ok=True)
 
         self._events = Listeners()
         self._registry = ModelRegistry(self.models_dir, self._events)
         self._grasps = Grasps(self._registry, self._events)
         self._completion = Completion(self._registry, self._pool)
         self._training = TrainingJobs(
-            self._registry, self._events, self.jobs_dir, max_training_jobs
+            self._registry,
+            self._events,
+            self.jobs_dir,
+            max_training_jobs,
+            timeout_s=train_timeout_s,
+            memory_mb=train_memory_mb,
         )
         self._registry.load_all()
 
@@ -275,12 +299,45 @@ class Service:
         fmt: str | None = None,
         options: CompleteOptions | Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
-        """``complete`` on an uploaded file's bytes (format from ``fmt``, name or content)."""
-        self._registry.entry(name)  # 404 before parsing a large upload
-        points, notes = self.parse_cloud(data, filename, fmt)
-        out = self.complete(name, points, options)
-        out["notes"] = [*notes, *out["notes"]]
-        return out
+        """``complete`` on an uploaded file's bytes (format from ``fmt``, name or content);
+        decoded in the fit worker, under its time and memory limits."""
+        self._registry.entry(name)  # 404 before anything else
+        check_upload_size(len(data), self.max_upload_bytes, f"the upload has {len(data)} bytes")
+        safe_upload_name(filename, fmt)  # 415 before staging
+        path = self.new_upload_path()
+        try:
+            path.write_bytes(data)
+            return self.complete_file(name, path, filename, fmt, options)
+        finally:
+            path.unlink(missing_ok=True)
+
+    def new_upload_path(self) -> Path:
+        """A fresh file name in the uploads folder (the caller writes and removes it)."""
+        self.uploads_dir.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix="upload-", suffix=".tmp", dir=self.uploads_dir)
+        os.close(fd)
+        return Path(name)
+
+    def complete_file(
+        self,
+        name: str,
+        path: Path | str,
+        filename: str | None = None,
+        fmt: str | None = None,
+        options: CompleteOptions | Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """``complete`` on an uploaded file at ``path`` (streamed to disk by the caller, who
+        removes it); the fit worker reads and decodes it."""
+        return self._completion.complete_file(
+            name,
+            Path(path),
+            filename,
+            fmt,
+            options,
+            max_upload_bytes=self.max_upload_bytes,
+            fit_timeout_s=self.fit_timeout_s,
+            queue_timeout_s=self.queue_timeout_s,
+        )
 
     def busy(self) -> dict[str, int]:
         return {
@@ -294,11 +351,11 @@ class Service:
         self,
         name: str,
         category: str,
-        files: Mapping[str, bytes] | Sequence[tuple[str, bytes]],
+        files: Mapping[str, bytes | Path] | Sequence[tuple[str, bytes | Path]],
         params: TrainingOptions | Mapping[str, Any] | None = None,
     ) -> str:
         """Start training model ``name`` from mesh files ``{file name: bytes}`` (or a list of
-        ``(file name, bytes)`` pairs).
+        ``(file name, bytes)`` pairs; a ``Path`` instead of bytes is copied from disk).
 
         The client's file names give only the extension (format) and a sanitised instance
         name; files are written as ``mesh_000.<ext>`` in a private job folder. Returns the job
@@ -315,3 +372,48 @@ class Service:
 
     def jobs(self) -> list[dict[str, Any]]:
         return self._training.jobs()
+
+    def cancel_job(self, job_id: str) -> dict[str, Any]:
+        """Cancel a queued or running job (state ``cancelled``; nothing is saved) or remove a
+        finished job's record; returns the record."""
+        return self._training.cancel(job_id)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def remove_stale_job_folders(root: Path | str | None = None) -> list[Path]:
+    """Remove private jobs folders (``shapespace-jobs-*`` in ``root``, default the temp
+    folder) left by services that died without closing (killed with -9): those whose owner
+    process is gone, or, without an owner file, untouched for an hour. Returns them."""
+    root = Path(root if root is not None else tempfile.gettempdir())
+    removed = []
+    try:
+        candidates = list(root.glob(JOBS_PREFIX + "*"))
+    except OSError:
+        return removed
+    for d in candidates:
+        try:
+            if not d.is_dir() or d.is_symlink() or d.stat().st_uid != os.getuid():
+                continue
+            owner = d / OWNER_FILE
+            if owner.is_file():
+                try:
+                    stale = not _pid_alive(int(owner.read_text().strip()))
+                except ValueError:
+                    stale = True
+            else:
+                stale = time.time() - d.stat().st_mtime > STALE_UNOWNED_S
+        except OSError:
+            continue
+        if stale:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed

@@ -1,5 +1,10 @@
-"""Shape completion: decode an uploaded cloud, fit a model to it in the worker pool, and
-return the completed shape with the model's grasps carried into the observation's frame."""
+"""Shape completion: fit a model to an observed cloud in the worker pool and return the
+completed shape with the model's grasps carried into the observation's frame.
+
+An uploaded file is never decoded in the server process: ``upload_source`` checks its size,
+format and name, and the worker decodes it (``decode_upload``) under its time and memory
+limits, as it warps the grasps (``workers._fit_one``).
+"""
 
 from __future__ import annotations
 
@@ -19,34 +24,47 @@ from .validation import check_upload_size, validate_points
 from .workers import FitPool, fit_result
 
 
-def parse_cloud(
-    data: bytes, filename: str | None, fmt: str | None, *, max_upload_bytes: int
-) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Decode an uploaded cloud (PLY, PCD, XYZ, NPY) after checking its size.
-
-    Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped.
-    Only the extension of the client's ``filename`` is looked at; it is never a path.
-    """
-    from shapespace.core.io import parse_cloud_with_notes
-
-    check_upload_size(len(data), max_upload_bytes, f"the upload has {len(data)} bytes")
-    if not data:
-        raise InvalidInputError("the uploaded file is empty")
+def safe_upload_name(filename: str | None, fmt: str | None) -> str | None:
+    """``upload.<ext>`` from a client's file name (only its extension is looked at; it is
+    never a path), after checking ``fmt``; ``UnsupportedFormatError`` for a malformed one."""
     if fmt is not None and (
         not isinstance(fmt, str) or not re.fullmatch(r"[A-Za-z]{1,8}", fmt)
     ):
         raise UnsupportedFormatError(f"unknown cloud format {str(fmt)[:16]!r}")
-    safe_name = None
     if filename:
         ext = Path(str(filename)).suffix.lower()
         if re.fullmatch(r"\.[a-z0-9]{1,8}", ext):
-            safe_name = f"upload{ext}"
+            return f"upload{ext}"
+    return None
+
+
+def decode_upload(
+    data: bytes, safe_name: str | None, fmt: str | None
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """``(points (N, 3), notes)`` of an upload (PLY, PCD, XYZ, NPY) by ``core.io``; any
+    decoding failure is ``InvalidInputError``."""
+    from shapespace.core.io import parse_cloud_with_notes
+
+    if not data:
+        raise InvalidInputError("the uploaded file is empty")
     try:
         return parse_cloud_with_notes(data, safe_name, fmt)
     except ShapespaceError:
         raise
-    except (ValueError, TypeError, IndexError, OverflowError, MemoryError) as exc:
+    except (ValueError, TypeError, IndexError, OverflowError) as exc:
         raise InvalidInputError(f"the cloud could not be read: {exc}") from exc
+
+
+def parse_cloud(
+    data: bytes, filename: str | None, fmt: str | None, *, max_upload_bytes: int
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Decode an uploaded cloud in this process after checking its size (for in-process
+    callers such as the viewer; the API's uploads are decoded in the fit workers).
+
+    Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped.
+    """
+    check_upload_size(len(data), max_upload_bytes, f"the upload has {len(data)} bytes")
+    return decode_upload(data, safe_upload_name(filename, fmt), fmt)
 
 
 class Completion:
@@ -67,30 +85,57 @@ class Completion:
         queue_timeout_s: float,
     ) -> dict[str, Any]:
         """Fit model ``name`` to an observed cloud ``(N, 3)``; see ``Service.complete``."""
-        from shapespace.core.grasps import grasps_to_json, warp_poses
-
-        e = self._registry.entry(name)
+        self._registry.entry(name)
         opts = complete_options(options)
         observed = validate_points(points)
+        return self._fit(name, ("points", observed), opts, fit_timeout_s, queue_timeout_s)
+
+    def complete_file(
+        self,
+        name: str,
+        path: Path,
+        filename: str | None,
+        fmt: str | None,
+        options: CompleteOptions | Mapping[str, Any] | None,
+        *,
+        max_upload_bytes: int,
+        fit_timeout_s: float,
+        queue_timeout_s: float,
+    ) -> dict[str, Any]:
+        """Fit model ``name`` to the cloud in the file ``path`` (an upload streamed to disk),
+        decoded in the worker."""
+        self._registry.entry(name)
+        opts = complete_options(options)
+        size = Path(path).stat().st_size
+        check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
+        if size == 0:
+            raise InvalidInputError("the uploaded file is empty")
+        source = ("file", str(path), safe_upload_name(filename, fmt), fmt)
+        return self._fit(name, source, opts, fit_timeout_s, queue_timeout_s)
+
+    def _fit(
+        self,
+        name: str,
+        source: tuple,
+        opts: CompleteOptions,
+        fit_timeout_s: float,
+        queue_timeout_s: float,
+    ) -> dict[str, Any]:
+        e = self._registry.entry(name)
+        with e.lock:
+            grasps = e.grasps
+        request = {
+            "folder": str(e.folder),
+            "stamp": e.stamp(),
+            "source": source,
+            "overrides": opts.as_params(),
+            "grasps": grasps,
+            "rescale": bool(opts.rescale),
+        }
         reply, waited = self._pool.run(
-            (str(e.folder), e.stamp(), observed, opts.as_params()),
-            fit_timeout_s=fit_timeout_s,
-            queue_timeout_s=queue_timeout_s,
+            request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
         )
         r = fit_result(reply, name)
-        with np.errstate(all="ignore"):
-            grasps = (
-                warp_poses(
-                    e.model,
-                    r["latent"],
-                    e.grasps,
-                    rotation=r["rotation"],
-                    translation=r["translation"],
-                    scale=r["scale"],
-                )
-                if e.grasps
-                else ()
-            )
         out = {
             "model": name,
             "latent": [float(v) for v in r["latent"]],
@@ -106,9 +151,9 @@ class Completion:
             "notes": r["notes"],
             "ambiguous": r["ambiguous"],
             "energy_gap": r["energy_gap"],
-            "grasps": grasps_to_json(grasps),
+            "grasps": r["grasps"],
             "points": rows(r["completed"]),
-            "observed_points": int(len(observed)),
+            "observed_points": r["observed_points"],
             "wait_seconds": float(waited),
         }
         finite_or_raise(

@@ -11,7 +11,14 @@ from shapespace.core.errors import ConflictError, InvalidInputError
 from .events import Listeners
 from .models import GRASPS_FILE, ModelRegistry
 from .output import finite_or_raise, flatten_grasps
-from .validation import check_pose_bounds, validate_latent, validate_pose_list, validate_rigid
+from .validation import (
+    MAX_GRASP_POSES,
+    MAX_GRASPS,
+    check_pose_bounds,
+    validate_latent,
+    validate_pose_list,
+    validate_rigid,
+)
 
 
 class Grasps:
@@ -38,8 +45,15 @@ class Grasps:
         e = self._registry.entry(name)
         if isinstance(expected_version, bool) or not isinstance(expected_version, int):
             raise InvalidInputError("version must be an integer")
+        # bounded to what a gripper needs: every fit warps all of a model's grasps
+        if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
+            raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
         grasps = grasps_from_json(grasps_json)
         for i, g in enumerate(grasps):
+            if len(g.poses) > MAX_GRASP_POSES:
+                raise InvalidInputError(
+                    f"grasps[{i}].poses: at most {MAX_GRASP_POSES} poses per grasp"
+                )
             check_pose_bounds(g.poses, f"grasps[{i}].poses")
         with e.lock:
             if expected_version != e.grasps_version:

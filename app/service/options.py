@@ -25,7 +25,9 @@ class CompleteOptions:
     known to stand upright); ``occlusion``: on a partial view, leave the shape's points hidden
     behind the observed surface out of the refinement (default true); ``viewpoint``: the
     sensor's position in the cloud's frame, metres (``[0, 0, 0]`` for camera coordinates;
-    default: estimated from the fit).
+    default: estimated from the fit); ``rescale``: a cloud whose size cannot be the
+    category's in metres (e.g. millimetres) is scaled by the power of ten that fits, instead
+    of refused with 422 (default false; the results stay in the cloud's units).
     """
 
     estimate_scale: bool | None = None
@@ -36,6 +38,7 @@ class CompleteOptions:
     retry: bool | None = None
     occlusion: bool | None = None
     viewpoint: tuple[float, float, float] | None = None
+    rescale: bool | None = None
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
@@ -46,7 +49,7 @@ class CompleteOptions:
                 raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
             if vp != self.viewpoint:
                 return replace(self, viewpoint=vp).validated()
-        for key in ("estimate_scale", "retry", "occlusion"):
+        for key in ("estimate_scale", "retry", "occlusion", "rescale"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):
                 raise InvalidInputError(f"{key} must be true or false")
@@ -66,7 +69,7 @@ class CompleteOptions:
         """The ``InferenceParams`` overrides (only the options that were set)."""
         out = {
             f.name: getattr(self, f.name) for f in fields(self)
-            if getattr(self, f.name) is not None and f.name != "retry"
+            if getattr(self, f.name) is not None and f.name not in ("retry", "rescale")
         }
         if self.retry is False:
             out["retry_quality"] = None

@@ -1,26 +1,31 @@
-"""Training jobs: mesh uploads staged under generated names, trained in a background thread
-(at most ``max_training_jobs`` at once), saved atomically into the models folder and added to
-the registry; a job record reports progress."""
+"""Training jobs: mesh uploads staged under generated names, trained in a child *process*
+(``training_worker``: at most ``max_training_jobs`` at once, each under a time limit and an
+address-space bound, cancellable), saved atomically into the models folder and added to the
+registry. A job record reports progress; records are JSON files in the jobs folder (atomic
+writes), so a restarted service on the same folder still answers for earlier jobs (those cut
+off by the restart read as failed)."""
 
 from __future__ import annotations
 
+import json
 import logging
 import re
+import select
 import shutil
+import subprocess
+import sys
 import threading
 import time
 import uuid
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from shapespace.core.errors import (
     ConflictError,
     InvalidInputError,
     NotFoundError,
-    ShapespaceError,
     UnsupportedFormatError,
 )
 
@@ -40,6 +45,10 @@ from .validation import (
 
 log = logging.getLogger("shapespace.service")
 
+ACTIVE = ("queued", "running")
+DEFAULT_TRAIN_TIMEOUT_S = 1800.0
+DEFAULT_TRAIN_MEMORY_MB = 4096
+
 
 @dataclass
 class Job:
@@ -48,7 +57,7 @@ class Job:
     id: str
     name: str
     category: str
-    state: str = "queued"  # queued | running | done | failed
+    state: str = "queued"  # queued | running | done | failed | cancelled
     progress: float = 0.0
     stage: str = "queued"
     result: dict[str, Any] | None = None
@@ -79,14 +88,60 @@ class TrainingJobs:
         events: Listeners,
         jobs_dir: Path,
         max_training_jobs: int = 1,
+        *,
+        timeout_s: float = DEFAULT_TRAIN_TIMEOUT_S,
+        memory_mb: int = DEFAULT_TRAIN_MEMORY_MB,
     ) -> None:
         self._registry = registry
         self._events = events
         self.jobs_dir = jobs_dir
+        self.timeout_s = float(timeout_s)
+        self.memory_mb = int(memory_mb)
         self._lock = threading.Lock()
         self._jobs: dict[str, Job] = {}
         self._reserved: set[str] = set()  # names of models being trained
+        self._cancel: dict[str, threading.Event] = {}
         self._slots = threading.BoundedSemaphore(max(1, int(max_training_jobs)))
+        self._load_records()
+
+    # ------------------------------------------------------------------ records
+
+    def _record_path(self, job_id: str) -> Path:
+        return self.jobs_dir / f"{job_id}.json"
+
+    def _save(self, job: Job) -> None:
+        """Write the job's record atomically (caller holds the lock)."""
+        from shapespace.core.io import atomic_write_text
+
+        try:
+            atomic_write_text(self._record_path(job.id), json.dumps(asdict(job)))
+        except OSError as exc:  # a full disk must not fail the job itself
+            log.warning("could not write the record of job %s: %s", job.id, exc)
+
+    def _load_records(self) -> None:
+        """Jobs of an earlier run on this folder; those it left unfinished become failed."""
+        if not self.jobs_dir.is_dir():
+            return
+        for path in sorted(self.jobs_dir.glob("*.json")):
+            job_id = path.stem
+            if not is_job_id(job_id):
+                continue
+            try:
+                raw = json.loads(path.read_text())
+                job = Job(**{k: raw[k] for k in raw if k in Job.__dataclass_fields__})
+            except (OSError, ValueError, TypeError) as exc:
+                log.warning("skipping job record %s: %s", path, exc)
+                continue
+            if job.id != job_id:
+                continue
+            if job.state in ACTIVE:
+                job.state, job.stage = "failed", "failed"
+                job.error = "the server stopped before the job finished; start it again"
+                job.finished = time.time()
+                self._save(job)
+            shutil.rmtree(self.jobs_dir / job_id, ignore_errors=True)  # its staged uploads
+            self._jobs[job.id] = job
+        self._prune()
 
     def start(
         self,
@@ -107,9 +162,9 @@ class TrainingJobs:
             raise InvalidInputError("training needs at least 2 mesh files")
         if len(items) > MAX_TRAINING_FILES:
             raise InvalidInputError(f"at most {MAX_TRAINING_FILES} mesh files")
-        total = sum(len(b) for _, b in items)
+        total = sum(_size(b) for _, b in items)
         check_upload_size(total, max_upload_bytes, f"the meshes have {total} bytes in all")
-        staged: list[tuple[str, str, bytes]] = []  # (instance name, extension, data)
+        staged: list[tuple[str, str, bytes | Path]] = []  # (instance name, extension, data)
         used: set[str] = set()
         for i, (client_name, data) in enumerate(items):
             ext = Path(str(client_name)).suffix.lower().lstrip(".")
@@ -118,9 +173,13 @@ class TrainingJobs:
                     f"file {i}: unsupported mesh format {ext or '(none)'!r}; use one of "
                     f"{', '.join(MESH_EXTENSIONS)}"
                 )
-            if not data:
+            if not _size(data):
                 raise InvalidInputError(f"file {i}: empty")
-            staged.append((_instance_name(client_name, i, used), ext, bytes(data)))
+            staged.append((
+                _instance_name(client_name, i, used),
+                ext,
+                Path(data) if isinstance(data, Path) else bytes(data),
+            ))
         if opts.canonical != "auto" and opts.canonical not in used:
             raise InvalidInputError(f"canonical: no uploaded instance named {opts.canonical!r}")
 
@@ -133,19 +192,26 @@ class TrainingJobs:
             self._reserved.add(name)
             job = Job(uuid.uuid4().hex, name, category, created=time.time())
             self._jobs[job.id] = job
+            self._cancel[job.id] = threading.Event()
             self._prune()
+            self._save(job)
         folder = self.jobs_dir / job.id
         try:
             folder.mkdir(parents=True)  # parents: the jobs folder may have been cleaned up
             paths = []
             for i, (inst, ext, data) in enumerate(staged):
                 p = folder / f"mesh_{i:03d}.{ext}"
-                p.write_bytes(data)
+                if isinstance(data, Path):
+                    shutil.copyfile(data, p)  # an upload streamed to disk: copied in chunks
+                else:
+                    p.write_bytes(data)
                 paths.append((inst, p))
         except OSError as exc:
             with self._lock:
                 self._reserved.discard(name)
                 self._jobs.pop(job.id, None)
+                self._cancel.pop(job.id, None)
+            self._record_path(job.id).unlink(missing_ok=True)
             shutil.rmtree(folder, ignore_errors=True)
             raise InvalidInputError(f"could not stage the uploads: {exc}") from exc
         threading.Thread(
@@ -171,94 +237,161 @@ class TrainingJobs:
         with self._lock:
             return [j.as_json() for j in self._jobs.values()]
 
+    def cancel(self, job_id: str) -> dict[str, Any]:
+        """Cancel a queued or running job (its process is killed, nothing is saved; the record
+        stays, state ``cancelled``); a finished job's record is removed. Returns the record."""
+        if not is_job_id(job_id):
+            raise NotFoundError(f"unknown job {job_id!r}")
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None:
+                raise NotFoundError(f"unknown job {job_id!r}")
+            if job.state not in ACTIVE:
+                self._jobs.pop(job_id, None)
+                self._record_path(job_id).unlink(missing_ok=True)
+                return job.as_json()
+            event = self._cancel.get(job_id)
+            job.state, job.stage = "cancelled", "cancelled"
+            job.finished = time.time()
+            self._save(job)
+            out = job.as_json()
+        if event is not None:
+            event.set()
+        self._events.notify("job", job_id)
+        return out
+
     # ------------------------------------------------------------------ the job thread
 
     def _set(self, job: Job, **changes: Any) -> None:
         with self._lock:
+            if job.state == "cancelled":  # cancellation is final
+                return
             for k, v in changes.items():
                 setattr(job, k, v)
+            self._save(job)
         self._events.notify("job", job.id)
 
     def _run(
         self, job: Job, paths: list[tuple[str, Path]], opts: TrainingOptions, folder: Path
     ) -> None:
-        from shapespace.core.io import load_mesh
-        from shapespace.core.sampling import full_view
-        from shapespace.core.shape_space import TrainParams, save_model, train
-
+        cancel = self._cancel.get(job.id) or threading.Event()
+        models_dir = self._registry.models_dir
+        target = models_dir / job.name
+        final: dict[str, Any] | None = None
         try:
-            with self._slots:
-                self._set(job, state="running", stage="sampling meshes", progress=0.01)
-                clouds: dict[str, np.ndarray] = {}
-                for i, (inst, path) in enumerate(paths):
-                    try:
-                        mesh = load_mesh(path)
-                    except ShapespaceError as exc:
-                        raise InvalidInputError(f"mesh {inst!r}: {exc}") from exc
-                    # about twice M: train() reduces instance clouds to ~1.5 M points
-                    clouds[inst] = np.asarray(
-                        full_view(mesh, n_points=2 * opts.points), dtype=float
-                    )
-                    self._set(job, progress=0.3 * (i + 1) / len(paths))
-                self._set(job, stage="registering and PCA", progress=0.3)
-                known = {f.name for f in fields(TrainParams)}
-                tp = replace(
-                    TrainParams(),
-                    **{
-                        k: getattr(opts, k)
-                        for k in (
-                            "points",
-                            "canonical",
-                            "variance",
-                            "components",
-                            "beta",
-                            "lam",
-                            "max_iterations",
-                        )
-                        if k in known
-                    },
-                )
-                if "workers" in known:  # no process pool forked from a threaded server
-                    tp = replace(tp, workers=1)
-                model = train(
-                    clouds,
-                    tp,
-                    name=job.name,
-                    category=job.category,
-                    progress=False,
-                    log=lambda msg: self._set(job, stage=str(msg)[:200]),
-                )
-                self._set(job, stage="saving", progress=0.95)
-                models_dir = self._registry.models_dir
-                target = models_dir / job.name
-                # the name was validated by MODEL_NAME; make sure it cannot leave models_dir
-                if target.resolve().parent != models_dir:
-                    raise InvalidInputError("invalid model name")
-                save_model(model, target)  # atomic: the model appears whole or not at all
-                self._registry.add_folder(target)
-                final: dict[str, Any] = {
-                    "state": "done",
-                    "stage": "done",
-                    "progress": 1.0,
-                    "result": {
-                        "model": job.name,
-                        "category": job.category,
-                        "instances": len(model.instances),
-                        "q": int(model.q),
-                        "points": int(model.points),
-                    },
-                }
-        except ShapespaceError as exc:
+            # the name was validated by MODEL_NAME; make sure it cannot leave models_dir
+            if target.resolve().parent != models_dir.resolve():
+                raise InvalidInputError("invalid model name")
+            while not self._slots.acquire(timeout=0.2):
+                if cancel.is_set():
+                    return
+            try:
+                if cancel.is_set():
+                    return
+                self._set(job, state="running", stage="starting", progress=0.01)
+                final = self._supervise(job, paths, opts, folder, target, cancel)
+            finally:
+                self._slots.release()
+        except InvalidInputError as exc:
             final = {"state": "failed", "stage": "failed", "error": str(exc)}
         except Exception as exc:  # report, never kill the server
             log.exception("training job %s failed", job.id)
             final = {"state": "failed", "stage": "failed", "error": f"internal error: {exc}"}
         finally:
+            if cancel.is_set() or (final or {}).get("state") != "done":
+                # nothing of a stopped job stays: a model saved in its last instant, or the
+                # temporary sibling folder of an interrupted save
+                if final is None or final.get("state") != "done":
+                    if target.exists() and not self._registry.has(job.name):
+                        shutil.rmtree(target, ignore_errors=True)
+                for tmp in models_dir.glob(f".{job.name}.*.tmp"):
+                    shutil.rmtree(tmp, ignore_errors=True)
             # clean up first: a job that reads as finished has left nothing behind
             shutil.rmtree(folder, ignore_errors=True)
             with self._lock:
                 self._reserved.discard(job.name)
-        self._set(job, finished=time.time(), **final)
+                self._cancel.pop(job.id, None)
+        if final is not None:
+            self._set(job, finished=time.time(), **final)
+
+    def _supervise(
+        self,
+        job: Job,
+        paths: list[tuple[str, Path]],
+        opts: TrainingOptions,
+        folder: Path,
+        target: Path,
+        cancel: threading.Event,
+    ) -> dict[str, Any] | None:
+        """Run the child process for ``job``; the final record changes (``None``: cancelled)."""
+        from shapespace.core.io import atomic_write_text
+
+        from .training_worker import ENTRY_CODE
+
+        spec = {
+            "meshes": [(inst, str(p)) for inst, p in paths],
+            "options": asdict(opts),
+            "name": job.name,
+            "category": job.category,
+            "target": str(target),
+        }
+        spec_path = atomic_write_text(folder / "spec.json", json.dumps(spec))
+        proc = subprocess.Popen(
+            [sys.executable, "-c", ENTRY_CODE, str(spec_path), str(self.memory_mb)],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            close_fds=True,
+            env=_child_env(),
+        )
+        deadline = time.monotonic() + self.timeout_s
+        result: dict[str, Any] | None = None
+        error: str | None = None
+        try:
+            assert proc.stdout is not None
+            while True:
+                if cancel.is_set():
+                    return None
+                if time.monotonic() > deadline:
+                    return {
+                        "state": "failed",
+                        "stage": "failed",
+                        "error": f"training took longer than {self.timeout_s:g} s and was "
+                        "stopped",
+                    }
+                ready, _, _ = select.select([proc.stdout], [], [], 0.2)
+                if not ready:
+                    continue
+                line = proc.stdout.readline()
+                if not line:
+                    break  # the child exited
+                try:
+                    msg = json.loads(line)
+                except ValueError:
+                    continue
+                if "result" in msg:
+                    result = msg["result"]
+                elif "error" in msg:
+                    error = str(msg["error"])[:500]
+                else:
+                    changes = {}
+                    if "progress" in msg:
+                        changes["progress"] = float(msg["progress"])
+                    if "stage" in msg:
+                        changes["stage"] = str(msg["stage"])[:200]
+                    self._set(job, **changes)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            if proc.stdout is not None:
+                proc.stdout.close()
+        if result is not None and target.is_dir():
+            self._set(job, stage="loading", progress=0.98)
+            self._registry.add_folder(target)
+            return {"state": "done", "stage": "done", "progress": 1.0, "result": result}
+        if error is None:
+            error = f"the training process exited unexpectedly (status {proc.returncode})"
+        return {"state": "failed", "stage": "failed", "error": error}
 
     def _prune(self) -> None:
         """Drop the oldest finished jobs beyond ``MAX_JOBS_KEPT`` (caller holds the lock)."""
@@ -266,7 +399,9 @@ class TrainingJobs:
             (j for j in self._jobs.values() if j.finished is not None), key=lambda j: j.finished
         )
         while len(self._jobs) > MAX_JOBS_KEPT and finished:
-            self._jobs.pop(finished.pop(0).id, None)
+            old = finished.pop(0).id
+            self._jobs.pop(old, None)
+            self._record_path(old).unlink(missing_ok=True)
 
 
 def _instance_name(client_name: Any, index: int, used: set[str]) -> str:
@@ -279,3 +414,17 @@ def _instance_name(client_name: Any, index: int, used: set[str]) -> str:
         name, k = f"{base}_{k}", k + 1
     used.add(name)
     return name
+
+
+def _size(data: Any) -> int:
+    """Bytes of an upload given as bytes or as the path of a file."""
+    return Path(data).stat().st_size if isinstance(data, Path) else len(data)
+
+
+def _child_env() -> dict[str, str]:
+    import os
+
+    env = dict(os.environ)
+    for key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(key, "1")  # one core per job
+    return env

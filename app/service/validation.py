@@ -17,13 +17,21 @@ from shapespace.core.errors import InvalidInputError
 
 from .errors import PayloadTooLargeError
 
-MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
-JOB_ID = re.compile(r"^[0-9a-f]{32}$")
+# used with fullmatch only: "$" of re.match also matches before a final newline ("evil\n")
+MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
+JOB_ID = re.compile(r"[0-9a-f]{32}")
 MESH_EXTENSIONS = ("obj", "ply", "stl", "off", "glb")
 MAX_LATENT_ABS = 1e4  # far beyond any sensible latent; keeps deformations finite
 MAX_ALPHA_ABS = 100.0
 MAX_COORD_ABS = 1e6  # metres; rejects absurd inputs before they overflow
-MAX_POSES = 4096
+MAX_POSES = 256  # poses of one warp request
+MAX_GRASPS = 64  # grasps of one model: far more than a gripper needs, bounded so warps stay cheap
+MAX_GRASP_POSES = 16  # poses of one grasp (approach, pre-grasp, grasp, lift, ...)
+# a cloud whose RMS radius is outside [SCALE_RATIO_MIN, SCALE_RATIO_MAX] x the model's cannot
+# be of the category in metres (a partial view of the shape is typically 0.5-1x; a cloud in
+# millimetres is 1000x): generous bounds, so that only a wrong unit is refused
+SCALE_RATIO_MIN = 0.2
+SCALE_RATIO_MAX = 5.0
 MAX_JOBS_KEPT = 64
 MAX_TRAINING_FILES = 256
 
@@ -33,12 +41,12 @@ MAX_TRAINING_FILES = 256
 
 def is_name(value: Any) -> bool:
     """Whether ``value`` is a string of the model/instance/category name form."""
-    return isinstance(value, str) and MODEL_NAME.match(value) is not None
+    return isinstance(value, str) and MODEL_NAME.fullmatch(value) is not None
 
 
 def is_job_id(value: Any) -> bool:
     """Whether ``value`` has the form of a job id (32 lowercase hex digits)."""
-    return isinstance(value, str) and JOB_ID.match(value) is not None
+    return isinstance(value, str) and JOB_ID.fullmatch(value) is not None
 
 
 def validate_model_name(name: Any) -> str:
@@ -179,3 +187,35 @@ def validate_rigid(
     if not 1e-6 < s < 1e6:
         raise InvalidInputError("scale: expected a positive number in (1e-6, 1e6)")
     return q, t, s
+
+
+# ----------------------------------------------------------------------------- scale
+
+
+def rms_radius(points: np.ndarray) -> float:
+    """RMS distance of ``points (N, 3)`` from their centroid (metres if they are)."""
+    p = np.asarray(points, dtype=float)
+    return float(np.sqrt(((p - p.mean(axis=0)) ** 2).sum(axis=1).mean()))
+
+
+def scale_factor(points: np.ndarray, model_radius: float, *, rescale: bool = False) -> float:
+    """``1.0`` when the cloud ``(N, 3)`` can be of the model's size in metres; otherwise
+    ``InvalidInputError`` with the reason, or with ``rescale`` the power of ten (1e-3 for
+    millimetres, 1e-2 for centimetres, ...) that brings its RMS radius nearest the model's
+    ``model_radius`` (metres)."""
+    r = rms_radius(points)
+    if not model_radius > 0 or not r > 0:
+        return 1.0
+    ratio = r / model_radius
+    if SCALE_RATIO_MIN <= ratio <= SCALE_RATIO_MAX:
+        return 1.0
+    if rescale:
+        k = 10.0 ** -round(math.log10(ratio))
+        if SCALE_RATIO_MIN <= ratio * k <= SCALE_RATIO_MAX:
+            return k
+    hint = " (millimetres? send metres, or set rescale=true)" if ratio > 100 else ""
+    raise InvalidInputError(
+        f"points: the cloud's RMS radius is {r:.4g}, {ratio:.3g} times the model's "
+        f"{model_radius:.4g} m; a cloud of this category in metres is within "
+        f"[{SCALE_RATIO_MIN:g}, {SCALE_RATIO_MAX:g}] times{hint}"
+    )

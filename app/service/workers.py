@@ -33,24 +33,32 @@ from shapespace.core.errors import (
     UnsupportedFormatError,
 )
 
-from .errors import FitFailedError, FitTimeoutError, ServiceBusyError
+from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
 
 log = logging.getLogger("shapespace.service")
 
 # the module a worker process imports: keep in step with this file's place in the package
 _ENTRY_CODE = (
     "import sys; from shapespace.app.service.workers import _fit_worker_entry; "
-    "_fit_worker_entry(int(sys.argv[1]))"
+    "_fit_worker_entry(int(sys.argv[1]), int(sys.argv[2]))"
 )
+DEFAULT_FIT_MEMORY_MB = 2048  # address space of one fit worker (imports take ~0.45 GiB)
+
+
+class WorkerLostError(FitFailedError):
+    """The worker process died during a request (killed, out of memory): retryable."""
 
 
 def _fit_worker_main(conn: Any) -> None:
-    """Worker process loop: ``(folder, stamp, points, overrides)`` in, result or error out.
+    """Worker process loop: a request dict in, result or error out.
 
+    A request is ``{folder, stamp, source, overrides, grasps, rescale}``: ``source`` is
+    ``("points", (N, 3))`` or ``("file", path, safe name, format)`` (an upload streamed to a
+    temporary file: decoded here, under this process's time and memory limits, never in the
+    server); ``grasps`` (the model's, ``core.grasps.Grasp`` tuple) are warped here too.
     Loaded models are cached by folder and file stamp, so a worker loads each model once.
     """
-    from shapespace.core.inference import InferenceParams, infer
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.inference import InferenceParams
 
     cache: dict[str, tuple[float, Any]] = {}
     known = {f.name for f in fields(InferenceParams)}
@@ -61,34 +69,13 @@ def _fit_worker_main(conn: Any) -> None:
             return
         if request is None:
             return
-        folder, stamp, points, overrides = request
         try:
-            hit = cache.get(folder)
-            if hit is None or hit[0] != stamp:
-                cache[folder] = (stamp, load_model(Path(folder)))
-            model = cache[folder][1]
-            params = replace(
-                InferenceParams(), **{k: v for k, v in overrides.items() if k in known}
-            )
-            r = infer(model, points, params)
-            reply: tuple = (
-                "ok",
-                {
-                    "latent": np.asarray(r.latent, dtype=float),
-                    "rotation": np.asarray(r.rotation, dtype=float),
-                    "translation": np.asarray(r.translation, dtype=float),
-                    "scale": float(r.scale),
-                    "energy": float(r.energy),
-                    "sigma2": float(r.sigma2),
-                    "fit_quality": float(r.fit_quality),
-                    "iterations": int(r.iterations),
-                    "seconds": float(r.seconds),
-                    "start": str(r.start),
-                    "notes": [str(n) for n in r.notes],
-                    "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
-                    "ambiguous": bool(r.ambiguous),
-                    "completed": np.asarray(r.completed, dtype=float),
-                },
+            reply: tuple = ("ok", _fit_one(request, cache, known))
+        except MemoryError:
+            reply = (
+                "error",
+                "PayloadTooLargeError",
+                "the cloud needs more memory than a fit may use; send fewer points",
             )
         except ShapespaceError as exc:
             reply = ("error", type(exc).__name__, str(exc))
@@ -100,19 +87,101 @@ def _fit_worker_main(conn: Any) -> None:
             return
 
 
+def _fit_one(request: dict[str, Any], cache: dict[str, tuple[float, Any]], known: set[str]):
+    """One fit in the worker: decode, check, fit, warp the grasps; the reply's result dict."""
+    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.inference import InferenceParams, infer
+    from shapespace.core.shape_space import canonical_shape, load_model
+
+    from .completion import decode_upload
+    from .validation import rms_radius, scale_factor, validate_points
+
+    folder, stamp = request["folder"], request["stamp"]
+    hit = cache.get(folder)
+    if hit is None or hit[0] != stamp:
+        m = load_model(Path(folder))
+        cache[folder] = (stamp, (m, rms_radius(canonical_shape(m))))
+    model, model_radius = cache[folder][1]
+    source = request["source"]
+    notes: list[str] = []
+    if source[0] == "file":
+        _, path, safe_name, fmt = source
+        points, parse_notes = decode_upload(Path(path).read_bytes(), safe_name, fmt)
+        notes.extend(parse_notes)
+        points = validate_points(points)
+    else:
+        points = source[1]
+    k = scale_factor(points, model_radius, rescale=bool(request.get("rescale")))
+    if k != 1.0:
+        notes.append(f"the cloud was rescaled by {k:g} to metres (rescale=true); the results "
+                     "are in the cloud's own units")
+    overrides = request["overrides"]
+    params = replace(InferenceParams(), **{k_: v for k_, v in overrides.items() if k_ in known})
+    if k != 1.0 and params.viewpoint is not None:
+        params = replace(params, viewpoint=tuple(float(v) * k for v in params.viewpoint))
+    r = infer(model, points * k if k != 1.0 else points, params)
+    scale = float(r.scale) / k
+    translation = np.asarray(r.translation, dtype=float) / k
+    rotation = np.asarray(r.rotation, dtype=float)
+    latent = np.asarray(r.latent, dtype=float)
+    grasps = request.get("grasps") or ()
+    with np.errstate(all="ignore"):
+        warped = (
+            warp_poses(
+                model, latent, grasps, rotation=rotation, translation=translation, scale=scale
+            )
+            if grasps
+            else ()
+        )
+    return {
+        "latent": latent,
+        "rotation": rotation,
+        "translation": translation,
+        "scale": scale,
+        "energy": float(r.energy),
+        "sigma2": float(r.sigma2) / (k * k),
+        "fit_quality": float(r.fit_quality),
+        "iterations": int(r.iterations),
+        "seconds": float(r.seconds),
+        "start": str(r.start),
+        "notes": [*notes, *(str(n) for n in r.notes)],
+        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
+        "ambiguous": bool(r.ambiguous),
+        "completed": np.asarray(r.completed, dtype=float) / k,
+        "grasps": grasps_to_json(warped),
+        "observed_points": int(len(points)),
+    }
+
+
 _ERROR_TYPES: dict[str, type[ShapespaceError]] = {
     "InvalidInputError": InvalidInputError,
     "UnsupportedFormatError": UnsupportedFormatError,
     "NotFoundError": NotFoundError,
     "ModelFormatError": ModelFormatError,
     "ConflictError": ConflictError,
+    "PayloadTooLargeError": PayloadTooLargeError,
 }
 
 
-def _fit_worker_entry(fd: int) -> None:
-    """Entry point of a worker process started by :class:`FitWorker` (``fd``: its socket)."""
+def limit_memory(megabytes: int) -> None:
+    """Bound this process's address space (``RLIMIT_AS``) to ``megabytes`` MiB (0: none), so
+    that a request needing more raises ``MemoryError`` instead of swapping the machine."""
+    import resource
+
+    if megabytes > 0:
+        limit = int(megabytes) * 1024 * 1024
+        _, hard = resource.getrlimit(resource.RLIMIT_AS)
+        if hard != resource.RLIM_INFINITY:
+            limit = min(limit, hard)
+        resource.setrlimit(resource.RLIMIT_AS, (limit, hard))
+
+
+def _fit_worker_entry(fd: int, memory_mb: int = 0) -> None:
+    """Entry point of a worker process started by :class:`FitWorker` (``fd``: its socket,
+    ``memory_mb``: its address-space bound)."""
     from multiprocessing.connection import Connection
 
+    limit_memory(memory_mb)
     os.dup2(2, 1)  # stray prints go to stderr, never into the protocol
     _fit_worker_main(Connection(fd))
 
@@ -137,9 +206,10 @@ class FitWorker:
     Not thread-safe on its own: the pool hands each worker to one caller at a time.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, memory_mb: int = DEFAULT_FIT_MEMORY_MB) -> None:
         self._proc: subprocess.Popen | None = None
         self._conn: Any = None
+        self.memory_mb = int(memory_mb)
 
     def ensure(self) -> None:
         """Start the process unless it is running."""
@@ -155,7 +225,7 @@ class FitWorker:
         env.setdefault("MKL_NUM_THREADS", "1")
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-c", _ENTRY_CODE, str(theirs.fileno())],
+                [sys.executable, "-c", _ENTRY_CODE, str(theirs.fileno()), str(self.memory_mb)],
                 pass_fds=(theirs.fileno(),),
                 stdin=subprocess.DEVNULL,
                 env=env,
@@ -176,7 +246,7 @@ class FitWorker:
             return self._conn.recv()
         except (EOFError, OSError) as exc:
             self.kill()
-            raise FitFailedError("the fit worker exited unexpectedly") from exc
+            raise WorkerLostError("the fit worker exited unexpectedly") from exc
 
     def kill(self) -> None:
         """Kill the process now (it restarts on the next request)."""
@@ -212,11 +282,11 @@ class FitWorker:
 class FitPool:
     """``size`` fit workers; a caller takes an idle one or waits for one. Thread-safe."""
 
-    def __init__(self, size: int) -> None:
+    def __init__(self, size: int, memory_mb: int = DEFAULT_FIT_MEMORY_MB) -> None:
         if size < 1:
             raise ValueError("max_concurrent_fits must be >= 1")
         self.size = int(size)
-        self.workers = tuple(FitWorker() for _ in range(self.size))
+        self.workers = tuple(FitWorker(memory_mb) for _ in range(self.size))
         self._idle: queue.Queue[FitWorker] = queue.Queue()
         for w in self.workers:
             self._idle.put(w)
@@ -227,7 +297,12 @@ class FitPool:
         self, request: tuple, *, fit_timeout_s: float, queue_timeout_s: float
     ) -> tuple[tuple, float]:
         """``(reply, seconds waited for a worker)``; ``ServiceBusyError`` when no worker came
-        free within ``queue_timeout_s``, ``FitTimeoutError`` past ``fit_timeout_s``."""
+        free within ``queue_timeout_s``, ``FitTimeoutError`` past ``fit_timeout_s``.
+
+        A worker that dies during the request (killed, out of memory) is replaced and the
+        request retried once on the fresh one; a second death answers ``ServiceBusyError``
+        (503 with ``Retry-After``: the failure is the server's, the request may succeed later).
+        """
         t0 = time.perf_counter()
         try:
             worker = self._idle.get(timeout=queue_timeout_s)
@@ -239,7 +314,16 @@ class FitPool:
         with self._lock:
             self._running += 1
         try:
-            reply = worker.run(request, fit_timeout_s)
+            try:
+                reply = worker.run(request, fit_timeout_s)
+            except WorkerLostError:
+                log.warning("a fit worker died during a request; retrying on a fresh worker")
+                try:
+                    reply = worker.run(request, fit_timeout_s)
+                except WorkerLostError:
+                    raise ServiceBusyError(
+                        "the fit worker died twice on this request; try again shortly"
+                    ) from None
         finally:
             with self._lock:
                 self._running -= 1
