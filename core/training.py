@@ -15,6 +15,10 @@ runs PCA (EM algorithm, Roweis 1998) on the weights. Two feature choices
   (points sliding along the surface) that standardisation then weights like signal.
 
 The result is a ``core.space.ShapeModel`` whose card follows ``core.model_store``.
+
+Why this module is long: the registrations, the canonical selection (full and shortlist
+searches) and the PCA-EM share the job format, the normalised frame and the parameters; the
+canonical search is the natural piece to move into a module of its own.
 """
 
 from __future__ import annotations
@@ -22,15 +26,16 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError, NotFoundError
+from shapespace.core.executors import make_executor, run_keyed
 from shapespace.core.model_store import iso_time, make_card
 from shapespace.core.sampling import farthest_point_indices, voxel_downsample
 from shapespace.core.space import ShapeModel, check_points, compute_basis, field_kernel
-from threadpoolctl import threadpool_limits
 
 # --------------------------------------------------------------------------------------------
 # Parameters
@@ -44,7 +49,10 @@ class TrainParams:
     least this fraction of the variance, unless ``components`` fixes q. ``canonical``: an
     instance name, or ``"auto"`` (lowest total reconstruction energy registering it to all
     others; a reduced pass of ``selection_points`` points and ``selection_iterations``
-    iterations). ``workers``: processes for the CPD runs (``None``: ``os.cpu_count()``).
+    iterations; ``selection`` "shortlist" or "full", see :func:`choose_canonical`).
+    ``workers``: local processes for the CPD runs (``None``: ``os.cpu_count()``).
+    ``scheduler``: ``tcp://HOST:PORT`` of a Dask scheduler to run them on instead (``None``:
+    ``$SHAPESPACE_SCHEDULER`` if set, else local; ``""``: local); same results either way.
     """
 
     points: int = 1000
@@ -68,6 +76,10 @@ class TrainParams:
     seed: int = 0  # initial guess of the PCA-EM; the result does not depend on it
     method: str = "auto"  # CPD method ("auto" | "dense" | "fast")
     features: str = "displacement"  # what PCA sees: "displacement" (G W) or "weights" (W)
+    selection: str = "shortlist"  # canonical search: "shortlist" (O(n^1.5) runs) or "full"
+    shortlist_targets: int | None = None  # s of the shortlist search (None: see shortlist_sizes)
+    shortlist_size: int | None = None  # k of the shortlist search
+    scheduler: str | None = None  # where the CPD runs go (not part of the model)
 
 
 
@@ -180,9 +192,18 @@ def reduce_cloud(points: np.ndarray, n_target: int) -> np.ndarray:
     return reduced[np.sort(farthest_point_indices(reduced, n_target, start=start))]
 
 
-def _register(job: tuple) -> tuple[str, np.ndarray, float, int]:
-    """One CPD run (top level so that worker processes can import it)."""
-    name, source, target, beta, lam, w, max_iterations, tolerance, method = job
+def _register(
+    source: np.ndarray,
+    target: np.ndarray,
+    beta: float,
+    lam: float,
+    w: float,
+    max_iterations: int,
+    tolerance: float,
+    method: str,
+) -> tuple[np.ndarray, float, int]:
+    """One CPD run of ``source (M, 3)`` onto ``target (N, 3)``: weights ``(M, 3)``, fit error,
+    iterations (top level so that worker processes can import it)."""
     from shapespace.core.cpd import nonrigid_cpd
 
     res = nonrigid_cpd(
@@ -197,9 +218,7 @@ def _register(job: tuple) -> tuple[str, np.ndarray, float, int]:
         method=method,
     )
     deformed = source + field_kernel(source, source, beta) @ res.weights
-    return name, np.asarray(res.weights, dtype=float), _fit_error(target, deformed), int(
-        res.iterations
-    )
+    return np.asarray(res.weights, dtype=float), _fit_error(target, deformed), int(res.iterations)
 
 
 def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
@@ -210,40 +229,127 @@ def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
     return float(np.mean(d * d))
 
 
-def _single_threaded_blas() -> None:
-    """Limit BLAS to one thread in a worker process.
-
-    With ``workers`` processes each also running multi-threaded BLAS, a 2-core machine
-    oversubscribes and busy-waits (measured: the 10-instance drill trained in 32.9 s with
-    2 workers x 2 BLAS threads, 2.3 s with 2 x 1).
-    """
-    threadpool_limits(limits=1, user_api="blas")
-
-
 def _run_jobs(
-    jobs: Sequence[tuple], workers: int, desc: str, progress: bool
-) -> dict[str, tuple[np.ndarray, float, int]]:
-    """Run CPD jobs in ``workers`` processes; results keyed by job name (order-free)."""
-    from tqdm import tqdm
+    jobs: Mapping[Any, tuple], params: TrainParams, executor: Executor | None, desc: str,
+    progress: bool,
+) -> dict[Any, tuple[np.ndarray, float, int]]:
+    """CPD jobs ``{key: _register args}`` on ``executor`` (or a fresh one for ``params``: the
+    local pool, or the cluster at ``params.scheduler``); results keyed by job (order-free).
 
-    out: dict[str, tuple[np.ndarray, float, int]] = {}
-    bar = tqdm(total=len(jobs), desc=desc, unit="cpd", disable=not progress, leave=False)
-    try:
-        # Always in worker processes, even for one worker: every run then sees the same
-        # single-threaded BLAS, so results do not depend on the worker count (bit for bit).
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+    Always in worker processes, even for one worker: every run then sees the same
+    single-threaded BLAS, so results do not depend on the worker count (bit for bit).
+    """
+    return run_keyed(_register, jobs, executor=executor, scheduler=params.scheduler,
+                     workers=_workers(params), desc=desc, unit="cpd", progress=progress)
 
-        with ProcessPoolExecutor(
-            max_workers=max(1, min(workers, len(jobs))), initializer=_single_threaded_blas
-        ) as pool:
-            futures = [pool.submit(_register, job) for job in jobs]
-            for fut in as_completed(futures):
-                name, weights, err, iterations = fut.result()
-                out[name] = (weights, err, iterations)
-                bar.update()
-    finally:
-        bar.close()
-    return out
+
+@dataclass(frozen=True)
+class CanonicalSelection:
+    """What :func:`choose_canonical` found.
+
+    ``energy``: total reconstruction energy over all the others, for every candidate that got
+    the full search (all of them with ``search="full"``, the shortlist otherwise).
+    ``sample_energy``: mean energy over the target sample, for every candidate (shortlist
+    search only). ``registrations``: reduced CPD runs it took.
+    """
+
+    winner: str
+    energy: Mapping[str, float]
+    search: str  # "full" | "shortlist"
+    sample_energy: Mapping[str, float]
+    targets: tuple[str, ...]
+    shortlist: tuple[str, ...]
+    registrations: int
+
+
+def shortlist_sizes(n: int, params: TrainParams) -> tuple[int, int]:
+    """``(targets s, shortlist k)`` of the shortlist search for ``n`` instances.
+
+    Defaults ``s = max(8, ceil(2 sqrt n))``, ``k = max(3, ceil(sqrt n))`` (each at most what
+    there is): about ``n s + k n`` = O(n^1.5) runs instead of n(n-1).
+    """
+    root = math.sqrt(n)
+    s = params.shortlist_targets or max(8, math.ceil(2 * root))
+    k = params.shortlist_size or max(3, math.ceil(root))
+    return min(s, n - 1), min(k, n)
+
+
+def _selection_clouds(
+    clouds: Mapping[str, np.ndarray], params: TrainParams
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Candidates (``selection_points``) and targets (x ``instance_points``) in one shared
+    frame (mean centroid and mean RMS radius of all instances), so energies compare."""
+    names = sorted(clouds)
+    n_small = min(params.selection_points, params.points)
+    frames = [_rms_frame(clouds[k]) for k in names]
+    center = np.mean([c for c, _ in frames], axis=0)
+    scale = float(np.mean([s for _, s in frames]))
+    small = {k: reduce_cloud((clouds[k] - center) / scale, n_small) for k in names}
+    big = {
+        k: reduce_cloud((clouds[k] - center) / scale, int(params.instance_points * n_small))
+        for k in names
+    }
+    return small, big
+
+
+def choose_canonical(
+    clouds: Mapping[str, np.ndarray],
+    params: TrainParams,
+    *,
+    progress: bool = True,
+    executor: Executor | None = None,
+) -> CanonicalSelection:
+    """The instance with the lowest total reconstruction energy over all the others.
+
+    A reduced pass (``selection_points`` points per candidate, ``selection_iterations`` CPD
+    iterations). Energy of a pair: mean squared distance from the target points to the
+    deformed candidate. ``params.selection``:
+
+    - ``"full"``: all n(n-1) ordered pairs.
+    - ``"shortlist"`` (default): every candidate against a fixed random sample of ``s``
+      targets; the ``k`` lowest mean energies make the shortlist, whose members then get
+      their remaining pairs. The winner is the lowest *total* among the shortlist, computed
+      from exactly the pairs the full search would run, so it is the full search's winner
+      whenever that is shortlisted. Falls back to "full" when that is not more runs.
+    """
+    names = sorted(clouds)
+    n = len(names)
+    small, big = _selection_clouds(clouds, params)
+    s, k = shortlist_sizes(n, params)
+
+    def pairs_job(pairs: list[tuple[str, str]]) -> dict[tuple[str, str], tuple]:
+        return {
+            (a, b): (small[a], big[b], params.beta, params.lam, params.w,
+                     params.selection_iterations, params.tolerance, params.method)
+            for a, b in pairs
+        }
+
+    def energies(pairs: list[tuple[str, str]], desc: str) -> dict[tuple[str, str], float]:
+        res = _run_jobs(pairs_job(pairs), params, executor, desc, progress)
+        return {key: err for key, (_, err, _) in res.items()}
+
+    everything = [(a, b) for a in names for b in names if a != b]
+    # shortlist cost: the sample pairs, then the shortlist's remaining pairs
+    shortlist_cost = n * s + k * (n - 1 - s)
+    if params.selection == "full" or shortlist_cost >= len(everything):
+        err = energies(everything, "canonical selection")
+        total = {a: math.fsum(err[(a, b)] for b in names if b != a) for a in names}
+        winner = min(names, key=lambda c: (total[c], c))
+        return CanonicalSelection(winner, total, "full", {}, tuple(names), tuple(names),
+                                  len(everything))
+    # A fixed seed (not params.seed, which only starts the PCA-EM): the same sample every run.
+    order = np.random.default_rng(0).permutation(n)
+    targets = [names[i] for i in sorted(order[: s + 1])]  # one spare for the self pair
+    sample = {a: [b for b in targets if b != a][:s] for a in names}
+    err = energies([(a, b) for a in names for b in sample[a]], "canonical shortlist")
+    mean = {a: math.fsum(err[(a, b)] for b in sample[a]) / s for a in names}
+    shortlist = sorted(names, key=lambda c: (mean[c], c))[:k]
+    rest = [(a, b) for a in shortlist for b in names if b != a and (a, b) not in err]
+    err.update(energies(rest, f"canonical selection ({k} candidates)"))
+    total = {a: math.fsum(err[(a, b)] for b in names if b != a) for a in shortlist}
+    winner = min(shortlist, key=lambda c: (total[c], c))
+    return CanonicalSelection(winner, total, "shortlist", mean, tuple(targets),
+                              tuple(shortlist), len(err))
 
 
 def select_canonical(
@@ -251,42 +357,12 @@ def select_canonical(
     params: TrainParams,
     *,
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> tuple[str, dict[str, float]]:
-    """The instance with the lowest total reconstruction energy over all the others.
-
-    A reduced pass (``selection_points`` points per candidate, ``selection_iterations`` CPD
-    iterations) on all n(n-1) ordered pairs, in one shared frame (mean centroid and mean RMS
-    radius of all instances) so that energies are comparable. Energy of a pair: mean squared
-    distance from the target points to the deformed candidate. Returns the winner and the
-    total energy of every candidate.
-    """
-    names = sorted(clouds)
-    n_small = min(params.selection_points, params.points)
-    frames = [_rms_frame(clouds[k]) for k in names]
-    center = np.mean([c for c, _ in frames], axis=0)
-    scale = float(np.mean([s for _, s in frames]))
-    small = {
-        k: reduce_cloud((clouds[k] - center) / scale, n_small) for k in names
-    }
-    big = {
-        k: reduce_cloud(
-            (clouds[k] - center) / scale, int(params.instance_points * n_small)
-        )
-        for k in names
-    }
-    jobs = [
-        (f"{a}\0{b}", small[a], big[b], params.beta, params.lam, params.w,
-         params.selection_iterations, params.tolerance, params.method)
-        for a in names
-        for b in names
-        if a != b
-    ]
-    results = _run_jobs(jobs, _workers(params), "canonical selection", progress)
-    energy = dict.fromkeys(names, 0.0)
-    for key, (_, err, _) in results.items():
-        energy[key.split("\0")[0]] += err
-    winner = min(names, key=lambda k: (energy[k], k))
-    return winner, energy
+    """The winner of :func:`choose_canonical` and the total energy of each fully searched
+    candidate (every instance with ``params.selection="full"``)."""
+    sel = choose_canonical(clouds, params, progress=progress, executor=executor)
+    return sel.winner, dict(sel.energy)
 
 
 def _workers(params: TrainParams) -> int:
@@ -304,6 +380,12 @@ def _validate_params(params: TrainParams, n: int) -> None:
         raise InvalidInputError("w: expected a number in [0, 1)")
     if params.features not in ("displacement", "weights"):
         raise InvalidInputError("features: expected 'displacement' or 'weights'")
+    if params.selection not in ("shortlist", "full"):
+        raise InvalidInputError("selection: expected 'shortlist' or 'full'")
+    for key in ("shortlist_targets", "shortlist_size"):
+        v = getattr(params, key)
+        if v is not None and (not isinstance(v, int) or v < 1):
+            raise InvalidInputError(f"{key}: expected a positive integer or None")
     if params.components is None:
         if not 0.0 < params.variance <= 1.0:
             raise InvalidInputError("variance: expected a fraction in (0, 1]")
@@ -311,6 +393,43 @@ def _validate_params(params: TrainParams, n: int) -> None:
         raise InvalidInputError(
             f"components: expected an integer within 1..{n - 1} (instances - 1)"
         )
+
+
+def _selection_card(sel: CanonicalSelection, params: TrainParams) -> dict[str, Any]:
+    """The card's ``canonical_selection`` record of an automatic choice."""
+    ranked = sorted(sel.energy, key=lambda k: (sel.energy[k], k))
+    runner = ranked[1] if len(ranked) > 1 else None
+    margin = sel.energy[runner] - sel.energy[sel.winner] if runner else 0.0
+    out: dict[str, Any] = {
+        "method": "auto",
+        "search": sel.search,
+        "points": min(params.selection_points, params.points),
+        "iterations": params.selection_iterations,
+        "registrations": sel.registrations,
+        "energies": {k: sel.energy[k] for k in ranked},
+        "runner_up": runner,
+        "margin": margin,
+        "relative_margin": margin / sel.energy[runner] if runner and sel.energy[runner] > 0
+        else 0.0,
+    }
+    if sel.search == "shortlist":
+        out["shortlist"] = list(sel.shortlist)
+        out["targets"] = list(sel.targets)
+        out["sample_energies"] = dict(sel.sample_energy)
+    return out
+
+
+def _selection_message(sel: Mapping[str, Any]) -> str:
+    winner = next(iter(sel["energies"]))
+    runner = sel["runner_up"]
+    e = sel["energies"]
+    rival = (f"runner-up {runner} {e[runner]:.4g}, margin {sel['margin']:.3g} = "
+             f"{100 * sel['relative_margin']:.1f}%" if runner else "no runner-up")
+    return (
+        f"canonical: {winner} (total energy {e[winner]:.4g}; {rival}; selection pass at "
+        f"{sel['points']} points, {sel['iterations']} iterations, {sel['search']} search: "
+        f"{sel['registrations']} registrations)"
+    )
 
 
 def train(
@@ -324,6 +443,7 @@ def train(
     card_extra: Mapping[str, Any] | None = None,
     created: float | None = None,
     log: Callable[[str], None] | None = None,
+    executor: Executor | None = None,
 ) -> ShapeModel:
     """Learn a latent shape space from instance clouds ``{name: (N, 3)}`` metres.
 
@@ -331,50 +451,43 @@ def train(
     chosen automatically) is reduced to ``params.points`` points; every instance cloud to
     about ``params.instance_points`` times that. ``created`` (Unix seconds) fixes the card's
     creation time for reproducible builds. ``grasps`` are the canonical grasp annotations.
+    ``executor``: where the CPD runs go (default: one made from ``params.scheduler`` and
+    ``params.workers`` by ``core.executors.make_executor``, shut down at the end).
     """
     if not isinstance(clouds, Mapping) or len(clouds) < 2:
         raise InvalidInputError("training needs at least 2 instances")
     names = sorted(clouds)
     data = {k: check_points(clouds[k], f"instance {k!r}", min_points=10) for k in names}
     _validate_params(params, len(names))
-    say = log or (lambda _msg: None)
-    selection: dict[str, Any] = {"method": "named"}
-    if params.canonical == "auto":
-        winner, energy = select_canonical(data, params, progress=progress)
-        ranked = sorted(names, key=lambda k: (energy[k], k))
-        runner = ranked[1]
-        margin = energy[runner] - energy[winner]
-        selection = {
-            "method": "auto",
-            "points": min(params.selection_points, params.points),
-            "iterations": params.selection_iterations,
-            "energies": {k: energy[k] for k in ranked},
-            "runner_up": runner,
-            "margin": margin,
-            "relative_margin": margin / energy[runner] if energy[runner] > 0 else 0.0,
-        }
-        say(
-            f"canonical: {winner} (total energy {energy[winner]:.4g}; runner-up {runner} "
-            f"{energy[runner]:.4g}, margin {margin:.3g} = "
-            f"{100 * selection['relative_margin']:.1f}%; selection pass at "
-            f"{selection['points']} points, {params.selection_iterations} iterations)"
-        )
-        canonical_name = winner
-    else:
-        if params.canonical not in data:
-            raise NotFoundError(f"canonical instance {params.canonical!r} is not in the set")
+    if params.canonical != "auto" and params.canonical not in data:
+        raise NotFoundError(f"canonical instance {params.canonical!r} is not in the set")
+    own = executor is None
+    if own:  # one pool (or one cluster connection) for the selection and the registrations
+        executor = make_executor(params.scheduler, min(_workers(params), len(names) ** 2))
+    assert executor is not None
+    try:
+        selection: dict[str, Any] = {"method": "named"}
         canonical_name = params.canonical
-
-    center, scale = _rms_frame(data[canonical_name])
-    normalised = {k: (v - center) / scale for k, v in data.items()}
-    canonical = reduce_cloud(normalised[canonical_name], params.points)
-    n_instance = int(round(params.instance_points * canonical.shape[0]))
-    jobs = [
-        (k, canonical, reduce_cloud(normalised[k], n_instance), params.beta, params.lam,
-         params.w, params.max_iterations, params.tolerance, params.method)
-        for k in names
-    ]
-    results = _run_jobs(jobs, _workers(params), f"registering {len(names)} instances", progress)
+        if params.canonical == "auto":
+            sel = choose_canonical(data, params, progress=progress, executor=executor)
+            selection = _selection_card(sel, params)
+            if log is not None:
+                log(_selection_message(selection))
+            canonical_name = sel.winner
+        center, scale = _rms_frame(data[canonical_name])
+        normalised = {k: (v - center) / scale for k, v in data.items()}
+        canonical = reduce_cloud(normalised[canonical_name], params.points)
+        n_instance = int(round(params.instance_points * canonical.shape[0]))
+        jobs = {
+            k: (canonical, reduce_cloud(normalised[k], n_instance), params.beta, params.lam,
+                params.w, params.max_iterations, params.tolerance, params.method)
+            for k in names
+        }
+        results = _run_jobs(jobs, params, executor, f"registering {len(names)} instances",
+                            progress)
+    finally:
+        if own:
+            executor.shutdown(wait=True, cancel_futures=True)
     weights = np.stack([results[k][0] for k in names])  # (n, M, 3)
     fit = {k: results[k][1] for k in names}
     iterations = {k: results[k][2] for k in names}

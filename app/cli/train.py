@@ -59,7 +59,23 @@ def add_parser(subparsers) -> None:
         default=None,
         help="category (default: the common file-name prefix, else the model name)",
     )
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local processes (default: all cores)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run the CPD registrations on this Dask distributed scheduler's workers "
+        "(default: $SHAPESPACE_SCHEDULER if set, else the local processes; '' forces local); "
+        "the model is the same either way",
+    )
+    p.add_argument(
+        "--selection",
+        choices=("shortlist", "full"),
+        default=d.selection,
+        help="canonical search of --canonical auto: every candidate against a sample of "
+        "targets, then all pairs for a shortlist (O(n^1.5) runs), or all n(n-1) pairs",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the PCA-EM initial guess")
     p.add_argument("--max-iterations", type=int, default=150, help="CPD iterations per instance")
     p.add_argument(
@@ -151,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from shapespace.core.errors import InvalidInputError, NotFoundError
+    from shapespace.core.executors import resolve_scheduler
     from shapespace.core.grasps import grasps_from_json
     from shapespace.core.shape_space import TrainParams, save_model, train
 
@@ -183,7 +200,10 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_iterations=args.max_iterations,
         features=args.features,
+        selection=args.selection,
+        scheduler=args.scheduler,
     )
+    scheduler = resolve_scheduler(args.scheduler)
     progress = not args.quiet
     t0 = time.perf_counter()
     n_sample = int(round(params.instance_points * params.points))
@@ -220,7 +240,8 @@ def run(args: argparse.Namespace) -> int:
         f"q = {model.q} components explain {100 * ve['total']:.1f}% of the variance"
     )
     print(
-        f"trained in {t_train:.1f} s (+ {t_sample:.1f} s sampling) with {workers} workers; "
+        f"trained in {t_train:.1f} s (+ {t_sample:.1f} s sampling) "
+        f"{f'on {scheduler}' if scheduler else f'with {workers} workers'}; "
         f"{len(grasps)} canonical grasps; wrote {out}"
     )
     return 0
