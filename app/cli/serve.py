@@ -134,6 +134,17 @@ def run(args: argparse.Namespace) -> int:
     from shapespace.app.api.transport import uvicorn_config_kwargs
     from shapespace.core.errors import InvalidInputError
 
+    import logging
+
+    # the service's own log lines (refusals, disconnects, timeouts) beside uvicorn's
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)-9s %(name)s: %(message)s"))
+    shapespace_log = logging.getLogger("shapespace")
+    shapespace_log.addHandler(handler)
+    shapespace_log.setLevel(args.log_level.upper() if args.log_level.upper() in (
+        "DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL") else "INFO")
+    shapespace_log.propagate = False
+
     token = args.token or os.environ.get("SHAPESPACE_TOKEN") or None
     loopback = is_loopback(args.host)
     if not loopback and not token:
