@@ -19,6 +19,7 @@ n(n-1) search. Writes JSON next to the printout with ``--json PATH``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import socket
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+print = functools.partial(print, flush=True)  # noqa: A001 - progress lines as they come
 SAMPLE_POINTS = 1500  # full_view points per instance, as scripts/build_models.py (1.5 M)
 
 
@@ -184,7 +186,10 @@ def run_cluster(args: argparse.Namespace) -> dict:
     clouds = instances("mug", args.count, 0, 2)
     t_sample = time.perf_counter() - t0
     n = len(clouds)
-    params = TrainParams(points=args.points, canonical="auto", workers=2)
+    # q fixed as the shipped models (scripts/build_models.py): the variance rule fits all
+    # n - 1 = 199 directions by PCA-EM in the client, serial and minutes long at n = 200
+    params = TrainParams(points=args.points, canonical="auto", workers=2,
+                         components=args.components)
     print(f"{n} mugs sampled in {t_sample:.1f} s (2 processes)")
     res: dict = {"count": n, "points": args.points, "sample_s": t_sample}
 
@@ -291,9 +296,12 @@ def main() -> int:
     c = sub.add_parser("cluster")
     c.add_argument("--count", type=int, default=200)
     c.add_argument("--points", type=int, default=1000)
+    c.add_argument("--components", type=int, default=8, help="q (0: the variance rule)")
     for q in (s, c):
         q.add_argument("--json", default=None, help="also write the figures here")
     args = p.parse_args()
+    if getattr(args, "components", None) == 0:
+        args.components = None
     res = run_selection(args) if args.what == "selection" else run_cluster(args)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1, default=float) + "\n")

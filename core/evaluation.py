@@ -100,7 +100,7 @@ def evaluate(
     out = Path(out_dir)
     cases = make_cases(paths, params, progress=params.progress)
     ctx = TrialContext(model=model, canonical_m=canonical_shape(model), params=params)
-    rows = run_fits(ctx, cases, params.methods, workers, params.progress)
+    rows = _fits(ctx, cases, params, workers)
     seconds = time.perf_counter() - t0
     info = {
         "model": model.name,
@@ -116,6 +116,21 @@ def evaluate(
     atomic_write_text(out / "run.json", json.dumps(run, indent=1) + "\n")
     summary_path, figs = write_report(rows, params, info, out)
     return EvalReport(tuple(rows), Path(csv_path), summary_path, figs, seconds)
+
+
+def _fits(ctx: TrialContext, cases: Sequence[Case], params: EvalParams, workers: int) -> list:
+    """Every (case, method) row: :func:`run_fits` locally, or the same rows (keyed by task)
+    on the Dask cluster of ``params.scheduler`` / ``$SHAPESPACE_SCHEDULER``."""
+    from shapespace.core import trials
+    from shapespace.core.executors import resolve_scheduler, run_keyed
+
+    if resolve_scheduler(params.scheduler) is None:
+        return run_fits(ctx, cases, params.methods, workers, params.progress)
+    k = len(params.methods)
+    tasks = {i * k + j: (c, m) for i, c in enumerate(cases) for j, m in enumerate(params.methods)}
+    rows = run_keyed(trials._row, tasks, scheduler=params.scheduler, shared=ctx, desc="fits",
+                     unit="fit", progress=params.progress)
+    return list(rows.values())
 
 
 def write_report(

@@ -164,7 +164,10 @@ class EvalParams:
     ``inference.w``); ``cpd_method``: ``core.cpd`` path ("fast" matches "dense" to ~1e-8
     relative here and is about 3x faster at M = 1000). ``success_fraction``: a fit "recovers
     the shape" when ``sqrt(error) ≤`` this fraction of the ground truth's RMS radius.
-    ``workers``: processes (``None`` = ``os.cpu_count()``).
+    ``workers``: processes (``None`` = ``os.cpu_count()``). ``scheduler``: run the fits on
+    the Dask cluster at this ``tcp://HOST:PORT`` instead (``None``: ``$SHAPESPACE_SCHEDULER``
+    if set, else the local processes; ``""``: local), same rows either way
+    (``core.executors``).
     """
 
     methods: tuple[str, ...] = ("cls", "cls-paper", "cls-so3", "cpd", "cpd+rigid")
@@ -188,6 +191,7 @@ class EvalParams:
     seed: int = 0
     workers: int | None = None
     progress: bool = True
+    scheduler: str | None = None  # Dask tcp://HOST:PORT for the fits (None: $SHAPESPACE_SCHEDULER)
 
     def levels(self, sweep: str) -> tuple[float, ...]:
         return tuple(getattr(self, sweep))
@@ -236,6 +240,9 @@ def validate_params(params: EvalParams) -> None:
         raise InvalidInputError("instances must be >= 1")
     if params.workers is not None and params.workers < 1:
         raise InvalidInputError("workers must be >= 1")
+    from shapespace.core.executors import resolve_scheduler
+
+    resolve_scheduler(params.scheduler)  # a bad address fails before any work
     for s in SWEEPS:
         vals = params.levels(s)
         if not all(math.isfinite(v) for v in vals):

@@ -24,7 +24,16 @@ def add_parser(subparsers) -> None:
         help="about a minute: 1 instance, full + 2 partial views, few levels",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbations")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local processes (default: all cores)")
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run the fits on this Dask distributed scheduler's workers (default: "
+        "$SHAPESPACE_SCHEDULER if set, else the local processes; '' forces local); the same "
+        "rows either way",
+    )
     p.add_argument(
         "--methods", nargs="+", default=None, help="some of cls, cls-paper, cls-cpd, cpd, cpd+rigid"
     )
@@ -48,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"skipping {p.name}: the canonical instance (index 0), which every model trains on")
     if not meshes:
         raise InvalidInputError(f"{args.test_dir}: no held-out meshes left")
-    over = {"seed": args.seed, "workers": args.workers, "progress": not args.no_progress}
+    over = {"seed": args.seed, "workers": args.workers, "progress": not args.no_progress,
+            "scheduler": args.scheduler}
     if args.methods:
         over["methods"] = tuple(args.methods)
     if args.instances is not None:
