@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from shapespace.core.camera import Intrinsics, back_project
+from shapespace.core.camera import Intrinsics
 from shapespace.core.errors import InvalidInputError
 
 MIN_OBJECT_PIXELS = 50
@@ -65,6 +65,18 @@ class Segmentation:
     points: np.ndarray
     plane: Plane | None
     notes: tuple[str, ...]
+
+
+def _point_grid(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Camera-frame points of every pixel ``(H, W, 3)`` (as ``camera.back_project``, on
+    the grid: zeros where the depth is 0)."""
+    h, w = depth.shape
+    grid = np.empty((h, w, 3))
+    # the same expression, and so the same bits, as camera.back_project: (u - cx) z / fx
+    grid[..., 0] = (np.arange(w) - intrinsics.cx)[None, :] * depth / intrinsics.fx
+    grid[..., 1] = (np.arange(h) - intrinsics.cy)[:, None] * depth / intrinsics.fy
+    grid[..., 2] = depth
+    return grid
 
 
 def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 200,
@@ -180,13 +192,10 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         raise InvalidInputError(f"depth must be (H, W), got {depth.shape}")
     h, w = depth.shape
     intrinsics = intrinsics.with_size(w, h)
-    pts, pix = back_project(depth, intrinsics)
-    if len(pts) < params.min_pixels:
-        raise InvalidInputError(f"only {len(pts)} valid depth pixels")
-    grid = np.zeros((h, w, 3))
-    grid[pix[:, 1], pix[:, 0]] = pts
-    valid = np.zeros((h, w), bool)
-    valid[pix[:, 1], pix[:, 0]] = True
+    valid = np.isfinite(depth) & (depth > 0)
+    if int(valid.sum()) < params.min_pixels:
+        raise InvalidInputError(f"only {int(valid.sum())} valid depth pixels")
+    grid = _point_grid(np.where(valid, depth, 0.0), intrinsics)
     notes: list[str] = []
     region = np.ones((h, w), bool)
     if bbox is not None:
@@ -215,10 +224,13 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
             notes.append(f"left out {dropped} masked pixels not connected to the object")
     else:
         rng = np.random.default_rng(params.seed)
-        plane = fit_plane(pts, params.plane_threshold, params.plane_iterations, rng,
-                          params.plane_sample)
-        height = np.zeros((h, w))
-        height[valid] = plane.height(grid[valid])
+        flat_valid = np.flatnonzero(valid)
+        # the plane is scored on a sample anyway: draw it here rather than gather every point
+        sample = flat_valid if len(flat_valid) <= 4 * params.plane_sample else \
+            flat_valid[rng.integers(0, len(flat_valid), 4 * params.plane_sample)]
+        plane = fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
+                          params.plane_iterations, rng, params.plane_sample)
+        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
         lift = max(params.min_height, 3.0 * plane.inlier_rms)
         above = valid & region & (height > lift) & (height < params.max_height)
         parts = _components(grid, above, intrinsics, params)
@@ -317,7 +329,10 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
     if low.sum() >= params.min_part_pixels:
         raster, lo = _footprint(_plane_coords(grid[low], plane), cell)
         take |= _inside(raster, lo, near_xy, cell)
-    enclosed = ndimage.binary_fill_holes(chosen)[near]
+    crop = (slice(max(0, v.min() - 3), v.max() + 4), slice(max(0, u.min() - 3), u.max() + 4))
+    filled = np.zeros_like(chosen)
+    filled[crop] = ndimage.binary_fill_holes(chosen[crop])
+    enclosed = filled[near]
     if enclosed.any():
         raster, lo = _footprint(_plane_coords(grid[chosen], plane), cell)
         take |= enclosed & _inside(raster, lo, near_xy, cell)
