@@ -116,7 +116,9 @@ def test_direction_from_angles_is_unit():
 
 
 def test_slider_range_is_three_sigma_in_whole_steps():
-    from shapespace.app.viewer.explore import SLIDER_STEPS, slider_range
+    from shapespace.app.viewer.explore import slider_range
+
+    SLIDER_STEPS = 300
 
     for std in (0.0123, 1.0, 14.7, 3e-7):
         lim, step = slider_range(std)
@@ -134,13 +136,143 @@ def test_unique_name_and_approach_axis():
     np.testing.assert_allclose(approach_axis([0.0, 1.0, 0.0, 0.0]), [0, 0, -1], atol=1e-12)
 
 
-def test_result_markdown_names_quality_and_notes():
-    from shapespace.app.viewer.complete import result_markdown
-
+def _result(**kw):
     out = {
-        "seconds": 1.234, "fit_quality": 0.987, "energy": 1.5e-3, "sigma2": 2e-5,
-        "iterations": 42, "start": "yaw=90deg", "scale": 1.01, "notes": ["a note", "b"],
+        "seconds": 0.1234, "fit_quality": 0.97, "energy": 1.5e-3, "sigma2": 4e-6,
+        "iterations": 42, "start": "yaw=90deg", "scale": 1.01, "ambiguous": False,
+        "notes": ["downsampled 5000 observed points to 1500 (voxel filter)", "a <b> note"],
+        "observed_points": 5000, "latent": [0.1, -0.2], "rotation": [1.0, 0, 0, 0],
+        "translation": [0.0, 0.0, 0.0],
     }
-    md = result_markdown(out)
-    assert "1.23 s" in md and "fit quality 0.987" in md and "42 iterations" in md
-    assert md.endswith("\n- a note\n- b")
+    out.update(kw)
+    return out
+
+
+def test_result_card_speaks_in_units_and_folds_the_notes():
+    from shapespace.app.viewer.results import result_card_html
+
+    html = result_card_html(_result())
+    assert 'data-verdict="good"' in html
+    assert "2.0 mm" in html  # σ = sqrt(4e-6 m²)
+    assert "123 ms" in html and "42 iterations" in html
+    assert "1500 of 5000 observed" in html
+    assert "<details>" in html and html.index("energy") > html.index("<details>")
+    assert "a &lt;b&gt; note" in html  # notes are escaped
+
+
+def test_verdict_thresholds():
+    from shapespace.app.viewer.results import GOOD_QUALITY, WRONG_QUALITY, verdict
+    from shapespace.core.inference_params import InferenceParams
+
+    assert WRONG_QUALITY == InferenceParams().retry_quality  # the engine's own failure line
+    assert verdict(0.97, False).label == "good"
+    assert verdict(GOOD_QUALITY, False).label == "good"
+    assert verdict(0.97, True).label == "doubtful"  # ambiguous pose
+    assert verdict(0.85, False).label == "doubtful"
+    assert verdict(0.79, False).label == "wrong-looking"
+    assert verdict(0.79, True).label == "wrong-looking"
+    assert verdict(float("nan"), False).label == "wrong-looking"
+
+
+def test_points_used_prefers_the_service_field():
+    from shapespace.app.viewer.results import points_used
+
+    assert points_used(_result()) == (1500, 5000)
+    assert points_used(_result(points_used=1200)) == (1200, 5000)
+    assert points_used(_result(notes=[])) == (5000, 5000)
+
+
+def test_hypotheses_list_the_result_then_valid_alternatives():
+    from shapespace.app.viewer.results import hypotheses, hypothesis_option
+
+    assert len(hypotheses(_result())) == 1  # no field: the result alone
+    alt = {"latent": [0.0, 0.3], "rotation": [0.0, 0, 0, 1], "translation": [0.1, 0, 0],
+           "scale": 0.9, "energy": 0.5, "label": "yaw=270deg"}
+    bad = [{"latent": [0.0]}, {"rotation": [1, 0, 0, 0]}, {**alt, "latent": [np.nan, 0]}]
+    hs = hypotheses(_result(hypotheses=[alt, *bad]))
+    assert [h.label for h in hs] == ["best fit", "yaw=270deg"]
+    np.testing.assert_allclose(hs[1].translation, [0.1, 0, 0])
+    assert hypothesis_option(1, hs[1]) == "2: yaw=270deg · E 0.5"
+
+
+def test_overlay_distances_and_colours(rng):
+    from shapespace.app.viewer.overlay import (
+        Reference,
+        colorbar_html,
+        distance_colors,
+        nice_ceil,
+        scale_max_mm,
+    )
+
+    ref_pts = rng.normal(size=(300, 3))
+    q = rng.normal(size=(50, 3))
+    d = Reference.of(ref_pts, "observed").distances(q)
+    brute = np.linalg.norm(q[:, None] - ref_pts[None], axis=2).min(axis=1)
+    np.testing.assert_allclose(d, brute, atol=1e-12)
+    c = distance_colors(np.array([0.0, 0.005, 0.010, 0.5]), 10.0)
+    assert c.dtype == np.uint8 and c.shape == (4, 3)
+    assert tuple(c[0]) == (255, 245, 170) and tuple(c[2]) == tuple(c[3])  # clipped at the top
+    assert c[0, 1] > c[1, 1] > c[2, 1]  # green falls along the bar
+    assert [nice_ceil(v) for v in (0.7, 1.0, 3.2, 7.0, 12.0)] == [1.0, 1.0, 5.0, 10.0, 20.0]
+    assert scale_max_mm(0.07) == 10.0
+    assert "10" in colorbar_html(10.0, "true shape", 2.5) and "median 2.5 mm" in colorbar_html(
+        10.0, "true shape", 2.5)
+
+
+def test_latent_map_series():
+    from shapespace.app.viewer.latent_map import (
+        MapData,
+        nearest_instance,
+        parse_pick,
+        series_arrays,
+        series_specs,
+        to_sigma,
+    )
+
+    lat = np.array([[2.0, 1.0, 9.0], [-4.0, 0.5, 0.0]])
+    np.testing.assert_allclose(to_sigma(lat, np.array([2.0, 0.5, 1.0]), (0, 1)),
+                               [[1.0, 2.0], [-2.0, 1.0]])
+    path = np.array([[-1.0, -1.0], [0.0, 0.5], [1.0, 2.0]])
+    data = MapData(("a", "b"), np.array([[1.0, 2.0], [-2.0, 1.0]]), np.array([0.5, -0.5]), path)
+    arrays = series_arrays(data)
+    assert len(arrays) == len(series_specs("x"))
+    xs = arrays[0]
+    assert np.all(np.diff(xs) > 0)
+    for k, r in enumerate((1.0, 2.0, 3.0)):  # the rings are circles of radius r (σ units)
+        for y in arrays[1 + 2 * k: 3 + 2 * k]:
+            ok = np.isfinite(y)
+            np.testing.assert_allclose(xs[ok] ** 2 + y[ok] ** 2, r * r, atol=1e-9)
+            assert np.all(np.abs(xs[ok]) <= r + 1e-9)
+    p = arrays[7]
+    ok = np.isfinite(p)
+    np.testing.assert_allclose(p[ok], -1.0 + 1.5 * (xs[ok] + 1.0), atol=1e-9)  # on the line
+    inst, marker = arrays[8], arrays[9]
+    assert np.isfinite(inst).sum() == 2 and np.isfinite(marker).sum() == 1
+    assert marker[np.isfinite(marker)][0] == -0.5
+    assert nearest_instance(data, np.array([0.9, 1.9])) == "a"
+    assert nearest_instance(data, np.array([0.0, 0.0])) is None
+    np.testing.assert_allclose(parse_pick("1.5,-0.25,1712"), [1.5, -0.25])
+    assert parse_pick("mug_001") is None and parse_pick("nan,1") is None
+
+
+def test_fade_grid_and_placement(rng):
+    from shapespace.app.viewer.complete import placed_at
+    from shapespace.app.viewer.layers import faded, grid_spec
+
+    np.testing.assert_array_equal(faded(np.array([0, 100, 255]), 0.5), [128, 178, 255])
+    size, cell, pos = grid_spec(np.array([[0.0, 0.0, 0.1], [0.1, 0.08, 0.2]]))
+    # 4 × the 8 cm radius, in whole 10 cm sections
+    assert cell == 0.01 and size == pytest.approx(0.4) and pos[2] == pytest.approx(0.1)
+    assert grid_spec(np.array([[0.0, 0, 0], [1.0, 1, 1]]))[1] == 0.1
+    canonical = rng.normal(size=(100, 3)) * 0.05
+    cloud = rng.normal(size=(80, 3)) * 0.03 + [0.6, 0.2, 0.0]
+    moved = placed_at(cloud, canonical).apply(canonical)
+    np.testing.assert_allclose((moved.min(0) + moved.max(0)) / 2,
+                               (cloud.min(0) + cloud.max(0)) / 2, atol=1e-12)
+
+
+def test_effect_words_name_the_dominant_dimension():
+    from shapespace.app.viewer.explore import effect_words
+
+    dim, hint = effect_words(np.array([0.001, -0.002, 0.008]))
+    assert dim == "height" and "height +8.0 mm" in hint and "depth -2.0 mm" in hint

@@ -285,8 +285,9 @@ def test_slider_changes_displayed_points(browser_page, app_server):
     thumb.press("End")
     wait_for(lambda: session.recomputes > before, 5, "a recompute after the slider")
     settle(session)
-    top = session.explore.sliders[0].max
-    assert session.latent[0] == pytest.approx(top)
+    top = session.explore.sliders[0].max  # sliders are in σ: +3σ
+    assert top == pytest.approx(3.0)
+    assert session.latent[0] == pytest.approx(top * session.explore.std[0])
     assert float(thumb.get_attribute("aria-valuenow")) == pytest.approx(top, rel=1e-3)
     after_points = displayed(session.layers.shape_pc)
     assert np.abs(after_points - before_points).max() > 1e-3
@@ -332,7 +333,7 @@ def test_buttons_set_all_sliders_with_one_recompute(browser_page, name):
         float(slider_thumb(page, f"PC{k + 1}").get_attribute("aria-valuenow"))
         for k in range(len(session.explore.sliders))
     ]
-    clipped = [session.explore.clip(k, v) for k, v in enumerate(session.latent)]
+    clipped = [session.explore.to_sigma(k, v) for k, v in enumerate(session.latent)]
     step = max(s.step for s in session.explore.sliders)
     np.testing.assert_allclose(thumbs, clipped, atol=2 * step)
 
@@ -398,7 +399,7 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     page.get_by_text("Fitting").first.wait_for(timeout=5000)  # visible progress
     wait_for(lambda: session.result is not None, 60, "the completion")
     settle(session)
-    page.get_by_text("Completed").first.wait_for(timeout=5000)
+    page.get_by_text("Completed", exact=True).first.wait_for(timeout=5000)
     print(f"upload -> completed in the page: {time.perf_counter() - t0:.1f} s")
     res = session.result
     assert session.observed_viewpoint is None  # an upload: the fit estimates the sensor
@@ -422,9 +423,16 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
         atol=1e-4,
     )
     assert len(np.asarray(session.layers.gripper_node.points)) == 5 * len(poses)
-    for text in ("fit quality", "energy"):
-        assert page.get_by_text(text).first.is_visible()
-    page.get_by_text("fit quality").first.scroll_into_view_if_needed()
+    # the result card in plain words: a badge, σ in mm, time in ms, points used
+    for text in ("Residual spread σ", "Points used", " ms ("):
+        assert page.get_by_text(text).first.is_visible(), text
+    badge = page.locator(".shapespace-badge")
+    assert badge.inner_text() == "good", res["fit_quality"]
+    assert not page.get_by_text("energy").first.is_visible()  # engine terms: in the fold
+    page.get_by_text("details", exact=True).click()
+    page.get_by_text("energy").first.wait_for(state="visible", timeout=5000)
+    page.get_by_text("details", exact=True).click()
+    badge.scroll_into_view_if_needed()
     shot(page, "03_complete_result")
 
     downloads = []

@@ -18,20 +18,24 @@ import numpy as np
 import viser
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.app.viewer.results import hypotheses, hypothesis_option, result_card_html
 from shapespace.app.viewer.tab import Session
 from shapespace.core.errors import NotFoundError, ShapespaceError
 
 NEW_INSTANCE = "new random instance"
 
 
-def result_markdown(out: dict[str, Any]) -> str:
-    """The panel's summary of a completion result (the service's ``complete`` dict)."""
-    notes = "".join(f"\n- {n}" for n in out["notes"])
-    return (
-        f"**Completed** in {out['seconds']:.2f} s: fit quality {out['fit_quality']:.3f}, "
-        f"energy {out['energy']:.4g}, σ² {out['sigma2']:.3g}, {out['iterations']} "
-        f"iterations, start {out['start']}, scale {out['scale']:.3f}.{notes}"
-    )
+TRUE_SHAPE_POINTS = 4000  # samples of a simulated view's true surface (error overlay)
+
+
+def placed_at(points: np.ndarray, canonical: np.ndarray | None) -> Rigid:
+    """The frame that shows the model centred on an observed cloud ``(N, 3)`` before any
+    fit (same orientation and size), so the two are framed together, not apart."""
+    if canonical is None:
+        return Rigid()
+    c_obs = (points.min(axis=0) + points.max(axis=0)) / 2.0
+    c_mod = (canonical.min(axis=0) + canonical.max(axis=0)) / 2.0
+    return Rigid(translation=c_obs - c_mod)
 
 
 class CompleteTab:
@@ -61,10 +65,15 @@ class CompleteTab:
             self.complete_button = gui.add_button("Complete shape", disabled=True)
             self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.fit_info = gui.add_markdown("Upload a cloud or make a view, then complete it.")
+            self.result_card = gui.add_html("", visible=False)
+            self.hypothesis = gui.add_dropdown("Hypothesis", ["1: best fit"], visible=False,
+                                               hint="Other poses that explain the view")
             self.download_button = gui.add_button(
                 "Download result (PLY + JSON)", disabled=True, icon=viser.Icon.DOWNLOAD
             )
         self.complete_button.on_click(lambda _: guard(self.on_complete))
+        self.hypothesis.on_update(lambda _: guard(self.on_hypothesis))
+        self.alternatives: list[Any] = []
         self.download_button.on_click(lambda _: guard(self.on_download))
 
     def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
@@ -75,30 +84,37 @@ class CompleteTab:
     # ------------------------------------------------------------------ observed cloud
 
     def set_observed(
-        self, points: np.ndarray, label: str, viewpoint: np.ndarray | None = None
+        self, points: np.ndarray, label: str, viewpoint: np.ndarray | None = None,
+        true_shape: np.ndarray | None = None,
     ) -> None:
-        """Show an observed cloud (blue); the model goes back to its own frame. ``viewpoint``
-        ``(3,)``: the sensor position of a simulated view, in the cloud's frame."""
+        """Show an observed cloud (blue) with the model centred on it (unfitted), and frame
+        both. ``viewpoint (3,)``: the sensor position of a simulated view, ``true_shape
+        (K, 3)``: its true surface, both in the cloud's frame."""
         s, layers = self.s, self.s.layers
         pts = np.asarray(points, dtype=float)
         with s.lock:
             s.result = None
-            s.frame = Rigid()
+            s.frame = placed_at(pts, layers.canonical)
             s.observed_viewpoint = None if viewpoint is None else np.asarray(viewpoint, float)
         with s.client.atomic():
             shown = layers.draw_observed(pts)
-            layers.draw_canonical(s.frame)
+            if layers.canonical is not None:
+                layers.draw_canonical(s.frame)
             self.complete_button.disabled = s.model is None
             self.download_button.disabled = True
+            self.result_card.visible = False
+            self.hypothesis.visible = False
         with s.lock:
             s.observed = pts  # after the display: observers see a finished state
-        s.request_update()
+        refs = {"observed": pts}
+        if true_shape is not None:
+            refs["true shape"] = np.asarray(true_shape, dtype=float)
+        s.set_references(refs)  # recomputes the scene
         s.apply_visibility()
         note = "" if len(shown) == len(pts) else f" (showing {len(shown)})"
         self.fit_info.content = f"Observed: {label}, {len(pts)} points{note}."
         s.say(f"Observed cloud ready: {label}.")
-        both = shown if layers.canonical is None else np.vstack([shown, layers.canonical])
-        layers.frame_camera(both)
+        s.zoom_to_fit()
 
     def on_upload(self) -> None:
         f = self.upload.value
@@ -137,10 +153,13 @@ class CompleteTab:
                 raise NotFoundError(
                     f"no generator for category {model.category!r}; use a training instance"
                 )
+            from shapespace.core.sampling import full_view
+
             mesh = category.make_mesh(category.sample_params(rng))
             radius = float(np.linalg.norm(mesh.vertices - mesh.centroid, axis=1).max())
             eye = mesh.centroid + 4.0 * radius * direction
             points = partial_view(mesh, direction, distance=4.0 * radius)
+            truth = full_view(mesh, n_points=TRUE_SHAPE_POINTS)
             label = f"new {model.category} (seed {seed})"
         else:
             cloud = deform(model, self.s.info["training_latents"][source])
@@ -148,6 +167,7 @@ class CompleteTab:
             radius = float(np.linalg.norm(cloud - center, axis=1).max())
             eye = center + 4.0 * radius * direction
             points = visible_points(cloud, eye)
+            truth = cloud
             label = f"{source} (model reconstruction)"
         points = add_noise(points, self.view_noise.value / 1000.0, rng)
         rotation = random_axis_rotation(np.radians(self.view_tilt.value), rng)
@@ -155,12 +175,14 @@ class CompleteTab:
         center = points.mean(axis=0)  # misalign rotates about it; the sensor moves along
         points = misalign(points, rotation, shift)
         eye = rotation @ (eye - center) + center + shift
+        truth = (truth - center) @ rotation.T + center + shift  # the same rigid motion
         self.set_observed(
             points,
             f"{label}, view ({self.view_azimuth.value:g}°, {self.view_elevation.value:g}°), "
             f"noise {self.view_noise.value:g} mm, shift {self.view_shift.value:g} cm, "
             f"tilt {self.view_tilt.value:g}°",
             viewpoint=eye,
+            true_shape=truth,
         )
 
     # ------------------------------------------------------------------ fit
@@ -209,17 +231,39 @@ class CompleteTab:
             if s.model_name != name or s.observed is not observed:
                 return  # the user moved on while it ran
             s.result = out
-            s.frame = Rigid.from_fit(out["rotation"], out["translation"], out["scale"])
-        with s.client.atomic():
-            s.layers.draw_canonical(s.frame)
+        self.alternatives = hypotheses(out)
+        with s.suspend(), s.client.atomic():
+            options = [hypothesis_option(k, h) for k, h in enumerate(self.alternatives)]
+            self.hypothesis.options = options
+            self.hypothesis.value = options[0]
+            self.hypothesis.visible = len(options) > 1
             self.download_button.disabled = False
-        s.set_latent(out["latent"])
-        self.fit_info.content = result_markdown(out)
+            self.result_card.content = result_card_html(out)
+            self.result_card.visible = True
+            self.fit_info.content = ""
+        self.show_hypothesis(0)
         if out.get("ambiguous"):
             s.say("Completion done, but the pose is ambiguous from this view (see the "
                   "notes): check the grasps, or look from another side.")
         else:
             s.say("Completion done: observed (blue), completed (green), canonical (red).")
+
+    def show_hypothesis(self, k: int) -> None:
+        """Show alternative ``k`` (0: the result) in 3D: its frame, latent, grasps."""
+        s = self.s
+        h = self.alternatives[k]
+        with s.lock:
+            s.frame = Rigid.from_fit(h.rotation, h.translation, h.scale)
+        s.layers.draw_canonical(s.frame)
+        s.set_latent(h.latent)
+        s.zoom_to_fit()
+
+    def on_hypothesis(self) -> None:
+        if self.s.suspended or not self.alternatives:
+            return
+        options = list(self.hypothesis.options)
+        if self.hypothesis.value in options:
+            self.show_hypothesis(options.index(self.hypothesis.value))
 
     # ------------------------------------------------------------------ download
 

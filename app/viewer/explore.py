@@ -1,10 +1,12 @@
-"""The Explore tab: one slider per latent component, mean / random / reset, interpolation
-between training instances, and a jump to any training instance.
+"""The Explore tab: one slider per latent component in standard deviations (with what the
+component does to the shape in mm), mean / random / reset, interpolation between training
+instances, a jump to any training instance, and the latent map.
 
-A slider edit only changes the session's latent and asks for a (coalesced) recompute; the
-recompute itself (``core.shape_space.deform``, never a solve) is the session's. Interpolation
-goes through the service; random latents and the canonical's own latent come from
-``core.shape_space`` on the service's in-process model, like ``deform``.
+A slider edit only changes the session's latent (slider value × the component's spread) and
+asks for a (coalesced) recompute; the recompute itself (``core.shape_space.deform``, never a
+solve) is the session's, which then calls ``on_shape`` here (sizes, map marker).
+Interpolation goes through the service; random latents and the canonical's own latent come
+from ``core.shape_space`` on the service's in-process model, like ``deform``.
 """
 
 from __future__ import annotations
@@ -14,18 +16,50 @@ from typing import Any
 
 import numpy as np
 from shapespace.app.viewer.frames import Rigid
+from shapespace.app.viewer.latent_map import LatentMap
 from shapespace.app.viewer.tab import NONE, Session
 from shapespace.core.errors import NotFoundError
 
-SLIDER_STEPS = 300  # steps over the ±3σ range of one slider
+SIGMA_LIMIT = 3.0  # sliders span ±3σ of the training latents
+SIGMA_STEP = 0.02
+DIMENSIONS = ("width (x)", "depth (y)", "height (z)")
 
 
 def slider_range(std: float) -> tuple[float, float]:
-    """``(limit, step)`` of a slider for a component of spread ``std``: ±3σ in whole steps
-    (``SLIDER_STEPS`` of them, the step rounded to 2 significant digits)."""
-    step = float(f"{6.0 * max(float(std), 1e-9) / SLIDER_STEPS:.2g}")
-    lim = float(f"{step * SLIDER_STEPS / 2:.6g}")  # whole steps each side of 0
+    """``(limit, step)`` of a slider in latent units for a component of spread ``std``
+    (kept for callers that think in latent units: ±3σ in 300 steps)."""
+    step = float(f"{6.0 * max(float(std), 1e-9) / 300:.2g}")
+    lim = float(f"{step * 300 / 2:.6g}")
     return lim, step
+
+
+def extents(points: np.ndarray) -> np.ndarray:
+    """Bounding-box sizes ``(3,)`` of ``points (M, 3)`` (m)."""
+    return np.ptp(np.asarray(points, dtype=float), axis=0)
+
+
+def component_effects(model: Any, std: np.ndarray) -> np.ndarray:
+    """``(q, 3)``: the change in bounding-box width, depth and height (m) from −1σ to +1σ of
+    each component, halved (the size change per σ), measured on the deformed shapes."""
+    from shapespace.core.shape_space import deform
+
+    q = len(std)
+    out = np.zeros((q, 3))
+    for k in range(q):
+        e = np.zeros(q)
+        e[k] = std[k]
+        out[k] = (extents(deform(model, e)) - extents(deform(model, -e))) / 2.0
+    return out
+
+
+def effect_words(effect_m: np.ndarray) -> tuple[str, str]:
+    """``(dominant dimension, hint)`` of one component's ``effect (3,)`` per σ."""
+    k = int(np.argmax(np.abs(effect_m)))
+    hint = "+1σ: " + ", ".join(
+        f"{name.split()[0]} {1000 * v:+.1f} mm"
+        for name, v in zip(DIMENSIONS, effect_m, strict=True)
+    )
+    return DIMENSIONS[k].split()[0], hint
 
 
 class ExploreTab:
@@ -34,8 +68,11 @@ class ExploreTab:
     def __init__(self, session: Session, gui: Any) -> None:
         self.s = session
         self.sliders: list[Any] = []
+        self.std = np.ones(0)
+        self.effects = np.zeros((0, 3))
+        self.mean_size: np.ndarray | None = None
         guard = session.guard
-        self.latent_folder = gui.add_folder("Latent components")
+        self.latent_folder = gui.add_folder("Latent components (σ)")
         self.mean_button = gui.add_button("Mean", hint="All components 0: the training mean")
         self.random_button = gui.add_button("Random", hint="A sample from the latent prior")
         self.reset_button = gui.add_button(
@@ -44,6 +81,9 @@ class ExploreTab:
         self.mean_button.on_click(lambda _: guard(self.on_mean))
         self.random_button.on_click(lambda _: guard(self.on_random))
         self.reset_button.on_click(lambda _: guard(self.on_reset))
+        self.size_info = gui.add_markdown("")
+        with gui.add_folder("Latent map"):
+            self.map = LatentMap(session.client, self.jump_to, guard)
         with gui.add_folder("Interpolate"):
             self.interp_a = gui.add_dropdown("From", [NONE])
             self.interp_b = gui.add_dropdown("To", [NONE])
@@ -59,7 +99,12 @@ class ExploreTab:
     # ------------------------------------------------------------------ model
 
     def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
-        """New sliders at the mean and the instance lists of model ``name``."""
+        """New sliders at the mean, the instance lists and the map of model ``name``."""
+        from shapespace.core.shape_space import deform
+
+        self.std = np.maximum(np.asarray(info["latent_std"], dtype=float), 1e-12)
+        self.effects = component_effects(model, self.std)
+        self.mean_size = extents(deform(model, np.zeros(model.q)))
         self._rebuild_sliders(model.q, info)
         instances = list(model.instances)
         for dd, initial in (
@@ -69,53 +114,69 @@ class ExploreTab:
         ):
             dd.options = instances
             dd.value = initial
+        latents = info["training_latents"]
+        self.map.set_model(instances, np.array([latents[i] for i in instances]), self.std)
         ev = ", ".join(f"{100 * v:.1f}%" for v in info["explained_variance"])
         self.explore_info.content = (
             f"**{name}** ({model.category}): {model.q} components ({ev}), "
-            f"M = {model.points} points, {len(instances)} training instances."
+            f"M = {model.points} points, {len(instances)} training instances. "
+            "Sliders are in standard deviations (σ) of the training shapes."
         )
 
     def _rebuild_sliders(self, q: int, info: dict[str, Any]) -> None:
         for s in self.sliders:
             s.remove()
         self.sliders = []
-        std = np.asarray(info["latent_std"], dtype=float)
         ev = np.asarray(info["explained_variance"], dtype=float)
         with self.latent_folder:
             for k in range(q):
-                lim, step = slider_range(std[k])
+                dim, hint = effect_words(self.effects[k])
                 s = self.s.client.gui.add_slider(
-                    f"PC{k + 1} ({100 * ev[k]:.1f}%)",
-                    -lim,
-                    lim,
-                    step,
+                    f"PC{k + 1} ({100 * ev[k]:.0f}%) {dim}",
+                    -SIGMA_LIMIT,
+                    SIGMA_LIMIT,
+                    SIGMA_STEP,
                     0.0,
-                    hint=f"Latent component {k + 1}; range ±3σ of the training latents",
+                    hint=f"Component {k + 1} in σ of the training latents; {hint}",
                 )
                 s.on_update(lambda _, k=k, s=s: self.s.guard(lambda: self._on_slider(k, s)))
                 self.sliders.append(s)
 
     # ------------------------------------------------------------------ sliders
 
+    def to_sigma(self, k: int, value: float) -> float:
+        """Latent value of component ``k`` in σ, clipped to the slider's range."""
+        return float(np.clip(value / self.std[k], -SIGMA_LIMIT, SIGMA_LIMIT))
+
     def clip(self, k: int, value: float) -> float:
-        """``value`` clipped to the range of slider ``k``."""
-        s = self.sliders[k]
-        return float(np.clip(value, s.min, s.max))
+        """Latent ``value`` of component ``k`` clipped to what its slider can show."""
+        return self.to_sigma(k, value) * float(self.std[k])
 
     def show_latent(self, x: Sequence[float]) -> None:
         """Move every slider to ``x`` ``(q,)`` (the caller suspends callbacks)."""
         for k, s in enumerate(self.sliders):
-            s.value = self.clip(k, x[k])
+            s.value = round(self.to_sigma(k, x[k]), 6)
 
     def _on_slider(self, k: int, slider: Any) -> None:
         s = self.s
         if s.suspended:
             return
+        value = float(slider.value) * float(self.std[k])
         with s.lock:
-            if k >= len(s.latent) or abs(slider.value - self.clip(k, s.latent[k])) < 1e-12:
+            if k >= len(s.latent) or abs(slider.value - self.to_sigma(k, s.latent[k])) < 1e-9:
                 return  # an echo of a value set by the server
-            s.latent[k] = float(slider.value)
+            s.latent[k] = value
         s.request_update()
+
+    def on_shape(self, model_points: np.ndarray, x: np.ndarray) -> None:
+        """After a recompute: the shape's sizes (model frame) and the map marker."""
+        size = extents(model_points) * 1000.0
+        text = " × ".join(f"{v:.0f}" for v in size)
+        if self.mean_size is not None:
+            d = size - self.mean_size * 1000.0
+            text += " mm (mean " + ", ".join(f"{v:+.0f}" for v in d) + ")"
+        self.size_info.content = f"Size width × depth × height: {text}"
+        self.map.show(x)
 
     # ------------------------------------------------------------------ buttons
 
@@ -141,6 +202,7 @@ class ExploreTab:
             s.frame = Rigid()
         s.layers.draw_canonical(s.frame)
         s.set_latent(project(s.model, np.zeros((s.model.points, 3))))
+        s.zoom_to_fit()
 
     def on_interpolate(self) -> None:
         s = self.s
@@ -150,12 +212,17 @@ class ExploreTab:
         if s.model is None or NONE in (a, b):
             return
         out = s.service.interpolate(s.model_name, a, b, float(self.interp_alpha.value))
+        latents = s.info["training_latents"]
+        self.map.set_path(np.asarray(latents[a]), np.asarray(latents[b]))
         s.set_latent(out["latent"])
         self.explore_info.content = f"Interpolated {a} → {b} at α = {out['alpha']:.2f}."
 
     def on_show_instance(self) -> None:
+        self.jump_to(self.instance_dropdown.value)
+
+    def jump_to(self, name: str) -> None:
+        """Show training instance ``name`` (from the dropdown or a click on the map)."""
         s = self.s
-        name = self.instance_dropdown.value
         if s.model is None or name == NONE:
             return
         latents = s.info["training_latents"]
@@ -163,3 +230,4 @@ class ExploreTab:
             raise NotFoundError(f"unknown instance {name!r}")
         s.set_latent(latents[name])
         self.explore_info.content = f"Training instance **{name}**."
+        s.zoom_to_fit()

@@ -23,6 +23,8 @@ from __future__ import annotations
 import copy
 import logging
 import threading
+import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from contextlib import AbstractContextManager
 from typing import TYPE_CHECKING, Any
@@ -35,6 +37,7 @@ from shapespace.app.viewer.complete import CompleteTab
 from shapespace.app.viewer.explore import ExploreTab
 from shapespace.app.viewer.frames import Rigid
 from shapespace.app.viewer.layers import Layers
+from shapespace.app.viewer.overlay import Reference, colorbar_html, distance_colors, scale_max_mm
 from shapespace.app.viewer.tab import Suspension, counting
 from shapespace.core.errors import ShapespaceError
 from shapespace.core.grasps import Grasp, grasps_from_json
@@ -86,6 +89,10 @@ class TabSession:
         self.shape_points = np.zeros((0, 3))  # the displayed shape (observation frame), all M
         self.warped: tuple[Grasp, ...] = ()
         self.messages: list[str] = []  # every message shown in the panel, newest last
+        # error overlay references by kind ("observed", "true shape"), displayed frame
+        self.references: dict[str, Reference] = {}
+        self.error_median_mm: float | None = None  # of the last overlay drawn
+        self.recompute_seconds: deque[float] = deque(maxlen=500)  # server side, per recompute
 
         self.layers = Layers(client, self.max_display_points)
         client.scene.set_up_direction("+z")
@@ -108,7 +115,9 @@ class TabSession:
         self.model_dropdown.on_update(lambda _: self.guard(self._on_model_dropdown))
         self.legend = gui.add_html(drawing.legend_html())
         self.status = gui.add_markdown("")
-        self.layers.add_controls(gui, self.apply_visibility)
+        self.layers.add_controls(gui, self.apply_visibility, lambda: self.guard(self.zoom_to_fit))
+        self.layers.show_error.on_update(lambda _: self.guard(self._on_error_controls))
+        self.layers.error_against.on_update(lambda _: self.guard(self._on_error_controls))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Explore"):
             self.explore = ExploreTab(self, gui)
@@ -149,10 +158,62 @@ class TabSession:
             self.say(f"internal error: {type(exc).__name__}: {exc}", error=True)
 
     def apply_visibility(self) -> None:
-        """Show or hide every layer from the "Show" checkboxes and the state."""
+        """Show or hide every layer from the "Layers" checkboxes and the state."""
         with self.client.atomic():
             self.layers.apply_visibility(self.model is not None, self.observed is not None)
             self.annotate.set_gizmos_visible(self.layers.show_grasps.value)
+
+    # ------------------------------------------------------------------ framing, overlay
+
+    def zoom_to_fit(self) -> None:
+        """Frame everything that is shown (canonical, shape, observed) and the grid."""
+        L = self.layers
+        with self.lock:
+            parts = []
+            if self.model is not None and L.show_shape.value and len(self.shape_points):
+                parts.append(self.shape_points)
+            if self.observed is not None and L.show_observed.value:
+                parts.append(np.asarray(L.observed_pc.points, dtype=float))
+            if self.model is not None and (L.show_canonical.value or not parts):
+                parts.append(self.frame.apply(L.canonical))
+        if parts:
+            L.frame_camera(np.vstack(parts))
+
+    def set_references(self, refs: dict[str, np.ndarray]) -> None:
+        """The error overlay's reference clouds ``{kind: (N, 3)}`` (displayed frame)."""
+        with self.lock:
+            self.references = {k: Reference.of(v, k) for k, v in refs.items()}
+        kinds = list(self.references) or ["observed"]
+        with self.suspend():
+            self.layers.error_against.options = kinds
+            if self.layers.error_against.value not in kinds:
+                self.layers.error_against.value = kinds[-1]  # the true shape when there is one
+        self._on_error_controls()
+
+    def _on_error_controls(self) -> None:
+        if self.suspended:
+            return
+        self.request_update()
+
+    def overlay_colors(self, points: np.ndarray) -> np.ndarray | None:
+        """Error colours of the displayed subset of ``points (M, 3)``, or None (plain)."""
+        L = self.layers
+        ref = self.references.get(L.error_against.value) if L.show_error.value else None
+        if ref is None:
+            self.error_median_mm = None
+            return None
+        d = ref.distances(L.shown_shape(points))
+        self.error_median_mm = float(np.median(d) * 1000.0)
+        return distance_colors(d, scale_max_mm(L.radius))
+
+    def _show_colorbar(self) -> None:
+        L = self.layers
+        on = L.show_error.value and self.error_median_mm is not None
+        if on:
+            L.colorbar.content = colorbar_html(
+                scale_max_mm(L.radius), L.error_against.value, self.error_median_mm)
+        if L.colorbar.visible != on:
+            L.colorbar.visible = on
 
     # ------------------------------------------------------------------ model
 
@@ -187,10 +248,9 @@ class TabSession:
             for tab in (self.explore, self.complete, self.annotate):
                 tab.on_model(name, model, info)
         self.say(f"Model **{name}** loaded.")
-        poses = [p["position"] for g in self.grasps_json for p in g["poses"]]
-        self.layers.frame_camera(np.vstack([canonical, np.reshape(poses, (-1, 3))]))
-        self.request_update()
+        self.set_references({})  # recomputes the scene
         self.apply_visibility()
+        self.zoom_to_fit()
 
     def set_latent(self, latent: Sequence[float]) -> None:
         """Set every slider (one message burst) and recompute the scene once."""
@@ -231,13 +291,19 @@ class TabSession:
             grasps_json = copy.deepcopy(self.grasps_json)
         if model is None:
             return
-        points = frame.apply(deform(model, x))
+        t0 = time.perf_counter()
+        model_points = deform(model, x)
+        points = frame.apply(model_points)
         warped = self._warp(name, x, frame, grasps_json)
-        self.layers.draw_shape(points, warped)
+        with self.client.atomic():
+            self.layers.draw_shape(points, warped, self.overlay_colors(points))
+            self._show_colorbar()
+            self.explore.on_shape(model_points, x)
         with self.lock:
             self.shape_points = points
             self.warped = warped
             self.recomputes += 1
+            self.recompute_seconds.append(time.perf_counter() - t0)
 
     def _warp(
         self, name: str, x: np.ndarray, frame: Rigid, grasps_json: list[dict[str, Any]]

@@ -99,5 +99,13 @@ class Session(Protocol):
         ...
 
     def apply_visibility(self) -> None:
-        """Show or hide every layer from the "Show" checkboxes and the state."""
+        """Show or hide every layer from the "Layers" checkboxes and the state."""
+        ...
+
+    def zoom_to_fit(self) -> None:
+        """Frame everything that is shown."""
+        ...
+
+    def set_references(self, refs: dict[str, np.ndarray]) -> None:
+        """The error overlay's reference clouds ``{kind: (N, 3)}`` (displayed frame)."""
         ...
