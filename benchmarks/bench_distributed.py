@@ -232,28 +232,25 @@ def run_cluster(args: argparse.Namespace) -> dict:
     print(f"dask, 2 workers on loopback: {t_dask:.1f} s; worker peak RSS {peaks} MiB; "
           f"model arrays identical to the local run: {same}")
 
-    # per-task times: selection runs (reduced) and registrations, by their CPD size
-    durations = []
-    for task in stream:
-        for s in task.get("startstops", ()):
-            if s.get("action") == "compute":
-                durations.append(s["stop"] - s["start"])
+    # per-task times, in start order: the sample pass (one task per candidate), the
+    # shortlist's remaining pairs (one task per shortlisted candidate), the registrations;
+    # each phase ends at a barrier
     sel = local.card["canonical_selection"]
     n_sel = int(sel["registrations"])
-    d = np.asarray(durations)
-    if len(d) != n_sel + n:
-        print(f"warning: {len(d)} task times for {n_sel + n} tasks")
-    # the stream is in completion order; the two phases are separated by a barrier, and the
-    # registrations are the last n tasks (they start after the selection)
-    order = np.argsort([min(s["start"] for s in t["startstops"]) for t in stream])
-    d = d[order] if len(order) == len(d) else d
-    sel_t, reg_t = d[:n_sel], d[n_sel:]
-    s_, k_ = shortlist_sizes(n, params)
-    first = n * s_  # the sample pass, then the shortlist's remaining pairs
-    phases = [sel_t[:first], sel_t[first:], reg_t]
+    k_ = len(sel.get("shortlist", ()))
+    stream = sorted(stream, key=lambda t: min(x["start"] for x in t["startstops"]))
+    d = np.asarray([sum(x["stop"] - x["start"] for x in t["startstops"]
+                        if x.get("action") == "compute") for t in stream])
+    if len(d) != 2 * n + k_:
+        print(f"warning: {len(d)} task times for {2 * n + k_} tasks")
+    phases = [d[:n], d[n:n + k_], d[n + k_:]]
+    sel_t, reg_t = np.concatenate(phases[:2]), phases[2]
+    s_, _ = shortlist_sizes(n, params)
+    per_run = float(sel_t.sum() / n_sel)
     res["tasks"] = {
         "selection_runs": n_sel,
-        "selection_mean_s": float(sel_t.mean()),
+        "selection_tasks": int(len(sel_t)),
+        "selection_per_run_s": per_run,
         "registration_mean_s": float(reg_t.mean()),
         "registration_max_s": float(reg_t.max()),
         "sum_s": float(d.sum()),
@@ -262,20 +259,20 @@ def run_cluster(args: argparse.Namespace) -> dict:
     other = t_dask - float(sum(max(p.sum() / 2, p.max(initial=0)) for p in phases))
 
     def projected(workers: int) -> float:
-        # each phase ends at a barrier: its work shared by the workers, or its longest task
         return float(sum(max(p.sum() / workers, p.max(initial=0)) for p in phases if len(p)))
 
     res["projected_16_s"] = projected(16) + max(other, 0.0)
     full_runs = n * (n - 1)
     res["full_search"] = {
         "runs": full_runs,
-        "projected_2_s": full_runs * float(sel_t.mean()) / 2,
-        "projected_16_s": full_runs * float(sel_t.mean()) / 16,
+        "projected_2_s": full_runs * per_run / 2,
+        "projected_16_s": full_runs * per_run / 16,
     }
     res["serial_work_s"] = float(d.sum())
     res["outside_tasks_s"] = other
     print(
-        f"tasks: {n_sel} selection runs, mean {sel_t.mean() * 1e3:.1f} ms; {n} registrations, "
+        f"tasks: {n_sel} selection runs in {len(sel_t)} tasks, {per_run * 1e3:.1f} ms per run; "
+        f"{n} registrations, "
         f"mean {reg_t.mean():.2f} s, max {reg_t.max():.2f} s; all tasks {d.sum():.0f} s of "
         f"one worker; outside the tasks {other:.1f} s"
     )

@@ -221,6 +221,14 @@ def _register(
     return np.asarray(res.weights, dtype=float), _fit_error(target, deformed), int(res.iterations)
 
 
+def _energy_row(
+    source: np.ndarray, targets: Sequence[np.ndarray], *cpd: Any
+) -> tuple[float, ...]:
+    """Fit errors of one candidate ``source (M, 3)`` registered to each of ``targets``
+    (``cpd``: the rest of :func:`_register`'s arguments)."""
+    return tuple(_register(source, t, *cpd)[1] for t in targets)
+
+
 def _fit_error(target: np.ndarray, deformed: np.ndarray) -> float:
     """Mean squared distance from each target point to the nearest deformed point."""
     from scipy.spatial import cKDTree
@@ -317,16 +325,21 @@ def choose_canonical(
     small, big = _selection_clouds(clouds, params)
     s, k = shortlist_sizes(n, params)
 
-    def pairs_job(pairs: list[tuple[str, str]]) -> dict[tuple[str, str], tuple]:
-        return {
-            (a, b): (small[a], big[b], params.beta, params.lam, params.w,
-                     params.selection_iterations, params.tolerance, params.method)
-            for a, b in pairs
-        }
-
     def energies(pairs: list[tuple[str, str]], desc: str) -> dict[tuple[str, str], float]:
-        res = _run_jobs(pairs_job(pairs), params, executor, desc, progress)
-        return {key: err for key, (_, err, _) in res.items()}
+        # one task per candidate (its targets in a row): reduced runs take ~35 ms, too short
+        # for a cluster's per-task cost (measured: 2x slower per run on Dask one by one)
+        rows: dict[str, list[str]] = {}
+        for a, b in pairs:
+            rows.setdefault(a, []).append(b)
+        jobs = {
+            a: (small[a], tuple(big[b] for b in bs), params.beta, params.lam, params.w,
+                params.selection_iterations, params.tolerance, params.method)
+            for a, bs in rows.items()
+        }
+        res = run_keyed(_energy_row, jobs, executor=executor, scheduler=params.scheduler,
+                        workers=_workers(params), desc=desc, unit="candidate",
+                        progress=progress)
+        return {(a, b): e for a, bs in rows.items() for b, e in zip(bs, res[a], strict=True)}
 
     everything = [(a, b) for a in names for b in names if a != b]
     # shortlist cost: the sample pairs, then the shortlist's remaining pairs

@@ -150,14 +150,20 @@ def cluster():
                 time.sleep(0.3)
         yield address
     finally:
-        for p in reversed(procs):
-            p.terminate()
+        try:  # the scheduler stops its workers (quicker than SIGTERM to each nanny)
+            with Client(address, timeout=5) as client:
+                client.shutdown()
+        except Exception:  # noqa: BLE001 - signals below stop whatever is left
+            pass
         for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+            for stop in (None, p.terminate, p.kill):
+                if stop is not None:
+                    stop()
+                try:
+                    p.wait(timeout=10)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
 
 
 def test_cluster_executor_runs_tasks_on_both_workers(cluster):
