@@ -35,266 +35,53 @@ trial from a front end see :func:`trial_for_view`.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import trimesh
 from shapespace.core.errors import InvalidInputError
-from shapespace.core.experiments import PI, EvalParams, apply_perturbation, make_perturbation
-from shapespace.core.grasps import Grasp, Pose
+from shapespace.core.experiments import EvalParams
+from shapespace.core.grasp_trials_cases import (
+    CONDITION_KINDS,
+    DEFAULT_CONDITIONS,
+    GRASP_METHODS,
+    HELD_OUT_SEED,
+    YCB_MUG_HANDLE,
+    GraspCase,
+    GraspTrialParams,
+    Instance,
+    folder_instances,
+    grasp_pose_error,
+    homogeneous_inverse,
+    make_grasp_cases,
+    pose_opening,
+    procedural_instances,
+    quick_grasp_params,
+    rigid_grasps,
+    travel_opening,
+    validate_grasp_params,
+    ycb_mug_instance,
+)
+from shapespace.core.grasps import Grasp
 from shapespace.core.physics import TrialParams, TrialResult, run_trial
-from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
+from shapespace.core.transforms import quaternion_to_matrix
 
-GRASP_METHODS = ("cls", "truth", "rigid", "cpd", "cls-full")
+__all__ = [
+    "CONDITION_KINDS", "DEFAULT_CONDITIONS", "GRASP_METHODS", "HELD_OUT_SEED", "VIEW_METHODS",
+    "YCB_MUG_HANDLE", "GraspCase", "GraspTrialParams", "GraspTrialReport", "Instance",
+    "Prediction", "folder_instances", "grasp_pose_error", "grasp_trial_rows",
+    "homogeneous_inverse", "make_grasp_cases", "pose_opening", "predict_grasps",
+    "procedural_instances", "quick_grasp_params", "rigid_grasps", "run_grasp_trials",
+    "run_info", "stands", "travel_opening", "trial_for_view", "validate_grasp_params",
+    "ycb_mug_instance",
+]  # fmt: skip
+
 VIEW_METHODS = ("cls", "rigid", "cpd", "truth")  # what trial_for_view accepts
-CONDITION_KINDS = ("none", "noise", "translation", "rotation", "occlusion", "yaw")
-DEFAULT_CONDITIONS = (("none", 0.0), ("noise", 0.004), ("translation", 0.03),
-                      ("rotation", PI / 8))
-HELD_OUT_SEED = 1000  # scripts/build_models.py: shipped models trained on seed 0
-
-# The YCB mug scan (mug_025.ply) has no annotated grasps; its handle grasp is annotated here
-# by hand from the scan's geometry (the same one tests/test_physics.py lifts): the handle
-# points to +x, its tube's centreline at x = 0.066 m, y = -0.0032 m, 13.5 mm wide along y;
-# grasped at mid height (z = 0.045 m) from outside (+x), fingers closing along y.
-YCB_MUG_HANDLE = dict(position=(0.066, -0.0032, 0.045), approach=(-1.0, 0.0, 0.0),
-                      closing=(0.0, 1.0, 0.0), width=0.0135)
-
-
-# --------------------------------------------------------------------------------------------
-# instances
-
-
-@dataclass(frozen=True)
-class Instance:
-    """A held-out object: its true ``mesh`` (metres, upright, own frame), its ground-truth
-    ``grasps`` in that frame and where it comes from (``source``, for the report)."""
-
-    name: str
-    mesh: trimesh.Trimesh
-    grasps: tuple[Grasp, ...]
-    source: str
-
-
-def procedural_instances(
-    category: str, count: int, seed: int = HELD_OUT_SEED, start: int = 1
-) -> tuple[Instance, ...]:
-    """Instances ``start .. start + count - 1`` of ``category`` at ``seed`` (in memory, the
-    same meshes ``core.categories.generate`` writes). Index 0 is the canonical shape, in
-    every training set: ``InvalidInputError`` for ``start < 1``."""
-    from shapespace.core.categories import get_category, instance_params
-
-    module = get_category(category)
-    if not isinstance(count, int) or not 1 <= count <= 999 or not 1 <= start <= 1000 - count:
-        raise InvalidInputError("count >= 1 and start >= 1 (index 0 is the canonical shape) "
-                                "with start + count <= 1000")
-    out = []
-    for i in range(start, start + count):
-        p = instance_params(category, i, seed)
-        out.append(Instance(f"{category}_{i:03d}", module.make_mesh(p),
-                            tuple(module.ground_truth_grasps(p)),
-                            f"core.categories {category} seed {seed} index {i}"))
-    return tuple(out)
-
-
-def ycb_mug_instance(path: str | os.PathLike) -> Instance:
-    """The YCB mug scan at ``path`` with its hand-annotated handle grasp
-    (:data:`YCB_MUG_HANDLE`)."""
-    from shapespace.core.categories._geometry import approach_grasp
-    from shapespace.core.io import load_mesh
-
-    a = YCB_MUG_HANDLE
-    g = approach_grasp("handle", np.array(a["position"]), np.array(a["approach"]),
-                       np.array(a["closing"]), float(a["width"]))
-    return Instance("ycb_mug", load_mesh(path), (g,),
-                    f"YCB scan {Path(path).name}, handle grasp annotated by hand")
-
-
-def folder_instances(folder: str | os.PathLike) -> tuple[Instance, ...]:
-    """The meshes of ``folder`` with their ``<name>.grasps.json``; canonical instances
-    (``"index": 0`` in ``<name>.params.json``) are left out."""
-    from shapespace.core.experiments import ground_truth_grasps, held_out, mesh_files_in
-    from shapespace.core.io import load_mesh
-
-    kept, _ = held_out(mesh_files_in(folder))
-    if not kept:
-        raise InvalidInputError(f"{folder}: no held-out meshes (only canonical instances)")
-    return tuple(Instance(p.stem, load_mesh(p), ground_truth_grasps(p), f"file {p.name}")
-                 for p in kept)
-
-
-# --------------------------------------------------------------------------------------------
-# parameters
-
-
-@dataclass(frozen=True)
-class GraspTrialParams:
-    """What :func:`run_grasp_trials` runs.
-
-    ``partial_views``: the first k of ``core.sampling.view_directions(6)`` (side and high
-    views, never from below). ``conditions``: ``(kind, level)`` pairs of
-    ``core.experiments.make_perturbation`` (noise σ and translation in metres, rotations in
-    radians). ``fit``: the CPD settings and ``inference`` (CLS) parameters of the
-    evaluation; ``trial``: the physics. ``max_points``: every observation is voxel-
-    downsampled to about this many points; ``full_points``: the full view's samples.
-    ``workers``/``scheduler``: ``core.executors.make_executor``. ``cache_dir``: the hull
-    cache (``None``: ``core.physics.default_cache_dir()``).
-    """
-
-    methods: tuple[str, ...] = GRASP_METHODS
-    partial_views: int = 6
-    conditions: tuple[tuple[str, float], ...] = DEFAULT_CONDITIONS
-    max_points: int = 1000
-    full_points: int = 2000
-    fit: EvalParams = field(default_factory=EvalParams)
-    trial: TrialParams = field(default_factory=lambda: TrialParams(shake=True))
-    seed: int = 0
-    workers: int | None = None
-    scheduler: str | None = None
-    cache_dir: str | None = None
-    progress: bool = True
-
-
-def quick_grasp_params(**overrides: Any) -> GraspTrialParams:
-    """A small run for tests and ``--quick``: 2 partial views, clean and one noise level."""
-    base: dict[str, Any] = dict(partial_views=2, conditions=(("none", 0.0), ("noise", 0.004)),
-                                max_points=600, full_points=1000)
-    base.update(overrides)
-    return GraspTrialParams(**base)
-
-
-def validate_grasp_params(p: GraspTrialParams) -> None:
-    """``InvalidInputError`` for parameters :func:`run_grasp_trials` cannot run."""
-    if not isinstance(p, GraspTrialParams):
-        raise InvalidInputError("params must be a GraspTrialParams")
-    bad = [m for m in p.methods if m not in GRASP_METHODS]
-    if bad or not p.methods or len(set(p.methods)) != len(p.methods):
-        raise InvalidInputError(f"methods: distinct names among {GRASP_METHODS} (got {bad})")
-    if not isinstance(p.partial_views, int) or not 1 <= p.partial_views <= 6:
-        raise InvalidInputError("partial_views must be an integer in 1..6")
-    if not p.conditions or len(set(p.conditions)) != len(p.conditions):
-        raise InvalidInputError("conditions: at least one, none repeated")
-    for kind, level in p.conditions:
-        if kind not in CONDITION_KINDS:
-            raise InvalidInputError(f"condition {kind!r}: expected one of {CONDITION_KINDS}")
-        if not isinstance(level, (int, float)) or not math.isfinite(level):
-            raise InvalidInputError(f"condition {kind}: level must be a finite number")
-        make_perturbation(kind, level, np.random.default_rng(0))  # its own range checks
-    if p.max_points < 10 or p.full_points < 10:
-        raise InvalidInputError("max_points and full_points must be >= 10")
-    if p.workers is not None and p.workers < 1:
-        raise InvalidInputError("workers must be >= 1")
-    if not isinstance(p.trial, TrialParams) or not isinstance(p.fit, EvalParams):
-        raise InvalidInputError("trial must be a TrialParams and fit an EvalParams")
-
-
-# --------------------------------------------------------------------------------------------
-# frames
-
-
-def rigid_grasps(
-    grasps: Sequence[Grasp], rotation: np.ndarray, translation: np.ndarray, scale: float = 1.0
-) -> tuple[Grasp, ...]:
-    """Grasps through ``x -> s R x + t`` (``rotation`` ``(3, 3)``, ``translation`` ``(3,)``):
-    frames ``R F``, ``opening``/``width`` parameters times ``s``."""
-    R = np.asarray(rotation, dtype=float).reshape(3, 3)
-    t = np.asarray(translation, dtype=float).reshape(3)
-    s = float(scale)
-    out = []
-    for g in grasps:
-        poses = []
-        for p in g.poses:
-            params = {k: (v * s if ("opening" in k or "width" in k) else v)
-                      for k, v in dict(p.params).items()}
-            poses.append(Pose(p.name, s * R @ np.asarray(p.position, float) + t,
-                              matrix_to_quaternion(R @ quaternion_to_matrix(p.quaternion)),
-                              params))
-        out.append(Grasp(g.name, tuple(poses)))
-    return tuple(out)
-
-
-def homogeneous_inverse(T: np.ndarray) -> np.ndarray:
-    """The inverse ``(4, 4)`` of a rigid ``T`` ``(4, 4)`` (rotation part orthonormal)."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
-def grasp_pose_error(predicted: Grasp, truth: Grasp) -> tuple[float, float]:
-    """Position (mm) and orientation (degrees) error of the grasp pose (each grasp's last
-    pose); the angle is the smaller one under the jaw's 180° symmetry about its approach."""
-    p, q = predicted.poses[-1], truth.poses[-1]
-    mm = 1000.0 * float(np.linalg.norm(np.asarray(p.position) - np.asarray(q.position)))
-    Fp, Fq = quaternion_to_matrix(p.quaternion), quaternion_to_matrix(q.quaternion)
-    flip = np.diag([-1.0, -1.0, 1.0])  # the same jaw after half a turn about z
-
-    def angle(A: np.ndarray) -> float:
-        c = (np.trace(A.T @ Fq) - 1.0) / 2.0
-        return math.degrees(math.acos(min(1.0, max(-1.0, c))))
-
-    return mm, min(angle(Fp), angle(Fp @ flip))
-
-
-# --------------------------------------------------------------------------------------------
-# cases
-
-
-@dataclass(frozen=True)
-class GraspCase:
-    """One observation: ``observed`` ``(N, 3)`` (a partial view) and ``full`` ``(K, 3)`` (the
-    full view under the same condition), both ``T(x) = R (x - c) + c + t`` of the instance's
-    frame; ``to_observation`` is ``T`` ``(4, 4)``."""
-
-    instance: int  # index into the run's instances
-    view: str
-    perturbation: str
-    level: float
-    observed: np.ndarray
-    full: np.ndarray
-    to_observation: np.ndarray
-
-    def to_mesh(self, grasps: Sequence[Grasp]) -> tuple[Grasp, ...]:
-        """Grasps of the observation's frame in the instance's frame (``T⁻¹``)."""
-        inv = homogeneous_inverse(self.to_observation)
-        return rigid_grasps(grasps, inv[:3, :3], inv[:3, 3])
-
-
-def make_grasp_cases(instances: Sequence[Instance], params: GraspTrialParams) -> list[GraspCase]:
-    """Every case of the run, deterministic for ``params.seed``: per (instance, view,
-    condition) one stream ``default_rng([seed, instance, view, condition])`` draws the
-    perturbation and the partial view's noise, a second (``…, 1``) the full view's noise."""
-    from shapespace.core.sampling import add_noise, full_view, partial_view, view_directions
-    from shapespace.core.sampling import voxel_downsample as vd
-
-    def cap(p: np.ndarray, n: int) -> np.ndarray:
-        return vd(p, n) if len(p) > n else p
-
-    cases = []
-    for ii, inst in enumerate(instances):
-        full = cap(full_view(inst.mesh, n_points=params.full_points), params.max_points)
-        for vi, d in enumerate(view_directions(6)[: params.partial_views]):
-            cloud = cap(partial_view(inst.mesh, d), params.max_points)
-            if len(cloud) < 10:
-                raise InvalidInputError(f"{inst.name}: partial view {vi} sees < 10 points")
-            for ci, (kind, level) in enumerate(params.conditions):
-                rng = np.random.default_rng([params.seed, ii, vi, ci])
-                pert = make_perturbation(kind, level, rng)
-                observed, center = apply_perturbation(cloud, pert, rng)
-                noisy = add_noise(full, pert.sigma, np.random.default_rng([params.seed, ii, vi,
-                                                                           ci, 1]))
-                T = np.eye(4)
-                T[:3, :3] = pert.rotation
-                T[:3, 3] = center - pert.rotation @ center + pert.translation
-                cases.append(GraspCase(ii, f"partial_{vi}", kind, float(level), observed,
-                                       pert.rigid(noisy, center), T))
-    return cases
 
 
 # --------------------------------------------------------------------------------------------
@@ -424,6 +211,28 @@ def _hulls_task(mesh: trimesh.Trimesh, cache_dir: str | None) -> list[trimesh.Tr
     return collision_hulls(mesh, cache_dir)
 
 
+STAND_DEGREES = 10.0  # an object left alone that tilts more than this does not stand
+
+
+def stands(mesh: trimesh.Trimesh, trial: TrialParams, hulls=None) -> tuple[bool, float]:
+    """Whether ``mesh`` stands on the table by itself, and its largest tilt (degrees) in a
+    trial whose hand stays 0.5 m above it (a top-heavy object falls over on its own: the
+    hand then "pushes" it without touching it, which is no test of a grasp)."""
+    from shapespace.core.categories._geometry import approach_grasp
+
+    top = np.asarray(mesh.bounds[1], dtype=float)
+    far = approach_grasp("far", np.array([0.0, 0.0, top[2] + 0.5]), np.array([0.0, 0.0, -1.0]),
+                         np.array([1.0, 0.0, 0.0]), 0.01)
+    r = run_trial(mesh, far, replace(trial, shake=False, hold_time=0.0), hulls=hulls)
+    w = np.clip(np.abs(r.object_quat[:, 0]), 0.0, 1.0)
+    tilt = float(np.degrees(2.0 * np.arccos(w)).max())
+    return tilt <= STAND_DEGREES, tilt
+
+
+def _stand_task(shared: _Shared, inst: Instance, hulls) -> tuple[bool, float]:
+    return stands(inst.mesh, shared.params.trial, hulls)
+
+
 def _truth_task(shared: _Shared, inst: Instance, hulls) -> dict[str, dict[str, Any]]:
     return {g.name: _outcome(inst.mesh, g, shared.params.trial, hulls) for g in inst.grasps}
 
@@ -464,9 +273,11 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
             row.update(_outcome(inst.mesh, mesh_g, p.trial, hulls))
             row.update(fit_seconds=pred.seconds, fit_quality=pred.fit_quality,
                        ambiguous=None if pred.ambiguous is None else int(pred.ambiguous))
+            row["travel_opening_mm"] = 1000.0 * travel_opening(mesh_g)
             if g.name in truth:
                 mm, deg = grasp_pose_error(mesh_g, truth[g.name])
-                row.update(position_mm=mm, orientation_deg=deg)
+                row.update(position_mm=mm, orientation_deg=deg,
+                           truth_width_mm=1000.0 * pose_opening(truth[g.name].poses[-1]))
             rows.append(row)
     return rows
 
@@ -482,12 +293,27 @@ class GraspTrialReport:
     seconds: float
 
 
+def _executor(scheduler: str | None, workers: int):
+    """``core.executors.make_executor``, but local workers are *spawned*: forking a process
+    that already ran threaded code (BLAS pools, MuJoCo, a test runner) can deadlock the child
+    on an inherited lock (seen here: a forked worker hung on a futex under pytest)."""
+    from shapespace.core.executors import make_executor, resolve_scheduler, single_threaded_blas
+
+    if resolve_scheduler(scheduler) is not None:
+        return make_executor(scheduler, workers)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                               initializer=single_threaded_blas)
+
+
 def grasp_trial_rows(
     model, instances: Sequence[Instance], params: GraspTrialParams
 ) -> list[dict[str, Any]]:
     """Every trial of the run as rows (see ``core.grasp_trials_report.CSV_COLUMNS``), in a
     fixed order: instance, view, condition, method, grasp."""
-    from shapespace.core.executors import make_executor, run_keyed
+    from shapespace.core.executors import run_keyed
     from shapespace.core.shape_space import canonical_shape
 
     validate_grasp_params(params)
@@ -501,12 +327,16 @@ def grasp_trial_rows(
     cases = make_grasp_cases(instances, params)
     shared = _Shared(model, canonical_shape(model), params)
     n = params.workers or os.cpu_count() or 1
-    executor = make_executor(params.scheduler, max(1, min(n, len(cases))))
+    executor = _executor(params.scheduler, max(1, min(n, len(cases))))
     try:
         hulls = run_keyed(_hulls_task, {i: (inst.mesh, params.cache_dir)
                                         for i, inst in enumerate(instances)},
                           executor=executor, desc="hulls", unit="mesh",
                           progress=params.progress)
+        standing = run_keyed(_stand_task, {i: (inst, hulls[i]) for i, inst in
+                                           enumerate(instances)},
+                             executor=executor, shared=shared, desc="stand", unit="mesh",
+                             progress=params.progress)
         truth = (run_keyed(_truth_task, {i: (inst, hulls[i]) for i, inst in enumerate(instances)},
                            executor=executor, shared=shared, desc="truth", unit="mesh",
                            progress=params.progress)
@@ -521,7 +351,8 @@ def grasp_trial_rows(
     for k, c in enumerate(cases):
         inst = instances[c.instance]
         key = {"model": model.name, "instance": inst.name, "view": c.view,
-               "perturbation": c.perturbation, "level": c.level}
+               "perturbation": c.perturbation, "level": c.level,
+               "stands": int(standing[c.instance][0])}
         by_method: dict[str, list[dict[str, Any]]] = {}
         for r in done[k]:
             by_method.setdefault(r["method"], []).append(r)

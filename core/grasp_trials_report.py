@@ -22,7 +22,8 @@ import numpy as np
 
 KEYS = ("model", "instance", "view", "perturbation", "level", "method", "grasp")
 CSV_COLUMNS = KEYS + ("success", "cause", "detail", "lifted", "grip_opening", "position_mm",
-                      "orientation_deg", "fit_quality", "ambiguous")
+                      "orientation_deg", "travel_opening_mm", "truth_width_mm", "fit_quality",
+                      "ambiguous", "stands")
 TIMING_COLUMNS = KEYS + ("sim_seconds", "fit_seconds")
 CAUSE_ORDER = ("success", "collision", "empty_closure", "slip", "fit_failed", "error")
 STYLE = {"cls": "#1f77b4", "truth": "#2ca02c", "rigid": "#9467bd", "cpd": "#d62728",
@@ -30,8 +31,9 @@ STYLE = {"cls": "#1f77b4", "truth": "#2ca02c", "rigid": "#9467bd", "cpd": "#d627
 LABEL = {"cls": "CLS (partial)", "truth": "ground truth", "rigid": "rigid pose only",
          "cpd": "CPD", "cls-full": "CLS (full view)"}
 _FLOATS = ("level", "lifted", "grip_opening", "position_mm", "orientation_deg", "fit_quality",
-           "sim_seconds", "fit_seconds")
-_INTS = ("success", "ambiguous")
+           "travel_opening_mm", "truth_width_mm", "sim_seconds", "fit_seconds")
+HIDDEN_MM = 20.0  # a failed grasp this far off on a view CLS flags ambiguous: pose not seen
+_INTS = ("success", "ambiguous", "stands")
 
 
 def _fmt(v: Any) -> str:
@@ -119,8 +121,14 @@ def headline(rows: Sequence[Mapping[str, Any]]) -> list[str]:
 
 def goals(rows: Sequence[Mapping[str, Any]],
           timings: Sequence[Mapping[str, Any]] = ()) -> list[tuple[str, str, bool | None]]:
-    """The goals of issue 15 measured on ``rows``: ``(goal, measured, met)``."""
+    """The goals of issue 15 measured on ``rows``: ``(goal, measured, met)``. Objects that
+    do not stand on the table by themselves (``stands`` = 0: they fall over before any hand
+    comes near, so no grasp is tested) are left out and named."""
     out: list[tuple[str, str, bool | None]] = []
+    fallen = _ordered(r["instance"] for r in rows if r.get("stands") == 0)
+    if fallen:
+        out.append(("left out: objects that fall over by themselves", ", ".join(fallen), None))
+        rows = [r for r in rows if r.get("stands") != 0]
 
     def sel(**kw):
         return [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
@@ -132,6 +140,11 @@ def goals(rows: Sequence[Mapping[str, Any]],
         if not math.isnan(cls):
             out.append((f"{model} handle: CLS success on partial views ≥ 0.9",
                         f"{cls:.2f}", cls >= 0.9))
+            seen = [r for r in sel(model=model, grasp=grasp, method="cls")
+                    if r.get("ambiguous") == 0]
+            if seen:  # where the view fixes the pose (CLS's own flag): what is left
+                out.append((f"{model} handle, views CLS does not flag ambiguous (not a goal)",
+                            f"{_rate(seen):.2f} ({len(seen)} trials)", None))
     for model in _ordered(r["model"] for r in rows):
         cls, cpd = _rate(sel(model=model, method="cls")), _rate(sel(model=model, method="cpd"))
         if not (math.isnan(cls) or math.isnan(cpd)):
@@ -172,7 +185,17 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], info: Mapping[str, Any],
         + ("shake → " if trial.get("shake") else "") + f"hold {trial.get('hold_time', '?')} s;"
         f" friction {trial.get('friction', '?')}, density {trial.get('density', '?')} kg/m³). "
         "Success: lifted ≥ 10 cm and touching both fingers at the end. Ground-truth grasps do "
-        "not depend on the view (one trial per instance and grasp, counted in every case).", "",
+        "not depend on the view (one trial per instance and grasp, counted in every case).",
+        "",
+    ]
+    fallen = _ordered(r["instance"] for r in rows if r.get("stands") == 0)
+    if fallen:
+        lines += [f"**Objects that do not stand** (tilt > 10° left alone on the table, uniform "
+                  f"density): {', '.join(fallen)}. They fall over before the hand arrives, so "
+                  "every method 'collides' there (the hand-pushed check sees the object move); "
+                  "the tables count them, the goals leave them out.", ""]
+    lines += [
+
         "## Success rate per method (all partial views and conditions)", "",
         *headline(rows), "",
         "## Per condition", "",
@@ -202,17 +225,24 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], info: Mapping[str, Any],
         body.append([LABEL.get(m, m), *(c.get(k, 0) for k in CAUSE_ORDER)])
     lines += [*_table(["method", *CAUSE_ORDER], body), ""]
     failed = [r for r in rows if r["method"] == "cls" and not r.get("success")]
+    clearance = 1000.0 * float(trial.get("clearance", 0.0))
     if failed:
+        reasons = Counter(failure_reason(r, clearance) for r in failed)
+        lines += ["CLS failures by reason: " + ", ".join(f"{k}: {v}" for k, v in
+                                                         reasons.most_common()) + ". *"
+                  + REASONS["pose not in view"] + "*; *" + REASONS["jaw too narrow"] + "*.", ""]
         lines += [f"CLS failures ({len(failed)}; grasp-pose error against the ground truth in "
                   "the instance's frame, jaw symmetry folded; `ambiguous`: CLS's own flag that "
                   "the view does not fix the pose):", ""]
         body = [[r["model"], r["instance"], r["view"],
                  condition_label(r["perturbation"], float(r["level"])), r["grasp"],
                  r.get("cause", ""), _num(r.get("position_mm")), _num(r.get("orientation_deg")),
+                 f"{_num(r.get('travel_opening_mm'))} / {_num(r.get('truth_width_mm'))}",
                  "yes" if r.get("ambiguous") else "no", _num(r.get("fit_quality"), 2),
-                 r.get("detail", "")] for r in failed[:40]]
+                 failure_reason(r, clearance), r.get("detail", "")] for r in failed[:40]]
         lines += [*_table(["model", "instance", "view", "condition", "grasp", "cause", "mm",
-                           "°", "ambiguous", "fit quality", "detail"], body), ""]
+                           "°", "jaw / width (mm)", "ambiguous", "fit quality", "reason",
+                           "detail"], body), ""]
         if len(failed) > 40:
             lines += [f"… and {len(failed) - 40} more in trials.csv.", ""]
     lines += ["## Goals (issue 15)", ""]
@@ -230,6 +260,27 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], info: Mapping[str, Any],
                   "(mean s): " + ", ".join(f"{m} {np.mean(v):.2f}" for m, v in fits.items() if v)
                   + ".", ""]
     return "\n".join(lines)
+
+
+REASONS = {
+    "pose not in view": f"pose not in view: CLS flagged the view ambiguous and the grasp is "
+    f"> {HIDDEN_MM:g} mm off (e.g. a mug seen from the side away from its handle)",
+    "jaw too narrow": "jaw too narrow: the warped opening the hand travels with, plus the "
+    "trial's clearance, is narrower than the ground-truth grasp's opening (the part's width)",
+}
+
+
+def failure_reason(row: Mapping[str, Any], clearance_mm: float) -> str:
+    """Why a failed trial of a fitted method failed, as far as the row tells: ``"pose not
+    in view"``, ``"jaw too narrow"`` or its cause."""
+    if row.get("cause") in ("fit_failed", "error"):
+        return str(row["cause"])
+    if row.get("ambiguous") and (row.get("position_mm") or 0.0) > HIDDEN_MM:
+        return "pose not in view"
+    travel, width = row.get("travel_opening_mm"), row.get("truth_width_mm")
+    if travel is not None and width is not None and travel + clearance_mm < width:
+        return "jaw too narrow"
+    return str(row.get("cause", "unknown"))
 
 
 def _num(v: Any, digits: int = 1) -> str:

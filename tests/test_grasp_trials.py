@@ -212,3 +212,19 @@ def test_handle_grasp_from_a_partial_view_lifts_the_ycb_scan(mug_model, cache):
     r = trial_for_view(mug_model, inst.mesh, view, "handle", "cls", to_observation=T,
                        params=TrialParams(), cache_dir=cache)
     assert not r.success
+
+
+def test_a_top_heavy_object_does_not_stand(cache):
+    import trimesh
+    from shapespace.core.grasp_trials import STAND_DEGREES, stands
+
+    foot = trimesh.creation.box((0.02, 0.02, 0.08))
+    foot.apply_translation([0, 0, 0.04])
+    ok, tilt = stands(foot, TrialParams())
+    assert ok and tilt < 1.0
+    # an arm on top overhangs the 2 cm foot by 10 cm: the centre of mass is 3.5 cm beyond
+    # the foot's edge, so it topples until the arm's end meets the table (~35°)
+    arm = trimesh.creation.box((0.12, 0.02, 0.02))
+    arm.apply_translation([0.05, 0, 0.07])
+    ok, tilt = stands(trimesh.util.concatenate([foot, arm]), TrialParams())
+    assert not ok and tilt > 2 * STAND_DEGREES
