@@ -41,14 +41,14 @@ WRONG_DEG = 15.0
 WRONG_RMS = 0.010
 
 
-def _objects(quick: bool):
+def _objects(quick: bool, seed: int):
     import trimesh
 
     out = []
     for cat, n in (("mug", 2 if quick else 4), ("drill", 1 if quick else 2)):
         mod = CATEGORIES[cat]
         for i in range(1, n + 1):
-            params = mod.sample_params(np.random.default_rng([1000, i]))
+            params = mod.sample_params(np.random.default_rng([seed, i]))
             out.append((cat, f"{cat}_{i}", mod.make_mesh(params)))
     if YCB_MUG.exists():
         out.append(("mug", "ycb_mug", trimesh.load(YCB_MUG, force="mesh")))
@@ -60,11 +60,11 @@ def _eye(azimuth_deg: float, elevation_deg: float, distance: float = 0.7) -> np.
     return distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
 
 
-def run(quick: bool) -> list[dict]:
+def run(quick: bool, seed: int = 1000) -> list[dict]:
     models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
     azimuths = range(0, 360, 90 if quick else 45)
     rows = []
-    objects = _objects(quick)
+    objects = _objects(quick, seed)
     total = len(objects) * len(azimuths) * len(ELEVATIONS) * 2
     bar = tqdm(total=total, desc="frames")
     for cat, name, mesh in objects:
@@ -124,11 +124,11 @@ def _wrong(r) -> bool:
     return not (r["rot_deg"] <= WRONG_DEG and r["rms_mm"] <= WRONG_RMS * 1000)
 
 
-def summarise(rows: list[dict]) -> str:
+def summarise(rows: list[dict], seed: int = 1000) -> str:
     ok = [r for r in rows if not r["error"]]
     lat = np.array([r["seconds"] for r in ok]) * 1000
     out = ["# Depth frame → grasps (rendered Kinect-class frames)\n",
-           "Command: `python benchmarks/bench_depth.py` (one thread). "
+           f"Command: `python benchmarks/bench_depth.py --seed {seed}` (one thread). "
            f"{len(rows)} fits on {len({(r['object'], r['tilted']) for r in rows})} "
            "object placements; a fit is wrong when > 15° or RMS > 10 mm off.\n"]
     out.append(f"Latency depth image → grasps: p50 {np.median(lat):.0f} ms, p95 "
@@ -173,16 +173,18 @@ def summarise(rows: list[dict]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=1000,
+                    help="seed of the procedural objects (1000: calibration set)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "depth.md"))
     args = ap.parse_args()
     with threadpool_limits(1):
-        rows = run(args.quick)
+        rows = run(args.quick, args.seed)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows(rows)
     write_result(Path(args.out).with_suffix(".csv"), buf.getvalue())
-    text = summarise(rows)
+    text = summarise(rows, args.seed)
     write_result(args.out, text)
     print(text)
 

@@ -11,9 +11,10 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   completed shape is mostly far from any observed point, so its unseen part is the prior's
   guess — low coverage.
 
-The thresholds were chosen on rendered depth frames of held-out instances
-(``benchmarks/bench_depth.py``, results in ``benchmarks/results/depth.md``) so that wrong
-fits (rotation > 15° or RMS > 10 mm) are flagged while right ones mostly are not.
+The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
+1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
+10 mm) are flagged while right ones mostly are not, and checked on frames of other objects
+(``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 # calibrated on benchmarks/bench_depth.py (see the module docstring and depth.md)
-GAP_SUSPECT = 0.07  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
+GAP_SUSPECT = 0.10  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
 QUALITY_SUSPECT = 0.7
 COVERAGE_SUSPECT = 0.37
 COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)

@@ -78,11 +78,20 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def result_json(result, grasps) -> dict:
+def result_json(result, grasps, assessment=None) -> dict:
     """The JSON object printed by ``--json`` (also used by tests)."""
     from shapespace.core.grasps import grasps_to_json
 
-    return {
+    extra = {} if assessment is None else {
+        "suspect": bool(assessment.suspect), "reasons": list(assessment.reasons),
+        "coverage": float(assessment.coverage)}
+    alternatives = [{
+        "rotation": [float(v) for v in h.rotation],
+        "translation": [float(v) for v in h.translation],
+        "scale": float(h.scale), "latent": [float(v) for v in h.latent],
+        "energy_gap": float(h.energy_gap), "fit_quality": float(h.fit_quality),
+        "start": h.start} for h in getattr(result, "alternatives", ())]
+    return extra | {"alternatives": alternatives} | {
         "latent": [float(v) for v in result.latent],
         "rotation": [float(v) for v in result.rotation],
         "translation": [float(v) for v in result.translation],
@@ -165,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
     if args.depth:
         done = _depth_completion(args, model, params)
         result, grasps, cloud = done.result, done.grasps, done.observation.points
+        verdict = done.assessment
         frame = "camera"
         if done.grasps_base is not None:
             base = done
@@ -179,10 +189,13 @@ def run(args: argparse.Namespace) -> int:
             result.scale
         )
         frame = "cloud"
+        from shapespace.core.confidence import assess
+
+        verdict = assess(result, cloud, float(model.scale))
     if args.out:
         write_cloud(args.out, result.completed)
     if args.json:
-        out = result_json(result, grasps)
+        out = result_json(result, grasps, verdict)
         out["frame"] = frame
         if base is not None:
             from shapespace.core.grasps import grasps_to_json
@@ -202,6 +215,12 @@ def run(args: argparse.Namespace) -> int:
         f"{[round(float(v), 4) for v in result.translation]} m, scale {result.scale:.3f}"
     )
     print("latent       " + " ".join(f"{v:+.3g}" for v in result.latent))
+    if verdict.suspect:
+        for reason in verdict.reasons:
+            print(f"SUSPECT      {reason}")
+    for h in result.alternatives:
+        print(f"alternative  start {h.start}, energy gap {h.energy_gap:.3f}, fit quality "
+              f"{h.fit_quality:.2f}")
     print(f"time         {1000 * result.seconds:.0f} ms, {result.iterations} iterations")
     for g in grasps:
         for p in g.poses:
