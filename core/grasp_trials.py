@@ -162,15 +162,15 @@ def trial_for_view(
     ``to_observation`` ``(4, 4)``: the rigid map of ``mesh``'s frame into the observation's
     (default identity: a view simulated from ``mesh`` itself). The trial and its recorded
     trajectory are in ``mesh``'s frame (table under the mesh, gravity -z). Raises
-    ``InvalidInputError`` (bad mesh, unknown grasp or method) or ``NotFoundError``-free
-    ``InvalidInputError`` for a grasp the model does not have.
+    ``InvalidInputError`` for a bad mesh, cloud or matrix, an unknown method, or a grasp the
+    model (or ``truth``) does not have. The grasps themselves: :func:`predict_grasps`.
     """
     if method not in VIEW_METHODS:
         raise InvalidInputError(f"method {method!r}: expected one of {VIEW_METHODS}")
     T = np.eye(4) if to_observation is None else np.asarray(to_observation, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(
             T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) or not np.allclose(
-            T[3], [0, 0, 0, 1]):
+            T[3], [0, 0, 0, 1]) or np.linalg.det(T[:3, :3]) < 0:
         raise InvalidInputError("to_observation must be a rigid 4x4 matrix")
     if method == "truth":
         found = [g for g in truth if g.name == grasp_name]

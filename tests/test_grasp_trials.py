@@ -175,6 +175,9 @@ def test_trial_for_view_rejects_bad_requests(mug_model, one_mug):
         trial_for_view(mug_model, inst.mesh, obs, "spout")
     with pytest.raises(InvalidInputError, match="rigid"):
         trial_for_view(mug_model, inst.mesh, obs, "handle", to_observation=2 * np.eye(4))
+    with pytest.raises(InvalidInputError, match="rigid"):  # a mirror is no pose
+        trial_for_view(mug_model, inst.mesh, obs, "handle",
+                       to_observation=np.diag([1.0, 1.0, -1.0, 1.0]))
     with pytest.raises(InvalidInputError, match="ground-truth"):
         trial_for_view(mug_model, inst.mesh, obs, "spout", "truth", truth=inst.grasps)
 
