@@ -179,22 +179,6 @@ def run_em(
             st = replace(nxt2, iterations=nxt2.iterations + 1)  # the wasted E-step counts
 
 
-def _rodrigues(k: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """Rotations ``(S, 3, 3)`` by ``theta`` ``(S,)`` about unit axes ``k`` ``(S, 3)``.
-
-    Kept here, not ``transforms.axis_angle_to_matrix``: that one takes one axis ``(3,)`` and
-    one angle and normalises the axis (a per-start loop, and bits that differ from this
-    formula on axes of norm 1 ± ulp). To go once ``transforms`` has a batched, broadcasting
-    ``axis_angle_to_matrix(axis (..., 3), angle (...)) -> (..., 3, 3)`` that leaves unit axes
-    unscaled.
-    """
-    K = np.zeros((len(k), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-    return np.eye(3)[None] + s * K + (1.0 - c) * (K @ K)
-
-
 def run_starts(
     Y: np.ndarray,
     base: np.ndarray,
@@ -279,7 +263,7 @@ def run_starts(
             a = np.trace(B, axis1=1, axis2=2) - kBk
             ax = np.stack([B[:, 2, 1] - B[:, 1, 2], B[:, 0, 2] - B[:, 2, 0],
                            B[:, 1, 0] - B[:, 0, 1]], 1)
-            R = _rodrigues(axes, np.arctan2((axes * ax).sum(1), a)) @ R0
+            R = axis_angle_to_matrix(axes, np.arctan2((axes * ax).sum(1), a), normalize=False) @ R0
         if params.estimate_scale:
             trace = np.einsum("sij,sij->s", R, A)
             denom = np.einsum("sm,smk->s", P1, Dc * Dc)

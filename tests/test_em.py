@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from shapespace.core.em import EMState, _rodrigues, run_em, run_starts, start_rotations
+from shapespace.core.em import EMState, run_em, run_starts, start_rotations
 from shapespace.core.em_steps import initial_sigma2
 from shapespace.core.inference_params import InferenceParams
 from shapespace.core.transforms import axis_angle_to_matrix, random_unit_vector, rotation_angle
@@ -80,12 +80,12 @@ def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright, w):
         assert batched[i].s == pytest.approx(ref.s, rel=k * 1e-10)
 
 
-def test_batched_rodrigues_is_axis_angle_to_matrix(rng):
-    """The private batched helper is the same rotation as ``transforms.axis_angle_to_matrix``
-    (to rounding: that one re-normalises the axis)."""
+def test_batched_axis_angle_is_the_looped_one(rng):
+    """The batched rotations the upright starts use (unit axes, not re-normalised) are the
+    single-axis ones (to rounding: those re-normalise the axis)."""
     k = random_unit_vector(rng, 50)
     theta = rng.uniform(-math.pi, math.pi, 50)
-    R = _rodrigues(k, theta)
+    R = axis_angle_to_matrix(k, theta, normalize=False)
     for i in range(50):
         np.testing.assert_allclose(R[i], axis_angle_to_matrix(k[i], theta[i]), atol=1e-14)
 
