@@ -214,7 +214,8 @@ def _hulls_task(mesh: trimesh.Trimesh, cache_dir: str | None) -> list[trimesh.Tr
 STAND_DEGREES = 10.0  # an object left alone that tilts more than this does not stand
 
 
-def stands(mesh: trimesh.Trimesh, trial: TrialParams, hulls=None) -> tuple[bool, float]:
+def stands(mesh: trimesh.Trimesh, trial: TrialParams, hulls=None,
+           cache_dir: str | os.PathLike | None = None) -> tuple[bool, float]:
     """Whether ``mesh`` stands on the table by itself, and its largest tilt (degrees) in a
     trial whose hand stays 0.5 m above it (a top-heavy object falls over on its own: the
     hand then "pushes" it without touching it, which is no test of a grasp)."""
@@ -223,7 +224,10 @@ def stands(mesh: trimesh.Trimesh, trial: TrialParams, hulls=None) -> tuple[bool,
     top = np.asarray(mesh.bounds[1], dtype=float)
     far = approach_grasp("far", np.array([0.0, 0.0, top[2] + 0.5]), np.array([0.0, 0.0, -1.0]),
                          np.array([1.0, 0.0, 0.0]), 0.01)
-    r = run_trial(mesh, far, replace(trial, shake=False, hold_time=0.0), hulls=hulls)
+    # left alone for the settling phase (1.5 s: a top-heavy drill is down in 0.7 s); only
+    # the settling is watched for a push, so the fall is not cut short
+    r = run_trial(mesh, far, replace(trial, shake=False, hold_time=0.0, settle_time=1.5),
+                  hulls=hulls, cache_dir=cache_dir)
     w = np.clip(np.abs(r.object_quat[:, 0]), 0.0, 1.0)
     tilt = float(np.degrees(2.0 * np.arccos(w)).max())
     return tilt <= STAND_DEGREES, tilt

@@ -223,11 +223,22 @@ def test_a_top_heavy_object_does_not_stand(cache):
 
     foot = trimesh.creation.box((0.02, 0.02, 0.08))
     foot.apply_translation([0, 0, 0.04])
-    ok, tilt = stands(foot, TrialParams())
+    ok, tilt = stands(foot, TrialParams(), cache_dir=cache)
     assert ok and tilt < 1.0
     # an arm on top overhangs the 2 cm foot by 10 cm: the centre of mass is 3.5 cm beyond
     # the foot's edge, so it topples until the arm's end meets the table (~35°)
     arm = trimesh.creation.box((0.12, 0.02, 0.02))
     arm.apply_translation([0.05, 0, 0.07])
-    ok, tilt = stands(trimesh.util.concatenate([foot, arm]), TrialParams())
+    ok, tilt = stands(trimesh.util.concatenate([foot, arm]), TrialParams(), cache_dir=cache)
     assert not ok and tilt > 2 * STAND_DEGREES
+
+
+@pytest.mark.slow
+def test_the_top_heavy_held_out_drill_is_found(cache):
+    # drill_003 at the held-out seed falls over by itself (uniform density), drill_001 stands
+    from shapespace.core.grasp_trials import stands
+
+    one, _, three = procedural_instances("drill", 3)
+    assert stands(one.mesh, TrialParams(), cache_dir=cache)[0]
+    ok, tilt = stands(three.mesh, TrialParams(), cache_dir=cache)
+    assert not ok and tilt > 30.0
