@@ -263,7 +263,11 @@ def test_page_connects_and_renders_canonical(browser_page, app_server):
     np.testing.assert_allclose(displayed(session.layers.canonical_pc), canonical, atol=1e-6)
     assert session.layers.canonical_pc.visible and session.layers.shape_pc.visible
     colors = np.asarray(session.layers.canonical_pc.colors).reshape(-1, 3)
-    assert tuple(int(c) for c in colors[0]) == (220, 40, 40)
+    # red, faded by default so that the green shape reads on top of it
+    from shapespace.app.viewer.layers import DEFAULT_STYLE, faded
+
+    want = tuple(int(c) for c in faded((220, 40, 40), DEFAULT_STYLE["canonical"][1]))
+    assert tuple(int(c) for c in colors[0]) == want
     img = session.client.get_render(240, 320)
     red = (img[..., 0] > 150) & (img[..., 1] < 110) & (img[..., 2] < 110)
     green = (img[..., 1] > 120) & (img[..., 0] < 100) & (img[..., 2] < 120)
@@ -428,9 +432,9 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
         assert page.get_by_text(text).first.is_visible(), text
     badge = page.locator(".shapespace-badge")
     assert badge.inner_text() == "good", res["fit_quality"]
-    assert not page.get_by_text("energy").first.is_visible()  # engine terms: in the fold
+    assert not page.get_by_text("fit quality").first.is_visible()  # engine terms: folded
     page.get_by_text("details", exact=True).click()
-    page.get_by_text("energy").first.wait_for(state="visible", timeout=5000)
+    page.get_by_text("fit quality").first.wait_for(state="visible", timeout=5000)
     page.get_by_text("details", exact=True).click()
     badge.scroll_into_view_if_needed()
     shot(page, "03_complete_result")

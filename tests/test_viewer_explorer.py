@@ -21,6 +21,7 @@ from tests.test_viewer_browser import (  # noqa: F401 - fixtures
     browser_page,
     button,
     models_dir,
+    set_checkbox,
     settle,
     shot,
     slider_thumb,
@@ -152,7 +153,10 @@ def test_good_fit_badge_then_error_overlay_changes_when_perturbed(browser_page):
     good_colors = np.asarray(L.shape_pc.colors).reshape(-1, 3).astype(int)
     good_median = session.error_median_mm
     page.get_by_text("Error colours: distance to the observed (mm)").first.wait_for(timeout=5000)
+    page.mouse.move(10, 10)  # no tooltip over the panel
+    set_checkbox(page, L.show_observed, "Observed (blue)", False)  # the overlay in clear view
     shot(page, "11_error_overlay_good")
+    set_checkbox(page, L.show_observed, "Observed (blue)", True)
     # perturb the fit: PC1 to +3σ (the frame stays the fit's)
     tab(page, "Explore")
     n = settle(session)
