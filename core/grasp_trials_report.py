@@ -289,12 +289,18 @@ def _num(v: Any, digits: int = 1) -> str:
 
 def success_figure(rows: Sequence[Mapping[str, Any]]) -> bytes:
     """PNG: success rate per method (bars) and condition (groups), one panel per
-    ``(model, grasp)``."""
+    ``(model, grasp)``; objects that do not stand by themselves are left out (as in the
+    goals) and named in the panel's title."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fallen = {r["model"]: [] for r in rows}
+    for r in rows:
+        if r.get("stands") == 0 and r["instance"] not in fallen[r["model"]]:
+            fallen[r["model"]].append(r["instance"])
+    rows = [r for r in rows if r.get("stands") != 0]
     groups = _groups(rows)
     methods = _ordered(r["method"] for r in rows)
     conds = _ordered((r["perturbation"], float(r["level"])) for r in rows)
@@ -311,12 +317,15 @@ def success_figure(rows: Sequence[Mapping[str, Any]]) -> bytes:
         ax.set_xticks(np.arange(len(conds)))
         ax.set_xticklabels([condition_label(k, v) for k, v in conds], rotation=30, ha="right",
                            fontsize=8)
-        ax.set_title(f"{model} / {grasp}")
+        left = f"\n(left out, fall over: {', '.join(fallen[model])})" if fallen[model] else ""
+        ax.set_title(f"{model} / {grasp}{left}", fontsize=10)
         ax.set_ylim(0, 1.05)
         ax.axhline(0.9, color="0.5", lw=0.8, ls="--")
     axes[0][0].set_ylabel("success rate (partial views)")
-    axes[0][-1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(methods),
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
