@@ -193,6 +193,12 @@ def test_hypotheses_list_the_result_then_valid_alternatives():
     assert [h.label for h in hs] == ["best fit", "yaw=270deg"]
     np.testing.assert_allclose(hs[1].translation, [0.1, 0, 0])
     assert hypothesis_option(1, hs[1]) == "2: yaw=270deg · E 0.5"
+    # the service's field for an ambiguous view
+    svc = {"latent": [0.0, 0.1], "rotation": [0.0, 0, 0, 1], "translation": [0.0, 0, 0],
+           "scale": 1.0, "energy_gap": 0.05, "fit_quality": 0.91, "start": "yaw=180deg",
+           "grasps": []}
+    hs = hypotheses(_result(alternatives=[svc]))
+    assert hypothesis_option(1, hs[1]) == "2: yaw=180deg · 91% on shape · energy +0.05"
 
 
 def test_overlay_distances_and_colours(rng):

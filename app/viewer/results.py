@@ -50,6 +50,7 @@ class Hypothesis:
     scale: float
     energy: float | None = None
     fit_quality: float | None = None
+    energy_gap: float | None = None  # per point, above the best fit's
 
 
 def verdict(fit_quality: float, ambiguous: bool) -> Verdict:
@@ -82,16 +83,18 @@ def points_used(out: dict[str, Any]) -> tuple[int, int]:
 
 
 def hypotheses(out: dict[str, Any]) -> list[Hypothesis]:
-    """The result itself first, then the alternatives in ``out["hypotheses"]`` (a list of
-    dicts with ``latent``, ``rotation``, ``translation``, ``scale``; optional ``energy``,
-    ``fit_quality``, ``label``). Malformed alternatives are skipped; none: one entry."""
+    """The result itself first, then its alternatives: ``out["alternatives"]`` (what
+    ``Service.complete`` returns for an ambiguous view) or ``out["hypotheses"]``, a list of
+    dicts with ``latent``, ``rotation``, ``translation``, ``scale``; optional ``energy`` or
+    ``energy_gap``, ``fit_quality``, ``label`` or ``start``. Malformed ones are skipped;
+    none: one entry."""
     first = Hypothesis(
         "best fit", np.asarray(out["latent"], float), np.asarray(out["rotation"], float),
         np.asarray(out["translation"], float), float(out["scale"]),
         _num(out.get("energy")), _num(out.get("fit_quality")),
     )
     found = [first]
-    for i, h in enumerate(out.get("hypotheses") or (), start=2):
+    for i, h in enumerate(out.get("alternatives") or out.get("hypotheses") or (), start=2):
         try:
             latent = np.asarray(h["latent"], float)
             rotation = np.asarray(h["rotation"], float)
@@ -104,8 +107,10 @@ def hypotheses(out: dict[str, Any]) -> list[Hypothesis]:
                     np.concatenate([latent, rotation, translation, [scale]])))):
             continue
         label = str(h.get("label") or h.get("start") or f"alternative {i - 1}")
+        energy = _num(h.get("energy"))
+        gap = _num(h.get("energy_gap"))
         found.append(Hypothesis(label, latent, rotation, translation, scale,
-                                _num(h.get("energy")), _num(h.get("fit_quality"))))
+                                energy, _num(h.get("fit_quality")), gap))
     return found
 
 
@@ -116,6 +121,8 @@ def hypothesis_option(k: int, h: Hypothesis) -> str:
         bits.append(f"{100 * h.fit_quality:.0f}% on shape")
     if h.energy is not None:
         bits.append(f"E {h.energy:.3g}")
+    if h.energy_gap is not None:
+        bits.append(f"energy +{h.energy_gap:.3g}")
     return " · ".join(bits)
 
 
