@@ -44,7 +44,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 from shapespace.core.cpd_common import (
     AUTO_FAST_POINTS,
     Criterion,
@@ -58,25 +57,50 @@ from shapespace.core.cpd_common import (
     _progress_bar,
     _readonly,
     blas_thread_limit,
+    resolve_threads,
+    thread_runner,
 )
 from shapespace.core.cpd_estep import (
     _TRUNCATION_FRACTION,
+    TiledEStep,
     _estep,
     _initial_sigma2,
+    _outlier_constant,
     _sigma2_floor,
     _truncation_radius,
     _Truncator,
+    morton_order,
 )
-from shapespace.core.cpd_kernel import _Kernel, _kernel_apply, gaussian_kernel, lowrank_kernel
+from shapespace.core.cpd_kernel import (
+    LowRankSolver,
+    _gauss_gemm,
+    _Kernel,
+    _kernel_apply,
+    gaussian_kernel,
+    lowrank_kernel,
+    nystrom_eigen,
+)
 from shapespace.core.cpd_rigid import RigidResult, rigid_cpd
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.sampling import farthest_point_indices
 
 __all__ = [
-    "AUTO_FAST_POINTS", "Criterion", "Method", "NonrigidResult", "RigidResult",
+    "ACCEL_DEFAULTS", "AUTO_FAST_POINTS", "FAST_DEFAULTS", "Criterion", "Method",
+    "NonrigidResult", "RigidResult",
     "blas_thread_limit", "gaussian_kernel", "lowrank_kernel", "mean_nn_error", "nonrigid_cpd",
     "rigid_cpd",
 ]
+#: Knobs of ``method="fast"`` (the path ``"auto"`` takes above AUTO_FAST_POINTS, which
+#: training uses: keep these to keep the shipped models).
+FAST_DEFAULTS = dict(max_rank=400, rank_tolerance=1e-11, landmarks=1000, coarse_above=3.0e7,
+                     coarse_points=2000)
+#: Knobs of ``method="accel"``: rank 100 gave the same NN error as rank 207 (mug pairs,
+#: 2000 points); the coarse start above 10⁸ pairs.
+ACCEL_DEFAULTS = dict(max_rank=100, rank_tolerance=1e-8, landmarks=300, coarse_above=1.0e8,
+                      coarse_points=2000)
+#: Accelerated coarse start: go to full resolution once the tiled E-step evaluates at most this
+#: many entries (est. from the coarse clouds' tiles).
+_ACCEL_SWITCH_ENTRIES = 3.0e7
 #: Fast path with a coarse start (M·N > coarse_above): go to full resolution once the
 #: truncated E-step needs at most this many pairs.
 _SWITCH_PAIRS = 4.0e6
@@ -142,12 +166,13 @@ def nonrigid_cpd(
     method: Method = "auto",
     sigma2: float | None = None,
     criterion: Criterion = "sigma2",
-    max_rank: int = 400,
-    rank_tolerance: float = 1e-11,
-    landmarks: int = 1000,
-    coarse_above: float = 3.0e7,
-    coarse_points: int = 2000,
+    max_rank: int | None = None,
+    rank_tolerance: float | None = None,
+    landmarks: int | None = None,
+    coarse_above: float | None = None,
+    coarse_points: int | None = None,
     blas_threads: int | None = 1,
+    threads: int | None = None,
     progress: bool = False,
 ) -> NonrigidResult:
     """Non-rigid CPD of ``source (M, D)`` onto ``target (N, D)``, D ∈ {2, 3}.
@@ -161,18 +186,28 @@ def nonrigid_cpd(
     G, see :func:`lowrank_kernel`); ``coarse_above``/``coarse_points`` (when ``M·N`` exceeds
     ``coarse_above``, the large-σ iterations run on ``coarse_points``-point farthest-point
     subsets first; ``result.coarse_iterations`` counts them, ``result.iterations`` the
-    full-resolution ones). ``blas_threads`` caps OpenBLAS's threads during the call (``None``:
-    leave them as they are); see :class:`_BlasThreads`.
+    full-resolution ones). Their defaults (``None``) depend on the path: see
+    :data:`FAST_DEFAULTS` and :data:`ACCEL_DEFAULTS`. ``blas_threads`` caps OpenBLAS's threads
+    during the call (``None``: leave them as they are); see :func:`blas_thread_limit`.
+    ``threads`` (``method="accel"`` only; ``None``: every core this process may use) runs the
+    E-step and the M-step's Gram matrix on that many threads; the result does not depend on it.
     """
-    with blas_thread_limit(blas_threads):
+    knobs = ACCEL_DEFAULTS if method == "accel" else FAST_DEFAULTS
+    given = dict(max_rank=max_rank, rank_tolerance=rank_tolerance, landmarks=landmarks,
+                 coarse_above=coarse_above, coarse_points=coarse_points)
+    knobs = {k: (knobs[k] if v is None else v) for k, v in given.items()}
+    n_threads = resolve_threads(threads)
+    with blas_thread_limit(1 if method == "accel" else blas_threads):
         return _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance,
-                             normalize, method, sigma2, criterion, max_rank, rank_tolerance,
-                             landmarks, coarse_above, coarse_points, progress)
+                             normalize, method, sigma2, criterion, knobs["max_rank"],
+                             knobs["rank_tolerance"], knobs["landmarks"],
+                             knobs["coarse_above"], knobs["coarse_points"], progress,
+                             n_threads)
 
 
 def _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance, normalize,
                   method, sigma2, criterion, max_rank, rank_tolerance, landmarks,
-                  coarse_above, coarse_points, progress) -> NonrigidResult:
+                  coarse_above, coarse_points, progress, threads=1) -> NonrigidResult:
     t0 = time.perf_counter()
     Y_in, X_in = _check_pair(source, target)
     beta = _positive(beta, "beta")
@@ -194,6 +229,17 @@ def _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance, norma
     s2 = _initial_sigma2(X, Y) if sigma2 is None else sigma2
     bar = _progress_bar(progress, max_iterations, "CPD")
     coarse_iterations = 0
+    if method == "accel":
+        TY, W, s2, iteration, diff, rank, coarse_iterations = _accel(
+            Y, X, s2, beta, cfg, threads, int(max_rank), float(rank_tolerance), int(landmarks),
+            float(coarse_above), int(coarse_points), bar)
+        return NonrigidResult(
+            weights=_readonly(W), deformed=_readonly(center + scale * TY),
+            sigma2=float(s2 * scale * scale), iterations=iteration,
+            seconds=time.perf_counter() - t0, beta=beta, center=_readonly(center),
+            scale=float(scale), control=_readonly(Y), method=method, rank=rank,
+            converged=bool(diff <= tolerance), coarse_iterations=coarse_iterations,
+        )
     if method == "dense":
         kernel = _Kernel(G=gaussian_kernel(Y, Y, beta))
         trunc = None
@@ -244,14 +290,19 @@ class _EMConfig:
     criterion: str
 
 
-def _em_nonrigid(Y: np.ndarray, X: np.ndarray, TY: np.ndarray, kernel: _Kernel,
+def _em_nonrigid(Y: np.ndarray, X: np.ndarray, TY: np.ndarray, kernel: _Kernel | LowRankSolver,
                  trunc: _Truncator | None, s2: float, cfg: _EMConfig, bar=None,
-                 switch=None) -> tuple[np.ndarray, np.ndarray, float, int, float]:
+                 switch=None, estep=None) -> tuple[np.ndarray, np.ndarray, float, int, float]:
     """EM iterations from centroids ``TY (M, D)`` and variance ``s2``.
 
     Returns ``(TY, W, σ², iterations, last change)``. ``switch(TY, W, σ²) -> bool`` ends the run
-    early (used by the coarse stage).
+    early (used by the coarse stage). ``estep(TY, σ²) -> _EStats`` replaces the default
+    (:func:`_estep` with ``trunc``); its ``Pt1`` follows the order of ``X``.
     """
+    if estep is None:
+        def estep(TY_: np.ndarray, s2_: float):
+            return _estep(TY_, X, s2_, cfg.w, trunc)
+
     M, D = Y.shape
     N = X.shape[0]
     W = np.zeros((M, D))
@@ -261,7 +312,7 @@ def _em_nonrigid(Y: np.ndarray, X: np.ndarray, TY: np.ndarray, kernel: _Kernel,
     nll_prev = math.inf
     iteration = 0
     while iteration < cfg.max_iterations and diff > cfg.tolerance:
-        st = _estep(TY, X, s2, cfg.w, trunc)
+        st = estep(TY, s2)
         if not st.Np > 0:  # every posterior underflowed: nothing left to fit
             break
         W = kernel.solve(st.P1, st.PX - st.P1[:, None] * Y, cfg.lam * s2)
@@ -322,10 +373,110 @@ def _coarse_stage(Y: np.ndarray, X: np.ndarray, trunc: _Truncator, s2: float, be
     return TY, s2, iterations
 
 
+# ----------------------------------------------------------------------------- accelerated
+
+def _accel(Y: np.ndarray, X: np.ndarray, s2: float, beta: float, cfg: _EMConfig, threads: int,
+           max_rank: int, rank_tolerance: float, landmarks: int, coarse_above: float,
+           coarse_points: int, bar):
+    """``method="accel"``: both clouds in Z-order, a rank-``max_rank`` Nyström kernel, the tiled
+    float32 E-step, optionally a coarse start on strided Z-order subsets.
+
+    Returns ``(TY, W, σ², iterations, last change, rank, coarse iterations)`` in the input order.
+    """
+    M, D = Y.shape
+    N = X.shape[0]
+    py, px = morton_order(Y), morton_order(X)
+    Ys, Xs = Y[py], X[px]
+    coarse_iterations = 0
+    with thread_runner(threads) as run:
+        solver = _accel_solver(Ys, beta, landmarks, max_rank, rank_tolerance, run)
+        TY = Ys.copy()
+        if M * N > coarse_above and min(M, N) > 2 * coarse_points:
+            TY, s2, coarse_iterations = _accel_coarse(Ys, Xs, s2, beta, cfg, landmarks, max_rank,
+                                                      rank_tolerance, coarse_points, run)
+        tiled = TiledEStep(Xs, M, run)
+
+        def estep(TY_: np.ndarray, s2_: float):
+            return tiled(TY_, s2_, _outlier_constant(s2_, cfg.w, D, M, N))
+
+        TY, W, s2, iteration, diff = _em_nonrigid(Ys, Xs, TY, solver, None, s2, cfg, bar,
+                                                  estep=estep)
+    if bar is not None:
+        bar.close()
+    Q = solver.Q
+    if iteration == 0:  # no full-resolution step: weights that reproduce the coarse field
+        W = Q @ ((Q.T @ (TY - Ys)) / solver.ev[:, None])
+    W = Q @ (Q.T @ W)  # in span(Q): the exact kernel then reproduces the deformation
+    inv = np.empty_like(py)
+    inv[py] = np.arange(M)
+    return TY[inv], W[inv], s2, iteration, diff, solver.rank, coarse_iterations
+
+
+def _accel_solver(Y: np.ndarray, beta: float, landmarks: int, max_rank: int,
+                  rank_tolerance: float, run) -> LowRankSolver:
+    L = farthest_point_indices(Y, min(landmarks, Y.shape[0]), start=0)
+    Q, ev = nystrom_eigen(Y, beta, L, max_rank, rank_tolerance)
+    return LowRankSolver(Q=Q, ev=ev, run=run)
+
+
+def _accel_coarse(Ys: np.ndarray, Xs: np.ndarray, s2: float, beta: float, cfg: _EMConfig,
+                  landmarks: int, max_rank: int, rank_tolerance: float, points: int, run
+                  ) -> tuple[np.ndarray, float, int]:
+    """Large-σ iterations on every k-th point of the Z-ordered clouds (an even subset), until the
+    full-resolution tiled E-step would evaluate at most ``_ACCEL_SWITCH_ENTRIES`` entries (as in
+    :func:`_coarse_stage`). Returns ``(TY (M, D), σ², coarse iterations)``."""
+    M, D = Ys.shape
+    N = Xs.shape[0]
+    step_y = -(-M // points)
+    Yc = Ys[::step_y]
+    Xc = Xs[:: -(-N // points)]
+    solver = _accel_solver(Yc, beta, landmarks, max_rank, rank_tolerance, run)
+    tiled = TiledEStep(Xc, Yc.shape[0], run)
+
+    def estep(TY_: np.ndarray, s2_: float):
+        return tiled(TY_, s2_, _outlier_constant(s2_, cfg.w, D, TY_.shape[0], Xc.shape[0]))
+
+    full = TiledEStep(Xs, M)
+    up = np.arange(M) // step_y  # each source's coarse representative along the Z-order
+
+    def switch(TYc: np.ndarray, Wc: np.ndarray, s2c: float) -> bool:
+        # full-resolution tiles, sources placed at their coarse representatives
+        keep = full.kept_tiles(TYc[up], _truncation_radius(s2c))
+        return float(keep.mean()) * M * N <= _ACCEL_SWITCH_ENTRIES
+
+    _, Wc, s2, iterations, _ = _em_nonrigid(Yc, Xc, Yc.copy(), solver, None, s2, cfg,
+                                            switch=switch, estep=estep)
+    TY = Ys.copy()
+    step = max(1, (1 << 22) // Yc.shape[0])
+    for s in range(0, M, step):
+        TY[s:s + step] += _gauss_gemm(Ys[s:s + step], Yc, beta) @ Wc
+    return TY, s2, iterations
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
 def mean_nn_error(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean Euclidean distance from each point of ``a (K, D)`` to its nearest in ``b (L, D)``."""
-    d, _ = cKDTree(np.asarray(b, dtype=np.float64)).query(np.asarray(a, dtype=np.float64))
-    return float(np.mean(d))
+    """Mean Euclidean distance from each point of ``a (K, D)`` to its nearest in ``b (L, D)``.
+
+    Brute force in blocks (GEMM) up to ``K·L = 3·10⁷`` (no SciPy import: the CLI's cold start),
+    a k-d tree above.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape[0] * b.shape[0] > 3.0e7:
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(b).query(a)
+        return float(np.mean(d))
+    o = b.mean(axis=0)  # centred: |a|² + |b|² - 2ab loses little to rounding
+    a, b = a - o, b - o
+    bb = np.einsum("ij,ij->i", b, b)
+    total = 0.0
+    step = max(1, (1 << 20) // max(1, b.shape[0]))
+    for s in range(0, a.shape[0], step):
+        blk = a[s:s + step]
+        d2 = bb[None, :] - 2.0 * (blk @ b.T)
+        best = d2.min(axis=1) + np.einsum("ij,ij->i", blk, blk)
+        total += float(np.sqrt(np.maximum(best, 0.0)).sum())
+    return total / a.shape[0]

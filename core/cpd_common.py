@@ -6,14 +6,14 @@ from __future__ import annotations
 import contextlib
 import math
 import numbers
+import os
 from collections.abc import Iterator
 from typing import Literal
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
-from threadpoolctl import threadpool_limits
 
-Method = Literal["auto", "dense", "fast"]
+Method = Literal["auto", "dense", "fast", "accel"]
 Criterion = Literal["sigma2", "likelihood", "objective"]
 
 #: ``method="auto"`` uses the fast path when the source or the target has more points.
@@ -54,8 +54,10 @@ def _check_common(w: float, max_iterations: int, tolerance: float, method: str,
         raise InvalidInputError(f"max_iterations must be an integer >= 0, got {max_iterations!r}")
     if not (isinstance(tolerance, numbers.Real) and math.isfinite(tolerance) and tolerance >= 0):
         raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
-    if method not in ("auto", "dense", "fast"):
-        raise InvalidInputError(f"method must be 'auto', 'dense' or 'fast', got {method!r}")
+    if method not in ("auto", "dense", "fast", "accel"):
+        raise InvalidInputError(
+            f"method must be 'auto', 'dense', 'fast' or 'accel', got {method!r}"
+        )
     if criterion not in ("sigma2", "likelihood", "objective"):
         raise InvalidInputError(
             f"criterion must be 'sigma2', 'likelihood' or 'objective', got {criterion!r}"
@@ -81,8 +83,39 @@ def blas_thread_limit(n: int | None) -> Iterator[None]:
         return
     if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
         raise InvalidInputError(f"blas_threads must be an integer >= 1 or None, got {n!r}")
+    from threadpoolctl import threadpool_limits  # here: ~70 ms of imports
+
     with threadpool_limits(limits=int(n), user_api="blas"):
         yield
+
+
+def resolve_threads(threads: int | None) -> int:
+    """``threads`` checked; ``None``: the cores this process may run on."""
+    if threads is None:
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # not on Linux
+            return max(1, os.cpu_count() or 1)
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or threads < 1:
+        raise InvalidInputError(f"threads must be an integer >= 1 or None, got {threads!r}")
+    return int(threads)
+
+
+@contextlib.contextmanager
+def thread_runner(threads: int) -> Iterator:
+    """``run(fn, items) -> list``: ``fn`` over ``items`` in order, on ``threads`` threads.
+
+    The work items are fixed by the caller (not by ``threads``), and results come back in
+    item order, so sums over them do not depend on the number of threads. NumPy releases
+    the GIL in its kernels, so the threads run in parallel.
+    """
+    if threads <= 1:
+        yield lambda fn, items: [fn(i) for i in items]
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cpd") as pool:
+        yield lambda fn, items: list(pool.map(fn, items))
 
 
 def _choose_method(method: str, M: int, N: int) -> str:

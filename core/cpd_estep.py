@@ -6,10 +6,10 @@ initial and floor σ². Internal to the ``cpd*`` modules."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 #: Elements of one E-step block (``M × chunk``): 2¹⁷ doubles = 1 MiB, cache-resident.
 _BLOCK_ELEMENTS = 1 << 17
@@ -107,6 +107,8 @@ class _Truncator:
     """
 
     def __init__(self, X: np.ndarray) -> None:
+        from scipy.spatial import cKDTree  # here: the accelerated path never needs SciPy
+
         self.X = X
         self.Xt = np.ascontiguousarray(X.T)  # (D, N): fast 1-D gathers
         self.tree = cKDTree(X)
@@ -127,6 +129,8 @@ class _Truncator:
             moved = float(np.sqrt(np.max(np.sum((TY - self.ref) ** 2, axis=1))))
             if radius + moved <= self.r_built:
                 return self.n_idx, self.m_idx
+        from scipy.spatial import cKDTree
+
         r = 1.25 * radius  # margin: the list survives small moves of the sources
         M, N = TY.shape[0], self.X.shape[0]
         y_tree = cKDTree(TY)
@@ -197,3 +201,183 @@ def _initial_sigma2(X: np.ndarray, Y: np.ndarray) -> float:
 def _sigma2_floor(tolerance: float) -> float:
     # pycpd resets a non-positive σ² to tolerance / 10; keep it positive for tolerance = 0.
     return max(tolerance / 10.0, 1e-300)
+
+
+# ----------------------------------------------------------------------------- tiled E-step
+# The accelerated path (``method="accel"``): both clouds sorted along a Z-order curve and cut
+# into tiles; a target tile meets only the source tiles whose bounding boxes come within the
+# truncation radius, in one dense float32 block (a GEMM of augmented coordinates and exp()).
+# While σ is large that is the whole dense E-step at float32 speed; once it is small, only the
+# nearby tiles, with no per-pair index lists.
+
+#: Targets per tile (a block of columns) and sources per tile (the unit of pruning).
+_TILE_X = 64
+_TILE_Y = 32
+#: Elements of one float32 block ``S × columns``: 2²⁰ floats = 4 MiB.
+_TILE_BLOCK = 1 << 20
+#: Target tiles are split into this many groups, each summing its own statistics, then added in
+#: a fixed order: the result is the same whatever the number of threads that run the groups.
+_GROUPS = 8
+#: Columns whose largest exponent is below this get it subtracted before exp() (float32
+#: underflows near -87).
+_LOW_EXPONENT = -40.0
+_EXP_FLOOR32 = -80.0
+
+
+def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """Permutation ``(K,)`` sorting ``points (K, D)`` along a Z-order curve, ``bits`` per axis.
+
+    Consecutive points of the sorted cloud are near each other, so consecutive runs make
+    compact tiles. Deterministic (stable sort).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    K, D = P.shape
+    lo = P.min(axis=0)
+    span = max(float((P.max(axis=0) - lo).max()), 1e-300)
+    q = np.minimum(((P - lo) * ((1 << bits) / span)).astype(np.int64), (1 << bits) - 1)
+    code = np.zeros(K, dtype=np.int64)
+    for b in range(bits):
+        for d in range(D):
+            code |= ((q[:, d] >> b) & 1) << (b * D + d)
+    return np.argsort(code, kind="stable")
+
+
+def _tile_boxes(P: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding boxes ``(T, D)`` lo and hi of the runs of ``P`` beginning at ``starts``."""
+    return np.minimum.reduceat(P, starts, axis=0), np.maximum.reduceat(P, starts, axis=0)
+
+
+class TiledEStep:
+    """E-step of the accelerated path for a fixed target ``X (N, D)`` in Z-order.
+
+    Call with sources ``TY (M, D)`` (also in Z-order, fixed for the run), ``σ²`` and the outlier
+    constant; ``run(fn, items)`` maps a function over work items (serially, or on threads).
+    Statistics are float64; the Gaussian blocks float32, in coordinates relative to each
+    target tile's centre (so the exponent's rounding is ~1e-7 of ``|x - y|²/2σ²``, not of
+    ``|x|²/2σ²``).
+    """
+
+    def __init__(self, X: np.ndarray, M: int, run: Callable | None = None) -> None:
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.N, self.D = X.shape
+        self.M = M
+        self.run = run or (lambda fn, items: [fn(i) for i in items])
+        self.x_starts = np.arange(0, self.N, _TILE_X)
+        self.x_ends = np.append(self.x_starts[1:], self.N)
+        self.x_lo, self.x_hi = _tile_boxes(self.X, self.x_starts)
+        self.x_center = 0.5 * (self.x_lo + self.x_hi)
+        self.y_starts = np.arange(0, M, _TILE_Y)
+        self.xx = np.sum(self.X * self.X, axis=1)
+        n_tiles = self.x_starts.size
+        bounds = np.linspace(0, n_tiles, num=min(_GROUPS, n_tiles) + 1).astype(np.intp)
+        self.groups = [range(bounds[g], bounds[g + 1]) for g in range(bounds.size - 1)]
+        self.last_fraction = 1.0  # fraction of the M·N entries the last call evaluated
+
+    def kept_tiles(self, TY: np.ndarray, radius: float) -> np.ndarray:
+        """Boolean ``(source tiles, target tiles)``: the pairs of tiles to evaluate.
+
+        A pair is kept when its boxes come within ``radius`` of the target tile's nearest
+        source box plus ``radius`` (``radius`` itself where the boxes overlap), so a target
+        far from every source still meets its nearest ones, as in the dense E-step.
+        """
+        y_lo, y_hi = _tile_boxes(TY, self.y_starts)
+        gap = np.maximum(self.x_lo[None, :, :] - y_hi[:, None, :],
+                         y_lo[:, None, :] - self.x_hi[None, :, :])
+        np.maximum(gap, 0.0, out=gap)
+        d = np.sqrt(np.einsum("ijk,ijk->ij", gap, gap))
+        return d <= d.min(axis=0, keepdims=True) + radius
+
+    def __call__(self, TY: np.ndarray, sigma2: float, c: float,
+                 radius: float | None = None) -> _EStats:
+        M, D = TY.shape
+        r = _truncation_radius(sigma2) if radius is None else radius
+        keep = self.kept_tiles(TY, r)
+        # gathering costs about what it saves when over half of the rows are kept
+        all_rows = keep.mean(axis=0) > 0.5
+        y_sizes = np.diff(np.append(self.y_starts, M))
+        self.last_fraction = float((y_sizes @ keep) @ (self.x_ends - self.x_starts)) / (
+            M * self.N)
+        a = 1.0 / sigma2
+        Pt1 = np.empty(self.N)
+        lane = np.arange(_TILE_Y)
+
+        def group(tiles: range) -> tuple[np.ndarray, np.ndarray, float]:
+            P1 = np.zeros(M)
+            PX = np.zeros((M, D))
+            log_den = 0.0
+            for j in tiles:
+                s, e = int(self.x_starts[j]), int(self.x_ends[j])
+                if all_rows[j]:
+                    idx = None
+                    yg = TY - self.x_center[j]
+                else:
+                    idx = (self.y_starts[np.flatnonzero(keep[:, j])][:, None] + lane).ravel()
+                    if idx[-1] >= M:
+                        idx = idx[idx < M]
+                    yg = TY[idx] - self.x_center[j]
+                log_den += self._tile(yg, idx, s, e, j, a, c, Pt1, P1, PX)
+            return P1, PX, log_den
+
+        parts = self.run(group, self.groups)
+        P1 = parts[0][0]
+        PX = parts[0][1]
+        log_den = parts[0][2]
+        for p in parts[1:]:
+            P1 += p[0]
+            PX += p[1]
+            log_den += p[2]
+        return _EStats(P1, Pt1, PX, float(P1.sum()), float(log_den), "tiled")
+
+    def _tile(self, yg: np.ndarray, idx: np.ndarray | None, s: int, e: int, j: int, a: float,
+              c: float, Pt1: np.ndarray, P1: np.ndarray, PX: np.ndarray) -> float:
+        """One target tile ``[s, e)`` against the sources ``yg (S, D)`` (tile-centred)."""
+        S, D = yg.shape
+        xs = self.X[s:e] - self.x_center[j]  # (T, D), tile-centred
+        Ya = np.empty((S, D + 2), dtype=np.float32)
+        Ya[:, :D] = yg * a
+        Ya[:, D] = -0.5 * a * np.einsum("ij,ij->i", yg, yg)
+        Ya[:, D + 1] = 1.0
+        Xa = np.empty((e - s, D + 2), dtype=np.float32)
+        Xa[:, :D] = xs
+        Xa[:, D] = 1.0
+        Xa[:, D + 1] = -0.5 * a * np.einsum("ij,ij->i", xs, xs)
+        acc = np.zeros((S, D + 1))
+        ones = np.ones(S, dtype=np.float32)
+        log_den = 0.0
+        step = max(16, _TILE_BLOCK // max(S, 1))
+        for cs in range(0, e - s, step):
+            ce = min(e - s, cs + step)
+            K = Ya @ Xa[cs:ce].T  # (S, cols): -|x - y|²/2σ²
+            # A target far from every source it meets (all exponents below -40) would underflow
+            # in float32: take its largest exponent out (exact: it cancels in p).
+            mx = K.max(axis=0)
+            low = np.flatnonzero(mx < _LOW_EXPONENT)
+            shift = np.zeros(ce - cs)
+            if low.size:
+                shift[low] = mx[low]
+                K[:, low] -= mx[low]
+            # exp() of float32 below -87 gives subnormals, and every later product on those
+            # runs ~50x slower: clamp (e^-80 ≈ 2e-35, against a column maximum ≥ e^-40)
+            np.maximum(K, _EXP_FLOOR32, out=K)
+            np.exp(K, out=K)
+            # float32 sum (a GEMV): ~1e-6 relative, 6x faster than a float64 reduction
+            den = (ones @ K).astype(np.float64)
+            with np.errstate(over="ignore"):
+                cd = c * np.exp(-shift) if c else 0.0
+            tot = den + cd
+            log_den += float(np.sum(np.log(tot) + shift))
+            inv = 1.0 / tot
+            Pt1[s + cs:s + ce] = den * inv
+            rhs = np.empty((ce - cs, D + 1), dtype=np.float32)
+            rhs[:, 0] = inv
+            rhs[:, 1:] = xs[cs:ce] * inv[:, None]
+            acc += K @ rhs
+        # back from tile-centred coordinates: Σ p x = Σ p (x - c_j) + c_j Σ p
+        acc[:, 1:] += acc[:, :1] * self.x_center[j]
+        if idx is None:
+            P1 += acc[:, 0]
+            PX += acc[:, 1:]
+        else:
+            P1[idx] += acc[:, 0]
+            PX[idx] += acc[:, 1:]
+        return log_den

@@ -4,11 +4,10 @@ solve with either (LU for dense ``G``, Woodbury for low rank)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
-from scipy.spatial.distance import cdist
 from shapespace.core.cpd_common import _positive
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.sampling import farthest_point_indices
@@ -24,6 +23,8 @@ def gaussian_kernel(a: np.ndarray, b: np.ndarray, beta: float) -> np.ndarray:
     b = np.asarray(b, dtype=np.float64)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
         raise InvalidInputError(f"kernel inputs must be (K, D), (M, D): {a.shape}, {b.shape}")
+    from scipy.spatial.distance import cdist  # here: the accelerated path never needs SciPy
+
     k = cdist(a, b, "sqeuclidean")
     k *= -0.5 / (beta * beta)
     return np.exp(k, out=k)
@@ -90,6 +91,8 @@ class _Kernel:
         """``W (M, D)`` solving ``(d(P1) G + reg I) W = B``."""
         if self.G is None:
             return _woodbury_solve(self.Q, self.ev, P1, B, reg)
+        from scipy.linalg import lu_factor, lu_solve
+
         M = self.G.shape[0]
         A = P1[:, None] * self.G
         A.flat[:: M + 1] += reg
@@ -109,6 +112,8 @@ def _woodbury_solve(Q: np.ndarray, ev: np.ndarray, P1: np.ndarray, B: np.ndarray
 
     ``W = (B - d(P1) Q (reg Λ⁻¹ + Qᵀ d(P1) Q)⁻¹ Qᵀ B) / reg``; the inner matrix is SPD.
     """
+    from scipy.linalg import cho_factor, cho_solve
+
     PQ = P1[:, None] * Q
     inner = Q.T @ PQ
     inner.flat[:: inner.shape[0] + 1] += reg / ev
@@ -118,3 +123,83 @@ def _woodbury_solve(Q: np.ndarray, ev: np.ndarray, P1: np.ndarray, B: np.ndarray
     except np.linalg.LinAlgError:  # numerically semi-definite: fall back to LU
         sol = np.linalg.solve(inner, rhs)
     return (B - PQ @ sol) / reg
+
+
+# ----------------------------------------------------------------------------- accelerated path
+
+def _gauss_gemm(a: np.ndarray, b: np.ndarray, beta: float) -> np.ndarray:
+    """``exp(-|a_k - b_m|² / 2β²)`` ``(K, M)`` from one GEMM (no SciPy): for kernels of
+    centred, unit-scale clouds the rounding of ``|a|² + |b|² - 2ab`` is ~1e-16 absolute."""
+    d2 = np.einsum("ij,ij->i", a, a)[:, None] + np.einsum("ij,ij->i", b, b)[None, :]
+    d2 -= 2.0 * (a @ b.T)
+    np.maximum(d2, 0.0, out=d2)
+    d2 *= -0.5 / (beta * beta)
+    return np.exp(d2, out=d2)
+
+
+def nystrom_eigen(points: np.ndarray, beta: float, landmarks: np.ndarray, max_rank: int,
+                  rank_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Leading eigenpairs ``Q (M, K)``, ``λ (K,)`` of ``G(points, points)`` by the Nyström
+    extension from the rows ``landmarks`` (all rows: the exact eigendecomposition).
+
+    As :func:`lowrank_kernel`, without SciPy and with the landmarks given.
+    """
+    M = points.shape[0]
+    if landmarks.size >= M:
+        lam, Q = np.linalg.eigh(_gauss_gemm(points, points, beta))
+    else:
+        Kml = _gauss_gemm(points, points[landmarks], beta)  # (M, m)
+        e, U = np.linalg.eigh(Kml[landmarks])
+        keep = e > rank_tolerance * 1e-2 * e[-1]
+        F = Kml @ (U[:, keep] / np.sqrt(e[keep]))  # G ≈ F Fᵀ
+        QF, Rf = np.linalg.qr(F)
+        Ur, S, _ = np.linalg.svd(Rf)
+        Q = QF @ Ur
+        lam = S * S
+    order = np.argsort(lam)[::-1]
+    lam, Q = lam[order], Q[:, order]
+    k = int(min(max_rank, np.count_nonzero(lam >= rank_tolerance * lam[0])))
+    return np.ascontiguousarray(Q[:, :k]), lam[:k].copy()
+
+
+#: Row chunks of the accelerated M-step, summed in a fixed order (thread-count independent).
+_SOLVE_CHUNKS = 8
+
+
+@dataclass(frozen=True, eq=False)
+class LowRankSolver:
+    """The M-step ``(d(P1) Q Λ Qᵀ + reg I) W = B`` of the accelerated path, by Woodbury.
+
+    ``Q (M, K)``, ``ev (K,)``; the ``K × K`` Gram ``Qᵀ d(P1) Q`` (the O(M K²) part) is summed
+    over fixed row chunks, mapped by ``run(fn, items)`` (serially or on threads).
+    """
+
+    Q: np.ndarray
+    ev: np.ndarray
+    run: Callable
+
+    @property
+    def rank(self) -> int:
+        return int(self.ev.size)
+
+    def solve(self, P1: np.ndarray, B: np.ndarray, reg: float) -> np.ndarray:
+        """``W (M, D)``: ``(B - d(P1) Q (reg Λ⁻¹ + Qᵀ d(P1) Q)⁻¹ Qᵀ B) / reg``."""
+        M = self.Q.shape[0]
+        bounds = np.linspace(0, M, num=min(_SOLVE_CHUNKS, M) + 1).astype(np.intp)
+        sq = np.sqrt(P1)
+
+        def gram(i: int) -> np.ndarray:
+            R = sq[bounds[i]:bounds[i + 1], None] * self.Q[bounds[i]:bounds[i + 1]]
+            return R.T @ R
+
+        parts = self.run(gram, range(bounds.size - 1))
+        inner = parts[0]
+        for p in parts[1:]:
+            inner += p
+        inner.flat[:: inner.shape[0] + 1] += reg / self.ev
+        sol = np.linalg.solve(inner, self.Q.T @ B)  # SPD; K ≤ a few hundred
+        return (B - P1[:, None] * (self.Q @ sol)) / reg
+
+    def apply(self, W: np.ndarray) -> np.ndarray:
+        """``Q Λ Qᵀ W (M, D)``."""
+        return self.Q @ (self.ev[:, None] * (self.Q.T @ W))

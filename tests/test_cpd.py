@@ -207,6 +207,83 @@ def test_fast_with_coarse_start_stays_close(rng):
     assert abs(e_fast - e_dense) <= 0.05 * e_dense
 
 
+# ----------------------------------------------------------------------------- accelerated
+
+
+def test_morton_order_is_a_local_permutation(rng):
+    P = rng.uniform(-1, 1, size=(2000, 3))
+    order = cpd_estep.morton_order(P)
+    assert np.array_equal(np.sort(order), np.arange(2000))
+    step = np.linalg.norm(np.diff(P[order], axis=0), axis=1)
+    random_step = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    assert np.median(step) < 0.25 * np.median(random_step)  # neighbours along the curve
+
+
+@pytest.mark.parametrize(("sigma2", "w"), [(0.5, 0.0), (0.004, 0.1), (0.004, 0.0)])
+def test_tiled_estep_matches_dense(rng, sigma2, w):
+    Y, X = _smooth_pair(rng, 700)
+    TY = Y + 0.02 * rng.normal(size=Y.shape)
+    # a target ~1.1 from every source: e^(-d²/2σ²) ≈ e^-150 underflows float32, not float64
+    X = np.vstack([X, [[0.0, 0.0, TY[:, 2].max() + 1.1]]])
+    c = cpd_estep._outlier_constant(sigma2, w, 3, len(TY), len(X))
+    dense = cpd_estep._estep_dense(TY, X, sigma2, c)
+    py, px = cpd_estep.morton_order(TY), cpd_estep.morton_order(X)
+    tiled = cpd_estep.TiledEStep(X[px], len(TY))(TY[py], sigma2, c)
+    np.testing.assert_allclose(tiled.P1, dense.P1[py], atol=2e-5 * dense.P1.max())
+    np.testing.assert_allclose(tiled.PX, dense.PX[py], atol=2e-5 * np.abs(dense.PX).max())
+    np.testing.assert_allclose(tiled.Pt1[:-1], dense.Pt1[px][:-1], atol=2e-5)
+    assert tiled.log_den == pytest.approx(dense.log_den, rel=1e-5, abs=1e-3)
+    if w == 0.0:  # as dense (its largest exponent taken out), the far target keeps its mass
+        assert tiled.Np == pytest.approx(len(X), rel=1e-5)
+
+
+def test_accel_matches_dense_and_threads_do_not_change_it(rng):
+    Y, X = _smooth_pair(rng, 900)
+    X = X[:850]
+    kw = dict(beta=1.0, lam=3.0, w=0.05, tolerance=1e-5, max_iterations=100)
+    dense = cpd.nonrigid_cpd(Y, X, method="dense", **kw)
+    one = cpd.nonrigid_cpd(Y, X, method="accel", threads=1, **kw)
+    two = cpd.nonrigid_cpd(Y, X, method="accel", threads=2, **kw)
+    assert one.method == "accel" and one.rank <= 100
+    assert np.array_equal(one.deformed, two.deformed)  # fixed work split: bit-identical
+    assert one.iterations == two.iterations
+    spread = np.ptp(X, axis=0).max()
+    assert np.abs(one.deformed - dense.deformed).max() < 2e-3 * spread
+    e_dense = cpd.mean_nn_error(dense.deformed, X)
+    assert cpd.mean_nn_error(one.deformed, X) <= 1.01 * e_dense
+    np.testing.assert_allclose(one.warp(Y), one.deformed, atol=1e-5 * spread)
+    assert one.sigma2 == pytest.approx(dense.sigma2, rel=0.02)
+
+
+def test_accel_with_coarse_start_stays_close(rng):
+    Y, X = _smooth_pair(rng, 1500)
+    kw = dict(beta=1.0, lam=3.0, tolerance=1e-5, max_iterations=100)
+    dense = cpd.nonrigid_cpd(Y, X, method="fast", coarse_above=1e12, **kw)
+    accel = cpd.nonrigid_cpd(Y, X, method="accel", coarse_above=1e5, coarse_points=300, **kw)
+    assert accel.coarse_iterations > 0
+    e_dense = cpd.mean_nn_error(dense.deformed, X)
+    assert cpd.mean_nn_error(accel.deformed, X) <= 1.05 * e_dense
+
+
+def test_mean_nn_error_brute_force_matches_tree(rng):
+    from scipy.spatial import cKDTree
+
+    a, b = rng.normal(size=(3000, 3)), rng.normal(size=(2500, 3))
+    expected = float(np.mean(cKDTree(b).query(a)[0]))
+    assert cpd.mean_nn_error(a, b) == pytest.approx(expected, rel=1e-12)
+    big_a = rng.normal(size=(6000, 3))
+    big_b = rng.normal(size=(6000, 3))  # above the brute-force size: the k-d tree
+    assert cpd.mean_nn_error(big_a, big_b) == pytest.approx(
+        float(np.mean(cKDTree(big_b).query(big_a)[0])), rel=1e-12)
+
+
+def test_threads_must_be_positive(rng):
+    Y, X = _smooth_pair(rng, 50)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InvalidInputError):
+            cpd.nonrigid_cpd(Y, X, method="accel", threads=bad)
+
+
 def test_auto_picks_dense_small(rng):
     Y, X = _smooth_pair(rng, 100)
     assert cpd.nonrigid_cpd(Y, X).method == "dense"

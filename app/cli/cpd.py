@@ -24,7 +24,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--w", type=float, default=0.0, help="outlier weight in [0, 1) (default 0)")
     p.add_argument("--max-iterations", type=int, default=100)
     p.add_argument("--tolerance", type=float, default=1e-5)
-    p.add_argument("--method", choices=("auto", "dense", "fast"), default="auto")
+    p.add_argument("--method", choices=("accel", "auto", "dense", "fast"), default="accel",
+                   help="non-rigid: accel (default: Z-order tiled float32 E-step, rank-100 "
+                   "Nyström kernel, threads), auto (dense up to 1200 points, else fast: the "
+                   "path training uses), dense (exact, as pycpd) or fast")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads for --method accel (default: every core available)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run)
 
@@ -73,12 +78,15 @@ def run(args: argparse.Namespace) -> int:
     common = dict(w=args.w, max_iterations=args.max_iterations, tolerance=args.tolerance,
                   method=args.method)
     if args.rigid:
+        # rigid CPD has no accelerated path: its auto (dense, truncated at size) instead
+        common["method"] = "auto" if args.method == "accel" else args.method
         r = cpd.rigid_cpd(source, target, scale=args.scale, **common)
         moved = r.transformed
         summary = {"mode": "rigid", "rotation": r.rotation.tolist(),
                    "translation": r.translation.tolist(), "scale": r.scale}
     else:
-        r = cpd.nonrigid_cpd(source, target, beta=args.beta, lam=args.lam, **common)
+        r = cpd.nonrigid_cpd(source, target, beta=args.beta, lam=args.lam,
+                             threads=args.threads, **common)
         moved = r.deformed
         summary = {"mode": "nonrigid", "method": r.method, "rank": r.rank,
                    "coarse_iterations": r.coarse_iterations}
