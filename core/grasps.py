@@ -318,6 +318,10 @@ def warp_poses(
         raise InvalidInputError("carry must be 'anchor' or 'field'")
     F_new = Rg[None] @ R_loc @ F
     stretch = np.linalg.norm(JF[:, :, 0], axis=1)  # |J x̂|, x̂ = F[:, :, 0]
+    if carry == "anchor":
+        # the whole grasp opens by the anchor's stretch: the field centimetres off the surface
+        # (where a pre-grasp lives) is an extrapolation that scaled a 43 mm opening to 1-66 mm
+        stretch = stretch[anchors]
     positions = s * moved @ Rg.T + t
     quats = matrix_to_quaternion(F_new)
 

@@ -255,6 +255,10 @@ def test_anchor_carry_keeps_offsets_and_relative_frames(rng):
             off0 = Fa0.T @ (p0.position - g0.poses[a].position)  # offset in the anchor frame
             off1 = Fa1.T @ (p1.position - g1.poses[a].position) / s
             np.testing.assert_allclose(off1, off0, atol=1e-9)
+            # the whole grasp opens by the anchor's stretch (the field's, with carry="field")
+            ratio = p1.params["opening"] / p0.params["opening"]
+            anchor_ratio = gf.poses[a].params["opening"] / g0.poses[a].params["opening"]
+            assert ratio == pytest.approx(anchor_ratio, rel=1e-12)
 
 
 def test_warp_rejects_unknown_modes(rng):
