@@ -27,6 +27,7 @@ VALID = {
     "complete": ["mug", "view.ply"],
     "evaluate": ["mug", "d", "--out", "r"],
     "serve": [],
+    "trials": ["mug", "--out", "r"],
 }
 
 
