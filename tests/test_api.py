@@ -92,9 +92,11 @@ def test_health_models_and_index(ro_client: TestClient, trained_dir: Path) -> No
             "instances": 5,
             "q": a["components"].shape[0],
             "points": a["canonical"].shape[0],
+            "source": "user",
         }
     ]
     info = client.get("/models/blob").json()
+    assert info["source"] == "user" and info["folder"] == str((models_dir / "blob").resolve())
     np.testing.assert_allclose(info["latent_std"], a["latent_std"])
     np.testing.assert_allclose(info["training_latents"]["blob_002"], a["training_latents"][2])
     page = client.get("/")
@@ -634,7 +636,11 @@ def test_shapespace_serve_starts_and_answers(models_dir: Path) -> None:
                 break
             except httpx.ConnectError:
                 time.sleep(0.1)
-        assert h.json()["status"] == "ok" and h.json()["models"] == 1
+        # the served folder's blob over the shipped models (--models overlays them)
+        from shapespace.core.model_store import shipped_models
+
+        assert h.json()["status"] == "ok"
+        assert h.json()["models"] == 1 + len(shipped_models())
         # serve started the viewer beside the API, on the port it printed
         vport = h.json()["viewer_port"]
         out = proc.stdout.readline()
@@ -680,7 +686,7 @@ def test_serve_rejects_a_missing_models_folder(tmp_path: Path) -> None:
 def test_default_app_serves_the_shipped_models() -> None:
     if not (ROOT / "models" / "mug" / "model.json").is_file():
         pytest.skip("models/mug not built")
-    with TestClient(create_app()) as c:  # default: the repo's models/ (read-only use here)
+    with TestClient(create_app()) as c:  # default: the user's folder over the shipped models
         names = [m["name"] for m in c.get("/models").json()]
         assert "mug" in names
 

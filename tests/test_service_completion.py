@@ -66,6 +66,10 @@ def test_complete_recovers_a_known_transform(svc: Service, models_dir: Path) -> 
         "points",
         "observed_points",
         "wait_seconds",
+        "suspect",
+        "reasons",
+        "coverage",
+        "alternatives",
     }
     assert set(out) == expected_keys
     json.dumps(out, allow_nan=False)

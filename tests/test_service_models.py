@@ -41,6 +41,7 @@ def test_loads_good_models_and_skips_broken_ones(svc: Service, models_dir: Path)
         "instances": 5,
         "q": a["components"].shape[0],
         "points": a["canonical"].shape[0],
+        "source": "user",
     }
 
 
@@ -53,6 +54,7 @@ def test_model_info_matches_the_stored_arrays(svc: Service, models_dir: Path) ->
     for i, inst in enumerate(c["instances"]):
         np.testing.assert_allclose(info["training_latents"][inst], a["training_latents"][i])
     assert info["card"]["name"] == "blob"
+    assert info["source"] == "user" and info["folder"] == str((models_dir / "blob").resolve())
     json.dumps(info, allow_nan=False)  # JSON-ready
 
 

@@ -16,10 +16,12 @@ from typing import Any
 from fastapi import FastAPI
 from shapespace.app.api import (
     routes_complete,
+    routes_depth,
     routes_grasps,
     routes_models,
     routes_pages,
     routes_training,
+    routes_trial,
 )
 from shapespace.app.api.errors import install_error_handlers
 from shapespace.app.api.fit_gate import FitGate
@@ -31,9 +33,9 @@ from shapespace.app.api.middleware import (
     DEFAULT_MAX_JSON,
     BodyLimitMiddleware,
 )
-from shapespace.app.api.paths import DEFAULT_MODELS_DIR
 from shapespace.app.api.routing import StrictRoute
 from shapespace.app.service import Service
+from shapespace.app.service.user_data import shipped_models_dir, user_models_dir
 from shapespace.core import __version__
 
 Companion = Callable[[FastAPI, Service], AbstractContextManager[Any]]
@@ -42,6 +44,7 @@ Companion = Callable[[FastAPI, Service], AbstractContextManager[Any]]
 def create_app(
     models_dir: Path | str | None = None,
     *,
+    shipped_dir: Path | str | None = None,
     service: Service | None = None,
     max_body_bytes: int = DEFAULT_MAX_BODY,
     max_json_bytes: int = DEFAULT_MAX_JSON,
@@ -55,7 +58,13 @@ def create_app(
     on_started: Callable[[FastAPI], None] | None = None,
     **service_kwargs: Any,
 ) -> FastAPI:
-    """The FastAPI app over ``service`` (or a new ``Service(models_dir, **service_kwargs)``).
+    """The FastAPI app over ``service`` (or a new ``Service(models_dir, shipped_dir=...,
+    **service_kwargs)``).
+
+    ``models_dir``: the user's models folder, where grasp edits and trained models go
+    (default: ``user_data.user_models_dir()``, i.e. ``$SHAPESPACE_MODELS`` or the platform's
+    user data folder, over the shipped models); ``shipped_dir``: read-only models beneath it
+    (default: the shipped ones when ``models_dir`` is defaulted, else none).
 
     ``max_body_bytes``: the request body limit (413 beyond it); JSON bodies are bounded far
     lower (``max_json_bytes``, and ``max_cloud_json_bytes`` for a JSON cloud);
@@ -71,8 +80,12 @@ def create_app(
     fit workers stop, and a service this function created is closed.
     """
     own_service = service is None
+    if service is None and models_dir is None:
+        models_dir = user_models_dir()
+        shipped_dir = shipped_dir if shipped_dir is not None else shipped_models_dir()
     svc = service or Service(
-        Path(models_dir) if models_dir is not None else DEFAULT_MODELS_DIR,
+        Path(models_dir),
+        shipped_dir=shipped_dir,
         max_upload_bytes=max_body_bytes,
         **service_kwargs,
     )
@@ -141,6 +154,8 @@ def create_app(
     routes_pages.install(app, svc)
     routes_models.install(app, svc)
     routes_complete.install(app, svc, gate.run)
+    routes_depth.install(app, svc, gate.run)
     routes_grasps.install(app, svc)
+    routes_trial.install(app, svc, gate.run)
     routes_training.install(app, svc)
     return app

@@ -1,4 +1,5 @@
-"""Where the package's data folders are: ``models/`` (the default models folder) and
+"""Where the package's data folders are: ``models/`` (the shipped models, read-only: edits go
+to the user's models folder, ``app.service.user_data``) and
 ``static/`` (the index page), beside ``app/`` in the repository, and beside
 ``shapespace/app`` (as ``shapespace/models``, ``shapespace/static``) in an installed wheel.
 """

@@ -22,7 +22,11 @@ from shapespace.core.errors import InvalidInputError
 COMPLETE_DESCRIPTION = """
 Fit the model to an observed (partial, noisy, misaligned) cloud: returns the latent, the rigid
 transform (obs ≈ s R shape + t, quaternion [w, x, y, z]), energy, σ², fit quality, the completed
-shape (M, 3) in the observation's frame and the model's grasps warped into that frame.
+shape (M, 3) in the observation's frame and the model's grasps warped into that frame, plus
+`suspect` / `reasons` (the fit is probably wrong, and why: a calibrated flag) and
+`alternatives` (on an ambiguous view, the other pose hypotheses with their grasps, best first).
+`up` (the direction the object stands along, in the cloud's frame) turns the yaw starts about
+it, e.g. for a cloud in camera coordinates. Depth frames: `POST /models/{name}/complete-depth`.
 
 The cloud can be sent three ways:
 - **multipart/form-data** with the file in field `file` (PLY, PCD, XYZ/TXT, NPY; the format
@@ -33,7 +37,8 @@ The cloud can be sent three ways:
 
 `output=json` (default) answers JSON; `output=ply|pcd|xyz|npy` answers the completed cloud as a
 file download (`application/octet-stream`) with the fit summary (everything except `points` and
-`grasps`) as JSON in the `X-Shapespace-Fit` response header. Bodies over the limit give 413.
+`grasps`; the alternatives without their grasps) as JSON in the `X-Shapespace-Fit` response
+header. Bodies over the limit give 413.
 """
 
 CLOUD_BODY = {
@@ -136,8 +141,16 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   "(?viewpoint=0&viewpoint=0&viewpoint=0 for camera coordinates); default: "
                   "estimated from the fit"),
         ] = None,
+        up: Annotated[
+            list[float] | None,
+            Query(min_length=3, max_length=3,
+                  description="the direction the object stands along in the cloud's frame, as "
+                  "three values (?up=0&up=-0.7&up=-0.7); the yaw starts turn about it. Default: "
+                  "the cloud's +z"),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
+            "up": up,
             "estimate_scale": estimate_scale,
             "starts": starts,
             "max_iterations": max_iterations,
@@ -175,6 +188,10 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
 
         payload = await anyio.to_thread.run_sync(cloud_to_bytes, result["points"], output)
         summary = {k: v for k, v in result.items() if k not in ("points", "grasps")}
+        # a header stays small: the alternatives' poses without their grasps
+        summary["alternatives"] = [
+            {k: v for k, v in h.items() if k != "grasps"} for h in result["alternatives"]
+        ]
         return Response(
             payload,
             media_type="application/octet-stream",

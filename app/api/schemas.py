@@ -40,10 +40,17 @@ class ModelSummary(BaseModel):
     instances: int = Field(description="number of training instances", examples=[22])
     q: int = Field(description="latent dimension", examples=[5])
     points: int = Field(description="canonical points M", examples=[1000])
+    source: Literal["shipped", "user"] = Field(
+        description="shipped: the read-only model shipped with shapespace; user: the copy in "
+        "the user's models folder (edited or trained there)", examples=["shipped"])
 
 
 class ModelInfo(BaseModel):
     name: str
+    source: Literal["shipped", "user"] = Field(
+        description="which copy this is: shipped (read-only; saving grasps copies it to the "
+        "user's models folder first) or user")
+    folder: str = Field(description="the model folder shown (on the server's machine)")
     category: str
     q: int
     points: int
@@ -159,6 +166,25 @@ class CompleteJSON(_Strict):
     rescale: bool | None = Field(
         None, description="rescale a cloud in the wrong unit (e.g. millimetres) instead of "
         "refusing it with 422")
+    up: Vec3 | None = Field(
+        None, description="the direction the object stands along, in the cloud's frame (e.g. "
+        "the base frame's +z seen from the camera); the yaw starts turn about it. Default: the "
+        "cloud's +z", examples=[[0.0, -0.7071, -0.7071]])
+
+
+class Alternative(BaseModel):
+    """A distinct pose hypothesis of an ambiguous view (> 30° from the result's), refined like
+    the result, with the model's grasps warped through it."""
+
+    rank: int = Field(description="1 = the best alternative")
+    latent: list[float] = Field(description="(q,)")
+    rotation: list[float] = Field(description="[w, x, y, z]")
+    translation: list[float]
+    scale: float
+    energy_gap: float = Field(description="energy per point above the result's (coarse level)")
+    fit_quality: float
+    start: str
+    grasps: list[GraspModel] = Field(description="grasps warped through this hypothesis")
 
 
 class CompleteOut(BaseModel):
@@ -186,6 +212,100 @@ class CompleteOut(BaseModel):
     points: list[list[float]] = Field(description="completed shape (M, 3), observation frame")
     observed_points: int
     wait_seconds: float = Field(description="time queued for a free fit worker")
+    suspect: bool = Field(
+        description="the fit is probably wrong (calibrated: core.confidence; see `reasons`): "
+        "do not execute its grasps without a second look")
+    reasons: list[str] = Field(description="why the fit is suspect, in plain words (empty: not)")
+    coverage: float = Field(description="share of the completed shape near an observed point")
+    alternatives: list[Alternative] = Field(
+        description="on an ambiguous view, the other hypotheses (pose, latent, energy gap, "
+        "grasps), best first; empty otherwise")
+
+
+class MaskOut(BaseModel):
+    """The object's pixels used by the fit (from the mask, box, seed or the segmentation)."""
+
+    width: int
+    height: int
+    pixels: int = Field(description="number of object pixels")
+    bbox: list[int] | None = Field(description="[u_min, v_min, u_max, v_max], inclusive")
+    rle: dict[str, list[int]] = Field(
+        description="COCO uncompressed run-length: {size: [H, W], counts}: column-major runs "
+        "starting with background (pycocotools.mask.frPyObjects reads it)")
+    png: str = Field(description="base64 of an 8-bit PNG of the mask (255 = object)")
+
+
+class PlaneOut(BaseModel):
+    normal: list[float] = Field(description="unit, camera frame, towards the camera")
+    offset: float = Field(description="normal . p + offset = 0 (metres)")
+    inlier_rms: float
+
+
+class AlternativeInBase(BaseModel):
+    rank: int
+    rotation: list[float]
+    translation: list[float]
+    grasps: list[GraspModel]
+
+
+class BaseFrameOut(BaseModel):
+    frame: Literal["base"]
+    rotation: list[float] = Field(description="[w, x, y, z]; base ≈ s R (shape) + t")
+    translation: list[float]
+    points: list[list[float]] = Field(description="completed shape (M, 3), base frame")
+    grasps: list[GraspModel] = Field(description="grasps in the base frame")
+    alternatives: list[AlternativeInBase]
+
+
+class DepthCompleteOut(CompleteOut):
+    frame: Literal["camera"] = Field(
+        description="the fit, points and grasps above are in the camera's optical frame "
+        "(x right, y down, z forward)")
+    mask: MaskOut
+    viewpoint: list[float] = Field(description="the sensor: the camera origin")
+    up: list[float] | None = Field(description="up direction used (camera frame)")
+    up_source: str | None = Field(description="given, camera pose or support plane")
+    plane: PlaneOut | None = Field(description="the support plane, when one was fitted")
+    camera_pose: list[list[float]] | None = Field(description="camera -> base (4x4)")
+    base: BaseFrameOut | None = Field(description="the fit in the base frame (with a pose)")
+
+
+class TrialPhase(BaseModel):
+    name: str = Field(examples=["close"])
+    time: float = Field(description="simulated seconds at the phase's start")
+
+
+class Trajectory(BaseModel):
+    """The recorded motion (mesh frame), sampled at ``times``."""
+
+    times: list[float] = Field(description="(T,) simulated seconds")
+    hand_pos: list[list[float]] = Field(description="(T, 3) hand (= grasp pose) position")
+    hand_quat: list[list[float]] = Field(description="(T, 4) hand orientation [w, x, y, z]")
+    fingers: list[list[float]] = Field(description="(T, 2) left/right pad offsets (m)")
+    object_pos: list[list[float]] = Field(description="(T, 3) the mesh frame's origin")
+    object_quat: list[list[float]] = Field(description="(T, 4) the mesh frame's rotation")
+
+
+class TrialOut(BaseModel):
+    model: str
+    grasp: str
+    method: Literal["cls", "rigid", "cpd", "fit"] = Field(
+        description="how the grasp was placed: fitted to the view by cls / rigid / cpd, or "
+        "warped through the given fit")
+    frame: Literal["mesh"] = Field(description="everything below is in the mesh's frame")
+    outcome: Literal["success", "failure"]
+    success: bool
+    cause: Literal["success", "collision", "empty_closure", "slip"]
+    detail: str
+    lifted: float = Field(description="metres the object rose by the end")
+    contacts: list[bool] = Field(description="left, right finger touch the object at the end")
+    grip_opening: float = Field(description="jaw opening after closing (m)")
+    phases: list[TrialPhase]
+    sim_time: float
+    seconds: float = Field(description="wall-clock seconds of the simulation")
+    hulls: int = Field(description="convex pieces of the object's collision geometry")
+    trajectory: Trajectory
+    wait_seconds: float
 
 
 class JobOut(BaseModel):

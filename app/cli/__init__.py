@@ -18,28 +18,33 @@ from shapespace.core.errors import NotFoundError, ShapespaceError
 
 COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "trials", "serve")
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
-MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")  # fullmatch only ("$" allows "x\n")
 
 
 def resolve_model(value: str) -> Path:
-    """A model folder from a path, or from a shipped model's name (``mug`` -> models/mug).
+    """A model folder from a path, or from a model's name: the user's models folder
+    (``$SHAPESPACE_MODELS`` or the platform's user data folder, where the server saves edits
+    and trained models) first, then the shipped models (``mug`` -> models/mug).
 
-    The name is looked up among the shipped folders, never joined into a path unchecked.
+    The name is looked up among the existing folders, never joined into a path unchecked.
     """
     p = Path(value)
     if p.is_dir():
         return p
-    if MODEL_NAME.match(value):
-        shipped = (
-            {d.name: d for d in SHIPPED_MODELS.iterdir() if d.is_dir()}
-            if SHIPPED_MODELS.is_dir()
-            else {}
-        )
-        if value in shipped:
-            return shipped[value]
+    if MODEL_NAME.fullmatch(value):
+        from shapespace.app.service.user_data import user_models_dir
+
+        found: dict[str, Path] = {}
+        for root in (SHIPPED_MODELS, user_models_dir()):  # the user's copy wins
+            if root.is_dir():
+                found.update({d.name: d for d in root.iterdir() if d.is_dir()})
+        if value in found:
+            return found[value]
+        shipped = sorted(d.name for d in SHIPPED_MODELS.iterdir() if d.is_dir()) if (
+            SHIPPED_MODELS.is_dir()) else []
         raise NotFoundError(
-            f"no model folder {value!r} and no shipped model of that name "
-            f"(shipped: {', '.join(sorted(shipped)) or 'none'})"
+            f"no model folder {value!r} and no user or shipped model of that name "
+            f"(shipped: {', '.join(shipped) or 'none'})"
         )
     raise NotFoundError(f"model folder {value!r} does not exist")
 

@@ -24,10 +24,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "serve",
         help="serve the REST API and the 3-D viewer",
         description="Start the REST API (OpenAPI docs at /docs) and the viser viewer on the "
-        "models in --models (default: the shipped models/). Binds 127.0.0.1 unless --host says "
-        "otherwise.",
+        "shipped models overlaid by the user's models folder (--models, else $SHAPESPACE_MODELS, "
+        "else the platform's user data folder, e.g. ~/.local/share/shapespace/models): grasp "
+        "edits and trained models are written there, never into the shipped models. Binds "
+        "127.0.0.1 unless --host says otherwise.",
     )
-    p.add_argument("--models", type=Path, default=None, help="folder of model folders")
+    p.add_argument("--models", type=Path, default=None, metavar="DIR",
+                   help="the user's models folder (edits and trained models go here; a model "
+                   "here replaces the shipped one of the same name). Default: "
+                   "$SHAPESPACE_MODELS, else the platform's user data folder")
+    p.add_argument("--no-shipped", action="store_true",
+                   help="serve only the models in the user's folder, not the shipped ones")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="API port (default 8000; 0 = any)")
     p.add_argument("--viewer-port", type=int, default=8080, help="viewer port (default 8080)")
@@ -36,6 +43,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="model a new viewer tab shows (default mug; the first by name if absent)")
     p.add_argument("--fits", type=int, default=2, help="concurrent fit workers (default 2)")
     p.add_argument("--fit-timeout", type=float, default=30.0, help="seconds per fit (default 30)")
+    p.add_argument("--trial-timeout", type=float, default=120.0,
+                   help="seconds per grasp trial, decomposition included (default 120)")
     p.add_argument(
         "--queue-timeout",
         type=float,
@@ -125,16 +134,15 @@ def create_serving_app(
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging
     import os
     import socket
 
     import uvicorn
-    from shapespace.app.api import DEFAULT_MODELS_DIR
     from shapespace.app.api.guard import LOOPBACK_HOSTS, is_loopback
     from shapespace.app.api.transport import uvicorn_config_kwargs
+    from shapespace.app.service.user_data import shipped_models_dir, user_models_dir
     from shapespace.core.errors import InvalidInputError
-
-    import logging
 
     # the service's own log lines (refusals, disconnects, timeouts) beside uvicorn's
     handler = logging.StreamHandler()
@@ -155,8 +163,10 @@ def run(args: argparse.Namespace) -> int:
         )
     viewer_host = args.viewer_host or (args.host if loopback else "127.0.0.1")
 
-    models = args.models if args.models is not None else DEFAULT_MODELS_DIR
-    if not models.is_dir():
+    # an explicit --models must exist (a typo must not silently serve an empty folder); the
+    # default user folder is made on the first write
+    models = args.models if args.models is not None else user_models_dir()
+    if args.models is not None and not models.is_dir():
         raise FileNotFoundError(f"models folder {models} does not exist")
     for flag, value in (("--fits", args.fits), ("--port", args.port)):
         if value < 0 or (flag == "--fits" and value < 1):
@@ -187,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
 
     app = create_serving_app(
         models,
+        shipped_dir=None if args.no_shipped else shipped_models_dir(),
         viewer_port=None if args.no_viewer else args.viewer_port,
         viewer_host=viewer_host,
         max_body_bytes=int(args.max_body_mb * 1024 * 1024),
@@ -204,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         train_memory_mb=args.train_memory_mb,
         max_concurrent_fits=args.fits,
         fit_timeout_s=args.fit_timeout,
+        trial_timeout_s=args.trial_timeout,
         queue_timeout_s=args.queue_timeout,
         default_model=args.default_model,
         on_started=announce,

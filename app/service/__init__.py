@@ -48,8 +48,11 @@ from typing import Any
 import numpy as np
 
 from .completion import Completion, parse_cloud, safe_upload_name
+from .depth import DepthInput
 from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
 from .events import Listener, Listeners
+from .grasp_trial import DEFAULT_TRIAL_TIMEOUT_S, TrialInput
+from .grasp_trial import run_in_pool as run_trial_in_pool
 from .grasps import Grasps
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
@@ -86,6 +89,7 @@ __all__ = [
     "MESH_EXTENSIONS",
     "MODEL_NAME",
     "CompleteOptions",
+    "DepthInput",
     "FitFailedError",
     "FitTimeoutError",
     "Listener",
@@ -93,6 +97,7 @@ __all__ = [
     "Service",
     "ServiceBusyError",
     "TrainingOptions",
+    "TrialInput",
     "validate_model_name",
     "validate_points",
 ]
@@ -102,7 +107,12 @@ class Service:
     """Loaded shape models plus the operations on them; thread-safe.
 
     ``models_dir``: a folder of model folders (``<name>/arrays.npz``, ``model.json``,
-    optional ``grasps.json``); folders that fail to load are logged and skipped.
+    optional ``grasps.json``); folders that fail to load are logged and skipped. Grasp edits
+    and trained models are written there (it is made when first written).
+    ``shipped_dir``: a read-only folder of model folders beneath ``models_dir`` (the shipped
+    models, ``user_data.shipped_models_dir()``; ``None``: none); a model of the same name in
+    ``models_dir`` wins, and saving grasps of a shipped model copies its folder into
+    ``models_dir`` first (``user_data.py``). ``model_info`` says which copy is shown.
     ``max_concurrent_fits``: number of fit worker processes; ``queue_timeout_s``: how long a
     ``complete`` call waits for a free one; ``fit_timeout_s``: per-fit time limit;
     ``max_upload_bytes``: limit of one uploaded cloud / the sum of a training upload;
@@ -111,12 +121,15 @@ class Service:
     temp folder, removed on close (and, if the process was killed, by the next service).
     ``fit_memory_mb``: address-space bound of each fit worker; ``train_timeout_s`` and
     ``train_memory_mb``: time limit and address-space bound of each training process.
+    ``trial_timeout_s``: time limit of a grasp trial (in a fit worker); ``hulls_cache_dir``:
+    where trial meshes' convex decompositions are cached (default: the user cache folder).
     """
 
     def __init__(
         self,
         models_dir: Path | str,
         *,
+        shipped_dir: Path | str | None = None,
         max_concurrent_fits: int = 2,
         fit_timeout_s: float = 30.0,
         max_upload_bytes: int = 64 * 1024 * 1024,
@@ -127,15 +140,21 @@ class Service:
         fit_memory_mb: int = DEFAULT_FIT_MEMORY_MB,
         train_timeout_s: float = DEFAULT_TRAIN_TIMEOUT_S,
         train_memory_mb: int = DEFAULT_TRAIN_MEMORY_MB,
+        trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S,
+        hulls_cache_dir: Path | str | None = None,
     ) -> None:
         # first: it checks max_concurrent_fits >= 1
         self._pool = FitPool(max_concurrent_fits, fit_memory_mb)
         self.models_dir = Path(models_dir).resolve()
+        self.shipped_dir = Path(shipped_dir).resolve() if shipped_dir is not None else None
         self.default_model = default_model  # what a new viewer tab shows first, if loaded
         self.max_concurrent_fits = self._pool.size
         self.fit_timeout_s = float(fit_timeout_s)
         self.max_upload_bytes = int(max_upload_bytes)
         self.queue_timeout_s = float(queue_timeout_s)
+        self.trial_timeout_s = float(trial_timeout_s)
+        # convex decompositions of trial meshes, by content hash (None: the user cache folder)
+        self.hulls_cache_dir = None if hulls_cache_dir is None else str(hulls_cache_dir)
         self._own_jobs_dir = jobs_dir is None
         if jobs_dir is None:
             remove_stale_job_folders()
@@ -149,7 +168,7 @@ class Service:
         self.uploads_dir.mkdir(exist_ok=True)
 
         self._events = Listeners()
-        self._registry = ModelRegistry(self.models_dir, self._events)
+        self._registry = ModelRegistry(self.models_dir, self._events, self.shipped_dir)
         self._grasps = Grasps(self._registry, self._events)
         self._completion = Completion(self._registry, self._pool)
         self._training = TrainingJobs(
@@ -206,11 +225,12 @@ class Service:
         return names[0] if names else None
 
     def list_models(self) -> list[dict[str, Any]]:
-        """``[{name, category, instances, q, points}]`` sorted by name."""
+        """``[{name, category, instances, q, points, source}]`` sorted by name."""
         return self._registry.list_models()
 
     def model_info(self, name: str) -> dict[str, Any]:
-        """Card, latent spreads, explained variance and the training instances' latents."""
+        """Card, latent spreads, explained variance and the training instances' latents;
+        ``source`` (``"shipped"`` or ``"user"``) and ``folder``: which copy this is."""
         return self._registry.model_info(name)
 
     def canonical(self, name: str) -> dict[str, Any]:
@@ -337,6 +357,52 @@ class Service:
             max_upload_bytes=self.max_upload_bytes,
             fit_timeout_s=self.fit_timeout_s,
             queue_timeout_s=self.queue_timeout_s,
+        )
+
+    def complete_depth(
+        self,
+        name: str,
+        frame: DepthInput,
+        options: CompleteOptions | Mapping[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Complete model ``name`` from a depth frame (``depth.DepthInput``: the depth image
+        and mask as staged files, intrinsics, box / seed pixel, camera pose, up), in the fit
+        worker under its limits (``core.perception.complete_depth``).
+
+        Returns the fit as ``complete`` does, in the camera frame (``frame: "camera"``), plus
+        ``mask`` (``depth.mask_json``: pixels, bbox, run-length, PNG), ``up``/``up_source``,
+        ``plane``, ``camera_pose`` and, with a camera pose, ``base`` (``frame: "base"``:
+        rotation, translation, points, grasps, alternatives in the robot's base frame).
+        """
+        return self._completion.complete_depth(
+            name,
+            frame,
+            options,
+            max_upload_bytes=self.max_upload_bytes,
+            fit_timeout_s=self.fit_timeout_s,
+            queue_timeout_s=self.queue_timeout_s,
+        )
+
+    def grasp_trial(self, name: str, trial: TrialInput) -> dict[str, Any]:
+        """Try one of model ``name``'s grasps in MuJoCo on an uploaded mesh
+        (``grasp_trial.TrialInput``: the grasp placed by fitting a view, or by a given fit),
+        in a fit worker under its memory bound and ``trial_timeout_s``.
+
+        Returns ``{model, grasp, method, frame: "mesh", outcome ("success" | "failure"),
+        success, cause (success, collision, empty_closure, slip), detail, lifted, contacts,
+        grip_opening, phases [{name, time}], sim_time, seconds, hulls, trajectory {times (T,),
+        hand_pos (T, 3), hand_quat (T, 4), fingers (T, 2), object_pos (T, 3), object_quat
+        (T, 4)}, wait_seconds}`` (``core.physics.trial``; the mesh's frame).
+        """
+        return run_trial_in_pool(
+            self._registry,
+            self._pool,
+            name,
+            trial,
+            max_upload_bytes=self.max_upload_bytes,
+            trial_timeout_s=self.trial_timeout_s,
+            queue_timeout_s=self.queue_timeout_s,
+            hulls_cache_dir=self.hulls_cache_dir,
         )
 
     def busy(self) -> dict[str, int]:

@@ -1,5 +1,6 @@
-"""Shape completion: fit a model to an observed cloud in the worker pool and return the
-completed shape with the model's grasps carried into the observation's frame.
+"""Shape completion: fit a model to an observed cloud (or a depth frame: ``depth.py``) in the
+worker pool and return the completed shape with the model's grasps carried into the
+observation's frame, the fit's judgement (``suspect``, ``reasons``) and its alternatives.
 
 An uploaded file is never decoded in the server process: ``upload_source`` checks its size,
 format and name, and the worker decodes it (``decode_upload``) under its time and memory
@@ -17,9 +18,10 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError, ShapespaceError, UnsupportedFormatError
 
+from .depth import DepthInput
 from .models import ModelRegistry
 from .options import CompleteOptions, complete_options
-from .output import finite_or_raise, flatten_grasps, rows
+from .output import alternatives_numbers, finite_or_raise, flatten_grasps, rows
 from .validation import check_upload_size, validate_points
 from .workers import FitPool, fit_result
 
@@ -113,6 +115,57 @@ class Completion:
         source = ("file", str(path), safe_upload_name(filename, fmt), fmt)
         return self._fit(name, source, opts, fit_timeout_s, queue_timeout_s)
 
+    def complete_depth(
+        self,
+        name: str,
+        frame: DepthInput,
+        options: CompleteOptions | Mapping[str, Any] | None,
+        *,
+        max_upload_bytes: int,
+        fit_timeout_s: float,
+        queue_timeout_s: float,
+    ) -> dict[str, Any]:
+        """Complete model ``name`` from a depth frame (``depth.py``), in the worker; the
+        result is JSON-ready (camera frame; ``base`` with a camera pose)."""
+        e = self._registry.entry(name)
+        opts = complete_options(options)
+        for key in ("viewpoint", "rescale", "up"):
+            if getattr(opts, key) is not None:
+                raise InvalidInputError(
+                    f"{key}: not an option of a depth frame (the viewpoint is the camera, "
+                    "depths are metres, and up is a field of the frame)"
+                )
+        frame = frame.validated()
+        for path in (frame.depth, frame.mask):
+            if path is not None:
+                size = Path(path).stat().st_size
+                check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
+        with e.lock:
+            grasps, folder = e.grasps, str(e.folder)
+        request = {
+            "kind": "depth",
+            "folder": folder,
+            "stamp": e.stamp(),
+            "frame": frame.as_request(),
+            "overrides": opts.as_params(),
+            "grasps": grasps,
+        }
+        reply, waited = self._pool.run(
+            request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
+        )
+        r = fit_result(reply, name)
+        out = {"model": name, **r, "wait_seconds": float(waited)}
+        nums = [out["scale"], out["sigma2"], out["fit_quality"], *out["latent"],
+                *out["rotation"], *out["translation"], *flatten_grasps(out["grasps"]),
+                *alternatives_numbers(out["alternatives"])]
+        if out["base"] is not None:
+            nums += [*out["base"]["rotation"], *out["base"]["translation"],
+                     *flatten_grasps(out["base"]["grasps"])]
+        finite_or_raise(np.asarray(nums, dtype=float), "the fit result")
+        if not math.isfinite(out["energy"]):
+            out["energy"] = float(np.nan_to_num(out["energy"], posinf=1e300, neginf=-1e300))
+        return out
+
     def _fit(
         self,
         name: str,
@@ -123,14 +176,15 @@ class Completion:
     ) -> dict[str, Any]:
         e = self._registry.entry(name)
         with e.lock:
-            grasps = e.grasps
+            grasps, folder = e.grasps, str(e.folder)
         request = {
-            "folder": str(e.folder),
+            "folder": folder,
             "stamp": e.stamp(),
             "source": source,
             "overrides": opts.as_params(),
             "grasps": grasps,
             "rescale": bool(opts.rescale),
+            "up": opts.up,
         }
         reply, waited = self._pool.run(
             request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
@@ -155,6 +209,10 @@ class Completion:
             "points": rows(r["completed"]),
             "observed_points": r["observed_points"],
             "wait_seconds": float(waited),
+            "suspect": r["suspect"],
+            "reasons": r["reasons"],
+            "coverage": r["coverage"],
+            "alternatives": r["alternatives"],
         }
         finite_or_raise(
             np.asarray(
@@ -166,6 +224,7 @@ class Completion:
                     *out["rotation"],
                     *out["translation"],
                     *flatten_grasps(out["grasps"]),
+                    *alternatives_numbers(out["alternatives"]),
                 ],
                 dtype=float,
             ),

@@ -1,5 +1,6 @@
-"""Grasp annotations of the loaded models: read, save (validated, atomic, versioned) and warp
-poses through a shape's deformation and a rigid transform."""
+"""Grasp annotations of the loaded models: read, save (validated, atomic, versioned; a shipped
+model is copied to the user's folder first and saved there) and warp poses through a shape's
+deformation and a rigid transform."""
 
 from __future__ import annotations
 
@@ -61,6 +62,7 @@ class Grasps:
                     f"grasps of {name!r} are at version {e.grasps_version}, not "
                     f"{expected_version}: reload them and apply your change again"
                 )
+            self._registry.make_user_copy(e)  # a shipped model is never written
             new_version = int(write_grasp_file(e.folder / GRASPS_FILE, grasps, expected_version))
             e.grasps_version, e.grasps = new_version, tuple(grasps)
         self._events.notify("grasps", name)

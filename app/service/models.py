@@ -1,5 +1,10 @@
 """The loaded models: one registry keyed by validated name (client input is never joined into
-a path), and the read-only queries on them (list, info, canonical, shape, interpolate)."""
+a path), and the read-only queries on them (list, info, canonical, shape, interpolate).
+
+Two folders: the user's models folder (``models_dir``: edits and trained models go there) over
+the read-only shipped models (``shipped_dir``, optional); a user model of the same name wins
+(``user_data.py``). Every entry knows its ``source`` (``"shipped"`` or ``"user"``) and folder.
+"""
 
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ class ModelEntry:
     grasps_version: int
     grasps: tuple  # tuple[core.grasps.Grasp, ...]
     lock: threading.Lock
+    source: str = "user"  # "shipped" (read-only) or "user"; folder and source change together
 
     def stamp(self) -> float:
         """Modification time of the model's arrays (0.0 if unreadable): a worker's cache key."""
@@ -49,8 +55,11 @@ class ModelRegistry:
     ``add_folder`` adds one more (a trained model) and notifies ``"model_added"``.
     """
 
-    def __init__(self, models_dir: Path, events: Listeners) -> None:
+    def __init__(
+        self, models_dir: Path, events: Listeners, shipped_dir: Path | None = None
+    ) -> None:
         self.models_dir = models_dir
+        self.shipped_dir = shipped_dir
         self._events = events
         self._lock = threading.Lock()
         self._models: dict[str, ModelEntry] = {}
@@ -58,20 +67,32 @@ class ModelRegistry:
     # ------------------------------------------------------------------ loading
 
     def load_all(self) -> None:
-        if not self.models_dir.is_dir():
+        """The shipped models, then the user's (a user model of the same name replaces the
+        shipped one)."""
+        roots = []
+        if self.shipped_dir is not None and self.shipped_dir.resolve() != self.models_dir.resolve():
+            roots.append((self.shipped_dir, "shipped"))
+        roots.append((self.models_dir, "user"))
+        if not any(root.is_dir() for root, _ in roots):
             log.warning("models folder %s does not exist; starting with no models", self.models_dir)
             return
-        for folder in sorted(p for p in self.models_dir.iterdir() if p.is_dir()):
-            if not is_name(folder.name):
-                log.warning("skipping %s: not a valid model name", folder)
+        for root, source in roots:
+            if not root.is_dir():
                 continue
-            try:
-                self.add_folder(folder, notify=False)
-            except (ShapespaceError, OSError, ValueError) as exc:
-                log.warning("skipping model folder %s: %s", folder, exc)
+            for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+                if folder.name.startswith("."):
+                    continue  # temporary folders of an interrupted copy or save
+                if not is_name(folder.name):
+                    log.warning("skipping %s: not a valid model name", folder)
+                    continue
+                try:
+                    self.add_folder(folder, notify=False, source=source)
+                except (ShapespaceError, OSError, ValueError) as exc:
+                    log.warning("skipping model folder %s: %s", folder, exc)
 
-    def add_folder(self, folder: Path, *, notify: bool = True) -> str:
-        """Load the model folder ``folder`` (and its grasps) under its folder name."""
+    def add_folder(self, folder: Path, *, notify: bool = True, source: str = "user") -> str:
+        """Load the model folder ``folder`` (and its grasps) under its folder name;
+        ``source`` says whose it is (``"shipped"``: read-only)."""
         from shapespace.core.grasps import read_grasp_file
         from shapespace.core.shape_space import load_model
 
@@ -81,9 +102,10 @@ class ModelRegistry:
         name = folder.name
         with self._lock:
             self._models[name] = ModelEntry(
-                model, folder, int(version), tuple(grasps), threading.Lock()
+                model, folder, int(version), tuple(grasps), threading.Lock(), source
             )
-        log.info("loaded model %s (%s, q=%d, M=%d)", name, model.category, model.q, model.points)
+        log.info("loaded %s model %s (%s, q=%d, M=%d) from %s", source, name, model.category,
+                 model.q, model.points, folder)
         if notify:
             self._events.notify("model_added", name)
         return name
@@ -98,6 +120,19 @@ class ModelRegistry:
         if entry is None:
             raise NotFoundError(f"unknown model {name!r}")
         return entry
+
+    def make_user_copy(self, e: ModelEntry) -> None:
+        """Copy the shipped model of entry ``e`` into the user's folder and point ``e`` at the
+        copy (the caller holds ``e.lock``). No-op for a user model."""
+        from .user_data import copy_model_folder
+
+        if e.source != "shipped":
+            return
+        # a folder of that name in the user's folder that did not load (broken, or made by
+        # another process since) is never overwritten: ConflictError
+        dest = copy_model_folder(e.folder, self.models_dir)
+        log.info("copied shipped model %s to %s (edits go there)", e.folder.name, dest)
+        e.folder, e.source = dest, "user"
 
     def has(self, name: str) -> bool:
         with self._lock:
@@ -120,6 +155,7 @@ class ModelRegistry:
                 "instances": len(e.model.instances),
                 "q": int(e.model.q),
                 "points": int(e.model.points),
+                "source": e.source,
             }
             for name, e in entries
         ]
@@ -128,8 +164,12 @@ class ModelRegistry:
         """Card, latent spreads, explained variance and the training instances' latents."""
         e = self.entry(name)
         m = e.model
+        with e.lock:
+            source, folder = e.source, str(e.folder)
         return {
             "name": name,
+            "source": source,
+            "folder": folder,
             "category": str(m.category),
             "q": int(m.q),
             "points": int(m.points),

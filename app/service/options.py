@@ -3,6 +3,7 @@ each validated, and their construction from a JSON object (unknown keys are an e
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
@@ -27,7 +28,10 @@ class CompleteOptions:
     sensor's position in the cloud's frame, metres (``[0, 0, 0]`` for camera coordinates;
     default: estimated from the fit); ``rescale``: a cloud whose size cannot be the
     category's in metres (e.g. millimetres) is scaled by the power of ten that fits, instead
-    of refused with 422 (default false; the results stay in the cloud's units).
+    of refused with 422 (default false; the results stay in the cloud's units); ``up``: the
+    direction the object stands along in the cloud's frame (e.g. the gravity's opposite seen
+    from a camera): the yaw starts turn about it (``core.perception.infer_upright``), instead
+    of about the cloud's +z (default).
     """
 
     estimate_scale: bool | None = None
@@ -39,6 +43,7 @@ class CompleteOptions:
     occlusion: bool | None = None
     viewpoint: tuple[float, float, float] | None = None
     rescale: bool | None = None
+    up: tuple[float, float, float] | None = None
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
@@ -49,6 +54,17 @@ class CompleteOptions:
                 raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
             if vp != self.viewpoint:
                 return replace(self, viewpoint=vp).validated()
+        if self.up is not None:
+            up = self.up
+            if isinstance(up, (str, bytes)) or not isinstance(up, (list, tuple)) or len(up) != 3 \
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in up):
+                raise InvalidInputError("up must be 3 numbers [x, y, z]")
+            vec = tuple(float(v) for v in up)
+            norm = math.sqrt(sum(v * v for v in vec))
+            if not math.isfinite(norm) or norm < 1e-9:
+                raise InvalidInputError("up must be a finite non-zero vector")
+            if vec != self.up:
+                return replace(self, up=vec).validated()
         for key in ("estimate_scale", "retry", "occlusion", "rescale"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):
@@ -69,7 +85,7 @@ class CompleteOptions:
         """The ``InferenceParams`` overrides (only the options that were set)."""
         out = {
             f.name: getattr(self, f.name) for f in fields(self)
-            if getattr(self, f.name) is not None and f.name not in ("retry", "rescale")
+            if getattr(self, f.name) is not None and f.name not in ("retry", "rescale", "up")
         }
         if self.retry is False:
             out["retry_quality"] = None

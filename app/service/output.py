@@ -35,6 +35,19 @@ def flatten_grasps(grasps: Sequence[Mapping[str, Any]]) -> list[float]:
     return vals
 
 
+def alternatives_numbers(alternatives: Sequence[Mapping[str, Any]]) -> list[float]:
+    """Every number of a fit's ``alternatives`` (poses, latents, their grasps), for one
+    finiteness check."""
+    vals: list[float] = []
+    for h in alternatives:
+        vals.extend(h["latent"])
+        vals.extend(h["rotation"])
+        vals.extend(h["translation"])
+        vals.extend((h["scale"], h["energy_gap"], h["fit_quality"]))
+        vals.extend(flatten_grasps(h["grasps"]))
+    return vals
+
+
 def jsonable(obj: Any) -> Any:
     """Plain JSON types from a card (mappings, sequences, numpy scalars; NaN -> None)."""
     if isinstance(obj, Mapping):

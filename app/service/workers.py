@@ -2,8 +2,8 @@
 most ``size`` fits at once, each under a time limit (a fit past it is killed, so a fit can
 never leave the server hung).
 
-Protocol (one request at a time over a socket pair): the server sends
-``(model folder, file stamp, points (N, 3), InferenceParams overrides)`` and receives
+Protocol (one request at a time over a socket pair): the server sends a request dict (a
+cloud fit, a depth frame or a grasp trial: ``tasks.py``) and receives
 ``("ok", result dict)``, ``("error", core.errors type name, message)`` (bad input) or
 ``("crash", traceback)`` (a bug in core); ``None`` asks the worker to exit.
 """
@@ -19,11 +19,9 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import fields, replace
-from pathlib import Path
+from dataclasses import fields
 from typing import Any
 
-import numpy as np
 from shapespace.core.errors import (
     ConflictError,
     InvalidInputError,
@@ -52,10 +50,11 @@ class WorkerLostError(FitFailedError):
 def _fit_worker_main(conn: Any) -> None:
     """Worker process loop: a request dict in, result or error out.
 
-    A request is ``{folder, stamp, source, overrides, grasps, rescale}``: ``source`` is
+    A cloud fit is ``{folder, stamp, source, overrides, grasps, rescale, up}``: ``source`` is
     ``("points", (N, 3))`` or ``("file", path, safe name, format)`` (an upload streamed to a
     temporary file: decoded here, under this process's time and memory limits, never in the
-    server); ``grasps`` (the model's, ``core.grasps.Grasp`` tuple) are warped here too.
+    server); ``grasps`` (the model's, ``core.grasps.Grasp`` tuple) are warped here too. Depth
+    frames and grasp trials: ``tasks.py``.
     Loaded models are cached by folder and file stamp, so a worker loads each model once.
     """
     from shapespace.core.inference import InferenceParams
@@ -88,69 +87,10 @@ def _fit_worker_main(conn: Any) -> None:
 
 
 def _fit_one(request: dict[str, Any], cache: dict[str, tuple[float, Any]], known: set[str]):
-    """One fit in the worker: decode, check, fit, warp the grasps; the reply's result dict."""
-    from shapespace.core.grasps import grasps_to_json, warp_poses
-    from shapespace.core.inference import InferenceParams, infer
-    from shapespace.core.shape_space import canonical_shape, load_model
+    """One request in the worker (``tasks.run_request``): the reply's result dict."""
+    from .tasks import run_request
 
-    from .completion import decode_upload
-    from .validation import rms_radius, scale_factor, validate_points
-
-    folder, stamp = request["folder"], request["stamp"]
-    hit = cache.get(folder)
-    if hit is None or hit[0] != stamp:
-        m = load_model(Path(folder))
-        cache[folder] = (stamp, (m, rms_radius(canonical_shape(m))))
-    model, model_radius = cache[folder][1]
-    source = request["source"]
-    notes: list[str] = []
-    if source[0] == "file":
-        _, path, safe_name, fmt = source
-        points, parse_notes = decode_upload(Path(path).read_bytes(), safe_name, fmt)
-        notes.extend(parse_notes)
-        points = validate_points(points)
-    else:
-        points = source[1]
-    k = scale_factor(points, model_radius, rescale=bool(request.get("rescale")))
-    if k != 1.0:
-        notes.append(f"the cloud was rescaled by {k:g} to metres (rescale=true); the results "
-                     "are in the cloud's own units")
-    overrides = request["overrides"]
-    params = replace(InferenceParams(), **{k_: v for k_, v in overrides.items() if k_ in known})
-    if k != 1.0 and params.viewpoint is not None:
-        params = replace(params, viewpoint=tuple(float(v) * k for v in params.viewpoint))
-    r = infer(model, points * k if k != 1.0 else points, params)
-    scale = float(r.scale) / k
-    translation = np.asarray(r.translation, dtype=float) / k
-    rotation = np.asarray(r.rotation, dtype=float)
-    latent = np.asarray(r.latent, dtype=float)
-    grasps = request.get("grasps") or ()
-    with np.errstate(all="ignore"):
-        warped = (
-            warp_poses(
-                model, latent, grasps, rotation=rotation, translation=translation, scale=scale
-            )
-            if grasps
-            else ()
-        )
-    return {
-        "latent": latent,
-        "rotation": rotation,
-        "translation": translation,
-        "scale": scale,
-        "energy": float(r.energy),
-        "sigma2": float(r.sigma2) / (k * k),
-        "fit_quality": float(r.fit_quality),
-        "iterations": int(r.iterations),
-        "seconds": float(r.seconds),
-        "start": str(r.start),
-        "notes": [*notes, *(str(n) for n in r.notes)],
-        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
-        "ambiguous": bool(r.ambiguous),
-        "completed": np.asarray(r.completed, dtype=float) / k,
-        "grasps": grasps_to_json(warped),
-        "observed_points": int(len(points)),
-    }
+    return run_request(request, cache, known)
 
 
 _ERROR_TYPES: dict[str, type[ShapespaceError]] = {

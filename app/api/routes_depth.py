@@ -1,0 +1,207 @@
+"""``POST /models/{name}/complete-depth``: complete the model from a depth camera's frame sent
+as multipart parts (depth image, intrinsics, optional mask, box, seed pixel, camera pose, up);
+answer the fit in the camera frame and, with a camera pose, in the robot's base frame."""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import anyio
+import anyio.to_thread
+from fastapi import FastAPI, Query, Request
+from fastapi.responses import JSONResponse
+from shapespace.app.api.errors import error_responses
+from shapespace.app.api.forms import check_parts, number, stage, text, value
+from shapespace.app.api.schemas import DepthCompleteOut
+from shapespace.app.service import DepthInput, Service
+from shapespace.core.errors import InvalidInputError
+
+FILE_PARTS = ("depth", "mask")  # always files
+TEXT_OR_FILE_PARTS = ("intrinsics", "camera_pose")  # a small file or a text field
+TEXT_PARTS = ("depth_scale", "fx", "fy", "cx", "cy", "width", "height", "K", "bbox",
+              "seed_pixel", "up")
+PARTS = (*FILE_PARTS, *TEXT_OR_FILE_PARTS, *TEXT_PARTS)
+
+DEPTH_DESCRIPTION = """
+Complete the model from one depth frame, as an RGB-D camera gives it. The object is found in
+the frame (by `mask`, else `bbox`, else `seed_pixel`, else by removing the support plane and
+keeping the cluster nearest the image centre), back-projected, and fitted with the camera as
+the viewpoint and the yaw starts about the up direction (from `up`, else the camera pose,
+else the support plane), in the fit worker under its time and memory limits.
+
+**multipart/form-data** parts:
+- `depth` (file, required): 16-bit PNG/TIFF (`depth_scale` metres per unit, default 0.001 =
+  millimetres) or float32 `.npy`/TIFF in metres; 0 and NaN are invalid pixels;
+- intrinsics, one of: `intrinsics` (file or text: JSON/YAML with `fx fy cx cy`, a 3×3 `K`,
+  a ROS CameraInfo `K`/`k` with `width`/`height`, or `camera_matrix.data`; or plain
+  `fx fy cx cy [width height]`), or the fields `fx`, `fy`, `cx`, `cy` (+ `width`, `height`),
+  or `K` (JSON 3×3 or 9 numbers). A size given must match the depth image's;
+- `mask` (file, optional): PNG/NPY/TIFF, non-zero = object, the depth image's size;
+- `bbox` (optional): `[u_min, v_min, u_max, v_max]` pixels; `seed_pixel`: `[u, v]`;
+- `camera_pose` (file or text, optional): camera → base as a 4×4 (`[[...], ...]` or
+  `{"matrix": ...}`) or `{"position": [x, y, z], "quaternion": [w, x, y, z]}`;
+- `up` (optional): `[x, y, z]` in the camera frame.
+
+Fit options are query parameters, as for `/complete`. Unknown parts and query parameters
+answer 422. The answer is the fit as for `/complete`, labelled `"frame": "camera"`, with the
+mask used (`mask`: pixel count, bbox, COCO run-length `rle`, base64 PNG `png`), the up
+direction used and where it came from, the support plane, and with a camera pose `base`:
+`{"frame": "base", rotation, translation, points, grasps, alternatives}` in the base frame.
+"""
+
+DEPTH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["depth"],
+                    "properties": {
+                        "depth": {"type": "string", "format": "binary",
+                                  "description": "16-bit PNG/TIFF or float32 .npy/TIFF"},
+                        "depth_scale": {"type": "number", "default": 0.001,
+                                        "description": "metres per unit of an integer image"},
+                        "intrinsics": {"type": "string",
+                                       "description": "file or text: JSON/YAML/'fx fy cx cy'",
+                                       "example": '{"fx": 365.0, "fy": 365.0, "cx": 256.0, '
+                                       '"cy": 212.0, "width": 512, "height": 424}'},
+                        "fx": {"type": "number", "example": 365.0},
+                        "fy": {"type": "number", "example": 365.0},
+                        "cx": {"type": "number", "example": 256.0},
+                        "cy": {"type": "number", "example": 212.0},
+                        "width": {"type": "integer", "example": 512},
+                        "height": {"type": "integer", "example": 424},
+                        "K": {"type": "string", "description": "JSON 3x3 or 9 numbers",
+                              "example": "[[365, 0, 256], [0, 365, 212], [0, 0, 1]]"},
+                        "mask": {"type": "string", "format": "binary",
+                                 "description": "non-zero = object"},
+                        "bbox": {"type": "string", "example": "[200, 150, 320, 280]",
+                                 "description": "[u_min, v_min, u_max, v_max] pixels"},
+                        "seed_pixel": {"type": "string", "example": "[256, 212]"},
+                        "camera_pose": {
+                            "type": "string",
+                            "description": "camera -> base: 4x4 or position + quaternion "
+                            "[w, x, y, z] (JSON, file or text)",
+                            "example": '{"position": [0.4, 0.0, 0.5], '
+                            '"quaternion": [0.0, 0.924, -0.383, 0.0]}',
+                        },
+                        "up": {"type": "string", "example": "[0, -0.7071, -0.7071]",
+                               "description": "up direction in the camera frame"},
+                    },
+                },
+                "encoding": {
+                    "depth": {"contentType": "image/png, application/octet-stream"},
+                    "mask": {"contentType": "image/png, application/octet-stream"},
+                },
+            },
+        },
+    },
+}
+
+
+def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) -> None:
+    """The depth completion route; ``run_fit(fn, *args)`` runs under a fit slot."""
+
+    @app.post(
+        "/models/{name}/complete-depth",
+        response_model=DepthCompleteOut,
+        responses=error_responses(404, 413, 415, 422, 503, 504),
+        openapi_extra=DEPTH_BODY,
+        description=DEPTH_DESCRIPTION,
+        tags=["completion"],
+    )
+    async def complete_depth(
+        name: str,
+        request: Request,
+        estimate_scale: Annotated[bool | None, Query(description="fit a uniform scale")] = None,
+        starts: Annotated[int | None, Query(ge=1, le=64, description="starting rotations")] = None,
+        max_iterations: Annotated[
+            int | None, Query(ge=1, le=1000, description="EM iterations per start")
+        ] = None,
+        energy: Annotated[Literal["cpd", "paper"] | None, Query()] = None,
+        rotations: Annotated[
+            Literal["yaw", "full"] | None,
+            Query(description="yaw (default: about the up direction) or full"),
+        ] = None,
+        retry: Annotated[bool | None, Query(description="redo a poor yaw fit tilted")] = None,
+        occlusion: Annotated[bool | None, Query(description="occlusion-aware refinement")] = None,
+    ) -> JSONResponse:
+        options = {
+            "estimate_scale": estimate_scale, "starts": starts,
+            "max_iterations": max_iterations, "energy": energy, "rotations": rotations,
+            "retry": retry, "occlusion": occlusion,
+        }
+        svc.get_model(name)  # 404 before reading a large body
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype != "multipart/form-data":
+            raise InvalidInputError(
+                "send the depth frame as multipart/form-data (parts: depth, intrinsics, ...)"
+            )
+        paths: list[Path] = []
+        form = await request.form(max_files=4, max_fields=24)
+        try:
+            frame = await anyio.to_thread.run_sync(_frame_from_form, svc, form, paths)
+            result = await run_fit(svc.complete_depth, name, frame, options)
+        finally:
+            await form.close()
+            for p in paths:
+                p.unlink(missing_ok=True)
+        return JSONResponse(result)
+
+
+def _frame_from_form(svc: Service, form: Any, paths: list[Path]) -> DepthInput:
+    """The :class:`DepthInput` of a parsed multipart form (files staged to disk; appended to
+    ``paths`` for the caller to remove). Runs in a worker thread."""
+    check_parts(form, PARTS, "fit options are query parameters")
+    if "depth" not in form:
+        raise InvalidInputError("depth: the depth image part is required")
+    depth = form["depth"]
+    depth_path = stage(svc, depth, "depth", paths)
+    mask = form.get("mask")
+    mask_path = stage(svc, mask, "mask", paths) if mask is not None else None
+
+    fields = {k: form[k] for k in ("fx", "fy", "cx", "cy") if k in form}
+    given = [k for k in ("intrinsics", "K") if k in form] + (["fx, fy, cx, cy"] if fields else [])
+    if len(given) != 1:
+        raise InvalidInputError(
+            "give the intrinsics once: an 'intrinsics' part, the fields fx, fy, cx, cy, or K"
+            + (f" (got {', '.join(given)})" if given else "")
+        )
+    intrinsics: str | dict[str, Any]
+    intrinsics_name = None
+    if "intrinsics" in form:
+        part = form["intrinsics"]
+        intrinsics = text(part, "intrinsics")
+        intrinsics_name = None if isinstance(part, str) else part.filename
+    else:
+        size = {k: number(text(form[k], k), k) for k in ("width", "height") if k in form}
+        if "K" in form:
+            intrinsics = {"K": value(text(form["K"], "K"), "K"), **size}
+        else:
+            missing = [k for k in ("fx", "fy", "cx", "cy") if k not in form]
+            if missing:
+                raise InvalidInputError(f"intrinsics: missing {', '.join(missing)}")
+            intrinsics = {k: number(text(form[k], k), k) for k in ("fx", "fy", "cx", "cy")}
+            intrinsics.update(size)
+
+    def opt(key: str) -> Any:
+        return value(text(form[key], key), key) if key in form else None
+
+    pose = opt("camera_pose")
+    return DepthInput(
+        depth=depth_path,
+        depth_name=depth.filename,
+        intrinsics=intrinsics,
+        intrinsics_name=intrinsics_name,
+        depth_scale=(number(text(form["depth_scale"], "depth_scale"), "depth_scale")
+                     if "depth_scale" in form else 0.001),
+        mask=mask_path,
+        mask_name=None if mask is None else mask.filename,
+        bbox=opt("bbox"),
+        seed_pixel=opt("seed_pixel"),
+        camera_pose=pose,
+        up=opt("up"),
+    ).validated()
