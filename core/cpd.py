@@ -26,10 +26,19 @@ Two numerical paths give the same algorithm:
   take over from the coarse deformation field once the truncated E-step is cheap. That start
   is an approximation (a nearby optimum, not the dense path).
 
-``method="auto"`` picks ``"fast"`` above :data:`AUTO_FAST_POINTS` points. Everything runs in
-float64. Stopping rule (``criterion="sigma2"``, as pycpd): stop when ``|σ²_k - σ²_{k-1}| ≤
-tolerance`` or after ``max_iterations``; ``criterion="likelihood"`` uses Myronenko's relative
-change of the negative log-likelihood instead.
+- ``method="accel"``: both clouds sorted along a Z-order curve and cut into tiles; the E-step
+  evaluates, per target tile, one float32 block against the source tiles whose boxes come
+  within the truncation radius (all of them while σ is large), in tile-centred coordinates;
+  a rank-≤100 Nyström kernel on 300 farthest-point landmarks and the Woodbury M-step;
+  above ``M·N = 10⁸`` a coarse start on strided Z-order subsets. ``threads`` runs the
+  E-step's tile groups and the M-step's Gram chunks in parallel; the work split is fixed,
+  so the result does not depend on the thread count. No SciPy import.
+
+``method="auto"`` picks ``"fast"`` above :data:`AUTO_FAST_POINTS` points (training uses it;
+``"accel"`` is opt-in, so the shipped models stay as they are). Everything but the accelerated
+E-step runs in float64. Stopping rule (``criterion="sigma2"``, as pycpd): stop when
+``|σ²_k - σ²_{k-1}| ≤ tolerance`` or after ``max_iterations``; ``criterion="likelihood"``
+uses Myronenko's relative change of the negative log-likelihood instead.
 
 Modules: this one is the public API and the non-rigid EM loop; :mod:`~shapespace.core.cpd_rigid`
 the rigid one; :mod:`~shapespace.core.cpd_estep` the E-steps; :mod:`~shapespace.core.cpd_kernel`
