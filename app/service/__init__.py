@@ -47,16 +47,17 @@ from typing import Any
 
 import numpy as np
 
-from .completion import Completion, parse_cloud, safe_upload_name
+from .completion import Completion, parse_cloud
 from .depth import DepthInput
 from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
 from .events import Listener, Listeners
 from .grasp_trial import DEFAULT_TRIAL_TIMEOUT_S, TrialInput
-from .grasp_trial import run_in_pool as run_trial_in_pool
 from .grasps import Grasps
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
 from .training import DEFAULT_TRAIN_MEMORY_MB, DEFAULT_TRAIN_TIMEOUT_S, TrainingJobs
+from .trial_pool import run_trial_in_pool
+from .uploads import safe_upload_name
 from .validation import (
     JOB_ID,
     MAX_ALPHA_ABS,

@@ -10,51 +10,20 @@ limits, as it warps the grasps (``workers._fit_one``).
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from shapespace.core.errors import InvalidInputError, ShapespaceError, UnsupportedFormatError
+from shapespace.core.errors import InvalidInputError
 
 from .depth import DepthInput
 from .models import ModelRegistry
 from .options import CompleteOptions, complete_options
 from .output import alternatives_numbers, finite_or_raise, flatten_grasps, rows
+from .uploads import decode_upload, safe_upload_name
 from .validation import check_upload_size, validate_points
 from .workers import FitPool, fit_result
-
-
-def safe_upload_name(filename: str | None, fmt: str | None) -> str | None:
-    """``upload.<ext>`` from a client's file name (only its extension is looked at; it is
-    never a path), after checking ``fmt``; ``UnsupportedFormatError`` for a malformed one."""
-    if fmt is not None and (
-        not isinstance(fmt, str) or not re.fullmatch(r"[A-Za-z]{1,8}", fmt)
-    ):
-        raise UnsupportedFormatError(f"unknown cloud format {str(fmt)[:16]!r}")
-    if filename:
-        ext = Path(str(filename)).suffix.lower()
-        if re.fullmatch(r"\.[a-z0-9]{1,8}", ext):
-            return f"upload{ext}"
-    return None
-
-
-def decode_upload(
-    data: bytes, safe_name: str | None, fmt: str | None
-) -> tuple[np.ndarray, tuple[str, ...]]:
-    """``(points (N, 3), notes)`` of an upload (PLY, PCD, XYZ, NPY) by ``core.io``; any
-    decoding failure is ``InvalidInputError``."""
-    from shapespace.core.io import parse_cloud_with_notes
-
-    if not data:
-        raise InvalidInputError("the uploaded file is empty")
-    try:
-        return parse_cloud_with_notes(data, safe_name, fmt)
-    except ShapespaceError:
-        raise
-    except (ValueError, TypeError, IndexError, OverflowError) as exc:
-        raise InvalidInputError(f"the cloud could not be read: {exc}") from exc
 
 
 def parse_cloud(

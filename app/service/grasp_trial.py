@@ -10,8 +10,8 @@ or by a ``fit`` the client already has (``{latent, rotation, translation, scale}
 the mesh's frame into the view's / fit's frame (default: the same frame). The trial runs in
 the mesh's frame: the table under the mesh's lowest point, gravity along its -z.
 
-Server side: :class:`TrialInput` (checked before a worker is taken). Worker side:
-:func:`run_grasp_trial`.
+Server side: :class:`TrialInput` (checked before a worker is taken; ``trial_pool.py`` sends
+it to a worker). Worker side: :func:`run_grasp_trial`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 
-from .validation import MESH_EXTENSIONS, check_upload_size, numbers, validate_rigid
+from .validation import MESH_EXTENSIONS, numbers, validate_rigid
 
 METHODS = ("cls", "rigid", "cpd")
 DEFAULT_TRIAL_TIMEOUT_S = 120.0  # a decomposition (<= 20 s) plus a few seconds of simulation
@@ -125,45 +125,6 @@ def _is_nested(value: Any) -> bool:
     return arr.ndim == 2
 
 
-def run_in_pool(
-    registry: Any,
-    pool: Any,
-    name: str,
-    trial: TrialInput,
-    *,
-    max_upload_bytes: int,
-    trial_timeout_s: float,
-    queue_timeout_s: float,
-    hulls_cache_dir: str | None,
-) -> dict[str, Any]:
-    """Check ``trial`` and run it in a fit worker of ``pool`` (at most ``trial_timeout_s``);
-    the JSON-ready answer with ``model`` and ``wait_seconds``."""
-    from .workers import fit_result
-
-    e = registry.entry(name)
-    trial = trial.validated(int(e.model.q))
-    for path in (trial.mesh, trial.view):
-        if path is not None:
-            size = Path(path).stat().st_size
-            check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
-            if size == 0:
-                raise InvalidInputError("an uploaded file is empty")
-    with e.lock:
-        grasps, folder = e.grasps, str(e.folder)
-    request = {
-        "kind": "trial",
-        "folder": folder,
-        "stamp": e.stamp(),
-        "trial": trial.as_request(),
-        "grasps": grasps,
-        "overrides": {},
-        "hulls_cache_dir": hulls_cache_dir,
-    }
-    reply, waited = pool.run(request, fit_timeout_s=trial_timeout_s,
-                             queue_timeout_s=queue_timeout_s)
-    return {"model": name, **fit_result(reply, name), "wait_seconds": float(waited)}
-
-
 # ----------------------------------------------------------------------------- worker side
 
 
@@ -175,8 +136,8 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
     from shapespace.core.io import parse_mesh
     from shapespace.core.physics import TrialParams, run_trial
 
-    from .completion import decode_upload
     from .tasks import cached_model
+    from .uploads import decode_upload
     from .validation import validate_points
 
     model, _ = cached_model(request, cache)

@@ -1,5 +1,5 @@
 """The work of one fit-worker request, run inside the worker process (under its time and
-memory limits; ``workers._fit_worker_main`` calls :func:`run_request`).
+memory limits; ``workers._fit_one`` dispatches on the request's kind).
 
 A request is a dict with ``kind``: ``"cloud"`` (default: a cloud fit, :func:`fit_cloud`),
 ``"depth"`` (a depth frame, ``depth.fit_depth``) or ``"trial"`` (a grasp trial,
@@ -87,7 +87,7 @@ def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     from shapespace.core.grasps import grasps_to_json, warp_poses
     from shapespace.core.perception import infer_upright
 
-    from .completion import decode_upload
+    from .uploads import decode_upload
     from .validation import scale_factor, validate_points
 
     model, model_radius = cached_model(request, cache)
@@ -145,18 +145,3 @@ def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         **verdict(r, fitted, model),
         "alternatives": alternatives(model, r, grasps, k),
     }
-
-
-def run_request(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
-    """The result dict of one request (see the module docstring); errors are raised as the
-    ``core.errors`` types the server maps to 4xx."""
-    kind = request.get("kind", "cloud")
-    if kind == "depth":
-        from .depth import fit_depth
-
-        return fit_depth(request, cache, known)
-    if kind == "trial":
-        from .grasp_trial import run_grasp_trial
-
-        return run_grasp_trial(request, cache, known)
-    return fit_cloud(request, cache, known)

@@ -87,10 +87,20 @@ def _fit_worker_main(conn: Any) -> None:
 
 
 def _fit_one(request: dict[str, Any], cache: dict[str, tuple[float, Any]], known: set[str]):
-    """One request in the worker (``tasks.run_request``): the reply's result dict."""
-    from .tasks import run_request
+    """One request in the worker, by its ``kind`` (``tasks.py``): the reply's result dict;
+    errors are raised as the ``core.errors`` types the server maps to 4xx."""
+    kind = request.get("kind", "cloud")
+    if kind == "depth":
+        from .depth import fit_depth
 
-    return run_request(request, cache, known)
+        return fit_depth(request, cache, known)
+    if kind == "trial":
+        from .grasp_trial import run_grasp_trial
+
+        return run_grasp_trial(request, cache, known)
+    from .tasks import fit_cloud
+
+    return fit_cloud(request, cache, known)
 
 
 _ERROR_TYPES: dict[str, type[ShapespaceError]] = {
