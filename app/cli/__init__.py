@@ -63,7 +63,10 @@ class _StrictParser(argparse.ArgumentParser):
         return namespace, extras
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``argv`` naming a subcommand, only that subcommand's module is
+    imported (a subcommand's ``add_parser`` may import its defaults from core: the cold start
+    of every ``shapespace complete`` should not pay for ``train`` and ``trials``)."""
     parser = argparse.ArgumentParser(
         prog="shapespace",
         allow_abbrev=False,
@@ -76,7 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_StrictParser
     )
-    for name in COMMANDS:
+    wanted = next((a for a in (argv or []) if not a.startswith("-")), None)
+    names = (wanted,) if wanted in COMMANDS else COMMANDS
+    for name in names:
         try:
             module = importlib.import_module(f"shapespace.app.cli.{name}")
         except ModuleNotFoundError as exc:  # a subcommand still being written
@@ -93,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ShapespaceError as exc:
