@@ -226,7 +226,7 @@ def test_cli_complete_json(mug_model, tmp_path, capsys, rng):
     assert main(["complete", str(folder), str(tmp_path / "view.ply"), "--no-scale"]) == 0
     assert "fit quality" in capsys.readouterr().out
     assert main(["complete", "no-such-model", str(tmp_path / "view.ply")]) == 2
-    assert "no shipped model" in capsys.readouterr().err
+    assert "no user or shipped model" in capsys.readouterr().err
     write_cloud(tmp_path / "tiny.xyz", np.zeros((3, 3)) + [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
     assert main(["complete", str(folder), str(tmp_path / "tiny.xyz")]) == 2
     capsys.readouterr()
