@@ -162,6 +162,19 @@ class NonrigidResult:
 
 # ----------------------------------------------------------------------------- non-rigid
 
+# by default the accelerated path uses every core only above this many point pairs
+# (benchmarks/results/cpd.md: 2 threads 0.47 s vs 1 thread 0.36 s at 1000 x 1000,
+# 0.94 vs 0.79 s at 2000 x 2000, 1.83 vs 2.02 s at 4000 x 4000)
+PARALLEL_PAIRS = 12e6
+
+
+def _pairs(source: object, target: object) -> float:
+    try:
+        return float(len(source)) * float(len(target))  # type: ignore[arg-type]
+    except TypeError:  # not sized: validated (and refused) later
+        return 0.0
+
+
 def nonrigid_cpd(
     source: np.ndarray,
     target: np.ndarray,
@@ -198,7 +211,8 @@ def nonrigid_cpd(
     full-resolution ones). Their defaults (``None``) depend on the path: see
     :data:`FAST_DEFAULTS` and :data:`ACCEL_DEFAULTS`. ``blas_threads`` caps OpenBLAS's threads
     during the call (``None``: leave them as they are); see :func:`blas_thread_limit`.
-    ``threads`` (``method="accel"`` only; ``None``: every core this process may use) runs the
+    ``threads`` (``method="accel"`` only; ``None``: every core this process may use, above
+    ``PARALLEL_PAIRS`` point pairs, else one) runs the
     E-step and the M-step's Gram matrix on that many threads; the result does not depend on it.
     """
     knobs = ACCEL_DEFAULTS if method == "accel" else FAST_DEFAULTS
@@ -206,6 +220,8 @@ def nonrigid_cpd(
                  coarse_above=coarse_above, coarse_points=coarse_points)
     knobs = {k: (knobs[k] if v is None else v) for k, v in given.items()}
     n_threads = resolve_threads(threads)
+    if threads is None and _pairs(source, target) < PARALLEL_PAIRS:
+        n_threads = 1  # measured: below ~4000 x 4000 a second thread costs more than it gives
     with blas_thread_limit(1 if method == "accel" else blas_threads):
         return _nonrigid_cpd(source, target, beta, lam, w, max_iterations, tolerance,
                              normalize, method, sigma2, criterion, knobs["max_rank"],
