@@ -282,3 +282,11 @@ def test_effect_words_name_the_dominant_dimension():
 
     dim, hint = effect_words(np.array([0.001, -0.002, 0.008]))
     assert dim == "height" and "height +8.0 mm" in hint and "depth -2.0 mm" in hint
+
+
+def test_the_model_summary_says_which_copy_is_shown():
+    from shapespace.app.viewer.explore import _copy_line
+
+    assert "shipped" in _copy_line({"source": "shipped", "folder": "/m/mug"})
+    assert "your** copy" in _copy_line({"source": "user", "folder": "/u/mug"})
+    assert _copy_line({}) == ""

@@ -121,6 +121,7 @@ class ExploreTab:
             f"**{name}** ({model.category}): {model.q} components ({ev}), "
             f"M = {model.points} points, {len(instances)} training instances. "
             "Sliders are in standard deviations (σ) of the training shapes."
+            + _copy_line(info)
         )
 
     def _rebuild_sliders(self, q: int, info: dict[str, Any]) -> None:
@@ -231,3 +232,15 @@ class ExploreTab:
         s.set_latent(latents[name])
         self.explore_info.content = f"Training instance **{name}**."
         s.zoom_to_fit()
+
+
+def _copy_line(info: dict[str, Any]) -> str:
+    """Which copy of the model is shown: the read-only shipped one, or the user's (where
+    grasp saves go; a save of a shipped model makes the user's copy first)."""
+    source, folder = info.get("source"), info.get("folder")
+    if source == "shipped":
+        return (f"\n\nShowing the **shipped** copy (read-only, `{folder}`); saving grasps "
+                "makes your own copy in your models folder.")
+    if source == "user":
+        return f"\n\nShowing **your** copy (`{folder}`)."
+    return ""
