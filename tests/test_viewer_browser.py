@@ -231,6 +231,13 @@ def button(page, name: str):
     return page.get_by_role("button", name=name, exact=True)
 
 
+def upload_file(page, path: Path, label: str = "Upload partial cloud") -> None:
+    """Send ``path`` through the upload button labelled ``label`` (the tab has several)."""
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name=label).click()
+    chooser.value.set_files(str(path))
+
+
 def shot(page, name: str) -> Path:
     path = SHOTS / f"{name}.png"
     close = page.locator(".mantine-Notification-closeButton")
@@ -386,7 +393,7 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     api, _, _ = app_server
     path, pts = _partial_view_ply(tmp_path)
     tab(page, "Complete")
-    page.locator("input[type=file]").set_input_files(str(path))
+    upload_file(page, path)
     wait_for(
         lambda: (
             session.observed is not None
@@ -484,7 +491,7 @@ def test_bad_upload_is_reported_and_page_keeps_working(browser_page, tmp_path):
     tab(page, "Complete")
     bad = tmp_path / "broken.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1 2")
-    page.locator("input[type=file]").set_input_files(str(bad))
+    upload_file(page, bad)
     page.get_by_text("could not read").first.wait_for(timeout=10_000)
     assert "broken.ply" in session.messages[-1]
     assert session.result is not None  # the previous result is kept
@@ -789,7 +796,7 @@ def test_large_upload_is_subsampled_for_display_only(browser_page, tmp_path):
     pts = np.random.default_rng(3).normal(size=(60_000, 3)) * 0.05
     path = tmp_path / "big.npy"
     path.write_bytes(cloud_to_bytes(pts, "npy"))
-    page.locator("input[type=file]").set_input_files(str(path))
+    upload_file(page, path)
     wait_for(
         lambda: session.observed is not None and len(session.observed) == 60_000,
         30,

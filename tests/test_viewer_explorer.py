@@ -26,6 +26,7 @@ from tests.test_viewer_browser import (  # noqa: F401 - fixtures
     shot,
     slider_thumb,
     tab,
+    upload_file,
     wait_for,
 )
 
@@ -65,7 +66,7 @@ def view_ply(
 
 def upload(page, session, path: Path, n: int) -> None:
     tab(page, "Complete")
-    page.locator("input[type=file]").set_input_files(str(path))
+    upload_file(page, path)
     wait_for(lambda: session.observed is not None and len(session.observed) == n
              and "Observed cloud ready" in session.messages[-1], 20, "the upload")
     settle(session)

@@ -1,10 +1,14 @@
-"""The Complete tab: an observed partial cloud (uploaded, or a simulated view of a training
-or a new instance), its completion through the service, and the result's download.
+"""The Complete tab: an observed partial cloud (uploaded, a depth frame, or a simulated view
+of a training or a new instance), its completion through the service, a grasp tried in
+simulation, and the result's download.
 
-Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``).
+Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``);
+depth frames by ``Service.complete_depth`` (``depth_upload``), in the camera frame.
 A simulated view uses ``core.categories`` (a new instance's mesh) and ``core.sampling``
 (partial view, noise, misalignment); it keeps its sensor position, moved by the same
 misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
+A new instance's view also keeps its true mesh and the misalignment (mesh → view) for
+**Try grasp** (``try_grasp``); uploads try grasps on the completed shape's convex hull.
 """
 
 from __future__ import annotations
@@ -17,9 +21,17 @@ from typing import Any
 import numpy as np
 import viser
 from shapespace.app.viewer import drawing
+from shapespace.app.viewer.depth_upload import DepthUpload, mask_from_json
 from shapespace.app.viewer.frames import Rigid, visible_points
 from shapespace.app.viewer.results import hypotheses, hypothesis_option, result_card_html
 from shapespace.app.viewer.tab import Session
+from shapespace.app.viewer.try_grasp import (
+    TRUE_MESH,
+    TrialObject,
+    TryGrasp,
+    hull_object,
+    view_transform,
+)
 from shapespace.core.errors import NotFoundError, ShapespaceError
 
 NEW_INSTANCE = "new random instance"
@@ -49,6 +61,9 @@ class CompleteTab:
             "Upload partial cloud", icon=viser.Icon.UPLOAD, hint="PLY, PCD, XYZ/TXT or NPY"
         )
         self.upload.on_upload(lambda _: guard(self.on_upload))
+        self.depth = DepthUpload(session, gui, self.on_depth_frame)
+        self.kind: str | None = None  # "cloud", "view" or "depth": what is observed
+        self.true_object: TrialObject | None = None  # a new instance's mesh, mesh -> view
         with gui.add_folder("Simulate a view"):
             self.view_source = gui.add_dropdown("Source", [NEW_INSTANCE])
             self.view_azimuth = gui.add_slider("Azimuth (deg)", -180, 180, 5, -60)
@@ -75,25 +90,40 @@ class CompleteTab:
         self.hypothesis.on_update(lambda _: guard(self.on_hypothesis))
         self.alternatives: list[Any] = []
         self.download_button.on_click(lambda _: guard(self.on_download))
+        with gui.add_folder("Try grasp"):
+            self.trial = TryGrasp(session, gui, self.trial_object, self.shown_fit)
+        self.trial.grasp.on_update(lambda _: guard(self.trial.refresh))
+        self.shown = 0  # the hypothesis shown (0: the result)
+
+    def close(self) -> None:
+        self.trial.playback.pause()
 
     def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
         """Views of this model's instances; no result to download yet."""
         self.view_source.options = [NEW_INSTANCE, *model.instances]
         self.download_button.disabled = True
+        self.trial.on_model([str(g["name"]) for g in self.s.grasps_json])
 
     # ------------------------------------------------------------------ observed cloud
 
     def set_observed(
         self, points: np.ndarray, label: str, viewpoint: np.ndarray | None = None,
-        true_shape: np.ndarray | None = None,
+        true_shape: np.ndarray | None = None, kind: str = "cloud",
+        true_object: TrialObject | None = None,
     ) -> None:
         """Show an observed cloud (blue) with the model centred on it (unfitted), and frame
         both. ``viewpoint (3,)``: the sensor position of a simulated view, ``true_shape
-        (K, 3)``: its true surface, both in the cloud's frame."""
+        (K, 3)``: its true surface, both in the cloud's frame; ``kind``: ``cloud``,
+        ``view`` or ``depth``; ``true_object``: the view's mesh for Try grasp."""
         s, layers = self.s, self.s.layers
         pts = np.asarray(points, dtype=float)
+        if kind != "depth":
+            self.depth.hide()
+        layers.set_depth_view(kind == "depth")
+        self.trial.playback.clear()
         with s.lock:
             s.result = None
+            self.kind, self.true_object = kind, true_object
             s.frame = placed_at(pts, layers.canonical)
             s.observed_viewpoint = None if viewpoint is None else np.asarray(viewpoint, float)
         with s.client.atomic():
@@ -113,6 +143,7 @@ class CompleteTab:
         s.apply_visibility()
         note = "" if len(shown) == len(pts) else f" (showing {len(shown)})"
         self.fit_info.content = f"Observed: {label}, {len(pts)} points{note}."
+        self.trial.refresh()
         s.say(f"Observed cloud ready: {label}.")
         s.zoom_to_fit()
 
@@ -125,6 +156,10 @@ class CompleteTab:
             return
         extra = f" ({'; '.join(notes)})" if notes else ""
         self.set_observed(points, f"{f.name}{extra}")
+
+    def on_depth_frame(self, points: np.ndarray, label: str) -> None:
+        """A depth frame was uploaded: its back-projected points (camera frame)."""
+        self.set_observed(points, label, kind="depth")
 
     def on_make_view(self) -> None:
         from shapespace.core.sampling import (
@@ -156,6 +191,7 @@ class CompleteTab:
             from shapespace.core.sampling import full_view
 
             mesh = category.make_mesh(category.sample_params(rng))
+            true_mesh = (np.asarray(mesh.vertices, float), np.asarray(mesh.faces))
             radius = float(np.linalg.norm(mesh.vertices - mesh.centroid, axis=1).max())
             eye = mesh.centroid + 4.0 * radius * direction
             points = partial_view(mesh, direction, distance=4.0 * radius)
@@ -168,6 +204,7 @@ class CompleteTab:
             eye = center + 4.0 * radius * direction
             points = visible_points(cloud, eye)
             truth = cloud
+            true_mesh = None
             label = f"{source} (model reconstruction)"
         points = add_noise(points, self.view_noise.value / 1000.0, rng)
         rotation = random_axis_rotation(np.radians(self.view_tilt.value), rng)
@@ -176,6 +213,8 @@ class CompleteTab:
         points = misalign(points, rotation, shift)
         eye = rotation @ (eye - center) + center + shift
         truth = (truth - center) @ rotation.T + center + shift  # the same rigid motion
+        true_object = None if true_mesh is None else TrialObject(
+            *true_mesh, view_transform(rotation, center, shift), TRUE_MESH)
         self.set_observed(
             points,
             f"{label}, view ({self.view_azimuth.value:g}°, {self.view_elevation.value:g}°), "
@@ -183,6 +222,8 @@ class CompleteTab:
             f"tilt {self.view_tilt.value:g}°",
             viewpoint=eye,
             true_shape=truth,
+            kind="view",
+            true_object=true_object,
         )
 
     # ------------------------------------------------------------------ fit
@@ -194,6 +235,7 @@ class CompleteTab:
                 return
             self._fitting = True
             observed, name, viewpoint = s.observed, s.model_name, s.observed_viewpoint
+            kind = self.kind
         options: dict[str, Any] = {
             "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
         if viewpoint is not None:  # a simulated view: its sensor is known
@@ -213,7 +255,10 @@ class CompleteTab:
         ticker = threading.Thread(target=tick, daemon=True, name="viewer-fit-ticker")
         ticker.start()
         try:
-            out = s.service.complete(name, observed, options)
+            if kind == "depth":
+                out = self.depth.complete(name, options)
+            else:
+                out = s.service.complete(name, observed, options)
         except ShapespaceError as exc:
             stop.set()
             ticker.join()
@@ -230,6 +275,9 @@ class CompleteTab:
         with s.lock:
             if s.model_name != name or s.observed is not observed:
                 return  # the user moved on while it ran
+        if kind == "depth":
+            self.show_depth_result(out)
+        with s.lock:
             s.result = out
         self.alternatives = hypotheses(out)
         with s.suspend(), s.client.atomic():
@@ -242,16 +290,60 @@ class CompleteTab:
             self.result_card.visible = True
             self.fit_info.content = ""
         self.show_hypothesis(0)
-        if out.get("ambiguous"):
+        self.trial.refresh()
+        if kind == "depth":
+            s.say("Depth frame completed, in the camera frame: the mask used is red in the "
+                  "image, the camera is the orange frustum.")
+        elif out.get("ambiguous"):
             s.say("Completion done, but the pose is ambiguous from this view (see the "
                   "notes): check the grasps, or look from another side.")
         else:
             s.say("Completion done: observed (blue), completed (green), canonical (red).")
 
+    def show_depth_result(self, out: dict[str, Any]) -> None:
+        """The mask the fit used: tinted in the image, and the blue points it selects."""
+        mask = mask_from_json(out["mask"])
+        self.depth.show_image(mask)
+        pts = self.depth.masked_points(mask)
+        s = self.s
+        with s.client.atomic():
+            s.layers.draw_observed(pts)
+        with s.lock:
+            s.observed = pts
+        s.set_references({"observed": pts})
+        s.apply_visibility()
+
+    def trial_object(self) -> tuple[TrialObject | None, str]:
+        """What Try grasp runs on now, or ``(None, why not)``."""
+        s = self.s
+        with s.lock:
+            kind, result, true_object = self.kind, s.result, self.true_object
+        if kind == "view":
+            if true_object is None:
+                return None, ("A view of a training instance has no mesh (the model keeps "
+                              "clouds only): make a view of a new random instance.")
+            return true_object, ""
+        if result is None:
+            return None, "Complete the shape first."
+        up = result.get("up") if kind == "depth" else None
+        if kind == "depth" and up is None:
+            return None, ("The up direction of this frame is unknown (no camera pose, no "
+                          "table found): the simulation needs gravity.")
+        with s.lock:  # the shown hypothesis's completed shape (observation frame)
+            shape = np.asarray(s.shape_points if len(s.shape_points) else result["points"])
+        return hull_object(shape, (0.0, 0.0, 1.0) if up is None else up), ""
+
+    def shown_fit(self) -> dict[str, Any]:
+        """The shown hypothesis as a fit ``{latent, rotation, translation, scale}``."""
+        h = self.alternatives[self.shown]
+        return {"latent": h.latent.tolist(), "rotation": h.rotation.tolist(),
+                "translation": h.translation.tolist(), "scale": float(h.scale)}
+
     def show_hypothesis(self, k: int) -> None:
         """Show alternative ``k`` (0: the result) in 3D: its frame, latent, grasps."""
         s = self.s
         h = self.alternatives[k]
+        self.shown = k
         with s.lock:
             s.frame = Rigid.from_fit(h.rotation, h.translation, h.scale)
         s.layers.draw_canonical(s.frame)

@@ -66,6 +66,9 @@ class Layers:
         self.style = {k: list(v) for k, v in DEFAULT_STYLE.items()}
         self.shape_colors: np.ndarray | None = None  # the error overlay's, or None: green
         self.grid_cell = 0.01
+        # a depth frame is shown in the camera frame (z forward, y down): no ground grid,
+        # the camera (origin) framed with the object, seen from behind the camera
+        self.depth_view = False
 
     # ------------------------------------------------------------------ building
 
@@ -254,7 +257,15 @@ class Layers:
         if self.gripper_node is not None:
             self.gripper_node.visible = self.segment_count > 0 and self.show_grasps.value
         for node in (self.grid_node, self.up_node, self.up_label, self.grid_label):
-            node.visible = self.show_grid.value
+            node.visible = self.show_grid.value and not self.depth_view
+
+    def set_depth_view(self, on: bool) -> None:
+        """Camera-frame display of a depth frame (see ``__init__``) on or off."""
+        self.depth_view = bool(on)
+
+    def framing_extra(self) -> np.ndarray:
+        """Points ``(K, 3)`` that the framing must include besides the layers."""
+        return np.zeros((1, 3)) if self.depth_view else np.zeros((0, 3))
 
     # ------------------------------------------------------------------ grid and camera
 
@@ -262,7 +273,8 @@ class Layers:
         """The ground grid (metres) under ``points (N, 3)``, the up axis at its corner."""
         size, cell, pos = grid_spec(points)
         scene = self.client.scene
-        visible = getattr(self, "show_grid", None) is None or self.show_grid.value
+        visible = (getattr(self, "show_grid", None) is None or self.show_grid.value) and (
+            not self.depth_view)
         self.grid_cell = cell
         self.grid_node = scene.add_grid(
             "/grid", size, size, plane="xy", cell_size=cell, section_size=10 * cell,
@@ -292,8 +304,12 @@ class Layers:
         half = 0.5 * float(getattr(cam, "fov", np.radians(75.0)))
         dist = 1.1 * f.radius / np.sin(half)
         direction = (f.position - f.center) / np.linalg.norm(f.position - f.center)
+        up = (0.0, 0.0, 1.0)
+        if self.depth_view:  # from behind and above the depth camera, image up (-y) up
+            direction = np.array([0.25, -0.45, -1.0]) / np.linalg.norm([0.25, -0.45, -1.0])
+            up = (0.0, -1.0, 0.0)
         with self.client.atomic():
             self.place_grid(points)
-            cam.up_direction = (0.0, 0.0, 1.0)
+            cam.up_direction = up
             cam.position = f.center + dist * direction  # position first: keeps the direction
             cam.look_at = f.center

@@ -12,6 +12,9 @@ the engine's quality distance of the completed shape):
   result still below it after the retry has not explained a fifth of what was seen.
 - **doubtful**: in between, or whenever the engine flags the pose as ambiguous (another pose
   > 30° away explains the view almost as well: the grasps may be on the wrong side).
+
+A fit the engine judges ``suspect`` (``core.confidence.assess``) is never shown as good; its
+``reasons`` are listed on the card.
 """
 
 from __future__ import annotations
@@ -137,6 +140,9 @@ def _num(v: Any) -> float | None:
 def result_card_html(out: dict[str, Any]) -> str:
     """The result card: badge, what was fitted in plain words with units, notes folded."""
     v = verdict(out["fit_quality"], bool(out.get("ambiguous")))
+    reasons = [str(r) for r in out.get("reasons") or ()]
+    if out.get("suspect") and v.label == "good":  # the engine's judgement overrides
+        v = Verdict("doubtful", "the engine flags this fit as probably wrong")
     used, observed = points_used(out)
     sigma_mm = 1000.0 * math.sqrt(max(float(out["sigma2"]), 0.0))
     ms = 1000.0 * float(out["seconds"])
@@ -149,6 +155,12 @@ def result_card_html(out: dict[str, Any]) -> str:
         ("Points used", f"{used} of {observed} observed"),
         ("Scale", f"{100 * float(out['scale']):.0f}% of the model"),
     ]
+    if out.get("suspect"):
+        rows.append(("Suspect", "; ".join(html.escape(r) for r in reasons)
+                     or "the fit is probably wrong"))
+    if out.get("frame"):
+        rows.append(("Frame", html.escape(str(out["frame"])) + (
+            " (base frame too: see the download)" if out.get("base") else "")))
     if out.get("ambiguous"):
         rows.append(("Pose", "ambiguous from this view: check the grasps, or look from "
                              "another side"))

@@ -176,6 +176,8 @@ class TabSession:
                 parts.append(np.asarray(L.observed_pc.points, dtype=float))
             if self.model is not None and (L.show_canonical.value or not parts):
                 parts.append(self.frame.apply(L.canonical))
+            if parts:
+                parts.append(L.framing_extra())
         if parts:
             L.frame_camera(np.vstack(parts))
 
@@ -348,3 +350,4 @@ class TabSession:
     def close(self) -> None:
         self._closed = True
         self._unlisten()
+        self.complete.close()

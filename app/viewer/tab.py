@@ -67,6 +67,7 @@ class Session(Protocol):
     observed: np.ndarray | None
     observed_viewpoint: np.ndarray | None
     result: dict[str, Any] | None
+    shape_points: np.ndarray
     grasps_json: list[dict[str, Any]]
     grasps_version: int
     grasps_dirty: bool

@@ -1,0 +1,266 @@
+"""The Complete tab's depth frame: a depth image with its intrinsics (and optionally a mask
+and the camera's pose) uploaded, shown as an image in the panel with the mask tinted red,
+the camera drawn as a frustum at the origin of the scene (the camera frame is the displayed
+frame), and completed through ``Service.complete_depth``.
+
+The viewer decodes the frame only to draw it (``core.camera.read_depth``, ``back_project``:
+the preview and the blue points); the fit decodes the staged files itself in a worker.
+
+Pure parts: ``depth_preview`` (the image), ``frustum_fov`` (the frustum's shape),
+``mask_from_json`` (the service's mask back to pixels).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+from shapespace.core.errors import InvalidInputError, ShapespaceError
+
+MASK_TINT = np.array([230.0, 30.0, 30.0])
+MASK_ALPHA = 0.55  # how strongly mask pixels turn red
+INVALID = (30, 40, 70)  # pixels without depth
+MAX_PREVIEW_WIDTH = 640  # the panel image is shrunk to this width (display only)
+
+
+def depth_preview(depth: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """An RGB image ``(H, W, 3)`` uint8 of ``depth (H, W)`` metres: near bright, far dark
+    (2nd-98th percentile of the valid depths), invalid pixels dark blue, ``mask (H, W)``
+    pixels tinted red."""
+    d = np.asarray(depth, dtype=float)
+    valid = np.isfinite(d) & (d > 0)
+    out = np.empty(d.shape + (3,), dtype=float)
+    out[:] = INVALID
+    if valid.any():
+        lo, hi = np.percentile(d[valid], [2.0, 98.0])
+        g = 1.0 - np.clip((d[valid] - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+        out[valid] = (40.0 + 200.0 * g)[:, None]
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != d.shape:
+            raise InvalidInputError(f"mask is {m.shape[::-1]} pixels, depth {d.shape[::-1]}")
+        out[m] = (1.0 - MASK_ALPHA) * out[m] + MASK_ALPHA * MASK_TINT
+    return np.round(out).astype(np.uint8)
+
+
+def shrink(image: np.ndarray, width: int = MAX_PREVIEW_WIDTH) -> np.ndarray:
+    """Every k-th pixel of ``image (H, W, 3)`` so that it is at most ``width`` wide."""
+    k = int(np.ceil(image.shape[1] / width))
+    return image[::k, ::k] if k > 1 else image
+
+
+def frustum_fov(fy: float, width: int, height: int) -> tuple[float, float]:
+    """``(vertical field of view (rad), aspect w/h)`` of a pinhole camera."""
+    return float(2.0 * np.arctan2(height / 2.0, fy)), float(width) / float(height)
+
+
+def mask_from_json(doc: dict[str, Any]) -> np.ndarray:
+    """The ``mask`` of ``Service.complete_depth`` (its PNG) as ``(H, W)`` bool."""
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(base64.b64decode(doc["png"])))
+    m = np.asarray(img) > 0
+    if m.shape != (int(doc["height"]), int(doc["width"])):
+        raise InvalidInputError("the service's mask does not match its size")
+    return m
+
+
+@dataclass(frozen=True)
+class Frame:
+    """What was uploaded: bytes and names of the depth, intrinsics, mask; the camera pose."""
+
+    depth: bytes | None = None
+    depth_name: str | None = None
+    intrinsics: bytes | None = None
+    intrinsics_name: str | None = None
+    mask: bytes | None = None
+    mask_name: str | None = None
+    camera_pose: Any = None
+    pose_name: str | None = None
+
+
+class DepthUpload:
+    """The "Depth frame" controls of the Complete tab (current GUI container).
+
+    ``on_frame(points, label)`` is called with the back-projected points of a new frame;
+    ``complete(name, options)`` runs the fit and returns the service's answer."""
+
+    def __init__(self, session: Any, gui: Any, on_frame: Any) -> None:
+        self.s = session
+        self._on_frame = on_frame
+        self.frame = Frame()
+        self.intrinsics: Any = None  # core.camera.Intrinsics of the shown frame
+        self.depth: np.ndarray | None = None  # (H, W) metres of the shown frame
+        self.frustum: Any = None
+        guard = session.guard
+        with gui.add_folder("Depth frame", expand_by_default=False):
+            self.depth_button = gui.add_upload_button(
+                "Upload depth image", icon=viser.Icon.UPLOAD,
+                hint="16-bit PNG/TIFF (× depth scale) or float .npy in metres")
+            self.scale = gui.add_number("Depth scale (m/unit)", 0.001, min=1e-6, max=10.0,
+                                        step=1e-4)
+            self.intr_button = gui.add_upload_button(
+                "Upload intrinsics", icon=viser.Icon.UPLOAD,
+                hint="JSON/YAML: fx fy cx cy, K, or a CameraInfo")
+            self.intr_text = gui.add_text("fx fy cx cy", "",
+                                          hint="Or type the intrinsics: fx fy cx cy (pixels)")
+            self.mask_button = gui.add_upload_button(
+                "Upload mask (optional)", icon=viser.Icon.UPLOAD,
+                hint="PNG/NPY, non-zero = object; without one the table is removed")
+            self.pose_button = gui.add_upload_button(
+                "Upload camera pose (optional)", icon=viser.Icon.UPLOAD,
+                hint="JSON: a 4x4 camera → base, or {position, quaternion [w,x,y,z]}")
+            self.clear_button = gui.add_button("Clear mask and pose")
+            self.show_button = gui.add_button("Show depth frame", disabled=True)
+            self.info = gui.add_markdown("Upload a depth image and its intrinsics.")
+            self.image = gui.add_image(np.zeros((4, 4, 3), np.uint8), label="Depth frame",
+                                       visible=False)
+        self.depth_button.on_upload(lambda _: guard(self._on_depth))
+        self.intr_button.on_upload(lambda _: guard(self._on_intrinsics))
+        self.mask_button.on_upload(lambda _: guard(self._on_mask))
+        self.pose_button.on_upload(lambda _: guard(self._on_pose))
+        self.clear_button.on_click(lambda _: guard(self._on_clear))
+        self.show_button.on_click(lambda _: guard(self.show))
+
+    # ------------------------------------------------------------------ uploads
+
+    def _on_depth(self) -> None:
+        f = self.depth_button.value
+        self.frame = replace(self.frame, depth=f.content, depth_name=f.name)
+        self._ready(f"depth {f.name}")
+
+    def _on_intrinsics(self) -> None:
+        f = self.intr_button.value
+        self.frame = replace(self.frame, intrinsics=f.content, intrinsics_name=f.name)
+        self._ready(f"intrinsics {f.name}")
+
+    def _on_mask(self) -> None:
+        f = self.mask_button.value
+        self.frame = replace(self.frame, mask=f.content, mask_name=f.name)
+        self._ready(f"mask {f.name}")
+
+    def _on_pose(self) -> None:
+        f = self.pose_button.value
+        try:
+            pose = json.loads(f.content.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError) as exc:
+            raise InvalidInputError(f"camera pose {f.name!r} is not JSON") from exc
+        self.frame = replace(self.frame, camera_pose=pose, pose_name=f.name)
+        self._ready(f"camera pose {f.name}")
+
+    def _on_clear(self) -> None:
+        self.frame = replace(self.frame, mask=None, mask_name=None, camera_pose=None,
+                             pose_name=None)
+        self._ready("no mask, no pose")
+
+    def intrinsics_text(self) -> tuple[str, str | None]:
+        """The intrinsics to use: the uploaded file, else the typed ``fx fy cx cy``."""
+        if self.frame.intrinsics is not None:
+            return self.frame.intrinsics.decode("utf-8", errors="replace"), \
+                self.frame.intrinsics_name
+        return self.intr_text.value.strip(), None
+
+    def _ready(self, what: str) -> None:
+        has = self.frame.depth is not None and (
+            self.frame.intrinsics is not None or self.intr_text.value.strip())
+        self.show_button.disabled = not has
+        bits = [b for b in (self.frame.depth_name, self.frame.intrinsics_name,
+                            self.frame.mask_name, self.frame.pose_name) if b]
+        self.info.content = f"Got {what}. Files: {', '.join(bits) or 'none'}." + (
+            "" if has else " Still needed: a depth image and intrinsics.")
+        if has:
+            self.show()
+
+    # ------------------------------------------------------------------ display
+
+    def show(self) -> None:
+        """Decode the frame for display: the image, the frustum, the blue points."""
+        from shapespace.core.camera import back_project, parse_intrinsics, read_depth, read_mask
+
+        f = self.frame
+        if f.depth is None:
+            raise InvalidInputError("upload a depth image first")
+        text, name = self.intrinsics_text()
+        try:
+            depth = read_depth(f.depth, f.depth_name, float(self.scale.value))
+            intr = parse_intrinsics(text, name).with_size(depth.shape[1], depth.shape[0])
+            mask = None if f.mask is None else read_mask(f.mask, f.mask_name)
+            points, _ = back_project(depth, intr, mask)
+        except ShapespaceError as exc:
+            self.s.say(f"could not read the depth frame: {exc}", error=True, where=self.info)
+            return
+        if len(points) < 10:
+            self.s.say("the depth frame has (almost) no valid pixels", error=True,
+                       where=self.info)
+            return
+        self.depth, self.intrinsics = depth, intr
+        self.show_image(mask)
+        self.draw_frustum()
+        h, w = depth.shape
+        label = (f"depth frame {f.depth_name} ({w}×{h}, "
+                 f"{'mask ' + str(f.mask_name) if f.mask is not None else 'no mask'}"
+                 f"{', camera pose' if f.camera_pose is not None else ''})")
+        self._on_frame(points, label)
+
+    def show_image(self, mask: np.ndarray | None) -> None:
+        """The depth image in the panel with ``mask`` (or none) tinted red."""
+        if self.depth is None:
+            return
+        self.image.image = shrink(depth_preview(self.depth, mask))
+        self.image.visible = True
+
+    def draw_frustum(self) -> None:
+        """The camera at the displayed frame's origin (optical frame: +z forward, y down)."""
+        intr = self.intrinsics
+        fov, aspect = frustum_fov(intr.fy, intr.width, intr.height)
+        self.frustum = self.s.client.scene.add_camera_frustum(
+            "/camera", fov, aspect, scale=0.08, color=(230, 120, 20), thickness=0.002,
+            image=shrink(depth_preview(self.depth), 160))
+
+    def hide(self) -> None:
+        """Another observation replaced the frame: no image, no frustum."""
+        self.image.visible = False
+        if self.frustum is not None:
+            self.frustum.remove()
+            self.frustum = None
+        self.depth = None
+
+    def masked_points(self, mask: np.ndarray) -> np.ndarray:
+        """The frame's camera-frame points ``(N, 3)`` under ``mask (H, W)``."""
+        from shapespace.core.camera import back_project
+
+        return back_project(self.depth, self.intrinsics, mask)[0]
+
+    # ------------------------------------------------------------------ fit
+
+    def complete(self, name: str, options: dict[str, Any]) -> dict[str, Any]:
+        """``Service.complete_depth`` on the uploaded frame (staged to files, removed)."""
+        from shapespace.app.service import DepthInput
+
+        f = self.frame
+        svc = self.s.service
+        text, intr_name = self.intrinsics_text()
+        staged: list[Path] = []
+        try:
+            depth_path = svc.new_upload_path()
+            staged.append(depth_path)
+            depth_path.write_bytes(f.depth)
+            mask_path = None
+            if f.mask is not None:
+                mask_path = svc.new_upload_path()
+                staged.append(mask_path)
+                mask_path.write_bytes(f.mask)
+            frame = DepthInput(
+                depth=depth_path, depth_name=f.depth_name, intrinsics=text,
+                intrinsics_name=intr_name, depth_scale=float(self.scale.value),
+                mask=mask_path, mask_name=f.mask_name, camera_pose=f.camera_pose)
+            return svc.complete_depth(name, frame, options)
+        finally:
+            for p in staged:
+                p.unlink(missing_ok=True)
