@@ -50,11 +50,19 @@ def lowrank_kernel(points: np.ndarray, beta: float, *, max_rank: int = 400,
     O(M · landmarks)) — the Gaussian kernel's spectrum decays so fast that this is accurate.
     """
     M = points.shape[0]
-    if M <= landmarks:
-        lam, Q = np.linalg.eigh(gaussian_kernel(points, points, beta))
+    L = None if M <= landmarks else farthest_point_indices(points, landmarks, start=0)
+    return _nystrom(points, L, lambda a, b: gaussian_kernel(a, b, beta), max_rank,
+                    rank_tolerance)
+
+
+def _nystrom(points: np.ndarray, L: np.ndarray | None, kernel, max_rank: int,
+             rank_tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Top eigenpairs ``(M, k)``, ``(k,)`` of ``kernel(points, points)``: exact when ``L`` is
+    None, else the Nyström approximation on the landmark indices ``L``."""
+    if L is None:
+        lam, Q = np.linalg.eigh(kernel(points, points))
     else:
-        L = farthest_point_indices(points, landmarks, start=0)
-        Kml = gaussian_kernel(points, points[L], beta)  # (M, m)
+        Kml = kernel(points, points[L])  # (M, m)
         e, U = np.linalg.eigh(Kml[L])
         keep = e > rank_tolerance * 1e-2 * e[-1]
         F = Kml @ (U[:, keep] / np.sqrt(e[keep]))  # G ≈ F Fᵀ
@@ -144,22 +152,8 @@ def nystrom_eigen(points: np.ndarray, beta: float, landmarks: np.ndarray, max_ra
 
     As :func:`lowrank_kernel`, without SciPy and with the landmarks given.
     """
-    M = points.shape[0]
-    if landmarks.size >= M:
-        lam, Q = np.linalg.eigh(_gauss_gemm(points, points, beta))
-    else:
-        Kml = _gauss_gemm(points, points[landmarks], beta)  # (M, m)
-        e, U = np.linalg.eigh(Kml[landmarks])
-        keep = e > rank_tolerance * 1e-2 * e[-1]
-        F = Kml @ (U[:, keep] / np.sqrt(e[keep]))  # G ≈ F Fᵀ
-        QF, Rf = np.linalg.qr(F)
-        Ur, S, _ = np.linalg.svd(Rf)
-        Q = QF @ Ur
-        lam = S * S
-    order = np.argsort(lam)[::-1]
-    lam, Q = lam[order], Q[:, order]
-    k = int(min(max_rank, np.count_nonzero(lam >= rank_tolerance * lam[0])))
-    return np.ascontiguousarray(Q[:, :k]), lam[:k].copy()
+    L = None if landmarks.size >= points.shape[0] else landmarks
+    return _nystrom(points, L, lambda a, b: _gauss_gemm(a, b, beta), max_rank, rank_tolerance)
 
 
 #: Row chunks of the accelerated M-step, summed in a fixed order (thread-count independent).
