@@ -34,3 +34,21 @@ def trained_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("blob-models")
     train_blob(root)
     return root
+
+
+@pytest.fixture
+def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
+    """A writable copy of ``trained_dir`` for one test."""
+    from tests._service_models import copy_models
+
+    return copy_models(trained_dir, tmp_path)
+
+
+@pytest.fixture
+def svc(models_dir: Path):
+    """A real :class:`Service` over ``models_dir``, closed after the test."""
+    from shapespace.app.service import Service
+
+    s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
+    yield s
+    s.close()

@@ -17,19 +17,7 @@ from shapespace.app.service import PayloadTooLargeError, Service
 from shapespace.core.errors import InvalidInputError, NotFoundError, UnsupportedFormatError
 from shapespace.core.transforms import quaternion_to_matrix
 
-from tests._service_models import GRASPS, arrays, copy_models, exact_observation, rotation_z
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
-
-
-@pytest.fixture
-def svc(models_dir: Path):
-    s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
-    yield s
-    s.close()
+from tests._service_models import GRASPS, arrays, exact_observation, rotation_z
 
 
 @pytest.fixture(scope="module")

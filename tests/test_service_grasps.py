@@ -17,19 +17,7 @@ from shapespace.app.service import Service
 from shapespace.core.errors import ConflictError, InvalidInputError
 from shapespace.core.transforms import matrix_to_quaternion
 
-from tests._service_models import GRASPS, arrays, card, copy_models, reference_field, rotation_z
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
-
-
-@pytest.fixture
-def svc(models_dir: Path):
-    s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
-    yield s
-    s.close()
+from tests._service_models import GRASPS, arrays, card, reference_field, rotation_z
 
 
 def test_grasps_versioned_atomic_and_conflicting(svc: Service, models_dir: Path) -> None:

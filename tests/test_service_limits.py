@@ -48,17 +48,11 @@ from tests._service_models import (
     GRASPS,
     SLOW,
     blob_meshes,
-    copy_models,
     exact_observation,
     mesh_bytes,
     slow_cloud,
     wait_job,
 )
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
 
 
 def pcd_of_zeros(n: int) -> bytes:

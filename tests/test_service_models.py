@@ -16,19 +16,7 @@ import pytest
 from shapespace.app.service import Service
 from shapespace.core.errors import InvalidInputError, NotFoundError
 
-from tests._service_models import arrays, card, copy_models, reference_field
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
-
-
-@pytest.fixture
-def svc(models_dir: Path):
-    s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
-    yield s
-    s.close()
+from tests._service_models import arrays, card, reference_field
 
 
 def test_loads_good_models_and_skips_broken_ones(svc: Service, models_dir: Path) -> None:

@@ -15,19 +15,7 @@ from shapespace.core.errors import (
     UnsupportedFormatError,
 )
 
-from tests._service_models import blob_meshes, copy_models, mesh_bytes, wait_job
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
-
-
-@pytest.fixture
-def svc(models_dir: Path):
-    s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
-    yield s
-    s.close()
+from tests._service_models import blob_meshes, mesh_bytes, wait_job
 
 
 def test_training_job_end_to_end(svc: Service, models_dir: Path) -> None:

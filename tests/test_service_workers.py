@@ -11,12 +11,7 @@ import numpy as np
 import pytest
 from shapespace.app.service import FitTimeoutError, Service, ServiceBusyError
 
-from tests._service_models import SLOW, copy_models, exact_observation, slow_cloud
-
-
-@pytest.fixture
-def models_dir(trained_dir: Path, tmp_path: Path) -> Path:
-    return copy_models(trained_dir, tmp_path)
+from tests._service_models import SLOW, exact_observation, slow_cloud
 
 
 def test_fit_time_limit_kills_the_worker_and_recovers(models_dir: Path) -> None:
