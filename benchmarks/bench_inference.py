@@ -45,7 +45,7 @@ from shapespace.core.experiments import (  # noqa: E402
     apply_perturbation,
     transform_grasps,
 )
-from shapespace.core.grasps import warp_poses  # noqa: E402
+from shapespace.core.grasp_warp import warp_poses  # noqa: E402
 from shapespace.core.inference import InferenceParams, infer  # noqa: E402
 from shapespace.core.metrics import completion_error, grasp_errors  # noqa: E402
 from shapespace.core.sampling import (  # noqa: E402

@@ -7,7 +7,7 @@ condition)), each method predicts the model's grasps in the observation's frame,
 grasp is tried on the **true** mesh (``core.physics.run_trial``). Methods, on the same views:
 
 * ``cls``: CLS (``core.inference.infer``) on the partial view, grasps warped through the
-  fitted latent and pose (``core.grasps.warp_poses``): the product;
+  fitted latent and pose (``core.grasp_warp.warp_poses``): the product;
 * ``truth``: the instance's ground-truth grasps: the upper bound the gripper model allows;
 * ``rigid``: the canonical grasps moved by the same CLS fit's rigid pose only (``s R x + t``,
   no deformation): what the latent adds;
@@ -101,7 +101,7 @@ class Prediction:
 def _cls(model, observed: np.ndarray, fit: EvalParams) -> tuple[Prediction, Prediction]:
     """One CLS fit: its warped grasps (``cls``) and the canonical grasps under its pose only
     (``rigid``)."""
-    from shapespace.core.grasps import warp_poses
+    from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.inference import infer
     from shapespace.core.inference_params import InferenceParams
 

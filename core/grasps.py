@@ -9,7 +9,7 @@ JSON schema of a grasp file (``grasps.json`` in a model folder)::
                             "quaternion": [w, x, y, z],     # unit, scalar first
                             "params": {"opening": 0.08}}]}]}  # optional numbers
 
-The warping of grasps through a deformation field lives here too (``warp_poses``).
+Warping them through a shape's deformation field is ``core.grasp_warp``.
 """
 
 from __future__ import annotations
@@ -26,13 +26,6 @@ from typing import Any
 
 import numpy as np
 from shapespace.core.errors import ConflictError, InvalidInputError
-from shapespace.core.space import (
-    ShapeModel,
-    canonical_shape,
-    deformation,
-    displacement,
-    field_jacobian,
-)
 from shapespace.core.transforms import normalize_quaternion
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9_. -]{1,64}$")
@@ -228,147 +221,13 @@ def write_grasp_file(
 
 
 # --------------------------------------------------------------------------------------------
-# Warping through a deformation field (METHOD.md §4)
-
-# Pose parameters that are lengths across the gripper's closing axis: scaled by the local
-# stretch of the field along that axis (times the rigid scale).
+# Pose parameters that are lengths across the gripper's closing axis: a warp scales them by the
+# field's local stretch along that axis (times the rigid scale; core.grasp_warp, METHOD.md §4).
 LENGTH_PARAMS = ("opening", "width")
 
 
-def _is_length_param(key: str) -> bool:
+def is_length_param(key: str) -> bool:
+    """Whether pose parameter ``key`` is a length across the closing axis (``opening``,
+    ``width``, ``*_opening``, ``opening_*``, ...)."""
     k = key.lower()
     return any(k == p or k.startswith(p + "_") or k.endswith("_" + p) for p in LENGTH_PARAMS)
-
-
-def warp_poses(
-    model: ShapeModel,
-    latent: np.ndarray,
-    grasps: Sequence[Grasp],
-    rotation: np.ndarray = (1.0, 0.0, 0.0, 0.0),
-    translation: np.ndarray = (0.0, 0.0, 0.0),
-    scale: float = 1.0,
-    orientation: str = "local",
-    radius: float = 0.5,
-    carry: str = "anchor",
-) -> tuple[Grasp, ...]:
-    """Grasps of the canonical shape transferred to the instance ``latent`` (and a pose).
-
-    Gripper convention (each pose's frame, columns of its rotation matrix): x = the closing
-    direction (the fingers move along ±x), y = the finger width direction, z = the approach
-    direction (pointing from the hand towards the object).
-
-    * position: ``p' = s R (p + v(p)) + t`` with ``v = space.displacement``;
-    * orientation, ``"jacobian"``: the frame ``F`` (3, 3) maps to ``nearest_rotation(J F)``
-      with the field Jacobian ``J = I + ∂v/∂p`` at ``p`` (polar decomposition: the paper's
-      "orthonormalise the warped quaternions"), then ``R ·``;
-    * orientation, ``"local"`` (default): ``F`` maps to ``R_loc F`` with ``R_loc`` the rotation
-      that best carries the canonical points near ``p`` onto their deformed positions
-      (Kabsch, Gaussian weights of width ``radius`` × the model's RMS radius), then ``R ·``.
-      It is the Jacobian's rotation averaged over a gripper-sized patch: the point-wise
-      Jacobian of the smooth CPD field rotates frames by 10-17° where the true grasps do not
-      rotate at all (generated mugs), the patch fit by a few degrees (docs/DESIGN.md);
-    * parameters named ``opening``/``width`` (or ``*_opening``, ``opening_*``, ...) are
-      multiplied by the local stretch ``|J x̂|`` along the closing axis ``x̂``, times ``s``;
-      other parameters are copied.
-
-    * ``carry="anchor"`` (default): in each grasp only the *anchor* pose (the one nearest to
-      the canonical surface: the grasp itself) goes through the field; the other poses
-      (approach, pre-grasp, ...) keep their offset and relative orientation to it in the
-      anchor's warped frame. The smooth field extrapolates poorly centimetres away from the
-      surface, where approach poses live. ``carry="field"`` warps every pose independently.
-
-    ``rotation`` ``(4,)`` wxyz, ``translation`` ``(3,)`` metres and ``scale`` are the rigid
-    transform of an :class:`~core.inference.InferenceResult` (model frame -> observation);
-    the defaults leave the instance in the model's canonical frame (slider use).
-    """
-    from shapespace.core.transforms import (
-        matrix_to_quaternion,
-        nearest_rotation,
-        quaternion_to_matrix,
-    )
-
-    grasps = tuple(grasps)
-    poses = [p for g in grasps for p in g.poses]
-    if not poses:
-        return grasps
-    s = float(scale)
-    if not math.isfinite(s) or s <= 0:
-        raise InvalidInputError("scale must be a positive finite number")
-    Rg = quaternion_to_matrix(np.asarray(rotation, dtype=float))
-    t = np.asarray(translation, dtype=float).reshape(-1)
-    if t.shape != (3,) or not np.all(np.isfinite(t)):
-        raise InvalidInputError("translation must be 3 finite numbers")
-
-    P = np.stack([p.position for p in poses])  # (K, 3)
-    F = quaternion_to_matrix(np.stack([p.quaternion for p in poses]))  # (K, 3, 3)
-    moved = P + displacement(model, latent, P)
-    J = field_jacobian(model, latent, P)  # (K, 3, 3)
-    JF = J @ F
-    if orientation == "jacobian":
-        R_loc = nearest_rotation(JF) @ np.transpose(F, (0, 2, 1))
-    elif orientation == "local":
-        R_loc = _patch_rotations(model, latent, P, radius)
-    else:
-        raise InvalidInputError("orientation must be 'local' or 'jacobian'")
-    if carry == "anchor":
-        anchors = _anchor_indices(model, grasps)
-        moved = moved[anchors] + np.einsum("kij,kj->ki", R_loc[anchors], P - P[anchors])
-        R_loc = R_loc[anchors]
-    elif carry != "field":
-        raise InvalidInputError("carry must be 'anchor' or 'field'")
-    F_new = Rg[None] @ R_loc @ F
-    stretch = np.linalg.norm(JF[:, :, 0], axis=1)  # |J x̂|, x̂ = F[:, :, 0]
-    if carry == "anchor":
-        # the whole grasp opens by the anchor's stretch: the field centimetres off the surface
-        # (where a pre-grasp lives) is an extrapolation that scaled a 43 mm opening to 1-66 mm
-        stretch = stretch[anchors]
-    positions = s * moved @ Rg.T + t
-    quats = matrix_to_quaternion(F_new)
-
-    out, k = [], 0
-    for g in grasps:
-        new_poses = []
-        for pose in g.poses:
-            params = {
-                key: float(v * stretch[k] * s) if _is_length_param(key) else float(v)
-                for key, v in pose.params.items()
-            }
-            new_poses.append(Pose(pose.name, positions[k].copy(), quats[k].copy(), params))
-            k += 1
-        out.append(Grasp(g.name, tuple(new_poses)))
-    return tuple(out)
-
-
-def _patch_rotations(
-    model: ShapeModel, latent: np.ndarray, P: np.ndarray, radius: float
-) -> np.ndarray:
-    """Rotations ``(K, 3, 3)`` carrying the canonical points around each of ``P`` ``(K, 3)``
-    onto their deformed positions: weighted Kabsch with weights
-    ``exp(-|c - p|² / 2 (radius·scale)²)`` (scale = the model's RMS radius, metres)."""
-    from shapespace.core.transforms import nearest_rotation
-
-    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
-        raise InvalidInputError("radius must be a positive number")
-    C = canonical_shape(model)  # (M, 3) metres
-    D = C + deformation(model, latent)  # (M, 3)
-    d2 = ((P[:, None, :] - C[None]) ** 2).sum(-1)  # (K, M)
-    logw = -d2 / (2.0 * (radius * float(model.scale)) ** 2)
-    w = np.exp(logw - logw.max(axis=1, keepdims=True))  # far poses: nearest points dominate
-    w /= w.sum(axis=1, keepdims=True)
-    mc, md = w @ C, w @ D  # (K, 3) weighted centroids
-    H = np.einsum("km,kmi,kmj->kij", w, D[None] - md[:, None], C[None] - mc[:, None])
-    return nearest_rotation(H)
-
-
-def _anchor_indices(model: ShapeModel, grasps: Sequence[Grasp]) -> np.ndarray:
-    """For every pose (flattened over ``grasps``) the flat index of its grasp's anchor: the
-    pose nearest to the canonical points."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(canonical_shape(model))
-    out, start = [], 0
-    for g in grasps:
-        dist, _ = tree.query(np.stack([p.position for p in g.poses]))
-        out += [start + int(np.argmin(dist))] * len(g.poses)
-        start += len(g.poses)
-    return np.asarray(out, dtype=int)

@@ -186,7 +186,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     :class:`~shapespace.core.inference.InferenceParams` (its viewpoint and up are set here).
     """
     from shapespace.core.confidence import assess
-    from shapespace.core.grasps import warp_poses
+    from shapespace.core.grasp_warp import warp_poses
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params)

@@ -82,6 +82,14 @@ class ShapeModel:
 
         return farthest_point_indices(self.canonical + self.basis0, self.points)
 
+    @cached_property
+    def canonical_tree(self) -> Any:
+        """``scipy.spatial.cKDTree`` of the canonical points in metres (nearest-point queries
+        of the grasp warp), built once per model object."""
+        from scipy.spatial import cKDTree
+
+        return cKDTree(_to_metres(self, self.canonical))
+
 
 # --------------------------------------------------------------------------------------------
 # Kernel, validation, frames
@@ -118,8 +126,8 @@ def check_points(value: Any, where: str, min_points: int = 1) -> np.ndarray:
     return arr
 
 
-def _latent(model: ShapeModel, latent: Any) -> np.ndarray:
-    """Validate a latent vector ``(q,)``."""
+def check_latent(model: ShapeModel, latent: Any) -> np.ndarray:
+    """Validate a latent vector ``(q,)`` of ``model`` (``InvalidInputError`` otherwise)."""
     try:
         x = np.asarray(latent, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -168,19 +176,19 @@ def canonical_shape(model: ShapeModel) -> np.ndarray:
 
 def latent_to_weights(model: ShapeModel, latent: Any) -> np.ndarray:
     """CPD weights ``W(x) = reshape(mu + s * (L x))`` ``(M, 3)`` (normalised frame)."""
-    x = _latent(model, latent)
+    x = check_latent(model, latent)
     return model.weights_mean + model.weights_std * np.tensordot(x, model.components, axes=1)
 
 
 def deformation(model: ShapeModel, latent: Any) -> np.ndarray:
     """Displacement of every canonical point ``G W(x)`` ``(M, 3)`` in metres. O(M q)."""
-    x = _latent(model, latent)
+    x = check_latent(model, latent)
     return model.scale * (model.basis0 + np.tensordot(x, model.basis, axes=1))
 
 
 def deform(model: ShapeModel, latent: Any) -> np.ndarray:
     """The deformed canonical shape ``C + G W(x)`` ``(M, 3)`` in metres. O(M q), no solve."""
-    x = _latent(model, latent)
+    x = check_latent(model, latent)
     return _to_metres(model, model.canonical + model.basis0 + np.tensordot(x, model.basis, axes=1))
 
 
@@ -237,7 +245,7 @@ def instance_latent(model: ShapeModel, name: str) -> np.ndarray:
 def _latent_or_instance(model: ShapeModel, value: Any) -> np.ndarray:
     if isinstance(value, str):
         return instance_latent(model, value)
-    return _latent(model, value)
+    return check_latent(model, value)
 
 
 def interpolate(model: ShapeModel, a: Any, b: Any, alpha: float) -> np.ndarray:
@@ -269,7 +277,7 @@ def log_likelihood(model: ShapeModel, latent: Any) -> float:
 
     ``log N(x; 0, diag(latent_std^2))``; higher is more typical of the category.
     """
-    x = _latent(model, latent)
+    x = check_latent(model, latent)
     sd = _prior_std(model)
     z = x / sd
     return float(-0.5 * z @ z - np.log(sd).sum() - 0.5 * model.q * math.log(2.0 * math.pi))
@@ -277,5 +285,5 @@ def log_likelihood(model: ShapeModel, latent: Any) -> float:
 
 def mahalanobis(model: ShapeModel, latent: Any) -> float:
     """Distance of ``latent`` from the mean in units of the training spread."""
-    x = _latent(model, latent)
+    x = check_latent(model, latent)
     return float(np.linalg.norm(x / _prior_std(model)))

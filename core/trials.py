@@ -114,7 +114,7 @@ def fit(method: str, ctx: TrialContext, observed: np.ndarray) -> Fit:
         seconds = time.perf_counter() - t0
         warped: tuple[Grasp, ...] = ()
         if grasps:
-            from shapespace.core.grasps import warp_poses
+            from shapespace.core.grasp_warp import warp_poses
 
             warped = tuple(
                 warp_poses(model, r.latent, grasps, rotation=r.rotation,

@@ -77,7 +77,9 @@ def test_batched_starts_equal_sequential_em(mug_model, rng, energy, upright, w):
         tol = k * 1e-6 * model.latent_std.max()
         np.testing.assert_allclose(batched[i].x, ref.x, rtol=k * 1e-6, atol=tol)
         assert batched[i].sigma2 == pytest.approx(ref.sigma2, rel=k * 1e-8)
-        assert batched[i].s == pytest.approx(ref.s, rel=k * 1e-10)
+        # float32 sums round differently by CPU (AVX2 vs AVX-512 widths): 2.7e-7 seen on an
+        # AMD EPYC for w > 0, so s gets the same float32 allowance as the rest
+        assert batched[i].s == pytest.approx(ref.s, rel=k * 1e-9)
 
 
 def test_batched_axis_angle_is_the_looped_one(rng):

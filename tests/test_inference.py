@@ -261,7 +261,7 @@ def _shipped_mug():
 
 
 def test_ycb_mug_partial_view_handle_grasp_lands_on_the_handle():
-    from shapespace.core.grasps import warp_poses
+    from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.io import load_mesh
     from shapespace.core.sampling import partial_view
 

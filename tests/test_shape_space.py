@@ -59,8 +59,9 @@ def _core_imports(module: str) -> set[str]:
 @pytest.mark.parametrize(
     ("module", "forbidden"),
     [
-        ("space", {"grasps", "model_store", "training", "shape_space"}),
-        ("grasps", {"model_store", "training", "shape_space"}),
+        ("space", {"grasps", "grasp_warp", "model_store", "training", "shape_space"}),
+        ("grasps", {"space", "grasp_warp", "model_store", "training", "shape_space"}),
+        ("grasp_warp", {"model_store", "training", "shape_space"}),
         ("model_store", {"training", "shape_space"}),
         ("training", {"shape_space"}),
     ],
@@ -73,4 +74,4 @@ def test_the_checker_sees_imports():
     # So the direction test above can fail: it finds the imports that are there.
     assert {"space", "io", "grasps"} <= _core_imports("model_store")
     assert {"space", "model_store", "sampling"} <= _core_imports("training")
-    assert "space" in _core_imports("grasps")
+    assert {"space", "grasps"} <= _core_imports("grasp_warp")

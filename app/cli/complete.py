@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     import math
 
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.grasps import warp_poses
+    from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.inference import InferenceParams, infer
     from shapespace.core.io import read_cloud, write_cloud
     from shapespace.core.shape_space import load_model

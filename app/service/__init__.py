@@ -273,12 +273,17 @@ class Service:
         ``latent`` and then the rigid transform ``x' = s R x + t``; returns the poses.
 
         ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
-        everywhere else), ``"field"`` warps each pose on its own (``core.grasps.warp_poses``).
+        everywhere else), ``"field"`` warps each pose on its own (``core.grasp_warp.warp_poses``).
         """
         return self._grasps.warp(
             name, latent, poses, rotation=rotation, translation=translation, scale=scale,
             carry=carry,
         )
+
+    def prepare_warp(self, name: str, grasps_json: Any) -> Any:
+        """A grasp document validated and prepared for warping to any latent of the model
+        (``core.grasp_warp.GraspWarp``; its ``warp`` is O(grasps × q))."""
+        return self._grasps.prepare_warp(name, grasps_json)
 
     # ------------------------------------------------------------------ completion
 

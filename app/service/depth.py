@@ -171,7 +171,8 @@ def _pose_in_base(T: np.ndarray, rotation: np.ndarray, translation: np.ndarray):
 
 
 def _alternatives_in_base(model: Any, result: Any, grasps: tuple, T: np.ndarray) -> list:
-    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.grasps import grasps_to_json
     from shapespace.core.perception import grasps_to_frame
 
     out = []

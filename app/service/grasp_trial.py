@@ -132,7 +132,7 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
     """The trial in the worker; JSON-ready ``{grasp, method, frame, tried, fit?, ...outcome,
     trajectory}`` (see :func:`trial_json`)."""
     from shapespace.core.grasp_trials import homogeneous_inverse, rigid_grasps, trial_for_view
-    from shapespace.core.grasps import warp_poses
+    from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.io import parse_mesh
     from shapespace.core.physics import TrialParams, run_trial
 

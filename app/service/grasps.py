@@ -83,9 +83,10 @@ class Grasps:
         ``latent`` ``(q,)`` and then the rigid transform ``x' = s R x + t``; returns the poses.
 
         ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
-        everywhere else), ``"field"`` warps each pose on its own (``core.grasps.warp_poses``).
+        everywhere else), ``"field"`` warps each pose on its own (``core.grasp_warp.warp_poses``).
         """
-        from shapespace.core.grasps import Grasp, grasps_to_json, warp_poses
+        from shapespace.core.grasp_warp import warp_poses
+        from shapespace.core.grasps import Grasp, grasps_to_json
         from shapespace.core.transforms import normalize_quaternion
 
         e = self._registry.entry(name)
@@ -105,3 +106,23 @@ class Grasps:
         out = grasps_to_json((g,))[0]["poses"]
         finite_or_raise(np.asarray(flatten_grasps([{"poses": out}]), dtype=float), "a pose")
         return out
+
+    def prepare_warp(self, name: str, grasps_json: Any) -> Any:
+        """A grasp document (as ``put`` takes) validated and prepared for warping to any
+        latent of the model (``core.grasp_warp.GraspWarp``: its ``warp(latent, rotation,
+        translation, scale)`` costs O(grasps × q), whatever the model's point count — the
+        viewer prepares once per document and warps on every slider move)."""
+        from shapespace.core.grasp_warp import prepare_warp
+        from shapespace.core.grasps import grasps_from_json
+
+        e = self._registry.entry(name)
+        if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
+            raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
+        grasps = grasps_from_json(grasps_json)
+        for i, g in enumerate(grasps):
+            if len(g.poses) > MAX_GRASP_POSES:
+                raise InvalidInputError(
+                    f"grasps[{i}].poses: at most {MAX_GRASP_POSES} poses per grasp"
+                )
+            check_pose_bounds(g.poses, f"grasps[{i}].poses")
+        return prepare_warp(e.model, grasps)

@@ -226,7 +226,8 @@ class ModelRegistry:
 
 def _shape_of(e: ModelEntry, x: np.ndarray) -> dict[str, Any]:
     """``{latent, points (M, 3), grasps}`` of entry ``e`` at latent ``x`` ``(q,)``."""
-    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.grasps import grasps_to_json
     from shapespace.core.shape_space import deform
 
     with np.errstate(all="ignore"):

@@ -56,7 +56,8 @@ def verdict(result: Any, observed: np.ndarray, model: Any) -> dict[str, Any]:
 def alternatives(model: Any, result: Any, grasps: tuple, k: float = 1.0) -> list[dict[str, Any]]:
     """The result's alternative hypotheses, best first, JSON-ready, with the grasps warped
     for each; lengths divided by ``k`` (the cloud's rescale factor)."""
-    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.grasps import grasps_to_json
 
     out = []
     for rank, h in enumerate(result.alternatives, start=1):
@@ -84,7 +85,8 @@ def alternatives(model: Any, result: Any, grasps: tuple, k: float = 1.0) -> list
 def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """One cloud fit: decode (an upload), check the scale, fit (about ``up`` when given, by
     ``core.perception.infer_upright``), judge it, warp the grasps."""
-    from shapespace.core.grasps import grasps_to_json, warp_poses
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.grasps import grasps_to_json
     from shapespace.core.perception import infer_upright
 
     from .uploads import decode_upload

@@ -20,7 +20,7 @@ followed by exactly one recompute.
 
 from __future__ import annotations
 
-import copy
+import json
 import logging
 import threading
 import time
@@ -40,7 +40,7 @@ from shapespace.app.viewer.layers import Layers
 from shapespace.app.viewer.overlay import Reference, colorbar_html, distance_colors, scale_max_mm
 from shapespace.app.viewer.tab import Suspension, counting
 from shapespace.core.errors import ShapespaceError
-from shapespace.core.grasps import Grasp, grasps_from_json
+from shapespace.core.grasps import Grasp
 
 if TYPE_CHECKING:
     from shapespace.app.service import Service
@@ -93,6 +93,9 @@ class TabSession:
         self.references: dict[str, Reference] = {}
         self.error_median_mm: float | None = None  # of the last overlay drawn
         self.recompute_seconds: deque[float] = deque(maxlen=500)  # server side, per recompute
+        # the editor's grasps prepared for warping, and what they were prepared from
+        self._warp_key: tuple[Any, ...] | None = None
+        self._prepared_warp: Any = None
 
         self.layers = Layers(client, self.max_display_points)
         client.scene.set_up_direction("+z")
@@ -290,13 +293,15 @@ class TabSession:
 
         with self.lock:
             model, x, frame, name = self.model, self.latent.copy(), self.frame, self.model_name
-            grasps_json = copy.deepcopy(self.grasps_json)
+            # a key, not a copy: the document changes only on edits, the latent on every move
+            doc = json.dumps(self.grasps_json, sort_keys=True, default=float)
+            grasps_key = (name, id(model), doc)
         if model is None:
             return
         t0 = time.perf_counter()
         model_points = deform(model, x)
         points = frame.apply(model_points)
-        warped = self._warp(name, x, frame, grasps_json)
+        warped = self._warp(grasps_key, x, frame)
         with self.client.atomic():
             self.layers.draw_shape(points, warped, self.overlay_colors(points))
             self._show_colorbar()
@@ -307,22 +312,16 @@ class TabSession:
             self.recomputes += 1
             self.recompute_seconds.append(time.perf_counter() - t0)
 
-    def _warp(
-        self, name: str, x: np.ndarray, frame: Rigid, grasps_json: list[dict[str, Any]]
-    ) -> tuple[Grasp, ...]:
-        """The editor's grasps warped to latent ``x`` and the frame, through the service."""
-        out = []
-        for g in grasps_json:
-            poses = self.service.warp(
-                name,
-                x,
-                g["poses"],
-                rotation=frame.wxyz,
-                translation=frame.translation,
-                scale=frame.scale,
-            )
-            out.append({"name": g["name"], "poses": poses})
-        return grasps_from_json(out) if out else ()
+    def _warp(self, key: tuple[Any, ...], x: np.ndarray, frame: Rigid) -> tuple[Grasp, ...]:
+        """The editor's grasps warped to latent ``x`` and the frame: prepared by the service
+        once per (model, document) ``key``, then O(grasps × q) per slider move."""
+        name, _, doc = key
+        if key != self._warp_key:
+            self._prepared_warp = self.service.prepare_warp(name, json.loads(doc))
+            self._warp_key = key
+        return self._prepared_warp.warp(
+            x, rotation=frame.wxyz, translation=frame.translation, scale=frame.scale
+        )
 
     # ------------------------------------------------------------------ service events
 
