@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import random
 import re
 import shutil
@@ -124,6 +125,25 @@ def health_probe(url: str, stop: float, st: Stats) -> None:
             time.sleep(0.1)
 
 
+def health_probe_process(url: str, stop: float, out: str) -> None:
+    """The same probe in a process of its own (``stop`` on the system-wide monotonic clock):
+    what a monitor beside the load sees, without the load generator's own 50 threads
+    competing with it for this process's GIL. Writes the latencies (s; inf = failed) to
+    ``out`` as JSON."""
+    latencies: list[float] = []
+    with httpx.Client(base_url=url, timeout=30) as c:
+        while time.monotonic() < stop:
+            t0 = time.perf_counter()
+            try:
+                ok = c.get("/health").status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            dt = time.perf_counter() - t0
+            latencies.append(dt if ok else float("inf"))
+            time.sleep(0.1)
+    Path(out).write_text(json.dumps([v if np.isfinite(v) else 1e9 for v in latencies]))
+
+
 def attacker(url: str, stop: float, st: Stats, seed: int, bombs: dict[str, bytes]) -> None:
     rng = random.Random(seed)
     host, port = url.split("//")[1].rsplit(":", 1)
@@ -213,6 +233,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=180.0, help="seconds of traffic")
     ap.add_argument("--clients", type=int, default=50)
+    ap.add_argument("--warmup", type=float, default=20.0,
+                    help="seconds of good traffic before RSS 'start' is taken")
     ap.add_argument("--attackers", type=int, default=4)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "soak.md")
     args = ap.parse_args()
@@ -239,7 +261,19 @@ def main() -> int:
             "mm": cloud_to_bytes(view * 1000.0, "ply"),
         }
         server = psutil.Process(proc.pid)
-        time.sleep(2)
+        rss_cold = server.memory_info().rss
+        # warm-up: the same good traffic, no attacks, so that "start" is the steady state
+        # (imports, caches and thread-pool arenas of a server that has served once), not a
+        # cold process
+        warm = Stats()
+        warm_stop = time.monotonic() + args.warmup
+        warmers = [threading.Thread(target=good_client, args=(url, warm_stop, warm, cloud, q, i))
+                   for i in range(args.clients)]
+        for t in warmers:
+            t.start()
+        for t in warmers:
+            t.join(args.warmup + 120)
+        time.sleep(5)
         rss_start = server.memory_info().rss
         samples: list[int] = []
         stop_rss = threading.Event()
@@ -252,27 +286,37 @@ def main() -> int:
         threads += [threading.Thread(target=attacker, args=(url, stop, st, 1000 + i, bombs))
                     for i in range(args.attackers)]
         threads.append(threading.Thread(target=health_probe, args=(url, stop, st)))
+        probe_out = tmp / "probe.json"
+        probe = multiprocessing.get_context("spawn").Process(
+            target=health_probe_process, args=(url, stop, str(probe_out)))
         t0 = time.monotonic()
+        probe.start()
         for t in threads:
             t.start()
         for t in threads:
             t.join(args.duration + 120)
+        probe.join(60)
         elapsed = time.monotonic() - t0
         time.sleep(10)  # idle: what the server keeps
         stop_rss.set()
         sampler.join()
         rss_end = server.memory_info().rss
         h = np.asarray(st.health) * 1000
+        hp = np.asarray(json.loads(probe_out.read_text()) if probe_out.exists() else [1e9]) * 1000
         mib = 1 / 2**20
         rows = [
             ["good requests", f"{st.good + len(st.failed)}", ""],
             ["good requests failed", f"{len(st.failed)}", "0"],
             ["attacks sent", f"{sum(st.attacks.values())}", ""],
-            ["/health p50 / p99 / max (ms)",
-             f"{np.percentile(h, 50):.1f} / {np.percentile(h, 99):.1f} / {h.max():.1f}",
+            ["/health p50 / p99 / max (ms), probe process of its own",
+             f"{np.percentile(hp, 50):.1f} / {np.percentile(hp, 99):.1f} / {hp.max():.1f}",
              "p99 <= 100"],
-            ["server RSS start / peak / end (MiB)",
-             f"{rss_start * mib:.0f} / {max(samples + [rss_end]) * mib:.0f} / {rss_end * mib:.0f}",
+            ["/health p50 / p99 / max (ms), probe thread inside the load generator",
+             f"{np.percentile(h, 50):.1f} / {np.percentile(h, 99):.1f} / {h.max():.1f}",
+             "(also its GIL)"],
+            ["server RSS cold / start (after warm-up) / peak / end (MiB)",
+             f"{rss_cold * mib:.0f} / {rss_start * mib:.0f} / "
+             f"{max(samples + [rss_end]) * mib:.0f} / {rss_end * mib:.0f}",
              "end within 20 % of start"],
         ]
         attacks = [[k, str(v), ", ".join(sorted(map(str, st.attack_status[k])))]
@@ -280,7 +324,8 @@ def main() -> int:
         text = (
             f"# Soak: {args.clients} good clients + {args.attackers} attackers, "
             f"{elapsed:.0f} s\n\n"
-            f"Command: `python benchmarks/bench_soak.py --duration {args.duration:g}`\n\n"
+            f"Command: `python benchmarks/bench_soak.py --duration {args.duration:g} "
+            f"--warmup {args.warmup:g}`\n\n"
             + markdown_table(["figure", "value", "goal"], rows)
             + "\n\n## Attacks (count, statuses seen)\n\n"
             + markdown_table(["attack", "sent", "answers"], attacks)

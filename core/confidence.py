@@ -9,7 +9,10 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   observed points lie near the completed surface — low ``fit_quality``;
 - *the view shows too little of the shape* (a tall drill seen from straight above): the
   completed shape is mostly far from any observed point, so its unseen part is the prior's
-  guess — low coverage.
+  guess — low coverage;
+- *the completion sits where the camera saw through* (a mug's handle put to the side the
+  camera could see, where it saw the table behind): with a depth frame, part of the completed
+  shape lies in front of the measured depth at its pixel — a free-space violation.
 
 The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
 1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
@@ -29,16 +32,22 @@ GAP_SUSPECT = 0.10  # energy per point; the fit's own ``ambiguity_gap`` (0.15) w
 QUALITY_SUSPECT = 0.7
 COVERAGE_SUSPECT = 0.37
 COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
+FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
+FREE_SPACE_MARGIN = 0.015  # metres in front of the measured depth: sensor noise + fit error
+FREE_SPACE_WINDOW = 3  # pixels each side (7 x 7: ~1 cm at 0.7 m on a Kinect-class camera)
 
 
 @dataclass(frozen=True)
 class Assessment:
     """``suspect``: the fit is probably wrong; ``reasons`` say why in plain words;
-    ``coverage`` the fraction of the completed shape near an observed point."""
+    ``coverage`` the fraction of the completed shape near an observed point;
+    ``free_space`` the fraction in front of a depth frame's measurement (``None`` without
+    a frame)."""
 
     suspect: bool
     reasons: tuple[str, ...]
     coverage: float
+    free_space: float | None = None
 
 
 def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
@@ -48,13 +57,46 @@ def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> fl
     return float(np.isfinite(d).mean())
 
 
+def free_space_violation(completed: np.ndarray, depth: np.ndarray, intrinsics,
+                         margin: float = FREE_SPACE_MARGIN,
+                         window: int = FREE_SPACE_WINDOW) -> float:
+    """Fraction of ``completed (M, 3)`` (camera frame, metres) that the camera would have seen
+    in front of what it measured: inside the image and more than ``margin`` nearer than every
+    depth reading ``(H, W)`` (metres) within ``window`` pixels of its pixel. Points behind a
+    measurement are occluded and fine; pixels without a reading (NaN, ≤ 0) say nothing; the
+    window forgives a silhouette a few millimetres off (a completed rim one pixel past the
+    measured one lies in front of the table behind it)."""
+    from shapespace.core.camera import project
+
+    p = np.asarray(completed, dtype=float).reshape(-1, 3)
+    depth = np.asarray(depth, dtype=float)
+    h, w = depth.shape
+    uv = np.rint(project(p, intrinsics.with_size(w, h)))
+    with np.errstate(invalid="ignore"):
+        inside = (p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (
+            uv[:, 1] < h)
+    u, v = uv[inside, 0].astype(int), uv[inside, 1].astype(int)
+    r = np.arange(-window, window + 1)
+    uu = np.clip(u[:, None, None] + r[None, None, :], 0, w - 1)  # (K, 1, 2w+1)
+    vv = np.clip(v[:, None, None] + r[None, :, None], 0, h - 1)  # (K, 2w+1, 1)
+    patch = depth[vv, uu].reshape(len(u), -1)  # (K, (2w+1)^2)
+    with np.errstate(invalid="ignore"):
+        patch = np.where(patch > 0, patch, np.inf)  # no reading: no constraint
+        nearest = patch.min(axis=1)
+        seen_through = np.isfinite(nearest) & (p[inside, 2] < nearest - margin)
+    return float(seen_through.sum() / max(len(p), 1))
+
+
 def assess(result, observed: np.ndarray, model_scale: float,
            gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
-           min_coverage: float = COVERAGE_SUSPECT) -> Assessment:
+           min_coverage: float = COVERAGE_SUSPECT, *, depth: np.ndarray | None = None,
+           intrinsics=None, max_free_space: float = FREE_SPACE_SUSPECT) -> Assessment:
     """Judge an :class:`~shapespace.core.inference.InferenceResult` fitted to ``observed``.
 
     ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
-    scaled by the fitted ``result.scale`` too.
+    scaled by the fitted ``result.scale`` too. With the ``depth`` frame ``(H, W)`` and its
+    ``intrinsics`` that ``observed`` came from (the result in the camera frame), the
+    free-space check runs too.
     """
     reasons = []
     if result.energy_gap is not None and result.energy_gap < gap:
@@ -69,4 +111,10 @@ def assess(result, observed: np.ndarray, model_scale: float,
     if cov < min_coverage:
         reasons.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
                        "guess")
-    return Assessment(bool(reasons), tuple(reasons), cov)
+    free = None
+    if depth is not None and intrinsics is not None:
+        free = free_space_violation(result.completed, depth, intrinsics)
+        if free > max_free_space:
+            reasons.append(f"{free:.0%} of the completed shape lies where the camera saw "
+                           "through to something behind it")
+    return Assessment(bool(reasons), tuple(reasons), cov, free)

@@ -81,6 +81,9 @@ def _nll(sum_log_den: float, K: int, L: int, w: float, sigma2: float) -> float:
     return float(-sum_log_den - L * math.log((1.0 - w) / K) + L * log_norm)
 
 
+KERNEL_CUTOFF = -60.0  # exponents below: the kernel entry is 0 (see _kernel)
+
+
 def _kernel(
     T: np.ndarray, Y: np.ndarray, sigma2: float, w: float, energy: str,
     Y_aug: np.ndarray | None,
@@ -93,11 +96,17 @@ def _kernel(
     c = math.exp(1.5 * math.log(2.0 * math.pi * sigma2) + math.log(w / (1.0 - w))
                  + math.log(K / L))
     # -d²/2σ² straight from the product (the factor folded into the small left operand);
-    # clip: rounding can make tiny distances negative, and exp(-700) ~ 1e-304 is never a
-    # (slow) subnormal
+    # min 0: rounding can make tiny distances negative
     E = np.dot((-0.5 / sigma2) * augment_left(T), augment_right(Y) if Y_aug is None else Y_aug)
-    np.clip(E, -700.0, 0.0, out=E)
-    np.exp(E, out=E)
+    np.minimum(E, 0.0, out=E)
+    # exp(-60) ~ 1e-26: next to the outlier constant c in every sum (c >= ~1e-6 at the default
+    # sigma floor, >= ~1e-12 at SIGMA2_FLOOR) even thousands of such terms are below float64
+    # rounding (resp. 1e-11 relative), so they are set to 0 without an exp. On a converged
+    # level ~90 % of the entries are, and without a SIMD float64 exp (no AVX-512) the exp is
+    # most of the E-step's time.
+    negligible = E < KERNEL_CUTOFF
+    np.exp(E, out=E, where=~negligible)
+    E[negligible] = 0.0
     return E, c, K, L
 
 

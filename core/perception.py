@@ -21,6 +21,9 @@ from shapespace.core.errors import InvalidInputError
 from shapespace.core.segmentation import Plane, SegmentParams, segment
 
 UP_SOURCES = ("given", "camera pose", "support plane")
+# an alternative pose replaces the result when its free-space violation is lower by more than
+# this fraction of the shape (a right fit's violation: median 0, 90th percentile ~3 %)
+FREE_SPACE_SWITCH = 0.03
 
 
 @dataclass(frozen=True)
@@ -191,14 +194,61 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params)
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint)
+    res = prefer_free_space(res, depth, intrinsics)
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
-    verdict = assess(res, obs.points, float(model.scale))
+    verdict = assess(res, obs.points, float(model.scale), depth=depth, intrinsics=intrinsics)
     if obs.camera_pose is None:
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
                            obs.to_base(res.completed), verdict)
+
+
+def prefer_free_space(result, depth: np.ndarray, intrinsics: Intrinsics,
+                      switch: float = FREE_SPACE_SWITCH):
+    """On an ambiguous view, the hypothesis the depth frame contradicts least.
+
+    The energy cannot choose between poses that explain the seen points equally well (a mug
+    whose handle the body hides); the frame rules out those that put part of the shape where
+    the camera saw through to the table or the background
+    (:func:`~shapespace.core.confidence.free_space_violation`). When an alternative's
+    violation is lower than the result's by more than ``switch`` (a fraction of the shape), it
+    becomes the result and the result an alternative; all stay listed, energy gaps relative
+    to the chosen one (the former result's is negative: it explained the points better), so
+    the choice stays ambiguous and flagged — the frame says where the handle is not, which
+    leaves its exact place open (measured: docs/DESIGN.md, "Depth frames"). ``energy`` is then
+    the coarse level's estimate, ``sigma2`` and ``iterations`` the former result's.
+    """
+    from dataclasses import replace
+
+    from shapespace.core.confidence import free_space_violation
+    from shapespace.core.inference_params import Hypothesis
+
+    if not result.alternatives:
+        return result
+    hyps = (result, *result.alternatives)
+    free = [free_space_violation(h.completed, depth, intrinsics) for h in hyps]
+    k = int(np.argmin(free))
+    if k == 0 or free[0] - free[k] <= switch:
+        return result
+    energy = [0.0, *(float(a.energy_gap) for a in result.alternatives)]  # vs the result
+    former = Hypothesis(latent=result.latent, rotation=result.rotation,
+                        translation=result.translation, scale=result.scale, energy_gap=0.0,
+                        fit_quality=result.fit_quality, start=result.start,
+                        completed=result.completed)
+    others = [replace(h, energy_gap=float(energy[i] - energy[k]))
+              for i, h in enumerate((former, *result.alternatives)) if i != k]
+    chosen = hyps[k]
+    note = (f"the depth frame rules out the lowest-energy pose ({free[0]:.0%} of its shape lies "
+            f"where the camera saw through to something behind) and prefers {chosen.start} "
+            f"({free[k]:.0%}; energy {energy[k]:.3g} per point higher)")
+    return replace(result, latent=chosen.latent, rotation=chosen.rotation,
+                   translation=chosen.translation, scale=chosen.scale,
+                   energy=float(result.energy + energy[k]), fit_quality=chosen.fit_quality,
+                   start=chosen.start, completed=chosen.completed,
+                   energy_gap=min(h.energy_gap for h in others), ambiguous=True,
+                   alternatives=tuple(others), notes=(*result.notes, note))
 
 
 def replace_notes(result, notes: tuple[str, ...]):

@@ -31,3 +31,61 @@ def test_each_reason_raises_the_flag():
     assert "observed points" in assess(_Fit(shape, None, 0.3), shape, 1.0).reasons[0]
     few = assess(good, shape[:50], 1.0)  # a view of a tenth of the shape
     assert few.suspect and "shows only" in few.reasons[0]
+
+
+def test_free_space_violation_closed_form():
+    """A wall 1 m away fills the image; the left half of the image has no reading. Points in
+    front of the wall by more than the margin violate; behind it, within the margin, outside
+    the image or over a missing reading they do not."""
+    from shapespace.core.camera import make_intrinsics
+    from shapespace.core.confidence import free_space_violation
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    depth = np.full((480, 640), 1.0)
+    depth[:, :320] = 0.0  # no reading
+    def at(u, v, z):  # the camera-frame point seen at pixel (u, v) at depth z
+        return [(u - 320.0) * z / 500.0, (v - 240.0) * z / 500.0, z]
+    pts = np.array([
+        at(400, 100, 0.90),  # in front of the wall: seen through
+        at(500, 400, 0.50),  # in front: seen through
+        at(400, 100, 1.20),  # behind the wall: occluded, fine
+        at(400, 100, 0.99),  # within the 15 mm margin
+        at(100, 100, 0.50),  # over a pixel without a reading: unknown
+        at(900, 100, 0.50),  # outside the image
+        [0.0, 0.0, -1.0],  # behind the camera
+        at(600, 300, 0.70),  # seen through
+    ])
+    assert free_space_violation(pts, depth, K) == 3 / 8
+    assert free_space_violation(pts, depth, K, margin=0.2) == 2 / 8  # 0.9 is within 0.2
+
+
+def test_free_space_raises_the_flag_with_a_frame():
+    from shapespace.core.camera import make_intrinsics
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    rng = np.random.default_rng(1)
+    shape = rng.normal(0, 0.05, (400, 3)) + [0.0, 0.0, 1.0]
+    depth = np.full((480, 640), 1.5)  # the camera saw a wall well behind the shape
+    verdict = assess(_Fit(shape, 0.5, 0.95), shape, 1.0, depth=depth, intrinsics=K)
+    assert verdict.suspect and verdict.free_space > 0.9
+    assert "saw through" in verdict.reasons[-1]
+    behind = np.full((480, 640), 0.5)  # a wall in front: the whole shape is occluded
+    ok = assess(_Fit(shape, 0.5, 0.95), shape, 1.0, depth=behind, intrinsics=K)
+    assert ok.free_space == 0.0 and not ok.suspect
+    assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).free_space is None
+
+
+def test_free_space_forgives_a_silhouette_a_few_pixels_off():
+    """A near surface (0.5 m) ends at u = 400; beyond it the wall (1 m). A point at 0.5 m seen
+    2 pixels past the edge is the surface's own rim (not counted); 10 pixels past, it is."""
+    from shapespace.core.camera import make_intrinsics
+    from shapespace.core.confidence import free_space_violation
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    depth = np.full((480, 640), 1.0)
+    depth[:, :401] = 0.5
+    def at(u, z):
+        return [(u - 320.0) * z / 500.0, 0.0, z]
+    assert free_space_violation(np.array([at(402, 0.5)]), depth, K) == 0.0
+    assert free_space_violation(np.array([at(410, 0.5)]), depth, K) == 1.0
+    assert free_space_violation(np.array([at(402, 0.5)]), depth, K, window=0) == 1.0

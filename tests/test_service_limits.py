@@ -91,6 +91,27 @@ def test_a_compressed_pcd_is_decoded_in_the_worker_under_its_memory_bound(
         assert svc.complete("blob", observation(svc), {"starts": 2})["fit_quality"] > 0.9
 
 
+def test_the_viewers_uploads_are_decoded_in_the_worker_too(models_dir: Path) -> None:
+    """``Service.parse_cloud`` (the viewer's upload path) decodes in a fit worker: the same
+    points as ``core.io``, and a bomb costs the worker, not this process."""
+    from shapespace.core.io import cloud_to_bytes, parse_cloud
+
+    pts = np.random.default_rng(0).normal(0, 0.05, (500, 3))
+    me = psutil.Process()
+    with Service(models_dir, fit_memory_mb=700, max_upload_bytes=8 << 20) as svc:
+        svc.warm_up()
+        for fmt in ("ply", "pcd", "xyz"):
+            data = cloud_to_bytes(pts, fmt)
+            got, _ = svc.parse_cloud(data, f"view.{fmt}")
+            np.testing.assert_array_equal(got, parse_cloud(data, fmt=fmt))
+        rss0 = me.memory_info().rss
+        with pytest.raises(PayloadTooLargeError, match="memory"):
+            svc.parse_cloud(pcd_of_zeros(1 << 24), "x.pcd")
+        assert me.memory_info().rss - rss0 < 64 << 20
+        with pytest.raises(InvalidInputError, match="empty"):
+            svc.parse_cloud(b"", "x.ply")
+
+
 def test_decoding_an_upload_counts_against_the_fit_time_limit(models_dir: Path) -> None:
     with Service(models_dir, fit_timeout_s=0.05) as svc:
         svc.warm_up()

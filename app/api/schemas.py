@@ -262,6 +262,10 @@ class DepthCompleteOut(CompleteOut):
         description="the fit, points and grasps above are in the camera's optical frame "
         "(x right, y down, z forward)")
     mask: MaskOut
+    free_space: float | None = Field(
+        description="share of the completed shape in front of what the camera measured "
+        "(seen through: a sign of a wrong pose); on an ambiguous view the hypothesis the "
+        "frame contradicts least is the result")
     viewpoint: list[float] = Field(description="the sensor: the camera origin")
     up: list[float] | None = Field(description="up direction used (camera frame)")
     up_source: str | None = Field(description="given, camera pose or support plane")

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from .completion import Completion, parse_cloud
+from .completion import Completion
 from .depth import DepthInput
 from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, ServiceBusyError
 from .events import Listener, Listeners
@@ -290,10 +290,21 @@ class Service:
     def parse_cloud(
         self, data: bytes, filename: str | None = None, fmt: str | None = None
     ) -> tuple[np.ndarray, tuple[str, ...]]:
-        """Decode an uploaded cloud (PLY, PCD, XYZ, NPY) after checking its size.
+        """Decode an uploaded cloud (PLY, PCD, XYZ, NPY) after checking its size, in a fit
+        worker (under its time and memory limits, as the API's uploads are).
 
         Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped."""
-        return parse_cloud(data, filename, fmt, max_upload_bytes=self.max_upload_bytes)
+        check_upload_size(len(data), self.max_upload_bytes, f"the upload has {len(data)} bytes")
+        safe_upload_name(filename, fmt)  # 415 before staging
+        path = self.new_upload_path()
+        try:
+            path.write_bytes(data)
+            return self._completion.decode_file(
+                path, filename, fmt, max_upload_bytes=self.max_upload_bytes,
+                fit_timeout_s=self.fit_timeout_s, queue_timeout_s=self.queue_timeout_s,
+            )
+        finally:
+            path.unlink(missing_ok=True)
 
     def complete(
         self,

@@ -21,21 +21,9 @@ from .depth import DepthInput
 from .models import ModelRegistry
 from .options import CompleteOptions, complete_options
 from .output import alternatives_numbers, finite_or_raise, flatten_grasps, rows
-from .uploads import decode_upload, safe_upload_name
+from .uploads import safe_upload_name
 from .validation import check_upload_size, validate_points
 from .workers import FitPool, fit_result
-
-
-def parse_cloud(
-    data: bytes, filename: str | None, fmt: str | None, *, max_upload_bytes: int
-) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Decode an uploaded cloud in this process after checking its size (for in-process
-    callers such as the viewer; the API's uploads are decoded in the fit workers).
-
-    Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped.
-    """
-    check_upload_size(len(data), max_upload_bytes, f"the upload has {len(data)} bytes")
-    return decode_upload(data, safe_upload_name(filename, fmt), fmt)
 
 
 class Completion:
@@ -60,6 +48,25 @@ class Completion:
         opts = complete_options(options)
         observed = validate_points(points)
         return self._fit(name, ("points", observed), opts, fit_timeout_s, queue_timeout_s)
+
+    def decode_file(
+        self, path: Path, filename: str | None, fmt: str | None, *, max_upload_bytes: int,
+        fit_timeout_s: float, queue_timeout_s: float,
+    ) -> tuple[np.ndarray, tuple[str, ...]]:
+        """``(points (N, 3), notes)`` of the upload at ``path``, decoded in a fit worker under
+        its time and memory limits (a decompression bomb or a huge file costs the worker, not
+        the server)."""
+        size = Path(path).stat().st_size
+        check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
+        if size == 0:
+            raise InvalidInputError("the uploaded file is empty")
+        request = {"kind": "decode",
+                   "source": ("file", str(path), safe_upload_name(filename, fmt), fmt)}
+        reply, _ = self._pool.run(
+            request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
+        )
+        r = fit_result(reply, "an upload")
+        return np.asarray(r["points"], dtype=float), tuple(r["notes"])
 
     def complete_file(
         self,

@@ -234,6 +234,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         "suspect": bool(a.suspect),
         "reasons": [str(x) for x in a.reasons],
         "coverage": float(a.coverage),
+        "free_space": None if a.free_space is None else float(a.free_space),
         "alternatives": alternatives(model, r, grasps),
         "mask": mask_json(obs.mask),
         "viewpoint": np.asarray(obs.viewpoint, float).tolist(),

@@ -2,10 +2,11 @@
 memory limits; ``workers._fit_one`` dispatches on the request's kind).
 
 A request is a dict with ``kind``: ``"cloud"`` (default: a cloud fit, :func:`fit_cloud`),
-``"depth"`` (a depth frame, ``depth.fit_depth``) or ``"trial"`` (a grasp trial,
-``grasp_trial.run_grasp_trial``), plus ``folder``/``stamp`` (the model, cached per worker by
-folder and file stamp) and ``grasps`` (the service's current grasps of the model: the cached
-model's own may be older than a save).
+``"depth"`` (a depth frame, ``depth.fit_depth``), ``"trial"`` (a grasp trial,
+``grasp_trial.run_grasp_trial``) or ``"decode"`` (an uploaded file's points only, for the
+viewer to show before it fits: :func:`decode_file`), plus ``folder``/``stamp`` (the model,
+cached per worker by folder and file stamp) and ``grasps`` (the service's current grasps of
+the model: the cached model's own may be older than a save).
 
 Shared here: the fit's judgement (``suspect``/``reasons``/``coverage`` from
 ``core.confidence.assess``) and its ``alternatives`` (``InferenceResult.alternatives``: the
@@ -80,6 +81,17 @@ def alternatives(model: Any, result: Any, grasps: tuple, k: float = 1.0) -> list
             "grasps": grasps_to_json(warped),
         })
     return out
+
+
+def decode_file(request: dict[str, Any]) -> dict[str, Any]:
+    """``{points (N, 3), notes}`` of the upload at ``request["source"]`` (``("file", path,
+    safe name, format)``), validated as a fit's points are."""
+    from .uploads import decode_upload
+    from .validation import validate_points
+
+    _, path, safe_name, fmt = request["source"]
+    points, notes = decode_upload(Path(path).read_bytes(), safe_name, fmt)
+    return {"points": validate_points(points), "notes": tuple(notes)}
 
 
 def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:

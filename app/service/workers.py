@@ -98,6 +98,10 @@ def _fit_one(request: dict[str, Any], cache: dict[str, tuple[float, Any]], known
         from .grasp_trial import run_grasp_trial
 
         return run_grasp_trial(request, cache, known)
+    if kind == "decode":
+        from .tasks import decode_file
+
+        return decode_file(request)
     from .tasks import fit_cloud
 
     return fit_cloud(request, cache, known)
