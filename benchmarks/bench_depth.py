@@ -103,7 +103,8 @@ def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, t
            "tilted": tilted, "up_from": known, "seconds": seconds, "error": error}
     if done is None:
         row.update(rot_deg=np.nan, rms_mm=np.nan, fit_quality=np.nan, ambiguous=True,
-                   energy_gap=np.nan, suspect=True, coverage=np.nan, free_space=np.nan, points=0)
+                   energy_gap=np.nan, suspect=True, coverage=np.nan, free_space=np.nan,
+                   contact_mm=np.nan, points=0)
         return row
     res = done.result
     R = quaternion_to_matrix(res.rotation)
@@ -116,6 +117,8 @@ def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, t
         energy_gap=np.nan if res.energy_gap is None else float(res.energy_gap),
         suspect=bool(done.assessment.suspect), coverage=float(done.assessment.coverage),
         free_space=float(done.assessment.free_space),
+        contact_mm=np.nan if done.assessment.contact is None
+        else float(1000 * done.assessment.contact),
         points=len(done.observation.points),
     )
     return row

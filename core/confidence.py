@@ -12,7 +12,10 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   guess — low coverage;
 - *the completion sits where the camera saw through* (a mug's handle put to the side the
   camera could see, where it saw the table behind): with a depth frame, part of the completed
-  shape lies in front of the measured depth at its pixel — a free-space violation.
+  shape lies in front of the measured depth at its pixel — a free-space violation;
+- *the completion does not stand where the object stands* (a drill seen from straight above,
+  completed too short or too tall): with the support plane the frame was segmented on, the
+  completed shape's lowest point floats above it or sinks into it.
 
 The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
 1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
@@ -30,10 +33,11 @@ from scipy.spatial import cKDTree
 # calibrated on benchmarks/bench_depth.py (see the module docstring and depth.md)
 GAP_SUSPECT = 0.10  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
 QUALITY_SUSPECT = 0.7
-COVERAGE_SUSPECT = 0.37
+COVERAGE_SUSPECT = 0.33
 COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
 FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
 FREE_SPACE_MARGIN = 0.015  # metres in front of the measured depth: sensor noise + fit error
+CONTACT_SUSPECT = 0.015  # metres between the completed shape's lowest point and the support
 FREE_SPACE_WINDOW = 3  # pixels each side (7 x 7: ~1 cm at 0.7 m on a Kinect-class camera)
 
 
@@ -42,12 +46,14 @@ class Assessment:
     """``suspect``: the fit is probably wrong; ``reasons`` say why in plain words;
     ``coverage`` the fraction of the completed shape near an observed point;
     ``free_space`` the fraction in front of a depth frame's measurement (``None`` without
-    a frame)."""
+    a frame); ``contact`` the height (metres) of the completed shape's lowest point above
+    the support plane (``None`` without one; < 0: it sinks into it)."""
 
     suspect: bool
     reasons: tuple[str, ...]
     coverage: float
     free_space: float | None = None
+    contact: float | None = None
 
 
 def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
@@ -90,13 +96,15 @@ def free_space_violation(completed: np.ndarray, depth: np.ndarray, intrinsics,
 def assess(result, observed: np.ndarray, model_scale: float,
            gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
            min_coverage: float = COVERAGE_SUSPECT, *, depth: np.ndarray | None = None,
-           intrinsics=None, max_free_space: float = FREE_SPACE_SUSPECT) -> Assessment:
+           intrinsics=None, max_free_space: float = FREE_SPACE_SUSPECT, plane=None,
+           max_contact: float = CONTACT_SUSPECT) -> Assessment:
     """Judge an :class:`~shapespace.core.inference.InferenceResult` fitted to ``observed``.
 
     ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
     scaled by the fitted ``result.scale`` too. With the ``depth`` frame ``(H, W)`` and its
     ``intrinsics`` that ``observed`` came from (the result in the camera frame), the
-    free-space check runs too.
+    free-space check runs too; with the support ``plane`` it stood on
+    (``core.segmentation.Plane``, same frame), the contact check.
     """
     reasons = []
     if result.energy_gap is not None and result.energy_gap < gap:
@@ -117,4 +125,12 @@ def assess(result, observed: np.ndarray, model_scale: float,
         if free > max_free_space:
             reasons.append(f"{free:.0%} of the completed shape lies where the camera saw "
                            "through to something behind it")
-    return Assessment(bool(reasons), tuple(reasons), cov, free)
+    contact = None
+    if plane is not None:
+        contact = float(np.min(plane.height(np.asarray(result.completed, dtype=float))))
+        if abs(contact) > max_contact:
+            where = "floats" if contact > 0 else "sinks"
+            reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
+                           f"{'above' if contact > 0 else 'into'} the surface it stands on: "
+                           "its size along the view is probably wrong")
+    return Assessment(bool(reasons), tuple(reasons), cov, free, contact)

@@ -104,9 +104,13 @@ def _kernel(
     # rounding (resp. 1e-11 relative), so they are set to 0 without an exp. On a converged
     # level ~90 % of the entries are, and without a SIMD float64 exp (no AVX-512) the exp is
     # most of the E-step's time.
-    negligible = E < KERNEL_CUTOFF
-    np.exp(E, out=E, where=~negligible)
-    E[negligible] = 0.0
+    # (gathered, exp'd and scattered back: cheaper than exp on all of them even at 80 %
+    # density, unlike a ``where=`` mask, whose masked loop costs more than the exp it saves)
+    flat = E.reshape(-1)  # a view: np.dot's result is contiguous
+    keep = np.flatnonzero(flat >= KERNEL_CUTOFF)
+    values = np.exp(flat[keep])
+    E.fill(0.0)
+    flat[keep] = values
     return E, c, K, L
 
 

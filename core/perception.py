@@ -198,7 +198,8 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
-    verdict = assess(res, obs.points, float(model.scale), depth=depth, intrinsics=intrinsics)
+    verdict = assess(res, obs.points, float(model.scale), depth=depth, intrinsics=intrinsics,
+                     plane=obs.plane)
     if obs.camera_pose is None:
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),

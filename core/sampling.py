@@ -272,7 +272,9 @@ def voxel_downsample(
         return p[:1].copy()
 
     def count(log_size: float) -> int:
-        return len(np.unique(_voxel_keys(p, math.exp(log_size), bounds)))
+        # distinct keys by a sort: the same count as np.unique, several times faster
+        keys = np.sort(_voxel_keys(p, math.exp(log_size), bounds))
+        return int(np.count_nonzero(keys[1:] != keys[:-1])) + 1
 
     hi = math.log(extent * 2.0)  # one voxel
     # A set spanning ``extent`` occupies at least ~extent/size voxels (more for surfaces), so

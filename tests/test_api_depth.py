@@ -124,6 +124,8 @@ def test_with_a_camera_pose_the_handle_grasp_lands_on_the_truth_in_the_base_fram
     up_fit = R_b @ np.array([0.0, 0.0, 1.0])
     assert up_fit[2] > np.cos(np.radians(15.0))
     assert not d["suspect"], d["reasons"]
+    # the frame's own checks: the shape is where the camera saw it and stands on the table
+    assert d["free_space"] < 0.05 and abs(d["contact"]) < 0.015
     json.dumps(d, allow_nan=False)
 
 

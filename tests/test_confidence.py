@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 from shapespace.core.confidence import assess, coverage
 
 
@@ -89,3 +90,20 @@ def test_free_space_forgives_a_silhouette_a_few_pixels_off():
     assert free_space_violation(np.array([at(402, 0.5)]), depth, K) == 0.0
     assert free_space_violation(np.array([at(410, 0.5)]), depth, K) == 1.0
     assert free_space_violation(np.array([at(402, 0.5)]), depth, K, window=0) == 1.0
+
+
+def test_contact_with_the_support_plane():
+    """A shape whose lowest point is 3 cm above (or 2 cm into) the table it stands on is
+    flagged with the distance; one resting on it (within 15 mm) is not."""
+    from shapespace.core.segmentation import Plane
+
+    table = Plane(np.array([0.0, 0.0, 1.0]), 0.0, 0.001)  # z = 0, camera side up
+    rng = np.random.default_rng(2)
+    shape = rng.uniform([-0.04, -0.04, 0.0], [0.04, 0.04, 0.1], (400, 3))
+    resting = assess(_Fit(shape + [0, 0, 0.005], 0.5, 0.95), shape, 1.0, plane=table)
+    assert not resting.suspect and resting.contact == pytest.approx(shape[:, 2].min() + 0.005)
+    floating = assess(_Fit(shape + [0, 0, 0.03], 0.5, 0.95), shape, 1.0, plane=table)
+    assert floating.suspect and "floats 30 mm above" in floating.reasons[-1]
+    sinking = assess(_Fit(shape - [0, 0, 0.02], 0.5, 0.95), shape, 1.0, plane=table)
+    assert sinking.suspect and "sinks 20 mm into" in sinking.reasons[-1]
+    assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).contact is None

@@ -266,6 +266,10 @@ class DepthCompleteOut(CompleteOut):
         description="share of the completed shape in front of what the camera measured "
         "(seen through: a sign of a wrong pose); on an ambiguous view the hypothesis the "
         "frame contradicts least is the result")
+    contact: float | None = Field(
+        description="height (m) of the completed shape's lowest point above the support plane "
+        "the frame was segmented on (< 0: into it; null without a plane); far from 0 = a "
+        "size along the view that is probably wrong")
     viewpoint: list[float] = Field(description="the sensor: the camera origin")
     up: list[float] | None = Field(description="up direction used (camera frame)")
     up_source: str | None = Field(description="given, camera pose or support plane")

@@ -235,6 +235,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         "reasons": [str(x) for x in a.reasons],
         "coverage": float(a.coverage),
         "free_space": None if a.free_space is None else float(a.free_space),
+        "contact": None if a.contact is None else float(a.contact),
         "alternatives": alternatives(model, r, grasps),
         "mask": mask_json(obs.mask),
         "viewpoint": np.asarray(obs.viewpoint, float).tolist(),
