@@ -111,25 +111,9 @@ def good_client(url: str, stop: float, st: Stats, cloud: bytes, q: int, seed: in
             time.sleep(rng.uniform(0.05, 0.3))
 
 
-def health_probe(url: str, stop: float, st: Stats) -> None:
-    with httpx.Client(base_url=url, timeout=30) as c:
-        while time.monotonic() < stop:
-            t0 = time.perf_counter()
-            try:
-                ok = c.get("/health").status_code == 200
-            except httpx.HTTPError:
-                ok = False
-            dt = time.perf_counter() - t0
-            with st.lock:
-                st.health.append(dt if ok else float("inf"))
-            time.sleep(0.1)
-
-
-def health_probe_process(url: str, stop: float, out: str) -> None:
-    """The same probe in a process of its own (``stop`` on the system-wide monotonic clock):
-    what a monitor beside the load sees, without the load generator's own 50 threads
-    competing with it for this process's GIL. Writes the latencies (s; inf = failed) to
-    ``out`` as JSON."""
+def probe_health(url: str, stop: float) -> list[float]:
+    """``/health`` every 0.1 s until ``stop`` (the system-wide monotonic clock): latencies in
+    seconds, ``inf`` for a failed request."""
     latencies: list[float] = []
     with httpx.Client(base_url=url, timeout=30) as c:
         while time.monotonic() < stop:
@@ -138,9 +122,24 @@ def health_probe_process(url: str, stop: float, out: str) -> None:
                 ok = c.get("/health").status_code == 200
             except httpx.HTTPError:
                 ok = False
-            dt = time.perf_counter() - t0
-            latencies.append(dt if ok else float("inf"))
+            latencies.append(time.perf_counter() - t0 if ok else float("inf"))
             time.sleep(0.1)
+    return latencies
+
+
+def health_probe(url: str, stop: float, st: Stats) -> None:
+    """The probe as a thread among the load generator's clients (so also waiting for this
+    process's GIL)."""
+    latencies = probe_health(url, stop)
+    with st.lock:
+        st.health.extend(latencies)
+
+
+def health_probe_process(url: str, stop: float, out: str) -> None:
+    """The probe in a process of its own: what a monitor beside the load sees, without the
+    load generator's threads competing with it for a GIL. Writes the latencies to ``out``
+    as JSON (a failed request as 1e9 s)."""
+    latencies = probe_health(url, stop)
     Path(out).write_text(json.dumps([v if np.isfinite(v) else 1e9 for v in latencies]))
 
 

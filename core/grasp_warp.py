@@ -147,11 +147,11 @@ def prepare_warp(
         raise InvalidInputError("radius must be a positive number")
     grasps = tuple(grasps)
     poses = [p for g in grasps for p in g.poses]
-    if not poses:
-        empty = np.zeros((0, 3))
-        return GraspWarp(model, grasps, orientation, carry, empty, np.zeros((0, 3, 3)),
-                         np.zeros(0, int), np.zeros(0, int), empty[None], empty[None, :, None],
-                         None)
+    if not poses:  # nothing to warp: ``warp`` returns the (empty) grasps as they are
+        none = np.zeros(0, dtype=int)
+        return GraspWarp(model, grasps, orientation, carry, np.zeros((0, 3)),
+                         np.zeros((0, 3, 3)), none, none, np.zeros((1, 0, 3)),
+                         np.zeros((1, 0, 3, 3)), None)
     P = np.stack([p.position for p in poses])  # (K, 3)
     F = quaternion_to_matrix(np.stack([p.quaternion for p in poses]))  # (K, 3, 3)
     if carry == "anchor":

@@ -37,11 +37,12 @@ that changing them on a running service takes effect at once:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -294,17 +295,11 @@ class Service:
         worker (under its time and memory limits, as the API's uploads are).
 
         Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped."""
-        check_upload_size(len(data), self.max_upload_bytes, f"the upload has {len(data)} bytes")
-        safe_upload_name(filename, fmt)  # 415 before staging
-        path = self.new_upload_path()
-        try:
-            path.write_bytes(data)
+        with self._staged(data, filename, fmt) as path:
             return self._completion.decode_file(
                 path, filename, fmt, max_upload_bytes=self.max_upload_bytes,
                 fit_timeout_s=self.fit_timeout_s, queue_timeout_s=self.queue_timeout_s,
             )
-        finally:
-            path.unlink(missing_ok=True)
 
     def complete(
         self,
@@ -339,12 +334,19 @@ class Service:
         """``complete`` on an uploaded file's bytes (format from ``fmt``, name or content);
         decoded in the fit worker, under its time and memory limits."""
         self._registry.entry(name)  # 404 before anything else
+        with self._staged(data, filename, fmt) as path:
+            return self.complete_file(name, path, filename, fmt, options)
+
+    @contextlib.contextmanager
+    def _staged(self, data: bytes, filename: str | None, fmt: str | None) -> Iterator[Path]:
+        """``data`` checked (413 by size, 415 by name) and written to a fresh file in the
+        uploads folder for a worker to read; removed afterwards."""
         check_upload_size(len(data), self.max_upload_bytes, f"the upload has {len(data)} bytes")
         safe_upload_name(filename, fmt)  # 415 before staging
         path = self.new_upload_path()
         try:
             path.write_bytes(data)
-            return self.complete_file(name, path, filename, fmt, options)
+            yield path
         finally:
             path.unlink(missing_ok=True)
 

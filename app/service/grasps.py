@@ -22,6 +22,22 @@ from .validation import (
 )
 
 
+def validated_grasps(grasps_json: Any) -> tuple[Any, ...]:
+    """``core.grasps.Grasp`` tuple of a grasp document, bounded to what a gripper needs
+    (every fit warps all of a model's grasps): at most ``MAX_GRASPS`` grasps of
+    ``MAX_GRASP_POSES`` poses, positions within the coordinate bounds."""
+    from shapespace.core.grasps import grasps_from_json
+
+    if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
+        raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
+    grasps = grasps_from_json(grasps_json)
+    for i, g in enumerate(grasps):
+        if len(g.poses) > MAX_GRASP_POSES:
+            raise InvalidInputError(f"grasps[{i}].poses: at most {MAX_GRASP_POSES} poses per grasp")
+        check_pose_bounds(g.poses, f"grasps[{i}].poses")
+    return grasps
+
+
 class Grasps:
     """Grasps of the models in ``registry``. Thread-safe: a save holds its model's lock from
     the version check to the cache update, so concurrent saves of one model serialise."""
@@ -41,21 +57,12 @@ class Grasps:
     def put(self, name: str, grasps_json: Any, expected_version: Any) -> int:
         """Validate and save grasps atomically; ``ConflictError`` if ``expected_version`` is
         not the current version. Returns the new version; notifies ``"grasps"``."""
-        from shapespace.core.grasps import grasps_from_json, write_grasp_file
+        from shapespace.core.grasps import write_grasp_file
 
         e = self._registry.entry(name)
         if isinstance(expected_version, bool) or not isinstance(expected_version, int):
             raise InvalidInputError("version must be an integer")
-        # bounded to what a gripper needs: every fit warps all of a model's grasps
-        if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
-            raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
-        grasps = grasps_from_json(grasps_json)
-        for i, g in enumerate(grasps):
-            if len(g.poses) > MAX_GRASP_POSES:
-                raise InvalidInputError(
-                    f"grasps[{i}].poses: at most {MAX_GRASP_POSES} poses per grasp"
-                )
-            check_pose_bounds(g.poses, f"grasps[{i}].poses")
+        grasps = validated_grasps(grasps_json)
         with e.lock:
             if expected_version != e.grasps_version:
                 raise ConflictError(
@@ -113,16 +120,7 @@ class Grasps:
         translation, scale)`` costs O(grasps × q), whatever the model's point count — the
         viewer prepares once per document and warps on every slider move)."""
         from shapespace.core.grasp_warp import prepare_warp
-        from shapespace.core.grasps import grasps_from_json
 
         e = self._registry.entry(name)
-        if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
-            raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
-        grasps = grasps_from_json(grasps_json)
-        for i, g in enumerate(grasps):
-            if len(g.poses) > MAX_GRASP_POSES:
-                raise InvalidInputError(
-                    f"grasps[{i}].poses: at most {MAX_GRASP_POSES} poses per grasp"
-                )
-            check_pose_bounds(g.poses, f"grasps[{i}].poses")
+        grasps = validated_grasps(grasps_json)
         return prepare_warp(e.model, grasps)
