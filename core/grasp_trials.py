@@ -6,8 +6,9 @@ misalignment (``core.experiments``' perturbations, one random stream per (instan
 condition)), each method predicts the model's grasps in the observation's frame, and every
 grasp is tried on the **true** mesh (``core.physics.run_trial``). Methods, on the same views:
 
-* ``cls``: CLS (``core.inference.infer``) on the partial view, grasps warped through the
-  fitted latent and pose (``core.grasp_warp.warp_poses``): the product;
+* ``cls``: CLS (``core.inference.infer``) on the partial view, given where its camera was
+  (``GraspCase.viewpoint``: an ambiguous view's pose is then chosen by free space), grasps
+  warped through the fitted latent and pose (``core.grasp_warp.warp_poses``): the product;
 * ``truth``: the instance's ground-truth grasps: the upper bound the gripper model allows;
 * ``rigid``: the canonical grasps moved by the same CLS fit's rigid pose only (``s R x + t``,
   no deformation): what the latent adds;
@@ -98,15 +99,19 @@ class Prediction:
     ambiguous: bool | None = None
 
 
-def _cls(model, observed: np.ndarray, fit: EvalParams) -> tuple[Prediction, Prediction]:
-    """One CLS fit: its warped grasps (``cls``) and the canonical grasps under its pose only
-    (``rigid``)."""
+def _cls(model, observed: np.ndarray, fit: EvalParams,
+         viewpoint: np.ndarray | None = None) -> tuple[Prediction, Prediction]:
+    """One CLS fit (with the sensor's ``viewpoint`` ``(3,)`` when known): its warped grasps
+    (``cls``) and the canonical grasps under its pose only (``rigid``)."""
     from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.inference import infer
     from shapespace.core.inference_params import InferenceParams
 
     t0 = time.perf_counter()
-    r = infer(model, observed, fit.inference or InferenceParams())
+    params = fit.inference or InferenceParams()
+    if viewpoint is not None:
+        params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
+    r = infer(model, observed, params)
     canonical = tuple(model.grasps or ())
     warped = tuple(warp_poses(model, r.latent, canonical, rotation=r.rotation,
                               translation=r.translation, scale=r.scale))
@@ -128,13 +133,15 @@ def _cpd(model, observed: np.ndarray, fit: EvalParams, canonical_m=None) -> Pred
 
 
 def predict_grasps(
-    method: str, model, observed: np.ndarray, fit: EvalParams | None = None
+    method: str, model, observed: np.ndarray, fit: EvalParams | None = None,
+    viewpoint: np.ndarray | None = None,
 ) -> Prediction:
     """The model's grasps placed on ``observed`` ``(N, 3)`` metres by ``method`` (``cls``,
-    ``rigid`` or ``cpd``), in the observation's frame."""
+    ``rigid`` or ``cpd``), in the observation's frame; ``viewpoint`` ``(3,)``: where the
+    sensor was (CLS then rules out poses that put the shape where it saw nothing)."""
     fit = fit or EvalParams()
     if method in ("cls", "rigid"):
-        cls, rigid = _cls(model, observed, fit)
+        cls, rigid = _cls(model, observed, fit, viewpoint)
         return cls if method == "cls" else rigid
     if method == "cpd":
         return _cpd(model, observed, fit)
@@ -246,7 +253,7 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
     p, model = shared.params, shared.model
     preds: dict[str, Prediction | str] = {}
     wanted = set(p.methods) - {"truth"}
-    for key, run in (("cls", lambda: _cls(model, case.observed, p.fit)),
+    for key, run in (("cls", lambda: _cls(model, case.observed, p.fit, case.viewpoint)),
                      ("cls-full", lambda: _cls(model, case.full, p.fit)),
                      ("cpd", lambda: _cpd(model, case.observed, p.fit, shared.canonical_m))):
         names = {"cls": ("cls", "rigid"), "cls-full": ("cls-full",), "cpd": ("cpd",)}[key]

@@ -238,7 +238,8 @@ def travel_opening(grasp: Grasp) -> float:
 class GraspCase:
     """One observation: ``observed`` ``(N, 3)`` (a partial view) and ``full`` ``(K, 3)`` (the
     full view under the same condition), both ``T(x) = R (x - c) + c + t`` of the instance's
-    frame; ``to_observation`` is ``T`` ``(4, 4)``."""
+    frame; ``to_observation`` is ``T`` ``(4, 4)``; ``viewpoint`` ``(3,)`` where the partial
+    view's camera was, in the observation's frame (the sensor moves with its cloud)."""
 
     instance: int  # index into the run's instances
     view: str
@@ -247,6 +248,7 @@ class GraspCase:
     observed: np.ndarray
     full: np.ndarray
     to_observation: np.ndarray
+    viewpoint: np.ndarray
 
     def to_mesh(self, grasps: Sequence[Grasp]) -> tuple[Grasp, ...]:
         """Grasps of the observation's frame in the instance's frame (``T⁻¹``)."""
@@ -258,7 +260,13 @@ def make_grasp_cases(instances: Sequence[Instance], params: GraspTrialParams) ->
     """Every case of the run, deterministic for ``params.seed``: per (instance, view,
     condition) one stream ``default_rng([seed, instance, view, condition])`` draws the
     perturbation and the partial view's noise, a second (``…, 1``) the full view's noise."""
-    from shapespace.core.sampling import add_noise, full_view, partial_view, view_directions
+    from shapespace.core.sampling import (
+        add_noise,
+        full_view,
+        partial_view,
+        view_directions,
+        view_eye,
+    )
     from shapespace.core.sampling import voxel_downsample as vd
 
     def cap(p: np.ndarray, n: int) -> np.ndarray:
@@ -269,6 +277,7 @@ def make_grasp_cases(instances: Sequence[Instance], params: GraspTrialParams) ->
         full = cap(full_view(inst.mesh, n_points=params.full_points), params.max_points)
         for vi, d in enumerate(view_directions(6)[: params.partial_views]):
             cloud = cap(partial_view(inst.mesh, d), params.max_points)
+            eye = view_eye(inst.mesh, d)
             if len(cloud) < 10:
                 raise InvalidInputError(f"{inst.name}: partial view {vi} sees < 10 points")
             for ci, (kind, level) in enumerate(params.conditions):
@@ -281,5 +290,5 @@ def make_grasp_cases(instances: Sequence[Instance], params: GraspTrialParams) ->
                 T[:3, :3] = pert.rotation
                 T[:3, 3] = center - pert.rotation @ center + pert.translation
                 cases.append(GraspCase(ii, f"partial_{vi}", kind, float(level), observed,
-                                       pert.rigid(noisy, center), T))
+                                       pert.rigid(noisy, center), T, T[:3, :3] @ eye + T[:3, 3]))
     return cases

@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 from shapespace.core.em import EMState, energy_total, run_em, run_starts, start_rotations
@@ -49,8 +51,8 @@ from shapespace.core.inference_params import (
     validate_viewpoint,
 )
 from shapespace.core.metrics import fraction_within
-from shapespace.core.sampling import farthest_point_indices
-from shapespace.core.transforms import matrix_to_quaternion, rotation_angle
+from shapespace.core.sampling import farthest_point_indices, silhouette_violation
+from shapespace.core.transforms import axis_angle_to_matrix, matrix_to_quaternion, rotation_angle
 
 __all__ = [
     "ENERGIES", "MIN_POINTS", "PRETHIN_POINTS", "Hypothesis", "InferenceParams",
@@ -93,6 +95,8 @@ def infer(
     model,
     observed: np.ndarray,
     params: InferenceParams = InferenceParams(),  # noqa: B008 - frozen: a safe shared default
+    *,
+    free_space: Callable[[np.ndarray], float] | None = None,
 ) -> InferenceResult:
     """Fit latent and rigid transform of ``model`` to ``observed`` ``(N, 3)`` metres.
 
@@ -101,18 +105,31 @@ def infer(
     ``fit_quality`` = fraction of the (downsampled) observed points that lie within
     ``quality_distance`` of the completed shape: near 1 for a good fit, low when the shape or
     pose is wrong or the cloud is not of this category.
+
+    ``free_space``: what the sensor saw besides the points, as a function of a completed
+    shape ``(K, 3)`` (metres, this cloud's frame) giving the fraction of it the sensor would
+    have seen in front of what it measured (a depth frame's
+    :func:`~shapespace.core.confidence.free_space_violation`). ``None``: with a
+    ``params.viewpoint``, the cloud's own silhouette from there
+    (:func:`~shapespace.core.sampling.silhouette_violation`). Used on ambiguous views
+    only (``params.free_space``).
     """
     t0 = time.perf_counter()
     validate_params(params)
     Y_m = validate_observation(observed)
     rng = np.random.default_rng(params.seed)
     Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
-    res = _fit(model, Y_fit, params, list(notes))
+    if not params.free_space:
+        free_space = None
+    elif free_space is None and params.viewpoint is not None:
+        free_space = partial(silhouette_violation, observed=Y_fit,
+                             viewpoint=np.asarray(params.viewpoint, dtype=float))
+    res = _fit(model, Y_fit, params, list(notes), free_space)
     if (params.rotations == "yaw" and params.retry_quality is not None
             and _quality_beyond_noise(model, Y_fit, res, params) < params.retry_quality):
         # the yaw starts assume the object is roughly upright; a poor fit may be a tilted
         # one: try the tilted starts too and keep the lower energy (same data, same objective)
-        alt = _fit(model, Y_fit, replace(params, rotations="full"), list(notes))
+        alt = _fit(model, Y_fit, replace(params, rotations="full"), list(notes), free_space)
         # a tilted pose must explain the view clearly better: among 80 starts some wrong pose
         # (an upside-down mug, say) often scores a little lower on a noisy or partial view
         better = alt.energy < res.energy - params.retry_margin
@@ -125,7 +142,8 @@ def infer(
     return replace(res, seconds=time.perf_counter() - t0)
 
 
-def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) -> InferenceResult:
+def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
+         free_space: Callable[[np.ndarray], float] | None = None) -> InferenceResult:
     """One multi-start fit of ``model`` to the reduced observation ``Y_fit`` ``(N, 3)`` metres
     (see :func:`infer`); ``seconds`` is left for the caller to set."""
     center = np.asarray(model.center, dtype=float)
@@ -146,6 +164,12 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         notes.append(
             f"observed RMS radius is {extent_ratio:.3g}x the model's: check units (metres?)"
         )
+
+    def to_metres(st: EMState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
+        t_m = mscale * st.t + y_c - st.s * st.R @ center
+        D_n = base_full + np.tensordot(st.x, basis_full, axes=1) if q else base_full
+        return st.R, t_m, mscale * (st.s * D_n @ st.R.T + st.t) + y_c
 
     # subsets: coarse for the multi-start, finer for the refinement (a farthest-point prefix
     # is itself a farthest-point subset, so one pass gives both)
@@ -236,6 +260,12 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
             f"well (energy gap {energy_gap:.3g} per point < {params.ambiguity_gap:g}); the "
             "view may hide what fixes the orientation (e.g. a mug's handle): look again "
             "from another side")
+    if ambiguous and free_space is not None and params.coarse_iterations:
+        swept = _sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params,
+                           prior_precision, s2_floor, em, lambda st: to_metres(st)[2], notes)
+        if swept is not converged:
+            converged, e_best = swept, swept[0][0]
+            energy_gap = (min(e for e, _, _ in swept[1:]) - e_best) / len(Y_coarse)
     refined = []
     if params.occlusion:  # candidates of the occlusion step: all points, farthest-point order
         order = getattr(model, "point_order", None)
@@ -268,12 +298,6 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
                 f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _, _ in refined))
     tau = params.quality_distance if params.quality_distance is not None else 0.1 * mscale
 
-    def to_metres(st: EMState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        # obs = mscale·(s R D_n + t_n) + y_c, D_n = (D_m - center)/mscale
-        t_m = mscale * st.t + y_c - st.s * st.R @ center
-        D_n = base_full + np.tensordot(st.x, basis_full, axes=1) if q else base_full
-        return st.R, t_m, mscale * (st.s * D_n @ st.R.T + st.t) + y_c
-
     R, translation, completed = to_metres(best)
     s = best.s
     fit_quality = fraction_within(Y_fit, completed, tau)
@@ -302,6 +326,109 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str]) ->
         ambiguous=bool(ambiguous),
         alternatives=tuple(alternatives),
     )
+
+
+# the free-space sweep: yaw hypotheses 30° apart, each given 50 batched EM iterations (after
+# the multi-start's 10 a shrunken or shifted body can still hide a handle inside the
+# silhouette; at 50 the body sits on the seen points: measured on mug views, 90 ms for all
+# 12); a hypothesis replaces the lowest-energy pose when it puts at least 1 % less of the
+# shape where the sensor saw nothing; those within 0.5 % of the least count as equally free
+SWEEP_STEPS = 12
+SWEEP_ITERATIONS = 50
+SWEEP_SWITCH = 0.01
+# energy per point (at the hypotheses' smallest σ², where it is most selective) within which
+# a hypothesis may replace the best: 50-iteration fits of a hidden handle's true side
+# score up to 0.22 above the best on mug views, so the fit's own 0.15 gap would lose them
+SWEEP_ENERGY = 0.25
+SWEEP_TIE = 0.005
+
+
+def _sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params, prior_precision,
+               s2_floor, em, completed_of, notes):
+    """On an ambiguous view: ``converged`` (``[(energy, label, EMState)]``, best first) with
+    the yaw hypothesis that the sensor's free space prefers put first, or ``converged``
+    itself when it prefers none.
+
+    The hypotheses are the best pose turned about its own up axis (``SWEEP_STEPS`` of them,
+    each given ``SWEEP_ITERATIONS`` batched EM iterations so that the shape settles onto the
+    seen points again); those within ``SWEEP_ENERGY`` per point of the lowest energy among them
+    that put the least of the completed shape where the sensor would have seen it and did
+    not (``free_space``) form an arc of yaws; the middle of the longest such arc is refined
+    on the coarse level and put first. The view leaves the pose open within that arc (a mug
+    whose body hides its handle: about ±30°), so the middle is the smallest worst-case error.
+    """
+    e0, _, st0 = converged[0]
+    up = np.asarray(params.up, dtype=float)
+    axis = st0.R @ (up / np.linalg.norm(up))
+    angles = np.arange(SWEEP_STEPS) * (2.0 * math.pi / SWEEP_STEPS)
+    R0s = np.stack([axis_angle_to_matrix(axis, a) @ st0.R for a in angles])
+    t0s = Y_coarse.mean(0)[None] - R0s @ base_c.mean(0)
+    s2_start = (params.start_sigma**2 if params.start_sigma is not None
+                else initial_sigma2(base_c @ R0s[0].T + t0s[0], Y_coarse))
+    states = run_starts(Y_coarse, base_c, basis_c, R0s, t0s, s2_start, params, prior_precision,
+                        SWEEP_ITERATIONS, s2_floor, axes=np.tile(axis, (SWEEP_STEPS, 1)),
+                        fit_latent=params.start_latent)
+    s2_common = float(min(st.sigma2 for st in states))
+    energy = np.empty(SWEEP_STEPS)
+    for k, st in enumerate(states):
+        D = base_c + np.tensordot(st.x, basis_c, axes=1) if len(st.x) else base_c
+        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
+        energy[k] = energy_total(nll, st.x, prior_precision) / len(Y_coarse)
+    free = np.array([free_space(completed_of(st)) for st in states])
+    allowed = energy - energy.min() <= SWEEP_ENERGY
+    least = float(free[allowed].min())
+    before = float(free_space(completed_of(st0)))
+    if before - least <= SWEEP_SWITCH:
+        return converged
+    ok = allowed & (free <= least + SWEEP_TIE)
+    start, length = _longest_circular_run(ok)
+    # the middle of the arc between the yaws its end hypotheses settled at (between two
+    # steps when the run is even), fitted from there like the others
+    first = _yaw_about(axis, states[start].R @ st0.R.T)
+    last = _yaw_about(axis, states[(start + length - 1) % SWEEP_STEPS].R @ st0.R.T)
+    turn = (first + ((last - first) % (2.0 * math.pi)) / 2.0) % (2.0 * math.pi)
+    R_mid = (axis_angle_to_matrix(axis, turn) @ st0.R)[None]
+    (mid,) = run_starts(Y_coarse, base_c, basis_c, R_mid, Y_coarse.mean(0)[None]
+                        - R_mid @ base_c.mean(0), s2_start, params, prior_precision,
+                        SWEEP_ITERATIONS, s2_floor, axes=axis[None],
+                        fit_latent=params.start_latent)
+    st = run_em(Y_coarse, base_c, basis_c, mid, params, prior_precision,
+                params.coarse_iterations, params.tolerance, **em)
+    turn = math.degrees(turn)
+    label = f"free-space sweep {turn:.0f}deg"
+    notes.append(
+        f"free space: the lowest-energy pose puts {before:.0%} of the shape where the sensor "
+        f"saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
+        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept its middle, turned "
+        f"{turn:.0f} deg (energy {(st.energy - e0) / len(Y_coarse):+.3g} per point)")
+    return [(st.energy, label, st), *converged]
+
+
+def _yaw_about(axis: np.ndarray, Q: np.ndarray) -> float:
+    """The angle (radians, [0, 2π)) of the rotation ``Q`` ``(3, 3)`` about the unit ``axis``
+    (its component about that axis, for a rotation close to one about it)."""
+    sin = float(axis @ np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])) / 2
+    cos = (float(np.trace(Q)) - 1.0 - (1.0 - float(axis @ Q @ axis))) / 2.0
+    return math.atan2(sin, cos) % (2.0 * math.pi)
+
+
+def _longest_circular_run(flags: np.ndarray) -> tuple[int, int]:
+    """``(start, length)`` of the longest run of ``True`` in the circular ``flags`` (some
+    ``True``); ``(0, len)`` when all are."""
+    n = len(flags)
+    if flags.all():
+        return 0, n
+    best, run, begin = (0, 0), 0, 0
+    for i in range(2 * n):  # twice round: runs that wrap
+        if flags[i % n]:
+            if run == 0:
+                begin = i
+            run += 1
+            if run > best[1]:
+                best = (begin % n, min(run, n))
+        else:
+            run = 0
+    return best
 
 
 def _unoccluded_subset(

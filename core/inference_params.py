@@ -47,6 +47,11 @@ class InferenceParams:
     sensor was, metres, in the cloud's frame (``(0, 0, 0)`` for a cloud in camera
     coordinates); ``None``: estimated from the coarse fit (the direction from the model's
     centre to its observed part, from far away).
+    ``free_space``: on an ambiguous view whose sensor is known (``viewpoint``, or a depth
+    frame's check given to :func:`infer`), sweep the pose about the up axis and keep the
+    hypothesis that puts no part of the shape where the sensor would have seen it and did
+    not (:func:`core.sampling.silhouette_violation`): a mug whose body hides its handle
+    gets its handle behind the body, in the middle of the arc the view leaves open.
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -84,6 +89,7 @@ class InferenceParams:
     occlusion_margin: float = 0.08
     occlusion_coverage: float = 0.7
     viewpoint: tuple[float, float, float] | None = None
+    free_space: bool = True
     seed: int = 0
 
 

@@ -21,9 +21,6 @@ from shapespace.core.errors import InvalidInputError
 from shapespace.core.segmentation import Plane, SegmentParams, segment
 
 UP_SOURCES = ("given", "camera pose", "support plane")
-# an alternative pose replaces the result when its free-space violation is lower by more than
-# this fraction of the shape (a right fit's violation: median 0, 90th percentile ~3 %)
-FREE_SPACE_SWITCH = 0.03
 
 
 @dataclass(frozen=True)
@@ -114,13 +111,14 @@ def upright_rotation(up: object) -> np.ndarray:
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
-                  viewpoint: object | None = None):
+                  viewpoint: object | None = None, free_space=None):
     """:func:`~shapespace.core.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
     z along the optical axis. The cloud is turned so that ``up`` is +z (about the origin, so
     the camera stays at the origin), fitted there, and the result turned back: rotation,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
+    ``free_space``: as for :func:`~shapespace.core.inference.infer`, in the cloud's frame.
     """
     from dataclasses import replace
 
@@ -131,11 +129,13 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params)
+        return infer(model, points, params, free_space=free_space)
     G = upright_rotation(up)
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
-    res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)))
+    turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
+    res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)),
+                free_space=turned)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
@@ -188,13 +188,15 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     ``grasps`` defaults to the model's own; ``params`` are the
     :class:`~shapespace.core.inference.InferenceParams` (its viewpoint and up are set here).
     """
-    from shapespace.core.confidence import assess
+    from shapespace.core.confidence import assess, free_space_violation
     from shapespace.core.grasp_warp import warp_poses
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params)
-    res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint)
-    res = prefer_free_space(res, depth, intrinsics)
+    # an ambiguous view's pose is chosen by what the frame saw through (the table, the
+    # background), which a segmented cloud alone does not show
+    res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
+                        free_space=lambda c: free_space_violation(c, depth, intrinsics))
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
@@ -204,52 +206,6 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
                            obs.to_base(res.completed), verdict)
-
-
-def prefer_free_space(result, depth: np.ndarray, intrinsics: Intrinsics,
-                      switch: float = FREE_SPACE_SWITCH):
-    """On an ambiguous view, the hypothesis the depth frame contradicts least.
-
-    The energy cannot choose between poses that explain the seen points equally well (a mug
-    whose handle the body hides); the frame rules out those that put part of the shape where
-    the camera saw through to the table or the background
-    (:func:`~shapespace.core.confidence.free_space_violation`). When an alternative's
-    violation is lower than the result's by more than ``switch`` (a fraction of the shape), it
-    becomes the result and the result an alternative; all stay listed, energy gaps relative
-    to the chosen one (the former result's is negative: it explained the points better), so
-    the choice stays ambiguous and flagged — the frame says where the handle is not, which
-    leaves its exact place open (measured: docs/DESIGN.md, "Depth frames"). ``energy`` is then
-    the coarse level's estimate, ``sigma2`` and ``iterations`` the former result's.
-    """
-    from dataclasses import replace
-
-    from shapespace.core.confidence import free_space_violation
-    from shapespace.core.inference_params import Hypothesis
-
-    if not result.alternatives:
-        return result
-    hyps = (result, *result.alternatives)
-    free = [free_space_violation(h.completed, depth, intrinsics) for h in hyps]
-    k = int(np.argmin(free))
-    if k == 0 or free[0] - free[k] <= switch:
-        return result
-    energy = [0.0, *(float(a.energy_gap) for a in result.alternatives)]  # vs the result
-    former = Hypothesis(latent=result.latent, rotation=result.rotation,
-                        translation=result.translation, scale=result.scale, energy_gap=0.0,
-                        fit_quality=result.fit_quality, start=result.start,
-                        completed=result.completed)
-    others = [replace(h, energy_gap=float(energy[i] - energy[k]))
-              for i, h in enumerate((former, *result.alternatives)) if i != k]
-    chosen = hyps[k]
-    note = (f"the depth frame rules out the lowest-energy pose ({free[0]:.0%} of its shape lies "
-            f"where the camera saw through to something behind) and prefers {chosen.start} "
-            f"({free[k]:.0%}; energy {energy[k]:.3g} per point higher)")
-    return replace(result, latent=chosen.latent, rotation=chosen.rotation,
-                   translation=chosen.translation, scale=chosen.scale,
-                   energy=float(result.energy + energy[k]), fit_quality=chosen.fit_quality,
-                   start=chosen.start, completed=chosen.completed,
-                   energy_gap=min(h.energy_gap for h in others), ambiguous=True,
-                   alternatives=tuple(others), notes=(*result.notes, note))
 
 
 def replace_notes(result, notes: tuple[str, ...]):

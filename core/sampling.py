@@ -133,6 +133,22 @@ def partial_view(
     ``fov_deg`` the horizontal field of view. The default distance fits the object's bounding
     sphere into the vertical field of view. Points are in the mesh frame.
     """
+    eye = view_eye(mesh, direction, distance, resolution, fov_deg)
+    width, height = (int(v) for v in resolution)
+    tan_half_h = math.tan(math.radians(fov_deg) / 2.0)
+    rays = _camera_rays(eye, np.asarray(mesh.centroid, dtype=float), width, height, tan_half_h)
+    return _first_hits(mesh, np.broadcast_to(eye, rays.shape), rays)
+
+
+def view_eye(
+    mesh,
+    direction: np.ndarray,
+    distance: float | None = None,
+    resolution: tuple[int, int] = (160, 120),
+    fov_deg: float = 45.0,
+) -> np.ndarray:
+    """Where :func:`partial_view`'s camera sits ``(3,)`` for the same arguments (mesh frame):
+    the viewpoint of that view, for a fit that uses the sensor's position."""
     _check_mesh(mesh)
     direction = np.asarray(direction, dtype=float).reshape(3)
     n = np.linalg.norm(direction)
@@ -152,9 +168,7 @@ def partial_view(
         distance = 1.05 * r / math.sin(min(half_v, math.atan(tan_half_h)))
     if not np.isfinite(distance) or distance <= 0:
         raise InvalidInputError("distance must be positive")
-    eye = target + distance * direction / n
-    rays = _camera_rays(eye, target, width, height, tan_half_h)
-    return _first_hits(mesh, np.broadcast_to(eye, rays.shape), rays)
+    return target + distance * direction / n
 
 
 def view_directions(k: int) -> np.ndarray:
@@ -361,3 +375,46 @@ def unoccluded_indices(
     covered = dist[:, 0] < 3.0 * spacing
     hidden = covered & (range_p > np.median(range_o[idx], axis=1) + margin)
     return np.flatnonzero(~hidden)
+
+
+# a cloud's silhouette: lines of sight within 3 x its angular spacing (as the occlusion step)
+SILHOUETTE_SPREAD = 3.0
+# metres in front of the cloud: a cloud's points are where it saw the surface, no sensor
+# model in between (a mug's handle put on the seen side stands 10-25 mm in front of its body)
+SILHOUETTE_MARGIN = 0.01
+
+
+def silhouette_violation(completed: np.ndarray, observed: np.ndarray, viewpoint: object,
+                         margin: float = SILHOUETTE_MARGIN,
+                         spread: float = SILHOUETTE_SPREAD) -> float:
+    """Fraction of ``completed (M, 3)`` that a sensor at ``viewpoint (3,)`` would have seen
+    although the cloud ``observed (N, 3)`` (same frame, metres) does not show it: off the
+    cloud's silhouette (no observed line of sight within ``spread`` × the cloud's median
+    angular spacing of its own) or more than ``margin`` nearer than every observed point
+    near its line of sight. The cloud's analogue of a depth frame's
+    :func:`shapespace.core.confidence.free_space_violation`, for a cloud that is all the
+    sensor saw of the object (segmented, not hidden behind something else): what lies off
+    its silhouette would have been seen in front of the background. The line-of-sight test
+    is :func:`unoccluded_indices`' (its complement: what the cloud should have hidden).
+    """
+    p = np.asarray(completed, dtype=float).reshape(-1, 3)
+    eye = np.asarray(viewpoint, dtype=float).reshape(3)
+    rel_o = np.asarray(observed, dtype=float).reshape(-1, 3) - eye
+    range_o = np.linalg.norm(rel_o, axis=1)
+    rel_p = p - eye
+    range_p = np.linalg.norm(rel_p, axis=1)
+    if len(rel_o) < 2 or range_o.min() < 1e-12 or len(p) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(rel_o / range_o[:, None])  # observed lines of sight (unit vectors)
+    radius = spread * float(np.median(tree.query(tree.data, k=2)[0][:, 1]))
+    k = min(8, len(rel_o))
+    dist, idx = tree.query(rel_p / np.maximum(range_p, 1e-12)[:, None], k=k,
+                           distance_upper_bound=radius)
+    dist, idx = dist.reshape(len(p), k), idx.reshape(len(p), k)
+    found = np.isfinite(dist)
+    nearest = np.where(found, range_o[np.minimum(idx, len(rel_o) - 1)], np.inf).min(axis=1)
+    off_silhouette = ~found[:, 0]
+    in_front = found[:, 0] & (range_p < nearest - margin)
+    return float((off_silhouette | in_front).sum() / len(p))

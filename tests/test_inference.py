@@ -299,6 +299,39 @@ def test_a_view_hiding_the_handle_is_flagged_ambiguous(handle_side):
     assert any(n.startswith("pose ambiguous") for n in res.notes) is (not handle_side)
 
 
+def test_a_known_viewpoint_puts_a_hidden_handle_behind_the_body():
+    """Seen from straight behind its handle (held-out mug), the energy leaves the yaw open and
+    its best pose puts the handle beside the body, where the camera would have seen it. Given
+    where the camera was, the fit sweeps the yaw and keeps the middle of the arc that the
+    silhouette leaves open: the handle straight behind the body, as it truly is."""
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.sampling import partial_view, silhouette_violation, view_eye
+
+    model = _shipped_mug()
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # handle at +x
+    d = np.array([-1.0, 0.0, 0.1])  # the camera looks at the body from the far side
+    view, eye = partial_view(mesh, d), view_eye(mesh, d)
+    handle = [g for g in model.grasps if g.name == "handle"]
+    axis = np.asarray(mesh.bounding_box.centroid)[:2] * [0, 1] + [mesh.bounds[0][0] + 0.046, 0]
+
+    def handle_azimuth(res) -> float:  # degrees about the body's axis, 0 = straight behind
+        (w,) = warp_poses(model, res.latent, handle, res.rotation, res.translation, res.scale)
+        p = np.asarray(w.poses[-1].position)[:2] - axis
+        return abs(math.degrees(math.atan2(p[1], p[0])))
+
+    blind = infer(model, view, InferenceParams(viewpoint=tuple(eye), free_space=False))
+    seen = infer(model, view, InferenceParams(viewpoint=tuple(eye)))
+    assert blind.ambiguous and seen.ambiguous  # the view still does not show the handle
+    assert silhouette_violation(blind.completed, view, eye) > 0.01
+    assert handle_azimuth(blind) > 45.0
+    assert silhouette_violation(seen.completed, view, eye) < 0.005
+    assert handle_azimuth(seen) < 20.0
+    assert any(n.startswith("free space:") for n in seen.notes)
+    # with no viewpoint there is nothing to sweep against
+    assert not any(n.startswith("free space:") for n in infer(model, view).notes + blind.notes)
+
+
 def test_occlusion_removes_the_drift_towards_the_camera():
     """A partial view pulls on the shape's hidden back (inner wall, far side at the silhouette)
     unless those points are left out: the fitted shape then sits millimetres too close to the

@@ -3,7 +3,6 @@ checked against the renderer's known object pose."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -99,16 +98,18 @@ def test_an_ambiguous_view_lists_its_alternatives(mug_model):
     apart = rotation_angle(quaternion_to_matrix(alt.rotation).T
                            @ quaternion_to_matrix(res.rotation))
     assert np.degrees(apart) > 30
-    assert abs(alt.energy_gap) < 0.15  # < 0: the frame preferred a higher-energy pose
+    assert abs(alt.energy_gap) < 0.25  # < 0: the frame preferred a higher-energy pose
     assert alt.completed.shape == res.completed.shape
     # the alternatives are in the camera frame like the result (around the observed points)
     assert np.linalg.norm(alt.completed.mean(0) - done.observation.points.mean(0)) < 0.05
-    # one of the two is the true pose: here the result, which the frame chose (the lowest-
-    # energy pose put the handle where the camera saw the table)
+    # the result is the true pose, which the frame chose: the handle straight behind the
+    # body, the middle of the arc the view leaves open (the lowest-energy pose put it where
+    # the camera saw the table)
     errs = [np.degrees(rotation_angle(quaternion_to_matrix(h.rotation).T @ obj_to_cam[:3, :3]))
             for h in (res, *res.alternatives)]
-    assert errs[0] < 20 < errs[1]
-    assert "rules out" in res.notes[-1]
+    assert errs[0] < 20 < max(errs[1:])
+    assert any(n.startswith("free space:") for n in res.notes)
+    assert done.assessment.free_space < 0.01
 
 
 def test_a_clear_view_is_not_suspect(mug_model):
@@ -117,45 +118,3 @@ def test_a_clear_view_is_not_suspect(mug_model):
                                      camera_pose=frame.camera_pose)
     assert not done.assessment.suspect, done.assessment.reasons
     assert done.result.alternatives == ()
-
-
-def _result(completed: np.ndarray, alternatives=()):
-    from shapespace.core.inference_params import InferenceResult
-
-    return InferenceResult(
-        latent=np.zeros(2), rotation=np.array([1.0, 0, 0, 0]), translation=np.zeros(3),
-        scale=1.0, energy=1.0, sigma2=1e-5, fit_quality=0.99, iterations=10, seconds=0.0,
-        start="yaw=0deg", completed=completed, energy_gap=0.05, ambiguous=True,
-        alternatives=tuple(alternatives))
-
-
-def test_the_depth_frame_chooses_among_ambiguous_hypotheses():
-    """The lowest-energy pose puts its shape in front of a wall the camera saw (seen
-    through); the alternative puts it behind (occluded): the alternative becomes the result
-    and the former result an alternative with a negative gap, so the choice stays ambiguous
-    (and flagged: the frame says where the shape is not, not exactly where it is)."""
-    from shapespace.core.camera import make_intrinsics
-    from shapespace.core.inference_params import Hypothesis
-
-    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
-    depth = np.full((480, 640), 1.0)
-    blob = np.random.default_rng(0).normal(0, 0.03, (300, 3))
-    seen_through, hidden = blob + [0, 0, 0.8], blob + [0, 0, 1.3]
-    alt = Hypothesis(latent=np.ones(2), rotation=np.array([0.0, 0, 0, 1]),
-                     translation=np.ones(3), scale=1.1, energy_gap=0.05, fit_quality=0.97,
-                     start="yaw=180deg", completed=hidden)
-    out = perception.prefer_free_space(_result(seen_through, [alt]), depth, K)
-    assert out.start == "yaw=180deg" and out.scale == 1.1
-    np.testing.assert_array_equal(out.completed, hidden)
-    assert out.ambiguous and out.energy_gap == pytest.approx(-0.05)
-    (former,) = out.alternatives
-    assert former.start == "yaw=0deg" and former.energy_gap == pytest.approx(-0.05)
-    assert "rules out" in out.notes[-1] and "prefers yaw=180deg" in out.notes[-1]
-    # a third pose: its gap is now relative to the chosen one
-    third = replace(alt, start="yaw=90deg", energy_gap=0.08, completed=hidden + 0.02)
-    out3 = perception.prefer_free_space(_result(seen_through, [alt, third]), depth, K)
-    assert [h.energy_gap for h in out3.alternatives] == pytest.approx([-0.05, 0.03])
-    # the result is the consistent one, or both are: the energy's choice stands
-    for kept in (_result(hidden, [replace(alt, completed=seen_through)]),
-                 _result(hidden + 0.01, [alt]), _result(seen_through)):
-        assert perception.prefer_free_space(kept, depth, K) is kept

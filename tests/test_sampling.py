@@ -260,3 +260,25 @@ def test_unoccluded_indices_drops_what_lies_behind_the_observed_surface():
     assert len(keep_back) == 0
     with pytest.raises(InvalidInputError):
         S.unoccluded_indices(front, observed, eye=front[0], margin=0.004)
+
+
+def test_silhouette_violation_closed_form():
+    """A sphere (r 5 cm) seen by a ray-cast camera: the cloud is its visible cap. The whole
+    sphere does not violate (its back is hidden behind the cap); points beside the
+    silhouette or 2 cm in front of the cap do; 5 mm in front lie within the margin."""
+    import trimesh
+    from shapespace.core.sampling import partial_view, silhouette_violation, view_eye
+
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.05)
+    d = np.array([0.0, 0.0, -1.0])
+    cap, eye = partial_view(sphere, d), view_eye(sphere, d)
+    assert eye[2] < -0.1 and len(cap) > 1000
+    assert silhouette_violation(sphere.sample(5000, seed=0), cap, eye) < 0.002
+    probes = np.array([
+        [0.0, 0.0, -0.07],  # 2 cm in front of the surface: seen through
+        [0.0, 0.0, -0.055],  # within the 10 mm margin
+        [0.08, 0.0, 0.0],  # beside the silhouette: seen through
+        [0.0, 0.0, 0.1],  # straight behind the sphere: hidden
+    ])
+    assert silhouette_violation(probes, cap, eye) == 2 / 4
+    assert silhouette_violation(probes, cap, eye, margin=0.03) == 1 / 4
