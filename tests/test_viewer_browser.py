@@ -627,7 +627,11 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     button(page, "Add grasp").click()
     wait_for(lambda: len(session.grasps_json) == n_grasps + 1, 5, "the new grasp")
     new = session.grasps_json[-1]["name"]
-    assert session.annotate.grasp_dropdown.value == new
+    wait_for(lambda: session.annotate.grasp_dropdown.value == new, 5, "the new grasp selected")
+    # the new grasp re-syncs the name box; typing before that lands would race with it
+    wait_for(lambda: text_box(page, "Grasp name").input_value() == new, 5,
+             "the grasp editor to show the new grasp")
+    page.wait_for_timeout(300)
     name_box = text_box(page, "Grasp name")
     name_box.fill("lift")
     name_box.press("Enter")
@@ -635,7 +639,10 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     button(page, "Add pose").click()  # after the selected (only) pose
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "a second pose")
     second = session.grasps_json[-1]["poses"][1]["name"]
-    assert session.annotate.pose_dropdown.value == second
+    wait_for(lambda: session.annotate.pose_dropdown.value == second, 5, "the new pose selected")
+    wait_for(lambda: text_box(page, "Pose name").input_value() == second, 5,
+             "the pose editor to show the new pose")
+    page.wait_for_timeout(300)
     pose_box = text_box(page, "Pose name")
     pose_box.fill("approach")
     pose_box.press("Enter")
