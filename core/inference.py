@@ -52,7 +52,8 @@ from shapespace.core.inference_params import (
 )
 from shapespace.core.metrics import fraction_within
 from shapespace.core.sampling import farthest_point_indices, silhouette_violation
-from shapespace.core.transforms import axis_angle_to_matrix, matrix_to_quaternion, rotation_angle
+from shapespace.core.transforms import matrix_to_quaternion, rotation_angle
+from shapespace.core.yaw_sweep import sweep_yaw
 
 __all__ = [
     "ENERGIES", "MIN_POINTS", "PRETHIN_POINTS", "Hypothesis", "InferenceParams",
@@ -261,8 +262,8 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
             "view may hide what fixes the orientation (e.g. a mug's handle): look again "
             "from another side")
     if ambiguous and free_space is not None and params.coarse_iterations:
-        swept = _sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params,
-                           prior_precision, s2_floor, em, lambda st: to_metres(st)[2], notes)
+        swept = sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params,
+                          prior_precision, s2_floor, em, lambda st: to_metres(st)[2], notes)
         if swept is not converged:
             converged, e_best = swept, swept[0][0]
             energy_gap = (min(e for e, _, _ in swept[1:]) - e_best) / len(Y_coarse)
@@ -326,109 +327,6 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
         ambiguous=bool(ambiguous),
         alternatives=tuple(alternatives),
     )
-
-
-# the free-space sweep: yaw hypotheses 30° apart, each given 50 batched EM iterations (after
-# the multi-start's 10 a shrunken or shifted body can still hide a handle inside the
-# silhouette; at 50 the body sits on the seen points: measured on mug views, 90 ms for all
-# 12); a hypothesis replaces the lowest-energy pose when it puts at least 1 % less of the
-# shape where the sensor saw nothing; those within 0.5 % of the least count as equally free
-SWEEP_STEPS = 12
-SWEEP_ITERATIONS = 50
-SWEEP_SWITCH = 0.01
-# energy per point (at the hypotheses' smallest σ², where it is most selective) within which
-# a hypothesis may replace the best: 50-iteration fits of a hidden handle's true side
-# score up to 0.22 above the best on mug views, so the fit's own 0.15 gap would lose them
-SWEEP_ENERGY = 0.25
-SWEEP_TIE = 0.005
-
-
-def _sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params, prior_precision,
-               s2_floor, em, completed_of, notes):
-    """On an ambiguous view: ``converged`` (``[(energy, label, EMState)]``, best first) with
-    the yaw hypothesis that the sensor's free space prefers put first, or ``converged``
-    itself when it prefers none.
-
-    The hypotheses are the best pose turned about its own up axis (``SWEEP_STEPS`` of them,
-    each given ``SWEEP_ITERATIONS`` batched EM iterations so that the shape settles onto the
-    seen points again); those within ``SWEEP_ENERGY`` per point of the lowest energy among them
-    that put the least of the completed shape where the sensor would have seen it and did
-    not (``free_space``) form an arc of yaws; the middle of the longest such arc is refined
-    on the coarse level and put first. The view leaves the pose open within that arc (a mug
-    whose body hides its handle: about ±30°), so the middle is the smallest worst-case error.
-    """
-    e0, _, st0 = converged[0]
-    up = np.asarray(params.up, dtype=float)
-    axis = st0.R @ (up / np.linalg.norm(up))
-    angles = np.arange(SWEEP_STEPS) * (2.0 * math.pi / SWEEP_STEPS)
-    R0s = np.stack([axis_angle_to_matrix(axis, a) @ st0.R for a in angles])
-    t0s = Y_coarse.mean(0)[None] - R0s @ base_c.mean(0)
-    s2_start = (params.start_sigma**2 if params.start_sigma is not None
-                else initial_sigma2(base_c @ R0s[0].T + t0s[0], Y_coarse))
-    states = run_starts(Y_coarse, base_c, basis_c, R0s, t0s, s2_start, params, prior_precision,
-                        SWEEP_ITERATIONS, s2_floor, axes=np.tile(axis, (SWEEP_STEPS, 1)),
-                        fit_latent=params.start_latent)
-    s2_common = float(min(st.sigma2 for st in states))
-    energy = np.empty(SWEEP_STEPS)
-    for k, st in enumerate(states):
-        D = base_c + np.tensordot(st.x, basis_c, axes=1) if len(st.x) else base_c
-        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
-        energy[k] = energy_total(nll, st.x, prior_precision) / len(Y_coarse)
-    free = np.array([free_space(completed_of(st)) for st in states])
-    allowed = energy - energy.min() <= SWEEP_ENERGY
-    least = float(free[allowed].min())
-    before = float(free_space(completed_of(st0)))
-    if before - least <= SWEEP_SWITCH:
-        return converged
-    ok = allowed & (free <= least + SWEEP_TIE)
-    start, length = _longest_circular_run(ok)
-    # the middle of the arc between the yaws its end hypotheses settled at (between two
-    # steps when the run is even), fitted from there like the others
-    first = _yaw_about(axis, states[start].R @ st0.R.T)
-    last = _yaw_about(axis, states[(start + length - 1) % SWEEP_STEPS].R @ st0.R.T)
-    turn = (first + ((last - first) % (2.0 * math.pi)) / 2.0) % (2.0 * math.pi)
-    R_mid = (axis_angle_to_matrix(axis, turn) @ st0.R)[None]
-    (mid,) = run_starts(Y_coarse, base_c, basis_c, R_mid, Y_coarse.mean(0)[None]
-                        - R_mid @ base_c.mean(0), s2_start, params, prior_precision,
-                        SWEEP_ITERATIONS, s2_floor, axes=axis[None],
-                        fit_latent=params.start_latent)
-    st = run_em(Y_coarse, base_c, basis_c, mid, params, prior_precision,
-                params.coarse_iterations, params.tolerance, **em)
-    turn = math.degrees(turn)
-    label = f"free-space sweep {turn:.0f}deg"
-    notes.append(
-        f"free space: the lowest-energy pose puts {before:.0%} of the shape where the sensor "
-        f"saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
-        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept its middle, turned "
-        f"{turn:.0f} deg (energy {(st.energy - e0) / len(Y_coarse):+.3g} per point)")
-    return [(st.energy, label, st), *converged]
-
-
-def _yaw_about(axis: np.ndarray, Q: np.ndarray) -> float:
-    """The angle (radians, [0, 2π)) of the rotation ``Q`` ``(3, 3)`` about the unit ``axis``
-    (its component about that axis, for a rotation close to one about it)."""
-    sin = float(axis @ np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])) / 2
-    cos = (float(np.trace(Q)) - 1.0 - (1.0 - float(axis @ Q @ axis))) / 2.0
-    return math.atan2(sin, cos) % (2.0 * math.pi)
-
-
-def _longest_circular_run(flags: np.ndarray) -> tuple[int, int]:
-    """``(start, length)`` of the longest run of ``True`` in the circular ``flags`` (some
-    ``True``); ``(0, len)`` when all are."""
-    n = len(flags)
-    if flags.all():
-        return 0, n
-    best, run, begin = (0, 0), 0, 0
-    for i in range(2 * n):  # twice round: runs that wrap
-        if flags[i % n]:
-            if run == 0:
-                begin = i
-            run += 1
-            if run > best[1]:
-                best = (begin % n, min(run, n))
-        else:
-            run = 0
-    return best
 
 
 def _unoccluded_subset(

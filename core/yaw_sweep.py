@@ -1,0 +1,140 @@
+"""The free-space yaw sweep of an ambiguous fit (``core.inference``; issue 15).
+
+A view that hides what fixes the pose (a mug seen from the side away from its handle) leaves
+the energy flat in yaw: the fit's lowest-energy pose may put the handle beside the body,
+where the sensor would have seen it. When the sensor is known (a viewpoint, a depth frame),
+its free space rules those poses out: :func:`sweep_yaw` fits yaw hypotheses about the best
+pose's up axis and puts first the middle of the arc that the sensor's free space allows.
+The measurements behind the constants: docs/DESIGN.md, "Depth frames".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from shapespace.core.em import EMState, energy_total, run_em, run_starts
+from shapespace.core.em_steps import e_step, initial_sigma2
+from shapespace.core.transforms import axis_angle_to_matrix
+
+__all__ = ["SWEEP_ENERGY", "SWEEP_ITERATIONS", "SWEEP_STEPS", "SWEEP_SWITCH", "SWEEP_TIE",
+           "longest_circular_run", "sweep_yaw", "yaw_about"]
+
+# the free-space sweep: yaw hypotheses 30° apart, each given 50 batched EM iterations (after
+# the multi-start's 10 a shrunken or shifted body can still hide a handle inside the
+# silhouette; at 50 the body sits on the seen points: measured on mug views, 90 ms for all
+# 12); a hypothesis replaces the lowest-energy pose when it puts at least 1 % less of the
+# shape where the sensor saw nothing; those within 0.5 % of the least count as equally free
+SWEEP_STEPS = 12
+SWEEP_ITERATIONS = 50
+SWEEP_SWITCH = 0.01
+# energy per point (at the hypotheses' smallest σ², where it is most selective) within which
+# a hypothesis may replace the best: 50-iteration fits of a hidden handle's true side
+# score up to 0.22 above the best on mug views, so the fit's own 0.15 gap would lose them
+SWEEP_ENERGY = 0.25
+SWEEP_TIE = 0.005
+
+
+def sweep_yaw(
+    converged: list[tuple[float, str, EMState]],
+    free_space: Callable[[np.ndarray], float],
+    Y_coarse: np.ndarray,
+    base_c: np.ndarray,
+    basis_c: np.ndarray,
+    params,
+    prior_precision: np.ndarray,
+    s2_floor: float,
+    em: dict,
+    completed_of: Callable[[EMState], np.ndarray],
+    notes: list[str],
+) -> list[tuple[float, str, EMState]]:
+    """On an ambiguous view: ``converged`` (``[(energy, label, EMState)]``, best first, the
+    coarse level's converged finalists) with the yaw hypothesis that the sensor's free space
+    prefers put first, or ``converged`` itself when it prefers none.
+
+    ``Y_coarse (N, 3)``, ``base_c (M, 3)``, ``basis_c (q, M, 3)``: the coarse subsets in the
+    normalised frame; ``free_space``: a completed shape ``(K, 3)`` (metres, from
+    ``completed_of(state)``) → the fraction the sensor would have seen; ``em``: the options
+    of :func:`~shapespace.core.em.run_em`; a note is appended to ``notes`` on a change.
+
+    The hypotheses are the best pose turned about its own up axis (``SWEEP_STEPS`` of them,
+    each given ``SWEEP_ITERATIONS`` batched EM iterations so that the shape settles onto the
+    seen points again); those within ``SWEEP_ENERGY`` per point of the lowest energy among them
+    that put the least of the completed shape where the sensor would have seen it and did
+    not (``free_space``) form an arc of yaws; the middle of the longest such arc is refined
+    on the coarse level and put first. The view leaves the pose open within that arc (a mug
+    whose body hides its handle: about ±30°), so the middle is the smallest worst-case error.
+    """
+    e0, _, st0 = converged[0]
+    up = np.asarray(params.up, dtype=float)
+    axis = st0.R @ (up / np.linalg.norm(up))
+    angles = np.arange(SWEEP_STEPS) * (2.0 * math.pi / SWEEP_STEPS)
+    R0s = np.stack([axis_angle_to_matrix(axis, a) @ st0.R for a in angles])
+    t0s = Y_coarse.mean(0)[None] - R0s @ base_c.mean(0)
+    s2_start = (params.start_sigma**2 if params.start_sigma is not None
+                else initial_sigma2(base_c @ R0s[0].T + t0s[0], Y_coarse))
+    states = run_starts(Y_coarse, base_c, basis_c, R0s, t0s, s2_start, params, prior_precision,
+                        SWEEP_ITERATIONS, s2_floor, axes=np.tile(axis, (SWEEP_STEPS, 1)),
+                        fit_latent=params.start_latent)
+    s2_common = float(min(st.sigma2 for st in states))
+    energy = np.empty(SWEEP_STEPS)
+    for k, st in enumerate(states):
+        D = base_c + np.tensordot(st.x, basis_c, axes=1) if len(st.x) else base_c
+        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
+        energy[k] = energy_total(nll, st.x, prior_precision) / len(Y_coarse)
+    free = np.array([free_space(completed_of(st)) for st in states])
+    allowed = energy - energy.min() <= SWEEP_ENERGY
+    least = float(free[allowed].min())
+    before = float(free_space(completed_of(st0)))
+    if before - least <= SWEEP_SWITCH:
+        return converged
+    ok = allowed & (free <= least + SWEEP_TIE)
+    start, length = longest_circular_run(ok)
+    # the middle of the arc between the yaws its end hypotheses settled at (between two
+    # steps when the run is even), fitted from there like the others
+    first = yaw_about(axis, states[start].R @ st0.R.T)
+    last = yaw_about(axis, states[(start + length - 1) % SWEEP_STEPS].R @ st0.R.T)
+    turn = (first + ((last - first) % (2.0 * math.pi)) / 2.0) % (2.0 * math.pi)
+    R_mid = (axis_angle_to_matrix(axis, turn) @ st0.R)[None]
+    (mid,) = run_starts(Y_coarse, base_c, basis_c, R_mid, Y_coarse.mean(0)[None]
+                        - R_mid @ base_c.mean(0), s2_start, params, prior_precision,
+                        SWEEP_ITERATIONS, s2_floor, axes=axis[None],
+                        fit_latent=params.start_latent)
+    st = run_em(Y_coarse, base_c, basis_c, mid, params, prior_precision,
+                params.coarse_iterations, params.tolerance, **em)
+    turn = math.degrees(turn)
+    label = f"free-space sweep {turn:.0f}deg"
+    notes.append(
+        f"free space: the lowest-energy pose puts {before:.0%} of the shape where the sensor "
+        f"saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
+        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept its middle, turned "
+        f"{turn:.0f} deg (energy {(st.energy - e0) / len(Y_coarse):+.3g} per point)")
+    return [(st.energy, label, st), *converged]
+
+
+def yaw_about(axis: np.ndarray, Q: np.ndarray) -> float:
+    """The angle (radians, [0, 2π)) of the rotation ``Q`` ``(3, 3)`` about the unit ``axis``
+    (its component about that axis, for a rotation close to one about it)."""
+    sin = float(axis @ np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])) / 2
+    cos = (float(np.trace(Q)) - 1.0 - (1.0 - float(axis @ Q @ axis))) / 2.0
+    return math.atan2(sin, cos) % (2.0 * math.pi)
+
+
+def longest_circular_run(flags: np.ndarray) -> tuple[int, int]:
+    """``(start, length)`` of the longest run of ``True`` in the circular ``flags`` (some
+    ``True``); ``(0, len)`` when all are."""
+    n = len(flags)
+    if flags.all():
+        return 0, n
+    best, run, begin = (0, 0), 0, 0
+    for i in range(2 * n):  # twice round: runs that wrap
+        if flags[i % n]:
+            if run == 0:
+                begin = i
+            run += 1
+            if run > best[1]:
+                best = (begin % n, min(run, n))
+        else:
+            run = 0
+    return best
