@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from shapespace.core import depth_sim, perception
 from shapespace.core.camera import look_at
 from shapespace.core.categories import CATEGORIES
+from shapespace.core.inference import InferenceParams
 from shapespace.core.shape_space import load_model
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
@@ -82,14 +83,30 @@ def run(quick: bool, seed: int = 1000) -> list[dict]:
                     frame = depth_sim.render_frame(placed, pose, rng=rng)
                     for known in ("pose", "plane") if az % 90 == 0 else ("pose",):
                         rows.append(_one(models[cat], cat, name, frame, obj_to_world,
-                                         samples, known, az, elev_name, tilted))
+                                         samples, known, az, elev_name, tilted,
+                                         bare_first=len(rows) % 2 == 1))
                     bar.update(1)
     bar.close()
     return rows
 
 
-def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, tilted):
+def _bare(model, frame, known) -> float:
+    """Seconds for the same frame without the free-space yaw sweep (only the latency is
+    kept): the sweep's cost measured in the same run, on the same machine state."""
+    t = time.perf_counter()
+    try:
+        perception.complete_depth(model, frame.depth, frame.intrinsics,
+                                  camera_pose=frame.camera_pose if known == "pose" else None,
+                                  params=InferenceParams(free_space=False))
+    except Exception:  # noqa: BLE001 - the main call records failures
+        pass
+    return time.perf_counter() - t
+
+
+def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, tilted,
+         bare_first=False):
     obj_to_cam = np.linalg.inv(frame.camera_pose) @ obj_to_world
+    bare = _bare(model, frame, known) if bare_first else None  # alternate: no order bias
     t0 = time.perf_counter()
     try:
         done = perception.complete_depth(
@@ -99,10 +116,13 @@ def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, t
     except Exception as exc:  # a benchmark records failures rather than stopping
         done, error = None, f"{type(exc).__name__}: {exc}"
     seconds = time.perf_counter() - t0
+    if bare is None:
+        bare = _bare(model, frame, known)
     row = {"category": cat, "object": name, "azimuth": az, "elevation": elev_name,
-           "tilted": tilted, "up_from": known, "seconds": seconds, "error": error}
+           "tilted": tilted, "up_from": known, "seconds": seconds,
+           "seconds_no_sweep": bare, "error": error}
     if done is None:
-        row.update(rot_deg=np.nan, rms_mm=np.nan, fit_quality=np.nan, ambiguous=True,
+        row.update(rot_deg=np.nan, rms_mm=np.nan, fit_quality=np.nan, ambiguous=True, sweep=False,
                    energy_gap=np.nan, suspect=True, coverage=np.nan, free_space=np.nan,
                    contact_mm=np.nan, points=0)
         return row
@@ -120,6 +140,7 @@ def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, t
         contact_mm=np.nan if done.assessment.contact is None
         else float(1000 * done.assessment.contact),
         points=len(done.observation.points),
+        sweep=any(n.startswith("free space:") for n in res.notes),
     )
     return row
 
@@ -135,8 +156,14 @@ def summarise(rows: list[dict], seed: int = 1000) -> str:
            f"Command: `python benchmarks/bench_depth.py --seed {seed}` (one thread). "
            f"{len(rows)} fits on {len({(r['object'], r['tilted']) for r in rows})} "
            "object placements; a fit is wrong when > 15° or RMS > 10 mm off.\n"]
+    bare = np.array([r["seconds_no_sweep"] for r in ok]) * 1000
+    swept = [r for r in ok if r["sweep"]]
     out.append(f"Latency depth image → grasps: p50 {np.median(lat):.0f} ms, p95 "
-               f"{np.percentile(lat, 95):.0f} ms (segmentation + fit + warp).\n")
+               f"{np.percentile(lat, 95):.0f} ms (segmentation + fit + warp). The same frames "
+               f"without the free-space yaw sweep, timed in the same run: p50 "
+               f"{np.median(bare):.0f} ms, p95 {np.percentile(bare, 95):.0f} ms (the two alternate "
+               f"which goes first); the sweep changed the pose on {len(swept)} of {len(ok)} "
+               "frames.\n")
     header = ["subset", "fits", "wrong", "median rot °", "median RMS mm", "flag hits (wrong)",
               "false alarms (right)", "p50 ms"]
     table = []

@@ -67,6 +67,9 @@ def sweep_yaw(
     whose body hides its handle: about ±30°), so the middle is the smallest worst-case error.
     """
     e0, _, st0 = converged[0]
+    before = float(free_space(completed_of(st0)))
+    if before <= SWEEP_SWITCH:  # no hypothesis can violate less by more than the switch
+        return converged
     up = np.asarray(params.up, dtype=float)
     axis = st0.R @ (up / np.linalg.norm(up))
     angles = np.arange(SWEEP_STEPS) * (2.0 * math.pi / SWEEP_STEPS)
@@ -86,7 +89,6 @@ def sweep_yaw(
     free = np.array([free_space(completed_of(st)) for st in states])
     allowed = energy - energy.min() <= SWEEP_ENERGY
     least = float(free[allowed].min())
-    before = float(free_space(completed_of(st0)))
     if before - least <= SWEEP_SWITCH:
         return converged
     ok = allowed & (free <= least + SWEEP_TIE)
