@@ -161,6 +161,7 @@ def trial_for_view(
     fit: EvalParams | None = None,
     cache_dir: str | os.PathLike | None = None,
     hulls: list[trimesh.Trimesh] | None = None,
+    viewpoint: np.ndarray | None = None,
 ) -> TrialResult:
     """One trial, as a front end asks for it: fit ``model`` to ``observed`` ``(N, 3)`` with
     ``method`` (``cls``, ``rigid``, ``cpd``; ``truth`` tries the grasp of that name in
@@ -170,7 +171,8 @@ def trial_for_view(
     (default identity: a view simulated from ``mesh`` itself). The trial and its recorded
     trajectory are in ``mesh``'s frame (table under the mesh, gravity -z). Raises
     ``InvalidInputError`` for a bad mesh, cloud or matrix, an unknown method, or a grasp the
-    model (or ``truth``) does not have. The grasps themselves: :func:`predict_grasps`.
+    model (or ``truth``) does not have. The grasps themselves: :func:`predict_grasps`
+    (``viewpoint`` ``(3,)``: the sensor's position in the observation's frame, for CLS).
     """
     if method not in VIEW_METHODS:
         raise InvalidInputError(f"method {method!r}: expected one of {VIEW_METHODS}")
@@ -186,7 +188,7 @@ def trial_for_view(
         return run_trial(mesh, found[0], params, cache_dir=cache_dir, hulls=hulls)
     if grasp_name not in {g.name for g in (model.grasps or ())}:
         raise InvalidInputError(f"model {model.name!r} has no grasp {grasp_name!r}")
-    pred = predict_grasps(method, model, observed, fit)
+    pred = predict_grasps(method, model, observed, fit, viewpoint)
     inv = homogeneous_inverse(T)
     (g,) = [g for g in rigid_grasps(pred.grasps, inv[:3, :3], inv[:3, 3]) if g.name == grasp_name]
     return run_trial(mesh, g, params, cache_dir=cache_dir, hulls=hulls)
