@@ -753,6 +753,34 @@ def test_complete_takes_the_viewpoint_as_json_field_or_query(tmp_path: Path) -> 
     assert [r.status_code for r in bad] == [422, 422, 422, 422], [r.text for r in bad]
 
 
+def test_a_hidden_handle_is_put_behind_the_body_unless_free_space_is_off(tmp_path: Path) -> None:
+    """A held-out mug seen from behind its handle, in camera coordinates: with the viewpoint
+    the fit chooses its pose by what the camera saw around the cloud (a note says so);
+    ``free_space=false`` (query or JSON) keeps the lowest-energy pose; a non-boolean is 422."""
+    if not (ROOT / "models" / "mug" / "model.json").is_file():
+        pytest.skip("models/mug not built")
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view, view_eye
+
+    shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # handle at +x
+    d = np.array([-1.0, 0.0, 0.1])
+    obs = partial_view(mesh, d) - view_eye(mesh, d)  # camera coordinates: the eye at 0
+    body = {"points": obs.tolist(), "viewpoint": [0.0, 0.0, 0.0]}
+    with TestClient(create_app(tmp_path)) as c:
+        on = c.post("/models/mug/complete", json=body)
+        off_json = c.post("/models/mug/complete", json={**body, "free_space": False})
+        off_query = c.post("/models/mug/complete?free_space=false&viewpoint=0&viewpoint=0"
+                           "&viewpoint=0", files={"file": ("view.ply", cloud_to_bytes(obs))})
+        bad = c.post("/models/mug/complete", json={**body, "free_space": "no"})
+    for r in (on, off_json, off_query):
+        assert r.status_code == 200, r.text
+    swept = ["free space:" in " ".join(r.json()["notes"]) for r in (on, off_json, off_query)]
+    assert swept == [True, False, False]
+    assert on.json()["ambiguous"] and off_json.json()["ambiguous"]
+    assert bad.status_code == 422, bad.text
+
+
 def test_docs_are_served_from_local_assets_when_installed(ro_client: TestClient) -> None:
     page = ro_client.get("/docs")
     assert page.status_code == 200 and "swagger-ui" in page.text

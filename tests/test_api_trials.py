@@ -138,6 +138,11 @@ def test_bad_requests_get_a_clear_4xx(client, mug):
         "frame map": post_trial(client, mug["ply"], files=view, grasp="handle",
                                 to_observation="[[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]"),
         "shake": post_trial(client, mug["ply"], files=view, grasp="handle", shake="maybe"),
+        "viewpoint": post_trial(client, mug["ply"], files=view, grasp="handle",
+                                viewpoint="[0, 0]"),
+        "viewpoint with a fit": post_trial(client, mug["ply"], grasp="handle",
+                                           fit=json.dumps({"latent": [0.0] * 8}),
+                                           viewpoint="[0, 0, 0]"),
         "unknown part": post_trial(client, mug["ply"], files=view, grasp="handle", speed="9"),
         "unknown query": post_trial(client, mug["ply"], query="?timeout=1", files=view,
                                     grasp="handle"),
@@ -154,11 +159,29 @@ def test_bad_requests_get_a_clear_4xx(client, mug):
     assert r.status_code == 404
 
 
+def test_a_view_hiding_the_handle_with_its_viewpoint_aims_behind_the_body(client, mug):
+    """Seen from straight behind the handle (+x), with the camera's position: the hand closes
+    on the handle's side of the body, where the handle is (the fit kept the shape off what
+    the camera saw around the cloud)."""
+    from shapespace.core.sampling import view_eye
+
+    d = np.array([-1.0, 0.0, 0.1])
+    view = voxel_downsample(partial_view(mug["mesh"], d), 1000)
+    r = post_trial(client, mug["ply"], files={"view": ("v.ply", cloud_to_bytes(view, "ply"))},
+                   grasp="handle", viewpoint=json.dumps(view_eye(mug["mesh"], d).tolist()))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    t_close = next(p["time"] for p in body["phases"] if p["name"] == "close")
+    k = int(np.searchsorted(body["trajectory"]["times"], t_close))
+    x, y, _ = body["trajectory"]["hand_pos"][k]
+    assert x > 0.04 and abs(np.degrees(np.arctan2(y, x))) < 40.0, (x, y)
+
+
 def test_the_trial_and_depth_endpoints_are_documented(client):
     spec = client.get("/openapi.json").json()
     trial = spec["paths"]["/models/{name}/trial"]["post"]
     props = trial["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
-    assert {"mesh", "grasp", "view", "fit", "to_observation"} <= set(props)
+    assert {"mesh", "grasp", "view", "fit", "to_observation", "viewpoint"} <= set(props)
     assert props["grasp"]["example"] == "handle"
     depth = spec["paths"]["/models/{name}/complete-depth"]["post"]
     props = depth["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]

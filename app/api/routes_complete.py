@@ -127,6 +127,12 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             Query(description="on a partial view, leave the shape's points hidden behind the "
                   "observed surface out of the refinement (default true)"),
         ] = None,
+        free_space: Annotated[
+            bool | None,
+            Query(description="on an ambiguous view with a viewpoint, choose the pose that "
+                  "puts no part of the shape where the sensor saw nothing around the cloud "
+                  "(default true; false for a cloud occluded by something else)"),
+        ] = None,
         rescale: Annotated[
             bool | None,
             Query(description="a cloud whose size cannot be the category's in metres (e.g. "
@@ -158,6 +164,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "rotations": rotations,
             "retry": retry,
             "occlusion": occlusion,
+            "free_space": free_space,
             "viewpoint": viewpoint,
             "rescale": rescale,
         }

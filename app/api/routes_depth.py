@@ -128,11 +128,16 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
         ] = None,
         retry: Annotated[bool | None, Query(description="redo a poor yaw fit tilted")] = None,
         occlusion: Annotated[bool | None, Query(description="occlusion-aware refinement")] = None,
+        free_space: Annotated[
+            bool | None,
+            Query(description="on an ambiguous view, choose the pose by the frame's free space "
+                  "(default true)"),
+        ] = None,
     ) -> JSONResponse:
         options = {
             "estimate_scale": estimate_scale, "starts": starts,
             "max_iterations": max_iterations, "energy": energy, "rotations": rotations,
-            "retry": retry, "occlusion": occlusion,
+            "retry": retry, "occlusion": occlusion, "free_space": free_space,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()

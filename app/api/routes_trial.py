@@ -18,7 +18,8 @@ from shapespace.app.api.schemas import TrialOut
 from shapespace.app.service import Service, TrialInput
 from shapespace.core.errors import InvalidInputError
 
-PARTS = ("mesh", "grasp", "view", "fit", "method", "to_observation", "shake", "seed")
+PARTS = ("mesh", "grasp", "view", "fit", "method", "to_observation", "viewpoint", "shake",
+         "seed")
 
 TRIAL_DESCRIPTION = """
 Execute one of the model's grasps in MuJoCo on the **true** object mesh you upload: the
@@ -38,6 +39,9 @@ worker under its memory bound and the trial time limit (504 past it).
   [w, x, y, z], "translation": [...], "scale": s}`, e.g. from `/complete`);
 - `to_observation` (JSON 4×4, optional): the rigid map of the mesh's frame into the view's /
   fit's frame (default identity);
+- `viewpoint` (JSON `[x, y, z]`, optional, with a `view`): the sensor's position in the
+  view's frame, metres; CLS then chooses an ambiguous view's pose by what the sensor saw
+  around the cloud, as `/complete` does;
 - `shake` (`true`/`false`, default true), `seed` (integer, default 0).
 
 The answer: `outcome` (`success`/`failure`), `cause` (`success`, `collision`,
@@ -69,6 +73,8 @@ TRIAL_BODY = {
                         "to_observation": {"type": "string", "description": "JSON 4x4",
                                            "example": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],"
                                            "[0,0,0,1]]"},
+                        "viewpoint": {"type": "string", "description": "JSON [x, y, z]",
+                                      "example": "[0, 0, 0]"},
                         "shake": {"type": "boolean", "default": True},
                         "seed": {"type": "integer", "default": 0},
                     },
@@ -140,6 +146,8 @@ def _trial_from_form(svc: Service, form: Any, paths: list[Path]) -> TrialInput:
         method=text(form["method"], "method").strip() if "method" in form else "cls",
         to_observation=(value(text(form["to_observation"], "to_observation"), "to_observation")
                         if "to_observation" in form else None),
+        viewpoint=(value(text(form["viewpoint"], "viewpoint"), "viewpoint")
+                   if "viewpoint" in form else None),
         shake=_bool(text(form["shake"], "shake"), "shake") if "shake" in form else True,
         seed=seed,
     )

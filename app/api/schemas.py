@@ -160,6 +160,9 @@ class CompleteJSON(_Strict):
     rotations: Literal["yaw", "full"] | None = None
     retry: bool | None = None
     occlusion: bool | None = None
+    free_space: bool | None = Field(
+        None, description="on an ambiguous view with a viewpoint, choose the pose by what the "
+        "sensor saw around the cloud (default true)")
     viewpoint: Vec3 | None = Field(
         None, description="sensor position in the cloud's frame, metres ([0, 0, 0] for camera "
         "coordinates); default: estimated from the fit")

@@ -75,6 +75,12 @@ def add_parser(subparsers) -> None:
         help="on a partial view, keep the shape's points hidden behind the observed surface "
         "in the refinement",
     )
+    p.add_argument(
+        "--no-free-space",
+        action="store_true",
+        help="on an ambiguous view with a known sensor, do not choose the pose by what the "
+        "sensor saw around the object (for a cloud occluded by something else)",
+    )
     p.set_defaults(func=run)
 
 
@@ -168,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
         rotations="full" if args.full_rotations else "yaw",
         retry_quality=None if args.no_retry else InferenceParams.retry_quality,
         occlusion=not args.no_occlusion,
+        free_space=not args.no_free_space,
         viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
     base = None

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 
-from .validation import MESH_EXTENSIONS, numbers, validate_rigid
+from .validation import MESH_EXTENSIONS, numbers, validate_rigid, validate_viewpoint
 
 METHODS = ("cls", "rigid", "cpd")
 DEFAULT_TRIAL_TIMEOUT_S = 120.0  # a decomposition (<= 20 s) plus a few seconds of simulation
@@ -35,7 +35,8 @@ class TrialInput:
     """One trial request. ``mesh``: the staged object mesh (``mesh_name``: the client's file
     name, for its extension); ``grasp``: the model's grasp name; ``view``/``view_name``: a
     staged cloud, or ``fit``: ``{latent, rotation, translation, scale}``; ``method`` for a
-    view; ``to_observation``: 4×4 nested list (mesh frame → view frame); ``shake``: shake
+    view; ``to_observation``: 4×4 nested list (mesh frame → view frame); ``viewpoint``: the
+    sensor's ``[x, y, z]`` in the view's frame (with a ``view``); ``shake``: shake
     the lifted object; ``seed``: of the trial's pose noise (none by default: deterministic)."""
 
     mesh: Path
@@ -46,6 +47,7 @@ class TrialInput:
     fit: Mapping[str, Any] | None = None
     method: str = "cls"
     to_observation: Any = None
+    viewpoint: Any = None
     shake: bool = True
     seed: int = 0
 
@@ -68,6 +70,11 @@ class TrialInput:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not (
                 0 <= self.seed < 2**32):
             raise InvalidInputError("seed must be an integer in [0, 2^32)")
+        vp = self.viewpoint
+        if vp is not None:
+            if self.view is None:
+                raise InvalidInputError("viewpoint: only with a 'view' to fit")
+            vp = validate_viewpoint(vp)
         fit = self.fit
         if fit is not None:
             from .validation import validate_latent
@@ -99,7 +106,7 @@ class TrialInput:
                 raise InvalidInputError("to_observation: expected a rigid 4x4 (rotation, "
                                         "translation; last row 0 0 0 1)")
             T = M.tolist()
-        return replace(self, fit=fit, to_observation=T)
+        return replace(self, fit=fit, to_observation=T, viewpoint=vp)
 
     def as_request(self) -> dict[str, Any]:
         ext = Path(str(self.mesh_name or "")).suffix.lower().lstrip(".")
@@ -112,6 +119,7 @@ class TrialInput:
             "fit": None if self.fit is None else dict(self.fit),
             "method": self.method,
             "to_observation": self.to_observation,
+            "viewpoint": None if self.viewpoint is None else list(self.viewpoint),
             "shake": self.shake,
             "seed": self.seed,
         }
@@ -168,8 +176,10 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
         view_path, safe = t["view"]
         points, _ = decode_upload(Path(view_path).read_bytes(), safe, None)
         observed = validate_points(points, "view")
+        vp = t.get("viewpoint")
         result = trial_for_view(model, mesh, observed, name, t["method"], to_observation=T,
-                                params=params, cache_dir=cache_dir)
+                                params=params, cache_dir=cache_dir,
+                                viewpoint=None if vp is None else np.asarray(vp, float))
         method = t["method"]
     return trial_json(result, name, method)
 

@@ -11,7 +11,7 @@ from typing import Any
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.shape_space import TrainParams
 
-from .validation import MAX_COORD_ABS, is_name
+from .validation import is_name, validate_viewpoint
 
 
 @dataclass(frozen=True)
@@ -31,7 +31,9 @@ class CompleteOptions:
     of refused with 422 (default false; the results stay in the cloud's units); ``up``: the
     direction the object stands along in the cloud's frame (e.g. the gravity's opposite seen
     from a camera): the yaw starts turn about it (``core.perception.infer_upright``), instead
-    of about the cloud's +z (default).
+    of about the cloud's +z (default); ``free_space``: on an ambiguous view with a known
+    sensor (``viewpoint``, a depth frame), choose the pose by what the sensor saw around the
+    object (``core.yaw_sweep``; default true; false for a cloud occluded by something else).
     """
 
     estimate_scale: bool | None = None
@@ -41,17 +43,14 @@ class CompleteOptions:
     rotations: str | None = None
     retry: bool | None = None
     occlusion: bool | None = None
+    free_space: bool | None = None
     viewpoint: tuple[float, float, float] | None = None
     rescale: bool | None = None
     up: tuple[float, float, float] | None = None
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
-            from shapespace.core.inference import validate_viewpoint
-
             vp = validate_viewpoint(self.viewpoint)
-            if max(abs(v) for v in vp) > MAX_COORD_ABS:
-                raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
             if vp != self.viewpoint:
                 return replace(self, viewpoint=vp).validated()
         if self.up is not None:
@@ -65,7 +64,7 @@ class CompleteOptions:
                 raise InvalidInputError("up must be a finite non-zero vector")
             if vec != self.up:
                 return replace(self, up=vec).validated()
-        for key in ("estimate_scale", "retry", "occlusion", "rescale"):
+        for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):
                 raise InvalidInputError(f"{key} must be true or false")

@@ -131,6 +131,16 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
     return arr
 
 
+def validate_viewpoint(viewpoint: Any) -> tuple[float, float, float]:
+    """A sensor position: 3 finite numbers (metres) within ``MAX_COORD_ABS``."""
+    from shapespace.core.inference import validate_viewpoint as core_viewpoint
+
+    vp = core_viewpoint(viewpoint)
+    if max(abs(v) for v in vp) > MAX_COORD_ABS:
+        raise InvalidInputError(f"viewpoint: beyond {MAX_COORD_ABS:g} m")
+    return vp
+
+
 def validate_latent(q: int, latent: Any) -> np.ndarray:
     """``(q,)`` float64 latent within ``±MAX_LATENT_ABS`` for a model with ``q`` components."""
     x = numbers(latent, "latent")
