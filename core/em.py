@@ -16,6 +16,7 @@ from shapespace.core.em_steps import (
     SIGMA2_FLOOR,
     augment_right,
     basis_gram,
+    e_step,
     e_step_stats,
     sigma2_from_stats,
     solve_latent,
@@ -284,6 +285,23 @@ def run_starts(
         s2 = np.maximum(num / (3.0 * Np), sigma2_floor)
     return [EMState(x[i].copy(), R[i].copy(), t[i].copy(), float(s[i]), float(s2[i]),
                     math.inf, iterations) for i in range(S)]
+
+
+def energies_at_common_sigma(
+    states: list[EMState], Y: np.ndarray, base: np.ndarray, basis: np.ndarray,
+    params: InferenceParams, prior_precision: np.ndarray,
+) -> np.ndarray:
+    """The total energy ``(S,)`` of each of ``states`` on ``Y`` ``(N, 3)`` at one common σ²,
+    the smallest they reached (energies at different σ² do not compare; the smallest is
+    where the energy is most selective about the pose). ``base`` ``(M, 3)``, ``basis``
+    ``(q, M, 3)``: the subsets the states were fitted on."""
+    s2_common = float(min(st.sigma2 for st in states))
+    out = np.empty(len(states))
+    for k, st in enumerate(states):
+        D = base + np.tensordot(st.x, basis, axes=1) if len(st.x) else base
+        _, nll = e_step(st.s * D @ st.R.T + st.t, Y, s2_common, params.w, params.energy)
+        out[k] = energy_total(nll, st.x, prior_precision)
+    return out
 
 
 def start_rotations(

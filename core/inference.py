@@ -37,8 +37,14 @@ from dataclasses import replace
 from functools import partial
 
 import numpy as np
-from shapespace.core.em import EMState, energy_total, run_em, run_starts, start_rotations
-from shapespace.core.em_steps import SIGMA2_FLOOR, e_step, initial_sigma2
+from shapespace.core.em import (
+    EMState,
+    energies_at_common_sigma,
+    run_em,
+    run_starts,
+    start_rotations,
+)
+from shapespace.core.em_steps import SIGMA2_FLOOR, initial_sigma2
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.inference_params import (
     ENERGIES,
@@ -201,19 +207,16 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
         params.start_iterations, s2_floor,
         axes=(R0s @ up) if params.upright_starts else None, fit_latent=params.start_latent,
     )
-    candidates = [(label, st) for (label, _), st in zip(starts, states, strict=True)]
-    # compare starts at one common σ² (energies at different σ² are not comparable): the
-    # smallest one reached, where the energy is most selective about the pose
-    s2_common = float(min(st.sigma2 for _, st in candidates))
+    # compare starts at one common σ² (energies at different σ² are not comparable)
+    energies = energies_at_common_sigma(states, Y_coarse, base_c, basis_c, params,
+                                        prior_precision)
     scored = []
-    for label, st in candidates:
-        D = base_c + np.tensordot(st.x, basis_c, axes=1) if q else base_c
-        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
+    for (label, _), st, e in zip(starts, states, energies, strict=True):
         # weak preference for the canonical orientation: decides between starts that explain
         # the cloud equally well (a mug seen from behind its handle is symmetric)
         cos = (float(np.trace(st.R)) - 1.0) / 2.0
         penalty = params.rotation_prior * (1.0 - cos) / 2.0
-        scored.append((energy_total(nll, st.x, prior_precision) + penalty, label, st))
+        scored.append((float(e) + penalty, label, st))
     scored.sort(key=lambda v: v[0])
     # finalists: the best start plus the next ones whose rotation differs by > 90° (far apart,
     # so that on a symmetric view they stay apart and the energy gap shows the ambiguity); each is

@@ -14,8 +14,8 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from shapespace.core.em import EMState, energy_total, run_em, run_starts
-from shapespace.core.em_steps import e_step, initial_sigma2
+from shapespace.core.em import EMState, energies_at_common_sigma, run_em, run_starts
+from shapespace.core.em_steps import initial_sigma2
 from shapespace.core.transforms import axis_angle_to_matrix
 
 __all__ = ["SWEEP_ENERGY", "SWEEP_ITERATIONS", "SWEEP_STEPS", "SWEEP_SWITCH", "SWEEP_TIE",
@@ -80,12 +80,8 @@ def sweep_yaw(
     states = run_starts(Y_coarse, base_c, basis_c, R0s, t0s, s2_start, params, prior_precision,
                         SWEEP_ITERATIONS, s2_floor, axes=np.tile(axis, (SWEEP_STEPS, 1)),
                         fit_latent=params.start_latent)
-    s2_common = float(min(st.sigma2 for st in states))
-    energy = np.empty(SWEEP_STEPS)
-    for k, st in enumerate(states):
-        D = base_c + np.tensordot(st.x, basis_c, axes=1) if len(st.x) else base_c
-        _, nll = e_step(st.s * D @ st.R.T + st.t, Y_coarse, s2_common, params.w, params.energy)
-        energy[k] = energy_total(nll, st.x, prior_precision) / len(Y_coarse)
+    energy = energies_at_common_sigma(states, Y_coarse, base_c, basis_c, params,
+                                      prior_precision) / len(Y_coarse)
     free = np.array([free_space(completed_of(st)) for st in states])
     allowed = energy - energy.min() <= SWEEP_ENERGY
     least = float(free[allowed].min())
