@@ -7,7 +7,8 @@ Runs ``core.grasp_trials`` for the shipped ``mug`` model (procedural mugs at the
 seed 1000, indices 1.., and the YCB mug scan from ../shared when it is there, its handle
 grasp annotated by hand) and the shipped ``drill`` model (procedural drills, seed 1000):
 every partial view under the default conditions (clean, noise σ = 4 mm, translation 3 cm,
-rotation 22.5°), five methods, every grasp of the model. Writes
+rotation 22.5°), six methods (CLS with and without an orientation prior among them), every
+grasp of the model. Writes
 ``benchmarks/results/trials.md`` (the summary of both runs), ``trials.csv`` and
 ``trials.png``.
 """
@@ -44,8 +45,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="1 mug, 1 drill, 2 views, 2 conditions")
-    ap.add_argument("--mugs", type=int, default=4)
-    ap.add_argument("--drills", type=int, default=4)
+    ap.add_argument("--mugs", type=int, default=5)
+    ap.add_argument("--drills", type=int, default=5)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=RESULTS)

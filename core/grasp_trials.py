@@ -9,6 +9,10 @@ grasp is tried on the **true** mesh (``core.physics.run_trial``). Methods, on th
 * ``cls``: CLS (``core.inference.infer``) on the partial view, given where its camera was
   (``GraspCase.viewpoint``: an ambiguous view's pose is then chosen by free space), grasps
   warped through the fitted latent and pose (``core.grasp_warp.warp_poses``): the product;
+* ``cls-prior``: the same, told that the object stands roughly in the model's canonical
+  orientation (``InferenceParams.rotation_prior = ORIENTATION_PRIOR``), as the paper's experiments
+  assume (its misalignments start from the canonical pose): on a view that hides the
+  handle, the free arc's yaw nearest to the canonical one instead of the arc's middle;
 * ``truth``: the instance's ground-truth grasps: the upper bound the gripper model allows;
 * ``rigid``: the canonical grasps moved by the same CLS fit's rigid pose only (``s R x + t``,
   no deformation): what the latent adds;
@@ -69,6 +73,7 @@ from shapespace.core.grasp_trials_cases import (
     ycb_mug_instance,
 )
 from shapespace.core.grasps import Grasp
+from shapespace.core.inference_params import ORIENTATION_PRIOR
 from shapespace.core.physics import TrialParams, TrialResult, run_trial
 from shapespace.core.transforms import quaternion_to_matrix
 
@@ -100,9 +105,11 @@ class Prediction:
 
 
 def _cls(model, observed: np.ndarray, fit: EvalParams,
-         viewpoint: np.ndarray | None = None) -> tuple[Prediction, Prediction]:
-    """One CLS fit (with the sensor's ``viewpoint`` ``(3,)`` when known): its warped grasps
-    (``cls``) and the canonical grasps under its pose only (``rigid``)."""
+         viewpoint: np.ndarray | None = None,
+         rotation_prior: float | None = None) -> tuple[Prediction, Prediction]:
+    """One CLS fit (with the sensor's ``viewpoint`` ``(3,)`` when known, and
+    ``rotation_prior`` instead of the fit's own when given): its warped grasps (``cls``) and
+    the canonical grasps under its pose only (``rigid``)."""
     from shapespace.core.grasp_warp import warp_poses
     from shapespace.core.inference import infer
     from shapespace.core.inference_params import InferenceParams
@@ -111,6 +118,8 @@ def _cls(model, observed: np.ndarray, fit: EvalParams,
     params = fit.inference or InferenceParams()
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
+    if rotation_prior is not None:
+        params = replace(params, rotation_prior=rotation_prior)
     r = infer(model, observed, params)
     canonical = tuple(model.grasps or ())
     warped = tuple(warp_poses(model, r.latent, canonical, rotation=r.rotation,
@@ -256,9 +265,11 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
     preds: dict[str, Prediction | str] = {}
     wanted = set(p.methods) - {"truth"}
     for key, run in (("cls", lambda: _cls(model, case.observed, p.fit, case.viewpoint)),
+                     ("cls-prior", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
+                                                ORIENTATION_PRIOR)),
                      ("cls-full", lambda: _cls(model, case.full, p.fit)),
                      ("cpd", lambda: _cpd(model, case.observed, p.fit, shared.canonical_m))):
-        names = {"cls": ("cls", "rigid"), "cls-full": ("cls-full",), "cpd": ("cpd",)}[key]
+        names = {"cls": ("cls", "rigid")}.get(key, (key,))
         if not wanted & set(names):
             continue
         try:
@@ -270,7 +281,7 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
         if key == "cls":
             preds["cls"], preds["rigid"] = out
         else:
-            preds[key] = out[0] if key == "cls-full" else out
+            preds[key] = out if key == "cpd" else out[0]
     truth = {g.name: g for g in inst.grasps}
     rows = []
     for method in (m for m in p.methods if m != "truth"):

@@ -26,7 +26,7 @@ from shapespace.core.grasps import Grasp, Pose
 from shapespace.core.physics import TrialParams
 from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
-GRASP_METHODS = ("cls", "truth", "rigid", "cpd", "cls-full")
+GRASP_METHODS = ("cls", "cls-prior", "truth", "rigid", "cpd", "cls-full")
 CONDITION_KINDS = ("none", "noise", "translation", "rotation", "occlusion", "yaw")
 DEFAULT_CONDITIONS = (("none", 0.0), ("noise", 0.004), ("translation", 0.03),
                       ("rotation", PI / 8))

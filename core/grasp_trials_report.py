@@ -26,10 +26,13 @@ CSV_COLUMNS = KEYS + ("success", "cause", "detail", "lifted", "grip_opening", "p
                       "ambiguous", "stands")
 TIMING_COLUMNS = KEYS + ("sim_seconds", "fit_seconds")
 CAUSE_ORDER = ("success", "collision", "empty_closure", "slip", "fit_failed", "error")
-STYLE = {"cls": "#1f77b4", "truth": "#2ca02c", "rigid": "#9467bd", "cpd": "#d62728",
-         "cls-full": "#17becf"}
-LABEL = {"cls": "CLS (partial)", "truth": "ground truth", "rigid": "rigid pose only",
-         "cpd": "CPD", "cls-full": "CLS (full view)"}
+STYLE = {"cls": "#1f77b4", "cls-prior": "#aec7e8", "truth": "#2ca02c", "rigid": "#9467bd",
+         "cpd": "#d62728", "cls-full": "#17becf"}
+LABEL = {"cls": "CLS (partial)", "cls-prior": "CLS (partial, orientation prior)",
+         "truth": "ground truth", "rigid": "rigid pose only", "cpd": "CPD",
+         "cls-full": "CLS (full view)"}
+CLS_METHODS = ("cls", "cls-prior")  # the product on partial views: the goals are theirs
+_SETTING = {"cls": "", "cls-prior": " (orientation prior)"}
 _FLOATS = ("level", "lifted", "grip_opening", "position_mm", "orientation_deg", "fit_quality",
            "travel_opening_mm", "truth_width_mm", "sim_seconds", "fit_seconds")
 HIDDEN_MM = 20.0  # a failed grasp this far off on a view CLS flags ambiguous: pose not seen
@@ -133,31 +136,35 @@ def goals(rows: Sequence[Mapping[str, Any]],
     def sel(**kw):
         return [r for r in rows if all(r.get(k) == v for k, v in kw.items())]
 
+    present = [m for m in CLS_METHODS if sel(method=m)]
     for model, grasp in _groups(rows):
         if grasp != "handle":
             continue
-        cls = _rate(sel(model=model, grasp=grasp, method="cls"))
-        if not math.isnan(cls):
-            out.append((f"{model} handle: CLS success on partial views ≥ 0.9",
+        for m in present:
+            cls = _rate(sel(model=model, grasp=grasp, method=m))
+            if math.isnan(cls):
+                continue
+            out.append((f"{model} handle: CLS success on partial views ≥ 0.9{_SETTING[m]}",
                         f"{cls:.2f}", cls >= 0.9))
-            seen = [r for r in sel(model=model, grasp=grasp, method="cls")
+            seen = [r for r in sel(model=model, grasp=grasp, method=m)
                     if r.get("ambiguous") == 0]
             if seen:  # where the view fixes the pose (CLS's own flag): what is left
-                out.append((f"{model} handle, views CLS does not flag ambiguous (not a goal)",
-                            f"{_rate(seen):.2f} ({len(seen)} trials)", None))
+                out.append((f"{model} handle, views CLS does not flag ambiguous{_SETTING[m]} "
+                            "(not a goal)", f"{_rate(seen):.2f} ({len(seen)} trials)", None))
     for model in _ordered(r["model"] for r in rows):
-        cls, cpd = _rate(sel(model=model, method="cls")), _rate(sel(model=model, method="cpd"))
-        if not (math.isnan(cls) or math.isnan(cpd)):
-            out.append((f"{model}: CLS ≥ CPD + 0.3 (all grasps)",
-                        f"{cls:.2f} vs {cpd:.2f} (+{cls - cpd:.2f})", cls >= cpd + 0.3))
         # the gap on the (instance, grasp) pairs that have a ground truth
         pairs = {(r["instance"], r["grasp"]) for r in sel(model=model, method="truth")}
-        c = [r for r in sel(model=model, method="cls") if (r["instance"], r["grasp"]) in pairs]
         t = sel(model=model, method="truth")
-        if c and t:
-            gap = _rate(t) - _rate(c)
-            out.append((f"{model}: ground truth − CLS ≤ 0.05", f"{_rate(t):.2f} − "
-                        f"{_rate(c):.2f} = {gap:.2f}", gap <= 0.05))
+        for m in present:
+            cls, cpd = _rate(sel(model=model, method=m)), _rate(sel(model=model, method="cpd"))
+            if not (math.isnan(cls) or math.isnan(cpd)):
+                out.append((f"{model}: CLS ≥ CPD + 0.3 (all grasps){_SETTING[m]}",
+                            f"{cls:.2f} vs {cpd:.2f} (+{cls - cpd:.2f})", cls >= cpd + 0.3))
+            c = [r for r in sel(model=model, method=m) if (r["instance"], r["grasp"]) in pairs]
+            if c and t:
+                gap = _rate(t) - _rate(c)
+                out.append((f"{model}: ground truth − CLS ≤ 0.05{_SETTING[m]}",
+                            f"{_rate(t):.2f} − {_rate(c):.2f} = {gap:.2f}", gap <= 0.05))
     sims = [r["sim_seconds"] for r in timings if r.get("sim_seconds") is not None]
     if sims:
         out.append(("one trial ≤ 2 s of simulation on one core",
@@ -214,37 +221,22 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], info: Mapping[str, Any],
     views = _ordered(r["view"] for r in rows)
     body = []
     for model, grasp in _groups(rows):
-        sel = [r for r in rows if r["model"] == model and r["grasp"] == grasp
-               and r["method"] == "cls"]
-        body.append([model, grasp, *(_cell([r for r in sel if r["view"] == v]) for v in views)])
-    lines += [*_table(["model", "grasp", *views], body), ""]
+        for m in (m for m in CLS_METHODS if m in methods):
+            sel = [r for r in rows if r["model"] == model and r["grasp"] == grasp
+                   and r["method"] == m]
+            body.append([model, grasp, LABEL[m],
+                         *(_cell([r for r in sel if r["view"] == v]) for v in views)])
+    lines += [*_table(["model", "grasp", "method", *views], body), ""]
     lines += ["## Failure causes", ""]
     body = []
     for m in methods:
         c = Counter(r.get("cause", "") for r in rows if r["method"] == m)
         body.append([LABEL.get(m, m), *(c.get(k, 0) for k in CAUSE_ORDER)])
     lines += [*_table(["method", *CAUSE_ORDER], body), ""]
-    failed = [r for r in rows if r["method"] == "cls" and not r.get("success")]
     clearance = 1000.0 * float(trial.get("clearance", 0.0))
-    if failed:
-        reasons = Counter(failure_reason(r, clearance) for r in failed)
-        lines += ["CLS failures by reason: " + ", ".join(f"{k}: {v}" for k, v in
-                                                         reasons.most_common()) + ". *"
-                  + REASONS["pose not in view"] + "*; *" + REASONS["jaw too narrow"] + "*.", ""]
-        lines += [f"CLS failures ({len(failed)}; grasp-pose error against the ground truth in "
-                  "the instance's frame, jaw symmetry folded; `ambiguous`: CLS's own flag that "
-                  "the view does not fix the pose):", ""]
-        body = [[r["model"], r["instance"], r["view"],
-                 condition_label(r["perturbation"], float(r["level"])), r["grasp"],
-                 r.get("cause", ""), _num(r.get("position_mm")), _num(r.get("orientation_deg")),
-                 f"{_num(r.get('travel_opening_mm'))} / {_num(r.get('truth_width_mm'))}",
-                 "yes" if r.get("ambiguous") else "no", _num(r.get("fit_quality"), 2),
-                 failure_reason(r, clearance), r.get("detail", "")] for r in failed[:40]]
-        lines += [*_table(["model", "instance", "view", "condition", "grasp", "cause", "mm",
-                           "°", "jaw / width (mm)", "ambiguous", "fit quality", "reason",
-                           "detail"], body), ""]
-        if len(failed) > 40:
-            lines += [f"… and {len(failed) - 40} more in trials.csv.", ""]
+    for m in (m for m in CLS_METHODS if m in methods):
+        lines += _failures(m, [r for r in rows if r["method"] == m and not r.get("success")],
+                           clearance)
     lines += ["## Goals (issue 15)", ""]
     lines += [*_table(["goal", "measured", "met"],
                       [[g, v, "–" if ok is None else ("yes" if ok else "**no**")]
@@ -260,6 +252,32 @@ def summary_markdown(rows: Sequence[Mapping[str, Any]], info: Mapping[str, Any],
                   "(mean s): " + ", ".join(f"{m} {np.mean(v):.2f}" for m, v in fits.items() if v)
                   + ".", ""]
     return "\n".join(lines)
+
+
+def _failures(method: str, failed: Sequence[Mapping[str, Any]], clearance: float) -> list[str]:
+    """Markdown lines: the failed trials of a CLS ``method``, by reason and case by case."""
+    if not failed:
+        return []
+    name = LABEL[method]
+    reasons = Counter(failure_reason(r, clearance) for r in failed)
+    lines = [f"{name} failures by reason: " + ", ".join(f"{k}: {v}" for k, v in
+                                                       reasons.most_common()) + ". *"
+             + REASONS["pose not in view"] + "*; *" + REASONS["jaw too narrow"] + "*.", ""]
+    lines += [f"{name} failures ({len(failed)}; grasp-pose error against the ground truth in "
+              "the instance's frame, jaw symmetry folded; `ambiguous`: CLS's own flag that "
+              "the view does not fix the pose):", ""]
+    body = [[r["model"], r["instance"], r["view"],
+             condition_label(r["perturbation"], float(r["level"])), r["grasp"],
+             r.get("cause", ""), _num(r.get("position_mm")), _num(r.get("orientation_deg")),
+             f"{_num(r.get('travel_opening_mm'))} / {_num(r.get('truth_width_mm'))}",
+             "yes" if r.get("ambiguous") else "no", _num(r.get("fit_quality"), 2),
+             failure_reason(r, clearance), r.get("detail", "")] for r in failed[:40]]
+    lines += [*_table(["model", "instance", "view", "condition", "grasp", "cause", "mm", "°",
+                       "jaw / width (mm)", "ambiguous", "fit quality", "reason", "detail"],
+                      body), ""]
+    if len(failed) > 40:
+        lines += [f"… and {len(failed) - 40} more in trials.csv.", ""]
+    return lines
 
 
 REASONS = {

@@ -14,6 +14,10 @@ from shapespace.core.errors import InvalidInputError
 
 ENERGIES = ("cpd", "paper")
 MIN_POINTS = 10
+# the rotation_prior of "the object stands roughly as the canonical one" in the front ends and
+# the grasp trials: weak against the energy (0.02 per point at 45° on the coarse level), so it
+# only decides what the view leaves open (the yaw sweep needs only its sign)
+ORIENTATION_PRIOR = 20.0
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,13 @@ class InferenceParams:
     hypothesis that puts no part of the shape where the sensor would have seen it and did
     not (:func:`core.sampling.silhouette_violation`): a mug whose body hides its handle
     gets its handle behind the body, in the middle of the arc the view leaves open.
+    ``rotation_prior``: weight of a preference for the model's canonical orientation in the
+    cloud's frame (``rotation_prior · (1 − cos θ) / 2`` on the multi-start's energies, θ the
+    start's rotation angle), for a caller who knows roughly how the object stands (the
+    paper's experiments: misaligned by at most a few tens of degrees). It decides what the
+    view leaves open: between starts that explain the cloud equally well, and on an
+    ambiguous view with a known sensor, which yaw of the free arc the sweep keeps (the one
+    nearest to the canonical orientation instead of the middle). 0 (default): any yaw.
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.

@@ -4,7 +4,9 @@ A view that hides what fixes the pose (a mug seen from the side away from its ha
 the energy flat in yaw: the fit's lowest-energy pose may put the handle beside the body,
 where the sensor would have seen it. When the sensor is known (a viewpoint, a depth frame),
 its free space rules those poses out: :func:`sweep_yaw` fits yaw hypotheses about the best
-pose's up axis and puts first the middle of the arc that the sensor's free space allows.
+pose's up axis and puts first the middle of the arc that the sensor's free space allows, or,
+when the caller prefers the canonical orientation (``InferenceParams.rotation_prior``), the
+yaw of that arc nearest to it.
 The measurements behind the constants: docs/DESIGN.md, "Depth frames".
 """
 
@@ -19,7 +21,7 @@ from shapespace.core.em_steps import initial_sigma2
 from shapespace.core.transforms import axis_angle_to_matrix
 
 __all__ = ["SWEEP_ENERGY", "SWEEP_ITERATIONS", "SWEEP_STEPS", "SWEEP_SWITCH", "SWEEP_TIE",
-           "longest_circular_run", "sweep_yaw", "yaw_about"]
+           "circular_runs", "longest_circular_run", "sweep_yaw", "yaw_about", "yaw_in_arc"]
 
 # the free-space sweep: yaw hypotheses 30° apart, each given 50 batched EM iterations (after
 # the multi-start's 10 a shrunken or shifted body can still hide a handle inside the
@@ -65,10 +67,17 @@ def sweep_yaw(
     not (``free_space``) form an arc of yaws; the middle of the longest such arc is refined
     on the coarse level and put first. The view leaves the pose open within that arc (a mug
     whose body hides its handle: about ±30°), so the middle is the smallest worst-case error.
+
+    With ``params.rotation_prior > 0`` (the caller knows the object stands roughly in the
+    model's canonical orientation, as in the paper's experiments) the prior decides within
+    what the sensor leaves open: the arc nearest to the canonical yaw, and in it the yaw
+    nearest to the canonical one, is fitted and put first, even when the best pose already
+    puts nothing in free space.
     """
     e0, _, st0 = converged[0]
     before = float(free_space(completed_of(st0)))
-    if before <= SWEEP_SWITCH:  # no hypothesis can violate less by more than the switch
+    prior = params.rotation_prior > 0
+    if before <= SWEEP_SWITCH and not prior:  # no hypothesis can beat it by the switch
         return converged
     up = np.asarray(params.up, dtype=float)
     axis = st0.R @ (up / np.linalg.norm(up))
@@ -85,15 +94,33 @@ def sweep_yaw(
     free = np.array([free_space(completed_of(st)) for st in states])
     allowed = energy - energy.min() <= SWEEP_ENERGY
     least = float(free[allowed].min())
-    if before - least <= SWEEP_SWITCH:
+    if before - least <= SWEEP_SWITCH and not prior:
         return converged
     ok = allowed & (free <= least + SWEEP_TIE)
-    start, length = longest_circular_run(ok)
-    # the middle of the arc between the yaws its end hypotheses settled at (between two
-    # steps when the run is even), fitted from there like the others
-    first = yaw_about(axis, states[start].R @ st0.R.T)
-    last = yaw_about(axis, states[(start + length - 1) % SWEEP_STEPS].R @ st0.R.T)
-    turn = (first + ((last - first) % (2.0 * math.pi)) / 2.0) % (2.0 * math.pi)
+
+    def arc(run: tuple[int, int]) -> tuple[float, float]:
+        # the yaws (relative to the best pose) its end hypotheses settled at; a run of all
+        # the hypotheses is the whole circle
+        start, length = run
+        if length == SWEEP_STEPS:
+            return 0.0, 2.0 * math.pi
+        first = yaw_about(axis, states[start].R @ st0.R.T)
+        last = yaw_about(axis, states[(start + length - 1) % SWEEP_STEPS].R @ st0.R.T)
+        return first, (last - first) % (2.0 * math.pi)
+
+    if prior:  # the free arc nearest to the canonical yaw, and in it the yaw nearest to it
+        canonical = yaw_about(axis, st0.R.T)
+        run = min(circular_runs(ok), key=lambda r: _circular_distance(
+            yaw_in_arc(canonical, *arc(r)), canonical))
+        turn = yaw_in_arc(canonical, *arc(run))
+        how = "the yaw nearest to the canonical orientation (rotation_prior)"
+    else:  # the middle of the longest (between two steps when the run is even)
+        run = longest_circular_run(ok)
+        first, span = arc(run)
+        turn = (first + span / 2.0) % (2.0 * math.pi)
+        how = "its middle"
+    length = run[1]
+    # fitted from there like the other hypotheses
     R_mid = (axis_angle_to_matrix(axis, turn) @ st0.R)[None]
     (mid,) = run_starts(Y_coarse, base_c, basis_c, R_mid, Y_coarse.mean(0)[None]
                         - R_mid @ base_c.mean(0), s2_start, params, prior_precision,
@@ -106,7 +133,7 @@ def sweep_yaw(
     notes.append(
         f"free space: the lowest-energy pose puts {before:.0%} of the shape where the sensor "
         f"saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
-        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept its middle, turned "
+        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept {how}, turned "
         f"{turn:.0f} deg (energy {(st.energy - e0) / len(Y_coarse):+.3g} per point)")
     return [(st.energy, label, st), *converged]
 
@@ -119,20 +146,40 @@ def yaw_about(axis: np.ndarray, Q: np.ndarray) -> float:
     return math.atan2(sin, cos) % (2.0 * math.pi)
 
 
-def longest_circular_run(flags: np.ndarray) -> tuple[int, int]:
-    """``(start, length)`` of the longest run of ``True`` in the circular ``flags`` (some
-    ``True``); ``(0, len)`` when all are."""
+def circular_runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """``[(start, length)]`` of the runs of ``True`` in the circular ``flags``, by start (a
+    run that wraps starts near the end); ``[(0, len)]`` when all are ``True``."""
     n = len(flags)
     if flags.all():
-        return 0, n
-    best, run, begin = (0, 0), 0, 0
-    for i in range(2 * n):  # twice round: runs that wrap
-        if flags[i % n]:
-            if run == 0:
-                begin = i
-            run += 1
-            if run > best[1]:
-                best = (begin % n, min(run, n))
-        else:
-            run = 0
-    return best
+        return [(0, n)]
+    off = int(np.argmin(flags))  # a False: no run crosses it
+    runs, begin = [], None
+    for k in range(1, n + 1):
+        i = (off + k) % n
+        if flags[i] and begin is None:
+            begin = i
+        elif not flags[i] and begin is not None:
+            runs.append((begin, (i - begin) % n))
+            begin = None
+    return sorted(runs)
+
+
+def longest_circular_run(flags: np.ndarray) -> tuple[int, int]:
+    """``(start, length)`` of the longest run of ``True`` in the circular ``flags`` (some
+    ``True``; the first by start among equals)."""
+    return max(circular_runs(flags), key=lambda run: run[1])
+
+
+def yaw_in_arc(angle: float, first: float, span: float) -> float:
+    """``angle`` (radians) if it lies in the arc from ``first`` going ``span`` radians round
+    (anticlockwise), else the arc's nearer end, in [0, 2π)."""
+    two_pi = 2.0 * math.pi
+    u = (angle - first) % two_pi
+    if u <= span:
+        return angle % two_pi
+    return (first + span) % two_pi if u - span < two_pi - u else first % two_pi
+
+
+def _circular_distance(a: float, b: float) -> float:
+    d = (a - b) % (2.0 * math.pi)
+    return min(d, 2.0 * math.pi - d)

@@ -7,6 +7,7 @@ worker processes); reference values come from the stored model arrays and known 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -779,6 +780,47 @@ def test_a_hidden_handle_is_put_behind_the_body_unless_free_space_is_off(tmp_pat
     assert swept == [True, False, False]
     assert on.json()["ambiguous"] and off_json.json()["ambiguous"]
     assert bad.status_code == 422, bad.text
+
+
+def test_an_orientation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path: Path) -> None:
+    """The grasp trials' hardest view (26° off straight behind the handle of a held-out mug,
+    in the mug's own frame): the view leaves the handle anywhere in an arc whose edge is the
+    truth. ``rotation_prior`` (query or JSON) says the mug stands roughly as the model's
+    canonical one: the warped handle grasp then lands on the true handle (+x), without it in
+    the arc's middle; a negative or non-numeric weight, or one with ``up``, is 422."""
+    if not (ROOT / "models" / "mug" / "model.json").is_file():
+        pytest.skip("models/mug not built")
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view, view_eye
+
+    shutil.copytree(ROOT / "models" / "mug", tmp_path / "mug")
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    a = math.radians(-153.7)
+    d = np.array([math.cos(a), math.sin(a), 0.05])
+    obs, eye = partial_view(mesh, d), view_eye(mesh, d)
+    body = {"points": obs.tolist(), "viewpoint": eye.tolist()}
+    query = "&".join(f"viewpoint={float(v)!r}" for v in eye)
+    with TestClient(create_app(tmp_path)) as c:
+        plain = c.post("/models/mug/complete", json=body)
+        prior_json = c.post("/models/mug/complete", json={**body, "rotation_prior": 20})
+        prior_query = c.post(f"/models/mug/complete?rotation_prior=20&{query}",
+                             files={"file": ("view.ply", cloud_to_bytes(obs))})
+        bad = [c.post("/models/mug/complete", json={**body, "rotation_prior": v})
+               for v in (-1, "x", 1e9)]
+        bad.append(c.post("/models/mug/complete",
+                          json={**body, "rotation_prior": 20, "up": [0, 0, 1]}))
+    for r in (plain, prior_json, prior_query):
+        assert r.status_code == 200, r.text
+
+    def handle_side(r) -> float:  # degrees about the body's axis from +x (the true handle)
+        (g,) = [g for g in r.json()["grasps"] if g["name"] == "handle"]
+        x, y = np.asarray(g["poses"][-1]["position"])[:2] - [mesh.bounds[0][0] + 0.046, 0.0]
+        return abs(math.degrees(math.atan2(y, x)))
+
+    assert handle_side(plain) > 20.0
+    assert handle_side(prior_json) < 10.0 and handle_side(prior_query) < 10.0
+    assert [r.status_code for r in bad] == [422] * 4, [r.text for r in bad]
+    assert "leave up out" in bad[-1].text
 
 
 def test_docs_are_served_from_local_assets_when_installed(ro_client: TestClient) -> None:

@@ -64,3 +64,36 @@ def test_depth_needs_intrinsics_and_not_a_cloud(frame_files, capsys):
     code, _, err = _run(capsys, "--depth", str(tmp / "d.png"), "--intrinsics",
                         str(tmp / "bad.json"))
     assert code == 2 and "intrinsics" in err
+
+
+def test_rotation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path, capsys):
+    """``complete CLOUD --viewpoint X Y Z --rotation-prior 20`` on the grasp trials' hardest
+    view of a held-out mug (26° off straight behind its handle): the handle grasp lands on
+    the true handle side (+x of the body's axis); without the prior in the arc's middle;
+    with ``--up`` or ``--depth`` the prior is refused (exit 2)."""
+    import math
+
+    from shapespace.core.categories import instance_params
+    from shapespace.core.io import write_cloud
+    from shapespace.core.sampling import partial_view, view_eye
+
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    a = math.radians(-153.7)
+    d = np.array([math.cos(a), math.sin(a), 0.05])
+    cloud = tmp_path / "view.ply"
+    write_cloud(cloud, partial_view(mesh, d))
+    eye = [repr(float(v)) for v in view_eye(mesh, d)]
+
+    def handle_side(*extra: str) -> float:
+        code, out, err = _run(capsys, str(cloud), "--viewpoint", *eye, "--json", *extra)
+        assert code == 0, err
+        (g,) = [g for g in json.loads(out)["grasps"] if g["name"] == "handle"]
+        x, y = np.asarray(g["poses"][-1]["position"])[:2] - [mesh.bounds[0][0] + 0.046, 0.0]
+        return abs(math.degrees(math.atan2(y, x)))
+
+    assert handle_side() > 20.0
+    assert handle_side("--rotation-prior", "20") < 10.0
+    code, _, err = _run(capsys, str(cloud), "--rotation-prior", "20", "--up", "0", "0", "1")
+    assert code == 2 and "--rotation-prior" in err
+    code, _, err = _run(capsys, str(cloud), "--rotation-prior", "-1")
+    assert code == 2 and "rotation_prior" in err

@@ -21,7 +21,7 @@ def test_trials_runs_end_to_end(tmp_path, cache, capsys):
     code = main(["trials", "drill", "--out", str(out), "--quick", *TINY, "--cache-dir", cache])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "5 trials" in printed and "trials.csv" in printed
+    assert f"{len(GRASP_METHODS)} trials" in printed and "trials.csv" in printed
     rows = rows_from_csv((out / "trials.csv").read_text())
     assert [r["method"] for r in rows] == list(GRASP_METHODS)  # the drill has one grasp
     assert {r["instance"] for r in rows} == {"drill_001"}  # held-out seed, index >= 1

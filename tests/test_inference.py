@@ -332,6 +332,38 @@ def test_a_known_viewpoint_puts_a_hidden_handle_behind_the_body():
     assert not any(n.startswith("free space:") for n in infer(model, view).notes + blind.notes)
 
 
+def test_an_orientation_prior_picks_the_free_yaw_nearest_the_canonical_one():
+    """Seen 26° off straight behind its handle (the grasp trials' ``partial_1``), a held-out
+    mug's body hides the handle anywhere in an arc of ~70° whose edge is the truth: the
+    sweep's middle of that arc is ~30° off. Told that the mug stands roughly in the canonical
+    orientation (the paper's setting; here exactly), the fit keeps the free yaw nearest to
+    it, and the handle lands on its true side."""
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.sampling import partial_view, silhouette_violation, view_eye
+
+    model = _shipped_mug()
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    a = math.radians(-153.7)
+    d = np.array([math.cos(a), math.sin(a), 0.05])
+    view, eye = partial_view(mesh, d), view_eye(mesh, d)
+    handle = [g for g in model.grasps if g.name == "handle"]
+    centre = np.asarray(mesh.bounding_box.centroid)[:2] * [0, 1] + [mesh.bounds[0][0] + 0.046, 0]
+
+    def handle_azimuth(res) -> float:  # degrees about the body's axis, 0 = the true handle
+        (w,) = warp_poses(model, res.latent, handle, res.rotation, res.translation, res.scale)
+        p = np.asarray(w.poses[-1].position)[:2] - centre
+        return abs(math.degrees(math.atan2(p[1], p[0])))
+
+    middle = infer(model, view, InferenceParams(viewpoint=tuple(eye)))
+    prior = infer(model, view, InferenceParams(viewpoint=tuple(eye), rotation_prior=20.0))
+    assert middle.ambiguous and prior.ambiguous  # the prior decides, the view still does not
+    assert handle_azimuth(middle) > 20.0
+    assert handle_azimuth(prior) < 10.0
+    assert silhouette_violation(prior.completed, view, eye) < 0.005  # still where it is free
+    assert any("nearest to the canonical orientation" in n for n in prior.notes)
+
+
 def test_occlusion_removes_the_drift_towards_the_camera():
     """A partial view pulls on the shape's hidden back (inner wall, far side at the silhouette)
     unless those points are left out: the fitted shape then sits millimetres too close to the

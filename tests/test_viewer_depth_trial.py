@@ -22,6 +22,7 @@ from tests.test_viewer_browser import (  # noqa: F401 - fixtures
     button,
     choose,
     models_dir,
+    set_checkbox,
     tab,
     upload_file,
     wait_for,
@@ -120,6 +121,46 @@ def test_try_grasp_on_a_simulated_view_plays_back(browser_page):
     pb.time_slider.value = close
     wait_for(lambda: pb.shown_index == kc, 5, "the grasp moment again")
     snap(page, "10_try_grasp")
+
+
+def test_stands_as_canonical_puts_a_hidden_handle_on_its_true_side(browser_page):
+    """A new mug seen from 26° off straight behind its handle (no tilt, noise or shift): the
+    view hides the handle. With "Stands as canonical" ticked, the fit keeps the free yaw
+    nearest to the canonical one (its note says so) and the warped handle grasp lands on the
+    true mesh's handle side (+x of the body's axis, the generator's convention)."""
+    page, session, _ = browser_page
+    c = session.complete
+    tab(page, "Complete")
+    choose(page, "Source", "new random instance")
+    wait_for(lambda: c.view_source.value == "new random instance", 5, "source")
+    before = [(h, h.value) for h in (c.view_azimuth, c.view_elevation, c.view_noise,
+                                     c.view_shift, c.view_tilt)]
+    try:
+        for h, v in ((c.view_azimuth, -155.0), (c.view_elevation, 5.0), (c.view_noise, 0.0),
+                     (c.view_shift, 0.0), (c.view_tilt, 0.0)):
+            h.value = v  # as a client edit would
+        set_checkbox(page, c.fit_prior, "Stands as canonical", True)
+        old = session.observed
+        button(page, "Make view").click()
+        wait_for(lambda: session.observed is not old, 30, "the view")
+        old_result = session.result
+        button(page, "Complete shape").click()
+        wait_for(lambda: session.result is not None and session.result is not old_result, 90,
+                 "the completion")
+        notes = " ".join(session.result["notes"])
+        assert "nearest to the canonical orientation" in notes, notes
+        vertices = np.asarray(c.true_object.vertices, dtype=float)
+        base = vertices[vertices[:, 2] < vertices[:, 2].min() + 0.003]  # the body's foot
+        axis = base[:, :2].mean(axis=0)
+        (g,) = [g for g in session.result["grasps"] if g["name"] == "handle"]
+        T = np.asarray(c.true_object.to_observation)  # mesh -> view (identity: no tilt)
+        p = np.linalg.solve(T[:3, :3], np.asarray(g["poses"][-1]["position"]) - T[:3, 3])
+        x, y = p[:2] - axis
+        assert abs(np.degrees(np.arctan2(y, x))) < 15.0
+    finally:
+        set_checkbox(page, c.fit_prior, "Stands as canonical", False)
+        for h, v in before:
+            h.value = v
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 from shapespace.core.transforms import axis_angle_to_matrix
-from shapespace.core.yaw_sweep import longest_circular_run, yaw_about
+from shapespace.core.yaw_sweep import circular_runs, longest_circular_run, yaw_about, yaw_in_arc
 
 
 @pytest.mark.parametrize("degrees", [0.0, 10.0, 90.0, 179.0, 181.0, 300.0])
@@ -26,3 +26,30 @@ def test_longest_circular_run_wraps_round():
     assert longest_circular_run(np.array([False, True, True, True, False])) == (1, 3)
     assert longest_circular_run(np.ones(5, bool)) == (0, 5)
     assert longest_circular_run(np.array([False, False, True])) == (2, 1)
+
+
+def test_circular_runs_lists_every_run_by_start():
+    f = np.array([True, True, False, True, True, True, False, False, True, True])
+    assert circular_runs(f) == [(3, 3), (8, 4)]
+    assert circular_runs(np.zeros(4, bool)) == []
+    assert circular_runs(np.ones(3, bool)) == [(0, 3)]
+    assert circular_runs(np.array([True, False, True])) == [(2, 2)]  # 2, 0 wrap round
+
+
+@pytest.mark.parametrize(("angle", "expected"), [
+    (20.0, 20.0),    # inside the arc 10°…70°
+    (80.0, 70.0),    # past its end: the end
+    (0.0, 10.0),     # before its start: the start
+    (200.0, 70.0),   # nearer its end (130° past it) than its start (170° before it)
+    (230.0, 10.0),   # nearer its start
+])
+def test_yaw_in_arc_clips_to_the_nearer_end(angle, expected):
+    got = yaw_in_arc(math.radians(angle), math.radians(10.0), math.radians(60.0))
+    assert math.degrees(got) == pytest.approx(expected)
+
+
+def test_yaw_in_arc_wraps_past_zero():
+    # the arc 350°…20° holds 5°; 100° is nearer to its end at 20°
+    first, span = math.radians(350.0), math.radians(30.0)
+    assert math.degrees(yaw_in_arc(math.radians(5.0), first, span)) == pytest.approx(5.0)
+    assert math.degrees(yaw_in_arc(math.radians(100.0), first, span)) == pytest.approx(20.0)

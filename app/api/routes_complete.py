@@ -154,9 +154,18 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   "three values (?up=0&up=-0.7&up=-0.7); the yaw starts turn about it. Default: "
                   "the cloud's +z"),
         ] = None,
+        rotation_prior: Annotated[
+            float | None,
+            Query(ge=0, le=1000,
+                  description="the object stands roughly in the model's canonical orientation "
+                  "in the cloud's frame (a weight; 0: none, the default; 20: the grasp "
+                  "trials'): what the view leaves open is decided towards it, e.g. a hidden "
+                  "handle's yaw. Not with up"),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
             "up": up,
+            "rotation_prior": rotation_prior,
             "estimate_scale": estimate_scale,
             "starts": starts,
             "max_iterations": max_iterations,

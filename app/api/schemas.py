@@ -173,6 +173,11 @@ class CompleteJSON(_Strict):
         None, description="the direction the object stands along, in the cloud's frame (e.g. "
         "the base frame's +z seen from the camera); the yaw starts turn about it. Default: the "
         "cloud's +z", examples=[[0.0, -0.7071, -0.7071]])
+    rotation_prior: float | None = Field(
+        None, ge=0, le=1000, description="the object stands roughly in the model's canonical "
+        "orientation in the cloud's frame (a weight; 0: none, the default; 20: the grasp "
+        "trials'): what the view leaves open (a hidden handle's yaw) is decided towards it. "
+        "Not with up")
 
 
 class Alternative(BaseModel):

@@ -81,6 +81,15 @@ def add_parser(subparsers) -> None:
         help="on an ambiguous view with a known sensor, do not choose the pose by what the "
         "sensor saw around the object (for a cloud occluded by something else)",
     )
+    p.add_argument(
+        "--rotation-prior",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="the object stands roughly in the model's canonical orientation in the cloud's "
+        "frame (weight W, e.g. 20; default 0: none): what the view leaves open, such as a "
+        "hidden handle's yaw, is decided towards it (clouds only, not with --up or --depth)",
+    )
     p.set_defaults(func=run)
 
 
@@ -166,6 +175,9 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(resolve_model(args.model))
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
+    if args.rotation_prior and (args.up is not None or args.depth):
+        raise InvalidInputError("--rotation-prior prefers the canonical orientation in the "
+                                "cloud's own frame: not with --up or --depth")
     params = InferenceParams(
         energy=args.energy,
         starts=args.starts,
@@ -175,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         retry_quality=None if args.no_retry else InferenceParams.retry_quality,
         occlusion=not args.no_occlusion,
         free_space=not args.no_free_space,
+        rotation_prior=args.rotation_prior,
         viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
     base = None

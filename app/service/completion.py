@@ -105,11 +105,12 @@ class Completion:
         result is JSON-ready (camera frame; ``base`` with a camera pose)."""
         e = self._registry.entry(name)
         opts = complete_options(options)
-        for key in ("viewpoint", "rescale", "up"):
+        for key in ("viewpoint", "rescale", "up", "rotation_prior"):
             if getattr(opts, key) is not None:
                 raise InvalidInputError(
                     f"{key}: not an option of a depth frame (the viewpoint is the camera, "
-                    "depths are metres, and up is a field of the frame)"
+                    "depths are metres, up is a field of the frame, and the fit's frame has "
+                    "no canonical orientation to prefer)"
                 )
         frame = frame.validated()
         for path in (frame.depth, frame.mask):

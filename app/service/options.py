@@ -33,7 +33,11 @@ class CompleteOptions:
     from a camera): the yaw starts turn about it (``core.perception.infer_upright``), instead
     of about the cloud's +z (default); ``free_space``: on an ambiguous view with a known
     sensor (``viewpoint``, a depth frame), choose the pose by what the sensor saw around the
-    object (``core.yaw_sweep``; default true; false for a cloud occluded by something else).
+    object (``core.yaw_sweep``; default true; false for a cloud occluded by something else);
+    ``rotation_prior``: a weight ≥ 0 (0 = default, none; 20 is what the grasp trials use):
+    the object stands roughly in the model's canonical orientation in the cloud's frame, so
+    what the view leaves open is decided towards it (a hidden handle: the free yaw nearest to
+    the canonical one); it fixes the up axis too, so it does not go with ``up``.
     """
 
     estimate_scale: bool | None = None
@@ -47,6 +51,7 @@ class CompleteOptions:
     viewpoint: tuple[float, float, float] | None = None
     rescale: bool | None = None
     up: tuple[float, float, float] | None = None
+    rotation_prior: float | None = None
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
@@ -64,6 +69,17 @@ class CompleteOptions:
                 raise InvalidInputError("up must be a finite non-zero vector")
             if vec != self.up:
                 return replace(self, up=vec).validated()
+        if self.rotation_prior is not None:
+            v = self.rotation_prior
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and 0.0 <= v <= 1000.0):
+                raise InvalidInputError("rotation_prior must be a number in [0, 1000]")
+            if self.up is not None and v > 0:
+                raise InvalidInputError(
+                    "rotation_prior prefers the model's canonical orientation in the cloud's "
+                    "frame, whose up is the canonical +z: leave up out")
+            if not isinstance(v, float):
+                return replace(self, rotation_prior=float(v)).validated()
         for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):

@@ -33,6 +33,7 @@ from shapespace.app.viewer.try_grasp import (
     view_transform,
 )
 from shapespace.core.errors import NotFoundError, ShapespaceError
+from shapespace.core.inference_params import ORIENTATION_PRIOR
 
 NEW_INSTANCE = "new random instance"
 
@@ -77,6 +78,11 @@ class CompleteTab:
         with gui.add_folder("Fit"):
             self.fit_energy = gui.add_dropdown("Energy", ["cpd", "paper"], initial_value="cpd")
             self.fit_scale = gui.add_checkbox("Estimate scale", True)
+            self.fit_prior = gui.add_checkbox(
+                "Stands as canonical", False,
+                hint="The object stands roughly like the model's canonical shape in the "
+                "cloud's frame (a simulated view: yes, up to its tilt): what the view leaves "
+                "open, such as a hidden handle's side, is decided towards it")
             self.complete_button = gui.add_button("Complete shape", disabled=True)
             self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.fit_info = gui.add_markdown("Upload a cloud or make a view, then complete it.")
@@ -240,6 +246,8 @@ class CompleteTab:
             "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
         if viewpoint is not None:  # a simulated view: its sensor is known
             options["viewpoint"] = [float(v) for v in viewpoint]
+        if self.fit_prior.value and kind != "depth":  # a depth fit's frame has no canonical
+            options["rotation_prior"] = ORIENTATION_PRIOR
         stop = threading.Event()
         t0 = time.perf_counter()
 
