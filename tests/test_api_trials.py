@@ -143,6 +143,15 @@ def test_bad_requests_get_a_clear_4xx(client, mug):
         "viewpoint with a fit": post_trial(client, mug["ply"], grasp="handle",
                                            fit=json.dumps({"latent": [0.0] * 8}),
                                            viewpoint="[0, 0, 0]"),
+        "negative prior": post_trial(client, mug["ply"], files=view, grasp="handle",
+                                     rotation_prior="-1"),
+        "prior not a number": post_trial(client, mug["ply"], files=view, grasp="handle",
+                                         rotation_prior="high"),
+        "prior with cpd": post_trial(client, mug["ply"], files=view, grasp="handle",
+                                     method="cpd", rotation_prior="20"),
+        "prior with a fit": post_trial(client, mug["ply"], grasp="handle",
+                                       fit=json.dumps({"latent": [0.0] * 8}),
+                                       rotation_prior="20"),
         "unknown part": post_trial(client, mug["ply"], files=view, grasp="handle", speed="9"),
         "unknown query": post_trial(client, mug["ply"], query="?timeout=1", files=view,
                                     grasp="handle"),
@@ -177,11 +186,32 @@ def test_a_view_hiding_the_handle_with_its_viewpoint_aims_behind_the_body(client
     assert x > 0.04 and abs(np.degrees(np.arctan2(y, x))) < 40.0, (x, y)
 
 
+def test_an_orientation_prior_lifts_a_mug_whose_handle_the_view_hides(client, mug):
+    """The grasp trials' ``partial_1`` of this held-out mug: the camera 154° round from the
+    handle sees no handle. CLS alone aims at the middle of the arc the body hides and closes
+    on nothing; told that the mug stands as the canonical one (``rotation_prior``), it aims
+    at the true handle and the mug is lifted."""
+    from shapespace.core.sampling import view_directions, view_eye
+
+    d = view_directions(6)[1]
+    view = voxel_downsample(partial_view(mug["mesh"], d), 1000)
+    files = {"view": ("v.ply", cloud_to_bytes(view, "ply"))}
+    eye = json.dumps(view_eye(mug["mesh"], d).tolist())
+    plain = post_trial(client, mug["ply"], files=files, grasp="handle", viewpoint=eye)
+    prior = post_trial(client, mug["ply"], files=files, grasp="handle", viewpoint=eye,
+                       rotation_prior="20")
+    assert plain.status_code == 200 and prior.status_code == 200, (plain.text, prior.text)
+    assert plain.json()["outcome"] == "failure"
+    assert prior.json()["outcome"] == "success", prior.json()["detail"]
+    assert prior.json()["lifted"] >= 0.10
+
+
 def test_the_trial_and_depth_endpoints_are_documented(client):
     spec = client.get("/openapi.json").json()
     trial = spec["paths"]["/models/{name}/trial"]["post"]
     props = trial["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]
-    assert {"mesh", "grasp", "view", "fit", "to_observation", "viewpoint"} <= set(props)
+    assert {"mesh", "grasp", "view", "fit", "to_observation", "viewpoint",
+            "rotation_prior"} <= set(props)
     assert props["grasp"]["example"] == "handle"
     depth = spec["paths"]["/models/{name}/complete-depth"]["post"]
     props = depth["requestBody"]["content"]["multipart/form-data"]["schema"]["properties"]

@@ -18,8 +18,8 @@ from shapespace.app.api.schemas import TrialOut
 from shapespace.app.service import Service, TrialInput
 from shapespace.core.errors import InvalidInputError
 
-PARTS = ("mesh", "grasp", "view", "fit", "method", "to_observation", "viewpoint", "shake",
-         "seed")
+PARTS = ("mesh", "grasp", "view", "fit", "method", "to_observation", "viewpoint",
+         "rotation_prior", "shake", "seed")
 
 TRIAL_DESCRIPTION = """
 Execute one of the model's grasps in MuJoCo on the **true** object mesh you upload: the
@@ -42,6 +42,9 @@ worker under its memory bound and the trial time limit (504 past it).
 - `viewpoint` (JSON `[x, y, z]`, optional, with a `view`): the sensor's position in the
   view's frame, metres; CLS then chooses an ambiguous view's pose by what the sensor saw
   around the cloud, as `/complete` does;
+- `rotation_prior` (number, optional, with a `view` and `cls`/`rigid`): the object stands
+  roughly as the model's canonical one in the view's frame (e.g. 20, as the grasp trials'
+  orientation prior), as `/complete`'s option of that name;
 - `shake` (`true`/`false`, default true), `seed` (integer, default 0).
 
 The answer: `outcome` (`success`/`failure`), `cause` (`success`, `collision`,
@@ -75,6 +78,8 @@ TRIAL_BODY = {
                                            "[0,0,0,1]]"},
                         "viewpoint": {"type": "string", "description": "JSON [x, y, z]",
                                       "example": "[0, 0, 0]"},
+                        "rotation_prior": {"type": "number", "minimum": 0, "maximum": 1000,
+                                           "example": 20},
                         "shake": {"type": "boolean", "default": True},
                         "seed": {"type": "integer", "default": 0},
                     },
@@ -148,6 +153,8 @@ def _trial_from_form(svc: Service, form: Any, paths: list[Path]) -> TrialInput:
                         if "to_observation" in form else None),
         viewpoint=(value(text(form["viewpoint"], "viewpoint"), "viewpoint")
                    if "viewpoint" in form else None),
+        rotation_prior=(number(text(form["rotation_prior"], "rotation_prior"), "rotation_prior")
+                        if "rotation_prior" in form else None),
         shake=_bool(text(form["shake"], "shake"), "shake") if "shake" in form else True,
         seed=seed,
     )

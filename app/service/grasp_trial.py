@@ -16,6 +16,7 @@ it to a worker). Worker side: :func:`run_grasp_trial`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -36,7 +37,9 @@ class TrialInput:
     name, for its extension); ``grasp``: the model's grasp name; ``view``/``view_name``: a
     staged cloud, or ``fit``: ``{latent, rotation, translation, scale}``; ``method`` for a
     view; ``to_observation``: 4×4 nested list (mesh frame → view frame); ``viewpoint``: the
-    sensor's ``[x, y, z]`` in the view's frame (with a ``view``); ``shake``: shake
+    sensor's ``[x, y, z]`` in the view's frame (with a ``view``); ``rotation_prior``: the
+    object stands roughly as the model's canonical one (with a ``view`` and ``cls`` or
+    ``rigid``; ``InferenceParams.rotation_prior``); ``shake``: shake
     the lifted object; ``seed``: of the trial's pose noise (none by default: deterministic)."""
 
     mesh: Path
@@ -48,6 +51,7 @@ class TrialInput:
     method: str = "cls"
     to_observation: Any = None
     viewpoint: Any = None
+    rotation_prior: Any = None
     shake: bool = True
     seed: int = 0
 
@@ -75,6 +79,15 @@ class TrialInput:
             if self.view is None:
                 raise InvalidInputError("viewpoint: only with a 'view' to fit")
             vp = validate_viewpoint(vp)
+        prior = self.rotation_prior
+        if prior is not None:
+            if self.view is None or self.method == "cpd":
+                raise InvalidInputError("rotation_prior: only with a 'view' fitted by cls or "
+                                        "rigid")
+            if isinstance(prior, bool) or not isinstance(prior, (int, float)) or not (
+                    math.isfinite(prior) and 0.0 <= prior <= 1000.0):
+                raise InvalidInputError("rotation_prior must be a number in [0, 1000]")
+            prior = float(prior)
         fit = self.fit
         if fit is not None:
             from .validation import validate_latent
@@ -106,7 +119,7 @@ class TrialInput:
                 raise InvalidInputError("to_observation: expected a rigid 4x4 (rotation, "
                                         "translation; last row 0 0 0 1)")
             T = M.tolist()
-        return replace(self, fit=fit, to_observation=T, viewpoint=vp)
+        return replace(self, fit=fit, to_observation=T, viewpoint=vp, rotation_prior=prior)
 
     def as_request(self) -> dict[str, Any]:
         ext = Path(str(self.mesh_name or "")).suffix.lower().lstrip(".")
@@ -120,6 +133,7 @@ class TrialInput:
             "method": self.method,
             "to_observation": self.to_observation,
             "viewpoint": None if self.viewpoint is None else list(self.viewpoint),
+            "rotation_prior": self.rotation_prior,
             "shake": self.shake,
             "seed": self.seed,
         }
@@ -139,8 +153,10 @@ def _is_nested(value: Any) -> bool:
 def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """The trial in the worker; JSON-ready ``{grasp, method, frame, tried, fit?, ...outcome,
     trajectory}`` (see :func:`trial_json`)."""
+    from shapespace.core.experiments import EvalParams
     from shapespace.core.grasp_trials import homogeneous_inverse, rigid_grasps, trial_for_view
     from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.inference_params import InferenceParams
     from shapespace.core.io import parse_mesh
     from shapespace.core.physics import TrialParams, run_trial
 
@@ -176,9 +192,11 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
         view_path, safe = t["view"]
         points, _ = decode_upload(Path(view_path).read_bytes(), safe, None)
         observed = validate_points(points, "view")
-        vp = t.get("viewpoint")
+        vp, prior = t.get("viewpoint"), t.get("rotation_prior")
+        fit = None if prior is None else EvalParams(inference=InferenceParams(
+            rotation_prior=float(prior)))
         result = trial_for_view(model, mesh, observed, name, t["method"], to_observation=T,
-                                params=params, cache_dir=cache_dir,
+                                params=params, cache_dir=cache_dir, fit=fit,
                                 viewpoint=None if vp is None else np.asarray(vp, float))
         method = t["method"]
     return trial_json(result, name, method)
