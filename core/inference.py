@@ -264,7 +264,8 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
             f"well (energy gap {energy_gap:.3g} per point < {params.ambiguity_gap:g}); the "
             "view may hide what fixes the orientation (e.g. a mug's handle): look again "
             "from another side")
-    if ambiguous and free_space is not None and params.coarse_iterations:
+    if ambiguous and (free_space is not None or params.rotation_prior > 0) \
+            and params.coarse_iterations:
         swept = sweep_yaw(converged, free_space, Y_coarse, base_c, basis_c, params,
                           prior_precision, s2_floor, em, lambda st: to_metres(st)[2], notes)
         if swept is not converged:

@@ -61,8 +61,9 @@ class InferenceParams:
     start's rotation angle), for a caller who knows roughly how the object stands (the
     paper's experiments: misaligned by at most a few tens of degrees). It decides what the
     view leaves open: between starts that explain the cloud equally well, and on an
-    ambiguous view with a known sensor, which yaw of the free arc the sweep keeps (the one
-    nearest to the canonical orientation instead of the middle). 0 (default): any yaw.
+    ambiguous view, which yaw the sweep keeps of the arc that explains the view (and, with a
+    known sensor, puts nothing in its free space): the one nearest to the canonical
+    orientation instead of the middle. 0 (default): any yaw.
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.

@@ -6,7 +6,7 @@ where the sensor would have seen it. When the sensor is known (a viewpoint, a de
 its free space rules those poses out: :func:`sweep_yaw` fits yaw hypotheses about the best
 pose's up axis and puts first the middle of the arc that the sensor's free space allows, or,
 when the caller prefers the canonical orientation (``InferenceParams.rotation_prior``), the
-yaw of that arc nearest to it.
+yaw of that arc nearest to it (with no sensor, of the arc that the energy allows).
 The measurements behind the constants: docs/DESIGN.md, "Depth frames".
 """
 
@@ -40,7 +40,7 @@ SWEEP_TIE = 0.005
 
 def sweep_yaw(
     converged: list[tuple[float, str, EMState]],
-    free_space: Callable[[np.ndarray], float],
+    free_space: Callable[[np.ndarray], float] | None,
     Y_coarse: np.ndarray,
     base_c: np.ndarray,
     basis_c: np.ndarray,
@@ -57,7 +57,8 @@ def sweep_yaw(
 
     ``Y_coarse (N, 3)``, ``base_c (M, 3)``, ``basis_c (q, M, 3)``: the coarse subsets in the
     normalised frame; ``free_space``: a completed shape ``(K, 3)`` (metres, from
-    ``completed_of(state)``) → the fraction the sensor would have seen; ``em``: the options
+    ``completed_of(state)``) → the fraction the sensor would have seen (``None``: the sensor
+    is unknown, only the energy and the prior below decide); ``em``: the options
     of :func:`~shapespace.core.em.run_em`; a note is appended to ``notes`` on a change.
 
     The hypotheses are the best pose turned about its own up axis (``SWEEP_STEPS`` of them,
@@ -75,8 +76,14 @@ def sweep_yaw(
     puts nothing in free space.
     """
     e0, _, st0 = converged[0]
-    before = float(free_space(completed_of(st0)))
     prior = params.rotation_prior > 0
+    if free_space is None and not prior:
+        return converged
+
+    def violation(st: EMState) -> float:
+        return 0.0 if free_space is None else float(free_space(completed_of(st)))
+
+    before = violation(st0)
     if before <= SWEEP_SWITCH and not prior:  # no hypothesis can beat it by the switch
         return converged
     up = np.asarray(params.up, dtype=float)
@@ -91,7 +98,7 @@ def sweep_yaw(
                         fit_latent=params.start_latent)
     energy = energies_at_common_sigma(states, Y_coarse, base_c, basis_c, params,
                                       prior_precision) / len(Y_coarse)
-    free = np.array([free_space(completed_of(st)) for st in states])
+    free = np.array([violation(st) for st in states])
     allowed = energy - energy.min() <= SWEEP_ENERGY
     least = float(free[allowed].min())
     if before - least <= SWEEP_SWITCH and not prior:
@@ -129,12 +136,20 @@ def sweep_yaw(
     st = run_em(Y_coarse, base_c, basis_c, mid, params, prior_precision,
                 params.coarse_iterations, params.tolerance, **em)
     turn = math.degrees(turn)
-    label = f"free-space sweep {turn:.0f}deg"
-    notes.append(
-        f"free space: the lowest-energy pose puts {before:.0%} of the shape where the sensor "
-        f"saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
-        f"{length * 360 // SWEEP_STEPS} deg puts {least:.0%} there: kept {how}, turned "
-        f"{turn:.0f} deg (energy {(st.energy - e0) / len(Y_coarse):+.3g} per point)")
+    label = f"{'prior' if free_space is None else 'free-space'} sweep {turn:.0f}deg"
+    arc_deg, energy_change = length * 360 // SWEEP_STEPS, (st.energy - e0) / len(Y_coarse)
+    if free_space is None:
+        notes.append(
+            f"orientation prior: of {SWEEP_STEPS} turns about the best pose's up axis, an arc "
+            f"of {arc_deg} deg explains the view as well: kept {how}, turned {turn:.0f} deg "
+            f"(energy {energy_change:+.3g} per point; a viewpoint would rule out the turns "
+            "that put the shape where the sensor saw nothing)")
+    else:
+        notes.append(
+            f"free space: the lowest-energy pose puts {before:.0%} of the shape where the "
+            f"sensor saw nothing; of {SWEEP_STEPS} turns about its up axis, an arc of "
+            f"{arc_deg} deg puts {least:.0%} there: kept {how}, turned {turn:.0f} deg "
+            f"(energy {energy_change:+.3g} per point)")
     return [(st.energy, label, st), *converged]
 
 

@@ -362,6 +362,12 @@ def test_an_orientation_prior_picks_the_free_yaw_nearest_the_canonical_one():
     assert handle_azimuth(prior) < 10.0
     assert silhouette_violation(prior.completed, view, eye) < 0.005  # still where it is free
     assert any("nearest to the canonical orientation" in n for n in prior.notes)
+    # with no sensor the energy alone bounds the arc: the handle still goes to its true side
+    blind = infer(model, view)
+    blind_prior = infer(model, view, InferenceParams(rotation_prior=20.0))
+    assert handle_azimuth(blind) > 45.0
+    assert handle_azimuth(blind_prior) < 20.0  # measured 16°; the energy lets it drift
+    assert any(n.startswith("orientation prior:") for n in blind_prior.notes)
 
 
 def test_occlusion_removes_the_drift_towards_the_camera():
