@@ -290,3 +290,15 @@ def test_the_model_summary_says_which_copy_is_shown():
     assert "shipped" in _copy_line({"source": "shipped", "folder": "/m/mug"})
     assert "your** copy" in _copy_line({"source": "user", "folder": "/u/mug"})
     assert _copy_line({}) == ""
+
+
+def test_sensor_position_reads_three_numbers_or_nothing():
+    from shapespace.app.viewer.complete import sensor_position
+    from shapespace.core.errors import InvalidInputError
+
+    assert sensor_position("") is None and sensor_position("   ") is None
+    assert sensor_position("0 0 0") == [0.0, 0.0, 0.0]
+    assert sensor_position("[0.1, -0.2; 3e-1]") == [0.1, -0.2, 0.3]
+    for bad in ("1 2", "1 2 3 4", "x y z", "1 nan 2", "1 inf 2"):
+        with pytest.raises(InvalidInputError, match="three numbers"):
+            sensor_position(bad)

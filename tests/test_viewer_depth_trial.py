@@ -24,6 +24,7 @@ from tests.test_viewer_browser import (  # noqa: F401 - fixtures
     models_dir,
     set_checkbox,
     tab,
+    text_box,
     upload_file,
     wait_for,
 )
@@ -161,6 +162,45 @@ def test_stands_as_canonical_puts_a_hidden_handle_on_its_true_side(browser_page)
         set_checkbox(page, c.fit_prior, "Stands as canonical", False)
         for h, v in before:
             h.value = v
+
+
+def test_sensor_position_of_an_uploaded_cloud_reaches_the_fit(browser_page, tmp_path):
+    """An uploaded cloud in camera coordinates of a mug seen from behind its handle: typing
+    the sensor's position ("0 0 0") into "Sensor at" gives the fit the viewpoint (its note
+    says so, and it sweeps the hidden handle's yaw by free space); a malformed entry is
+    reported in the panel and fits nothing."""
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.io import cloud_to_bytes
+    from shapespace.core.sampling import partial_view, view_eye
+
+    page, session, _ = browser_page
+    c = session.complete
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 2, 1000))  # handle at +x
+    d = np.array([-1.0, 0.0, 0.1])
+    pts = partial_view(mesh, d) - view_eye(mesh, d)  # camera coordinates: the sensor at 0
+    path = tmp_path / "behind.ply"
+    path.write_bytes(cloud_to_bytes(pts, "ply"))
+    tab(page, "Complete")
+    upload_file(page, path)
+    wait_for(lambda: session.observed is not None and len(session.observed) == len(pts)
+             and "Observed cloud ready" in session.messages[-1], 20, "the upload")
+    box = text_box(page, "Sensor at (m)")
+    try:
+        box.fill("0 0")
+        box.press("Enter")
+        wait_for(lambda: c.fit_sensor.value == "0 0", 5, "the sensor field")
+        button(page, "Complete shape").click()
+        page.get_by_text("Sensor at: expected three numbers").first.wait_for(timeout=10_000)
+        assert session.result is None
+        box.fill("0, 0, 0")
+        box.press("Enter")
+        wait_for(lambda: c.fit_sensor.value == "0, 0, 0", 5, "the sensor field")
+        button(page, "Complete shape").click()
+        wait_for(lambda: session.result is not None, 90, "the completion")
+        notes = " ".join(session.result["notes"])
+        assert "given viewpoint)" in notes and "free space:" in notes, notes
+    finally:
+        c.fit_sensor.value = ""
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,8 @@ A new instance's view also keeps its true mesh and the misalignment (mesh → vi
 from __future__ import annotations
 
 import json
+import math
+import re
 import threading
 import time
 from typing import Any
@@ -32,7 +34,7 @@ from shapespace.app.viewer.try_grasp import (
     hull_object,
     view_transform,
 )
-from shapespace.core.errors import NotFoundError, ShapespaceError
+from shapespace.core.errors import InvalidInputError, NotFoundError, ShapespaceError
 from shapespace.core.inference_params import ORIENTATION_PRIOR
 
 NEW_INSTANCE = "new random instance"
@@ -78,6 +80,11 @@ class CompleteTab:
         with gui.add_folder("Fit"):
             self.fit_energy = gui.add_dropdown("Energy", ["cpd", "paper"], initial_value="cpd")
             self.fit_scale = gui.add_checkbox("Estimate scale", True)
+            self.fit_sensor = gui.add_text(
+                "Sensor at (m)", "",
+                hint="An uploaded cloud's sensor position, 'x y z' in the cloud's frame (0 0 0 "
+                "for camera coordinates): the fit then keeps the shape out of what the sensor "
+                "saw around the cloud. Empty: estimated. A simulated view's sensor is known")
             self.fit_prior = gui.add_checkbox(
                 "Stands as canonical", False,
                 hint="The object stands roughly like the model's canonical shape in the "
@@ -246,6 +253,16 @@ class CompleteTab:
             "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
         if viewpoint is not None:  # a simulated view: its sensor is known
             options["viewpoint"] = [float(v) for v in viewpoint]
+        elif kind == "cloud":
+            try:
+                sensor = sensor_position(self.fit_sensor.value)
+            except InvalidInputError as exc:
+                with s.lock:
+                    self._fitting = False
+                s.say(str(exc), error=True, where=self.fit_info)
+                return
+            if sensor is not None:
+                options["viewpoint"] = sensor
         if self.fit_prior.value and kind != "depth":  # a depth fit's frame has no canonical
             options["rotation_prior"] = ORIENTATION_PRIOR
         stop = threading.Event()
@@ -383,3 +400,19 @@ class CompleteTab:
         ply, doc = self.result_files()
         self.s.client.send_file_download("completed.ply", ply, save_immediately=True)
         self.s.client.send_file_download("completion.json", doc, save_immediately=True)
+
+
+def sensor_position(text: str) -> list[float] | None:
+    """The "Sensor at" field: ``[x, y, z]`` metres from ``"x y z"`` (spaces or commas), or
+    ``None`` when empty; ``InvalidInputError`` for anything else."""
+    parts = [p for p in re.split(r"[\s,;]+", text.strip().strip("[]()")) if p]
+    if not parts:
+        return None
+    try:
+        xyz = [float(p) for p in parts]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        raise InvalidInputError(f"Sensor at: expected three numbers 'x y z' in metres, got "
+                                f"{text.strip()[:40]!r}")
+    return xyz
