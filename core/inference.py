@@ -58,6 +58,7 @@ from shapespace.core.inference_params import (
 )
 from shapespace.core.metrics import fraction_within
 from shapespace.core.sampling import farthest_point_indices, silhouette_violation
+from shapespace.core.strays import drop_strays
 from shapespace.core.transforms import matrix_to_quaternion, rotation_angle
 from shapespace.core.yaw_sweep import sweep_yaw
 
@@ -126,6 +127,10 @@ def infer(
     Y_m = validate_observation(observed)
     rng = np.random.default_rng(params.seed)
     Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
+    if params.strays:
+        Y_fit, note = drop_strays(Y_fit)
+        if note:
+            notes.append(note)
     if not params.free_space:
         free_space = None
     elif free_space is None and params.viewpoint is not None:

@@ -64,6 +64,9 @@ class InferenceParams:
     ambiguous view, which yaw the sweep keeps of the arc that explains the view (and, with a
     known sensor, puts nothing in its free space): the one nearest to the canonical
     orientation instead of the middle. 0 (default): any yaw.
+    ``strays``: leave out the cloud's stray points (isolated points away from the surface,
+    :func:`core.strays.drop_strays`, noted) when they are at least 1 % of it: the
+    farthest-point subsets of the fit would pick them first.
     ``sigma_floor``: metres; σ is not allowed below it (sensor noise; it also ends the
     annealing of noiseless clouds). ``tolerance``: stop when the energy changes by less than
     ``tolerance · max(|E|, n)`` (n = points outside the log) between iterations.
@@ -102,6 +105,7 @@ class InferenceParams:
     occlusion_coverage: float = 0.7
     viewpoint: tuple[float, float, float] | None = None
     free_space: bool = True
+    strays: bool = True
     seed: int = 0
 
 

@@ -370,6 +370,34 @@ def test_an_orientation_prior_picks_the_free_yaw_nearest_the_canonical_one():
     assert any(n.startswith("orientation prior:") for n in blind_prior.notes)
 
 
+def test_stray_points_around_a_view_do_not_move_the_fit():
+    """A held-out mug's view with 10 % of its points scattered in a 30 cm box around it (flying
+    pixels, leftovers of a segmentation): the farthest-point subsets would take them first
+    and the fit would miss the mug entirely; left out (noted), the completion is as good as
+    on the clean view. Checked against the true surface."""
+    from scipy.spatial import cKDTree
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.sampling import partial_view
+
+    model = _shipped_mug()
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))
+    view = partial_view(mesh, np.array([0.8, 0.3, 0.5]))
+    rng = np.random.default_rng(0)
+    strays = view.mean(0) + rng.uniform(-0.15, 0.15, (len(view) // 10, 3))
+    observed = np.vstack([view, strays])
+    truth = cKDTree(mesh.sample(5000, seed=0))
+
+    def error_mm(res) -> float:
+        return 1000.0 * float(truth.query(res.completed)[0].mean())
+
+    clean, kept, left_out = (infer(model, view), infer(model, observed, InferenceParams(
+        strays=False)), infer(model, observed))
+    assert error_mm(left_out) < error_mm(clean) + 1.0
+    assert error_mm(kept) > 20.0  # what the strays do when they stay
+    assert any(n.startswith("left out") and "stray" in n for n in left_out.notes)
+    assert not any("stray" in n for n in clean.notes)
+
+
 def test_occlusion_removes_the_drift_towards_the_camera():
     """A partial view pulls on the shape's hidden back (inner wall, far side at the silhouette)
     unless those points are left out: the fitted shape then sits millimetres too close to the

@@ -242,7 +242,10 @@ def shot(page, name: str) -> Path:
     path = SHOTS / f"{name}.png"
     close = page.locator(".mantine-Notification-closeButton")
     for i in reversed(range(close.count())):  # upload notices cover the scene
-        close.nth(i).click()
+        try:
+            close.nth(i).click(timeout=1000)
+        except Exception:  # playwright's TimeoutError: a notice still sliding in or out
+            pass
     page.wait_for_timeout(700)  # a few software-rendered frames
     page.screenshot(path=str(path))
     return path

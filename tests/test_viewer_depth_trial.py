@@ -10,19 +10,18 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.test_viewer_browser import (  # noqa: F401 - fixtures
-    SHOTS,
     app_server,
     browser_page,
     button,
     choose,
     models_dir,
     set_checkbox,
+    shot,
     tab,
     text_box,
     upload_file,
@@ -30,21 +29,6 @@ from tests.test_viewer_browser import (  # noqa: F401 - fixtures
 )
 
 pytestmark = pytest.mark.browser
-
-
-def snap(page, name: str) -> Path:
-    """A screenshot to ``artifacts/screenshots/`` after closing the notices that can be
-    closed (upload notices still sliding in are left: they are not stable to click)."""
-    close = page.locator(".mantine-Notification-closeButton")
-    for i in reversed(range(close.count())):
-        try:
-            close.nth(i).click(timeout=1000)
-        except Exception:  # playwright's TimeoutError: a notice still moving
-            pass
-    page.wait_for_timeout(700)
-    path = SHOTS / f"{name}.png"
-    page.screenshot(path=str(path))
-    return path
 
 
 def _node_position(node) -> np.ndarray:
@@ -121,7 +105,7 @@ def test_try_grasp_on_a_simulated_view_plays_back(browser_page):
                                atol=1e-6)
     pb.time_slider.value = close
     wait_for(lambda: pb.shown_index == kc, 5, "the grasp moment again")
-    snap(page, "10_try_grasp")
+    shot(page, "10_try_grasp")
 
 
 def test_stands_as_canonical_puts_a_hidden_handle_on_its_true_side(browser_page):
@@ -274,4 +258,4 @@ def test_depth_frame_upload_shows_image_frustum_and_completes(browser_page, fram
     # the trial on an upload runs on the completed shape's hull, and says so
     session.complete.trial.refresh()
     assert "convex hull of the completed shape" in session.complete.trial.info.content
-    snap(page, "11_depth_frame")
+    shot(page, "11_depth_frame")
