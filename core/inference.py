@@ -52,6 +52,7 @@ from shapespace.core.inference_params import (
     Hypothesis,
     InferenceParams,
     InferenceResult,
+    prior_matrix,
     validate_observation,
     validate_params,
     validate_viewpoint,
@@ -216,10 +217,11 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
     energies = energies_at_common_sigma(states, Y_coarse, base_c, basis_c, params,
                                         prior_precision)
     scored = []
+    R_prior = prior_matrix(params)
     for (label, _), st, e in zip(starts, states, energies, strict=True):
         # weak preference for the canonical orientation: decides between starts that explain
         # the cloud equally well (a mug seen from behind its handle is symmetric)
-        cos = (float(np.trace(st.R)) - 1.0) / 2.0
+        cos = (float(np.trace(R_prior.T @ st.R)) - 1.0) / 2.0
         penalty = params.rotation_prior * (1.0 - cos) / 2.0
         scored.append((float(e) + penalty, label, st))
     scored.sort(key=lambda v: v[0])

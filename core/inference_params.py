@@ -64,6 +64,10 @@ class InferenceParams:
     ambiguous view, which yaw the sweep keeps of the arc that explains the view (and, with a
     known sensor, puts nothing in its free space): the one nearest to the canonical
     orientation instead of the middle. 0 (default): any yaw.
+    ``prior_rotation``: the orientation that ``rotation_prior`` prefers, a unit quaternion
+    ``[w, x, y, z]`` of the canonical frame in the cloud's frame (``None``: the identity,
+    the model standing in the cloud's frame as in its own; a depth frame's camera pose sets
+    it so that the preference is the robot base's).
     ``strays``: leave out the cloud's stray points (isolated points away from the surface,
     :func:`core.strays.drop_strays`, noted) when they are at least 1 % of it: the
     farthest-point subsets of the fit would pick them first.
@@ -93,6 +97,7 @@ class InferenceParams:
     upright_starts: bool = True
     start_latent: bool = True
     rotation_prior: float = 0.0
+    prior_rotation: tuple[float, float, float, float] | None = None
     accelerate: bool = True
     inner_iterations: int = 1
     finalists: int = 2
@@ -172,6 +177,15 @@ def validate_observation(observed: np.ndarray) -> np.ndarray:
     return Y
 
 
+def prior_matrix(params: InferenceParams) -> np.ndarray:
+    """``(3, 3)``: the rotation ``params.rotation_prior`` prefers (``prior_rotation``)."""
+    if params.prior_rotation is None:
+        return np.eye(3)
+    from shapespace.core.transforms import quaternion_to_matrix
+
+    return quaternion_to_matrix(np.asarray(params.prior_rotation, dtype=float))
+
+
 def validate_viewpoint(viewpoint: object) -> tuple[float, float, float]:
     """``viewpoint`` as 3 floats (metres), or :class:`InvalidInputError`."""
     try:
@@ -212,6 +226,10 @@ def validate_params(params: InferenceParams) -> None:
         raise InvalidInputError("retry_margin must be a finite number >= 0")
     if params.coarse_iterations < 0 or not params.ambiguity_gap >= 0:
         raise InvalidInputError("coarse_iterations and ambiguity_gap must be >= 0")
+    if params.prior_rotation is not None:
+        q = np.asarray(params.prior_rotation, dtype=float)
+        if q.shape != (4,) or not np.isfinite(q).all() or abs(np.linalg.norm(q) - 1.0) > 1e-6:
+            raise InvalidInputError("prior_rotation must be a unit quaternion [w, x, y, z]")
     if not (params.sigma_floor >= 0 and params.rotation_prior >= 0 and params.tolerance >= 0):
         raise InvalidInputError("sigma_floor, rotation_prior and tolerance must be >= 0")
     if params.start_sigma is not None and not params.start_sigma > 0:

@@ -118,7 +118,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     z along the optical axis. The cloud is turned so that ``up`` is +z (about the origin, so
     the camera stays at the origin), fitted there, and the result turned back: rotation,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
-    ``free_space``: as for :func:`~shapespace.core.inference.infer`, in the cloud's frame.
+    ``free_space``: as for :func:`~shapespace.core.inference.infer`, in the cloud's frame;
+    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers).
     """
     from dataclasses import replace
 
@@ -133,6 +134,9 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     G = upright_rotation(up)
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
+    if params.prior_rotation is not None:
+        params = replace(params, prior_rotation=tuple(float(v) for v in matrix_to_quaternion(
+            G @ quaternion_to_matrix(np.asarray(params.prior_rotation, float)))))
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)),
                 free_space=turned)
@@ -187,12 +191,29 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 
     ``grasps`` defaults to the model's own; ``params`` are the
     :class:`~shapespace.core.inference.InferenceParams` (its viewpoint and up are set here).
+    A ``rotation_prior`` prefers the canonical orientation in the robot's base frame
+    (``params.prior_rotation`` is read there, default identity), so it needs the
+    ``camera_pose``: the camera's own frame says nothing of how the object stands.
     """
+    from dataclasses import replace
+
     from shapespace.core.confidence import assess, free_space_violation
     from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.inference import InferenceParams
+    from shapespace.core.inference_params import prior_matrix
+    from shapespace.core.transforms import matrix_to_quaternion
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params)
+    params = InferenceParams() if params is None else params
+    if params.rotation_prior > 0:
+        if obs.camera_pose is None:
+            raise InvalidInputError("rotation_prior on a depth frame needs its camera_pose: "
+                                    "the preferred orientation is the robot base's")
+        # base → camera: the canonical orientation the base prefers, seen from the camera
+        in_camera = obs.camera_pose[:3, :3].T @ prior_matrix(params)
+        params = replace(params, prior_rotation=tuple(
+            float(v) for v in matrix_to_quaternion(in_camera)))
     # an ambiguous view's pose is chosen by what the frame saw through (the table, the
     # background), which a segmented cloud alone does not show
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,

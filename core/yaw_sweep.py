@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 from shapespace.core.em import EMState, energies_at_common_sigma, run_em, run_starts
 from shapespace.core.em_steps import initial_sigma2
+from shapespace.core.inference_params import prior_matrix
 from shapespace.core.transforms import axis_angle_to_matrix
 
 __all__ = ["SWEEP_ENERGY", "SWEEP_ITERATIONS", "SWEEP_STEPS", "SWEEP_SWITCH", "SWEEP_TIE",
@@ -116,7 +117,7 @@ def sweep_yaw(
         return first, (last - first) % (2.0 * math.pi)
 
     if prior:  # the free arc nearest to the canonical yaw, and in it the yaw nearest to it
-        canonical = yaw_about(axis, st0.R.T)
+        canonical = yaw_about(axis, prior_matrix(params) @ st0.R.T)
         run = min(circular_runs(ok), key=lambda r: _circular_distance(
             yaw_in_arc(canonical, *arc(r)), canonical))
         turn = yaw_in_arc(canonical, *arc(run))

@@ -787,7 +787,7 @@ def test_an_orientation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path: Pa
     in the mug's own frame): the view leaves the handle anywhere in an arc whose edge is the
     truth. ``rotation_prior`` (query or JSON) says the mug stands roughly as the model's
     canonical one: the warped handle grasp then lands on the true handle (+x), without it in
-    the arc's middle; a negative or non-numeric weight, or one with ``up``, is 422."""
+    the arc's middle, with ``up`` too; a negative, huge or non-numeric weight is 422."""
     if not (ROOT / "models" / "mug" / "model.json").is_file():
         pytest.skip("models/mug not built")
     from shapespace.core.categories import CATEGORIES, instance_params
@@ -807,9 +807,9 @@ def test_an_orientation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path: Pa
                              files={"file": ("view.ply", cloud_to_bytes(obs))})
         bad = [c.post("/models/mug/complete", json={**body, "rotation_prior": v})
                for v in (-1, "x", 1e9)]
-        bad.append(c.post("/models/mug/complete",
-                          json={**body, "rotation_prior": 20, "up": [0, 0, 1]}))
-    for r in (plain, prior_json, prior_query):
+        with_up = c.post("/models/mug/complete",
+                         json={**body, "rotation_prior": 20, "up": [0, 0, 1]})
+    for r in (plain, prior_json, prior_query, with_up):
         assert r.status_code == 200, r.text
 
     def handle_side(r) -> float:  # degrees about the body's axis from +x (the true handle)
@@ -819,8 +819,8 @@ def test_an_orientation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path: Pa
 
     assert handle_side(plain) > 20.0
     assert handle_side(prior_json) < 10.0 and handle_side(prior_query) < 10.0
-    assert [r.status_code for r in bad] == [422] * 4, [r.text for r in bad]
-    assert "leave up out" in bad[-1].text
+    assert handle_side(with_up) < 10.0  # the prior is turned with the cloud onto up
+    assert [r.status_code for r in bad] == [422] * 3, [r.text for r in bad]
 
 
 def test_docs_are_served_from_local_assets_when_installed(ro_client: TestClient) -> None:

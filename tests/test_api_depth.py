@@ -278,3 +278,41 @@ def test_the_cloud_endpoint_takes_up_as_query_or_json(client):
            client.post("/models/mug/complete?up=0&up=0",
                        files={"file": ("v.xyz", "0 0 0\n")})]
     assert [r.status_code for r in bad] == [422, 422, 422]
+
+
+def test_a_rotation_prior_puts_a_hidden_handle_on_its_true_side_in_the_base_frame(client):
+    """A held-out mug whose body hides its handle from the camera (154° round from it),
+    its handle along the base's +x. ``?rotation_prior=20`` with the camera pose: the base
+    frame's handle grasp lands on the true handle (< 15 mm); without the prior it lies in
+    the hidden arc's middle (> 20 mm off); without a camera pose the prior is 422."""
+    import math
+
+    from shapespace.core.categories import instance_params
+
+    mug = CATEGORIES["mug"]
+    params = instance_params("mug", 1, 1000)
+    placed, obj_to_world = depth_sim.place_on_table(mug.make_mesh(params), xy=(0.01, -0.02))
+    a, e = math.radians(-153.7), math.radians(25.0)
+    eye = obj_to_world[:3, 3] + 0.6 * np.array([math.cos(e) * math.cos(a),
+                                                math.cos(e) * math.sin(a), math.sin(e)])
+    pose = look_at(eye, obj_to_world[:3, 3] + [0.0, 0.0, 0.05])
+    png = depth_sim.depth_png(depth_sim.render_frame(placed, pose,
+                                                     rng=np.random.default_rng(4)).depth)
+    truth = next(g for g in mug.ground_truth_grasps(params) if g.name == "handle")
+    p = next(p for p in truth.poses if p.name == "grasp").position
+    handle = obj_to_world[:3, :3] @ p + obj_to_world[:3, 3]
+    camera_pose = json.dumps({"matrix": pose.tolist()})
+
+    def handle_error(r) -> float:
+        assert r.status_code == 200, r.text
+        g = next(g for g in r.json()["base"]["grasps"] if g["name"] == "handle")
+        grasp = next(q for q in g["poses"] if q["name"] == "grasp")
+        return float(np.linalg.norm(np.asarray(grasp["position"]) - handle))
+
+    plain = post_depth(client, png, intrinsics=CAMERA_INFO, camera_pose=camera_pose)
+    prior = post_depth(client, png, "?rotation_prior=20", intrinsics=CAMERA_INFO,
+                       camera_pose=camera_pose)
+    assert handle_error(plain) > 0.02
+    assert handle_error(prior) < 0.015
+    no_pose = post_depth(client, png, "?rotation_prior=20", intrinsics=CAMERA_INFO)
+    assert no_pose.status_code == 422 and "camera_pose" in no_pose.text

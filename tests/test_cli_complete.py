@@ -69,8 +69,8 @@ def test_depth_needs_intrinsics_and_not_a_cloud(frame_files, capsys):
 def test_rotation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path, capsys):
     """``complete CLOUD --viewpoint X Y Z --rotation-prior 20`` on the grasp trials' hardest
     view of a held-out mug (26° off straight behind its handle): the handle grasp lands on
-    the true handle side (+x of the body's axis); without the prior in the arc's middle;
-    with ``--up`` or ``--depth`` the prior is refused (exit 2)."""
+    the true handle side (+x of the body's axis), with ``--up`` too; without the prior in
+    the arc's middle; a negative weight is refused (exit 2)."""
     import math
 
     from shapespace.core.categories import instance_params
@@ -93,7 +93,17 @@ def test_rotation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path, capsys):
 
     assert handle_side() > 20.0
     assert handle_side("--rotation-prior", "20") < 10.0
-    code, _, err = _run(capsys, str(cloud), "--rotation-prior", "20", "--up", "0", "0", "1")
-    assert code == 2 and "--rotation-prior" in err
+    assert handle_side("--rotation-prior", "20", "--up", "0", "0", "1") < 10.0
     code, _, err = _run(capsys, str(cloud), "--rotation-prior", "-1")
     assert code == 2 and "rotation_prior" in err
+
+
+def test_rotation_prior_on_a_depth_frame_needs_its_camera_pose(frame_files, capsys):
+    tmp, _, _ = frame_files
+    args = ("--depth", str(tmp / "d.png"), "--intrinsics", str(tmp / "cam.json"),
+            "--rotation-prior", "20")
+    code, _, err = _run(capsys, *args)
+    assert code == 2 and "camera_pose" in err
+    code, out, err = _run(capsys, *args, "--camera-pose", str(tmp / "pose.json"), "--json")
+    assert code == 0, err
+    assert json.loads(out)["base"]["frame"] == "base"  # where the prior was read

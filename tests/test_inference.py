@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -368,6 +369,41 @@ def test_an_orientation_prior_picks_the_free_yaw_nearest_the_canonical_one():
     assert handle_azimuth(blind) > 45.0
     assert handle_azimuth(blind_prior) < 20.0  # measured 16°; the energy lets it drift
     assert any(n.startswith("orientation prior:") for n in blind_prior.notes)
+
+
+def test_the_prior_prefers_the_given_orientation():
+    """The same hidden-handle view turned by a known rotation Q (110° about z) and shifted:
+    told that the canonical frame stands as Q in the cloud (``prior_rotation``), the fit
+    puts the handle where Q puts the true one; preferring the identity instead, it puts it
+    ~110° away. Measured in the mug's own frame (Q undone)."""
+    from shapespace.core.categories import CATEGORIES, instance_params
+    from shapespace.core.grasp_warp import warp_poses
+    from shapespace.core.sampling import partial_view, view_eye
+    from shapespace.core.transforms import axis_angle_to_matrix, matrix_to_quaternion
+
+    model = _shipped_mug()
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    a = math.radians(-153.7)
+    d = np.array([math.cos(a), math.sin(a), 0.05])
+    Q = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), math.radians(110.0))
+    t = np.array([0.3, -0.1, 0.02])
+    view = partial_view(mesh, d) @ Q.T + t
+    eye = Q @ view_eye(mesh, d) + t
+    handle = [g for g in model.grasps if g.name == "handle"]
+    centre = np.asarray(mesh.bounding_box.centroid)[:2] * [0, 1] + [mesh.bounds[0][0] + 0.046, 0]
+
+    def handle_azimuth(res) -> float:  # degrees about the body's axis in the mug's frame
+        (w,) = warp_poses(model, res.latent, handle, res.rotation, res.translation, res.scale)
+        p = (Q.T @ (np.asarray(w.poses[-1].position) - t))[:2] - centre
+        return abs(math.degrees(math.atan2(p[1], p[0])))
+
+    base = InferenceParams(viewpoint=tuple(eye), rotation_prior=20.0)
+    given = infer(model, view, replace(base, prior_rotation=tuple(matrix_to_quaternion(Q))))
+    identity = infer(model, view, base)
+    assert handle_azimuth(given) < 10.0
+    assert handle_azimuth(identity) > 45.0
+    with pytest.raises(InvalidInputError, match="unit quaternion"):
+        infer(model, view, replace(base, prior_rotation=(1.0, 1.0, 0.0, 0.0)))
 
 
 def test_stray_points_around_a_view_do_not_move_the_fit():

@@ -118,3 +118,42 @@ def test_a_clear_view_is_not_suspect(mug_model):
                                      camera_pose=frame.camera_pose)
     assert not done.assessment.suspect, done.assessment.reasons
     assert done.result.alternatives == ()
+
+
+def test_a_rotation_prior_on_a_depth_frame_prefers_the_base_frames_orientation(mug_model):
+    """A held-out mug on the table, its handle along the base's +x, seen from 154° round
+    (the body hides the handle). With the camera pose and ``rotation_prior``, the fit
+    prefers the canonical orientation in the base frame: the handle grasp lands on the true
+    handle's side in the base frame; without the prior in the hidden arc's middle. Without
+    a camera pose the prior is refused: the camera's frame says nothing of how it stands."""
+    import math
+
+    from shapespace.core.categories import instance_params
+    from shapespace.core.inference import InferenceParams
+
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    placed, obj_to_world = depth_sim.place_on_table(mesh, xy=(0.01, -0.02))
+    a, e = math.radians(-153.7), math.radians(25.0)
+    eye = obj_to_world[:3, 3] + 0.6 * np.array([math.cos(e) * math.cos(a),
+                                                math.cos(e) * math.sin(a), math.sin(e)])
+    pose = look_at(eye, obj_to_world[:3, 3] + [0.0, 0.0, 0.05])
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(4))
+
+    def handle_azimuth(done) -> float:  # degrees about the body's axis, base frame
+        (g,) = [g for g in done.grasps_base if g.name == "handle"]
+        p = np.linalg.solve(obj_to_world, [*np.asarray(g.poses[-1].position), 1.0])[:2]
+        p = p - [mesh.bounds[0][0] + 0.046, 0.0]  # the body's axis, the mug's own frame
+        return abs(math.degrees(math.atan2(p[1], p[0])))
+
+    plain = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                      camera_pose=pose)
+    prior = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                      camera_pose=pose,
+                                      params=InferenceParams(rotation_prior=20.0))
+    print(f"handle azimuth: {handle_azimuth(plain):.1f} deg plain, "
+          f"{handle_azimuth(prior):.1f} deg with the prior")
+    assert handle_azimuth(plain) > 20.0
+    assert handle_azimuth(prior) < 15.0
+    with pytest.raises(InvalidInputError, match="camera_pose"):
+        perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                  params=InferenceParams(rotation_prior=20.0))

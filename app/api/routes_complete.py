@@ -160,7 +160,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   description="the object stands roughly in the model's canonical orientation "
                   "in the cloud's frame (a weight; 0: none, the default; 20: the grasp "
                   "trials'): what the view leaves open is decided towards it, e.g. a hidden "
-                  "handle's yaw. Not with up"),
+                  "handle's yaw"),
         ] = None,
     ) -> Response:
         options: dict[str, Any] = {

@@ -133,11 +133,19 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             Query(description="on an ambiguous view, choose the pose by the frame's free space "
                   "(default true)"),
         ] = None,
+        rotation_prior: Annotated[
+            float | None,
+            Query(ge=0, le=1000,
+                  description="the object stands roughly in the model's canonical orientation "
+                  "in the robot's base frame (a weight, e.g. 20; needs the camera_pose part): "
+                  "what the view leaves open, e.g. a hidden handle's yaw, is decided towards it"),
+        ] = None,
     ) -> JSONResponse:
         options = {
             "estimate_scale": estimate_scale, "starts": starts,
             "max_iterations": max_iterations, "energy": energy, "rotations": rotations,
             "retry": retry, "occlusion": occlusion, "free_space": free_space,
+            "rotation_prior": rotation_prior,
         }
         svc.get_model(name)  # 404 before reading a large body
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()

@@ -176,8 +176,7 @@ class CompleteJSON(_Strict):
     rotation_prior: float | None = Field(
         None, ge=0, le=1000, description="the object stands roughly in the model's canonical "
         "orientation in the cloud's frame (a weight; 0: none, the default; 20: the grasp "
-        "trials'): what the view leaves open (a hidden handle's yaw) is decided towards it. "
-        "Not with up")
+        "trials'): what the view leaves open (a hidden handle's yaw) is decided towards it")
 
 
 class Alternative(BaseModel):

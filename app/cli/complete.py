@@ -87,8 +87,8 @@ def add_parser(subparsers) -> None:
         default=0.0,
         metavar="W",
         help="the object stands roughly in the model's canonical orientation in the cloud's "
-        "frame (weight W, e.g. 20; default 0: none): what the view leaves open, such as a "
-        "hidden handle's yaw, is decided towards it (clouds only, not with --up or --depth)",
+        "frame (with --depth: the base frame of --camera-pose) (weight W, e.g. 20; default 0: "
+        "none): what the view leaves open, such as a hidden handle's yaw, is decided towards it",
     )
     p.set_defaults(func=run)
 
@@ -175,9 +175,6 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(resolve_model(args.model))
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
-    if args.rotation_prior and (args.up is not None or args.depth):
-        raise InvalidInputError("--rotation-prior prefers the canonical orientation in the "
-                                "cloud's own frame: not with --up or --depth")
     params = InferenceParams(
         energy=args.energy,
         starts=args.starts,

@@ -105,12 +105,11 @@ class Completion:
         result is JSON-ready (camera frame; ``base`` with a camera pose)."""
         e = self._registry.entry(name)
         opts = complete_options(options)
-        for key in ("viewpoint", "rescale", "up", "rotation_prior"):
+        for key in ("viewpoint", "rescale", "up"):
             if getattr(opts, key) is not None:
                 raise InvalidInputError(
                     f"{key}: not an option of a depth frame (the viewpoint is the camera, "
-                    "depths are metres, up is a field of the frame, and the fit's frame has "
-                    "no canonical orientation to prefer)"
+                    "depths are metres, and up is a field of the frame)"
                 )
         frame = frame.validated()
         for path in (frame.depth, frame.mask):

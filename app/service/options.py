@@ -35,9 +35,10 @@ class CompleteOptions:
     sensor (``viewpoint``, a depth frame), choose the pose by what the sensor saw around the
     object (``core.yaw_sweep``; default true; false for a cloud occluded by something else);
     ``rotation_prior``: a weight ≥ 0 (0 = default, none; 20 is what the grasp trials use):
-    the object stands roughly in the model's canonical orientation in the cloud's frame, so
-    what the view leaves open is decided towards it (a hidden handle: the free yaw nearest to
-    the canonical one); it fixes the up axis too, so it does not go with ``up``.
+    the object stands roughly in the model's canonical orientation in the cloud's frame (a
+    depth frame: in the robot's base frame, so it needs ``camera_pose``), so what the view
+    leaves open is decided towards it (a hidden handle: the free yaw nearest to the
+    canonical one).
     """
 
     estimate_scale: bool | None = None
@@ -74,10 +75,6 @@ class CompleteOptions:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and 0.0 <= v <= 1000.0):
                 raise InvalidInputError("rotation_prior must be a number in [0, 1000]")
-            if self.up is not None and v > 0:
-                raise InvalidInputError(
-                    "rotation_prior prefers the model's canonical orientation in the cloud's "
-                    "frame, whose up is the canonical +z: leave up out")
             if not isinstance(v, float):
                 return replace(self, rotation_prior=float(v)).validated()
         for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale"):

@@ -88,8 +88,9 @@ class CompleteTab:
             self.fit_prior = gui.add_checkbox(
                 "Stands as canonical", False,
                 hint="The object stands roughly like the model's canonical shape in the "
-                "cloud's frame (a simulated view: yes, up to its tilt): what the view leaves "
-                "open, such as a hidden handle's side, is decided towards it")
+                "cloud's frame (a depth frame: in its camera pose's base frame; a simulated "
+                "view: yes, up to its tilt): what the view leaves open, such as a hidden "
+                "handle's side, is decided towards it")
             self.complete_button = gui.add_button("Complete shape", disabled=True)
             self.progress = gui.add_progress_bar(0.0, visible=False, animated=True)
             self.fit_info = gui.add_markdown("Upload a cloud or make a view, then complete it.")
@@ -263,7 +264,10 @@ class CompleteTab:
                 return
             if sensor is not None:
                 options["viewpoint"] = sensor
-        if self.fit_prior.value and kind != "depth":  # a depth fit's frame has no canonical
+        if self.fit_prior.value and kind == "depth" and self.depth.frame.camera_pose is None:
+            s.say("Stands as canonical: a depth frame needs its camera pose (the preference "
+                  "is the robot base's); not used")
+        elif self.fit_prior.value:
             options["rotation_prior"] = ORIENTATION_PRIOR
         stop = threading.Event()
         t0 = time.perf_counter()
