@@ -3,7 +3,8 @@
 - ``measure(fn, *args, **kwargs) -> Measured``: wall seconds and the peak of memory allocated
   by Python/numpy during the call (``tracemalloc``; C++ allocations such as k-d trees are not
   counted), plus the process's peak RSS so far.
-- ``markdown_table(header, rows) -> str``; ``write_result(path, text)`` (atomic).
+- ``markdown_table(header, rows) -> str``; ``write_result(path, text)`` (atomic);
+  ``write_table_report(path, title, intro, header, rows, script)``: a one-table report.
 - ``fmt_seconds``, ``fmt_ratio``: consistent number formatting.
 """
 
@@ -80,3 +81,15 @@ def write_result(path: str | Path, text: str) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, text)
+
+
+def write_table_report(path: str | Path, title: str, intro: str, header: Sequence[str],
+                       rows: Sequence[Sequence[object]], script: str) -> str:
+    """A one-table Markdown report (title, intro, table, the command that wrote it) written
+    to ``path`` and returned; ``script`` is the benchmark's file name."""
+    text = "\n".join([
+        f"# {title}", "", intro, "", markdown_table(header, rows), "",
+        f"Command: `flock /tmp/shapespace-heavy.lock python benchmarks/{script}` (this "
+        "machine: 2 shared cores).", ""])
+    write_result(path, text)
+    return text

@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from _common import ROOT, markdown_table, write_result
+from _common import ROOT, write_table_report
 from shapespace.core.grasp_trials import (
     GraspTrialParams,
     grasp_pose_error,
@@ -68,17 +68,14 @@ def main() -> int:
                      f"{int((e[:, 0] <= 15.0).sum())}/{len(e)}",
                      f"{np.median(seconds) * 1000:.0f}"])
         print(rows[-1], flush=True)
-    text = "\n".join([
-        "# The view that hides the handle: handle grasp error", "",
+    text = write_table_report(
+        args.out, "The view that hides the handle: handle grasp error",
         f"`partial_1` of {len(instances)} held-out mugs × 4 conditions (clean, noise 4 mm, "
-        "translation 3 cm, rotation 22.5°) = "
-        f"{len(cases)} views; CLS with the shipped mug model. Error of the warped handle "
-        "grasp against the instance's ground truth, in the instance's frame.", "",
-        markdown_table(["setting", "median mm", "median °", "range mm", "≤ 15 mm",
-                        "fit p50 ms"], rows), "",
-        "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_hidden_handle.py` "
-        "(this machine: 2 shared cores).", ""])
-    write_result(args.out, text)
+        f"translation 3 cm, rotation 22.5°) = {len(cases)} views; CLS with the shipped mug "
+        "model. Error of the warped handle grasp against the instance's ground truth, in the "
+        "instance's frame.",
+        ["setting", "median mm", "median °", "range mm", "≤ 15 mm", "fit p50 ms"], rows,
+        "bench_hidden_handle.py")
     print(text)
     return 0
 

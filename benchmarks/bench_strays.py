@@ -17,7 +17,7 @@ import argparse
 import time
 
 import numpy as np
-from _common import ROOT, markdown_table, write_result
+from _common import ROOT, write_table_report
 from scipy.spatial import cKDTree
 from shapespace.core.categories import CATEGORIES, instance_params
 from shapespace.core.inference import infer
@@ -64,16 +64,13 @@ def main() -> int:
                          f"{int((a[:, 0] > 10).sum())}/{len(a)}", f"{np.median(a[:, 1]):.2f}",
                          f"{np.median(a[:, 2]) * 1000:.0f}"])
             print(rows[-1], flush=True)
-    text = "\n".join([
-        "# Stray points around a view", "",
+    text = write_table_report(
+        args.out, "Stray points around a view",
         f"{len(views)} partial views of {args.mugs} held-out mugs (seed 1000), strays uniform "
         "in a cube about the view's centroid (not within 1 cm of the surface). Completion "
-        "error: mean distance of the completed shape to the true surface.", "",
-        markdown_table(["strays", "core.strays", "median error mm", "max mm", "> 10 mm",
-                        "median fit quality", "fit p50 ms"], rows), "",
-        "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_strays.py` (this "
-        "machine: 2 shared cores).", ""])
-    write_result(args.out, text)
+        "error: mean distance of the completed shape to the true surface.",
+        ["strays", "core.strays", "median error mm", "max mm", "> 10 mm",
+         "median fit quality", "fit p50 ms"], rows, "bench_strays.py")
     print(text)
     return 0
 

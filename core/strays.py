@@ -5,8 +5,8 @@ Why it matters here: the fit works on farthest-point subsets of the observation
 (``core.inference``), and a farthest-point subset takes the points farthest from the others
 first, so a few percent of strays scattered around the object fill most of the coarse
 subset the multi-start sees. Measured on held-out mug views with 10 % of uniform strays in
-a 30 cm box: completion error 53 mm instead of 3 mm, fit quality 0.01 (docs/DESIGN.md,
-"Stray points").
+a 30 cm box: completion error 52 mm kept, 2.5 mm left out, 2.3 mm with none; fit quality
+0.00 kept (``benchmarks/bench_strays.py``; docs/DESIGN.md, "Stray points").
 
 A point is a stray when it lies in a small connected group: points closer than
 ``STRAY_RADIUS`` × the cloud's median distance to its 4th nearest neighbour are linked, and

@@ -16,7 +16,6 @@ it to a worker). Worker side: :func:`run_grasp_trial`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,7 +24,13 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 
-from .validation import MESH_EXTENSIONS, numbers, validate_rigid, validate_viewpoint
+from .validation import (
+    MESH_EXTENSIONS,
+    numbers,
+    validate_rigid,
+    validate_rotation_prior,
+    validate_viewpoint,
+)
 
 METHODS = ("cls", "rigid", "cpd")
 DEFAULT_TRIAL_TIMEOUT_S = 120.0  # a decomposition (<= 20 s) plus a few seconds of simulation
@@ -84,10 +89,7 @@ class TrialInput:
             if self.view is None or self.method == "cpd":
                 raise InvalidInputError("rotation_prior: only with a 'view' fitted by cls or "
                                         "rigid")
-            if isinstance(prior, bool) or not isinstance(prior, (int, float)) or not (
-                    math.isfinite(prior) and 0.0 <= prior <= 1000.0):
-                raise InvalidInputError("rotation_prior must be a number in [0, 1000]")
-            prior = float(prior)
+            prior = validate_rotation_prior(prior)
         fit = self.fit
         if fit is not None:
             from .validation import validate_latent

@@ -11,7 +11,7 @@ from typing import Any
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.shape_space import TrainParams
 
-from .validation import is_name, validate_viewpoint
+from .validation import is_name, validate_rotation_prior, validate_viewpoint
 
 
 @dataclass(frozen=True)
@@ -71,12 +71,9 @@ class CompleteOptions:
             if vec != self.up:
                 return replace(self, up=vec).validated()
         if self.rotation_prior is not None:
-            v = self.rotation_prior
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                    math.isfinite(v) and 0.0 <= v <= 1000.0):
-                raise InvalidInputError("rotation_prior must be a number in [0, 1000]")
-            if not isinstance(v, float):
-                return replace(self, rotation_prior=float(v)).validated()
+            v = validate_rotation_prior(self.rotation_prior)
+            if v != self.rotation_prior or not isinstance(self.rotation_prior, float):
+                return replace(self, rotation_prior=v).validated()
         for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):

@@ -105,6 +105,20 @@ def scalar(value: Any, where: str) -> float:
     return v
 
 
+MAX_ROTATION_PRIOR = 1000.0
+
+
+def validate_rotation_prior(value: Any) -> float:
+    """``InferenceParams.rotation_prior`` from a request: a number in [0, 1000]."""
+    try:
+        v = scalar(value, "rotation_prior")
+    except InvalidInputError:
+        v = math.nan
+    if not 0.0 <= v <= MAX_ROTATION_PRIOR:
+        raise InvalidInputError(f"rotation_prior must be a number in [0, {MAX_ROTATION_PRIOR:g}]")
+    return v
+
+
 def validate_points(points: Any, where: str = "points") -> np.ndarray:
     """``(N, 3)`` finite float64 (at least 10 points) from a list of triples or an array.
 
