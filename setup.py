@@ -24,7 +24,7 @@ MODEL_FILES = ["*.npz", "*.json"]
 packages = [f"shapespace.{p}" for p in find_packages(include=[f"{c}*" for c in CODE])]
 package_dir = {f"shapespace.{c}": c for c in CODE}
 # data files that code packages carry (the gripper's MJCF beside its module)
-package_data = {"shapespace.static": ["*"], "shapespace.core.physics": ["*.xml"]}
+package_data = {"shapespace.static": ["*"], "shapespace.core.grasping.physics": ["*.xml"]}
 packages.append("shapespace.static")
 package_dir["shapespace.static"] = "static"
 packages.append("shapespace.models")

@@ -75,8 +75,8 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
 
 
 def write_result(path: str | Path, text: str) -> Path:
-    """Write ``text`` atomically (``core.io.atomic_write_text``), creating the folder."""
-    from shapespace.core.io import atomic_write_text
+    """Write ``text`` atomically (``core.data.io.atomic_write_text``), creating the folder."""
+    from shapespace.core.data.io import atomic_write_text
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

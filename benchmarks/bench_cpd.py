@@ -1,6 +1,6 @@
 """Non-rigid CPD: shapespace (``method="accel"``) against BCPD -A and pycpd, the same pairs.
 
-Pairs (issue 18): two procedural mugs (``shapespace generate mug --count 3 --seed 7``,
+Pairs: two procedural mugs (``shapespace generate mug --count 3 --seed 7``,
 instances 1 → 2), surface samples of M = N points (``--sizes``); real pairs: two YCB stacking
 cups (``../shared/data/ycb/cups/065-a.ply`` → ``065-b.ply``, ``--cup-points`` each) and the
 23,728-point face pair (``../shared/data/cpd/face-y.txt`` → ``face-x.txt``). Every pair is put
@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shapespace.core.cpd import mean_nn_error, nonrigid_cpd  # noqa: E402
+from shapespace.core.registration.cpd import mean_nn_error, nonrigid_cpd  # noqa: E402
 
 from benchmarks._common import ROOT, markdown_table, write_result  # noqa: E402
 
@@ -66,7 +66,7 @@ def _surface(mesh, n: int, seed: int) -> np.ndarray:
 
 
 def mug_pairs(sizes: list[int], work: Path) -> list[Pair]:
-    from shapespace.core.io import load_mesh
+    from shapespace.core.data.io import load_mesh
 
     out = work / "mugs"
     subprocess.run([sys.executable, "-m", "shapespace.app.cli", "generate", "mug", "--count",
@@ -76,7 +76,7 @@ def mug_pairs(sizes: list[int], work: Path) -> list[Pair]:
 
 
 def real_pairs(cup_points: int) -> list[Pair]:
-    from shapespace.core.io import load_mesh
+    from shapespace.core.data.io import load_mesh
 
     pairs = []
     cups = SHARED / "ycb" / "cups"

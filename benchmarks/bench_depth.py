@@ -3,16 +3,16 @@
     python benchmarks/bench_depth.py            # writes benchmarks/results/depth.md (+ .csv)
     python benchmarks/bench_depth.py --quick    # fewer frames
 
-Rendered Kinect-class frames (core.depth_sim: 640×480, depth noise, flying and missing
+Rendered Kinect-class frames (core.perception.depth_sim: 640×480, depth noise, flying and missing
 pixels, 1 mm quantisation) of held-out instances (procedural mugs and drills at seed 1000,
 never trained on, and the YCB mug scan when ../shared is there) on a table, seen from 8
 azimuths × 3 elevations (top-down into the opening, high, side), upright and tilted by 20°.
-Each frame goes through ``core.perception.complete_depth`` (segmentation, upright fit,
+Each frame goes through ``core.perception.depth.complete_depth`` (segmentation, upright fit,
 warped grasps) with the camera pose known, and a subset with only the support plane.
 
 A fit is *wrong* when its rotation is > 15° off the true pose or the completed shape's RMS
 distance to the true surface is > 10 mm. The table reports how often the result's
-``suspect`` flag (see ``core.perception``) is raised on wrong fits (hit rate) and on right
+``suspect`` flag (see ``core.perception.depth``) is raised on wrong fits (hit rate) and on right
 ones (false alarms). Latency is depth image in memory → grasps, one thread.
 """
 
@@ -27,11 +27,12 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
-from shapespace.core import depth_sim, perception
-from shapespace.core.camera import look_at
-from shapespace.core.categories import CATEGORIES
-from shapespace.core.inference import InferenceParams
-from shapespace.core.shape_space import load_model
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.fit.inference import InferenceParams
+from shapespace.core.perception import depth as perception
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import look_at
+from shapespace.core.space import load_model
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm

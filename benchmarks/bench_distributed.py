@@ -1,5 +1,5 @@
 """Training on a Dask cluster against the local pool, and the canonical shortlist against the
-full search (issue 18). On demand, under the heavy lock:
+full search. On demand, under the heavy lock:
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_distributed.py selection
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_distributed.py cluster --count 200
@@ -41,7 +41,7 @@ SAMPLE_POINTS = 1500  # full_view points per instance, as scripts/build_models.p
 def instances(category: str, count: int, seed: int, workers: int) -> dict[str, np.ndarray]:
     """``{name: (1500, 3)}`` clouds of ``count`` generated instances, as build_models samples."""
     from shapespace.app.cli.train import load_instances
-    from shapespace.core.categories import generate
+    from shapespace.core.data.categories import generate
 
     with tempfile.TemporaryDirectory(prefix=f"bench-{category}-") as tmp:
         files = generate(category, count, seed, Path(tmp))
@@ -51,7 +51,7 @@ def instances(category: str, count: int, seed: int, workers: int) -> dict[str, n
 
 
 def run_selection(args: argparse.Namespace) -> dict:
-    from shapespace.core.training import TrainParams, choose_canonical
+    from shapespace.core.space.training import TrainParams, choose_canonical
 
     sets = [("mug", 22), ("drill", 10)] + [
         (c, int(n)) for c, n in (e.split(":") for e in args.extra)
@@ -180,7 +180,7 @@ def worker_peaks(peak: dict[int, int], exclude: set[int]) -> list[float]:
 
 def run_cluster(args: argparse.Namespace) -> dict:
     from shapespace.core.executors import make_executor
-    from shapespace.core.training import TrainParams, shortlist_sizes, train
+    from shapespace.core.space.training import TrainParams, shortlist_sizes, train
 
     t0 = time.perf_counter()
     clouds = instances("mug", args.count, 0, 2)

@@ -5,7 +5,7 @@
 Registers the shipped mug model's canonical (normalised frame, M points) to the 22 training
 mugs (seed 0) and to held-out mugs (seed 1000, index >= 1) with the model's own CPD settings,
 fits a shape space with each feature choice on the *same* training weights
-(``core.shape_space.fit_shape_space``), projects every held-out instance's CPD weights into it,
+(``core.space.fit_shape_space``), projects every held-out instance's CPD weights into it,
 and compares the reconstruction with CPD's own deformed shape (RMS distance, mm) and with the
 ground-truth cloud (mean squared GT -> reconstruction distance, mm²). Writes
 ``benchmarks/results/features.md``.
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
-from shapespace.core.categories import generate
-from shapespace.core.cpd import nonrigid_cpd
-from shapespace.core.io import load_mesh
-from shapespace.core.sampling import full_view
-from shapespace.core.shape_space import (
+from shapespace.core.data.categories import generate
+from shapespace.core.data.io import load_mesh
+from shapespace.core.data.sampling import full_view
+from shapespace.core.registration.cpd import nonrigid_cpd
+from shapespace.core.space import (
     TrainParams,
     deform,
     fit_shape_space,

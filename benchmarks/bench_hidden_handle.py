@@ -1,17 +1,16 @@
 """The view that hides a mug's handle: where CLS puts the handle grasp, with and without a
-viewpoint and an orientation prior (issue 15).
+viewpoint and an orientation prior.
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_hidden_handle.py   # ~1 min
 
-The grasp trials' ``partial_1`` (``core.sampling.view_directions(6)[1]``: the camera 154°
+The grasp trials' ``partial_1`` (``core.data.sampling.view_directions(6)[1]``: the camera 154°
 round from the handle, so the body hides it) of the held-out procedural mugs (seed 1000,
-indices 1..5) under the trials' four conditions (``core.grasp_trials.make_grasp_cases``, seed
-0). For each, CLS fits the view four ways: with or without the camera's position
-(``viewpoint``: the free-space sweep) and with or without ``rotation_prior`` (the mug stands
-roughly as the canonical one). Reported: the handle grasp's pose error against the
-instance's ground truth (``grasp_pose_error``, mm / degrees) and the fit time. Fits only, no
-physics: the lift rates are ``bench_trials.py``'s. Writes
-``benchmarks/results/hidden_handle.md``.
+indices 1..5) under the trials' four conditions (``core.evaluation.grasp_trials.make_grasp_cases``,
+seed 0). For each, CLS fits the view four ways: with or without the camera's position
+(``viewpoint``: the free-space sweep) and with or without ``rotation_prior`` (the mug stands roughly
+as the canonical one). Reported: the handle grasp's pose error against the instance's ground truth
+(``grasp_pose_error``, mm / degrees) and the fit time. Fits only, no physics: the lift rates are
+``bench_trials.py``'s. Writes ``benchmarks/results/hidden_handle.md``.
 """
 
 from __future__ import annotations
@@ -22,16 +21,16 @@ from dataclasses import replace
 
 import numpy as np
 from _common import ROOT, write_table_report
-from shapespace.core.grasp_trials import (
+from shapespace.core.evaluation.grasp_trials import (
     GraspTrialParams,
     grasp_pose_error,
     make_grasp_cases,
     procedural_instances,
 )
-from shapespace.core.grasp_warp import warp_poses
-from shapespace.core.inference import infer
-from shapespace.core.inference_params import ORIENTATION_PRIOR, InferenceParams
-from shapespace.core.shape_space import load_model
+from shapespace.core.fit.inference import infer
+from shapespace.core.fit.params import ORIENTATION_PRIOR, InferenceParams
+from shapespace.core.grasping.warp import warp_poses
+from shapespace.core.space import load_model
 
 SETTINGS = (("no viewpoint, no prior", False, 0.0),
             ("viewpoint, no prior (the default with a known sensor)", True, 0.0),

@@ -10,8 +10,8 @@ centroid, plus a random translation of ``--translation`` m). The ground truth (t
 full view, and the instance's ground-truth grasps) gets the same rigid map.
 
 Measured on exactly the same clouds:
-* latency of ``core.inference.infer`` (p50/p95, ms, multi-start included) and of
-  ``core.cpd.nonrigid_cpd`` (canonical -> view, β=1, λ=3, w=0.1), and their ratio;
+* latency of ``core.fit.inference.infer`` (p50/p95, ms, multi-start included) and of
+  ``core.registration.cpd.nonrigid_cpd`` (canonical -> view, β=1, λ=3, w=0.1), and their ratio;
 * completion error (METHOD.md §5: mean over GT points of the squared NN distance, mm²);
 * grasp transfer error of CLS (position mm, orientation degrees, per grasp: mean over all
   poses of the grasp, and of the grasp pose alone);
@@ -38,17 +38,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shapespace.core.categories import CATEGORIES, instance_params  # noqa: E402
-from shapespace.core.cpd import nonrigid_cpd  # noqa: E402
-from shapespace.core.experiments import (  # noqa: E402
-    Perturbation,
-    apply_perturbation,
-    transform_grasps,
-)
-from shapespace.core.grasp_warp import warp_poses  # noqa: E402
-from shapespace.core.inference import InferenceParams, infer  # noqa: E402
-from shapespace.core.metrics import completion_error, grasp_errors  # noqa: E402
-from shapespace.core.sampling import (  # noqa: E402
+from shapespace.core.data.categories import CATEGORIES, instance_params  # noqa: E402
+from shapespace.core.data.sampling import (  # noqa: E402
     full_view,
     partial_view,
     random_axis_rotation,
@@ -56,7 +47,16 @@ from shapespace.core.sampling import (  # noqa: E402
     view_directions,
     voxel_downsample,
 )
-from shapespace.core.shape_space import canonical_shape, load_model  # noqa: E402
+from shapespace.core.evaluation.experiments import (  # noqa: E402
+    Perturbation,
+    apply_perturbation,
+    transform_grasps,
+)
+from shapespace.core.fit.inference import InferenceParams, infer  # noqa: E402
+from shapespace.core.grasping.warp import warp_poses  # noqa: E402
+from shapespace.core.metrics import completion_error, grasp_errors  # noqa: E402
+from shapespace.core.registration.cpd import nonrigid_cpd  # noqa: E402
+from shapespace.core.space import canonical_shape, load_model  # noqa: E402
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle  # noqa: E402
 
 VARIANTS = {
@@ -321,7 +321,7 @@ def main(argv=None) -> int:
     text = report(results, args)
     print(text)
     if args.out:
-        from shapespace.core.io import atomic_write_text
+        from shapespace.core.data.io import atomic_write_text
 
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.out, text)

@@ -10,7 +10,7 @@ errors (any non-200 or a body without a fit), latency p50/p95/p99/max, throughpu
 of ``GET /health`` polled during the load, and the peak RSS of the server process and of the
 server plus its fit workers (sampled from ``/proc``).
 
-Peer, measured in the same run on the same views: ``core.inference.infer`` called directly in
+Peer, measured in the same run on the same views: ``core.fit.inference.infer`` called directly in
 this process, one fit after another (no HTTP, no workers). The ratio of the server's throughput
 to that sequential throughput shows what the worker pool gains and HTTP costs on this machine.
 Both sides run BLAS single-threaded (one fit per core).
@@ -49,8 +49,8 @@ from benchmarks._common import markdown_table, write_result  # noqa: E402
 
 def make_views(category: str, n: int, seed: int) -> list[np.ndarray]:
     """``n`` partial views of held-out instances: 1 mm noise, π/8 rotation, 2 cm shift."""
-    from shapespace.core.categories import CATEGORIES, instance_params
-    from shapespace.core.sampling import (
+    from shapespace.core.data.categories import CATEGORIES, instance_params
+    from shapespace.core.data.sampling import (
         add_noise,
         misalign,
         partial_view,
@@ -79,9 +79,9 @@ def ensure_model(models: Path, name: str, category: str) -> tuple[Path, str]:
     """``models`` if it holds ``name``; else a small model trained into a temp folder."""
     if (models / name / "model.json").is_file():
         return models, f"shipped `{models / name}`"
-    from shapespace.core.categories import CATEGORIES, instance_params
-    from shapespace.core.sampling import full_view
-    from shapespace.core.shape_space import TrainParams, save_model, train
+    from shapespace.core.data.categories import CATEGORIES, instance_params
+    from shapespace.core.data.sampling import full_view
+    from shapespace.core.space import TrainParams, save_model, train
 
     print(f"{models / name} not found: training a small {category} model (8 instances)...")
     module = CATEGORIES[category]
@@ -302,9 +302,9 @@ def main() -> int:
         args.clients, args.calls, args.views, args.peer = 20, 100, 8, 6
     category = args.category or args.model
 
-    from shapespace.core.inference import infer
-    from shapespace.core.io import cloud_to_bytes
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.data.io import cloud_to_bytes
+    from shapespace.core.fit.inference import infer
+    from shapespace.core.space import load_model
 
     models, model_note = ensure_model(args.models, args.model, category)
     print(f"model: {model_note}")

@@ -24,10 +24,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import bench_inference as B  # noqa: E402
-from shapespace.core.inference import InferenceParams, infer  # noqa: E402
+from shapespace.core.data.sampling import random_axis_rotation  # noqa: E402
+from shapespace.core.fit.inference import InferenceParams, infer  # noqa: E402
 from shapespace.core.metrics import completion_error  # noqa: E402
-from shapespace.core.sampling import random_axis_rotation  # noqa: E402
-from shapespace.core.shape_space import load_model  # noqa: E402
+from shapespace.core.space import load_model  # noqa: E402
 
 
 def run(category: str, angle: float, args) -> list[str]:

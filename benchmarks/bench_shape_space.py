@@ -2,7 +2,7 @@
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_shape_space.py [--serial] [--auto]
 
-Goals (issue 3): training a 22-instance category at M = 1000 within 60 s on the 2-core
+Goals: training a 22-instance category at M = 1000 within 60 s on the 2-core
 machine; latent -> shape + deformation at M = 2000 within 5 ms. Peers measured in the same
 run: the direct evaluation ``C + G W(x)`` (kernel built per call, and with G cached) for the
 latent -> shape path; training with one worker (``--serial``) for the parallel training.
@@ -82,7 +82,7 @@ def bench_latent(rows: list, m: int = 2000, n: int = 22) -> None:
 
 def _mug_clouds(count: int, workers: int):
     from shapespace.app.cli.train import load_instances
-    from shapespace.core.categories import generate
+    from shapespace.core.data.categories import generate
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -122,7 +122,7 @@ def bench_training(rows: list, serial: bool) -> None:
 
 def bench_auto(rows: list) -> None:
     from shapespace.app.cli.train import load_instances
-    from shapespace.core.categories import generate
+    from shapespace.core.data.categories import generate
 
     workers = os.cpu_count() or 1
     with tempfile.TemporaryDirectory() as tmp:

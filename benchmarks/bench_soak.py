@@ -1,5 +1,5 @@
 """Soak: a real ``shapespace serve`` under 50 concurrent good clients with the bad-input corpus
-and the attacks of issue 14 mixed in, for a few minutes (run on demand; not a test).
+and the attacks the service must withstand mixed in, for a few minutes (run on demand; not a test).
 
 Reports: good requests failed (goal 0), ``/health`` latency p50/p99/max (goal p99 <= 100 ms),
 server RSS at start (after warm-up) / peak / end (goal: end within 20 % of start). Traffic goes
@@ -52,7 +52,7 @@ def start_server(models: Path, log: Path) -> tuple[subprocess.Popen, str]:
 
 
 def pcd_bomb(n: int) -> bytes:
-    from shapespace.core.io_formats import lzf_compress
+    from shapespace.core.data.formats import lzf_compress
 
     usize = n * 12
     comp = lzf_compress(b"\0" * usize)
@@ -242,7 +242,7 @@ def main() -> int:
     shutil.copytree(ROOT / "models", tmp / "models")  # the attacks may write grasps
     proc, url = start_server(tmp / "models", tmp / "serve.log")
     try:
-        from shapespace.core.io import cloud_to_bytes
+        from shapespace.core.data.io import cloud_to_bytes
 
         with httpx.Client(base_url=url, timeout=60) as c:
             pts = np.asarray(c.get("/models/mug/canonical").json()["points"])

@@ -1,9 +1,9 @@
-"""Stray points around a view: what they do to a fit, with and without ``core.strays``.
+"""Stray points around a view: what they do to a fit, with and without ``core.fit.strays``.
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_strays.py   # ~1 min
 
 Held-out procedural mugs (seed 1000, indices 1..5), 3 partial views each
-(``core.sampling.view_directions(6)[:3]``), plus strays drawn uniformly in a cube around the
+(``core.data.sampling.view_directions(6)[:3]``), plus strays drawn uniformly in a cube around the
 view's centroid (share of the view's points, cube half-width), points within 1 cm of the
 true surface redrawn. CLS with the shipped mug model, ``InferenceParams(strays=True)`` (the
 default) against ``strays=False``. Reported: the completed shape's mean distance to the
@@ -19,11 +19,11 @@ import time
 import numpy as np
 from _common import ROOT, write_table_report
 from scipy.spatial import cKDTree
-from shapespace.core.categories import CATEGORIES, instance_params
-from shapespace.core.inference import infer
-from shapespace.core.inference_params import InferenceParams
-from shapespace.core.sampling import partial_view, view_directions
-from shapespace.core.shape_space import load_model
+from shapespace.core.data.categories import CATEGORIES, instance_params
+from shapespace.core.data.sampling import partial_view, view_directions
+from shapespace.core.fit.inference import infer
+from shapespace.core.fit.params import InferenceParams
+from shapespace.core.space import load_model
 
 CONDITIONS = ((0.0, 0.0), (0.01, 0.5), (0.03, 0.5), (0.05, 0.3), (0.10, 0.15), (0.20, 0.15))
 
@@ -69,7 +69,7 @@ def main() -> int:
         f"{len(views)} partial views of {args.mugs} held-out mugs (seed 1000), strays uniform "
         "in a cube about the view's centroid (not within 1 cm of the surface). Completion "
         "error: mean distance of the completed shape to the true surface.",
-        ["strays", "core.strays", "median error mm", "max mm", "> 10 mm",
+        ["strays", "core.fit.strays", "median error mm", "max mm", "> 10 mm",
          "median fit quality", "fit p50 ms"], rows, "bench_strays.py")
     print(text)
     return 0

@@ -1,9 +1,9 @@
-"""Grasps that hold: physics trials of transferred grasps on held-out instances (issue 15).
+"""Grasps that hold: physics trials of transferred grasps on held-out instances.
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_trials.py          # full
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_trials.py --quick  # a minute
 
-Runs ``core.grasp_trials`` for the shipped ``mug`` model (procedural mugs at the held-out
+Runs ``core.evaluation.grasp_trials`` for the shipped ``mug`` model (procedural mugs at the held-out
 seed 1000, indices 1.., and the YCB mug scan from ../shared when it is there, its handle
 grasp annotated by hand) and the shipped ``drill`` model (procedural drills, seed 1000):
 every partial view under the default conditions (clean, noise σ = 4 mm, translation 3 cm,
@@ -20,7 +20,14 @@ import time
 from pathlib import Path
 
 from _common import ROOT, write_result
-from shapespace.core.grasp_trials import (
+from shapespace.core.data.io import atomic_write_bytes
+from shapespace.core.evaluation.grasp_report import (
+    TIMING_COLUMNS,
+    rows_to_csv,
+    success_figure,
+    summary_markdown,
+)
+from shapespace.core.evaluation.grasp_trials import (
     GraspTrialParams,
     grasp_trial_rows,
     procedural_instances,
@@ -28,14 +35,7 @@ from shapespace.core.grasp_trials import (
     run_info,
     ycb_mug_instance,
 )
-from shapespace.core.grasp_trials_report import (
-    TIMING_COLUMNS,
-    rows_to_csv,
-    success_figure,
-    summary_markdown,
-)
-from shapespace.core.io import atomic_write_bytes
-from shapespace.core.shape_space import load_model
+from shapespace.core.space import load_model
 
 YCB_MUG = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
 RESULTS = ROOT / "benchmarks" / "results"

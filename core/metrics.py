@@ -1,8 +1,8 @@
 """How far a prediction is from the truth: the paper's completion error, Chamfer, grasp errors.
 
 Nearest-neighbour metrics on point clouds ``(N, 3)`` (metres in, m² or fractions out) and the
-grasp-transfer errors (mm, degrees). Used by the experiments (``core.trials``) and by the fit's
-own quality figure (``core.inference``).
+grasp-transfer errors (mm, degrees). Used by the experiments (``core.evaluation.fits``) and by the
+fit's own quality figure (``core.fit.inference``).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from shapespace.core.errors import InvalidInputError
 from shapespace.core.transforms import quaternion_angle
 
 if TYPE_CHECKING:
-    from shapespace.core.grasps import Grasp
+    from shapespace.core.data.grasps import Grasp
 
 
 def _nn_squared(a: np.ndarray, b: np.ndarray) -> np.ndarray:

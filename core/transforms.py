@@ -11,7 +11,7 @@ angle (``2 atan2``) is more accurate near 0 than the trace's ``arccos`` used her
 differ by up to 1e-12 (1e-9 near 0); ``from_matrix`` rejects ``det < 0`` where
 :func:`nearest_rotation` projects; and ``Rotation.random`` reads its normals in another order
 (another rotation for the same seed).
-``tests/test_transforms.py`` uses scipy as an independent reference instead.
+``tests/core/test_transforms.py`` uses scipy as an independent reference instead.
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 
     python scripts/screenshots.py
 
-runs ``tests/test_viewer_browser.py`` and ``tests/test_viewer_explorer.py`` in headless
+runs ``tests/app/viewer/test_viewer_browser.py`` and ``tests/app/viewer/test_viewer_explorer.py``
+in headless
 Chromium (under the heavy lock when ``flock`` exists), which write their screenshots to
 ``artifacts/screenshots/``, then copies the ones the README shows into ``docs/images/``.
 """
@@ -29,7 +30,7 @@ README_IMAGES = {
 
 def main() -> int:
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-           "tests/test_viewer_browser.py", "tests/test_viewer_explorer.py"]
+           "tests/app/viewer/test_viewer_browser.py", "tests/app/viewer/test_viewer_explorer.py"]
     if shutil.which("flock"):
         cmd = ["flock", "/tmp/shapespace-heavy.lock", *cmd]
     rc = subprocess.call(cmd, cwd=ROOT)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from shapespace.core.grasps import Grasp, Pose
+from shapespace.core.data.grasps import Grasp, Pose
 from shapespace.core.transforms import matrix_to_quaternion, random_rotation
 
 

@@ -39,7 +39,7 @@ def blob_meshes(subdivisions: int = 3) -> dict[str, trimesh.Trimesh]:
 
 def train_blob(folder: Path, name: str = "blob", points: int = 60) -> Path:
     """Train the blob model into ``folder/name`` (a few seconds) and return its folder."""
-    from shapespace.core.shape_space import TrainParams, save_model, train
+    from shapespace.core.space import TrainParams, save_model, train
 
     # the vertices of an icosphere are an even surface sampling already (no ray casting)
     clouds = {k: np.asarray(m.vertices, dtype=float) for k, m in blob_meshes(2).items()}

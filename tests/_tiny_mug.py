@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
-from shapespace.core import shape_space as ss
+from shapespace.core import space as ss
 
 # ---------------------------------------------------------------------------------------------
 # a tiny real model: CPD + PCA-EM on a few generated mugs at small M
@@ -12,8 +12,8 @@ from shapespace.core import shape_space as ss
 
 def train_tiny_mug():
     """CPD + PCA-EM on 6 generated mugs at M = 200 (a few seconds)."""
-    from shapespace.core.categories import CATEGORIES, instance_params
-    from shapespace.core.sampling import full_view
+    from shapespace.core.data.categories import CATEGORIES, instance_params
+    from shapespace.core.data.sampling import full_view
 
     mug = CATEGORIES["mug"]
     clouds = {}

@@ -6,6 +6,12 @@ Rules (docs/ARCHITECTURE.md, "Import directions"):
   in ``app.service``; the service imports neither; only ``app.cli`` wires them together;
 - no import circle between modules (module-level or inside functions: a lazy import that
   closes a loop is still a loop);
+- within ``core`` the packages are layers (``CORE_LAYERS``, lowest first): a module imports
+  only from its own package or from lower layers;
+- a name starting with ``_`` (a private module or helper) is imported only inside the package
+  that defines it;
+- ``core`` keeps at most a dozen loose modules; each package's ``__init__`` names its public
+  functions (``__all__``), and every name there exists;
 - no module over ~500 lines without a reason at its top (a docstring line starting with
   ``Why this module is long:``);
 - every module of ``core/`` and ``app/`` is named in docs/ARCHITECTURE.md, and every module
@@ -27,7 +33,7 @@ LONG_REASON = "Why this module is long:"
 
 
 def _modules() -> dict[str, Path]:
-    """Dotted name (``core.cpd``, ``app.service``) -> file, for every module of the packages."""
+    """Dotted name (``core.registration.cpd``, ``app.service``) -> file, for every module."""
     out: dict[str, Path] = {}
     for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
@@ -93,8 +99,8 @@ def _parents(module: str) -> set[str]:
 
 
 def test_the_tree_is_found():
-    assert "core.cpd" in MODULES and "app.cli" in MODULES
-    assert any("core.cpd" in deps for deps in GRAPH.values())
+    assert "core.registration.cpd" in MODULES and "app.cli" in MODULES
+    assert any("core.registration.cpd" in deps for deps in GRAPH.values())
 
 
 def test_core_never_imports_app():
@@ -199,3 +205,125 @@ def test_architecture_page_names_every_module():
     stale = sorted(n for n in named - files if not (ROOT / n).exists())
     assert not missing, "docs/ARCHITECTURE.md does not name: " + ", ".join(missing)
     assert not stale, "docs/ARCHITECTURE.md names modules that do not exist: " + ", ".join(stale)
+
+
+# core's layers, lowest first. A package or loose module may import only itself and what is
+# listed before it (docs/ARCHITECTURE.md, "Layers").
+CORE_LAYERS = (
+    "core._moved",
+    "core.errors",
+    "core.transforms",
+    "core.executors",
+    "core.data",
+    "core.metrics",
+    "core.registration",
+    "core.space",
+    "core.grasping",
+    "core.fit",
+    "core.perception",
+    "core.evaluation",
+)
+
+
+def _layer(module: str) -> int | None:
+    for i, unit in enumerate(CORE_LAYERS):
+        if _within(module, unit):
+            return i
+    return None
+
+
+def test_every_core_module_has_a_layer():
+    homeless = sorted(m for m in MODULES if _within(m, "core") and m != "core"
+                      and _layer(m) is None)
+    assert not homeless, "modules outside CORE_LAYERS: " + ", ".join(homeless)
+
+
+def _upward(graph: dict[str, set[str]]) -> list[str]:
+    bad = []
+    for m, deps in graph.items():
+        lm = _layer(m)
+        if lm is None:
+            continue
+        for d in deps:
+            ld = _layer(d)
+            if ld is not None and ld > lm:
+                bad.append(f"{m} -> {d}")
+    return sorted(bad)
+
+
+def test_core_layers_only_look_down():
+    bad = _upward(GRAPH)
+    assert not bad, "a lower core package imports a higher one: " + ", ".join(bad)
+
+
+def test_layer_check_can_fail():
+    assert _upward({"core.data.io": {"core.fit.inference"}}) == [
+        "core.data.io -> core.fit.inference"]
+    assert _upward({"core.fit.inference": {"core.data.io"}}) == []
+
+
+def _package_of(module: str) -> str:
+    """The unit privacy is judged by: ``core.<package>`` or ``app.<package>``; a loose module
+    of ``core/`` (``core.errors``) belongs to ``core`` itself."""
+    top = ".".join(module.split(".")[:2])
+    if top in MODULES and MODULES[top].name != "__init__.py":
+        return top.split(".")[0]
+    return top
+
+
+def _private_imports(module: str) -> list[str]:
+    """``from X import _name`` / ``import X._mod`` in ``module`` where X lies in another
+    package (``core.fit`` importing ``core.data.categories._geometry``, say)."""
+    path = MODULES[module]
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    bad = []
+    for node in ast.walk(tree):
+        pairs: list[tuple[str, str]] = []
+        if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            pairs = [(node.module, a.name) for a in node.names]
+        elif isinstance(node, ast.Import):
+            pairs = [(a.name, "") for a in node.names]
+        for mod, name in pairs:
+            target = _resolve(mod)
+            if target is None or _package_of(target) == _package_of(module):
+                continue
+            inner = mod.removeprefix("shapespace.").split(".")[2:]
+            private = [p for p in [*inner, name] if p.startswith("_") and not p.startswith("__")]
+            if private:
+                bad.append(f"{module} imports {mod}{'.' + name if name else ''}")
+    return bad
+
+
+def test_private_names_stay_in_their_package():
+    bad = sorted(b for m in MODULES for b in _private_imports(m))
+    assert not bad, "private names imported across packages: " + "; ".join(bad)
+
+
+def test_loose_core_modules_are_few_and_packages_many():
+    loose = sorted(p.name for p in (ROOT / "core").glob("*.py") if p.name != "__init__.py")
+    packages = sorted(p.name for p in (ROOT / "core").iterdir() if (p / "__init__.py").exists())
+    assert len(loose) <= 12, f"{len(loose)} loose modules in core/: {loose}"
+    assert len(packages) >= 5, f"core/ has only {packages}"
+
+
+def test_each_core_package_names_its_public_face():
+    import importlib
+
+    for init in sorted((ROOT / "core").glob("*/__init__.py")):
+        name = f"shapespace.core.{init.parent.name}"
+        mod = importlib.import_module(name)
+        public = getattr(mod, "__all__", None)
+        assert public, f"{name} has no __all__"
+        missing = [n for n in public if not hasattr(mod, n)]
+        assert not missing, f"{name}.__all__ names what it lacks: {missing}"
+        assert not [n for n in public if n.startswith("_")], f"{name} exports private names"
+
+
+def test_tests_mirror_the_packages():
+    """Every package of core and app has its folder under tests/ (tests/core/fit, ...)."""
+    missing = []
+    for pkg in sorted({_package_of(m) for m in MODULES if m.count(".") >= 1}):
+        if (ROOT / pkg.replace(".", "/") / "__init__.py").exists():
+            if not (ROOT / "tests" / pkg.replace(".", "/")).is_dir():
+                missing.append(pkg)
+    assert not missing, "no tests/ folder for: " + ", ".join(missing)

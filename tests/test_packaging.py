@@ -168,7 +168,7 @@ def test_load_model_resolves_a_shipped_name(installed, away):
     _, env_dir = installed
     out = _run(
         env_dir, away, str(env_dir / "bin" / "python"), "-c",
-        "from shapespace.core.shape_space import load_model; m = load_model('mug'); "
+        "from shapespace.core.space import load_model; m = load_model('mug'); "
         "print(m.q, m.canonical.shape[0])",
     )
     q, m = (int(v) for v in out.split())

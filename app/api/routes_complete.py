@@ -200,7 +200,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                 path.unlink(missing_ok=True)
         if output == "json":
             return JSONResponse(result)
-        from shapespace.core.io import cloud_to_bytes
+        from shapespace.core.data.io import cloud_to_bytes
 
         payload = await anyio.to_thread.run_sync(cloud_to_bytes, result["points"], output)
         summary = {k: v for k, v in result.items() if k not in ("points", "grasps")}

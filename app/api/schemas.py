@@ -220,7 +220,7 @@ class CompleteOut(BaseModel):
     observed_points: int
     wait_seconds: float = Field(description="time queued for a free fit worker")
     suspect: bool = Field(
-        description="the fit is probably wrong (calibrated: core.confidence; see `reasons`): "
+        description="the fit is probably wrong (calibrated: core.fit.confidence; see `reasons`): "
         "do not execute its grasps without a second look")
     reasons: list[str] = Field(description="why the fit is suspect, in plain words (empty: not)")
     coverage: float = Field(description="share of the completed shape near an observed point")

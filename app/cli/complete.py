@@ -95,7 +95,7 @@ def add_parser(subparsers) -> None:
 
 def result_json(result, grasps, assessment=None) -> dict:
     """The JSON object printed by ``--json`` (also used by tests)."""
-    from shapespace.core.grasps import grasps_to_json
+    from shapespace.core.data.grasps import grasps_to_json
 
     extra = {} if assessment is None else {
         "suspect": bool(assessment.suspect), "reasons": list(assessment.reasons),
@@ -125,13 +125,18 @@ def result_json(result, grasps, assessment=None) -> dict:
 
 
 def _depth_completion(args: argparse.Namespace, model, params):
-    """Read the depth-frame files and complete them (core.perception)."""
+    """Read the depth-frame files and complete them (core.perception.depth)."""
     import json
     from pathlib import Path
 
-    from shapespace.core.camera import parse_camera_pose, parse_intrinsics, read_depth, read_mask
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.perception import complete_depth
+    from shapespace.core.perception.camera import (
+        parse_camera_pose,
+        parse_intrinsics,
+        read_depth,
+        read_mask,
+    )
+    from shapespace.core.perception.depth import complete_depth
 
     if args.cloud:
         raise InvalidInputError("give either CLOUD or --depth, not both")
@@ -162,11 +167,11 @@ def run(args: argparse.Namespace) -> int:
     import json
     import math
 
+    from shapespace.core.data.io import read_cloud, write_cloud
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.inference import InferenceParams, infer
-    from shapespace.core.io import read_cloud, write_cloud
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.fit.inference import InferenceParams, infer
+    from shapespace.core.grasping.warp import warp_poses
+    from shapespace.core.space import load_model
 
     if args.starts < 1 or args.max_iterations < 1:
         raise InvalidInputError("--starts and --max-iterations must be at least 1")
@@ -196,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
         if done.grasps_base is not None:
             base = done
     else:
-        from shapespace.core.perception import infer_upright
+        from shapespace.core.perception.depth import infer_upright
 
         cloud = read_cloud(args.cloud)
         result = infer(model, cloud, params) if args.up is None else \
@@ -206,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
             result.scale
         )
         frame = "cloud"
-        from shapespace.core.confidence import assess
+        from shapespace.core.fit.confidence import assess
 
         verdict = assess(result, cloud, float(model.scale))
     if args.out:
@@ -215,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
         out = result_json(result, grasps, verdict)
         out["frame"] = frame
         if base is not None:
-            from shapespace.core.grasps import grasps_to_json
+            from shapespace.core.data.grasps import grasps_to_json
 
             out["base"] = {"frame": "base", "grasps": grasps_to_json(base.grasps_base)}
         print(json.dumps(out, indent=2))

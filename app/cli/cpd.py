@@ -35,12 +35,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _read(path: str):
-    """``(K, 3)`` via core.io; a 2-column text file gives ``(K, 2)`` (the 2-D CPD pairs)."""
+    """``(K, 3)`` via core.data.io; a 2-column text file gives ``(K, 2)`` (the 2-D CPD pairs)."""
     from pathlib import Path
 
     import numpy as np
+    from shapespace.core.data.io import read_cloud
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.io import read_cloud
 
     try:
         return read_cloud(path)
@@ -57,8 +57,8 @@ def _read(path: str):
 
 
 def _write(path: str, points) -> None:
+    from shapespace.core.data.io import atomic_write_text, write_cloud
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.io import atomic_write_text, write_cloud
 
     if points.shape[1] == 3:
         write_cloud(path, points)
@@ -71,7 +71,7 @@ def _write(path: str, points) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from shapespace.core import cpd
+    from shapespace.core.registration import cpd
 
     source = _read(args.source)
     target = _read(args.target)

@@ -47,9 +47,14 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from shapespace.app.cli import resolve_model
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.evaluation import evaluate
-    from shapespace.core.experiments import EvalParams, held_out, mesh_files_in, quick_params
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.evaluation.experiments import (
+        EvalParams,
+        held_out,
+        mesh_files_in,
+        quick_params,
+    )
+    from shapespace.core.evaluation.paper import evaluate
+    from shapespace.core.space import load_model
 
     model = load_model(resolve_model(args.model))
     meshes, skipped = held_out(mesh_files_in(args.test_dir))

@@ -51,7 +51,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shapespace.core.categories import generate
+    from shapespace.core.data.categories import generate
     from shapespace.core.errors import InvalidInputError
 
     if not 0 <= args.views <= 64:
@@ -76,8 +76,8 @@ def write_views(meshes: list, k: int, noise: float, seed: int) -> list:
     """``k`` depth-camera views (``sampling.view_directions``) of each mesh file, with Gaussian
     noise, as ``views/<stem>_view<j>.ply`` beside the meshes; deterministic for ``seed``."""
     import numpy as np
-    from shapespace.core.io import load_mesh, write_cloud
-    from shapespace.core.sampling import add_noise, partial_view, view_directions
+    from shapespace.core.data.io import load_mesh, write_cloud
+    from shapespace.core.data.sampling import add_noise, partial_view, view_directions
 
     out = []
     for i, path in enumerate(meshes):

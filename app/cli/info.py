@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from shapespace.app.cli import resolve_model
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.space import load_model
 
     model = load_model(resolve_model(args.model))
     card = dict(model.card)

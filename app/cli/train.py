@@ -13,7 +13,7 @@ MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
 
 def add_parser(subparsers) -> None:
-    from shapespace.core.shape_space import TrainParams
+    from shapespace.core.space import TrainParams
 
     p = subparsers.add_parser(
         "train",
@@ -103,9 +103,9 @@ def _input_files(folder: Path) -> list[Path]:
 def _load_instance(job: tuple[str, int]):
     """``(name, cloud (N, 3), how)`` for one input file (top level: runs in worker processes)."""
     path_str, n_points = job
+    from shapespace.core.data.io import load_mesh, read_cloud
+    from shapespace.core.data.sampling import full_view
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.io import load_mesh, read_cloud
-    from shapespace.core.sampling import full_view
 
     path = Path(path_str)
     ext = path.suffix.lower().lstrip(".")
@@ -166,10 +166,10 @@ def run(args: argparse.Namespace) -> int:
     import os
     import time
 
+    from shapespace.core.data.grasps import grasps_from_json
     from shapespace.core.errors import InvalidInputError, NotFoundError
     from shapespace.core.executors import resolve_scheduler
-    from shapespace.core.grasps import grasps_from_json
-    from shapespace.core.shape_space import TrainParams, save_model, train
+    from shapespace.core.space import TrainParams, save_model, train
 
     folder = Path(args.mesh_dir)
     if not folder.is_dir():

@@ -1,9 +1,9 @@
-"""``shapespace trials MODEL --out DIR``: physics trials of transferred grasps (issue 15).
+"""``shapespace trials MODEL --out DIR``: physics trials of transferred grasps.
 
 Held-out instances: by default procedural ones of the model's category at the held-out seed
 (1000, indices 1..N; the shipped models trained on seed 0), or the meshes of ``--test-dir``
 (with ``<mesh>.grasps.json``), plus the YCB mug scan with ``--ycb-mug PATH`` (its handle grasp
-annotated by hand in ``core.grasp_trials``).
+annotated by hand in ``core.evaluation.grasp_trials``).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def _positive(text: str) -> int:
 
 
 def add_parser(subparsers) -> None:
-    from shapespace.core.grasp_trials import GRASP_METHODS
+    from shapespace.core.evaluation.grasp_trials import GRASP_METHODS
 
     p = subparsers.add_parser(
         "trials",
@@ -82,9 +82,9 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from shapespace.app.cli import resolve_model
-    from shapespace.core.categories import CATEGORIES
+    from shapespace.core.data.categories import CATEGORIES
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.grasp_trials import (
+    from shapespace.core.evaluation.grasp_trials import (
         GraspTrialParams,
         folder_instances,
         procedural_instances,
@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         run_grasp_trials,
         ycb_mug_instance,
     )
-    from shapespace.core.shape_space import load_model
+    from shapespace.core.space import load_model
 
     model = load_model(resolve_model(args.model))
     over: dict = {"seed": args.seed, "workers": args.workers, "scheduler": args.scheduler,

@@ -274,7 +274,8 @@ class Service:
         ``latent`` and then the rigid transform ``x' = s R x + t``; returns the poses.
 
         ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
-        everywhere else), ``"field"`` warps each pose on its own (``core.grasp_warp.warp_poses``).
+        everywhere else), ``"field"`` warps each pose on its own
+        (``core.grasping.warp.warp_poses``).
         """
         return self._grasps.warp(
             name, latent, poses, rotation=rotation, translation=translation, scale=scale,
@@ -283,7 +284,7 @@ class Service:
 
     def prepare_warp(self, name: str, grasps_json: Any) -> Any:
         """A grasp document validated and prepared for warping to any latent of the model
-        (``core.grasp_warp.GraspWarp``; its ``warp`` is O(grasps × q))."""
+        (``core.grasping.warp.GraspWarp``; its ``warp`` is O(grasps × q))."""
         return self._grasps.prepare_warp(name, grasps_json)
 
     # ------------------------------------------------------------------ completion
@@ -311,7 +312,7 @@ class Service:
 
         Returns ``{model, latent (q,), rotation [w,x,y,z], translation (3,), scale, energy,
         sigma2, fit_quality, iterations, seconds, start, notes, ambiguous, energy_gap (see
-        ``core.inference.InferenceResult``), points (M, 3) completed shape in
+        ``core.fit.inference.InferenceResult``), points (M, 3) completed shape in
         the observation's frame, grasps (warped into the observation's frame),
         observed_points, wait_seconds}``.
         """
@@ -386,7 +387,7 @@ class Service:
     ) -> dict[str, Any]:
         """Complete model ``name`` from a depth frame (``depth.DepthInput``: the depth image
         and mask as staged files, intrinsics, box / seed pixel, camera pose, up), in the fit
-        worker under its limits (``core.perception.complete_depth``).
+        worker under its limits (``core.perception.depth.complete_depth``).
 
         Returns the fit as ``complete`` does, in the camera frame (``frame: "camera"``), plus
         ``mask`` (``depth.mask_json``: pixels, bbox, run-length, PNG), ``up``/``up_source``,
@@ -411,7 +412,7 @@ class Service:
         success, cause (success, collision, empty_closure, slip), detail, lifted, contacts,
         grip_opening, phases [{name, time}], sim_time, seconds, hulls, trajectory {times (T,),
         hand_pos (T, 3), hand_quat (T, 4), fingers (T, 2), object_pos (T, 3), object_quat
-        (T, 4)}, wait_seconds}`` (``core.physics.trial``; the mesh's frame).
+        (T, 4)}, wait_seconds}`` (``core.grasping.physics.trial``; the mesh's frame).
         """
         return run_trial_in_pool(
             self._registry,

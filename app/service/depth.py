@@ -1,6 +1,6 @@
 """Depth frames: a depth image, its intrinsics and optionally a mask / box / seed pixel, a
 camera pose and an up direction, completed in the fit worker by
-``core.perception.complete_depth`` (segment, fit about the up direction with the camera as
+``core.perception.depth.complete_depth`` (segment, fit about the up direction with the camera as
 viewpoint, judge, warp the grasps; with a camera pose also in the robot's base frame).
 
 Server side: :class:`DepthInput` (the staged files and the small fields, checked before a
@@ -81,7 +81,7 @@ class DepthInput:
         """Checks that need no decoding (types, ranges, the pose); ``InvalidInputError``."""
         from dataclasses import replace
 
-        from shapespace.core.camera import parse_camera_pose
+        from shapespace.core.perception.camera import parse_camera_pose
 
         from .validation import scalar
 
@@ -140,7 +140,7 @@ def _safe_name(filename: str | None) -> str | None:
 def mask_json(mask: np.ndarray) -> dict[str, Any]:
     """The mask ``(H, W)`` bool as ``{width, height, pixels, bbox, rle, png}`` (see the
     module docstring)."""
-    from shapespace.core.depth_sim import mask_png
+    from shapespace.core.perception.depth_sim import mask_png
 
     m = np.asarray(mask, dtype=bool)
     h, w = m.shape
@@ -171,9 +171,9 @@ def _pose_in_base(T: np.ndarray, rotation: np.ndarray, translation: np.ndarray):
 
 
 def _alternatives_in_base(model: Any, result: Any, grasps: tuple, T: np.ndarray) -> list:
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.grasps import grasps_to_json
-    from shapespace.core.perception import grasps_to_frame
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping.warp import warp_poses
+    from shapespace.core.perception.depth import grasps_to_frame
 
     out = []
     for rank, h in enumerate(result.alternatives, start=1):
@@ -190,9 +190,14 @@ def _alternatives_in_base(model: Any, result: Any, grasps: tuple, T: np.ndarray)
 def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """Complete one depth frame in the worker; the JSON-ready result (camera frame, and the
     base frame under ``base`` when a camera pose was given)."""
-    from shapespace.core.camera import intrinsics_from_dict, parse_intrinsics, read_depth, read_mask
-    from shapespace.core.grasps import grasps_to_json
-    from shapespace.core.perception import complete_depth
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.perception.camera import (
+        intrinsics_from_dict,
+        parse_intrinsics,
+        read_depth,
+        read_mask,
+    )
+    from shapespace.core.perception.depth import complete_depth
 
     from .tasks import alternatives, cached_model, inference_params
 

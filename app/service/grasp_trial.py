@@ -1,14 +1,15 @@
-"""Grasp trials (issue 15): one of a model's grasps, placed on an object by a fit, executed in
-MuJoCo on the object's mesh (``core.physics.run_trial``), in the fit worker under its memory
-bound and the trial's time limit.
+"""Grasp trials: one of a model's grasps, placed on an object by a fit, executed in
+MuJoCo on the object's mesh (``core.grasping.physics.run_trial``), in the fit worker under its
+memory bound and the trial's time limit.
 
 The grasp is placed either by fitting the model to a ``view`` (a cloud of the object) with
 ``method`` (``cls``: warped through the fitted latent and pose, the product; ``rigid``: the
-fitted pose only; ``cpd``: plain non-rigid CPD) through ``core.grasp_trials.trial_for_view``,
-or by a ``fit`` the client already has (``{latent, rotation, translation, scale}``, e.g. from
-``/complete``), through which the model's grasp is warped here. ``to_observation`` (4×4) maps
-the mesh's frame into the view's / fit's frame (default: the same frame). The trial runs in
-the mesh's frame: the table under the mesh's lowest point, gravity along its -z.
+fitted pose only; ``cpd``: plain non-rigid CPD) through
+``core.evaluation.grasp_trials.trial_for_view``, or by a ``fit`` the client already has (``{latent,
+rotation, translation, scale}``, e.g. from ``/complete``), through which the model's grasp is warped
+here. ``to_observation`` (4×4) maps the mesh's frame into the view's / fit's frame (default: the
+same frame). The trial runs in the mesh's frame: the table under the mesh's lowest point, gravity
+along its -z.
 
 Server side: :class:`TrialInput` (checked before a worker is taken; ``trial_pool.py`` sends
 it to a worker). Worker side: :func:`run_grasp_trial`.
@@ -155,12 +156,16 @@ def _is_nested(value: Any) -> bool:
 def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """The trial in the worker; JSON-ready ``{grasp, method, frame, tried, fit?, ...outcome,
     trajectory}`` (see :func:`trial_json`)."""
-    from shapespace.core.experiments import EvalParams
-    from shapespace.core.grasp_trials import homogeneous_inverse, rigid_grasps, trial_for_view
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.inference_params import InferenceParams
-    from shapespace.core.io import parse_mesh
-    from shapespace.core.physics import TrialParams, run_trial
+    from shapespace.core.data.io import parse_mesh
+    from shapespace.core.evaluation.experiments import EvalParams
+    from shapespace.core.evaluation.grasp_trials import (
+        homogeneous_inverse,
+        rigid_grasps,
+        trial_for_view,
+    )
+    from shapespace.core.fit.params import InferenceParams
+    from shapespace.core.grasping.physics import TrialParams, run_trial
+    from shapespace.core.grasping.warp import warp_poses
 
     from .tasks import cached_model
     from .uploads import decode_upload
@@ -205,9 +210,9 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
 
 
 def trial_json(result: Any, grasp: str, method: str) -> dict[str, Any]:
-    """A ``core.physics.TrialResult`` as the API's answer: the outcome at the top, the
+    """A ``core.grasping.physics.TrialResult`` as the API's answer: the outcome at the top, the
     recorded motion under ``trajectory`` (all in the mesh's frame)."""
-    from shapespace.core.physics.trial import result_to_json
+    from shapespace.core.grasping.physics.trial import result_to_json
 
     r = result_to_json(result)
     trajectory = {k: r.pop(k) for k in ("times", "hand_pos", "hand_quat", "fingers",

@@ -23,10 +23,10 @@ from .validation import (
 
 
 def validated_grasps(grasps_json: Any) -> tuple[Any, ...]:
-    """``core.grasps.Grasp`` tuple of a grasp document, bounded to what a gripper needs
+    """``core.data.grasps.Grasp`` tuple of a grasp document, bounded to what a gripper needs
     (every fit warps all of a model's grasps): at most ``MAX_GRASPS`` grasps of
     ``MAX_GRASP_POSES`` poses, positions within the coordinate bounds."""
-    from shapespace.core.grasps import grasps_from_json
+    from shapespace.core.data.grasps import grasps_from_json
 
     if isinstance(grasps_json, (list, tuple)) and len(grasps_json) > MAX_GRASPS:
         raise InvalidInputError(f"grasps: at most {MAX_GRASPS} grasps per model")
@@ -48,7 +48,7 @@ class Grasps:
 
     def get(self, name: str) -> tuple[int, list[dict[str, Any]]]:
         """``(version, grasps_json)`` of the model's canonical grasps (version 0: none saved)."""
-        from shapespace.core.grasps import grasps_to_json
+        from shapespace.core.data.grasps import grasps_to_json
 
         e = self._registry.entry(name)
         with e.lock:
@@ -57,7 +57,7 @@ class Grasps:
     def put(self, name: str, grasps_json: Any, expected_version: Any) -> int:
         """Validate and save grasps atomically; ``ConflictError`` if ``expected_version`` is
         not the current version. Returns the new version; notifies ``"grasps"``."""
-        from shapespace.core.grasps import write_grasp_file
+        from shapespace.core.data.grasps import write_grasp_file
 
         e = self._registry.entry(name)
         if isinstance(expected_version, bool) or not isinstance(expected_version, int):
@@ -90,10 +90,11 @@ class Grasps:
         ``latent`` ``(q,)`` and then the rigid transform ``x' = s R x + t``; returns the poses.
 
         ``carry``: ``"anchor"`` treats the poses as one grasp motion (as grasps are warped
-        everywhere else), ``"field"`` warps each pose on its own (``core.grasp_warp.warp_poses``).
+        everywhere else), ``"field"`` warps each pose on its own
+        (``core.grasping.warp.warp_poses``).
         """
-        from shapespace.core.grasp_warp import warp_poses
-        from shapespace.core.grasps import Grasp, grasps_to_json
+        from shapespace.core.data.grasps import Grasp, grasps_to_json
+        from shapespace.core.grasping.warp import warp_poses
         from shapespace.core.transforms import normalize_quaternion
 
         e = self._registry.entry(name)
@@ -116,10 +117,10 @@ class Grasps:
 
     def prepare_warp(self, name: str, grasps_json: Any) -> Any:
         """A grasp document (as ``put`` takes) validated and prepared for warping to any
-        latent of the model (``core.grasp_warp.GraspWarp``: its ``warp(latent, rotation,
+        latent of the model (``core.grasping.warp.GraspWarp``: its ``warp(latent, rotation,
         translation, scale)`` costs O(grasps × q), whatever the model's point count — the
         viewer prepares once per document and warps on every slider move)."""
-        from shapespace.core.grasp_warp import prepare_warp
+        from shapespace.core.grasping.warp import prepare_warp
 
         e = self._registry.entry(name)
         grasps = validated_grasps(grasps_json)

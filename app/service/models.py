@@ -33,10 +33,10 @@ class ModelEntry:
     ``grasps_version`` and ``grasps`` change together under ``lock`` (see ``grasps.py``).
     """
 
-    model: Any  # core.shape_space.ShapeModel
+    model: Any  # core.space.ShapeModel
     folder: Path
     grasps_version: int
-    grasps: tuple  # tuple[core.grasps.Grasp, ...]
+    grasps: tuple  # tuple[core.data.grasps.Grasp, ...]
     lock: threading.Lock
     source: str = "user"  # "shipped" (read-only) or "user"; folder and source change together
 
@@ -93,8 +93,8 @@ class ModelRegistry:
     def add_folder(self, folder: Path, *, notify: bool = True, source: str = "user") -> str:
         """Load the model folder ``folder`` (and its grasps) under its folder name;
         ``source`` says whose it is (``"shipped"``: read-only)."""
-        from shapespace.core.grasps import read_grasp_file
-        from shapespace.core.shape_space import load_model
+        from shapespace.core.data.grasps import read_grasp_file
+        from shapespace.core.space import load_model
 
         model = load_model(folder)
         gpath = folder / GRASPS_FILE
@@ -186,8 +186,8 @@ class ModelRegistry:
 
     def canonical(self, name: str) -> dict[str, Any]:
         """``{name, points (M, 3), grasps}``: the canonical shape in metres."""
-        from shapespace.core.grasps import grasps_to_json
-        from shapespace.core.shape_space import canonical_shape
+        from shapespace.core.data.grasps import grasps_to_json
+        from shapespace.core.space import canonical_shape
 
         e = self.entry(name)
         return {
@@ -204,8 +204,8 @@ class ModelRegistry:
 
     def interpolate(self, name: str, a: Any, b: Any, alpha: Any) -> dict[str, Any]:
         """Shape at ``(1 - alpha) a + alpha b``; ``a``/``b`` are instance names or latents."""
-        from shapespace.core.shape_space import instance_latent
-        from shapespace.core.shape_space import interpolate as core_interpolate
+        from shapespace.core.space import instance_latent
+        from shapespace.core.space import interpolate as core_interpolate
 
         e = self.entry(name)
         alpha = validate_alpha(alpha)
@@ -226,9 +226,9 @@ class ModelRegistry:
 
 def _shape_of(e: ModelEntry, x: np.ndarray) -> dict[str, Any]:
     """``{latent, points (M, 3), grasps}`` of entry ``e`` at latent ``x`` ``(q,)``."""
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.grasps import grasps_to_json
-    from shapespace.core.shape_space import deform
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping.warp import warp_poses
+    from shapespace.core.space import deform
 
     with np.errstate(all="ignore"):
         points = finite_or_raise(np.asarray(deform(e.model, x), dtype=float), "the shape")

@@ -9,7 +9,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from shapespace.core.errors import InvalidInputError
-from shapespace.core.shape_space import TrainParams
+from shapespace.core.space import TrainParams
 
 from .validation import is_name, validate_rotation_prior, validate_viewpoint
 
@@ -30,10 +30,10 @@ class CompleteOptions:
     category's in metres (e.g. millimetres) is scaled by the power of ten that fits, instead
     of refused with 422 (default false; the results stay in the cloud's units); ``up``: the
     direction the object stands along in the cloud's frame (e.g. the gravity's opposite seen
-    from a camera): the yaw starts turn about it (``core.perception.infer_upright``), instead
+    from a camera): the yaw starts turn about it (``core.perception.depth.infer_upright``), instead
     of about the cloud's +z (default); ``free_space``: on an ambiguous view with a known
     sensor (``viewpoint``, a depth frame), choose the pose by what the sensor saw around the
-    object (``core.yaw_sweep``; default true; false for a cloud occluded by something else);
+    object (``core.fit.yaw_sweep``; default true; false for a cloud occluded by something else);
     ``rotation_prior``: a weight ≥ 0 (0 = default, none; 20 is what the grasp trials use):
     the object stands roughly in the model's canonical orientation in the cloud's frame (a
     depth frame: in the robot's base frame, so it needs ``camera_pose``), so what the view
@@ -103,7 +103,7 @@ class CompleteOptions:
 
 @dataclass(frozen=True)
 class TrainingOptions:
-    """Options of ``start_training`` (a subset of ``core.shape_space.TrainParams``)."""
+    """Options of ``start_training`` (a subset of ``core.space.TrainParams``)."""
 
     points: int = 500
     canonical: str = "auto"

@@ -9,7 +9,7 @@ cached per worker by folder and file stamp) and ``grasps`` (the service's curren
 the model: the cached model's own may be older than a save).
 
 Shared here: the fit's judgement (``suspect``/``reasons``/``coverage`` from
-``core.confidence.assess``) and its ``alternatives`` (``InferenceResult.alternatives``: the
+``core.fit.confidence.assess``) and its ``alternatives`` (``InferenceResult.alternatives``: the
 ranked distinct hypotheses of an ambiguous view, each with its grasps warped).
 """
 
@@ -25,7 +25,7 @@ import numpy as np
 def cached_model(request: dict[str, Any], cache: dict[str, tuple[float, Any]]) -> tuple[Any, float]:
     """``(ShapeModel, RMS radius of its canonical shape in metres)`` of the request's model,
     loaded once per folder and file stamp."""
-    from shapespace.core.shape_space import canonical_shape, load_model
+    from shapespace.core.space import canonical_shape, load_model
 
     from .validation import rms_radius
 
@@ -39,15 +39,15 @@ def cached_model(request: dict[str, Any], cache: dict[str, tuple[float, Any]]) -
 
 def inference_params(overrides: dict[str, Any], known: set[str]) -> Any:
     """``InferenceParams`` with the request's overrides (unknown keys ignored)."""
-    from shapespace.core.inference import InferenceParams
+    from shapespace.core.fit.inference import InferenceParams
 
     return replace(InferenceParams(), **{k: v for k, v in overrides.items() if k in known})
 
 
 def verdict(result: Any, observed: np.ndarray, model: Any) -> dict[str, Any]:
     """``{suspect, reasons, coverage}`` of a fit to ``observed (N, 3)`` (same units as the
-    result), by ``core.confidence.assess``."""
-    from shapespace.core.confidence import assess
+    result), by ``core.fit.confidence.assess``."""
+    from shapespace.core.fit.confidence import assess
 
     a = assess(result, observed, float(model.scale))
     return {"suspect": bool(a.suspect), "reasons": [str(r) for r in a.reasons],
@@ -57,8 +57,8 @@ def verdict(result: Any, observed: np.ndarray, model: Any) -> dict[str, Any]:
 def alternatives(model: Any, result: Any, grasps: tuple, k: float = 1.0) -> list[dict[str, Any]]:
     """The result's alternative hypotheses, best first, JSON-ready, with the grasps warped
     for each; lengths divided by ``k`` (the cloud's rescale factor)."""
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.grasps import grasps_to_json
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping.warp import warp_poses
 
     out = []
     for rank, h in enumerate(result.alternatives, start=1):
@@ -96,10 +96,10 @@ def decode_file(request: dict[str, Any]) -> dict[str, Any]:
 
 def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """One cloud fit: decode (an upload), check the scale, fit (about ``up`` when given, by
-    ``core.perception.infer_upright``), judge it, warp the grasps."""
-    from shapespace.core.grasp_warp import warp_poses
-    from shapespace.core.grasps import grasps_to_json
-    from shapespace.core.perception import infer_upright
+    ``core.perception.depth.infer_upright``), judge it, warp the grasps."""
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping.warp import warp_poses
+    from shapespace.core.perception.depth import infer_upright
 
     from .uploads import decode_upload
     from .validation import scale_factor, validate_points

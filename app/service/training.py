@@ -111,7 +111,7 @@ class TrainingJobs:
 
     def _save(self, job: Job) -> None:
         """Write the job's record atomically (caller holds the lock)."""
-        from shapespace.core.io import atomic_write_text
+        from shapespace.core.data.io import atomic_write_text
 
         try:
             atomic_write_text(self._record_path(job.id), json.dumps(asdict(job)))
@@ -324,7 +324,7 @@ class TrainingJobs:
         cancel: threading.Event,
     ) -> dict[str, Any] | None:
         """Run the child process for ``job``; the final record changes (``None``: cancelled)."""
-        from shapespace.core.io import atomic_write_text
+        from shapespace.core.data.io import atomic_write_text
 
         from .training_worker import ENTRY_CODE
 

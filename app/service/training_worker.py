@@ -54,10 +54,10 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
     from dataclasses import fields, replace
 
     import numpy as np
+    from shapespace.core.data.io import load_mesh
+    from shapespace.core.data.sampling import full_view
     from shapespace.core.errors import InvalidInputError, ShapespaceError
-    from shapespace.core.io import load_mesh
-    from shapespace.core.sampling import full_view
-    from shapespace.core.shape_space import TrainParams, save_model, train
+    from shapespace.core.space import TrainParams, save_model, train
 
     opts = spec["options"]
     meshes = spec["meshes"]

@@ -1,5 +1,5 @@
 """Uploaded clouds: the safe name an upload is known by (only the client's extension is
-kept; it is never a path) and its decoding by ``core.io`` (in the fit worker for the API)."""
+kept; it is never a path) and its decoding by ``core.data.io`` (in the fit worker for the API)."""
 
 from __future__ import annotations
 
@@ -27,9 +27,9 @@ def safe_upload_name(filename: str | None, fmt: str | None) -> str | None:
 def decode_upload(
     data: bytes, safe_name: str | None, fmt: str | None
 ) -> tuple[np.ndarray, tuple[str, ...]]:
-    """``(points (N, 3), notes)`` of an upload (PLY, PCD, XYZ, NPY) by ``core.io``; any
+    """``(points (N, 3), notes)`` of an upload (PLY, PCD, XYZ, NPY) by ``core.data.io``; any
     decoding failure is ``InvalidInputError``."""
-    from shapespace.core.io import parse_cloud_with_notes
+    from shapespace.core.data.io import parse_cloud_with_notes
 
     if not data:
         raise InvalidInputError("the uploaded file is empty")

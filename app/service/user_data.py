@@ -36,7 +36,7 @@ def user_models_dir() -> Path:
 
 def shipped_models_dir() -> Path:
     """The folder of the models shipped with the package (read-only)."""
-    from shapespace.core.model_store import SHIPPED_MODELS_DIR
+    from shapespace.core.space.store import SHIPPED_MODELS_DIR
 
     return SHIPPED_MODELS_DIR
 

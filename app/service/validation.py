@@ -123,10 +123,10 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
     """``(N, 3)`` finite float64 (at least 10 points) from a list of triples or an array.
 
     Checked here, before a fit worker is taken: the fit's own checks
-    (``core.inference.validate_observation``: shape, size, finite, extent) plus JSON's list
+    (``core.fit.inference.validate_observation``: shape, size, finite, extent) plus JSON's list
     form and a bound on the coordinates.
     """
-    from shapespace.core.inference import validate_observation
+    from shapespace.core.fit.inference import validate_observation
 
     if not isinstance(points, np.ndarray):
         if not isinstance(points, (list, tuple)) or not all(
@@ -147,7 +147,7 @@ def validate_points(points: Any, where: str = "points") -> np.ndarray:
 
 def validate_viewpoint(viewpoint: Any) -> tuple[float, float, float]:
     """A sensor position: 3 finite numbers (metres) within ``MAX_COORD_ABS``."""
-    from shapespace.core.inference import validate_viewpoint as core_viewpoint
+    from shapespace.core.fit.inference import validate_viewpoint as core_viewpoint
 
     vp = core_viewpoint(viewpoint)
     if max(abs(v) for v in vp) > MAX_COORD_ABS:
@@ -186,8 +186,8 @@ def check_pose_bounds(poses: Sequence[Any], where: str) -> None:
 
 
 def validate_pose_list(poses: Any) -> tuple[Any, ...]:
-    """``tuple[core.grasps.Pose, ...]`` from a JSON list of 1 to ``MAX_POSES`` pose objects."""
-    from shapespace.core.grasps import pose_from_json
+    """``tuple[core.data.grasps.Pose, ...]`` from a JSON list of 1 to ``MAX_POSES`` pose objects."""
+    from shapespace.core.data.grasps import pose_from_json
 
     if not isinstance(poses, (list, tuple)) or not 1 <= len(poses) <= MAX_POSES:
         raise InvalidInputError(f"poses: expected a list of 1-{MAX_POSES} poses")

@@ -53,11 +53,11 @@ def _fit_worker_main(conn: Any) -> None:
     A cloud fit is ``{folder, stamp, source, overrides, grasps, rescale, up}``: ``source`` is
     ``("points", (N, 3))`` or ``("file", path, safe name, format)`` (an upload streamed to a
     temporary file: decoded here, under this process's time and memory limits, never in the
-    server); ``grasps`` (the model's, ``core.grasps.Grasp`` tuple) are warped here too. Depth
+    server); ``grasps`` (the model's, ``core.data.grasps.Grasp`` tuple) are warped here too. Depth
     frames and grasp trials: ``tasks.py``.
     Loaded models are cached by folder and file stamp, so a worker loads each model once.
     """
-    from shapespace.core.inference import InferenceParams
+    from shapespace.core.fit.inference import InferenceParams
 
     cache: dict[str, tuple[float, Any]] = {}
     known = {f.name for f in fields(InferenceParams)}

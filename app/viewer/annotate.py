@@ -17,8 +17,8 @@ import numpy as np
 import viser
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.tab import NONE, Session
+from shapespace.core.data.grasps import NAME_PATTERN
 from shapespace.core.errors import ConflictError
-from shapespace.core.grasps import NAME_PATTERN
 from shapespace.core.transforms import normalize_quaternion, quaternion_to_matrix
 
 

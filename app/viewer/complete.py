@@ -4,7 +4,7 @@ simulation, and the result's download.
 
 Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``);
 depth frames by ``Service.complete_depth`` (``depth_upload``), in the camera frame.
-A simulated view uses ``core.categories`` (a new instance's mesh) and ``core.sampling``
+A simulated view uses ``core.data.categories`` (a new instance's mesh) and ``core.data.sampling``
 (partial view, noise, misalignment); it keeps its sensor position, moved by the same
 misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
 A new instance's view also keeps its true mesh and the misalignment (mesh → view) for
@@ -35,7 +35,7 @@ from shapespace.app.viewer.try_grasp import (
     view_transform,
 )
 from shapespace.core.errors import InvalidInputError, NotFoundError, ShapespaceError
-from shapespace.core.inference_params import ORIENTATION_PRIOR
+from shapespace.core.fit.params import ORIENTATION_PRIOR
 
 NEW_INSTANCE = "new random instance"
 
@@ -176,14 +176,14 @@ class CompleteTab:
         self.set_observed(points, label, kind="depth")
 
     def on_make_view(self) -> None:
-        from shapespace.core.sampling import (
+        from shapespace.core.data.sampling import (
             add_noise,
             misalign,
             partial_view,
             random_axis_rotation,
             random_translation,
         )
-        from shapespace.core.shape_space import deform
+        from shapespace.core.space import deform
 
         model = self.s.model
         if model is None:
@@ -195,14 +195,14 @@ class CompleteTab:
         )
         source = self.view_source.value
         if source == NEW_INSTANCE:
-            from shapespace.core.categories import CATEGORIES
+            from shapespace.core.data.categories import CATEGORIES
 
             category = CATEGORIES.get(model.category)
             if category is None:
                 raise NotFoundError(
                     f"no generator for category {model.category!r}; use a training instance"
                 )
-            from shapespace.core.sampling import full_view
+            from shapespace.core.data.sampling import full_view
 
             mesh = category.make_mesh(category.sample_params(rng))
             true_mesh = (np.asarray(mesh.vertices, float), np.asarray(mesh.faces))
@@ -390,7 +390,7 @@ class CompleteTab:
 
     def result_files(self) -> tuple[bytes, bytes]:
         """The completed cloud as PLY and the full result as JSON."""
-        from shapespace.core.io import cloud_to_bytes
+        from shapespace.core.data.io import cloud_to_bytes
 
         result = self.s.result
         if result is None:

@@ -3,8 +3,9 @@ and the camera's pose) uploaded, shown as an image in the panel with the mask ti
 the camera drawn as a frustum at the origin of the scene (the camera frame is the displayed
 frame), and completed through ``Service.complete_depth``.
 
-The viewer decodes the frame only to draw it (``core.camera.read_depth``, ``back_project``:
-the preview and the blue points); the fit decodes the staged files itself in a worker.
+The viewer decodes the frame only to draw it (``core.perception.camera.read_depth``,
+``back_project``: the preview and the blue points); the fit decodes the staged files itself in a
+worker.
 
 Pure parts: ``depth_preview`` (the image), ``frustum_fov`` (the frustum's shape),
 ``mask_from_json`` (the service's mask back to pixels).
@@ -95,7 +96,7 @@ class DepthUpload:
         self.s = session
         self._on_frame = on_frame
         self.frame = Frame()
-        self.intrinsics: Any = None  # core.camera.Intrinsics of the shown frame
+        self.intrinsics: Any = None  # core.perception.camera.Intrinsics of the shown frame
         self.depth: np.ndarray | None = None  # (H, W) metres of the shown frame
         self.frustum: Any = None
         guard = session.guard
@@ -181,7 +182,12 @@ class DepthUpload:
 
     def show(self) -> None:
         """Decode the frame for display: the image, the frustum, the blue points."""
-        from shapespace.core.camera import back_project, parse_intrinsics, read_depth, read_mask
+        from shapespace.core.perception.camera import (
+            back_project,
+            parse_intrinsics,
+            read_depth,
+            read_mask,
+        )
 
         f = self.frame
         if f.depth is None:
@@ -233,7 +239,7 @@ class DepthUpload:
 
     def masked_points(self, mask: np.ndarray) -> np.ndarray:
         """The frame's camera-frame points ``(N, 3)`` under ``mask (H, W)``."""
-        from shapespace.core.camera import back_project
+        from shapespace.core.perception.camera import back_project
 
         return back_project(self.depth, self.intrinsics, mask)[0]
 

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from shapespace.core.grasps import Grasp
+from shapespace.core.data.grasps import Grasp
 from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
 # The paper's colours: canonical red, observation blue, inferred (completed) shape green.
@@ -107,7 +107,7 @@ def pose_arrays(grasps: Sequence[Grasp]) -> tuple[np.ndarray, np.ndarray]:
 def gripper_segments(grasps: Sequence[Grasp], finger: float = 0.03) -> np.ndarray:
     """Outline of a parallel-jaw gripper at every pose: ``(5 K, 2, 3)`` line segments.
 
-    Convention of ``core.categories`` grasps: the pose's +z is the approach direction (gripper
+    Convention of ``core.data.categories`` grasps: the pose's +z is the approach direction (gripper
     towards object), the fingers close along +-x, the position is the tool centre point between
     the fingertips, ``opening`` is the jaw distance (after warping, so it scales with the
     object). Each outline: two fingers of length ``finger`` (m), the palm joining them, a wrist

@@ -3,10 +3,10 @@ component does to the shape in mm), mean / random / reset, interpolation between
 instances, a jump to any training instance, and the latent map.
 
 A slider edit only changes the session's latent (slider value × the component's spread) and
-asks for a (coalesced) recompute; the recompute itself (``core.shape_space.deform``, never a
+asks for a (coalesced) recompute; the recompute itself (``core.space.deform``, never a
 solve) is the session's, which then calls ``on_shape`` here (sizes, map marker).
 Interpolation goes through the service; random latents and the canonical's own latent come
-from ``core.shape_space`` on the service's in-process model, like ``deform``.
+from ``core.space`` on the service's in-process model, like ``deform``.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def extents(points: np.ndarray) -> np.ndarray:
 def component_effects(model: Any, std: np.ndarray) -> np.ndarray:
     """``(q, 3)``: the change in bounding-box width, depth and height (m) from −1σ to +1σ of
     each component, halved (the size change per σ), measured on the deformed shapes."""
-    from shapespace.core.shape_space import deform
+    from shapespace.core.space import deform
 
     q = len(std)
     out = np.zeros((q, 3))
@@ -100,7 +100,7 @@ class ExploreTab:
 
     def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
         """New sliders at the mean, the instance lists and the map of model ``name``."""
-        from shapespace.core.shape_space import deform
+        from shapespace.core.space import deform
 
         self.std = np.maximum(np.asarray(info["latent_std"], dtype=float), 1e-12)
         self.effects = component_effects(model, self.std)
@@ -186,7 +186,7 @@ class ExploreTab:
             self.s.set_latent(np.zeros(self.s.model.q))
 
     def on_random(self) -> None:
-        from shapespace.core.shape_space import sample_latents
+        from shapespace.core.space import sample_latents
 
         if self.s.model is not None:
             rng = np.random.default_rng()
@@ -194,7 +194,7 @@ class ExploreTab:
 
     def on_reset(self) -> None:
         """The canonical's own latent (no deformation), in the model frame."""
-        from shapespace.core.shape_space import project
+        from shapespace.core.space import project
 
         s = self.s
         if s.model is None:

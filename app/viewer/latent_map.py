@@ -7,8 +7,8 @@ drawn from A to B. uPlot's "aligned" data shares one ascending x array between a
 so every series is sampled on the union of the x values it needs, NaN elsewhere (the canvas
 skips NaN points: circles and the path are drawn over their own x range only).
 
-Clicks: viser sends no plot clicks to the server, so a small script (run in the page with
-viser's ``RunJavascriptMessage``) listens on the chart it registers under
+Clicks: viser sends no plot clicks to the server, so a small script (run in the page through
+``viser_internals.run_page_script``) listens on the chart it registers under
 ``window.__viserTestpoints.uplots[uuid]``, turns the click into data coordinates with
 ``posToVal`` and types them into the "Map pick" text box, whose ordinary update reaches the
 server; the nearest instance within ``PICK_RADIUS`` σ is then shown.
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from shapespace.app.viewer.viser_internals import handle_uuid, run_page_script
 
 RINGS = (1.0, 2.0, 3.0)
 CIRCLE_SAMPLES = 121  # x samples of a ring over [-3, 3]
@@ -160,15 +161,11 @@ class LatentMap:
         self.x_dropdown.on_update(lambda _: guard(self._on_axes))
         self.y_dropdown.on_update(lambda _: guard(self._on_axes))
         self.pick.on_update(lambda _: guard(self._on_pick))
-        from viser import _messages  # no public API for page scripts (see the docstring)
-
-        client._websock_interface.queue_message(
-            _messages.RunJavascriptMessage(source=click_script(self.chart._impl.uuid))
-        )
+        run_page_script(client, click_script(handle_uuid(self.chart)))
 
     @property
     def uuid(self) -> str:
-        return str(self.chart._impl.uuid)
+        return handle_uuid(self.chart)
 
     def set_model(self, names: list[str], latents: np.ndarray, std: np.ndarray) -> None:
         """A new model: its instances ``(n, q)``, spreads ``(q,)``; axes PC1 × PC2."""

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.frames import Rigid
-from shapespace.core.grasps import Grasp
+from shapespace.core.data.grasps import Grasp
 
 POINT_LAYERS = ("canonical", "shape", "observed")
 BASE_COLORS = {"canonical": drawing.RED, "shape": drawing.GREEN, "observed": drawing.BLUE}

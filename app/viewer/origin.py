@@ -2,7 +2,8 @@
 rebinding page) must not drive the viewer, which can save grasps and start training.
 
 viser (1.x) offers no handshake hook: ``process_request`` is its own static file server. What
-it does offer is that a client's raw connection (``websockets`` ``ServerConnection``, with the
+it does offer (privately: ``viser_internals.connection_registry``) is that a client's raw
+connection (``websockets`` ``ServerConnection``, with the
 handshake request's headers) is registered before the connect callbacks run. The check is the
 first of those callbacks: a connection whose ``Origin`` is not the viewer's own (or whose
 ``Host`` is not a loopback name, when bound to loopback) is closed with 1008 (policy
@@ -17,6 +18,8 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from typing import Any
+
+from shapespace.app.viewer.viser_internals import connection_registry, viser_version
 
 log = logging.getLogger("shapespace.viewer")
 
@@ -64,14 +67,13 @@ def install_origin_check(
     """Close every viewer WebSocket of ``server`` (a ``viser.ViserServer`` bound to
     ``host:port``) whose handshake came from another origin or, when bound to loopback,
     named another Host. ``RuntimeError`` if this viser version lacks what the check uses."""
-    infra = getattr(server, "_websock_server", None)
-    callbacks = getattr(infra, "_client_connect_cb", None)
-    live = getattr(infra, "_live_connections", None)
-    if not isinstance(callbacks, list) or not isinstance(live, dict):
+    registry = connection_registry(server)
+    if registry is None:
         raise RuntimeError(
-            "this viser version has no client connection registry: the viewer's Origin check "
-            "cannot be installed"
+            f"viser {viser_version()} has no client connection registry: the viewer's Origin "
+            "check cannot be installed"
         )
+    callbacks, live = registry
     origins = allowed_origins(host, port, extra_origins)
     hosts = set(LOOPBACK_HOSTS) if _is_loopback(host) else None
 

@@ -1,5 +1,5 @@
 """Playback of a grasp trial (``Service.grasp_trial``) in the 3D scene: the gripper's boxes
-(``core.physics.gripper.gripper_boxes``), its fingers and the object mesh, moved along the
+(``core.grasping.physics.gripper.gripper_boxes``), its fingers and the object mesh, moved along the
 recorded trajectory, with a play/pause button, a time slider and the outcome in words.
 
 The trial runs in the mesh's frame (gravity along its -z, the table under its lowest point);
@@ -153,7 +153,7 @@ class Playback:
              to_display: np.ndarray, label: str) -> None:
         """Show trial ``result`` (``Service.grasp_trial``) of the mesh ``vertices (V, 3)``,
         ``faces (F, 3)`` (mesh frame); ``to_display`` (4, 4): mesh → displayed frame."""
-        from shapespace.core.physics.gripper import gripper_boxes
+        from shapespace.core.grasping.physics.gripper import gripper_boxes
 
         traj = Trajectory.from_json(result["trajectory"])
         self.pause()

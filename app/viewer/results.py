@@ -13,7 +13,7 @@ the engine's quality distance of the completed shape):
 - **doubtful**: in between, or whenever the engine flags the pose as ambiguous (another pose
   > 30° away explains the view almost as well: the grasps may be on the wrong side).
 
-A fit the engine judges ``suspect`` (``core.confidence.assess``) is never shown as good; its
+A fit the engine judges ``suspect`` (``core.fit.confidence.assess``) is never shown as good; its
 ``reasons`` are listed on the card.
 """
 
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 GOOD_QUALITY = 0.90
-WRONG_QUALITY = 0.80  # = core.inference_params.InferenceParams.retry_quality
+WRONG_QUALITY = 0.80  # = core.fit.params.InferenceParams.retry_quality
 
 BADGE_COLORS = {"good": "#1e8c3a", "doubtful": "#c98a00", "wrong-looking": "#c0282d"}
 

@@ -9,7 +9,7 @@ the recompute; the panel tabs are ``ExploreTab``, ``CompleteTab`` and ``Annotate
 
 Everything a front end shares with the REST API goes through the ``Service`` (interpolation,
 completion, parsing of uploads, grasp load/save/warp); the slider path uses the service's
-in-process model (``get_model``) with ``core.shape_space.deform`` because it must be fast and
+in-process model (``get_model``) with ``core.space.deform`` because it must be fast and
 never solves.
 
 Threads: viser runs plain ``def`` callbacks in a thread pool, concurrently. State lives under
@@ -39,8 +39,8 @@ from shapespace.app.viewer.frames import Rigid
 from shapespace.app.viewer.layers import Layers
 from shapespace.app.viewer.overlay import Reference, colorbar_html, distance_colors, scale_max_mm
 from shapespace.app.viewer.tab import Suspension, counting
+from shapespace.core.data.grasps import Grasp
 from shapespace.core.errors import ShapespaceError
-from shapespace.core.grasps import Grasp
 
 if TYPE_CHECKING:
     from shapespace.app.service import Service
@@ -289,7 +289,7 @@ class TabSession:
             raise
 
     def _recompute(self) -> None:
-        from shapespace.core.shape_space import deform
+        from shapespace.core.space import deform
 
         with self.lock:
             model, x, frame, name = self.model, self.latent.copy(), self.frame, self.model_name

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 from shapespace.app.viewer.frames import Rigid
 from shapespace.app.viewer.layers import Layers
-from shapespace.core.grasps import Grasp
+from shapespace.core.data.grasps import Grasp
 
 if TYPE_CHECKING:
     import viser

@@ -46,7 +46,7 @@ class TrialObject:
 
 
 def view_transform(rotation: np.ndarray, center: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """The 4×4 of ``core.sampling.misalign``'s ``x' = R (x - c) + c + t``."""
+    """The 4×4 of ``core.data.sampling.misalign``'s ``x' = R (x - c) + c + t``."""
     R = np.asarray(rotation, dtype=float)
     T = np.eye(4)
     T[:3, :3] = R
@@ -56,7 +56,7 @@ def view_transform(rotation: np.ndarray, center: np.ndarray, shift: np.ndarray) 
 
 def upright_transform(up: Any) -> np.ndarray:
     """A rigid 4×4 (observation → upright) that turns ``up`` onto +z about the origin."""
-    from shapespace.core.perception import upright_rotation
+    from shapespace.core.perception.depth import upright_rotation
 
     T = np.eye(4)
     T[:3, :3] = upright_rotation(up)

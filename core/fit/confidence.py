@@ -1,0 +1,103 @@
+"""Is a fit probably wrong? A calibrated flag from what the fit itself can see.
+
+Three things make a completion untrustworthy, and each has a measurable symptom:
+
+- *the pose is not determined by the view* (a mug seen from the side away from its handle):
+  a clearly different pose explains the points almost as well — the energy gap to the best
+  distinct alternative is small;
+- *the model does not explain the points* (wrong pose basin, clutter, another category): few
+  observed points lie near the completed surface — low ``fit_quality``;
+- *the view shows too little of the shape* (a tall drill seen from straight above): the
+  completed shape is mostly far from any observed point, so its unseen part is the prior's
+  guess — low coverage;
+- *the completion sits where the camera saw through* (a mug's handle put to the side the
+  camera could see, where it saw the table behind): with a depth frame, part of the completed
+  shape lies in front of the measured depth at its pixel — a free-space violation;
+- *the completion does not stand where the object stands* (a drill seen from straight above,
+  completed too short or too tall): with the support plane the frame was segmented on, the
+  completed shape's lowest point floats above it or sinks into it.
+
+The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
+1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
+10 mm) are flagged while right ones mostly are not, and checked on frames of other objects
+(``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+# calibrated on benchmarks/bench_depth.py (see the module docstring and depth.md)
+GAP_SUSPECT = 0.10  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
+QUALITY_SUSPECT = 0.7
+COVERAGE_SUSPECT = 0.33
+COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
+FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
+CONTACT_SUSPECT = 0.015  # metres between the completed shape's lowest point and the support
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """``suspect``: the fit is probably wrong; ``reasons`` say why in plain words;
+    ``coverage`` the fraction of the completed shape near an observed point;
+    ``free_space`` the fraction in front of a depth frame's measurement (``None`` without
+    a frame); ``contact`` the height (metres) of the completed shape's lowest point above
+    the support plane (``None`` without one; < 0: it sinks into it)."""
+
+    suspect: bool
+    reasons: tuple[str, ...]
+    coverage: float
+    free_space: float | None = None
+    contact: float | None = None
+
+
+def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
+    """Fraction of ``completed (M, 3)`` within ``distance`` of some ``observed (N, 3)``."""
+    d, _ = cKDTree(np.asarray(observed, dtype=float)).query(
+        np.asarray(completed, dtype=float), distance_upper_bound=distance)
+    return float(np.isfinite(d).mean())
+
+
+def assess(result, observed: np.ndarray, model_scale: float,
+           gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
+           min_coverage: float = COVERAGE_SUSPECT, *, free_space: float | None = None,
+           max_free_space: float = FREE_SPACE_SUSPECT, plane=None,
+           max_contact: float = CONTACT_SUSPECT) -> Assessment:
+    """Judge an :class:`~shapespace.core.fit.inference.InferenceResult` fitted to ``observed``.
+
+    ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
+    scaled by the fitted ``result.scale`` too. With the ``depth`` frame ``(H, W)`` and its
+    ``intrinsics`` that ``observed`` came from (the result in the camera frame), the
+    free-space check runs too; with the support ``plane`` it stood on
+    (``core.perception.segmentation.Plane``, same frame), the contact check.
+    """
+    reasons = []
+    if result.energy_gap is not None and result.energy_gap < gap:
+        reasons.append(f"another pose explains the view almost as well (energy gap "
+                       f"{result.energy_gap:.3f} < {gap:g}): the view may hide what fixes "
+                       "the orientation")
+    if result.fit_quality < quality:
+        reasons.append(f"only {result.fit_quality:.0%} of the observed points lie on the "
+                       "completed shape")
+    cov = coverage(result.completed, observed,
+                   COVERAGE_DISTANCE * model_scale * float(result.scale))
+    if cov < min_coverage:
+        reasons.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
+                       "guess")
+    free = None if free_space is None else float(free_space)
+    if free is not None:
+        if free > max_free_space:
+            reasons.append(f"{free:.0%} of the completed shape lies where the camera saw "
+                           "through to something behind it")
+    contact = None
+    if plane is not None:
+        contact = float(np.min(plane.height(np.asarray(result.completed, dtype=float))))
+        if abs(contact) > max_contact:
+            where = "floats" if contact > 0 else "sinks"
+            reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
+                           f"{'above' if contact > 0 else 'into'} the surface it stands on: "
+                           "its size along the view is probably wrong")
+    return Assessment(bool(reasons), tuple(reasons), cov, free, contact)

@@ -1,0 +1,20 @@
+"""Grasps carried to a new instance and tried on it.
+
+- ``warp``: grasp poses through the fitted deformation field (prepared once per grasp set,
+  warped per latent);
+- ``physics/``: physics trials of a grasp in MuJoCo (collision hulls, the parallel-jaw
+  gripper, the scene, one trial).
+
+The experiment that tries every method's grasps on held-out instances is an evaluation:
+``core.evaluation.grasp_trials``.
+"""
+
+from __future__ import annotations
+
+from shapespace.core.grasping.warp import GraspWarp, prepare_warp, warp_poses
+
+__all__ = [
+    "GraspWarp",
+    "prepare_warp",
+    "warp_poses",
+]

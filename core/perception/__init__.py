@@ -1,0 +1,75 @@
+"""From a depth camera to a fit: intrinsics and back-projection, the object in the frame, the
+free-space check, the fit in the robot's frames, and a simulator of depth sensors.
+
+- ``camera``: intrinsics (ROS/OpenCV layouts), depth and mask files, back-projection,
+  camera poses (``look_at``);
+- ``segmentation``: the support plane (RANSAC) and the object on it;
+- ``free_space``: how much of a completion stands where the camera saw through;
+- ``depth``: depth frame -> observation -> upright fit -> grasps in camera and base frames
+  (``complete_depth``);
+- ``depth_sim``: synthetic Kinect-class frames for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+from shapespace.core.perception.camera import (
+    Intrinsics,
+    back_project,
+    intrinsics_from_dict,
+    intrinsics_from_matrix,
+    look_at,
+    make_intrinsics,
+    parse_camera_pose,
+    parse_intrinsics,
+    project,
+    read_depth,
+    read_mask,
+    to_frame,
+    up_in_camera,
+)
+from shapespace.core.perception.depth import (
+    DepthCompletion,
+    DepthObservation,
+    complete_depth,
+    grasps_to_frame,
+    infer_upright,
+    observe_depth,
+    upright_rotation,
+)
+from shapespace.core.perception.free_space import free_space_violation
+from shapespace.core.perception.segmentation import (
+    Plane,
+    Segmentation,
+    SegmentParams,
+    fit_plane,
+    segment,
+)
+
+__all__ = [
+    "DepthCompletion",
+    "DepthObservation",
+    "Intrinsics",
+    "Plane",
+    "SegmentParams",
+    "Segmentation",
+    "back_project",
+    "complete_depth",
+    "fit_plane",
+    "free_space_violation",
+    "grasps_to_frame",
+    "infer_upright",
+    "intrinsics_from_dict",
+    "intrinsics_from_matrix",
+    "look_at",
+    "make_intrinsics",
+    "observe_depth",
+    "parse_camera_pose",
+    "parse_intrinsics",
+    "project",
+    "read_depth",
+    "read_mask",
+    "segment",
+    "to_frame",
+    "up_in_camera",
+    "upright_rotation",
+]

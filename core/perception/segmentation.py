@@ -1,0 +1,342 @@
+"""Finding the object in a depth frame: support-plane removal and clustering.
+
+With a mask, the object is the largest depth-connected part of the masked pixels (a mask
+that bleeds onto the background, or flying pixels along its edge, do not survive). Without
+one, the dominant plane (the table) is found by RANSAC and refitted by least squares, the
+pixels standing above it are grouped into depth-connected clusters on the image grid (two
+neighbouring pixels join when their 3-D distance is small for their depth), and the cluster
+nearest the image centre (or holding a given seed pixel, or inside a bounding box) is the
+object. The object's lowest few millimetres lie within the table's noise band; they are
+taken back when they sit on the object's own footprint. The plane's normal, pointing to the
+camera's side, is the up direction when no camera pose is known.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.perception.camera import Intrinsics
+
+MIN_OBJECT_PIXELS = 50
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Segmentation settings (metres, pixels)."""
+
+    plane_threshold: float = 0.008  # RANSAC inlier band
+    plane_iterations: int = 100  # misses a plane of half the pixels with p ≈ 1e-6
+    plane_sample: int = 5_000  # points the RANSAC scores hypotheses on
+    min_height: float = 0.0025  # above the refitted plane (and 3 × its RMS): object
+    max_height: float = 0.6  # objects taller than this are not tabletop objects
+    footprint_radius: float = 0.002  # raster of the object's footprint on the plane
+    footprint_cell: float = 0.005  # parts whose footprints on the plane touch at this
+    # resolution are one object (a mug seen from above: its rim and its inner bottom)
+    min_part_pixels: int = 10  # depth-connected parts smaller than this are flying pixels
+    join_factor: float = 4.0  # neighbours join within factor × pixel footprint + join_floor
+    join_floor: float = 0.004
+    min_pixels: int = MIN_OBJECT_PIXELS
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Plane:
+    """``normal · p + offset = 0``; ``normal (3,)`` unit, towards the camera (origin)."""
+
+    normal: np.ndarray
+    offset: float
+    inlier_rms: float
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance ``(N,)`` of points ``(N, 3)`` above the plane (camera side > 0)."""
+        return np.asarray(points) @ self.normal + self.offset
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The object's pixels ``mask (H, W)`` bool and camera-frame ``points (N, 3)``; the
+    support ``plane`` when one was fitted; ``notes`` in plain words."""
+
+    mask: np.ndarray
+    points: np.ndarray
+    plane: Plane | None
+    notes: tuple[str, ...]
+
+
+def _point_grid(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Camera-frame points of every pixel ``(H, W, 3)`` (as ``camera.back_project``, on
+    the grid: zeros where the depth is 0)."""
+    h, w = depth.shape
+    grid = np.empty((h, w, 3))
+    # the same expression, and so the same bits, as camera.back_project: (u - cx) z / fx
+    grid[..., 0] = (np.arange(w) - intrinsics.cx)[None, :] * depth / intrinsics.fx
+    grid[..., 1] = (np.arange(h) - intrinsics.cy)[:, None] * depth / intrinsics.fy
+    grid[..., 2] = depth
+    return grid
+
+
+def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 200,
+              rng: np.random.Generator | None = None, sample: int = 20_000) -> Plane:
+    """The dominant plane of ``points (N, 3)``: RANSAC, then least squares on its inliers."""
+    p = np.asarray(points, dtype=float)
+    if len(p) < 3:
+        raise InvalidInputError("a plane needs at least 3 points")
+    rng = np.random.default_rng(0) if rng is None else rng
+    score_set = p if len(p) <= sample else p[rng.integers(0, len(p), sample)]
+    tri = score_set[rng.integers(0, len(score_set), size=(iterations, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        raise InvalidInputError("the points are collinear: no plane")
+    n = n[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", n, tri[ok, 0])
+    counts = (np.abs(score_set @ n.T + d) < threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    # the refit on the scored sample: as good a plane, at a fraction of the cost
+    q = score_set[np.abs(score_set @ n[best] + d[best]) < threshold]
+    centre = q.mean(axis=0)
+    normal = np.linalg.svd(q - centre, full_matrices=False)[2][2]
+    offset = -float(normal @ centre)
+    if offset < 0:  # orient towards the camera at the origin: height(0) = offset > 0
+        normal, offset = -normal, -offset
+    resid = q @ normal + offset
+    return Plane(normal, offset, float(np.sqrt(np.mean(resid**2))))
+
+
+def _components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intrinsics,
+                params: SegmentParams) -> np.ndarray:
+    """Labels ``(H, W)`` of depth-connected clusters of the ``keep`` pixels (−1 elsewhere)."""
+    from scipy import ndimage
+
+    labels = np.full(keep.shape, -1)
+    # speckle first (cheap: grid connectivity alone), so the crop below stays small
+    blobs, _ = ndimage.label(keep, structure=np.ones((3, 3)))
+    sizes = np.bincount(blobs.ravel())
+    sizes[0] = 0
+    keep = keep & (sizes[blobs] >= params.min_part_pixels)
+    if not keep.any():
+        return labels
+    rows_any, cols_any = np.nonzero(keep.any(axis=1))[0], np.nonzero(keep.any(axis=0))[0]
+    crop = (slice(rows_any[0], rows_any[-1] + 1), slice(cols_any[0], cols_any[-1] + 1))
+    labels[crop] = _crop_components(points_grid[crop], keep[crop], intrinsics, params)
+    return labels
+
+
+def _crop_components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intrinsics,
+                     params: SegmentParams) -> np.ndarray:
+    h, w = keep.shape
+    idx = np.full(keep.shape, -1)
+    idx[keep] = np.arange(int(keep.sum()))
+    z = points_grid[..., 2]
+    rows, cols = [], []
+    for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = (slice(0, h - dv), slice(max(0, -du), w - max(0, du)))
+        b = (slice(dv, h), slice(max(0, du), w - max(0, -du) if du < 0 else w))
+        both = keep[a] & keep[b]
+        dist = np.linalg.norm(points_grid[a] - points_grid[b], axis=-1)
+        pixel = z[a] / intrinsics.fx * np.hypot(dv, du)  # the pixels' spacing on the surface
+        near = both & (dist < params.join_factor * pixel + params.join_floor)
+        rows.append(idx[a][near])
+        cols.append(idx[b][near])
+    n = int(keep.sum())
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    _, lab = connected_components(graph, directed=False)
+    labels = np.full(keep.shape, -1)
+    labels[keep] = lab
+    return labels
+
+
+def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int] | None
+          ) -> np.ndarray:
+    """The chosen cluster's mask: the one holding (or nearest to) ``seed_pixel``, else the
+    one nearest the image centre; clusters under ``min_pixels`` never count."""
+    h, w = labels.shape
+    flat = labels.ravel()
+    sizes = np.bincount(flat[flat >= 0]) if (flat >= 0).any() else np.zeros(0, int)
+    big = np.nonzero(sizes >= params.min_pixels)[0]
+    if len(big) == 0:
+        raise InvalidInputError(
+            f"no object found: no cluster of at least {params.min_pixels} pixels stands "
+            "above the support plane"
+        )
+    v, u = np.nonzero(labels >= 0)
+    lab = labels[v, u]
+    target = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) if seed_pixel is None else \
+        np.asarray(seed_pixel, dtype=float)
+    dist = np.hypot(u - target[0], v - target[1])
+    best, best_d = -1, np.inf
+    for k in big:  # the nearest pixel of each cluster to the target
+        d = float(dist[lab == k].min())
+        if d < best_d:
+            best, best_d = int(k), d
+    return labels == best
+
+
+def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None = None,
+            bbox: tuple[int, int, int, int] | None = None,
+            seed_pixel: tuple[int, int] | None = None,
+            params: SegmentParams = SegmentParams()) -> Segmentation:
+    """The object in a depth frame ``depth (H, W)`` metres; see the module docstring.
+
+    ``mask (H, W)`` bool (non-zero = object), ``bbox`` ``(u0, v0, u1, v1)`` pixels
+    (inclusive-exclusive) and ``seed_pixel`` ``(u, v)`` narrow the search.
+    """
+    depth = np.asarray(depth, dtype=float)
+    if depth.ndim != 2:
+        raise InvalidInputError(f"depth must be (H, W), got {depth.shape}")
+    h, w = depth.shape
+    intrinsics = intrinsics.with_size(w, h)
+    valid = np.isfinite(depth) & (depth > 0)
+    if int(valid.sum()) < params.min_pixels:
+        raise InvalidInputError(f"only {int(valid.sum())} valid depth pixels")
+    grid = _point_grid(np.where(valid, depth, 0.0), intrinsics)
+    notes: list[str] = []
+    region = np.ones((h, w), bool)
+    if bbox is not None:
+        u0, v0, u1, v1 = (int(x) for x in bbox)
+        if not (0 <= u0 < u1 <= w and 0 <= v0 < v1 <= h):
+            raise InvalidInputError(f"bbox {bbox} is not inside the {w}x{h} image")
+        region[:] = False
+        region[v0:v1, u0:u1] = True
+    if seed_pixel is not None:
+        su, sv = (int(x) for x in seed_pixel)
+        if not (0 <= su < w and 0 <= sv < h):
+            raise InvalidInputError(f"seed pixel {seed_pixel} is outside the {w}x{h} image")
+    plane: Plane | None = None
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != (h, w):
+            raise InvalidInputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, depth {w}x{h}")
+        keep = valid & mask & region
+        labels = _components(grid, keep, intrinsics, params)
+        sizes = np.bincount(labels[labels >= 0])
+        if len(sizes) == 0 or sizes.max() < params.min_pixels:
+            raise InvalidInputError("the mask covers too few valid depth pixels")
+        chosen = labels == int(np.argmax(sizes))
+        dropped = int(keep.sum() - chosen.sum())
+        if dropped:
+            notes.append(f"left out {dropped} masked pixels not connected to the object")
+    else:
+        rng = np.random.default_rng(params.seed)
+        flat_valid = np.flatnonzero(valid)
+        # the plane is scored on a sample anyway: draw it here rather than gather every point
+        sample = flat_valid if len(flat_valid) <= 4 * params.plane_sample else \
+            flat_valid[rng.integers(0, len(flat_valid), 4 * params.plane_sample)]
+        plane = fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
+                          params.plane_iterations, rng, params.plane_sample)
+        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
+        lift = max(params.min_height, 3.0 * plane.inlier_rms)
+        above = valid & region & (height > lift) & (height < params.max_height)
+        parts = _components(grid, above, intrinsics, params)
+        labels = _footprint_groups(grid, parts, plane, params)
+        chosen = _pick(labels, params, seed_pixel)
+        chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
+                                 params)
+        where = "at the seed pixel" if seed_pixel is not None else "nearest the image centre"
+        notes.append(f"removed the support plane (RANSAC, {plane.inlier_rms * 1000:.1f} mm "
+                     f"RMS) and kept the cluster {where}")
+    points = grid[chosen]
+    if len(points) < params.min_pixels:
+        raise InvalidInputError(f"the object has only {len(points)} valid depth pixels")
+    return Segmentation(chosen, points, plane, tuple(notes))
+
+
+def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
+    """2-D coordinates ``(N, 2)`` of points ``(N, 3)`` projected onto the plane."""
+    n = plane.normal
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    return np.stack([points @ a, points @ b], axis=1)
+
+
+def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
+                      params: SegmentParams) -> np.ndarray:
+    """Labels ``(H, W)``: depth-connected ``parts`` grouped by touching footprints (−1 none).
+
+    Parts under ``min_part_pixels`` (flying pixels, speckle) are dropped.
+    """
+    from scipy import ndimage
+
+    keep = parts >= 0
+    sizes = np.bincount(parts[keep]) if keep.any() else np.zeros(0, int)
+    keep &= sizes[np.where(keep, parts, 0)] >= params.min_part_pixels if len(sizes) else keep
+    labels = np.full(parts.shape, -1)
+    if not keep.any():
+        return labels
+    xy = _plane_coords(grid[keep], plane)
+    cells = np.floor((xy - xy.min(axis=0)) / params.footprint_cell).astype(int)
+    shape = tuple(cells.max(axis=0) + 1)
+    if shape[0] * shape[1] > 16_000_000:
+        raise InvalidInputError("the points above the support plane spread over > 20 m")
+    occupied = np.zeros(shape, bool)
+    occupied[cells[:, 0], cells[:, 1]] = True
+    groups, _ = ndimage.label(ndimage.binary_dilation(occupied), structure=np.ones((3, 3)))
+    labels[keep] = groups[cells[:, 0], cells[:, 1]] - 1
+    return labels
+
+
+def _footprint(points2d: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """The filled, rim-eroded raster ``(A, B)`` bool of 2-D points and its origin ``(2,)``."""
+    from scipy import ndimage
+
+    lo = points2d.min(axis=0) - 3 * cell
+    cells = np.floor((points2d - lo) / cell).astype(int)
+    raster = np.zeros(tuple(cells.max(axis=0) + 4), bool)
+    raster[cells[:, 0], cells[:, 1]] = True
+    # close the gaps between samples, fill what the outline encloses, keep off its rim:
+    # there a wall's lowest millimetres and the table beside it project alike
+    raster = ndimage.binary_fill_holes(ndimage.binary_closing(raster, iterations=2))
+    return ndimage.binary_erosion(raster, iterations=2), lo
+
+
+def _inside(raster: np.ndarray, lo: np.ndarray, points2d: np.ndarray, cell: float
+            ) -> np.ndarray:
+    cells = np.floor((points2d - lo) / cell).astype(int)
+    ok = np.all((cells >= 0) & (cells < raster.shape), axis=1)
+    ok[ok] = raster[cells[ok, 0], cells[ok, 1]]
+    return ok
+
+
+def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray,
+                    height: np.ndarray, lift: float, plane: Plane,
+                    params: SegmentParams) -> np.ndarray:
+    """Add the near-plane pixels that are the object's lowest millimetres.
+
+    Two cases: pixels on the footprint of the object's lowest 2 cm (the base of a mug seen
+    from the side: a flared rim would overhang the table, so not the whole object's
+    footprint), and pixels the object's image encloses that lie on its whole footprint (the
+    inner bottom of a mug seen from above).
+    """
+    from scipy import ndimage
+
+    v, u = np.nonzero(chosen)
+    box = np.zeros_like(chosen)
+    box[max(0, v.min() - 3):v.max() + 4, max(0, u.min() - 3):u.max() + 4] = True
+    near = candidates & box & (height <= lift) & (height > -lift)
+    if not near.any():
+        return chosen
+    cell = params.footprint_radius
+    near_xy = _plane_coords(grid[near], plane)
+    take = np.zeros(len(near_xy), bool)
+    low = chosen & (height < lift + 0.02)
+    if low.sum() >= params.min_part_pixels:
+        raster, lo = _footprint(_plane_coords(grid[low], plane), cell)
+        take |= _inside(raster, lo, near_xy, cell)
+    crop = (slice(max(0, v.min() - 3), v.max() + 4), slice(max(0, u.min() - 3), u.max() + 4))
+    filled = np.zeros_like(chosen)
+    filled[crop] = ndimage.binary_fill_holes(chosen[crop])
+    enclosed = filled[near]
+    if enclosed.any():
+        raster, lo = _footprint(_plane_coords(grid[chosen], plane), cell)
+        take |= enclosed & _inside(raster, lo, near_xy, cell)
+    out = chosen.copy()
+    vv, uu = np.nonzero(near)
+    out[vv[take], uu[take]] = True
+    return out

@@ -1,0 +1,109 @@
+"""``shapespace complete`` on a depth frame: files a camera gives, grasps in the base frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from shapespace.app.cli import main
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import look_at
+
+
+@pytest.fixture(scope="module")
+def frame_files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("depth")
+    mug = CATEGORIES["mug"]
+    params = mug.sample_params(np.random.default_rng(1001))
+    placed, obj_to_world = depth_sim.place_on_table(mug.make_mesh(params), xy=(0.02, 0.01))
+    pose = look_at((0.02, 0.0, 0.65), (0.0, 0.0, 0.05))  # top-down, into the opening
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(3))
+    (tmp / "d.png").write_bytes(depth_sim.depth_png(frame.depth))
+    intr = depth_sim.KINECT
+    (tmp / "cam.json").write_text(json.dumps(
+        {"width": intr.width, "height": intr.height, "k": intr.matrix.ravel().tolist()}))
+    (tmp / "pose.json").write_text(json.dumps({"matrix": pose.tolist()}))
+    truth = {g.name: g for g in mug.ground_truth_grasps(params)}
+    return tmp, truth, obj_to_world
+
+
+def _run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(["complete", "mug", *argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_depth_frame_to_base_frame_grasps(frame_files, capsys):
+    tmp, truth, obj_to_world = frame_files
+    code, out, _ = _run(capsys, "--depth", str(tmp / "d.png"), "--intrinsics",
+                        str(tmp / "cam.json"), "--camera-pose", str(tmp / "pose.json"),
+                        "--json")
+    assert code == 0
+    res = json.loads(out)
+    assert res["frame"] == "camera" and res["base"]["frame"] == "base"
+    handle = next(g for g in res["base"]["grasps"] if g["name"] == "handle")
+    grasp = next(p for p in handle["poses"] if p["name"] == "grasp")
+    true = next(p for p in truth["handle"].poses if p.name == "grasp")
+    expected = obj_to_world[:3, :3] @ true.position + obj_to_world[:3, 3]
+    assert np.linalg.norm(np.asarray(grasp["position"]) - expected) < 0.015
+    assert any("camera pose" in n for n in res["notes"])
+
+
+def test_depth_needs_intrinsics_and_not_a_cloud(frame_files, capsys):
+    tmp, _, _ = frame_files
+    code, _, err = _run(capsys, "--depth", str(tmp / "d.png"))
+    assert code == 2 and "--intrinsics" in err
+    code, _, err = _run(capsys, str(tmp / "x.ply"), "--depth", str(tmp / "d.png"),
+                        "--intrinsics", str(tmp / "cam.json"))
+    assert code == 2 and "not both" in err
+    code, _, err = _run(capsys)
+    assert code == 2 and "CLOUD" in err
+    (tmp / "bad.json").write_text('{"fx": 1}')
+    code, _, err = _run(capsys, "--depth", str(tmp / "d.png"), "--intrinsics",
+                        str(tmp / "bad.json"))
+    assert code == 2 and "intrinsics" in err
+
+
+def test_rotation_prior_puts_a_hidden_handle_on_its_true_side(tmp_path, capsys):
+    """``complete CLOUD --viewpoint X Y Z --rotation-prior 20`` on the grasp trials' hardest
+    view of a held-out mug (26° off straight behind its handle): the handle grasp lands on
+    the true handle side (+x of the body's axis), with ``--up`` too; without the prior in
+    the arc's middle; a negative weight is refused (exit 2)."""
+    import math
+
+    from shapespace.core.data.categories import instance_params
+    from shapespace.core.data.io import write_cloud
+    from shapespace.core.data.sampling import partial_view, view_eye
+
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    a = math.radians(-153.7)
+    d = np.array([math.cos(a), math.sin(a), 0.05])
+    cloud = tmp_path / "view.ply"
+    write_cloud(cloud, partial_view(mesh, d))
+    eye = [repr(float(v)) for v in view_eye(mesh, d)]
+
+    def handle_side(*extra: str) -> float:
+        code, out, err = _run(capsys, str(cloud), "--viewpoint", *eye, "--json", *extra)
+        assert code == 0, err
+        (g,) = [g for g in json.loads(out)["grasps"] if g["name"] == "handle"]
+        x, y = np.asarray(g["poses"][-1]["position"])[:2] - [mesh.bounds[0][0] + 0.046, 0.0]
+        return abs(math.degrees(math.atan2(y, x)))
+
+    assert handle_side() > 20.0
+    assert handle_side("--rotation-prior", "20") < 10.0
+    assert handle_side("--rotation-prior", "20", "--up", "0", "0", "1") < 10.0
+    code, _, err = _run(capsys, str(cloud), "--rotation-prior", "-1")
+    assert code == 2 and "rotation_prior" in err
+
+
+def test_rotation_prior_on_a_depth_frame_needs_its_camera_pose(frame_files, capsys):
+    tmp, _, _ = frame_files
+    args = ("--depth", str(tmp / "d.png"), "--intrinsics", str(tmp / "cam.json"),
+            "--rotation-prior", "20")
+    code, _, err = _run(capsys, *args)
+    assert code == 2 and "camera_pose" in err
+    code, out, err = _run(capsys, *args, "--camera-pose", str(tmp / "pose.json"), "--json")
+    assert code == 0, err
+    assert json.loads(out)["base"]["frame"] == "base"  # where the prior was read

@@ -1,0 +1,86 @@
+"""The ``shapespace`` command line: ``-V``/``--version``, and unknown options fail loudly.
+
+Every subcommand is parsed by the real parser (``build_parser``); an unknown option, a
+misspelt one or a prefix of a real one must exit with status 2 and name the offending
+argument, never run the command with the option silently dropped.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from shapespace.app.cli import COMMANDS, build_parser, main
+from shapespace.core import __version__
+
+CLI = Path(__file__).resolve().parents[3] / "app" / "cli"
+
+# a minimal valid argument list per subcommand (never run: an extra option is added to each)
+VALID = {
+    "generate": ["mug", "--out", "d"],
+    "cpd": ["a.ply", "b.ply"],
+    "train": ["d", "--out", "m"],
+    "info": ["mug"],
+    "complete": ["mug", "view.ply"],
+    "evaluate": ["mug", "d", "--out", "r"],
+    "serve": [],
+    "trials": ["mug", "--out", "r"],
+}
+
+
+@pytest.mark.parametrize("flag", ["-V", "--version"])
+def test_version(flag, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([flag])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"shapespace {__version__}"
+
+
+def test_every_subcommand_is_covered():
+    registered = set(build_parser()._subparsers._group_actions[0].choices)  # noqa: SLF001
+    assert registered == set(COMMANDS) == set(VALID)
+
+
+@pytest.mark.parametrize("command", sorted(VALID))
+@pytest.mark.parametrize("extra", [["--bogus"], ["--bogus", "1"], ["-Z"], ["surplus_arg"]])
+def test_unknown_arguments_fail_loudly(command, extra, capsys):
+    parser = build_parser()
+    parser.parse_args([command, *VALID[command]])  # the valid line parses
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args([command, *VALID[command], *extra])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"shapespace {command}: error: unrecognized arguments: {extra[0]}" in err
+
+
+def test_a_prefix_of_a_real_option_is_not_accepted(capsys):
+    parser = build_parser()
+    assert parser.parse_args(["complete", "mug", "v.ply", "--max-iterations", "3"])
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(["complete", "mug", "v.ply", "--max-it", "3"])
+    assert exc.value.code == 2
+    assert "unrecognized arguments: --max-it" in capsys.readouterr().err
+
+
+def test_no_cli_module_parses_leniently():
+    """``parse_known_args`` would drop unknown options silently; only the strict parser may."""
+    for path in sorted(CLI.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        calls = [
+            n for n in ast.walk(tree)
+            if isinstance(n, ast.Call) and getattr(n.func, "attr", "") == "parse_known_args"
+        ]
+        allowed = 1 if path.name == "__init__.py" else 0  # _StrictParser's own super() call
+        assert len(calls) <= allowed, f"{path.name} calls parse_known_args"
+
+
+def test_the_installed_command_exits_2_on_an_unknown_option(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "shapespace.app.cli", "info", "mug", "--bogus"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=60,
+    )
+    assert out.returncode == 2
+    assert "unrecognized arguments: --bogus" in out.stderr

@@ -1,0 +1,113 @@
+"""core.fit.confidence: coverage against a closed form, and each reason of the flag on its own."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from shapespace.core.fit.confidence import assess, coverage
+
+
+def test_coverage_closed_form():
+    grid = np.stack(np.meshgrid(np.arange(10.0), [0.0], [0.0]), -1).reshape(-1, 3)
+    seen = grid[:3] + [0.0, 0.05, 0.0]  # 3 of 10 points have an observation 0.05 away
+    assert coverage(grid, seen, 0.1) == 0.3
+    assert coverage(grid, seen, 0.01) == 0.0
+
+
+@dataclass(frozen=True)
+class _Fit:
+    completed: np.ndarray
+    energy_gap: float | None
+    fit_quality: float
+    scale: float = 1.0
+
+
+def test_each_reason_raises_the_flag():
+    shape = np.random.default_rng(0).normal(size=(500, 3))
+    good = _Fit(shape, 0.5, 0.95)
+    assert not assess(good, shape, model_scale=1.0).suspect
+    assert assess(_Fit(shape, 0.01, 0.95), shape, 1.0).reasons[0].startswith("another pose")
+    assert "observed points" in assess(_Fit(shape, None, 0.3), shape, 1.0).reasons[0]
+    few = assess(good, shape[:50], 1.0)  # a view of a tenth of the shape
+    assert few.suspect and "shows only" in few.reasons[0]
+
+
+def test_free_space_violation_closed_form():
+    """A wall 1 m away fills the image; the left half of the image has no reading. Points in
+    front of the wall by more than the margin violate; behind it, within the margin, outside
+    the image or over a missing reading they do not."""
+    from shapespace.core.perception.camera import make_intrinsics
+    from shapespace.core.perception.free_space import free_space_violation
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    depth = np.full((480, 640), 1.0)
+    depth[:, :320] = 0.0  # no reading
+    def at(u, v, z):  # the camera-frame point seen at pixel (u, v) at depth z
+        return [(u - 320.0) * z / 500.0, (v - 240.0) * z / 500.0, z]
+    pts = np.array([
+        at(400, 100, 0.90),  # in front of the wall: seen through
+        at(500, 400, 0.50),  # in front: seen through
+        at(400, 100, 1.20),  # behind the wall: occluded, fine
+        at(400, 100, 0.99),  # within the 15 mm margin
+        at(100, 100, 0.50),  # over a pixel without a reading: unknown
+        at(900, 100, 0.50),  # outside the image
+        [0.0, 0.0, -1.0],  # behind the camera
+        at(600, 300, 0.70),  # seen through
+    ])
+    assert free_space_violation(pts, depth, K) == 3 / 8
+    assert free_space_violation(pts, depth, K, margin=0.2) == 2 / 8  # 0.9 is within 0.2
+
+
+def test_free_space_raises_the_flag_with_a_frame():
+    from shapespace.core.perception.camera import make_intrinsics
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    rng = np.random.default_rng(1)
+    shape = rng.normal(0, 0.05, (400, 3)) + [0.0, 0.0, 1.0]
+    depth = np.full((480, 640), 1.5)  # the camera saw a wall well behind the shape
+    from shapespace.core.perception.free_space import free_space_violation
+
+    verdict = assess(_Fit(shape, 0.5, 0.95), shape, 1.0,
+                     free_space=free_space_violation(shape, depth, K))
+    assert verdict.suspect and verdict.free_space > 0.9
+    assert "saw through" in verdict.reasons[-1]
+    behind = np.full((480, 640), 0.5)  # a wall in front: the whole shape is occluded
+    ok = assess(_Fit(shape, 0.5, 0.95), shape, 1.0,
+                free_space=free_space_violation(shape, behind, K))
+    assert ok.free_space == 0.0 and not ok.suspect
+    assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).free_space is None
+
+
+def test_free_space_forgives_a_silhouette_a_few_pixels_off():
+    """A near surface (0.5 m) ends at u = 400; beyond it the wall (1 m). A point at 0.5 m seen
+    2 pixels past the edge is the surface's own rim (not counted); 10 pixels past, it is."""
+    from shapespace.core.perception.camera import make_intrinsics
+    from shapespace.core.perception.free_space import free_space_violation
+
+    K = make_intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    depth = np.full((480, 640), 1.0)
+    depth[:, :401] = 0.5
+    def at(u, z):
+        return [(u - 320.0) * z / 500.0, 0.0, z]
+    assert free_space_violation(np.array([at(402, 0.5)]), depth, K) == 0.0
+    assert free_space_violation(np.array([at(410, 0.5)]), depth, K) == 1.0
+    assert free_space_violation(np.array([at(402, 0.5)]), depth, K, window=0) == 1.0
+
+
+def test_contact_with_the_support_plane():
+    """A shape whose lowest point is 3 cm above (or 2 cm into) the table it stands on is
+    flagged with the distance; one resting on it (within 15 mm) is not."""
+    from shapespace.core.perception.segmentation import Plane
+
+    table = Plane(np.array([0.0, 0.0, 1.0]), 0.0, 0.001)  # z = 0, camera side up
+    rng = np.random.default_rng(2)
+    shape = rng.uniform([-0.04, -0.04, 0.0], [0.04, 0.04, 0.1], (400, 3))
+    resting = assess(_Fit(shape + [0, 0, 0.005], 0.5, 0.95), shape, 1.0, plane=table)
+    assert not resting.suspect and resting.contact == pytest.approx(shape[:, 2].min() + 0.005)
+    floating = assess(_Fit(shape + [0, 0, 0.03], 0.5, 0.95), shape, 1.0, plane=table)
+    assert floating.suspect and "floats 30 mm above" in floating.reasons[-1]
+    sinking = assess(_Fit(shape - [0, 0, 0.02], 0.5, 0.95), shape, 1.0, plane=table)
+    assert sinking.suspect and "sinks 20 mm into" in sinking.reasons[-1]
+    assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).contact is None

@@ -1,0 +1,160 @@
+"""core.perception.depth: depth frame → observation (viewpoint, up) → a fit in the camera frame,
+checked against the renderer's known object pose."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.perception import depth as perception
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import back_project, look_at
+from shapespace.core.transforms import quaternion_to_matrix, rotation_angle
+
+MODELS = Path(__file__).resolve().parents[3] / "models"
+
+
+@pytest.fixture(scope="module")
+def mug_model():
+    from shapespace.core.space import load_model
+
+    return load_model(MODELS / "mug")
+
+
+def _scene(eye, seed=1001):
+    mug = CATEGORIES["mug"]
+    mesh = mug.make_mesh(mug.sample_params(np.random.default_rng(seed)))  # never trained on
+    placed, obj_to_world = depth_sim.place_on_table(mesh, xy=(0.01, -0.02))
+    pose = look_at(eye, (0.0, 0.0, 0.05))
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(seed))
+    return frame, np.linalg.inv(pose) @ obj_to_world
+
+
+def test_upright_rotation_takes_up_to_z():
+    rng = np.random.default_rng(0)
+    for up in [*rng.normal(size=(20, 3)), np.array([0, 0, -1.0]), np.array([0, 0, 1.0])]:
+        G = perception.upright_rotation(up)
+        np.testing.assert_allclose(G @ (up / np.linalg.norm(up)), [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(G @ G.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(G) > 0
+    with pytest.raises(InvalidInputError):
+        perception.upright_rotation([0, 0, 0])
+
+
+def test_up_comes_from_the_pose_then_the_plane():
+    frame, _ = _scene((0.6, 0.2, 0.35))
+    true_up = frame.camera_pose[:3, :3].T @ [0, 0, 1]
+    with_pose = perception.observe_depth(frame.depth, frame.intrinsics,
+                                         camera_pose=frame.camera_pose)
+    assert with_pose.up_source == "camera pose"
+    np.testing.assert_allclose(with_pose.up, true_up, atol=1e-12)
+    np.testing.assert_allclose(with_pose.viewpoint, 0.0)
+    from_plane = perception.observe_depth(frame.depth, frame.intrinsics)
+    assert from_plane.up_source == "support plane"
+    assert from_plane.up @ true_up > np.cos(np.radians(1.0))
+    given = perception.observe_depth(frame.depth, frame.intrinsics, up=[0, -1, 0])
+    assert given.up_source == "given"
+    np.testing.assert_allclose(given.up, [0, -1, 0])
+
+
+def test_a_mask_gives_the_back_projected_pixels():
+    frame, _ = _scene((0.6, 0.2, 0.35))
+    truth = frame.object_mask & np.isfinite(frame.depth) & ~frame.flying
+    obs = perception.observe_depth(frame.depth, frame.intrinsics, mask=truth)
+    ref, _ = back_project(frame.depth, frame.intrinsics, truth)
+    assert len(obs.points) >= 0.99 * len(ref)  # all but specks cut off from the object
+    assert np.isin(obs.points.view("f8,f8,f8"), ref.view("f8,f8,f8")).all()
+
+
+@pytest.mark.parametrize(("eye", "known"), [((0.02, 0.0, 0.65), "pose"),
+                                            ((0.02, 0.0, 0.65), "plane"),
+                                            ((0.4, -0.4, 0.5), "pose")])
+def test_top_down_and_oblique_views_fit_the_true_pose(mug_model, eye, known):
+    """Looking into the opening from above: with the up direction known (camera pose or
+    support plane) the fit is upright and within a few degrees of the true pose."""
+    frame, obj_to_cam = _scene(eye)
+    obs = perception.observe_depth(frame.depth, frame.intrinsics,
+                                   camera_pose=frame.camera_pose if known == "pose" else None)
+    res = perception.infer_upright(mug_model, obs.points, obs.up, viewpoint=obs.viewpoint)
+    err = np.degrees(rotation_angle(quaternion_to_matrix(res.rotation).T @ obj_to_cam[:3, :3]))
+    assert err < 15.0
+    assert res.fit_quality > 0.9
+    # the completed shape is in the camera frame, around the observed points
+    assert np.linalg.norm(res.completed.mean(0) - obs.points.mean(0)) < 0.05
+
+
+def test_an_ambiguous_view_lists_its_alternatives(mug_model):
+    """Seen from the side away from the handle the pose is open: the result says so, is
+    flagged, and offers the other pose (far from the first) as an alternative."""
+    frame, obj_to_cam = _scene((-0.6, 0.0, 0.3))  # the handle is on +x: hidden
+    done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    res = done.result
+    assert res.ambiguous and res.alternatives
+    assert done.assessment.suspect
+    alt = res.alternatives[0]
+    apart = rotation_angle(quaternion_to_matrix(alt.rotation).T
+                           @ quaternion_to_matrix(res.rotation))
+    assert np.degrees(apart) > 30
+    assert abs(alt.energy_gap) < 0.25  # < 0: the frame preferred a higher-energy pose
+    assert alt.completed.shape == res.completed.shape
+    # the alternatives are in the camera frame like the result (around the observed points)
+    assert np.linalg.norm(alt.completed.mean(0) - done.observation.points.mean(0)) < 0.05
+    # the result is the true pose, which the frame chose: the handle straight behind the
+    # body, the middle of the arc the view leaves open (the lowest-energy pose put it where
+    # the camera saw the table)
+    errs = [np.degrees(rotation_angle(quaternion_to_matrix(h.rotation).T @ obj_to_cam[:3, :3]))
+            for h in (res, *res.alternatives)]
+    assert errs[0] < 20 < max(errs[1:])
+    assert any(n.startswith("free space:") for n in res.notes)
+    assert done.assessment.free_space < 0.01
+
+
+def test_a_clear_view_is_not_suspect(mug_model):
+    frame, _ = _scene((0.6, 0.2, 0.35))  # handle in view
+    done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    assert not done.assessment.suspect, done.assessment.reasons
+    assert done.result.alternatives == ()
+
+
+def test_a_rotation_prior_on_a_depth_frame_prefers_the_base_frames_orientation(mug_model):
+    """A held-out mug on the table, its handle along the base's +x, seen from 154° round
+    (the body hides the handle). With the camera pose and ``rotation_prior``, the fit
+    prefers the canonical orientation in the base frame: the handle grasp lands on the true
+    handle's side in the base frame; without the prior in the hidden arc's middle. Without
+    a camera pose the prior is refused: the camera's frame says nothing of how it stands."""
+    import math
+
+    from shapespace.core.data.categories import instance_params
+    from shapespace.core.fit.inference import InferenceParams
+
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))  # handle at +x
+    placed, obj_to_world = depth_sim.place_on_table(mesh, xy=(0.01, -0.02))
+    a, e = math.radians(-153.7), math.radians(25.0)
+    eye = obj_to_world[:3, 3] + 0.6 * np.array([math.cos(e) * math.cos(a),
+                                                math.cos(e) * math.sin(a), math.sin(e)])
+    pose = look_at(eye, obj_to_world[:3, 3] + [0.0, 0.0, 0.05])
+    frame = depth_sim.render_frame(placed, pose, rng=np.random.default_rng(4))
+
+    def handle_azimuth(done) -> float:  # degrees about the body's axis, base frame
+        (g,) = [g for g in done.grasps_base if g.name == "handle"]
+        p = np.linalg.solve(obj_to_world, [*np.asarray(g.poses[-1].position), 1.0])[:2]
+        p = p - [mesh.bounds[0][0] + 0.046, 0.0]  # the body's axis, the mug's own frame
+        return abs(math.degrees(math.atan2(p[1], p[0])))
+
+    plain = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                      camera_pose=pose)
+    prior = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                      camera_pose=pose,
+                                      params=InferenceParams(rotation_prior=20.0))
+    print(f"handle azimuth: {handle_azimuth(plain):.1f} deg plain, "
+          f"{handle_azimuth(prior):.1f} deg with the prior")
+    assert handle_azimuth(plain) > 20.0
+    assert handle_azimuth(prior) < 15.0
+    with pytest.raises(InvalidInputError, match="camera_pose"):
+        perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                  params=InferenceParams(rotation_prior=20.0))

@@ -1,0 +1,116 @@
+"""core.perception.segmentation: RANSAC plane against a known plane, object masks against the
+renderer's true masks (IoU), seeds, boxes, masks and clear failures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import look_at
+from shapespace.core.perception.segmentation import fit_plane, segment
+
+YCB_MUG = Path(__file__).resolve().parents[4] / "shared" / "data" / "ycb" / "mug_025.ply"
+VIEWS = {"side": (0.6, 0.2, 0.35), "above": (0.05, 0.0, 0.7), "oblique": (0.4, -0.4, 0.5)}
+
+
+def _mug():
+    mug = CATEGORIES["mug"]
+    return mug.make_mesh(mug.canonical_params())
+
+
+def _iou(a: np.ndarray, b: np.ndarray, ignore: np.ndarray | None = None) -> float:
+    """Intersection over union, leaving out the ``ignore`` pixels (flying pixels: a mixed
+    depth is neither the object's nor the background's)."""
+    if ignore is not None:
+        a, b = a & ~ignore, b & ~ignore
+    return float((a & b).sum() / (a | b).sum())
+
+
+def test_plane_against_a_known_plane():
+    rng = np.random.default_rng(0)
+    n = np.array([0.1, -0.2, 1.0])
+    n /= np.linalg.norm(n)
+    base = rng.uniform(-1, 1, size=(4000, 3))
+    on = base - np.outer(base @ n - 0.3, n) + rng.normal(0, 0.001, (4000, 1)) * n
+    outliers = rng.uniform(-1, 1, size=(2000, 3))
+    plane = fit_plane(np.vstack([on, outliers]), threshold=0.005, rng=rng)
+    assert abs(abs(plane.normal @ n) - 1) < 1e-4
+    assert abs(plane.height(on)).max() < 0.006
+    assert plane.offset > 0  # oriented towards the origin (the camera)
+    with pytest.raises(InvalidInputError):
+        fit_plane(np.zeros((2, 3)))
+
+
+def _frame(mesh, view: str, seed: int = 1):
+    placed, _ = depth_sim.place_on_table(mesh)
+    return depth_sim.render_frame(placed, look_at(VIEWS[view], (0, 0, 0.05)),
+                                  rng=np.random.default_rng(seed))
+
+
+@pytest.mark.parametrize("view", sorted(VIEWS))
+def test_plane_removal_finds_the_object(view):
+    """IoU ≥ 0.95 with the true mask (the object's valid pixels; flying pixels left out)."""
+    frame = _frame(_mug(), view)
+    seg = segment(frame.depth, frame.intrinsics)
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    assert _iou(seg.mask, truth, frame.flying) >= 0.95
+    assert seg.plane is not None and seg.plane.normal @ frame.camera_pose[:3, :3].T @ [0, 0, 1] \
+        > 0.99  # the table's normal is the world's up
+    assert len(seg.points) == seg.mask.sum()
+
+
+@pytest.mark.skipif(not YCB_MUG.exists(), reason="needs ../shared/data/ycb")
+@pytest.mark.parametrize("view", sorted(VIEWS))
+def test_plane_removal_on_the_ycb_scan(view):
+    import trimesh
+
+    frame = _frame(trimesh.load(YCB_MUG, force="mesh"), view)
+    seg = segment(frame.depth, frame.intrinsics)
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    assert _iou(seg.mask, truth, frame.flying) >= 0.95
+
+
+def test_seed_pixel_and_bbox_choose_among_objects():
+    import trimesh
+
+    mug = _mug()
+    a, _ = depth_sim.place_on_table(mug, xy=(0.0, -0.12))
+    b, _ = depth_sim.place_on_table(mug, xy=(0.0, 0.12))
+    scene = trimesh.util.concatenate([a, b])
+    pose = look_at((0.7, 0.0, 0.45), (0, 0, 0.05))
+    frame = depth_sim.render_frame(scene, pose, rng=np.random.default_rng(2))
+    truth = frame.object_mask & np.isfinite(frame.depth) & ~frame.flying
+    # the two mugs fall on either side of the image's centre column
+    left = truth & (np.arange(truth.shape[1]) < truth.shape[1] // 2)
+    right = truth & ~left
+    v, u = np.argwhere(left).mean(axis=0)
+    by_seed = segment(frame.depth, frame.intrinsics, seed_pixel=(int(u), int(v)))
+    assert _iou(by_seed.mask, left) > 0.9
+    box = segment(frame.depth, frame.intrinsics, bbox=(truth.shape[1] // 2, 0, truth.shape[1],
+                                                       truth.shape[0]))
+    assert _iou(box.mask, right) > 0.9
+
+
+def test_a_given_mask_keeps_the_connected_object():
+    frame = _frame(_mug(), "side")
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    bleed = truth.copy()
+    bleed[:10, :10] = True  # a stray blob far from the object
+    seg = segment(frame.depth, frame.intrinsics, mask=bleed)
+    assert not seg.mask[:10, :10].any()
+    assert _iou(seg.mask, truth & ~frame.flying) > 0.95
+    assert seg.plane is None
+
+
+def test_no_object_is_a_clear_error():
+    intr = depth_sim.KINECT
+    pose = look_at((0.0, 0.3, 0.8), (0, 0, 0))
+    ideal, _, _ = depth_sim.render_depth([depth_sim.table_mesh()], intr, pose)
+    with pytest.raises(InvalidInputError, match="no object"):
+        segment(ideal, intr)
+    with pytest.raises(InvalidInputError, match="bbox"):
+        segment(ideal, intr, bbox=(0, 0, 10_000, 10))
