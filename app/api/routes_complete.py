@@ -15,7 +15,7 @@ from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from shapespace.app.api.bodies import complete_json
 from shapespace.app.api.errors import error_responses
-from shapespace.app.api.schemas import CompleteOut
+from shapespace.app.api.schemas import CompletionOut
 from shapespace.app.service import Service
 from shapespace.core.errors import InvalidInputError
 
@@ -70,7 +70,8 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
 
     @app.post(
         "/models/{name}/complete",
-        response_model=CompleteOut,
+        response_model=CompletionOut,
+        response_model_exclude_unset=True,  # a cloud has no depth-frame fields
         responses={
             200: {
                 "description": "the fit (JSON), or the completed cloud file when `output` "

@@ -14,7 +14,7 @@ from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse
 from shapespace.app.api.errors import error_responses
 from shapespace.app.api.forms import check_parts, number, stage, text, value
-from shapespace.app.api.schemas import DepthCompleteOut
+from shapespace.app.api.schemas import CompletionOut
 from shapespace.app.service import DepthInput, Service
 from shapespace.core.errors import InvalidInputError
 
@@ -107,7 +107,8 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
 
     @app.post(
         "/models/{name}/complete-depth",
-        response_model=DepthCompleteOut,
+        response_model=CompletionOut,
+        response_model_exclude_unset=True,
         responses=error_responses(404, 413, 415, 422, 503, 504),
         openapi_extra=DEPTH_BODY,
         description=DEPTH_DESCRIPTION,

@@ -23,6 +23,7 @@ class _Strict(BaseModel):
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Quat = Annotated[list[float], Field(min_length=4, max_length=4)]
+Source = Literal["shipped", "user"]  # which copy of a model (app.service.user_data.SOURCES)
 
 
 class Health(BaseModel):
@@ -40,14 +41,14 @@ class ModelSummary(BaseModel):
     instances: int = Field(description="number of training instances", examples=[22])
     q: int = Field(description="latent dimension", examples=[5])
     points: int = Field(description="canonical points M", examples=[1000])
-    source: Literal["shipped", "user"] = Field(
+    source: Source = Field(
         description="shipped: the read-only model shipped with shapespace; user: the copy in "
         "the user's models folder (edited or trained there)", examples=["shipped"])
 
 
 class ModelInfo(BaseModel):
     name: str
-    source: Literal["shipped", "user"] = Field(
+    source: Source = Field(
         description="which copy this is: shipped (read-only; saving grasps copies it to the "
         "user's models folder first) or user")
     folder: str = Field(description="the model folder shown (on the server's machine)")
@@ -194,41 +195,6 @@ class Alternative(BaseModel):
     grasps: list[GraspModel] = Field(description="grasps warped through this hypothesis")
 
 
-class CompleteOut(BaseModel):
-    model: str
-    latent: list[float] = Field(description="fitted latent (q,)")
-    rotation: list[float] = Field(description="[w, x, y, z]; obs ≈ s R (shape) + t")
-    translation: list[float]
-    scale: float
-    energy: float
-    sigma2: float
-    fit_quality: float = Field(description="0..1, share of observed points near the shape")
-    iterations: int
-    seconds: float
-    start: str = Field(description="which starting rotation won")
-    notes: list[str]
-    ambiguous: bool = Field(
-        description="the view does not determine the pose: another pose > 30° away explains "
-        "it almost as well (e.g. a mug seen from the side away from its handle)"
-    )
-    energy_gap: float | None = Field(
-        description="energy per point by which the best alternative pose is worse (small = "
-        "ambiguous); null when no distinct alternative was refined"
-    )
-    grasps: list[GraspModel] = Field(description="grasps warped into the observation's frame")
-    points: list[list[float]] = Field(description="completed shape (M, 3), observation frame")
-    observed_points: int
-    wait_seconds: float = Field(description="time queued for a free fit worker")
-    suspect: bool = Field(
-        description="the fit is probably wrong (calibrated: core.fit.confidence; see `reasons`): "
-        "do not execute its grasps without a second look")
-    reasons: list[str] = Field(description="why the fit is suspect, in plain words (empty: not)")
-    coverage: float = Field(description="share of the completed shape near an observed point")
-    alternatives: list[Alternative] = Field(
-        description="on an ambiguous view, the other hypotheses (pose, latent, energy gap, "
-        "grasps), best first; empty otherwise")
-
-
 class MaskOut(BaseModel):
     """The object's pixels used by the fit (from the mask, box, seed or the segmentation)."""
 
@@ -264,25 +230,92 @@ class BaseFrameOut(BaseModel):
     alternatives: list[AlternativeInBase]
 
 
-class DepthCompleteOut(CompleteOut):
-    frame: Literal["camera"] = Field(
-        description="the fit, points and grasps above are in the camera's optical frame "
-        "(x right, y down, z forward)")
-    mask: MaskOut
+class CompletionOut(BaseModel):
+    """The answer of every completion, from every front end: ``POST /models/{name}/complete``
+    (a cloud) and ``/complete-depth`` (a depth frame), ``shapespace complete --json`` (either),
+    and in Python ``InferenceResult.to_dict()`` / ``DepthCompletion.to_dict()``
+    (``core.fit.params``, ``core.perception.depth``), which produce these field names.
+
+    Defined once, here. The fields up to ``alternatives`` are in every answer; those after it
+    only where they apply (a depth frame's; absent from a cloud's answer, never null for
+    "not applicable"). A new optional field is one line at the end, ``name: Type | None =
+    Field(None, description=...)``, plus the producer that fills it; the README's field lists
+    are checked against this class (``tests/app/api/test_one_answer.py``).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str | None = Field(description="the model's name (null: a model given in memory)")
+    source: Source | None = Field(description="which copy of the model answered: shipped "
+                                  "(read-only) or user (the user's models folder, or a folder "
+                                  "given by path); null when not known")
+    folder: str | None = Field(description="the model folder that answered (on the machine "
+                               "that fitted)")
+    frame: Literal["cloud", "camera"] = Field(
+        description="the frame of the pose, points and grasps: cloud = the observed cloud's; "
+        "camera = the depth camera's optical frame (x right, y down, z forward)")
+    latent: list[float] = Field(description="fitted latent (q,)")
+    rotation: list[float] = Field(description="[w, x, y, z]; obs ≈ s R (shape) + t")
+    translation: list[float] = Field(description="metres")
+    scale: float
+    energy: float
+    sigma2: float = Field(description="residual variance σ², m²")
+    fit_quality: float = Field(description="0..1, share of observed points near the shape")
+    iterations: int
+    seconds: float = Field(description="time of the fit itself")
+    wait_seconds: float = Field(description="time queued for a free fit worker (0 outside "
+                                "the service)")
+    start: str = Field(description="which starting rotation won")
+    notes: list[str] = Field(description="what the fit did, in plain words, each once")
+    ambiguous: bool = Field(
+        description="the view leaves the pose open: another pose > 30° away explains it "
+        "almost as well (energy gap < 0.15 per point; e.g. a mug seen from the side away "
+        "from its handle); the other poses are in `alternatives`. Suspect when the gap is "
+        "< 0.10 (see `suspect`)")
+    energy_gap: float | None = Field(
+        description="energy per point by which the best alternative pose is worse (small = "
+        "ambiguous); null when no distinct alternative was refined")
+    grasps: list[GraspModel] = Field(description="grasps warped into `frame`")
+    points: list[list[float]] = Field(description="completed shape (M, 3), `frame`")
+    observed_points: int = Field(description="points of the observation (the cloud, or the "
+                                 "depth frame's segmented object)")
+    suspect: bool = Field(
+        description="the fit is probably wrong (the calibrated flag of core.fit.confidence; "
+        "see `reasons`): do not execute its grasps without a second look. An ambiguous fit "
+        "is suspect when its energy gap is < 0.10 or another reason holds")
+    reasons: list[str] = Field(description="why the fit is suspect, in plain words (empty: not)")
+    coverage: float | None = Field(
+        description="share of the completed shape within 10 % of the model's RMS radius of an "
+        "observed point (the one coverage figure; null: a result not judged)")
+    alternatives: list[Alternative] = Field(
+        description="on an ambiguous view, the other hypotheses (pose, latent, energy gap, "
+        "grasps), best first; empty otherwise")
+    # ---- where they apply (absent otherwise)
+    mask: MaskOut | None = Field(None, description="depth frame: the object's pixels used")
     free_space: float | None = Field(
-        description="share of the completed shape in front of what the camera measured "
-        "(seen through: a sign of a wrong pose); on an ambiguous view the hypothesis the "
-        "frame contradicts least is the result")
+        None, description="depth frame: share of the completed shape in front of what the "
+        "camera measured (seen through: a sign of a wrong pose); on an ambiguous view the "
+        "hypothesis the frame contradicts least is the result")
     contact: float | None = Field(
-        description="height (m) of the completed shape's lowest point above the support plane "
-        "the frame was segmented on (< 0: into it; null without a plane); far from 0 = a "
-        "size along the view that is probably wrong")
-    viewpoint: list[float] = Field(description="the sensor: the camera origin")
-    up: list[float] | None = Field(description="up direction used (camera frame)")
-    up_source: str | None = Field(description="given, camera pose or support plane")
-    plane: PlaneOut | None = Field(description="the support plane, when one was fitted")
-    camera_pose: list[list[float]] | None = Field(description="camera -> base (4x4)")
-    base: BaseFrameOut | None = Field(description="the fit in the base frame (with a pose)")
+        None, description="depth frame: height (m) of the completed shape's lowest point above "
+        "the support plane the frame was segmented on (< 0: into it; null without a plane); "
+        "far from 0 = a size along the view that is probably wrong")
+    viewpoint: list[float] | None = Field(None, description="depth frame: the camera origin")
+    up: list[float] | None = Field(None, description="depth frame: up direction used (camera "
+                                   "frame)")
+    up_source: str | None = Field(None, description="depth frame: given, camera pose or "
+                                  "support plane")
+    plane: PlaneOut | None = Field(None, description="depth frame: the support plane, when "
+                                   "one was fitted")
+    camera_pose: list[list[float]] | None = Field(None, description="depth frame: camera -> "
+                                                  "base (4x4)")
+    base: BaseFrameOut | None = Field(None, description="depth frame with a camera pose: the "
+                                      "fit in the base frame")
+
+
+# the names the routes were written with: one schema for both
+CompleteOut = CompletionOut
+DepthCompleteOut = CompletionOut
 
 
 class TrialPhase(BaseModel):

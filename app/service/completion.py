@@ -9,7 +9,6 @@ limits, as it warps the grasps (``workers._fit_one``).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ from shapespace.core.errors import InvalidInputError
 from .depth import DepthInput
 from .models import ModelRegistry
 from .options import CompleteOptions, complete_options
-from .output import alternatives_numbers, finite_or_raise, flatten_grasps, rows
+from .output import alternatives_numbers, finite_or_raise, flatten_grasps
 from .uploads import safe_upload_name
 from .validation import check_upload_size, validate_points
 from .workers import FitPool, fit_result
@@ -117,7 +116,7 @@ class Completion:
                 size = Path(path).stat().st_size
                 check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
         with e.lock:
-            grasps, folder = e.grasps, str(e.folder)
+            grasps, folder, copy = e.grasps, str(e.folder), e.source
         request = {
             "kind": "depth",
             "folder": folder,
@@ -129,8 +128,7 @@ class Completion:
         reply, waited = self._pool.run(
             request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
         )
-        r = fit_result(reply, name)
-        out = {"model": name, **r, "wait_seconds": float(waited)}
+        out = self._answer(name, copy, folder, fit_result(reply, name), waited)
         nums = [out["scale"], out["sigma2"], out["fit_quality"], *out["latent"],
                 *out["rotation"], *out["translation"], *flatten_grasps(out["grasps"]),
                 *alternatives_numbers(out["alternatives"])]
@@ -138,9 +136,16 @@ class Completion:
             nums += [*out["base"]["rotation"], *out["base"]["translation"],
                      *flatten_grasps(out["base"]["grasps"])]
         finite_or_raise(np.asarray(nums, dtype=float), "the fit result")
-        if not math.isfinite(out["energy"]):
-            out["energy"] = float(np.nan_to_num(out["energy"], posinf=1e300, neginf=-1e300))
         return out
+
+    @staticmethod
+    def _answer(name: str, source: str, folder: str, r: dict[str, Any],
+                waited: float) -> dict[str, Any]:
+        """The worker's ``to_dict`` result (the one result schema) with which model and which
+        copy of it answered (``source``, ``folder``: the one the fit loaded) and the time
+        queued for a worker."""
+        return {**r, "model": name, "source": source, "folder": folder,
+                "wait_seconds": float(waited)}
 
     def _fit(
         self,
@@ -152,7 +157,7 @@ class Completion:
     ) -> dict[str, Any]:
         e = self._registry.entry(name)
         with e.lock:
-            grasps, folder = e.grasps, str(e.folder)
+            grasps, folder, copy = e.grasps, str(e.folder), e.source
         request = {
             "folder": folder,
             "stamp": e.stamp(),
@@ -165,31 +170,7 @@ class Completion:
         reply, waited = self._pool.run(
             request, fit_timeout_s=fit_timeout_s, queue_timeout_s=queue_timeout_s
         )
-        r = fit_result(reply, name)
-        out = {
-            "model": name,
-            "latent": [float(v) for v in r["latent"]],
-            "rotation": [float(v) for v in r["rotation"]],
-            "translation": [float(v) for v in r["translation"]],
-            "scale": r["scale"],
-            "energy": r["energy"],
-            "sigma2": r["sigma2"],
-            "fit_quality": r["fit_quality"],
-            "iterations": r["iterations"],
-            "seconds": r["seconds"],
-            "start": r["start"],
-            "notes": r["notes"],
-            "ambiguous": r["ambiguous"],
-            "energy_gap": r["energy_gap"],
-            "grasps": r["grasps"],
-            "points": rows(r["completed"]),
-            "observed_points": r["observed_points"],
-            "wait_seconds": float(waited),
-            "suspect": r["suspect"],
-            "reasons": r["reasons"],
-            "coverage": r["coverage"],
-            "alternatives": r["alternatives"],
-        }
+        out = self._answer(name, copy, folder, fit_result(reply, name), waited)
         finite_or_raise(
             np.asarray(
                 [
@@ -206,6 +187,4 @@ class Completion:
             ),
             "the fit result",
         )
-        if not math.isfinite(out["energy"]):
-            out["energy"] = float(np.nan_to_num(out["energy"], posinf=1e300, neginf=-1e300))
         return out

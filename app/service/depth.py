@@ -6,16 +6,15 @@ viewpoint, judge, warp the grasps; with a camera pose also in the robot's base f
 Server side: :class:`DepthInput` (the staged files and the small fields, checked before a
 worker is taken). Worker side: :func:`fit_depth` (decode, complete, JSON-ready result).
 
-The mask used is returned three ways (``mask_json``), so that a robot pipeline takes
-whichever it reads: ``pixels`` and ``bbox`` ``[u_min, v_min, u_max, v_max]`` (inclusive
-pixel indices), ``rle`` (COCO's uncompressed run-length form: ``{"size": [H, W],
+The mask used is returned three ways (``core.perception.depth.mask_json``), so that a robot
+pipeline takes whichever it reads: ``pixels`` and ``bbox`` ``[u_min, v_min, u_max, v_max]``
+(inclusive pixel indices), ``rle`` (COCO's uncompressed run-length form: ``{"size": [H, W],
 "counts": [...]}``, column-major runs starting with background; ``pycocotools.mask.
 frPyObjects`` reads it) and ``png`` (base64 of an 8-bit PNG, 255 = object).
 """
 
 from __future__ import annotations
 
-import base64
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,60 +136,9 @@ def _safe_name(filename: str | None) -> str | None:
 # ----------------------------------------------------------------------------- worker side
 
 
-def mask_json(mask: np.ndarray) -> dict[str, Any]:
-    """The mask ``(H, W)`` bool as ``{width, height, pixels, bbox, rle, png}`` (see the
-    module docstring)."""
-    from shapespace.core.perception.depth_sim import mask_png
-
-    m = np.asarray(mask, dtype=bool)
-    h, w = m.shape
-    flat = m.ravel(order="F").astype(np.int8)  # COCO runs are column-major
-    change = np.flatnonzero(np.diff(flat)) + 1
-    counts = np.diff(np.concatenate([[0], change, [flat.size]]))
-    if flat.size and flat[0]:
-        counts = np.concatenate([[0], counts])  # runs start with background
-    vs, us = np.nonzero(m)
-    bbox = [int(us.min()), int(vs.min()), int(us.max()), int(vs.max())] if len(us) else None
-    return {
-        "width": int(w),
-        "height": int(h),
-        "pixels": int(m.sum()),
-        "bbox": bbox,
-        "rle": {"size": [int(h), int(w)], "counts": [int(c) for c in counts]},
-        "png": base64.b64encode(mask_png(m)).decode("ascii"),
-    }
-
-
-def _pose_in_base(T: np.ndarray, rotation: np.ndarray, translation: np.ndarray):
-    """A similarity's rotation (wxyz) and translation (3,) after the rigid camera → base
-    ``T`` (4, 4): ``x_b = R_T (s R x + t) + t_T``."""
-    from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
-
-    R = T[:3, :3] @ quaternion_to_matrix(np.asarray(rotation, dtype=float))
-    return matrix_to_quaternion(R), T[:3, :3] @ np.asarray(translation, dtype=float) + T[:3, 3]
-
-
-def _alternatives_in_base(model: Any, result: Any, grasps: tuple, T: np.ndarray) -> list:
-    from shapespace.core.data.grasps import grasps_to_json
-    from shapespace.core.grasping.warp import warp_poses
-    from shapespace.core.perception.depth import grasps_to_frame
-
-    out = []
-    for rank, h in enumerate(result.alternatives, start=1):
-        with np.errstate(all="ignore"):
-            warped = warp_poses(model, h.latent, grasps, h.rotation, h.translation,
-                                h.scale) if grasps else ()
-        q, t = _pose_in_base(T, h.rotation, h.translation)
-        out.append({"rank": rank, "rotation": np.asarray(q, float).tolist(),
-                    "translation": np.asarray(t, float).tolist(),
-                    "grasps": grasps_to_json(grasps_to_frame(warped, T))})
-    return out
-
-
 def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """Complete one depth frame in the worker; the JSON-ready result (camera frame, and the
     base frame under ``base`` when a camera pose was given)."""
-    from shapespace.core.data.grasps import grasps_to_json
     from shapespace.core.perception.camera import (
         intrinsics_from_dict,
         parse_intrinsics,
@@ -199,7 +147,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     )
     from shapespace.core.perception.depth import complete_depth
 
-    from .tasks import alternatives, cached_model, inference_params
+    from .tasks import cached_model, inference_params
 
     model, _ = cached_model(request, cache)
     f = request["frame"]
@@ -217,51 +165,6 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         model, depth, intrinsics, mask=mask, bbox=f["bbox"], seed_pixel=f["seed_pixel"],
         camera_pose=pose, up=f["up"], params=params, grasps=grasps,
     )
-    r, obs, a = done.result, done.observation, done.assessment
-    out: dict[str, Any] = {
-        "frame": "camera",
-        "latent": np.asarray(r.latent, float).tolist(),
-        "rotation": np.asarray(r.rotation, float).tolist(),
-        "translation": np.asarray(r.translation, float).tolist(),
-        "scale": float(r.scale),
-        "energy": float(r.energy),
-        "sigma2": float(r.sigma2),
-        "fit_quality": float(r.fit_quality),
-        "iterations": int(r.iterations),
-        "seconds": float(r.seconds),
-        "start": str(r.start),
-        "notes": [str(n) for n in r.notes],
-        "ambiguous": bool(r.ambiguous),
-        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
-        "grasps": grasps_to_json(done.grasps),
-        "points": np.asarray(r.completed, float).tolist(),
-        "observed_points": int(len(obs.points)),
-        "suspect": bool(a.suspect),
-        "reasons": [str(x) for x in a.reasons],
-        "coverage": float(a.coverage),
-        "free_space": None if a.free_space is None else float(a.free_space),
-        "contact": None if a.contact is None else float(a.contact),
-        "alternatives": alternatives(model, r, grasps),
-        "mask": mask_json(obs.mask),
-        "viewpoint": np.asarray(obs.viewpoint, float).tolist(),
-        "up": None if obs.up is None else np.asarray(obs.up, float).tolist(),
-        "up_source": obs.up_source,
-        "plane": None if obs.plane is None else {
-            "normal": np.asarray(obs.plane.normal, float).tolist(),
-            "offset": float(obs.plane.offset),
-            "inlier_rms": float(obs.plane.inlier_rms),
-        },
-        "camera_pose": None if pose is None else pose.tolist(),
-        "base": None,
-    }
-    if pose is not None:
-        q, t = _pose_in_base(pose, r.rotation, r.translation)
-        out["base"] = {
-            "frame": "base",
-            "rotation": np.asarray(q, float).tolist(),
-            "translation": np.asarray(t, float).tolist(),
-            "points": np.asarray(done.completed_base, float).tolist(),
-            "grasps": grasps_to_json(done.grasps_base),
-            "alternatives": _alternatives_in_base(model, r, grasps, pose),
-        }
-    return out
+    # one result schema for every front end: DepthCompletion.to_dict (camera frame, and the
+    # base frame under ``base`` when a camera pose was given)
+    return done.to_dict(model, grasps)

@@ -8,9 +8,9 @@ viewer to show before it fits: :func:`decode_file`), plus ``folder``/``stamp`` (
 cached per worker by folder and file stamp) and ``grasps`` (the service's current grasps of
 the model: the cached model's own may be older than a save).
 
-Shared here: the fit's judgement (``suspect``/``reasons``/``coverage`` from
-``core.fit.confidence.assess``) and its ``alternatives`` (``InferenceResult.alternatives``: the
-ranked distinct hypotheses of an ambiguous view, each with its grasps warped).
+A fit's answer is ``InferenceResult.to_dict`` (or ``DepthCompletion.to_dict``): the one
+result schema of every front end (``app.api.schemas.CompletionOut``), with the fit's verdict
+(``suspect``/``reasons``/``coverage``) and its ranked ``alternatives``, each with its grasps.
 """
 
 from __future__ import annotations
@@ -44,43 +44,19 @@ def inference_params(overrides: dict[str, Any], known: set[str]) -> Any:
     return replace(InferenceParams(), **{k: v for k, v in overrides.items() if k in known})
 
 
-def verdict(result: Any, observed: np.ndarray, model: Any) -> dict[str, Any]:
-    """``{suspect, reasons, coverage}`` of a fit to ``observed (N, 3)`` (same units as the
-    result), by ``core.fit.confidence.assess``."""
-    from shapespace.core.fit.confidence import assess
+def in_units(result: Any, k: float) -> Any:
+    """``result`` (an ``InferenceResult`` of a cloud scaled by ``k``) in the cloud's own units:
+    translations, scales and shapes divided by ``k``, σ² by ``k²`` (rotations, latents, the
+    verdict unchanged)."""
+    if k == 1.0:
+        return result
 
-    a = assess(result, observed, float(model.scale))
-    return {"suspect": bool(a.suspect), "reasons": [str(r) for r in a.reasons],
-            "coverage": float(a.coverage)}
+    def back(h: Any) -> Any:
+        return replace(h, translation=np.asarray(h.translation, dtype=float) / k,
+                       scale=float(h.scale) / k, completed=np.asarray(h.completed) / k)
 
-
-def alternatives(model: Any, result: Any, grasps: tuple, k: float = 1.0) -> list[dict[str, Any]]:
-    """The result's alternative hypotheses, best first, JSON-ready, with the grasps warped
-    for each; lengths divided by ``k`` (the cloud's rescale factor)."""
-    from shapespace.core.data.grasps import grasps_to_json
-    from shapespace.core.grasping.warp import warp_poses
-
-    out = []
-    for rank, h in enumerate(result.alternatives, start=1):
-        rotation = np.asarray(h.rotation, dtype=float)
-        translation = np.asarray(h.translation, dtype=float) / k
-        scale = float(h.scale) / k
-        latent = np.asarray(h.latent, dtype=float)
-        with np.errstate(all="ignore"):
-            warped = warp_poses(model, latent, grasps, rotation=rotation,
-                                translation=translation, scale=scale) if grasps else ()
-        out.append({
-            "rank": rank,
-            "latent": latent.tolist(),
-            "rotation": rotation.tolist(),
-            "translation": translation.tolist(),
-            "scale": scale,
-            "energy_gap": float(h.energy_gap),
-            "fit_quality": float(h.fit_quality),
-            "start": str(h.start),
-            "grasps": grasps_to_json(warped),
-        })
-    return out
+    return replace(back(result), sigma2=float(result.sigma2) / (k * k),
+                   alternatives=tuple(back(h) for h in result.alternatives))
 
 
 def decode_file(request: dict[str, Any]) -> dict[str, Any]:
@@ -97,8 +73,6 @@ def decode_file(request: dict[str, Any]) -> dict[str, Any]:
 def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str, Any]:
     """One cloud fit: decode (an upload), check the scale, fit (about ``up`` when given, by
     ``core.perception.depth.infer_upright``), judge it, warp the grasps."""
-    from shapespace.core.data.grasps import grasps_to_json
-    from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.depth import infer_upright
 
     from .uploads import decode_upload
@@ -126,36 +100,8 @@ def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     r = infer_upright(model, fitted, up, params)
     if up is not None:
         notes.append("yaw starts about the given up direction")
-    scale = float(r.scale) / k
-    translation = np.asarray(r.translation, dtype=float) / k
-    rotation = np.asarray(r.rotation, dtype=float)
-    latent = np.asarray(r.latent, dtype=float)
-    grasps = request.get("grasps") or ()
-    with np.errstate(all="ignore"):
-        warped = (
-            warp_poses(
-                model, latent, grasps, rotation=rotation, translation=translation, scale=scale
-            )
-            if grasps
-            else ()
-        )
-    return {
-        "latent": latent,
-        "rotation": rotation,
-        "translation": translation,
-        "scale": scale,
-        "energy": float(r.energy),
-        "sigma2": float(r.sigma2) / (k * k),
-        "fit_quality": float(r.fit_quality),
-        "iterations": int(r.iterations),
-        "seconds": float(r.seconds),
-        "start": str(r.start),
-        "notes": [*notes, *(str(n) for n in r.notes)],
-        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
-        "ambiguous": bool(r.ambiguous),
-        "completed": np.asarray(r.completed, dtype=float) / k,
-        "grasps": grasps_to_json(warped),
-        "observed_points": int(len(points)),
-        **verdict(r, fitted, model),
-        "alternatives": alternatives(model, r, grasps, k),
-    }
+    # one result schema for every front end: InferenceResult.to_dict, in the cloud's units
+    out = in_units(r, k).to_dict(model, tuple(request.get("grasps") or ()))
+    out["notes"] = [*notes, *out["notes"]]
+    out["observed_points"] = int(len(points))
+    return out

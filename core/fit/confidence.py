@@ -17,6 +17,15 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   completed too short or too tall): with the support plane the frame was segmented on, the
   completed shape's lowest point floats above it or sinks into it.
 
+What the verdict means, with the fit's own ``ambiguous``: ``ambiguous`` (energy gap below the
+fit's ``ambiguity_gap``, 0.15 per point) says the view leaves the pose open, so the fit lists the
+other poses (``alternatives``) and chooses among them by free space or the orientation prior;
+``suspect`` says the fit is probably wrong. An ambiguous fit is suspect when its gap is below
+``GAP_SUSPECT`` (0.10) or another reason holds. Between 0.10 and 0.15 it is not: on the
+calibration frames none of those fits was wrong (``scripts/readme_figures.py``, region
+``verdict``, counts them from ``benchmarks/results/depth*.csv``), and flagging them would raise
+the false alarms from 10 % to 14-15 % of the right fits without catching a wrong one.
+
 The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
 1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
 10 mm) are flagged while right ones mostly are not, and checked on frames of other objects

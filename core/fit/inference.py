@@ -39,6 +39,7 @@ from functools import partial
 import numpy as np
 from shapespace.core.data.sampling import farthest_point_indices, silhouette_violation
 from shapespace.core.errors import InvalidInputError
+from shapespace.core.fit.confidence import assess
 from shapespace.core.fit.em import (
     EMState,
     energies_at_common_sigma,
@@ -152,7 +153,10 @@ def infer(
             f"{params.retry_quality:g}): retried with tilted starts; kept the "
             f"{'tilted' if kept is alt else 'yaw'} fit (E {kept.energy:.4g} vs "
             f"{other.energy:.4g})",))
-    return replace(res, seconds=time.perf_counter() - t0)
+    verdict = assess(res, Y_m, float(model.scale))
+    return replace(res, seconds=time.perf_counter() - t0, notes=tuple(dict.fromkeys(res.notes)),
+                   suspect=verdict.suspect, reasons=verdict.reasons, coverage=verdict.coverage,
+                   observed_points=len(Y_m))
 
 
 def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
@@ -283,6 +287,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
         order = getattr(model, "point_order", None)
         if order is None:
             order = farthest_point_indices(base_full, len(base_full))
+    occlusion_notes: dict[str, str] = {}  # per candidate; only the result's is kept
     for _, label, st in converged:
         sub = fit_idx
         if params.occlusion:
@@ -294,7 +299,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
                 # usual subset, which would leave ~half of them)
                 sub = visible[: params.model_points] if params.model_points else visible
             if note:
-                notes.append(note)
+                occlusion_notes.setdefault(label, note)
         st = run_em(Y_ref, base_full[sub], basis_full[:, sub], st, params, prior_precision,
                     params.max_iterations, params.tolerance, **em)
         refined.append((st.energy, label, st, len(sub)))
@@ -308,6 +313,8 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
         if len(refined) > 1:
             notes.append(f"refined {len(refined)} starts: " + ", ".join(
                 f"{lb} E={e / len(Y_ref):.4g}" for e, lb, _, _ in refined))
+    if best_label in occlusion_notes:
+        notes.append(occlusion_notes[best_label])
     tau = params.quality_distance if params.quality_distance is not None else 0.1 * mscale
 
     R, translation, completed = to_metres(best)
@@ -381,8 +388,8 @@ def _unoccluded_subset(
     if len(keep) < MIN_POINTS:
         return None, ""
     return candidates[keep], (
-        f"partial view ({coverage:.0%} of the shape near the points): refined on canonical "
-        f"points not hidden behind it ({len(keep)} of {len(candidates)}; {how})")
+        f"partial view: refined on canonical points not hidden behind it ({len(keep)} of "
+        f"{len(candidates)}; {how})")
 
 
 def noise_estimate(points: np.ndarray, k: int = 40) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
@@ -156,6 +157,97 @@ class InferenceResult:
     ambiguous: bool = False
     # on an ambiguous view, the distinct runner-up poses, best first (empty otherwise)
     alternatives: tuple[Hypothesis, ...] = ()
+    # the verdict (core.fit.confidence.assess, set by infer; a depth frame's complete_depth
+    # puts its richer one here): suspect = probably wrong, reasons in plain words, coverage =
+    # the share of the completed shape within 10 % of the model's RMS radius of a point
+    suspect: bool = False
+    reasons: tuple[str, ...] = ()
+    coverage: float | None = None
+    observed_points: int = 0  # points of the cloud given to infer (before any downsampling)
+
+    def to_dict(self, model=None, grasps=None, *, folder=None) -> dict[str, Any]:
+        """The result as JSON-ready plain types, with the field names of every front end
+        (the REST API's completion schema, ``shapespace complete --json``).
+
+        ``model`` (the fitted ``ShapeModel``) names the model and warps ``grasps`` (default:
+        the model's own) into the observation's frame, for the result and each alternative;
+        without it ``grasps`` are empty. ``folder``: the model folder it was loaded from, for
+        ``source`` (``"shipped"`` or ``"user"``) and ``folder`` (both ``None`` without it).
+        """
+        chosen = () if model is None else tuple(model.grasps if grasps is None else grasps)
+        return {
+            **result_envelope(model, folder),
+            "frame": "cloud",
+            **_fit_fields(self),
+            "grasps": _warped(model, chosen, self),
+            "alternatives": [
+                {"rank": rank, **_pose_fields(h), "energy_gap": float(h.energy_gap),
+                 "fit_quality": float(h.fit_quality), "start": str(h.start),
+                 "grasps": _warped(model, chosen, h)}
+                for rank, h in enumerate(self.alternatives, start=1)
+            ],
+        }
+
+
+def result_envelope(model, folder) -> dict[str, Any]:
+    """``{model, source, folder, wait_seconds}`` of a result: which model and which copy of
+    it (``source`` ``"shipped"`` when ``folder`` lies in the shipped models, else ``"user"``;
+    ``None`` when the folder is not known)."""
+    from pathlib import Path
+
+    from shapespace.core.space.store import SHIPPED_MODELS_DIR
+
+    source = None
+    if folder is not None:
+        folder = Path(folder).resolve()
+        source = "shipped" if folder.is_relative_to(SHIPPED_MODELS_DIR.resolve()) else "user"
+    return {"model": None if model is None else str(model.name), "source": source,
+            "folder": None if folder is None else str(folder), "wait_seconds": 0.0}
+
+
+def _pose_fields(h) -> dict[str, Any]:
+    return {"latent": np.asarray(h.latent, float).tolist(),
+            "rotation": np.asarray(h.rotation, float).tolist(),
+            "translation": np.asarray(h.translation, float).tolist(),
+            "scale": float(h.scale)}
+
+
+def _fit_fields(r: InferenceResult) -> dict[str, Any]:
+    """The fit's own fields of :meth:`InferenceResult.to_dict` (no grasps, no model)."""
+    energy = float(r.energy)
+    if not math.isfinite(energy):  # JSON has no inf: a huge finite number keeps the order
+        energy = float(np.nan_to_num(energy, posinf=1e300, neginf=-1e300))
+    return {
+        **_pose_fields(r),
+        "energy": energy,
+        "sigma2": float(r.sigma2),
+        "fit_quality": float(r.fit_quality),
+        "iterations": int(r.iterations),
+        "seconds": float(r.seconds),
+        "start": str(r.start),
+        "notes": [str(n) for n in r.notes],
+        "ambiguous": bool(r.ambiguous),
+        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
+        "points": np.asarray(r.completed, float).tolist(),
+        "observed_points": int(r.observed_points),
+        "suspect": bool(r.suspect),
+        "reasons": [str(x) for x in r.reasons],
+        "coverage": None if r.coverage is None else float(r.coverage),
+    }
+
+
+def _warped(model, grasps: tuple, h) -> list[dict[str, Any]]:
+    """``grasps`` warped through the latent and pose of ``h`` (a result or hypothesis), JSON."""
+    if model is None or not grasps:
+        return []
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping.warp import warp_poses
+
+    with np.errstate(all="ignore"):
+        warped = warp_poses(model, np.asarray(h.latent, float), grasps,
+                            rotation=np.asarray(h.rotation, float),
+                            translation=np.asarray(h.translation, float), scale=float(h.scale))
+    return grasps_to_json(warped)
 
 
 def validate_observation(observed: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ the two things a fit needs beyond the points, in the camera frame:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
@@ -179,6 +180,97 @@ class DepthCompletion:
     completed_base: np.ndarray | None
     assessment: object = None
 
+    def to_dict(self, model=None, grasps=None, *, folder=None) -> dict[str, Any]:
+        """JSON-ready, with the field names of every front end (the REST API's completion
+        schema, ``shapespace complete --depth --json``): the result's fields
+        (:meth:`~shapespace.core.fit.params.InferenceResult.to_dict`, camera frame) with
+        this frame's verdict, the mask used (:func:`mask_json`), free space, contact, the
+        viewpoint, up, the support plane and, with a camera pose, ``base``. ``model`` warps
+        the alternatives' ``grasps`` (default: the model's own); ``folder`` as there."""
+        from shapespace.core.data.grasps import grasps_to_json
+        from shapespace.core.grasping.warp import warp_poses
+
+        r, obs, a = self.result, self.observation, self.assessment
+        out = r.to_dict(model, grasps, folder=folder)
+        out["frame"] = "camera"
+        out["grasps"] = grasps_to_json(self.grasps)
+        out["observed_points"] = int(len(obs.points))
+        if a is not None:
+            out.update(suspect=bool(a.suspect), reasons=[str(x) for x in a.reasons],
+                       coverage=float(a.coverage))
+        plane = obs.plane
+        out.update({
+            "free_space": None if a is None or a.free_space is None else float(a.free_space),
+            "contact": None if a is None or a.contact is None else float(a.contact),
+            "mask": mask_json(obs.mask),
+            "viewpoint": np.asarray(obs.viewpoint, float).tolist(),
+            "up": None if obs.up is None else np.asarray(obs.up, float).tolist(),
+            "up_source": obs.up_source,
+            "plane": None if plane is None else {
+                "normal": np.asarray(plane.normal, float).tolist(),
+                "offset": float(plane.offset), "inlier_rms": float(plane.inlier_rms)},
+            "camera_pose": None if obs.camera_pose is None else obs.camera_pose.tolist(),
+            "base": None,
+        })
+        if obs.camera_pose is not None:
+            T = obs.camera_pose
+            chosen = () if model is None else tuple(model.grasps if grasps is None else grasps)
+            alternatives = []
+            for rank, h in enumerate(r.alternatives, start=1):
+                with np.errstate(all="ignore"):
+                    warped = warp_poses(model, h.latent, chosen, h.rotation, h.translation,
+                                        h.scale) if chosen else ()
+                q, t = pose_in_frame(T, h.rotation, h.translation)
+                alternatives.append({"rank": rank, "rotation": q, "translation": t,
+                                     "grasps": grasps_to_json(grasps_to_frame(warped, T))})
+            q, t = pose_in_frame(T, r.rotation, r.translation)
+            out["base"] = {
+                "frame": "base", "rotation": q, "translation": t,
+                "points": np.asarray(self.completed_base, float).tolist(),
+                "grasps": grasps_to_json(self.grasps_base), "alternatives": alternatives,
+            }
+        return out
+
+
+def pose_in_frame(T: np.ndarray, rotation, translation) -> tuple[list[float], list[float]]:
+    """A similarity's rotation (wxyz) and translation (3,) after the rigid 4×4 ``T`` (e.g.
+    camera → base): ``x_b = R_T (s R x + t) + t_T``; as lists of floats."""
+    from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
+
+    T = np.asarray(T, dtype=float)
+    R = T[:3, :3] @ quaternion_to_matrix(np.asarray(rotation, dtype=float))
+    t = T[:3, :3] @ np.asarray(translation, dtype=float) + T[:3, 3]
+    return np.asarray(matrix_to_quaternion(R), float).tolist(), t.tolist()
+
+
+def mask_json(mask: np.ndarray) -> dict[str, Any]:
+    """The mask ``(H, W)`` bool as ``{width, height, pixels, bbox, rle, png}``: ``bbox``
+    ``[u_min, v_min, u_max, v_max]`` (inclusive pixel indices, ``None`` when empty), ``rle``
+    COCO's uncompressed run-length form (``{"size": [H, W], "counts": [...]}``, column-major
+    runs starting with background; ``pycocotools.mask.frPyObjects`` reads it), ``png`` base64
+    of an 8-bit PNG (255 = object)."""
+    import base64
+
+    from shapespace.core.perception.depth_sim import mask_png
+
+    m = np.asarray(mask, dtype=bool)
+    h, w = m.shape
+    flat = m.ravel(order="F").astype(np.int8)  # COCO runs are column-major
+    change = np.flatnonzero(np.diff(flat)) + 1
+    counts = np.diff(np.concatenate([[0], change, [flat.size]]))
+    if flat.size and flat[0]:
+        counts = np.concatenate([[0], counts])  # runs start with background
+    vs, us = np.nonzero(m)
+    bbox = [int(us.min()), int(vs.min()), int(us.max()), int(vs.max())] if len(us) else None
+    return {
+        "width": int(w),
+        "height": int(h),
+        "pixels": int(m.sum()),
+        "bbox": bbox,
+        "rle": {"size": [int(h), int(w)], "counts": [int(c) for c in counts]},
+        "png": base64.b64encode(mask_png(m)).decode("ascii"),
+    }
+
 
 def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                    mask: np.ndarray | None = None,
@@ -225,6 +317,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     verdict = assess(res, obs.points, float(model.scale),
                      free_space=free_space_violation(res.completed, depth, intrinsics),
                      plane=obs.plane)
+    # the frame's verdict (free space, contact) is the result's: one answer
+    res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
+                  coverage=verdict.coverage)
     if obs.camera_pose is None:
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
@@ -235,4 +330,4 @@ def replace_notes(result, notes: tuple[str, ...]):
     """``result`` with ``notes`` put before its own."""
     from dataclasses import replace
 
-    return replace(result, notes=tuple(notes) + tuple(result.notes))
+    return replace(result, notes=tuple(dict.fromkeys(tuple(notes) + tuple(result.notes))))
