@@ -16,7 +16,8 @@ from pathlib import Path
 from shapespace.core import __version__
 from shapespace.core.errors import NotFoundError, ShapespaceError
 
-COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "trials", "serve")
+COMMANDS = ("generate", "cpd", "train", "info", "models", "complete", "evaluate", "trials",
+            "serve")
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")  # fullmatch only ("$" allows "x\n")
 
@@ -110,6 +111,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        return _closed_pipe()
+
+
+def _closed_pipe() -> int:
+    """The reader of stdout went away (``shapespace complete --json | head``): end quietly.
+
+    What is still buffered goes to /dev/null, so that the interpreter's final flush does not
+    print a second BrokenPipeError; the exit status is 0, as the command did its work and only
+    the reader stopped reading (a ``set -o pipefail`` pipeline with ``head`` stays green)."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout already closed or replaced
+        pass
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -93,35 +93,17 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def result_json(result, grasps, assessment=None) -> dict:
-    """The JSON object printed by ``--json`` (also used by tests)."""
-    from shapespace.core.data.grasps import grasps_to_json
+def result_json(done, model, folder) -> dict:
+    """The JSON object printed by ``--json``: the one result schema
+    (``app.api.schemas.CompletionOut``), from the core result's own ``to_dict`` (an
+    ``InferenceResult`` of a cloud or a ``DepthCompletion`` of a depth frame)."""
+    return done.to_dict(model, folder=folder)
 
-    extra = {} if assessment is None else {
-        "suspect": bool(assessment.suspect), "reasons": list(assessment.reasons),
-        "coverage": float(assessment.coverage)}
-    alternatives = [{
-        "rotation": [float(v) for v in h.rotation],
-        "translation": [float(v) for v in h.translation],
-        "scale": float(h.scale), "latent": [float(v) for v in h.latent],
-        "energy_gap": float(h.energy_gap), "fit_quality": float(h.fit_quality),
-        "start": h.start} for h in getattr(result, "alternatives", ())]
-    return extra | {"alternatives": alternatives} | {
-        "latent": [float(v) for v in result.latent],
-        "rotation": [float(v) for v in result.rotation],
-        "translation": [float(v) for v in result.translation],
-        "scale": float(result.scale),
-        "energy": float(result.energy),
-        "sigma2": float(result.sigma2),
-        "fit_quality": float(result.fit_quality),
-        "iterations": int(result.iterations),
-        "seconds": float(result.seconds),
-        "start": result.start,
-        "ambiguous": bool(result.ambiguous),
-        "energy_gap": result.energy_gap,
-        "grasps": grasps_to_json(grasps),
-        "notes": list(result.notes),
-    }
+
+def _copy_line(out: dict) -> str:
+    """Which copy of the model answered, in words."""
+    where = {"shipped": "the shipped copy", "user": "a user copy"}.get(out["source"], "a copy")
+    return f"{where}: {out['folder']}"
 
 
 def _depth_completion(args: argparse.Namespace, model, params):
@@ -165,19 +147,18 @@ def _depth_completion(args: argparse.Namespace, model, params):
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import math
 
     from shapespace.core.data.io import read_cloud, write_cloud
     from shapespace.core.errors import InvalidInputError
     from shapespace.core.fit.inference import InferenceParams, infer
-    from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.space import load_model
 
     if args.starts < 1 or args.max_iterations < 1:
         raise InvalidInputError("--starts and --max-iterations must be at least 1")
     from shapespace.app.cli import resolve_model
 
-    model = load_model(resolve_model(args.model))
+    folder = resolve_model(args.model)
+    model = load_model(folder)
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
     params = InferenceParams(
@@ -192,71 +173,59 @@ def run(args: argparse.Namespace) -> int:
         rotation_prior=args.rotation_prior,
         viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
-    base = None
     if args.depth:
         done = _depth_completion(args, model, params)
-        result, grasps, cloud = done.result, done.grasps, done.observation.points
-        verdict = done.assessment
-        frame = "camera"
-        if done.grasps_base is not None:
-            base = done
+        result = done.result
     else:
         from shapespace.core.perception.depth import infer_upright
 
         cloud = read_cloud(args.cloud)
-        result = infer(model, cloud, params) if args.up is None else \
+        result = done = infer(model, cloud, params) if args.up is None else \
             infer_upright(model, cloud, args.up, params)
-        grasps = warp_poses(
-            model, result.latent, model.grasps, result.rotation, result.translation,
-            result.scale
-        )
-        frame = "cloud"
-        from shapespace.core.fit.confidence import assess
-
-        verdict = assess(result, cloud, float(model.scale))
     if args.out:
         write_cloud(args.out, result.completed)
+    out = result_json(done, model, folder)
     if args.json:
-        out = result_json(result, grasps, verdict)
-        out["frame"] = frame
-        if base is not None:
-            from shapespace.core.data.grasps import grasps_to_json
-
-            out["base"] = {"frame": "base", "grasps": grasps_to_json(base.grasps_base)}
         print(json.dumps(out, indent=2))
         return 0
-    angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(result.rotation[0])))))
-    print(f"model        {model.name} ({model.category}), {len(cloud)} observed points"
-          f" ({frame} frame)")
-    print(
-        f"fit quality  {result.fit_quality:.3f}   sigma {1000 * math.sqrt(result.sigma2):.2f} mm"
-        f"   energy {result.energy:.4g}"
-    )
-    print(
-        f"pose         rotation {angle:.1f} deg (start {result.start}), translation "
-        f"{[round(float(v), 4) for v in result.translation]} m, scale {result.scale:.3f}"
-    )
-    print("latent       " + " ".join(f"{v:+.3g}" for v in result.latent))
-    if verdict.suspect:
-        for reason in verdict.reasons:
-            print(f"SUSPECT      {reason}")
-    for h in result.alternatives:
-        print(f"alternative  start {h.start}, energy gap {h.energy_gap:.3f}, fit quality "
-              f"{h.fit_quality:.2f}")
-    print(f"time         {1000 * result.seconds:.0f} ms, {result.iterations} iterations")
-    for g in grasps:
-        for p in g.poses:
-            print(
-                f"grasp        {g.name}/{p.name}: position "
-                f"{[round(float(v), 4) for v in p.position]}"
-            )
-    if base is not None:
-        for g in base.grasps_base:
-            for p in g.poses:
-                print(f"grasp (base) {g.name}/{p.name}: position "
-                      f"{[round(float(v), 4) for v in p.position]}")
-    if args.out:
-        print(f"completed    {len(result.completed)} points -> {args.out}")
-    for note in result.notes:
-        print(f"note         {note}")
+    _print_text(out, model, args.out)
     return 0
+
+
+def _print_text(out: dict, model, written: str | None) -> None:
+    """The result in lines for a person: each fact once (a reason is not repeated as a note)."""
+    import math
+
+    angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(out["rotation"][0])))))
+    print(f"model        {model.name} ({model.category}), {_copy_line(out)}")
+    print(f"observed     {out['observed_points']} points ({out['frame']} frame)")
+    print(f"fit quality  {out['fit_quality']:.3f}   sigma {1000 * math.sqrt(out['sigma2']):.2f} mm"
+          f"   energy {out['energy']:.4g}   coverage {out['coverage']:.2f}")
+    print(f"pose         rotation {angle:.1f} deg (start {out['start']}), translation "
+          f"{[round(v, 4) for v in out['translation']]} m, scale {out['scale']:.3f}")
+    print("latent       " + " ".join(f"{v:+.3g}" for v in out["latent"]))
+    for reason in out["reasons"]:
+        print(f"SUSPECT      {reason}")
+    if out["ambiguous"] and not any(r.startswith("another pose") for r in out["reasons"]):
+        print(f"ambiguous    energy gap {out['energy_gap']:.3f} < 0.15: another pose explains "
+              "the view almost as well (listed below)"
+              + ("" if out["suspect"] else "; not suspect, the gap being >= 0.1"))
+    for h in out["alternatives"]:
+        print(f"alternative  start {h['start']}, energy gap {h['energy_gap']:.3f}, fit quality "
+              f"{h['fit_quality']:.2f}")
+    print(f"time         {1000 * out['seconds']:.0f} ms, {out['iterations']} iterations")
+    for g in out["grasps"]:
+        for p in g["poses"]:
+            print(f"grasp        {g['name']}/{p['name']}: position "
+                  f"{[round(v, 4) for v in p['position']]}")
+    if out.get("base") is not None:
+        for g in out["base"]["grasps"]:
+            for p in g["poses"]:
+                print(f"grasp (base) {g['name']}/{p['name']}: position "
+                      f"{[round(v, 4) for v in p['position']]}")
+    if written:
+        print(f"completed    {len(out['points'])} points -> {written}")
+    for note in out["notes"]:
+        if note.startswith("pose ambiguous"):
+            continue  # said above, as a reason or the ambiguous line
+        print(f"note         {note}")

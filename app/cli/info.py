@@ -1,4 +1,6 @@
-"""``shapespace info MODEL [--json]``: print a model's card."""
+"""``shapespace info MODEL [--json]``: print a model's card, and which copy of it was loaded
+(``source``: shipped | user, and its ``folder``; a user copy hides the shipped model of its
+name, ``shapespace models reset NAME`` drops it)."""
 
 from __future__ import annotations
 
@@ -12,8 +14,9 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def format_card(card: dict, grasps: int) -> str:
-    """A human-readable summary of a model card."""
+def format_card(card: dict, grasps: int, source: str | None = None,
+                folder: str | None = None) -> str:
+    """A human-readable summary of a model card (with the copy it came from, when given)."""
     ve = card.get("variance_explained", {})
     per = ve.get("per_component", [])
     params = card.get("parameters", {})
@@ -35,6 +38,8 @@ def format_card(card: dict, grasps: int) -> str:
         f"created       {card.get('created')}  (shapespace {card.get('software_version')}, "
         f"format {card.get('format_version')})",
     ]
+    if source is not None:
+        lines.insert(1, f"copy          {source}: {folder}")
     sel = card.get("canonical_selection", {})
     if sel.get("method") == "auto":
         lines.append(
@@ -51,12 +56,15 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from shapespace.app.cli import resolve_model
+    from shapespace.app.service.user_data import source_of
     from shapespace.core.space import load_model
 
-    model = load_model(resolve_model(args.model))
+    folder = resolve_model(args.model)
+    model = load_model(folder)
     card = dict(model.card)
+    source, where = source_of(folder), str(folder.resolve())
     if args.json:
-        print(json.dumps(card, indent=2))
+        print(json.dumps({"source": source, "folder": where, **card}, indent=2))
     else:
-        print(format_card(card, len(model.grasps)))
+        print(format_card(card, len(model.grasps), source, where))
     return 0
