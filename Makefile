@@ -33,8 +33,11 @@ setup-dev: $(VPY)
 	$(PIP) install -q -r requirements/dev.lock
 	$(PIP) install -q --no-deps -e .
 
+# make run PORT=9000 VIEWER_PORT=9080: other ports (passed to shapespace serve)
+PORT ?= 8000
+VIEWER_PORT ?= 8080
 run: setup
-	$(VENV)/bin/shapespace serve
+	$(VENV)/bin/shapespace serve --port $(PORT) --viewer-port $(VIEWER_PORT)
 
 # Debian packages the tests need: chromium (browser tests), curl (the README's HTTP block)
 browser-deps:

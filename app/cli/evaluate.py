@@ -21,7 +21,8 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="about a minute: 1 instance, full + 2 partial views, few levels",
+        help="a short run: 1 instance (the first held-out mesh by name; --instances N for "
+        "more), full + 2 partial views, CLS and CPD, 1-2 levels per sweep",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbations")
     p.add_argument("--workers", type=int, default=None,
@@ -73,6 +74,9 @@ def run(args: argparse.Namespace) -> int:
     if args.no_full:
         over["full_view"] = False
     params = quick_params(**over) if args.quick else EvalParams(**over)
+    used = min(len(meshes), params.instances or len(meshes))
+    print(f"{'quick run: ' if args.quick else ''}{used} of {len(meshes)} held-out instances"
+          f"{' (--instances N for more)' if used < len(meshes) else ''}")
     report = evaluate(model, meshes, params, args.out)
     failed = sum(1 for r in report.rows if r.get("failed"))
     print(f"{len(report.rows)} fits ({failed} failed) in {report.seconds:.0f} s")

@@ -133,7 +133,7 @@ class ExploreTab:
             for k in range(q):
                 dim, hint = effect_words(self.effects[k])
                 s = self.s.client.gui.add_slider(
-                    f"PC{k + 1} ({100 * ev[k]:.0f}%) {dim}",
+                    f"PC{k + 1} ({variance_label(ev[k])}) {dim}",
                     -SIGMA_LIMIT,
                     SIGMA_LIMIT,
                     SIGMA_STEP,
@@ -234,6 +234,13 @@ class ExploreTab:
         s.zoom_to_fit()
 
 
+def variance_label(ratio: float) -> str:
+    """A component's share of the variance as a slider shows it: whole percent from 1 % up,
+    one decimal below (``0.004`` -> ``"0.4%"``, never a misleading ``"0%"``)."""
+    pct = 100.0 * float(ratio)
+    return f"{pct:.0f}%" if round(pct) >= 1 else f"{pct:.1f}%"
+
+
 def _copy_line(info: dict[str, Any]) -> str:
     """Which copy of the model is shown: the read-only shipped one, or the user's (where
     grasp saves go; a save of a shipped model makes the user's copy first)."""
@@ -242,5 +249,7 @@ def _copy_line(info: dict[str, Any]) -> str:
         return (f"\n\nShowing the **shipped** copy (read-only, `{folder}`); saving grasps "
                 "makes your own copy in your models folder.")
     if source == "user":
-        return f"\n\nShowing **your** copy (`{folder}`)."
+        return (f"\n\nShowing **your** copy (`{folder}`); `shapespace models reset "
+                f"{info.get('name', 'NAME')}` drops it (the shipped model, if there is one, "
+                "is shown again after a restart).")
     return ""

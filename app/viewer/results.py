@@ -158,6 +158,9 @@ def result_card_html(out: dict[str, Any]) -> str:
     if out.get("suspect"):
         rows.append(("Suspect", "; ".join(html.escape(r) for r in reasons)
                      or "the fit is probably wrong"))
+    if out.get("source"):
+        rows.append(("Model", f"{html.escape(str(out.get('model')))}, "
+                              f"{html.escape(str(out['source']))} copy"))
     if out.get("frame"):
         rows.append(("Frame", html.escape(str(out["frame"])) + (
             " (base frame too: see the download)" if out.get("base") else "")))
