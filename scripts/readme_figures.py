@@ -6,8 +6,10 @@ The README marks each generated region as::
     ...generated, do not edit by hand...
     <!-- /figures:NAME -->
 
-and this script rewrites the text between the markers from ``benchmarks/results/*.md`` (and
-the shipped model cards), so a figure in the README is always the recorded one. Run it after
+and this script rewrites the text between the markers from ``benchmarks/results/*`` (and
+the shipped model cards, and the result schema ``app.api.schemas.CompletionOut`` for the list
+of result fields), so a figure in the README is always the recorded one, with the machine and
+the date it was recorded on (each results file's ``Recorded:`` line). Run it after
 a benchmark rerun::
 
     python scripts/readme_figures.py           # rewrite README.md
@@ -70,6 +72,15 @@ def _command(text: str) -> str:
     return m.group(1).strip()
 
 
+def _recorded(text: str, name: str) -> str:
+    """The ``Recorded: DATE on MACHINE`` line of a results file (machine and date of the
+    figures), as README text; ``ValueError`` when a rerun left it out."""
+    m = re.search(r"^Recorded: (\d{4}-\d{2}-\d{2}) on (.+)$", text, re.M)
+    if not m:
+        raise ValueError(f"benchmarks/results/{name} lacks its 'Recorded: DATE on MACHINE' line")
+    return f"Recorded {m[1]} on {m[2].split(' (date of')[0]}"
+
+
 def cpd() -> str:
     text = (RESULTS / "cpd.md").read_text()
     head, *rows = _tables(text)[0]
@@ -81,7 +92,7 @@ def cpd() -> str:
             err += f" / {r[col['NN error pycpd']]}"
         out.append([r[col["pair"]], r[col["M"]], r[col["shapespace s"]], r[col["pycpd s"]],
                     r[col["speed-up"]], err])
-    return f"`{_command(text)}`\n\n" + _render(out)
+    return f"{_recorded(text, 'cpd.md')}: `{_command(text)}`\n\n" + _render(out)
 
 
 def _shipped_models() -> str:
@@ -106,7 +117,8 @@ def shape_space() -> str:
         if goal in ("—", "-", ""):
             continue
         out.append([what.replace("->", "→"), time, goal, peer or "–"])
-    return f"`{_command(text)}`\n\n" + _render(out) + _shipped_models() + "\n"
+    return (f"{_recorded(text, 'shape_space.md')} (times differ by machine and load: rerun "
+            f"there): `{_command(text)}`\n\n" + _render(out) + _shipped_models() + "\n")
 
 
 def _partial(text: str) -> str:
@@ -118,7 +130,7 @@ def inference() -> str:
     head, *rows = _tables(_partial(text))[0]
     keep = [i for i, h in enumerate(head) if h != "M"]
     out = [[head[i] for i in keep]] + [[r[i] for i in keep] for r in rows]
-    return _render(out)
+    return f"{_recorded(text, 'inference.md')}.\n\n" + _render(out)
 
 
 YAW_CELL = re.compile(
@@ -170,7 +182,57 @@ def inference_summary() -> str:
     )
 
 
+def completion_fields() -> str:
+    """The result fields of a completion, from the one schema (``CompletionOut``)."""
+    from shapespace.app.api.schemas import CompletionOut
+
+    rows = [["field", "in", "meaning"]]
+    for name, f in CompletionOut.model_fields.items():
+        where = "every answer" if f.is_required() else "a depth frame's"
+        text = " ".join(str(f.description or "").split()).replace("|", "/")
+        rows.append([f"`{name}`", where, text])
+    return _render(rows)
+
+
+def _depth_rows(name: str) -> list[dict[str, str]]:
+    import csv
+
+    with open(RESULTS / name, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _wrong(r: dict[str, str]) -> bool:
+    """The benchmark's definition: a failed fit, or > 15° or RMS > 10 mm off."""
+    return bool(r["error"]) or float(r["rot_deg"] or "inf") > 15 or float(r["rms_mm"] or "inf") > 10
+
+
+def verdict() -> str:
+    """What ``ambiguous`` without ``suspect`` was on the calibration frames, counted from the
+    per-fit rows of ``bench_depth.py`` (``depth.csv``: seed 1000, ``depth_seed3000.csv``)."""
+    parts = []
+    for csv_name, md, label in (("depth.csv", "depth.md", "seed 1000"),
+                                ("depth_seed3000.csv", "depth_seed3000.md", "seed 3000")):
+        rows = _depth_rows(csv_name)
+        right = [r for r in rows if not _wrong(r)]
+        amb_only = [r for r in rows if r["ambiguous"] == "True" and r["suspect"] == "False"]
+        alarms = sum(r["suspect"] == "True" for r in right)
+        alarms_if = sum(r["suspect"] == "True" or r["ambiguous"] == "True" for r in right)
+        gaps = [float(r["energy_gap"]) for r in amb_only]
+        span = f", gaps {min(gaps):.2f}–{max(gaps):.2f}" if gaps else ""
+        parts.append(
+            f"{label} ({_recorded((RESULTS / md).read_text(), md)}): "
+            f"{len(amb_only)} of {len(rows)} fits ambiguous but not suspect{span}, "
+            f"{sum(_wrong(r) for r in amb_only)} of them wrong; flagging them would raise the "
+            f"false alarms from {alarms} to {alarms_if} of the {len(right)} right fits "
+            f"({100 * alarms / len(right):.0f} → {100 * alarms_if / len(right):.0f} %)")
+    return ("Counted from the per-fit rows of `python benchmarks/bench_depth.py [--seed 3000]` "
+            "(`benchmarks/results/depth*.csv`) by `scripts/readme_figures.py`: "
+            + "; ".join(parts) + ".\n")
+
+
 GENERATORS: dict[str, Callable[[], str]] = {
+    "completion-fields": completion_fields,
+    "verdict": verdict,
     "cpd": cpd,
     "shape-space": shape_space,
     "inference": inference,

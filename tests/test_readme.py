@@ -115,13 +115,11 @@ def _tree_digest(folder: Path) -> str:
 
 
 class _Server:
-    """``shapespace serve`` of a copy of the shipped models, API only, on a free port."""
+    """``shapespace serve --models data/scratch-models`` (the README's scratch models folder,
+    over the shipped models), API only, on a free port."""
 
     def __init__(self, workdir: Path):
-        from shapespace.app.cli import SHIPPED_MODELS
-
-        self.models = workdir.parent / "served_models"
-        shutil.copytree(SHIPPED_MODELS, self.models)
+        self.models = workdir / "data" / "scratch-models"
         self.port = _free_port()
         self.proc = subprocess.Popen(
             ["shapespace", "serve", "--models", str(self.models), "--port", str(self.port),
@@ -183,10 +181,12 @@ def test_every_readme_block_runs_in_order(tmp_path):
         )
         ran += 1
         if server:
-            # the saved grasps went to the served copy, and round-tripped unchanged in content
+            # the saved grasps went to a user copy in the scratch folder (the shipped model is
+            # checked untouched below), round-tripped unchanged in content, and said so
             saved = json.loads((server.models / "mug" / "grasps.json").read_text())
             sent = json.loads((work / "data" / "http" / "grasps.json").read_text())
             assert saved["grasps"] == sent["grasps"]
+            assert out.stdout.rstrip().splitlines()[-1] == f"user {server.models / 'mug'}"
     assert ran == len([b for b in RUNNABLE if b.mode != "skip"])
     # what the blocks wrote stayed in the working directory, under data/
     assert sorted(p.name for p in work.iterdir()) == ["data"]

@@ -257,11 +257,12 @@ class CompletionOut(BaseModel):
     latent: list[float] = Field(description="fitted latent (q,)")
     rotation: list[float] = Field(description="[w, x, y, z]; obs ≈ s R (shape) + t")
     translation: list[float] = Field(description="metres")
-    scale: float
-    energy: float
+    scale: float = Field(description="uniform scale s of the shape (1 = the model's size)")
+    energy: float = Field(description="the fit's energy per point (lower = better; compare "
+                          "fits of one cloud only)")
     sigma2: float = Field(description="residual variance σ², m²")
     fit_quality: float = Field(description="0..1, share of observed points near the shape")
-    iterations: int
+    iterations: int = Field(description="EM iterations of the result's refinement")
     seconds: float = Field(description="time of the fit itself")
     wait_seconds: float = Field(description="time queued for a free fit worker (0 outside "
                                 "the service)")
