@@ -302,3 +302,18 @@ def test_sensor_position_reads_three_numbers_or_nothing():
     for bad in ("1 2", "1 2 3 4", "x y z", "1 nan 2", "1 inf 2"):
         with pytest.raises(InvalidInputError, match="three numbers"):
             sensor_position(bad)
+
+
+def test_slider_labels_show_one_decimal_below_one_percent():
+    from shapespace.app.viewer.explore import variance_label
+
+    assert variance_label(0.004) == "0.4%" and variance_label(0.003) == "0.3%"
+    assert variance_label(0.0049) == "0.5%" and variance_label(0.012) == "1%"
+    assert variance_label(0.5) == "50%"
+    assert "models reset mug" in _copy_line_user()
+
+
+def _copy_line_user() -> str:
+    from shapespace.app.viewer.explore import _copy_line
+
+    return _copy_line({"source": "user", "folder": "/u/mug", "name": "mug"})

@@ -111,3 +111,43 @@ def test_contact_with_the_support_plane():
     sinking = assess(_Fit(shape - [0, 0, 0.02], 0.5, 0.95), shape, 1.0, plane=table)
     assert sinking.suspect and "sinks 20 mm into" in sinking.reasons[-1]
     assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).contact is None
+
+
+def test_the_verdict_meaning_ambiguous_is_suspect_below_the_calibrated_gap():
+    """``ambiguous`` is decided at an energy gap < 0.15 (the fit's ``ambiguity_gap``), the
+    flag at < 0.10 (``GAP_SUSPECT``, calibrated): between them an ambiguous fit is not suspect
+    (the README says when and why, from the benchmark's rows)."""
+    from shapespace.core.fit.confidence import GAP_SUSPECT
+    from shapespace.core.fit.params import InferenceParams
+
+    assert GAP_SUSPECT < InferenceParams().ambiguity_gap
+    shape = np.random.default_rng(0).normal(size=(500, 3))
+    assert assess(_Fit(shape, 0.09, 0.95), shape, 1.0).suspect
+    assert not assess(_Fit(shape, 0.12, 0.95), shape, 1.0).suspect
+
+
+def test_infer_carries_its_verdict_and_each_note_once():
+    """The Python result's ``suspect``/``reasons``/``coverage`` are ``assess`` of the cloud it
+    was given (the same figures the front ends print), its notes each once."""
+    from shapespace.core.data.categories import CATEGORIES
+    from shapespace.core.data.sampling import full_view
+    from shapespace.core.fit import InferenceParams, infer
+    from shapespace.core.space import load_model
+
+    try:
+        model = load_model("mug")
+    except Exception:  # noqa: BLE001 - models not built
+        pytest.skip("models/mug not built")
+    mug = CATEGORIES["mug"]
+    mesh = mug.make_mesh(mug.sample_params(np.random.default_rng(1003)))
+    pts = full_view(mesh, 600)
+    half = pts[pts[:, 0] > np.median(pts[:, 0])]  # a cut half: partial
+    fit = infer(model, half, InferenceParams(starts=4))
+    ref = assess(fit, half, float(model.scale))
+    assert (fit.suspect, fit.reasons, fit.coverage) == (ref.suspect, ref.reasons, ref.coverage)
+    assert fit.observed_points == len(half)
+    assert len(fit.notes) == len(set(fit.notes))
+    assert not any("of the shape near the points" in n for n in fit.notes)
+    d = fit.to_dict(model)
+    assert (d["suspect"], d["reasons"], d["coverage"]) == (
+        fit.suspect, list(fit.reasons), fit.coverage)
