@@ -36,7 +36,8 @@ def install(app: FastAPI, svc: Service) -> None:
         """Replace the canonical grasps (atomic). `version` must be the current one (else
         409: someone saved in between; reload and apply the change again)."""
         grasps = [g.model_dump() for g in body.grasps]
-        return {"version": svc.put_grasps(name, grasps, body.version)}
+        version = svc.put_grasps(name, grasps, body.version)
+        return {"version": version, **svc.model_copy(name)}  # where the save went
 
     @app.post(
         "/models/{name}/warp",

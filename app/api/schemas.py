@@ -111,6 +111,10 @@ class GraspsIn(_Strict):
 
 class VersionOut(BaseModel):
     version: int
+    source: Source | None = Field(None, description="the copy the save went to: user (a save "
+                                  "of a shipped model first copies it to the user's models "
+                                  "folder, which is used from then on)")
+    folder: str | None = Field(None, description="the model folder saved to")
 
 
 class WarpIn(_Strict):

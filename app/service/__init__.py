@@ -235,6 +235,11 @@ class Service:
         ``source`` (``"shipped"`` or ``"user"``) and ``folder``: which copy this is."""
         return self._registry.model_info(name)
 
+    def model_copy(self, name: str) -> dict[str, str]:
+        """``{source, folder}``: which copy of the model is loaded now (after a grasp save of
+        a shipped model: the user's copy it made)."""
+        return self._registry.copy_of(name)
+
     def canonical(self, name: str) -> dict[str, Any]:
         """``{name, points (M, 3), grasps}``: the canonical shape in metres."""
         return self._registry.canonical(name)

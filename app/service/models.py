@@ -134,6 +134,12 @@ class ModelRegistry:
         log.info("copied shipped model %s to %s (edits go there)", e.folder.name, dest)
         e.folder, e.source = dest, "user"
 
+    def copy_of(self, name: str) -> dict[str, str]:
+        """``{source, folder}``: which copy of model ``name`` is loaded (``NotFoundError``)."""
+        e = self.entry(name)
+        with e.lock:
+            return {"source": e.source, "folder": str(e.folder)}
+
     def has(self, name: str) -> bool:
         with self._lock:
             return name in self._models

@@ -414,7 +414,8 @@ def test_grasps_roundtrip_and_conflict(client: TestClient, models_dir: Path) -> 
     g = client.get("/models/blob/grasps").json()
     assert g == {"version": 1, "grasps": []}
     r = client.put("/models/blob/grasps", json={"version": 1, "grasps": GRASPS})
-    assert r.status_code == 200 and r.json() == {"version": 2}
+    assert r.status_code == 200 and r.json()["version"] == 2
+    assert r.json()["source"] == "user"  # which copy the save went to
     got = client.get("/models/blob/grasps").json()
     assert got["version"] == 2
     assert got["grasps"][0]["poses"][0]["position"] == POSE["position"]

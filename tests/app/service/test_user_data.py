@@ -65,6 +65,9 @@ def test_a_grasp_save_through_the_api_leaves_the_shipped_models_unchanged(
         version = c.get("/models/blob/grasps").json()["version"]
         r = c.put("/models/blob/grasps", json={"version": version, "grasps": GRASPS})
         assert r.status_code == 200, r.text
+        # the save's answer says where it went: the user copy it made
+        assert r.json() == {"version": version + 1, "source": "user",
+                            "folder": str(user / "blob")}
         info = c.get("/models/blob").json()
         assert info["source"] == "user" and info["folder"] == str(user / "blob")
         assert c.get("/models/blob/grasps").json()["grasps"][0]["name"] == "side"
