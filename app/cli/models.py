@@ -17,11 +17,16 @@ def add_parser(subparsers) -> None:
         "models", help="list the models and which copy each name loads; drop a user copy",
         description="List the models (the user's copy wins over the shipped one of its name), "
         "or drop a user copy with reset.")
-    sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
-    ls = sub.add_parser("list", help="each model, its source (shipped | user) and folder")
+    # plain parsers below: what they do not know goes up to `models`' strict parser, which
+    # names it with its usage (as for every subcommand)
+    sub = p.add_subparsers(dest="action", required=True, metavar="ACTION",
+                           parser_class=argparse.ArgumentParser)
+    ls = sub.add_parser("list", allow_abbrev=False,
+                        help="each model, its source (shipped | user) and folder")
     ls.add_argument("--json", action="store_true", help="print the list as JSON")
     reset = sub.add_parser(
-        "reset", help="remove the user copy of NAME: the shipped model is used again")
+        "reset", allow_abbrev=False,
+        help="remove the user copy of NAME: the shipped model is used again")
     reset.add_argument("name", metavar="NAME", help="model name")
     reset.add_argument("--only-copy", action="store_true",
                        help="also when NAME has no shipped model (the model is then deleted)")
@@ -29,7 +34,6 @@ def add_parser(subparsers) -> None:
         q.add_argument("--models", metavar="DIR",
                        help="the user's models folder (default: $SHAPESPACE_MODELS or the "
                        "platform's user data folder)")
-        q.allow_abbrev = False
     p.set_defaults(func=run)
 
 

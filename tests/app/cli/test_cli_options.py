@@ -24,6 +24,7 @@ VALID = {
     "cpd": ["a.ply", "b.ply"],
     "train": ["d", "--out", "m"],
     "info": ["mug"],
+    "models": ["list"],
     "complete": ["mug", "view.ply"],
     "evaluate": ["mug", "d", "--out", "r"],
     "serve": [],

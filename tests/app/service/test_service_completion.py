@@ -58,6 +58,9 @@ def test_complete_recovers_a_known_transform(svc: Service, models_dir: Path) -> 
         "reasons",
         "coverage",
         "alternatives",
+        "frame",  # the one result schema: which frame, which copy of the model
+        "source",
+        "folder",
     }
     assert set(out) == expected_keys
     json.dumps(out, allow_nan=False)
