@@ -120,6 +120,7 @@ class _Server:
 
     def __init__(self, workdir: Path):
         self.models = workdir / "data" / "scratch-models"
+        self.models.mkdir(parents=True, exist_ok=True)  # the README's mkdir -p
         self.port = _free_port()
         self.proc = subprocess.Popen(
             ["shapespace", "serve", "--models", str(self.models), "--port", str(self.port),
