@@ -395,10 +395,10 @@ class Service:
         worker under its limits (``core.perception.depth.complete_depth``).
 
         Returns the fit as ``complete`` does, in the camera frame (``frame: "camera"``), plus
-        ``mask`` (``core.perception.depth.mask_json``: pixels, bbox, run-length, PNG), ``up``/``up_source``,
-        ``plane``, ``camera_pose`` and, with a camera pose, ``base`` (``frame: "base"``:
-        rotation, translation, points, grasps, alternatives in the robot's base frame).
-        """
+        ``mask`` (``core.perception.depth.mask_json``: pixels, bbox, run-length, PNG),
+        ``up``/``up_source``, ``plane``, ``camera_pose`` and, with a camera pose, ``base``
+        (``frame: "base"``: rotation, translation, points, grasps, alternatives in the robot's
+        base frame): ``DepthCompletion.to_dict``, the one result schema."""
         return self._completion.complete_depth(
             name,
             frame,
