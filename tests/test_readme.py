@@ -187,7 +187,8 @@ def test_every_readme_block_runs_in_order(tmp_path):
             saved = json.loads((server.models / "mug" / "grasps.json").read_text())
             sent = json.loads((work / "data" / "http" / "grasps.json").read_text())
             assert saved["grasps"] == sent["grasps"]
-            assert out.stdout.rstrip().splitlines()[-1] == f"user {server.models / 'mug'}"
+            # (curl's answers end without a newline: the block's last print ends the output)
+            assert out.stdout.rstrip().endswith(f"user {server.models / 'mug'}"), out.stdout[-300:]
     assert ran == len([b for b in RUNNABLE if b.mode != "skip"])
     # what the blocks wrote stayed in the working directory, under data/
     assert sorted(p.name for p in work.iterdir()) == ["data"]
