@@ -1,0 +1,116 @@
+"""A Foxglove WebSocket server of tracking results (``foxglove-sdk``), on 127.0.0.1 only.
+
+Open Foxglove → "Open connection" → ``ws://127.0.0.1:PORT``. Topics (Foxglove's own message
+types, which its 3D panel draws without a ROS install):
+
+| topic | type | what |
+|---|---|---|
+| ``/shapespace/grasps`` | ``foxglove.PosesInFrame`` | every pose of every warped grasp, base frame |
+| ``/shapespace/completed`` | ``foxglove.PointCloud`` | the completed shape (float32 x, y, z), base frame |
+| ``/tf`` | ``foxglove.FrameTransforms`` | the camera pose (base → camera frame) |
+| ``/shapespace/verdict`` | JSON | the verdict of each frame (the result MCAP's JSON), skipped frames too |
+
+Each server has its own ``foxglove.Context``, so two servers (or tests) never share channels.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+HOST = "127.0.0.1"  # never the network: a result stream is not for other machines
+
+
+def _timestamp(stamp_ns: int):
+    from foxglove.messages import Timestamp
+
+    return Timestamp(int(stamp_ns // 1_000_000_000), int(stamp_ns % 1_000_000_000))
+
+
+def _pose(position, quaternion):
+    from foxglove.messages import Pose, Quaternion, Vector3
+
+    p = np.asarray(position, dtype=float)
+    q = np.asarray(quaternion, dtype=float)  # [w, x, y, z]
+    return Pose(position=Vector3(x=p[0], y=p[1], z=p[2]),
+                orientation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]))
+
+
+class LiveResults:
+    """A running server and its channels; :meth:`publish` a result, :meth:`stop` at the end."""
+
+    def __init__(self, server, context) -> None:
+        import foxglove
+        from foxglove.channels import (
+            FrameTransformsChannel,
+            PointCloudChannel,
+            PosesInFrameChannel,
+        )
+
+        self.server = server
+        self.port = int(server.port)
+        self._grasps = PosesInFrameChannel("/shapespace/grasps", context=context)
+        self._cloud = PointCloudChannel("/shapespace/completed", context=context)
+        self._tf = FrameTransformsChannel("/tf", context=context)
+        self._verdict = foxglove.Channel("/shapespace/verdict", message_encoding="json",
+                                         context=context)
+
+    @classmethod
+    def start(cls, port: int = 8765, name: str = "shapespace") -> LiveResults:
+        """Serve on ``ws://127.0.0.1:PORT`` (``port=0``: any free port, see :attr:`port`)."""
+        import foxglove
+
+        from shapespace.core.errors import InvalidInputError
+
+        if not 0 <= int(port) <= 65535:
+            raise InvalidInputError(f"port {port} is out of range")
+        context = foxglove.Context()
+        try:
+            server = foxglove.start_server(name=name, host=HOST, port=int(port),
+                                           context=context)
+        except Exception as exc:  # the SDK raises its own error type for a busy port
+            raise InvalidInputError(f"cannot serve on {HOST}:{port}: {exc}") from None
+        return cls(server, context)
+
+    def publish(self, result) -> None:
+        """One :class:`~shapespace.core.robot.results.FrameResult` on every channel."""
+        from foxglove.messages import (
+            FrameTransform,
+            FrameTransforms,
+            PackedElementField,
+            PackedElementFieldNumericType,
+            PointCloud,
+            PosesInFrame,
+        )
+
+        from shapespace.core.transforms import matrix_to_quaternion
+
+        s = int(result.stamp_ns)
+        ts = _timestamp(s)
+        T = np.asarray(result.camera_pose, dtype=float)
+        q = matrix_to_quaternion(T[:3, :3])
+        pose = _pose(T[:3, 3], q)
+        self._tf.log(FrameTransforms(transforms=[FrameTransform(
+            timestamp=ts, parent_frame_id=result.base_frame,
+            child_frame_id=result.camera_frame, translation=pose.position,
+            rotation=pose.orientation)]), log_time=s)
+        self._grasps.log(PosesInFrame(timestamp=ts, frame_id=result.base_frame, poses=[
+            _pose(p.position, p.quaternion) for g in result.grasps for p in g.poses]),
+            log_time=s)
+        pts = np.ascontiguousarray(np.asarray(result.completed, dtype="<f4").reshape(-1, 3))
+        f32 = PackedElementFieldNumericType.Float32
+        self._cloud.log(PointCloud(
+            timestamp=ts, frame_id=result.base_frame, pose=_pose((0, 0, 0), (1, 0, 0, 0)),
+            point_stride=12, fields=[PackedElementField(name=n, offset=4 * i, type=f32)
+                                     for i, n in enumerate("xyz")],
+            data=pts.tobytes()), log_time=s)
+        self._verdict.log(json.dumps(result.verdict()), log_time=s)
+
+    def skip(self, index: int, stamp_ns: int, reason: str) -> None:
+        """A frame that was not fitted, on the verdict channel."""
+        self._verdict.log(json.dumps({"index": index, "stamp_ns": stamp_ns,
+                                      "skipped": reason}), log_time=int(stamp_ns))
+
+    def stop(self) -> None:
+        self.server.stop()
