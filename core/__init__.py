@@ -9,6 +9,7 @@ Packages by concept, lowest layer first (``docs/ARCHITECTURE.md``):
 - ``grasping``: grasps warped through the deformation field, physics trials in MuJoCo;
 - ``fit``: latent + pose from a partial view (``infer``), and its verdict;
 - ``perception``: depth cameras, segmentation, depth frame -> fit -> grasps;
+- ``robot``: ROS 1/2 bags and MCAP recordings, the tf tree, tracking, result MCAP files;
 - ``evaluation``: the paper's experiments and the grasp trials.
 
 Loose modules hold what every layer uses: ``errors``, ``transforms``, ``executors``,

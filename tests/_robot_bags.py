@@ -144,9 +144,7 @@ def write_ros2_bag(path: Path, sc: Scene, storage: str = "sqlite3",
 def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False) -> Path:
     """A ROS 1 ``.bag`` of the scene (32FC1 depth in metres)."""
     from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    from rosbags.typesys import get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)  # has no tf2_msgs: its one-line definition
     ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",

@@ -121,6 +121,13 @@ def test_core_never_imports_app():
         ("app.service", "app.cli"),
         ("app.api", "app.cli"),
         ("app.viewer", "app.cli"),
+        # the live Foxglove server is a third front end, under the same rules
+        ("app.live", "app.api"),
+        ("app.live", "app.viewer"),
+        ("app.live", "app.cli"),
+        ("app.api", "app.live"),
+        ("app.viewer", "app.live"),
+        ("app.service", "app.live"),
     ],
 )
 def test_front_ends_meet_only_in_the_service(source: str, forbidden: str):
@@ -221,6 +228,7 @@ CORE_LAYERS = (
     "core.grasping",
     "core.fit",
     "core.perception",
+    "core.robot",
     "core.evaluation",
 )
 

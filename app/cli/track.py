@@ -53,14 +53,13 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from tqdm import tqdm
-
     from shapespace.app.cli import resolve_model
     from shapespace.core.errors import InvalidInputError
     from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.robot.recordings import FrameTopics, read_frames, recording_topics
     from shapespace.core.robot.results import ResultWriter
     from shapespace.core.robot.track import track
+    from tqdm import tqdm
 
     if args.starts < 1:
         raise InvalidInputError("--starts must be at least 1")

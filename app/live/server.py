@@ -3,12 +3,12 @@
 Open Foxglove → "Open connection" → ``ws://127.0.0.1:PORT``. Topics (Foxglove's own message
 types, which its 3D panel draws without a ROS install):
 
-| topic | type | what |
-|---|---|---|
-| ``/shapespace/grasps`` | ``foxglove.PosesInFrame`` | every pose of every warped grasp, base frame |
-| ``/shapespace/completed`` | ``foxglove.PointCloud`` | the completed shape (float32 x, y, z), base frame |
-| ``/tf`` | ``foxglove.FrameTransforms`` | the camera pose (base → camera frame) |
-| ``/shapespace/verdict`` | JSON | the verdict of each frame (the result MCAP's JSON), skipped frames too |
+- ``/shapespace/grasps`` (``foxglove.PosesInFrame``): every pose of every warped grasp,
+  base frame;
+- ``/shapespace/completed`` (``foxglove.PointCloud``): the completed shape (float32 x, y, z),
+  base frame;
+- ``/tf`` (``foxglove.FrameTransforms``): the camera pose (base → camera frame);
+- ``/shapespace/verdict`` (JSON): each frame's verdict (the result MCAP's JSON), skips too.
 
 Each server has its own ``foxglove.Context``, so two servers (or tests) never share channels.
 """
@@ -49,6 +49,7 @@ class LiveResults:
         )
 
         self.server = server
+        self.context = context  # the channels live while their context does
         self.port = int(server.port)
         self._grasps = PosesInFrameChannel("/shapespace/grasps", context=context)
         self._cloud = PointCloudChannel("/shapespace/completed", context=context)
@@ -60,7 +61,6 @@ class LiveResults:
     def start(cls, port: int = 8765, name: str = "shapespace") -> LiveResults:
         """Serve on ``ws://127.0.0.1:PORT`` (``port=0``: any free port, see :attr:`port`)."""
         import foxglove
-
         from shapespace.core.errors import InvalidInputError
 
         if not 0 <= int(port) <= 65535:
@@ -82,19 +82,20 @@ class LiveResults:
             PackedElementFieldNumericType,
             PointCloud,
             PosesInFrame,
+            Quaternion,
+            Vector3,
         )
-
         from shapespace.core.transforms import matrix_to_quaternion
 
         s = int(result.stamp_ns)
         ts = _timestamp(s)
         T = np.asarray(result.camera_pose, dtype=float)
         q = matrix_to_quaternion(T[:3, :3])
-        pose = _pose(T[:3, 3], q)
         self._tf.log(FrameTransforms(transforms=[FrameTransform(
             timestamp=ts, parent_frame_id=result.base_frame,
-            child_frame_id=result.camera_frame, translation=pose.position,
-            rotation=pose.orientation)]), log_time=s)
+            child_frame_id=result.camera_frame,
+            translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+            rotation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]))]), log_time=s)
         self._grasps.log(PosesInFrame(timestamp=ts, frame_id=result.base_frame, poses=[
             _pose(p.position, p.quaternion) for g in result.grasps for p in g.poses]),
             log_time=s)

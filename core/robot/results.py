@@ -4,12 +4,12 @@ Foxglove opens the file; ``ros2 bag play results.mcap`` replays it (profile ``ro
 ``ros2msg``, messages CDR, serialised by the ``rosbags`` type store). Per fitted frame, at
 the depth frame's stamp:
 
-| topic | type | what |
-|---|---|---|
-| ``/shapespace/grasps`` | ``geometry_msgs/PoseArray`` | every pose of every warped grasp, base frame |
-| ``/shapespace/completed`` | ``sensor_msgs/PointCloud2`` | the completed shape, base frame |
-| ``/shapespace/verdict`` | ``std_msgs/String`` | JSON: frame index, suspect and reasons, fit quality, the grasp and pose names in PoseArray order; skipped frames too (``"skipped": reason``) |
-| ``/tf`` | ``tf2_msgs/TFMessage`` | the camera pose used (base → camera frame) |
+- ``/shapespace/grasps`` (``geometry_msgs/PoseArray``): every pose of every warped grasp,
+  base frame;
+- ``/shapespace/completed`` (``sensor_msgs/PointCloud2``): the completed shape, base frame;
+- ``/shapespace/verdict`` (``std_msgs/String``): JSON: frame index, suspect and reasons, fit
+  quality, the grasp/pose names in PoseArray order; skipped frames too (``"skipped"``);
+- ``/tf`` (``tf2_msgs/TFMessage``): the camera pose used (base → camera frame).
 
 The file is written next to its final name and renamed into place when finished: a run
 that fails or is interrupted leaves no half file behind (:class:`ResultWriter`).
