@@ -24,10 +24,9 @@ def add_parser(subparsers) -> None:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("model", metavar="MODEL", help="model folder or shipped model name")
-    p.add_argument("bag", metavar="BAG", help="the recording")
-    p.add_argument("--depth-topic", required=True,
-                   help="sensor_msgs/Image depth topic (16UC1 mm or 32FC1 m)")
-    p.add_argument("--info-topic", required=True, help="sensor_msgs/CameraInfo topic")
+    p.add_argument("bag", metavar="BAG", nargs="?", help="the recording (or --realsense)")
+    p.add_argument("--depth-topic", help="sensor_msgs/Image depth topic (16UC1 mm or 32FC1 m)")
+    p.add_argument("--info-topic", help="sensor_msgs/CameraInfo topic")
     p.add_argument("--base-frame", required=True,
                    help="the tf frame the results are given in (e.g. base_link)")
     p.add_argument("--out", required=True, metavar="RESULTS.mcap", help="result file")
@@ -46,6 +45,13 @@ def add_parser(subparsers) -> None:
     p.add_argument("--live", type=int, default=None, metavar="PORT",
                    help="also serve the results to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r = p.add_argument_group("live camera (instead of BAG)")
+    r.add_argument("--realsense", type=int, metavar="FRAMES", default=None,
+                   help="fit FRAMES live frames of the first Intel RealSense camera "
+                   "(pip install 'shapespace[realsense]')")
+    r.add_argument("--camera-pose", metavar="FILE",
+                   help="the camera's fixed pose in --base-frame (JSON: 4x4, or position + "
+                   "quaternion [w, x, y, z]); needed with --realsense")
     p.set_defaults(func=run)
 
 
@@ -66,12 +72,21 @@ def run(args: argparse.Namespace) -> int:
     if not args.out.endswith(".mcap"):
         raise InvalidInputError("--out must name an .mcap file")
     model_path = resolve_model(args.model)
-    topics = FrameTopics(args.depth_topic, args.info_topic, args.base_frame,
-                         args.mask_topic, args.color_topic)
-    count = recording_topics(args.bag).get(args.depth_topic, ("", 0))[1]
-    frames = read_frames(args.bag, topics, every=args.every, start_s=args.start,
-                         end_s=args.end, tolerance_s=args.tolerance)
-    first = next(frames, None)  # topics checked (a clear error) before the output exists
+    if args.realsense is not None:
+        frames, count, source = _realsense(args)
+    else:
+        if not args.bag or not args.depth_topic or not args.info_topic:
+            raise InvalidInputError("give BAG with --depth-topic and --info-topic, or "
+                                    "--realsense FRAMES with --camera-pose")
+        topics = FrameTopics(args.depth_topic, args.info_topic, args.base_frame,
+                             args.mask_topic, args.color_topic)
+        count = recording_topics(args.bag).get(args.depth_topic, ("", 0))[1]
+        count = -(-count // args.every)
+        frames = read_frames(args.bag, topics, every=args.every, start_s=args.start,
+                             end_s=args.end, tolerance_s=args.tolerance)
+        source = Path(args.bag).name
+    # the topics (or the camera) are checked, with a clear error, before the output exists
+    first = next(frames, None)
     params = InferenceParams(starts=args.starts)
     live = None
     if args.live is not None:
@@ -96,10 +111,9 @@ def run(args: argparse.Namespace) -> int:
         if live is not None:
             live.publish(result)
 
-    bar = tqdm(total=-(-count // args.every) or None, unit="frame", desc="track",
-               disable=args.no_progress)
-    meta = {"model": Path(model_path).name, "recording": Path(args.bag).name,
-            "base_frame": args.base_frame, "depth_topic": args.depth_topic}
+    bar = tqdm(total=count or None, unit="frame", desc="track", disable=args.no_progress)
+    meta = {"model": Path(model_path).name, "recording": source,
+            "base_frame": args.base_frame, "depth_topic": args.depth_topic or ""}
     try:
         with ResultWriter(args.out, meta) as writer:
             summary = track(model_path, chained(), args.base_frame, sink=sink,
@@ -113,3 +127,26 @@ def run(args: argparse.Namespace) -> int:
     print(f"{summary.fitted} frames fitted, {len(summary.skipped)} skipped, "
           f"{summary.seconds:.1f} s ({fps:.1f} frames/s) -> {args.out}")
     return 0 if summary.fitted or not summary.frames else 1
+
+
+def _realsense(args: argparse.Namespace):
+    """Live frames of a RealSense camera at a fixed pose: (frames, count, source name)."""
+    import json
+    from pathlib import Path
+
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.perception.camera import parse_camera_pose
+    from shapespace.core.robot.realsense import realsense_frames
+
+    if args.bag:
+        raise InvalidInputError("give either BAG or --realsense, not both")
+    if args.realsense < 1:
+        raise InvalidInputError("--realsense needs at least 1 frame")
+    if not args.camera_pose:
+        raise InvalidInputError("--realsense needs --camera-pose (a live camera has no tf)")
+    try:
+        pose = parse_camera_pose(json.loads(Path(args.camera_pose).read_text()))
+    except (OSError, ValueError) as exc:
+        raise InvalidInputError(f"cannot read the camera pose {args.camera_pose}: {exc}") from None
+    frames = realsense_frames(pose, count=args.realsense)
+    return (f for i, f in enumerate(frames) if i % args.every == 0), args.realsense, "realsense"

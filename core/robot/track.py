@@ -121,10 +121,16 @@ def track(model_path: str | Path, frames: Iterable[RecordedFrame | SkippedFrame]
             progress.update()
 
     if workers == 1:
+        from threadpoolctl import threadpool_limits
+
         model = load_model(model_path)
         for item in frames:
-            done(item, item.reason if isinstance(item, SkippedFrame)
-                 else _guarded(model, item, base_frame, params))
+            if isinstance(item, SkippedFrame):
+                done(item, item.reason)
+                continue
+            with threadpool_limits(limits=1, user_api="blas"):  # as in the workers
+                outcome = _guarded(model, item, base_frame, params)
+            done(item, outcome)
     else:
         pool = ProcessPoolExecutor(workers, initializer=_init_worker,
                                    initargs=(str(model_path), params))

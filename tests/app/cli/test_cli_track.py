@@ -126,3 +126,30 @@ def test_missing_topics_are_listed_and_nothing_is_written(tmp_path):
     assert proc.returncode == 2
     assert "no topic '/depth'" in proc.stderr and "/camera/depth/image_rect" in proc.stderr
     assert list(tmp_path.iterdir()) == [bag]
+
+
+def test_frames_without_a_pose_are_skipped_and_reported(tmp_path):
+    from shapespace.core.perception.camera import make_intrinsics
+
+    bag = write_ros2_bag(tmp_path / "b", scene(2, intrinsics=make_intrinsics(
+        60, 60, 39.5, 29.5, 80, 60)))
+    out = tmp_path / "o.mcap"
+    proc = _cli("track", "mug", str(bag), *ARGS[:-3], "--base-frame", "world",
+                "--out", str(out), "--no-progress")
+    assert proc.returncode == 1  # nothing fitted: a run to look at, not a success
+    assert proc.stderr.count("skipped") == 2 and "'world'" in proc.stderr
+    assert "0 frames fitted, 2 skipped" in proc.stdout
+    verdicts = [json.loads(m.data) for _, m in _read_results(out)["/shapespace/verdict"]]
+    assert [v["index"] for v in verdicts] == [0, 1] and "'world'" in verdicts[0]["skipped"]
+
+
+def test_realsense_without_camera_or_package_says_so(tmp_path):
+    (tmp_path / "pose.json").write_text(json.dumps({"matrix": np.eye(4).tolist()}))
+    out = tmp_path / "o.mcap"
+    proc = _cli("track", "mug", "--realsense", "3", "--camera-pose",
+                str(tmp_path / "pose.json"), "--base-frame", "base_link", "--out", str(out))
+    assert proc.returncode == 2
+    assert "pyrealsense2" in proc.stderr or "no RealSense camera" in proc.stderr
+    assert not out.exists()
+    proc = _cli("track", "mug", "--base-frame", "base_link", "--out", str(out))
+    assert proc.returncode == 2 and "--depth-topic" in proc.stderr

@@ -124,3 +124,29 @@ def test_broken_image_is_a_skipped_frame(tmp_path):
         list(read_frames(tmp_path / "b", FrameTopics("/d", "/x")))
     (frame,) = read_frames(tmp_path / "b", FrameTopics("/d", "/i"))
     assert isinstance(frame, SkippedFrame) and "100000x100000 is out of range" in frame.reason
+
+
+def test_memory_stays_bounded_however_long_the_recording(tmp_path):
+    """Reading 60 frames needs no more memory than reading 12 (frames leave as they come)."""
+    import dataclasses
+    import tracemalloc
+
+    from _robot_bags import PERIOD, T0
+    from shapespace.core.perception.camera import make_intrinsics
+
+    base = scene(1, intrinsics=make_intrinsics(262.5, 262.5, 159.5, 119.5, 320, 240))
+    peaks = []
+    for n in (12, 60):
+        sc = dataclasses.replace(base, stamps=[T0 + i * PERIOD for i in range(n)],
+                                 poses=base.poses * n, depths=base.depths * n,
+                                 masks=base.masks * n)
+        bag = write_ros2_bag(tmp_path / f"b{n}", sc)
+        tracemalloc.start()
+        topics = FrameTopics(TOPICS.depth, TOPICS.info, "base_link")
+        count = sum(1 for _ in read_frames(bag, topics))
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        assert count == n
+    frame_bytes = 320 * 240 * 8
+    assert peaks[1] < peaks[0] + 4 * frame_bytes, peaks
+    assert peaks[1] < 20 * frame_bytes, peaks  # a few frames in flight, not 60

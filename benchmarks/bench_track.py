@@ -1,0 +1,79 @@
+"""``shapespace track`` throughput: frames per second on 640×480 ROS 2 bags.
+
+    python benchmarks/bench_track.py              # writes benchmarks/results/track.md
+    python benchmarks/bench_track.py --frames 8   # fewer frames
+
+A ROS 2 bag (sqlite3) of rendered Kinect-class 640×480 frames (core.perception.depth_sim:
+noise, flying and missing pixels, 16UC1 mm) of a held-out mug seen by a camera moving on a
+tf tree (tests/_robot_bags.py), tracked end to end by ``core.robot.track`` (bag reading,
+tf lookups, ``complete_depth``, the result MCAP) with 1 and with 2 fit worker processes in the
+same run. The goal is 8 frames/s on 2 cores. The reading alone (no fit) is timed too: the
+part of a frame that does not parallelise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, markdown_table, write_result
+
+sys.path.insert(0, str(ROOT / "tests"))
+
+from _robot_bags import scene, write_ros2_bag  # noqa: E402
+from shapespace.core.fit.inference import InferenceParams  # noqa: E402
+from shapespace.core.robot import FrameTopics, ResultWriter, read_frames, track  # noqa: E402
+
+TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
+MODEL = ROOT / "models" / "mug"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=16)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_track."))
+    t = time.perf_counter()
+    bag = write_ros2_bag(tmp / "bag", scene(args.frames))
+    print(f"rendered and wrote {args.frames} frames in {time.perf_counter() - t:.1f} s")
+    t = time.perf_counter()
+    n = sum(1 for _ in read_frames(bag, TOPICS))
+    read_fps = n / (time.perf_counter() - t)
+    rows = [("read only (no fit)", n, "-", f"{read_fps:.1f}", "-")]
+    fps = {}
+    for workers in (1, 2):
+        with ResultWriter(tmp / f"out{workers}.mcap") as writer:
+            s = track(MODEL, read_frames(bag, TOPICS), "base_link", sink=writer.write,
+                      params=InferenceParams(), workers=workers, keep=True)
+        fps[workers] = s.frames / s.seconds
+        fit_ms = 1000 * float(np.median([r.seconds for r in s.results]))
+        rows.append((f"track, {workers} worker(s)", s.fitted, len(s.skipped),
+                     f"{fps[workers]:.1f}", f"{fit_ms:.0f}"))
+        print(rows[-1])
+    text = "\n".join([
+        "# Tracking a recording: frames per second",
+        "",
+        f"Command: `python benchmarks/bench_track.py --frames {args.frames}` on "
+        f"{os.cpu_count()} cores (a shared machine: timings are noisy). 640×480 16UC1 "
+        "frames of a held-out mug from a moving camera, ROS 2 bag (sqlite3), 8 starting "
+        "rotations per fit, results written to MCAP.",
+        "",
+        markdown_table(["run", "frames fitted", "skipped", "frames/s", "fit p50 ms"], rows),
+        "",
+        f"2 workers against 1 in the same run: {fps[2] / fps[1]:.2f}×. Goal 8 frames/s on "
+        f"2 cores: {'met' if fps[2] >= 8 else 'not met'} ({fps[2]:.1f}). \"fit p50\" is "
+        "the median time of one frame's `complete_depth` inside its worker (segmentation, "
+        "fit, warp): two workers cannot beat 2000 / p50 frames/s, less the reading "
+        "(single-threaded BLAS in every worker).",
+        "",
+    ])
+    print(write_result(ROOT / "benchmarks" / "results" / "track.md", text))
+
+
+if __name__ == "__main__":
+    main()
