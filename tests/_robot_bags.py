@@ -62,7 +62,7 @@ def _moving(pose: np.ndarray) -> np.ndarray:
     return np.linalg.inv(MOUNT) @ pose @ np.linalg.inv(OPTICAL)
 
 
-def _messages(ts, sc: Scene, ros1: bool, with_mask: bool):
+def _messages(ts, sc: Scene, ros1: bool, with_mask: bool, with_color: bool = False):
     """(topic, msgtype, stamp_ns, message) in time order."""
     T = ts.types
     hdr_kw = {"seq": 0} if ros1 else {}
@@ -80,7 +80,7 @@ def _messages(ts, sc: Scene, ros1: bool, with_mask: bool):
                 rotation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0])))
 
     def image(stamp, array, encoding, itemsize):
-        h, w = array.shape
+        h, w = array.shape[:2]
         return T["sensor_msgs/msg/Image"](
             header=header(stamp, "camera_depth_optical_frame"), height=h, width=w,
             encoding=encoding, is_bigendian=0, step=w * itemsize,
@@ -117,6 +117,10 @@ def _messages(ts, sc: Scene, ros1: bool, with_mask: bool):
         if with_mask:
             out.append(("/camera/mask", "sensor_msgs/msg/Image", stamp + 3,
                         image(stamp, sc.masks[i].astype(np.uint8) * 255, "mono8", 1)))
+        if with_color:  # the object blue, the rest grey, as BGR bytes
+            bgr = np.where(sc.masks[i][..., None], [200, 0, 0], [90, 90, 90]).astype(np.uint8)
+            out.append(("/camera/color", "sensor_msgs/msg/Image", stamp + 4,
+                        image(stamp + 5_000_000, bgr, "bgr8", 3)))
         if i + 1 < len(sc.stamps):  # a sample half-way: lookups at the stamps stay exact
             mid = interpolate(_moving(pose), _moving(sc.poses[i + 1]), 0.5)
             out.append(("/tf", TFM, stamp + PERIOD // 2, T[TFM](transforms=[
@@ -125,7 +129,7 @@ def _messages(ts, sc: Scene, ros1: bool, with_mask: bool):
 
 
 def write_ros2_bag(path: Path, sc: Scene, storage: str = "sqlite3",
-                   with_mask: bool = False) -> Path:
+                   with_mask: bool = False, with_color: bool = False) -> Path:
     """A ROS 2 bag folder (``storage``: sqlite3 or mcap) of the scene."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -134,7 +138,7 @@ def write_ros2_bag(path: Path, sc: Scene, storage: str = "sqlite3",
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     conns = {}
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        for topic, msgtype, stamp, msg in _messages(ts, sc, False, with_mask):
+        for topic, msgtype, stamp, msg in _messages(ts, sc, False, with_mask, with_color):
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
             w.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))

@@ -150,3 +150,18 @@ def test_memory_stays_bounded_however_long_the_recording(tmp_path):
     frame_bytes = 320 * 240 * 8
     assert peaks[1] < peaks[0] + 4 * frame_bytes, peaks
     assert peaks[1] < 20 * frame_bytes, peaks  # a few frames in flight, not 60
+
+
+def test_colour_is_paired_within_the_tolerance(tmp_path):
+    """Colour 5 ms after the depth stamp: paired at 20 ms tolerance (BGR → RGB), not at 2."""
+    from shapespace.core.perception.camera import make_intrinsics
+
+    sc = scene(1, intrinsics=make_intrinsics(60, 60, 39.5, 29.5, 80, 60))
+    bag = write_ros2_bag(tmp_path / "c", sc, with_color=True)
+    topics = FrameTopics(TOPICS.depth, TOPICS.info, "base_link", color="/camera/color")
+    (f,) = read_frames(bag, topics)
+    assert f.color.shape == (60, 80, 3)
+    assert (f.color[sc.masks[0]] == [0, 0, 200]).all()
+    assert (f.color[~sc.masks[0]] == [90, 90, 90]).all()
+    (f,) = read_frames(bag, topics, tolerance_s=0.002)
+    assert f.color is None
