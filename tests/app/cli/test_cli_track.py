@@ -33,7 +33,7 @@ def _read_results(path):
     ts = get_typestore(Stores.ROS2_HUMBLE)
     out: dict = {}
     with open(path, "rb") as f:
-        reader = make_reader(f)
+        reader = make_reader(f, validate_crcs=True)
         assert reader.get_header().profile == "ros2"
         for schema, channel, message in reader.iter_messages():
             assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
@@ -153,3 +153,21 @@ def test_realsense_without_camera_or_package_says_so(tmp_path):
     assert not out.exists()
     proc = _cli("track", "mug", "--base-frame", "base_link", "--out", str(out))
     assert proc.returncode == 2 and "--depth-topic" in proc.stderr
+
+
+@pytest.mark.slow
+def test_foxglove_decoder_reads_the_result(tracked):
+    """Foxglove's own ROS 2 decoder (mcap-ros2-support, a peer of rosbags) parses the
+    schemas and messages: the same grasp positions as rosbags decoded."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    tmp, _, runs = tracked
+    with open(tmp / "ros2.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        grasps = [d for _, c, _, d in reader.iter_decoded_messages(topics=["/shapespace/grasps"])]
+    assert len(grasps) == 3
+    for peer, (_, ours) in zip(grasps, runs["ros2"]["/shapespace/grasps"], strict=True):
+        assert peer.header.frame_id == "base_link"
+        assert [(p.position.x, p.orientation.w) for p in peer.poses] == [
+            (p.position.x, p.orientation.w) for p in ours.poses]
