@@ -145,8 +145,10 @@ def write_ros2_bag(path: Path, sc: Scene, storage: str = "sqlite3",
     return path
 
 
-def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False) -> Path:
-    """A ROS 1 ``.bag`` of the scene (32FC1 depth in metres)."""
+def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False,
+                   lz4_chunks: int | None = None) -> Path:
+    """A ROS 1 ``.bag`` of the scene (32FC1 depth in metres); ``lz4_chunks``: LZ4-compressed
+    chunks of about that many bytes."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -154,7 +156,11 @@ def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False) -> Path:
     ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
                                    "tf2_msgs/msg/TFMessage"))
     conns = {}
-    with Writer(path) as w:
+    w = Writer(path)
+    if lz4_chunks:
+        w.set_compression(Writer.CompressionFormat.LZ4)
+        w.chunk_threshold = int(lz4_chunks)
+    with w:
         for topic, msgtype, stamp, msg in _messages(ts, sc, True, with_mask):
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, msgtype, typestore=ts)

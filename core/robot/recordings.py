@@ -94,10 +94,66 @@ def _open(path: Path):
         reader.open()
     except Exception as exc:  # rosbags raises many types (its own, struct, KeyError, ...)
         raise UnsupportedFormatError(
-            f"recording {path.name!r} cannot be opened ({type(exc).__name__}: {exc}); "
-            "a truncated ROS 1 bag needs `rosbag reindex`, a truncated MCAP `mcap recover`"
-        ) from None
+            f"recording {path.name!r} cannot be opened ({type(exc).__name__}: {exc})"
+            f"{_diagnose(path)}") from None
     return reader
+
+
+def _diagnose(path: Path) -> str:
+    """Where a recording that does not open is broken: '; ' + a sentence, or ''."""
+    files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.bag")) if path.is_dir() else [path]
+    for f in files:
+        try:
+            if f.suffix == ".bag":
+                return _diagnose_bag(f)
+            if f.suffix == ".mcap":
+                return _diagnose_mcap(f)
+        except OSError:
+            return ""
+    return ""
+
+
+def _diagnose_bag(path: Path) -> str:
+    """A ROS 1 bag's index position (its first record's header) against the file's size."""
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        if f.read(13) != b"#ROSBAG V2.0\n":
+            return "; it is not a ROS 1 bag (v2.0)"
+        head = f.read(4 + 4096)
+    fields = head[4: 4 + int.from_bytes(head[:4], "little")]
+    i = fields.find(b"index_pos=")
+    if i < 0 or i + 18 > len(fields):
+        return "; its header at byte offset 13 is damaged"
+    index_pos = int.from_bytes(fields[i + 10: i + 18], "little")
+    if index_pos == 0:
+        return "; it was never closed (no index): `rosbag reindex` rebuilds it"
+    if index_pos >= size:
+        return (f"; it is truncated: its index at byte offset {index_pos} lies past the end "
+                f"of the file ({size} bytes); `rosbag reindex` recovers the complete chunks")
+    return f"; the index at byte offset {index_pos} is damaged (`rosbag reindex`)"
+
+
+def _diagnose_mcap(path: Path) -> str:
+    """The first MCAP record that does not read (stream order, chunks not decompressed)."""
+    from mcap.exceptions import EndOfFile, McapError
+    from mcap.stream_reader import StreamReader
+
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        reader = StreamReader(f, emit_chunks=True, record_size_limit=MAX_MESSAGE_BYTES)
+        count, offset = 0, 0
+        try:
+            for _ in reader.records:
+                count += 1
+                offset = f.tell()
+        except EndOfFile:
+            return (f"; it is truncated: record {count + 1} at byte offset {offset} runs past "
+                    f"the end of the file ({size} bytes); `mcap recover` salvages the "
+                    "complete records")
+        except (McapError, ValueError, KeyError) as exc:
+            return (f"; record {count + 1} at byte offset {offset} is corrupt "
+                    f"({type(exc).__name__}: {exc})")
+    return ""
 
 
 def recording_topics(path: str | Path) -> dict[str, tuple[str, int]]:

@@ -77,17 +77,37 @@ def test_truncated_and_corrupt_files(bags, tmp_path):
     data = paths["ros1"].read_bytes()
     cut = tmp_path / "cut.bag"
     cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(UnsupportedFormatError, match="cut.bag"):
+    with pytest.raises(UnsupportedFormatError,
+                       match=rf"cut.bag.*truncated: its index at byte offset \d+ lies past "
+                       rf"the end of the file \({len(data) // 2} bytes\)"):
         list(read_frames(cut, TOPICS))
     mc = paths["bare"].read_bytes()
-    for name, blob in (("cut.mcap", mc[: len(mc) // 2]),
-                       ("junk.mcap", mc[:64] + bytes(range(256)) * 64 + mc[-200:])):
+    for name, blob, what in (
+            ("cut.mcap", mc[: len(mc) // 2], r"truncated: record \d+ at byte offset \d+ runs"),
+            ("junk.mcap", mc[:64] + bytes(range(256)) * 64 + mc[-200:],
+             r"record \d+ at byte offset \d+ is corrupt")):
         (tmp_path / name).write_bytes(blob)
-        with pytest.raises(UnsupportedFormatError, match=name):
+        with pytest.raises(UnsupportedFormatError, match=name + ".*" + what):
             list(read_frames(tmp_path / name, TOPICS))
     (tmp_path / "x.txt").write_text("hello")
     with pytest.raises(UnsupportedFormatError, match="expected a ROS 1"):
         list(read_frames(tmp_path / "x.txt", TOPICS))
+
+
+def test_a_broken_chunk_mid_file_names_the_message_and_offset(bags, tmp_path):
+    """Frames before the damage come out; then the error says after which message and at
+    which byte offset reading stopped."""
+    sc, _ = bags
+    bag = write_ros1_bag(tmp_path / "z.bag", sc, lz4_chunks=50_000)
+    data = bytearray(bag.read_bytes())
+    i = int(len(data) * 0.7)
+    data[i: i + 200] = bytes(200)
+    bag.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(UnsupportedFormatError,
+                       match=r"z.bag' is broken after message \d+ \(byte offset \d+\)"):
+        got.extend(read_frames(bag, FrameTopics(TOPICS.depth, TOPICS.info, "base_link")))
+    assert len(got) < 3
 
 
 def test_enormous_message_is_refused_by_its_size(bags, monkeypatch):
