@@ -37,6 +37,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=16)
     args = ap.parse_args()
+    load = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="bench_track."))
     t = time.perf_counter()
     bag = write_ros2_bag(tmp / "bag", scene(args.frames))
@@ -59,7 +60,8 @@ def main() -> None:
         "# Tracking a recording: frames per second",
         "",
         f"Command: `python benchmarks/bench_track.py --frames {args.frames}` on "
-        f"{os.cpu_count()} cores (a shared machine: timings are noisy). 640×480 16UC1 "
+        f"{os.cpu_count()} cores (a shared machine: timings are noisy; load average "
+        f"{load[0]:.1f} before the run, {os.getloadavg()[0]:.1f} after). 640×480 16UC1 "
         "frames of a held-out mug from a moving camera, ROS 2 bag (sqlite3), 8 starting "
         "rotations per fit, results written to MCAP.",
         "",
