@@ -309,6 +309,9 @@ def read_frames(path: str | Path, topics: FrameTopics, *, every: int = 1,
                 depth_index += 1
                 if depth_index % every:
                     continue
+            if (start is not None and log_time < start - wait
+                    and conn.topic in (topics.depth, topics.mask, topics.color)):
+                continue  # images long before --start: not even decoded
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
                 _feed(conn.topic, msg, topics, pairing, tf, pending, depth_index, start, end)
