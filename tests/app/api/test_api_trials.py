@@ -218,7 +218,7 @@ def test_the_trial_and_depth_endpoints_are_documented(client):
     assert {"depth", "intrinsics", "mask", "bbox", "seed_pixel", "camera_pose", "up",
             "depth_scale"} <= set(props)
     assert all("example" in props[k] for k in ("intrinsics", "camera_pose", "bbox"))
-    out = spec["components"]["schemas"]["DepthCompleteOut"]["properties"]
+    out = spec["components"]["schemas"]["CompletionOut"]["properties"]  # the one result schema
     assert {"frame", "mask", "base", "suspect", "reasons", "alternatives"} <= set(out)
     info = spec["components"]["schemas"]["ModelInfo"]["properties"]
     assert {"source", "folder"} <= set(info)
