@@ -25,6 +25,7 @@ VALID = {
     "train": ["d", "--out", "m"],
     "info": ["mug"],
     "models": ["list"],
+    "track": ["mug", "b.bag", "--base-frame", "base", "--out", "r.mcap"],
     "complete": ["mug", "view.ply"],
     "evaluate": ["mug", "d", "--out", "r"],
     "serve": [],
