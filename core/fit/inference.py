@@ -106,6 +106,7 @@ def infer(
     params: InferenceParams = InferenceParams(),  # noqa: B008 - frozen: a safe shared default
     *,
     free_space: Callable[[np.ndarray], float] | None = None,
+    point_views: np.ndarray | None = None,
 ) -> InferenceResult:
     """Fit latent and rigid transform of ``model`` to ``observed`` ``(N, 3)`` metres.
 
@@ -122,27 +123,41 @@ def infer(
     ``params.viewpoint``, the cloud's own silhouette from there
     (:func:`~shapespace.core.data.sampling.silhouette_violation`). Used on ambiguous views
     only (``params.free_space``).
+
+    ``point_views`` ``(N,)`` ints: with ``params.viewpoints`` (several sensors), the index of
+    the sensor that saw each observed point (may be left out for a single viewpoint). Each
+    sensor's points are thinned to its share of ``max_points`` (and its strays left out) on
+    their own; the occlusion step and the default free-space check use each sensor with its
+    own points.
     """
     t0 = time.perf_counter()
     validate_params(params)
     Y_m = validate_observation(observed)
+    views = _point_views(point_views, params, len(Y_m))
     rng = np.random.default_rng(params.seed)
-    Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
-    if params.strays:
-        Y_fit, note = drop_strays(Y_fit)
-        if note:
-            notes.append(note)
+    if views is None:
+        Y_fit, notes = reduce_observation(Y_m, params.max_points, rng)
+        if params.strays:
+            Y_fit, note = drop_strays(Y_fit)
+            if note:
+                notes.append(note)
+    else:
+        Y_fit, views, notes = _reduce_views(Y_m, views, params, rng)
     if not params.free_space:
         free_space = None
     elif free_space is None and params.viewpoint is not None:
         free_space = partial(silhouette_violation, observed=Y_fit,
                              viewpoint=np.asarray(params.viewpoint, dtype=float))
-    res = _fit(model, Y_fit, params, list(notes), free_space)
+    elif free_space is None and params.viewpoints is not None:
+        free_space = partial(_views_silhouette, observed=Y_fit, views=views,
+                             eyes=np.asarray(params.viewpoints, dtype=float))
+    res = _fit(model, Y_fit, params, list(notes), free_space, views)
     if (params.rotations == "yaw" and params.retry_quality is not None
             and _quality_beyond_noise(model, Y_fit, res, params) < params.retry_quality):
         # the yaw starts assume the object is roughly upright; a poor fit may be a tilted
         # one: try the tilted starts too and keep the lower energy (same data, same objective)
-        alt = _fit(model, Y_fit, replace(params, rotations="full"), list(notes), free_space)
+        alt = _fit(model, Y_fit, replace(params, rotations="full"), list(notes), free_space,
+                   views)
         # a tilted pose must explain the view clearly better: among 80 starts some wrong pose
         # (an upside-down mug, say) often scores a little lower on a noisy or partial view
         better = alt.energy < res.energy - params.retry_margin
@@ -156,9 +171,11 @@ def infer(
 
 
 def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
-         free_space: Callable[[np.ndarray], float] | None = None) -> InferenceResult:
+         free_space: Callable[[np.ndarray], float] | None = None,
+         views: np.ndarray | None = None) -> InferenceResult:
     """One multi-start fit of ``model`` to the reduced observation ``Y_fit`` ``(N, 3)`` metres
-    (see :func:`infer`); ``seconds`` is left for the caller to set."""
+    (see :func:`infer`; ``views (N,)``: each point's sensor, with ``params.viewpoints``);
+    ``seconds`` is left for the caller to set."""
     center = np.asarray(model.center, dtype=float)
     mscale = float(model.scale)
     canonical = np.asarray(model.canonical, dtype=float)
@@ -286,8 +303,9 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
     for _, label, st in converged:
         sub = fit_idx
         if params.occlusion:
-            visible, note = _unoccluded_subset(base_full, basis_full, order, st, Y_ref, params,
-                                               y_c, mscale)
+            visible, note = _unoccluded_subset(
+                base_full, basis_full, order, st, Y_ref, params, y_c, mscale,
+                None if views is None else views[y_fit_idx])
             if visible is not None:
                 # the fine level's point budget goes to the side that was seen: the first
                 # visible points of the farthest-point order (not the visible part of the
@@ -343,6 +361,7 @@ def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],
 def _unoccluded_subset(
     base: np.ndarray, basis: np.ndarray, candidates: np.ndarray, st: EMState, Y: np.ndarray,
     params: InferenceParams, y_c: np.ndarray, mscale: float,
+    views: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, str]:
     """The ``candidates`` (canonical indices, order kept) that the state ``st`` does not put
     behind the observed surface ``Y`` (normalised frame), and a note; ``None`` on a view that
@@ -357,6 +376,8 @@ def _unoccluded_subset(
     coverage = float(near.mean())
     if coverage >= params.occlusion_coverage or not near.any():
         return None, ""
+    if params.viewpoints is not None:
+        return _unoccluded_views(T, candidates, Y, params, y_c, mscale, views, coverage)
     if params.viewpoint is not None:
         eye = (np.asarray(params.viewpoint, dtype=float) - y_c) / mscale
         how = "given viewpoint"
@@ -383,6 +404,88 @@ def _unoccluded_subset(
     return candidates[keep], (
         f"partial view ({coverage:.0%} of the shape near the points): refined on canonical "
         f"points not hidden behind it ({len(keep)} of {len(candidates)}; {how})")
+
+
+def _unoccluded_views(T: np.ndarray, candidates: np.ndarray, Y: np.ndarray,
+                      params: InferenceParams, y_c: np.ndarray, mscale: float,
+                      views: np.ndarray, coverage: float) -> tuple[np.ndarray | None, str]:
+    """The occlusion step with several sensors: the ``candidates`` that at least one sensor
+    (``params.viewpoints``) does not see hidden behind its own points (``Y`` ``(N, 3)``
+    normalised, ``views (N,)`` their sensors), order kept; see :func:`_unoccluded_subset`."""
+    from shapespace.core.data.sampling import unoccluded_indices
+
+    reach = float(np.sqrt(((T - T.mean(0)) ** 2).sum(1).max()))
+    seen = np.zeros(len(candidates), dtype=bool)
+    used = 0
+    for k, vp in enumerate(params.viewpoints):
+        eye = (np.asarray(vp, dtype=float) - y_c) / mscale
+        mine = Y[views == k]
+        if len(mine) < 2 or np.linalg.norm(eye - T.mean(0)) < reach:
+            continue  # no points of its own left, or a sensor inside the shape
+        try:
+            keep = unoccluded_indices(T[candidates], mine, eye, params.occlusion_margin)
+        except InvalidInputError:
+            continue
+        seen[keep] = True
+        used += 1
+    if not used or seen.sum() < MIN_POINTS:
+        return None, ""
+    keep = candidates[seen]
+    return keep, (
+        f"partial view ({coverage:.0%} of the shape near the points): refined on canonical "
+        f"points not hidden behind them from at least one of {used} viewpoints "
+        f"({len(keep)} of {len(candidates)})")
+
+
+def _point_views(point_views: np.ndarray | None, params: InferenceParams,
+                 n: int) -> np.ndarray | None:
+    """``(n,)`` ints, each point's sensor in ``params.viewpoints`` (``None`` without them),
+    or :class:`InvalidInputError`."""
+    if params.viewpoints is None:
+        if point_views is not None:
+            raise InvalidInputError("point_views needs params.viewpoints (one per sensor)")
+        return None
+    if point_views is None:
+        if len(params.viewpoints) != 1:
+            raise InvalidInputError("several viewpoints need point_views: each point's sensor")
+        return np.zeros(n, dtype=int)
+    v = np.asarray(point_views)
+    if v.shape != (n,) or not np.issubdtype(v.dtype, np.integer):
+        raise InvalidInputError(f"point_views must be {n} integers, one per observed point")
+    if n and (v.min() < 0 or v.max() >= len(params.viewpoints)):
+        raise InvalidInputError("point_views must index params.viewpoints")
+    return v.astype(int)
+
+
+def _reduce_views(Y: np.ndarray, views: np.ndarray, params: InferenceParams,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Each sensor's points thinned to its share of ``params.max_points`` (by its share of
+    the points) and, with ``params.strays``, without its strays: ``(K, 3)``, their sensors
+    ``(K,)`` and the notes."""
+    parts, labels, notes = [], [], []
+    for k in np.unique(views):
+        mine = Y[views == k]
+        budget = max(MIN_POINTS, int(round(params.max_points * len(mine) / len(Y))))
+        mine, _ = reduce_observation(mine, budget, rng)
+        if params.strays:
+            mine, note = drop_strays(mine)
+            if note:
+                notes.append(f"frame {k + 1}: {note}")
+        parts.append(mine)
+        labels.append(np.full(len(mine), k))
+    Y_fit, out = np.concatenate(parts), np.concatenate(labels)
+    if len(Y_fit) < len(Y):
+        notes.append(f"downsampled {len(Y)} observed points of {len(parts)} frames to "
+                     f"{len(Y_fit)} (voxel filter, each frame its share)")
+    return Y_fit, out, notes
+
+
+def _views_silhouette(completed: np.ndarray, observed: np.ndarray, views: np.ndarray,
+                      eyes: np.ndarray) -> float:
+    """:func:`silhouette_violation` of ``completed (M, 3)`` summed over the sensors
+    ``eyes (K, 3)``, each with its own points of ``observed (N, 3)`` (``views (N,)``)."""
+    return float(sum(silhouette_violation(completed, observed[views == k], eye)
+                     for k, eye in enumerate(eyes) if (views == k).sum() >= 2))
 
 
 def noise_estimate(points: np.ndarray, k: int = 40) -> float:

@@ -52,6 +52,11 @@ class InferenceParams:
     sensor was, metres, in the cloud's frame (``(0, 0, 0)`` for a cloud in camera
     coordinates); ``None``: estimated from the coarse fit (the direction from the model's
     centre to its observed part, from far away).
+    ``viewpoints``: several sensors (a fit of several frames, :mod:`core.perception.frames`):
+    one position per frame, metres, in the cloud's frame; :func:`infer` then takes each
+    observed point's frame (``point_views``) and a canonical point counts as seen when it is
+    not hidden behind its own frame's points from at least one of them. Exclusive with
+    ``viewpoint``.
     ``free_space``: on an ambiguous view whose sensor is known (``viewpoint``, or a depth
     frame's check given to :func:`infer`), sweep the pose about the up axis and keep the
     hypothesis that puts no part of the shape where the sensor would have seen it and did
@@ -111,6 +116,7 @@ class InferenceParams:
     occlusion_coverage: float = 0.7
     viewpoint: tuple[float, float, float] | None = None
     free_space: bool = True
+    viewpoints: tuple[tuple[float, float, float], ...] | None = None
     strays: bool = True
     seed: int = 0
 
@@ -239,6 +245,13 @@ def validate_params(params: InferenceParams) -> None:
         raise InvalidInputError("occlusion_margin must be > 0 and occlusion_coverage in (0, 1]")
     if params.viewpoint is not None:
         validate_viewpoint(params.viewpoint)
+    if params.viewpoints is not None:
+        if params.viewpoint is not None:
+            raise InvalidInputError("give viewpoint (one sensor) or viewpoints (several), not both")
+        if len(params.viewpoints) < 1:
+            raise InvalidInputError("viewpoints must hold at least one position")
+        for vp in params.viewpoints:
+            validate_viewpoint(vp)
     up = np.asarray(params.up, dtype=float)
     if up.shape != (3,) or not np.isfinite(up).all() or np.linalg.norm(up) < 1e-9:
         raise InvalidInputError("up must be a finite non-zero 3-vector")

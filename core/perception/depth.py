@@ -111,7 +111,7 @@ def upright_rotation(up: object) -> np.ndarray:
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
-                  viewpoint: object | None = None, free_space=None):
+                  viewpoint: object | None = None, free_space=None, point_views=None):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
@@ -119,7 +119,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     the camera stays at the origin), fitted there, and the result turned back: rotation,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
     ``free_space``: as for :func:`~shapespace.core.fit.inference.infer`, in the cloud's frame;
-    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers).
+    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers), and so are
+    ``params.viewpoints`` (several sensors, with ``point_views``: each point's sensor).
     """
     from dataclasses import replace
 
@@ -130,16 +131,19 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params, free_space=free_space)
+        return infer(model, points, params, free_space=free_space, point_views=point_views)
     G = upright_rotation(up)
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
+    if params.viewpoints is not None:
+        params = replace(params, viewpoints=tuple(
+            tuple(float(v) for v in G @ np.asarray(vp, float)) for vp in params.viewpoints))
     if params.prior_rotation is not None:
         params = replace(params, prior_rotation=tuple(float(v) for v in matrix_to_quaternion(
             G @ quaternion_to_matrix(np.asarray(params.prior_rotation, float)))))
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)),
-                free_space=turned)
+                free_space=turned, point_views=point_views)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),

@@ -1,0 +1,250 @@
+"""The next view: where to put the camera so that the next frame best settles a doubtful fit.
+
+A flagged fit (an ambiguous pose, or a suspect verdict) is a set of *hypotheses*: the
+result, its ``alternatives`` (each with its own pose and latent), and the result turned
+about the up axis by ``TURNS_DEG`` (the yaw an ambiguous view leaves open). Each gets a
+probability ∝ ``exp(−energy_gap / GAP_SCALE) · exp(−free_space / FREE_SCALE)``: a pose
+that explains the points worse, or puts its shape where a camera saw through, is less
+likely. Each hypothesis's completed shape is rendered from every candidate view of the
+reachable set (:class:`Reach`: distances, elevations above the horizontal and azimuths
+about the object's centre, all in the base frame) into a coarse depth map (z-buffer
+splatting of the completed points at ``RENDER_WIDTH`` pixels across), and each view is
+scored by the expected depth disagreement of two hypotheses drawn by probability over the
+object's pixels (each pixel's difference capped at ``CAP`` metres; a pixel one hypothesis
+covers and the other does not counts ``CAP``). The best view is returned with its score as
+``gain`` (metres; 0: the hypotheses would all look alike).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.perception.camera import Intrinsics
+
+__all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextView", "Reach",
+           "candidate_poses", "depth_disagreement", "hypotheses", "propose_next_view",
+           "propose_view", "render_points", "RENDER_POINTS"]
+
+TURNS_DEG = (-40.0, -20.0, 20.0, 40.0)  # the result turned about the up axis: yaw left open
+GAP_SCALE = 0.05  # energy per point: an alternative 0.15 worse (the ambiguity gap) is e^-3
+FREE_SCALE = 0.02  # 2 % of the shape in a frame's free space: e^-1
+RENDER_WIDTH = 80  # pixels across the coarse depth maps (640 → 80: one pixel ≈ 1 cm at 1 m)
+CAP = 0.05  # metres: a pixel's depth disagreement counts at most this
+RENDER_POINTS = 500  # each completed shape is rendered from every k-th point, about this many
+
+
+@dataclass(frozen=True)
+class Reach:
+    """The views a caller can reach, about the object's centre in the base frame:
+    ``distance`` metres ``(low, high)`` (``None``: the current camera's distance),
+    ``elevation_deg`` above the horizontal, ``azimuth_deg`` ``(from, to)`` anticlockwise
+    from the base's +x (``(0, 360)``: all around), and the steps of each grid."""
+
+    distance: tuple[float, float] | None = None
+    elevation_deg: tuple[float, float] = (10.0, 70.0)
+    azimuth_deg: tuple[float, float] = (0.0, 360.0)
+    distances: int = 1
+    elevations: int = 4
+    azimuths: int = 24
+
+    def check(self) -> None:
+        """:class:`InvalidInputError` naming the first bad field."""
+        if self.distance is not None:
+            lo, hi = (float(v) for v in self.distance)
+            if not (0.05 <= lo <= hi <= 20.0):
+                raise InvalidInputError("reach distance must be 0.05 <= low <= high <= 20 m")
+        lo, hi = (float(v) for v in self.elevation_deg)
+        if not -89.0 <= lo <= hi <= 89.0:
+            raise InvalidInputError("reach elevation must be -89 <= low <= high <= 89 degrees")
+        a0, a1 = (float(v) for v in self.azimuth_deg)
+        if not (math.isfinite(a0) and math.isfinite(a1) and 0.0 <= a1 - a0 <= 360.0):
+            raise InvalidInputError("reach azimuth must be (from, to) with 0 <= to - from <= 360")
+        for n in (self.distances, self.elevations, self.azimuths):
+            if not (isinstance(n, int) and 1 <= n <= 72):
+                raise InvalidInputError("reach steps must be integers in 1..72")
+
+
+@dataclass(frozen=True)
+class NextView:
+    """The proposed view: ``camera_pose (4, 4)`` camera → base (optical frame, looking at the
+    object's centre); ``gain`` its expected depth disagreement (metres); ``azimuth_deg``,
+    ``elevation_deg``, ``distance`` where it stands; ``gains (V,)`` every candidate's score,
+    ``poses (V, 4, 4)`` the candidates; ``weights (H,)`` the hypotheses' probabilities;
+    ``seconds`` the proposal's time."""
+
+    camera_pose: np.ndarray
+    gain: float
+    azimuth_deg: float
+    elevation_deg: float
+    distance: float
+    gains: np.ndarray
+    poses: np.ndarray
+    weights: np.ndarray
+    seconds: float
+
+    def to_dict(self) -> dict:
+        """The JSON form: ``{"camera_pose": 4x4 list, "gain": float, ...}``."""
+        return {"camera_pose": np.asarray(self.camera_pose).tolist(), "gain": float(self.gain),
+                "azimuth_deg": float(self.azimuth_deg),
+                "elevation_deg": float(self.elevation_deg), "distance": float(self.distance),
+                "hypotheses": len(self.weights)}
+
+
+def candidate_poses(center: np.ndarray, reach: Reach, current_distance: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The reachable views ``(V, 4, 4)`` (camera → base, looking at ``center (3,)``, base up
+    +z) and their ``(V, 3)`` azimuth (deg), elevation (deg), distance (m)."""
+    reach.check()
+    c = np.asarray(center, dtype=float).reshape(3)
+    lo, hi = reach.distance if reach.distance is not None else (current_distance,) * 2
+    dists = np.linspace(lo, hi, reach.distances) if hi > lo else np.array([lo])
+    e0, e1 = reach.elevation_deg
+    elevs = np.linspace(e0, e1, reach.elevations) if e1 > e0 else np.array([e0])
+    a0, a1 = reach.azimuth_deg
+    full = a1 - a0 >= 360.0 - 1e-9
+    azims = np.linspace(a0, a1, reach.azimuths, endpoint=not full) if a1 > a0 \
+        else np.array([a0])
+    grid = np.array(np.meshgrid(azims, elevs, dists, indexing="ij")).reshape(3, -1).T
+    a, e = np.radians(grid[:, 0]), np.radians(grid[:, 1])
+    toward = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=1)
+    eyes = c + grid[:, 2:3] * toward
+    # look_at for all at once: z towards the centre, x = z × up (base +z), y = z × x
+    z = -toward
+    x = np.cross(z, np.array([0.0, 0.0, 1.0]))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)  # elevations within ±89°: never along up
+    y = np.cross(z, x)
+    poses = np.tile(np.eye(4), (len(grid), 1, 1))
+    poses[:, :3, :3] = np.stack([x, y, z], axis=2)
+    poses[:, :3, 3] = eyes
+    return poses, grid
+
+
+def render_points(shapes: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics,
+                  width: int = RENDER_WIDTH) -> np.ndarray:
+    """Coarse depth maps ``(V, H, h, w)`` (metres, ``inf`` where nothing) of the point sets
+    ``shapes (H, M, 3)`` (base frame) seen by the cameras ``poses (V, 4, 4)`` (camera →
+    base) with ``intrinsics`` scaled to ``width`` pixels across: each point splatted on its
+    pixel, the nearest kept (a z-buffer)."""
+    if not (intrinsics.width and intrinsics.height):
+        raise InvalidInputError("the next view needs the camera's image size")
+    f = width / intrinsics.width
+    w, h = int(width), max(1, int(round(intrinsics.height * f)))
+    fx, fy, cx, cy = intrinsics.fx * f, intrinsics.fy * f, (intrinsics.cx + 0.5) * f - 0.5, \
+        (intrinsics.cy + 0.5) * f - 0.5
+    S = np.asarray(shapes, dtype=np.float32)
+    P = np.asarray(poses, dtype=np.float32)
+    V, H, M = len(P), S.shape[0], S.shape[1]
+    R, t = P[:, :3, :3], P[:, :3, 3]
+    # camera-frame points (V, H, M, 3): (p - t) R, i.e. R^T (p - t) per point
+    cam = (S.reshape(1, H * M, 3) - t[:, None, :]) @ R
+    cam = cam.reshape(V, H, M, 3)
+    z = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(fx * cam[..., 0] / z + cx)
+        v = np.rint(fy * cam[..., 1] / z + cy)
+    ok = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    plane = (np.arange(V)[:, None, None] * H + np.arange(H)[None, :, None]) * (w * h)
+    flat = (plane + v.clip(0, h - 1).astype(np.int64) * w + u.clip(0, w - 1).astype(np.int64))
+    buf = np.full(V * H * w * h, np.inf, dtype=np.float32)
+    np.minimum.at(buf, flat[ok], z[ok])
+    return buf.reshape(V, H, h, w)
+
+
+def depth_disagreement(depths: np.ndarray, weights: np.ndarray, cap: float = CAP) -> np.ndarray:
+    """Each view's expected depth disagreement ``(V,)`` (metres) of two hypotheses drawn
+    independently with probabilities ``weights (H,)``, over the pixels any hypothesis covers
+    in ``depths (V, H, h, w)`` (``inf``: uncovered): per pixel ``min(|z_i − z_j|, cap)``,
+    ``cap`` where only one of the two covers it."""
+    D = np.asarray(depths, dtype=float)
+    p = np.asarray(weights, dtype=float)
+    p = p / p.sum()
+    V, H = D.shape[:2]
+    Z = D.reshape(V, H, -1).transpose(0, 2, 1)  # (V, P, H)
+    C = np.isfinite(Z)
+    any_cov = C.any(axis=2)  # (V, P): the object's pixels in each view
+    view = np.nonzero(any_cov)[0]
+    z, c = Z[any_cov], C[any_cov]  # (K, H) over the covered pixels only
+    zz = np.where(c, z, 0.0)
+    both = c[:, :, None] & c[:, None, :]
+    d = np.where(both, np.minimum(np.abs(zz[:, :, None] - zz[:, None, :]), cap),
+                 np.where(c[:, :, None] ^ c[:, None, :], cap, 0.0))  # (K, H, H)
+    per_pixel = np.einsum("kij,i,j->k", d, p, p)
+    total = np.bincount(view, weights=per_pixel, minlength=V)
+    n_pix = np.maximum(any_cov.sum(1), 1)
+    return total / n_pix
+
+
+def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
+               free_space: Callable[[np.ndarray], float] | None = None,
+               turns_deg: tuple[float, ...] = TURNS_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """The completed shapes ``(H, M, 3)`` of a fit's hypotheses (the result, its
+    ``alternatives``, the result turned about ``up`` through its centroid by ``turns_deg``)
+    in the result's frame, and their probabilities ``(H,)`` (see the module docstring)."""
+    from shapespace.core.transforms import axis_angle_to_matrix
+
+    base = np.asarray(result.completed, dtype=float)
+    shapes, gaps = [base], [0.0]
+    for alt in getattr(result, "alternatives", ()):
+        shapes.append(np.asarray(alt.completed, dtype=float))
+        gaps.append(max(float(alt.energy_gap), 0.0))
+    axis = np.asarray(up, dtype=float).reshape(3)
+    axis = axis / np.linalg.norm(axis)
+    c = base.mean(0)
+    for deg in turns_deg:
+        R = axis_angle_to_matrix(axis, math.radians(deg))
+        shapes.append((base - c) @ R.T + c)
+        gaps.append(0.0)
+    S = np.stack(shapes)
+    logw = -np.asarray(gaps) / GAP_SCALE
+    if free_space is not None:
+        logw -= np.array([float(free_space(s)) for s in S]) / FREE_SCALE
+    w = np.exp(logw - logw.max())
+    return S, w / w.sum()
+
+
+def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarray,
+                 intrinsics: Intrinsics, reach: Reach | None = None) -> NextView:
+    """The view of ``reach`` (default :class:`Reach`: the current camera's distance from the
+    shapes' centre, 10–70° elevation, all around) that best separates the hypotheses
+    ``shapes (H, M, 3)`` (base frame) with probabilities ``weights (H,)``, for a camera of
+    these ``intrinsics`` now at ``camera_pose (4, 4)`` (camera → base)."""
+    t0 = time.perf_counter()
+    S = np.asarray(shapes, dtype=float)
+    if S.ndim != 3 or S.shape[2] != 3 or len(S) < 1 or S.shape[1] < 1:
+        raise InvalidInputError("shapes must be (H, M, 3)")
+    if not np.isfinite(S).all():
+        raise InvalidInputError("shapes must be finite")
+    reach = Reach() if reach is None else reach
+    center = S[0].mean(0)
+    S = S[:, :: max(1, S.shape[1] // RENDER_POINTS)]
+    current = float(np.linalg.norm(np.asarray(camera_pose, dtype=float)[:3, 3] - center))
+    poses, where = candidate_poses(center, reach, current)
+    gains = depth_disagreement(render_points(S, poses, intrinsics), weights)
+    best = int(np.argmax(gains))
+    a, e, d = where[best]
+    return NextView(poses[best], float(gains[best]), float(a), float(e), float(d), gains, poses,
+                    np.asarray(weights, dtype=float), time.perf_counter() - t0)
+
+
+def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *,
+                      to_base: np.ndarray | None = None,
+                      free_space: Callable[[np.ndarray], float] | None = None,
+                      up: object = (0.0, 0.0, 1.0), reach: Reach | None = None) -> NextView:
+    """The next view for a fit ``result``: its :func:`hypotheses` (in the result's frame,
+    with ``free_space`` there and ``up`` the base's up in that frame) moved to the base frame
+    by ``to_base (4, 4)`` (``None``: the result is in the base frame), then
+    :func:`propose_view` from the current ``camera_pose`` (camera → base)."""
+    t0 = time.perf_counter()
+    S, w = hypotheses(result, up=up, free_space=free_space)
+    if to_base is not None:
+        T = np.asarray(to_base, dtype=float)
+        S = S @ T[:3, :3].T + T[:3, 3]
+    nv = propose_view(S, w, camera_pose, intrinsics, reach)
+    from dataclasses import replace
+
+    return replace(nv, seconds=time.perf_counter() - t0)
