@@ -34,7 +34,7 @@ def free_space_violation(completed: np.ndarray, depth: np.ndarray, intrinsics,
     r = np.arange(-window, window + 1)
     uu = np.clip(u[:, None, None] + r[None, None, :], 0, w - 1)  # (K, 1, 2w+1)
     vv = np.clip(v[:, None, None] + r[None, :, None], 0, h - 1)  # (K, 2w+1, 1)
-    patch = depth[vv, uu].reshape(len(u), -1)  # (K, (2w+1)^2)
+    patch = depth[vv, uu].reshape(len(u), len(r) ** 2)  # (K, (2w+1)^2); K may be 0
     with np.errstate(invalid="ignore"):
         patch = np.where(patch > 0, patch, np.inf)  # no reading: no constraint
         nearest = patch.min(axis=1)

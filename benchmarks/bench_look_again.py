@@ -1,0 +1,180 @@
+"""Look again: a mug seen with its handle hidden, the proposed next view, and both frames fitted.
+
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_look_again.py            # ~5 min
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_look_again.py --mugs 2   # quicker
+
+Held-out procedural mugs (seed 1000, indices 1..N, never trained on; and the YCB mug scan
+with its hand-annotated handle when ../shared is there) stand on a table; a rendered
+640×480 frame (``core.perception.depth_sim``, each sensor model there) sees each from the side
+away from its handle (azimuth 180° ± 20° from the handle, elevations 25° and 45°, 0.7 m). The
+first frame is completed (``core.perception.frames.complete_frames``, camera pose known); when
+the fit is flagged (ambiguous or suspect), a second frame is rendered from the proposed next
+view (``result.next_view``) and both frames are fitted together. The baseline takes its
+second frame from a random view of the same reachable set (the current distance, 10–70°
+elevation, any azimuth; one per case, seeded). A fit that is not flagged keeps its first
+frame in both arms.
+
+The handle pose is *right* when the warped handle grasp is within 15° and 10 mm of the
+instance's own (``grasp_pose_error``, in the instance's frame). Also reported: the cost of a
+two-frame fit against the one-frame fit of the same case (the ratio of the medians, same
+run) and the proposal's time. Writes ``benchmarks/results/look_again.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from _common import ROOT, write_table_report
+from shapespace.core.evaluation.grasp_cases import (
+    grasp_pose_error,
+    procedural_instances,
+    ycb_mug_instance,
+)
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import look_at
+from shapespace.core.perception.depth import grasps_to_frame
+from shapespace.core.perception.frames import Frame, complete_frames
+from shapespace.core.space import load_model
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+YCB_MUG = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
+RIGHT_DEG, RIGHT_MM = 15.0, 10.0
+AZIMUTHS = (160.0, 180.0, 200.0)  # from the handle's side: the body hides the handle
+ELEVATIONS = (25.0, 45.0)
+DISTANCE = 0.7
+
+
+def sensors() -> dict:
+    """The sensor models of ``depth_sim``: name → render(mesh, pose, rng) → DepthFrame."""
+    out = {"kinect": lambda mesh, pose, rng: depth_sim.render_frame(mesh, pose, rng=rng)}
+    stereo = getattr(depth_sim, "render_stereo_frame", None)
+    if stereo is not None:
+        out["stereo"] = lambda mesh, pose, rng: stereo(mesh, pose, rng=rng)
+    return out
+
+
+def _eye(center, azimuth_deg, elevation_deg, distance=DISTANCE):
+    a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
+    return center + distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a),
+                                         np.sin(e)])
+
+
+def _error(done, world_to_obj, truth):
+    (g,) = [g for g in grasps_to_frame(done.grasps, world_to_obj) if g.name == "handle"]
+    return grasp_pose_error(g, truth)
+
+
+def _right(err) -> bool:
+    return err[0] <= RIGHT_MM and err[1] <= RIGHT_DEG
+
+
+def _frame(f):
+    return Frame(f.depth, f.intrinsics, f.camera_pose)
+
+
+def run(model, instances, render, seed: int) -> list[dict]:
+    rows = []
+    cases = [(i, a, e) for i in range(len(instances)) for a in AZIMUTHS for e in ELEVATIONS]
+    for n, (i, rel_az, elev) in enumerate(tqdm(cases, desc="cases")):
+        inst = instances[i]
+        placed, obj_to_world = depth_sim.place_on_table(inst.mesh)
+        world_to_obj = np.linalg.inv(obj_to_world)
+        center = placed.bounds.mean(axis=0)
+        (truth,) = [g for g in inst.grasps if g.name == "handle"]
+        handle = obj_to_world[:3, :3] @ np.asarray(truth.poses[-1].position) \
+            + obj_to_world[:3, 3] - center
+        handle_az = float(np.degrees(np.arctan2(handle[1], handle[0])))
+        rng = np.random.default_rng([seed, n])
+        first = render(placed, look_at(_eye(center, handle_az + rel_az, elev), center), rng)
+        t0 = time.perf_counter()
+        one = complete_frames(model, [_frame(first)])
+        t_one = time.perf_counter() - t0
+        e1 = _error(one, world_to_obj, truth)
+        row = {"instance": inst.name, "azimuth": rel_az, "elevation": elev,
+               "flagged": one.next_view is not None, "first": e1, "seconds_one": t_one,
+               "proposed": e1, "random": e1, "seconds_two": np.nan, "propose_ms": np.nan,
+               "next_azimuth": np.nan}
+        if one.next_view is not None:
+            nv = one.next_view
+            row["propose_ms"] = 1000 * nv.seconds
+            row["seconds_one"] = t_one - nv.seconds  # the fit alone
+            row["next_azimuth"] = (nv.azimuth_deg - handle_az) % 360.0
+            second = render(placed, nv.camera_pose, rng)
+            t0 = time.perf_counter()
+            two = complete_frames(model, [_frame(first), _frame(second)], next_view=False)
+            row["seconds_two"] = time.perf_counter() - t0
+            row["proposed"] = _error(two, world_to_obj, truth)
+            # the baseline: a random view of the same reachable set
+            pick = np.random.default_rng([seed, n, 1])
+            dist = float(np.linalg.norm(first.camera_pose[:3, 3] - one.completed.mean(0)))
+            c = one.completed.mean(0)
+            eye = _eye(c, pick.uniform(0, 360), pick.uniform(10, 70), dist)
+            other = render(placed, look_at(eye, c), rng)
+            rand = complete_frames(model, [_frame(first), _frame(other)], next_view=False)
+            row["random"] = _error(rand, world_to_obj, truth)
+        rows.append(row)
+    return rows
+
+
+def _rate(rows, key) -> str:
+    k = sum(_right(r[key]) for r in rows)
+    return f"{k}/{len(rows)} ({k / max(len(rows), 1):.0%})"
+
+
+def summary_rows(sensor: str, rows: list[dict]) -> list[list[object]]:
+    flagged = [r for r in rows if r["flagged"]]
+    two = np.array([r["seconds_two"] for r in flagged])
+    one = np.array([r["seconds_one"] for r in flagged])
+    prop = np.array([r["propose_ms"] for r in flagged])
+    ratio = f"{np.median(two) / np.median(one):.2f}" if flagged else "–"
+    def med(key):
+        return (f"{np.median([r[key][0] for r in rows]):.0f} mm / "
+               f"{np.median([r[key][1] for r in rows]):.0f}°")
+    return [[sensor, len(rows), f"{len(flagged)}", _rate(rows, "first"), _rate(rows, "proposed"),
+             _rate(rows, "random"), med("proposed"), med("random"), ratio,
+             f"{np.median(prop):.0f} / {np.max(prop):.0f}" if flagged else "–"]]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mugs", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "look_again.md"))
+    args = ap.parse_args()
+    model = load_model(ROOT / "models" / "mug")
+    instances = list(procedural_instances("mug", args.mugs))
+    if YCB_MUG.exists():
+        instances.append(ycb_mug_instance(YCB_MUG))
+    table = []
+    with threadpool_limits(1):
+        for name, render in sensors().items():
+            rows = run(model, instances, render, args.seed)
+            for r in rows:
+                print(name, r["instance"], r["azimuth"], r["elevation"], r["flagged"],
+                      [f"{v:.0f}" for v in r["first"] + r["proposed"] + r["random"]],
+                      f"next az {r['next_azimuth']:.0f}", flush=True)
+            table += summary_rows(name, rows)
+    text = write_table_report(
+        args.out, "Look again: the next view of a mug whose handle is hidden",
+        f"{len(instances)} held-out mugs ({', '.join(i.name for i in instances)}) × "
+        f"{len(AZIMUTHS)} azimuths ({', '.join(f'{a:.0f}' for a in AZIMUTHS)}° from the "
+        f"handle) × {len(ELEVATIONS)} elevations ({', '.join(f'{e:.0f}' for e in ELEVATIONS)}°) "
+        f"at {DISTANCE} m, rendered 640×480 frames, camera pose known, one thread. *Right*: "
+        f"handle grasp within {RIGHT_DEG:.0f}° and {RIGHT_MM:.0f} mm of the instance's. A fit "
+        "that is not flagged keeps its first frame; a flagged one adds a second frame from "
+        "the proposed view, or (baseline) from a random view of the same reachable set "
+        "(current distance, 10–70° elevation, any azimuth). Cost: median two-frame fit over "
+        "median one-frame fit of the flagged cases; proposal time: median / max.",
+        ["sensor", "cases", "flagged", "right, first frame", "right, + proposed view",
+         "right, + random view", "median error, proposed", "median error, random",
+         "two-frame / one-frame cost", "proposal ms"], table, "bench_look_again.py")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
