@@ -5,7 +5,10 @@
 ``shapespace complete MODEL --depth D --intrinsics CAM [--mask M] [--camera-pose P]`` takes a
 depth frame instead: the object is segmented (mask, box, seed pixel, or support plane), the
 fit runs in the camera frame with the camera as viewpoint, and with a camera pose the grasps
-are also given in the base frame.
+are also given in the base frame. ``--depth`` and ``--camera-pose`` repeated in pairs take
+several frames, fitted as one observation in the base frame (one ``--intrinsics`` for all, or
+one per frame; frames of one pose are fused first). A flagged fit with a known camera pose
+comes with ``next_view``: the camera pose (camera → base) that would best settle it.
 """
 
 from __future__ import annotations
@@ -24,19 +27,23 @@ def add_parser(subparsers) -> None:
     p.add_argument("cloud", metavar="CLOUD", nargs="?",
                    help="point cloud file (ply, pcd, xyz, txt, npy); or use --depth")
     d = p.add_argument_group("depth frame (instead of CLOUD)")
-    d.add_argument("--depth", metavar="FILE",
-                   help="depth image: 16-bit PNG (see --depth-scale) or float .npy/TIFF metres")
-    d.add_argument("--intrinsics", metavar="FILE",
-                   help="camera intrinsics: JSON/YAML (fx fy cx cy, K, ROS CameraInfo) or text")
+    d.add_argument("--depth", metavar="FILE", action="append",
+                   help="depth image: 16-bit PNG (see --depth-scale) or float .npy/TIFF metres; "
+                   "repeat with --camera-pose for several frames of one object")
+    d.add_argument("--intrinsics", metavar="FILE", action="append",
+                   help="camera intrinsics: JSON/YAML (fx fy cx cy, K, ROS CameraInfo) or text; "
+                   "one for all frames or one per --depth")
     d.add_argument("--depth-scale", type=float, default=0.001,
                    help="metres per unit of an integer depth image (default 0.001)")
-    d.add_argument("--mask", metavar="FILE", help="object mask image (non-zero = object)")
+    d.add_argument("--mask", metavar="FILE", action="append",
+                   help="object mask image (non-zero = object); none or one per --depth")
     d.add_argument("--bbox", type=int, nargs=4, metavar=("U0", "V0", "U1", "V1"),
                    help="object bounding box in pixels")
     d.add_argument("--seed-pixel", type=int, nargs=2, metavar=("U", "V"),
                    help="a pixel on the object")
-    d.add_argument("--camera-pose", metavar="FILE",
-                   help="camera-to-base pose JSON: 4x4, or position + quaternion [w, x, y, z]")
+    d.add_argument("--camera-pose", metavar="FILE", action="append",
+                   help="camera-to-base pose JSON: 4x4, or position + quaternion [w, x, y, z]; "
+                   "one per --depth")
     p.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="the up direction in the cloud's (or camera's) frame; with a depth "
                    "frame it defaults to the camera pose's or the support plane's")
@@ -125,7 +132,8 @@ def result_json(result, grasps, assessment=None) -> dict:
 
 
 def _depth_completion(args: argparse.Namespace, model, params):
-    """Read the depth-frame files and complete them (core.perception.depth)."""
+    """Read the depth-frame files and complete them: one frame (core.perception.depth), or
+    several (core.perception.frames). Returns ``(completion, next_view or None)``."""
     import json
     from pathlib import Path
 
@@ -137,11 +145,26 @@ def _depth_completion(args: argparse.Namespace, model, params):
         read_mask,
     )
     from shapespace.core.perception.depth import complete_depth
+    from shapespace.core.perception.frames import MAX_FRAMES, Frame, complete_frames
+    from shapespace.core.perception.next_view import next_view_of_depth
 
     if args.cloud:
         raise InvalidInputError("give either CLOUD or --depth, not both")
     if not args.intrinsics:
         raise InvalidInputError("--depth needs --intrinsics")
+    n = len(args.depth)
+    poses_given = args.camera_pose or []
+    masks_given = args.mask or []
+    if n > MAX_FRAMES:
+        raise InvalidInputError(f"{n} frames; at most {MAX_FRAMES}")
+    if len(args.intrinsics) not in (1, n):
+        raise InvalidInputError(f"give one --intrinsics for all frames or one per --depth "
+                                f"({n}), not {len(args.intrinsics)}")
+    if len(masks_given) not in (0, n):
+        raise InvalidInputError(f"give no --mask or one per --depth ({n})")
+    if len(poses_given) > 1 and len(poses_given) != n or n > 1 and len(poses_given) != n:
+        raise InvalidInputError(f"several frames need --depth and --camera-pose in pairs: "
+                                f"{n} --depth, {len(poses_given)} --camera-pose")
 
     def data(path: str) -> bytes:
         try:
@@ -149,18 +172,29 @@ def _depth_completion(args: argparse.Namespace, model, params):
         except OSError as exc:
             raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from exc
 
-    depth = read_depth(data(args.depth), args.depth, args.depth_scale)
-    intr = parse_intrinsics(data(args.intrinsics), args.intrinsics)
-    mask = read_mask(data(args.mask), args.mask) if args.mask else None
-    pose = None
-    if args.camera_pose:
+    def pose_of(path: str):
         try:
-            pose = parse_camera_pose(json.loads(data(args.camera_pose)))
+            return parse_camera_pose(json.loads(data(path)))
         except ValueError as exc:
-            raise InvalidInputError(f"{args.camera_pose} is not JSON: {exc}") from exc
-    return complete_depth(model, depth, intr, mask=mask, bbox=args.bbox,
-                          seed_pixel=args.seed_pixel, camera_pose=pose, up=args.up,
-                          params=params)
+            raise InvalidInputError(f"{path} is not JSON: {exc}") from exc
+
+    depths = [read_depth(data(d), d, args.depth_scale) for d in args.depth]
+    intrs = [parse_intrinsics(data(i), i) for i in args.intrinsics]
+    intrs = intrs * n if len(intrs) == 1 else intrs
+    masks = [read_mask(data(m), m) for m in masks_given] or [None] * n
+    poses = [pose_of(p) for p in poses_given]
+    if n == 1:
+        done = complete_depth(model, depths[0], intrs[0], mask=masks[0], bbox=args.bbox,
+                              seed_pixel=args.seed_pixel, camera_pose=poses[0] if poses else None,
+                              up=args.up, params=params)
+        return done, next_view_of_depth(done, depths[0], intrs[0])
+    if args.bbox or args.seed_pixel or args.up:
+        raise InvalidInputError("--bbox, --seed-pixel and --up are for one frame; with several, "
+                                "give a --mask per frame (up is the base frame's +z)")
+    done = complete_frames(model, [Frame(d, i, p, mask=m) for d, i, p, m
+                                   in zip(depths, intrs, poses, masks, strict=True)],
+                           params=params)
+    return done, done.next_view
 
 
 def run(args: argparse.Namespace) -> int:
@@ -192,13 +226,13 @@ def run(args: argparse.Namespace) -> int:
         rotation_prior=args.rotation_prior,
         viewpoint=None if args.viewpoint is None else tuple(args.viewpoint),
     )
-    base = None
+    base = next_view = None
     if args.depth:
-        done = _depth_completion(args, model, params)
+        done, next_view = _depth_completion(args, model, params)
         result, grasps, cloud = done.result, done.grasps, done.observation.points
         verdict = done.assessment
-        frame = "camera"
-        if done.grasps_base is not None:
+        frame = "camera" if len(args.depth) == 1 else "base"
+        if getattr(done, "grasps_base", None) is not None:
             base = done
     else:
         from shapespace.core.perception.depth import infer_upright
@@ -223,6 +257,9 @@ def run(args: argparse.Namespace) -> int:
             from shapespace.core.data.grasps import grasps_to_json
 
             out["base"] = {"frame": "base", "grasps": grasps_to_json(base.grasps_base)}
+        if args.depth:
+            out["frames"] = len(args.depth)
+            out["next_view"] = None if next_view is None else next_view.to_dict()
         print(json.dumps(out, indent=2))
         return 0
     angle = 2.0 * math.degrees(math.acos(min(1.0, abs(float(result.rotation[0])))))
@@ -255,6 +292,12 @@ def run(args: argparse.Namespace) -> int:
             for p in g.poses:
                 print(f"grasp (base) {g.name}/{p.name}: position "
                       f"{[round(float(v), 4) for v in p.position]}")
+    if next_view is not None:
+        eye = [round(float(v), 3) for v in next_view.camera_pose[:3, 3]]
+        print(f"next view    camera at {eye} m (base frame), azimuth "
+              f"{next_view.azimuth_deg:.0f} deg, elevation {next_view.elevation_deg:.0f} deg, "
+              f"{next_view.distance:.2f} m from the object: expected depth disagreement "
+              f"{1000 * next_view.gain:.1f} mm (--json: its camera pose)")
     if args.out:
         print(f"completed    {len(result.completed)} points -> {args.out}")
     for note in result.notes:

@@ -28,7 +28,7 @@ from shapespace.core.perception.camera import Intrinsics
 
 __all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextView", "Reach",
            "candidate_poses", "depth_disagreement", "hypotheses", "propose_next_view",
-           "propose_view", "render_points", "RENDER_POINTS"]
+           "next_view_of_depth", "propose_view", "render_points", "RENDER_POINTS"]
 
 TURNS_DEG = (-40.0, -20.0, 20.0, 40.0)  # the result turned about the up axis: yaw left open
 GAP_SCALE = 0.05  # energy per point: an alternative 0.15 worse (the ambiguity gap) is e^-3
@@ -248,3 +248,26 @@ def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *
     from dataclasses import replace
 
     return replace(nv, seconds=time.perf_counter() - t0)
+
+
+def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
+                       reach: Reach | None = None, always: bool = False) -> NextView | None:
+    """The next view for a one-frame :class:`~shapespace.core.perception.depth.DepthCompletion`
+    ``done`` of ``depth (H, W)``: ``None`` without a camera pose, or (unless ``always``) when
+    the fit is neither ambiguous nor suspect. The fit is in the camera frame; its hypotheses
+    are judged by that frame's free space and moved to the base frame by the camera pose."""
+    from shapespace.core.perception.camera import up_in_camera
+    from shapespace.core.perception.free_space import free_space_violation
+
+    pose = done.observation.camera_pose
+    if pose is None:
+        return None
+    flagged = bool(done.result.ambiguous or (done.assessment is not None
+                                             and done.assessment.suspect))
+    if not (flagged or always):
+        return None
+    h, w = np.asarray(depth).shape
+    intr = intrinsics.with_size(w, h)
+    return propose_next_view(done.result, pose, intr, to_base=pose,
+                             free_space=lambda c: free_space_violation(c, depth, intr),
+                             up=up_in_camera(pose), reach=reach)
