@@ -15,7 +15,8 @@ from fastapi.responses import JSONResponse
 from shapespace.app.api.errors import error_responses
 from shapespace.app.api.forms import check_parts, number, stage, text, value
 from shapespace.app.api.schemas import DepthCompleteOut
-from shapespace.app.service import DepthInput, Service
+from shapespace.app.service import DepthInput, PayloadTooLargeError, Service
+from shapespace.app.service.depth import MAX_DEPTH_FRAMES
 from shapespace.core.errors import InvalidInputError
 
 FILE_PARTS = ("depth", "mask")  # always files
@@ -23,6 +24,9 @@ TEXT_OR_FILE_PARTS = ("intrinsics", "camera_pose")  # a small file or a text fie
 TEXT_PARTS = ("depth_scale", "fx", "fy", "cx", "cy", "width", "height", "K", "bbox",
               "seed_pixel", "up")
 PARTS = (*FILE_PARTS, *TEXT_OR_FILE_PARTS, *TEXT_PARTS)
+# several frames of one object: these parts repeated, the k-th of each belonging together
+# (intrinsics once for all frames or once per frame; mask none or once per frame)
+REPEATABLE = ("depth", "camera_pose", "intrinsics", "mask")
 
 DEPTH_DESCRIPTION = """
 Complete the model from one depth frame, as an RGB-D camera gives it. The object is found in
@@ -43,6 +47,18 @@ else the support plane), in the fit worker under its time and memory limits.
 - `camera_pose` (file or text, optional): camera → base as a 4×4 (`[[...], ...]` or
   `{"matrix": ...}`) or `{"position": [x, y, z], "quaternion": [w, x, y, z]}`;
 - `up` (optional): `[x, y, z]` in the camera frame.
+
+**Several frames** of one object (a wrist camera moved, a robot driving round the table,
+or several frames of a still camera): repeat `depth` and `camera_pose` in pairs, the k-th of
+each belonging together (`intrinsics` once for all or once per frame, `mask` none or once
+per frame; `bbox`, `seed_pixel` and `up` are for one frame). At most 8 frames, and the files
+together within the upload limit: 413 beyond. They are fitted as one observation in the
+base frame (`"frame": "base"`, frames of one pose fused by their per-pixel median first).
+
+A flagged fit (ambiguous, or suspect) with a camera pose answers `next_view`:
+`{"camera_pose": 4x4 camera → base, "gain": metres, azimuth_deg, elevation_deg, distance}`,
+the view within 10–70° elevation at the current distance that best tells the fit's
+hypotheses apart; take that frame and send both.
 
 Fit options are query parameters, as for `/complete`. Unknown parts and query parameters
 answer 422. The answer is the fit as for `/complete`, labelled `"frame": "camera"`, with the
@@ -154,15 +170,66 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                 "send the depth frame as multipart/form-data (parts: depth, intrinsics, ...)"
             )
         paths: list[Path] = []
-        form = await request.form(max_files=4, max_fields=24)
+        form = await request.form(max_files=2 * MAX_DEPTH_FRAMES + 4,
+                                  max_fields=24 + 2 * MAX_DEPTH_FRAMES)
         try:
-            frame = await anyio.to_thread.run_sync(_frame_from_form, svc, form, paths)
+            frame = await anyio.to_thread.run_sync(_frames_from_form, svc, form, paths)
             result = await run_fit(svc.complete_depth, name, frame, options)
         finally:
             await form.close()
             for p in paths:
                 p.unlink(missing_ok=True)
         return JSONResponse(result)
+
+
+class _Part:
+    """One value of each part of a multipart form: the k-th frame's view of it."""
+
+    def __init__(self, form: Any, k: int) -> None:
+        self._form, self._k = form, k
+
+    def _values(self, key: str) -> list:
+        values = self._form.getlist(key)
+        return values if len(values) <= 1 or key not in REPEATABLE else [values[self._k]]
+
+    def keys(self):
+        return [k for k in self._form.keys() if self._values(k)]
+
+    def getlist(self, key: str) -> list:
+        return self._values(key)
+
+    def __contains__(self, key: str) -> bool:
+        return bool(self._values(key))
+
+    def __getitem__(self, key: str) -> Any:
+        return self._values(key)[0]
+
+    def get(self, key: str, default: Any = None) -> Any:
+        values = self._values(key)
+        return values[0] if values else default
+
+
+def _frames_from_form(svc: Service, form: Any, paths: list[Path]
+                      ) -> DepthInput | list[DepthInput]:
+    """One :class:`DepthInput`, or one per repeated ``depth`` part (see ``REPEATABLE``)."""
+    n = len(form.getlist("depth"))
+    if n <= 1:
+        return _frame_from_form(svc, form, paths)
+    if n > MAX_DEPTH_FRAMES:
+        raise PayloadTooLargeError(f"{n} depth frames in one request; the limit is "
+                                   f"{MAX_DEPTH_FRAMES}")
+    counts = {k: len(form.getlist(k)) for k in REPEATABLE}
+    if counts["camera_pose"] != n:
+        raise InvalidInputError(f"several frames need depth and camera_pose parts in pairs: "
+                                f"{n} depth, {counts['camera_pose']} camera_pose")
+    if counts["intrinsics"] not in (0, 1, n) or counts["mask"] not in (0, n):
+        raise InvalidInputError(f"give intrinsics once or once per frame ({n}), and no mask "
+                                "or one per frame")
+    once = [k for k in ("bbox", "seed_pixel", "up") if k in form]
+    if once:
+        raise InvalidInputError(f"{', '.join(once)}: for one frame only (several frames: a "
+                                "mask per frame; up is the base frame's +z)")
+    return [_frame_from_form(svc, _Part(form, k), paths) for k in range(n)]
 
 
 def _frame_from_form(svc: Service, form: Any, paths: list[Path]) -> DepthInput:

@@ -264,10 +264,26 @@ class BaseFrameOut(BaseModel):
     alternatives: list[AlternativeInBase]
 
 
+class NextViewOut(BaseModel):
+    """The view that would best settle a flagged fit."""
+
+    camera_pose: list[list[float]] = Field(description="camera -> base (4x4), optical frame, "
+                                           "looking at the object")
+    gain: float = Field(description="expected depth disagreement (m) of the fit's hypotheses "
+                        "over the object's pixels from there: 0 = they would look alike")
+    azimuth_deg: float = Field(description="about the object, from the base's +x")
+    elevation_deg: float = Field(description="above the base's horizontal")
+    distance: float = Field(description="metres from the object's centre")
+    hypotheses: int = Field(description="hypotheses compared")
+
+
 class DepthCompleteOut(CompleteOut):
-    frame: Literal["camera"] = Field(
+    frame: Literal["camera", "base"] = Field(
         description="the fit, points and grasps above are in the camera's optical frame "
-        "(x right, y down, z forward)")
+        "(x right, y down, z forward); with several frames, in the base frame")
+    frames: int = Field(1, description="depth frames fitted (same-pose ones fused)")
+    next_view: NextViewOut | None = Field(
+        None, description="on a flagged fit with a camera pose: where to look next")
     mask: MaskOut
     free_space: float | None = Field(
         description="share of the completed shape in front of what the camera measured "

@@ -382,12 +382,16 @@ class Service:
     def complete_depth(
         self,
         name: str,
-        frame: DepthInput,
+        frame: DepthInput | Sequence[DepthInput],
         options: CompleteOptions | Mapping[str, Any] | None = None,
     ) -> dict[str, Any]:
         """Complete model ``name`` from a depth frame (``depth.DepthInput``: the depth image
         and mask as staged files, intrinsics, box / seed pixel, camera pose, up), in the fit
-        worker under its limits (``core.perception.depth.complete_depth``).
+        worker under its limits (``core.perception.depth.complete_depth``). Several frames
+        (a sequence, each with its camera pose, at most ``depth.MAX_DEPTH_FRAMES``, 413
+        beyond; their files together within ``max_upload_bytes``) are fitted as one
+        observation in the base frame (``core.perception.frames.complete_frames``,
+        ``frame: "base"``). A flagged fit with a camera pose has ``next_view``.
 
         Returns the fit as ``complete`` does, in the camera frame (``frame: "camera"``), plus
         ``mask`` (``depth.mask_json``: pixels, bbox, run-length, PNG), ``up``/``up_source``,

@@ -10,14 +10,14 @@ limits, as it warps the grasps (``workers._fit_one``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
 
-from .depth import DepthInput
+from .depth import MAX_DEPTH_FRAMES, DepthInput
 from .models import ModelRegistry
 from .options import CompleteOptions, complete_options
 from .output import alternatives_numbers, finite_or_raise, flatten_grasps, rows
@@ -94,7 +94,7 @@ class Completion:
     def complete_depth(
         self,
         name: str,
-        frame: DepthInput,
+        frame: DepthInput | Sequence[DepthInput],
         options: CompleteOptions | Mapping[str, Any] | None,
         *,
         max_upload_bytes: int,
@@ -111,11 +111,24 @@ class Completion:
                     f"{key}: not an option of a depth frame (the viewpoint is the camera, "
                     "depths are metres, and up is a field of the frame)"
                 )
-        frame = frame.validated()
-        for path in (frame.depth, frame.mask):
-            if path is not None:
-                size = Path(path).stat().st_size
-                check_upload_size(size, max_upload_bytes, f"the upload has {size} bytes")
+        frames = [frame] if isinstance(frame, DepthInput) else list(frame)
+        if not frames:
+            raise InvalidInputError("no depth frame")
+        check_upload_size(len(frames), MAX_DEPTH_FRAMES,
+                          f"{len(frames)} depth frames in one request")
+        frames = [f.validated() for f in frames]
+        if len(frames) > 1 and any(f.camera_pose is None for f in frames):
+            raise InvalidInputError("several depth frames need a camera_pose each: they meet "
+                                    "only in the base frame")
+        if len(frames) > 1 and any(f.up is not None for f in frames):
+            raise InvalidInputError("up: not a field of several frames (up is the base's +z)")
+        total = 0
+        for f in frames:
+            for path in (f.depth, f.mask):
+                if path is not None:
+                    total += Path(path).stat().st_size
+        check_upload_size(total, max_upload_bytes, f"the upload has {total} bytes")
+        frame = frames[0]
         with e.lock:
             grasps, folder = e.grasps, str(e.folder)
         request = {
@@ -123,6 +136,7 @@ class Completion:
             "folder": folder,
             "stamp": e.stamp(),
             "frame": frame.as_request(),
+            **({"frames": [f.as_request() for f in frames[1:]]} if len(frames) > 1 else {}),
             "overrides": opts.as_params(),
             "grasps": grasps,
         }

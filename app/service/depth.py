@@ -6,6 +6,11 @@ viewpoint, judge, warp the grasps; with a camera pose also in the robot's base f
 Server side: :class:`DepthInput` (the staged files and the small fields, checked before a
 worker is taken). Worker side: :func:`fit_depth` (decode, complete, JSON-ready result).
 
+Several frames of one object (each with its camera pose; at most ``MAX_DEPTH_FRAMES`` and
+``max_upload_bytes`` in all) are completed together by ``core.perception.frames.
+complete_frames`` in the base frame (:func:`fit_frames`). A flagged fit with a camera pose
+carries ``next_view``: the camera pose (camera → base) that would best settle it.
+
 The mask used is returned three ways (``mask_json``), so that a robot pipeline takes
 whichever it reads: ``pixels`` and ``bbox`` ``[u_min, v_min, u_max, v_max]`` (inclusive
 pixel indices), ``rle`` (COCO's uncompressed run-length form: ``{"size": [H, W],
@@ -25,6 +30,8 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 
 from .validation import MAX_COORD_ABS
+
+MAX_DEPTH_FRAMES = 8  # frames in one request (each is segmented in the worker)
 
 
 def _ints(value: Any, n: int, where: str) -> tuple[int, ...] | None:
@@ -213,10 +220,15 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     pose = None if f["camera_pose"] is None else np.asarray(f["camera_pose"], dtype=float)
     grasps = tuple(request.get("grasps") or ())
     params = inference_params(request["overrides"], known)
+    if "frames" in request:
+        return fit_frames(request, model, params, grasps)
     done = complete_depth(
         model, depth, intrinsics, mask=mask, bbox=f["bbox"], seed_pixel=f["seed_pixel"],
         camera_pose=pose, up=f["up"], params=params, grasps=grasps,
     )
+    from shapespace.core.perception.next_view import next_view_of_depth
+
+    nv = next_view_of_depth(done, depth, intrinsics)
     r, obs, a = done.result, done.observation, done.assessment
     out: dict[str, Any] = {
         "frame": "camera",
@@ -253,6 +265,8 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         },
         "camera_pose": None if pose is None else pose.tolist(),
         "base": None,
+        "frames": 1,
+        "next_view": None if nv is None else nv.to_dict(),
     }
     if pose is not None:
         q, t = _pose_in_base(pose, r.rotation, r.translation)
@@ -265,3 +279,79 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
             "alternatives": _alternatives_in_base(model, r, grasps, pose),
         }
     return out
+
+
+def _read_frame(f: dict[str, Any]):
+    """A worker request's frame as a :class:`~shapespace.core.perception.frames.Frame`."""
+    from shapespace.core.perception.camera import (
+        intrinsics_from_dict,
+        parse_intrinsics,
+        read_depth,
+        read_mask,
+    )
+    from shapespace.core.perception.frames import Frame
+
+    depth = read_depth(Path(f["depth"][0]).read_bytes(), f["depth"][1], f["depth_scale"])
+    intr = f["intrinsics"]
+    intrinsics = (intrinsics_from_dict(intr) if isinstance(intr, dict)
+                  else parse_intrinsics(intr, f["intrinsics_name"]))
+    mask = None if f["mask"] is None else read_mask(Path(f["mask"][0]).read_bytes(),
+                                                    f["mask"][1])
+    return Frame(depth, intrinsics, np.asarray(f["camera_pose"], dtype=float), mask=mask,
+                 bbox=f["bbox"], seed_pixel=f["seed_pixel"])
+
+
+def fit_frames(request: dict[str, Any], model: Any, params: Any, grasps: tuple
+               ) -> dict[str, Any]:
+    """Several frames (``request["frames"]``, each with its camera pose) completed as one
+    observation in the worker (``core.perception.frames.complete_frames``); the JSON-ready
+    result, in the base frame (``"frame": "base"``; ``base`` repeats it, as for one frame with
+    a pose)."""
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.perception.frames import complete_frames
+
+    from .tasks import alternatives
+
+    frames = [_read_frame(f) for f in [request["frame"], *request["frames"]]]
+    done = complete_frames(model, frames, params=params, grasps=grasps)
+    r, obs, a = done.result, done.observation, done.assessment
+    first = obs.observations[0]
+    points = np.asarray(r.completed, float).tolist()
+    out_grasps = grasps_to_json(done.grasps)
+    alts = alternatives(model, r, grasps)
+    return {
+        "frame": "base",
+        "latent": np.asarray(r.latent, float).tolist(),
+        "rotation": np.asarray(r.rotation, float).tolist(),
+        "translation": np.asarray(r.translation, float).tolist(),
+        "scale": float(r.scale), "energy": float(r.energy), "sigma2": float(r.sigma2),
+        "fit_quality": float(r.fit_quality), "iterations": int(r.iterations),
+        "seconds": float(r.seconds), "start": str(r.start),
+        "notes": [str(n) for n in r.notes],
+        "ambiguous": bool(r.ambiguous),
+        "energy_gap": None if r.energy_gap is None else float(r.energy_gap),
+        "grasps": out_grasps, "points": points,
+        "observed_points": int(len(obs.points)),
+        "suspect": bool(a.suspect), "reasons": [str(x) for x in a.reasons],
+        "coverage": float(a.coverage),
+        "free_space": None if a.free_space is None else float(a.free_space),
+        "contact": None if a.contact is None else float(a.contact),
+        "alternatives": alts,
+        "mask": mask_json(first.mask),
+        "viewpoint": np.asarray(obs.viewpoints[0], float).tolist(),
+        "up": [0.0, 0.0, 1.0], "up_source": "camera pose",
+        "plane": None if obs.plane is None else {
+            "normal": np.asarray(obs.plane.normal, float).tolist(),
+            "offset": float(obs.plane.offset),
+            "inlier_rms": float(obs.plane.inlier_rms),
+        },
+        "camera_pose": np.asarray(frames[0].camera_pose, float).tolist(),
+        "base": {"frame": "base", "rotation": np.asarray(r.rotation, float).tolist(),
+                 "translation": np.asarray(r.translation, float).tolist(),
+                 "points": points, "grasps": out_grasps, "alternatives": [
+                     {"rank": k, "rotation": h["rotation"], "translation": h["translation"],
+                      "grasps": h["grasps"]} for k, h in enumerate(alts, start=1)]},
+        "frames": len(frames),
+        "fused": [list(ff.members) for ff in obs.fused],
+        "next_view": None if done.next_view is None else done.next_view.to_dict(),
+    }
