@@ -32,7 +32,7 @@ from shapespace.core.evaluation.experiments import (
 from shapespace.core.grasping.physics import TrialParams
 from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
-GRASP_METHODS = ("cls", "cls-prior", "truth", "rigid", "cpd", "cls-full")
+GRASP_METHODS = ("cls", "cls-prior", "truth", "rigid", "cpd", "cls-full", "cls-look-again")
 CONDITION_KINDS = ("none", "noise", "translation", "rotation", "occlusion", "yaw")
 DEFAULT_CONDITIONS = (("none", 0.0), ("noise", 0.004), ("translation", 0.03),
                       ("rotation", PI / 8))
@@ -299,3 +299,25 @@ def make_grasp_cases(instances: Sequence[Instance], params: GraspTrialParams) ->
                 cases.append(GraspCase(ii, f"partial_{vi}", kind, float(level), observed,
                                        pert.rigid(noisy, center), T, T[:3, :3] @ eye + T[:3, 3]))
     return cases
+
+
+def second_view(inst: Instance, case: GraspCase, eye: np.ndarray, params: GraspTrialParams,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The partial view the camera gets from ``eye`` ``(3,)`` (the observation's frame),
+    looking at the instance as the case's own view does (same renderer, same noise level,
+    moved by the case's ``T``): ``(N, 3)`` in the observation's frame and the camera's
+    actual position there ``(3,)``."""
+    from shapespace.core.data.sampling import add_noise, partial_view, view_eye
+    from shapespace.core.data.sampling import voxel_downsample as vd
+
+    T = case.to_observation
+    inv = homogeneous_inverse(T)
+    e_mesh = inv[:3, :3] @ np.asarray(eye, dtype=float) + inv[:3, 3]
+    d = e_mesh - np.asarray(inst.mesh.centroid, dtype=float)
+    cloud = partial_view(inst.mesh, d)
+    if len(cloud) > params.max_points:
+        cloud = vd(cloud, params.max_points)
+    sigma = case.level if case.perturbation == "noise" else 0.0
+    cloud = add_noise(cloud, sigma, np.random.default_rng([params.seed, case.instance, seed]))
+    actual = view_eye(inst.mesh, d)
+    return cloud @ T[:3, :3].T + T[:3, 3], T[:3, :3] @ actual + T[:3, 3]

@@ -28,10 +28,10 @@ CSV_COLUMNS = KEYS + ("success", "cause", "detail", "lifted", "grip_opening", "p
 TIMING_COLUMNS = KEYS + ("sim_seconds", "fit_seconds")
 CAUSE_ORDER = ("success", "collision", "empty_closure", "slip", "fit_failed", "error")
 STYLE = {"cls": "#1f77b4", "cls-prior": "#aec7e8", "truth": "#2ca02c", "rigid": "#9467bd",
-         "cpd": "#d62728", "cls-full": "#17becf"}
+         "cpd": "#d62728", "cls-full": "#17becf", "cls-look-again": "#ff7f0e"}
 LABEL = {"cls": "CLS (partial)", "cls-prior": "CLS (partial, orientation prior)",
          "truth": "ground truth", "rigid": "rigid pose only", "cpd": "CPD",
-         "cls-full": "CLS (full view)"}
+         "cls-full": "CLS (full view)", "cls-look-again": "CLS (partial, + proposed view)"}
 CLS_METHODS = ("cls", "cls-prior")  # the product on partial views: the goals are theirs
 _SETTING = {"cls": "", "cls-prior": " (orientation prior)"}
 _FLOATS = ("level", "lifted", "grip_opening", "position_mm", "orientation_deg", "fit_quality",

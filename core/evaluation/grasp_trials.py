@@ -20,7 +20,10 @@ views:
 * ``cpd``: plain non-rigid CPD of the canonical shape onto the view, grasps through its
   displacement field (``core.evaluation.fits.fit("cpd")``): the paper's baseline;
 * ``cls-full``: CLS on the full view of the instance under the same condition (same rigid
-  map and noise level).
+  map and noise level);
+* ``cls-look-again``: ``cls``, and when its fit is flagged (ambiguous or suspect) a second
+  partial view from the view ``core.perception.next_view`` proposes (the current distance,
+  10–70° elevation, all around), both fitted as one observation with their own viewpoints.
 
 Frames. A case's observation is ``T(x) = R (x - c) + c + t`` of the instance's own (upright)
 frame. The true mesh is placed in the observation's frame by ``T``; the perturbation is a
@@ -70,6 +73,7 @@ from shapespace.core.evaluation.grasp_cases import (
     procedural_instances,
     quick_grasp_params,
     rigid_grasps,
+    second_view,
     travel_opening,
     validate_grasp_params,
     ycb_mug_instance,
@@ -130,6 +134,38 @@ def _cls(model, observed: np.ndarray, fit: EvalParams,
                          r.translation, r.scale)
     q, amb = float(r.fit_quality), bool(r.ambiguous)
     return Prediction(warped, seconds, q, amb), Prediction(rigid, seconds, q, amb)
+
+
+def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams) -> Prediction:
+    """``cls`` on the case's view; when flagged, the proposed next view's cloud too
+    (:func:`~shapespace.core.evaluation.grasp_cases.second_view`), fitted with the first as
+    one observation (``InferenceParams.viewpoints``)."""
+    from shapespace.core.data.sampling import silhouette_violation
+    from shapespace.core.fit.confidence import assess
+    from shapespace.core.fit.inference import infer
+    from shapespace.core.fit.params import InferenceParams
+    from shapespace.core.grasping.warp import warp_poses
+    from shapespace.core.perception.camera import look_at
+    from shapespace.core.perception.depth_sim import KINECT
+    from shapespace.core.perception.next_view import propose_next_view
+
+    t0 = time.perf_counter()
+    params = p.fit.inference or InferenceParams()
+    vp = np.asarray(case.viewpoint, dtype=float)
+    r = infer(model, case.observed, replace(params, viewpoint=tuple(float(v) for v in vp)))
+    if r.ambiguous or assess(r, case.observed, float(model.scale)).suspect:
+        up = case.to_observation[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the world's, seen
+        nv = propose_next_view(
+            r, look_at(vp, np.asarray(r.completed).mean(0), up), KINECT, up=up,
+            free_space=lambda c: silhouette_violation(c, case.observed, vp))
+        cloud, eye = second_view(inst, case, nv.camera_pose[:3, 3], p)
+        both = np.vstack([case.observed, cloud])
+        views = np.repeat([0, 1], [len(case.observed), len(cloud)])
+        r = infer(model, both, replace(params, viewpoints=(tuple(vp), tuple(eye))),
+                  point_views=views)
+    warped = tuple(warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
+                              translation=r.translation, scale=r.scale))
+    return Prediction(warped, time.perf_counter() - t0, float(r.fit_quality), bool(r.ambiguous))
 
 
 def _cpd(model, observed: np.ndarray, fit: EvalParams, canonical_m=None) -> Prediction:
@@ -269,6 +305,7 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
                      ("cls-prior", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
                                                 ORIENTATION_PRIOR)),
                      ("cls-full", lambda: _cls(model, case.full, p.fit)),
+                     ("cls-look-again", lambda: (_cls_look_again(model, inst, case, p),)),
                      ("cpd", lambda: _cpd(model, case.observed, p.fit, shared.canonical_m))):
         names = {"cls": ("cls", "rigid")}.get(key, (key,))
         if not wanted & set(names):
