@@ -7,7 +7,10 @@ free-space check, the fit in the robot's frames, and a simulator of depth sensor
 - ``free_space``: how much of a completion stands where the camera saw through;
 - ``depth``: depth frame -> observation -> upright fit -> grasps in camera and base frames
   (``complete_depth``);
-- ``depth_sim``: synthetic Kinect-class frames for tests and benchmarks.
+- ``depth_sim``: synthetic Kinect-class frames for tests and benchmarks;
+- ``frames``: several frames with their camera poses fitted as one observation in the base
+  frame (``complete_frames``);
+- ``next_view``: the view that would best settle a flagged fit (``propose_next_view``).
 """
 
 from __future__ import annotations
@@ -36,7 +39,22 @@ from shapespace.core.perception.depth import (
     observe_depth,
     upright_rotation,
 )
+from shapespace.core.perception.frames import (
+    Frame,
+    FramesCompletion,
+    FramesObservation,
+    complete_frames,
+    fuse_frames,
+    observe_frames,
+)
 from shapespace.core.perception.free_space import free_space_violation
+from shapespace.core.perception.next_view import (
+    NextView,
+    Reach,
+    next_view_of_depth,
+    propose_next_view,
+    propose_view,
+)
 from shapespace.core.perception.segmentation import (
     Plane,
     Segmentation,
@@ -48,24 +66,35 @@ from shapespace.core.perception.segmentation import (
 __all__ = [
     "DepthCompletion",
     "DepthObservation",
+    "Frame",
+    "FramesCompletion",
+    "FramesObservation",
     "Intrinsics",
+    "NextView",
     "Plane",
+    "Reach",
     "SegmentParams",
     "Segmentation",
     "back_project",
     "complete_depth",
+    "complete_frames",
     "fit_plane",
     "free_space_violation",
+    "fuse_frames",
     "grasps_to_frame",
     "infer_upright",
     "intrinsics_from_dict",
     "intrinsics_from_matrix",
     "look_at",
     "make_intrinsics",
+    "next_view_of_depth",
     "observe_depth",
+    "observe_frames",
     "parse_camera_pose",
     "parse_intrinsics",
     "project",
+    "propose_next_view",
+    "propose_view",
     "read_depth",
     "read_mask",
     "segment",
