@@ -320,7 +320,10 @@ class CompleteTab:
             self.fit_info.content = ""
         self.show_hypothesis(0)
         self.trial.refresh()
-        if kind == "depth":
+        if kind == "depth" and self.depth.draw_next_view(out):
+            s.say("Depth frame completed, in the camera frame; the fit is flagged: the green "
+                  "frustum is the view that would best settle it (next_view in the download).")
+        elif kind == "depth":
             s.say("Depth frame completed, in the camera frame: the mask used is red in the "
                   "image, the camera is the orange frustum.")
         elif out.get("ambiguous"):

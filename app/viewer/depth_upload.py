@@ -7,8 +7,12 @@ The viewer decodes the frame only to draw it (``core.perception.camera.read_dept
 ``back_project``: the preview and the blue points); the fit decodes the staged files itself in a
 worker.
 
+A flagged fit with a camera pose answers a ``next_view``: the camera pose that would best
+settle it, drawn as a green frustum where it stands relative to the current camera.
+
 Pure parts: ``depth_preview`` (the image), ``frustum_fov`` (the frustum's shape),
-``mask_from_json`` (the service's mask back to pixels).
+``mask_from_json`` (the service's mask back to pixels), ``next_view_in_camera`` (the proposed
+camera in the displayed frame).
 """
 
 from __future__ import annotations
@@ -61,6 +65,19 @@ def frustum_fov(fy: float, width: int, height: int) -> tuple[float, float]:
     return float(2.0 * np.arctan2(height / 2.0, fy)), float(width) / float(height)
 
 
+def next_view_in_camera(out: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The proposed next camera of a depth completion ``out`` in the current camera's frame
+    (the displayed one): its orientation ``(4,)`` wxyz and position ``(3,)``; ``None``
+    without a ``next_view`` (or without the current camera pose)."""
+    from shapespace.core.transforms import matrix_to_quaternion
+
+    nv, pose = out.get("next_view"), out.get("camera_pose")
+    if not nv or pose is None or out.get("frame") != "camera":
+        return None
+    rel = np.linalg.inv(np.asarray(pose, dtype=float)) @ np.asarray(nv["camera_pose"], float)
+    return matrix_to_quaternion(rel[:3, :3]), rel[:3, 3]
+
+
 def mask_from_json(doc: dict[str, Any]) -> np.ndarray:
     """The ``mask`` of ``Service.complete_depth`` (its PNG) as ``(H, W)`` bool."""
     from PIL import Image
@@ -99,6 +116,7 @@ class DepthUpload:
         self.intrinsics: Any = None  # core.perception.camera.Intrinsics of the shown frame
         self.depth: np.ndarray | None = None  # (H, W) metres of the shown frame
         self.frustum: Any = None
+        self.next_frustum: Any = None
         guard = session.guard
         with gui.add_folder("Depth frame", expand_by_default=False):
             self.depth_button = gui.add_upload_button(
@@ -229,12 +247,32 @@ class DepthUpload:
             "/camera", fov, aspect, scale=0.08, color=(230, 120, 20), thickness=0.002,
             image=shrink(depth_preview(self.depth), 160))
 
+    def draw_next_view(self, out: dict[str, Any]) -> bool:
+        """The proposed next camera of the fit ``out`` as a green frustum (or none: the old
+        one removed); whether one was drawn."""
+        if self.next_frustum is not None:
+            self.next_frustum.remove()
+            self.next_frustum = None
+        where = next_view_in_camera(out)
+        if where is None or self.intrinsics is None:
+            return False
+        intr = self.intrinsics
+        fov, aspect = frustum_fov(intr.fy, intr.width, intr.height)
+        self.next_frustum = self.s.client.scene.add_camera_frustum(
+            "/next_view", fov, aspect, scale=0.08, color=(40, 200, 60), thickness=0.003,
+            wxyz=tuple(float(v) for v in where[0]),
+            position=tuple(float(v) for v in where[1]))
+        return True
+
     def hide(self) -> None:
         """Another observation replaced the frame: no image, no frustum."""
         self.image.visible = False
         if self.frustum is not None:
             self.frustum.remove()
             self.frustum = None
+        if self.next_frustum is not None:
+            self.next_frustum.remove()
+            self.next_frustum = None
         self.depth = None
 
     def masked_points(self, mask: np.ndarray) -> np.ndarray:
