@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 from _common import ROOT, write_table_report
@@ -143,12 +144,14 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mugs", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ycb-mug", default=str(YCB_MUG),
+                    help="the YCB mug scan (mug_025.ply), used when the file is there")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "look_again.md"))
     args = ap.parse_args()
     model = load_model(ROOT / "models" / "mug")
     instances = list(procedural_instances("mug", args.mugs))
-    if YCB_MUG.exists():
-        instances.append(ycb_mug_instance(YCB_MUG))
+    if Path(args.ycb_mug).is_file():
+        instances.append(ycb_mug_instance(args.ycb_mug))
     table = []
     with threadpool_limits(1):
         for name, render in sensors().items():
