@@ -234,6 +234,19 @@ class BaseFrameOut(BaseModel):
     alternatives: list[AlternativeInBase]
 
 
+class NextViewOut(BaseModel):
+    """The view that would best settle a flagged fit."""
+
+    camera_pose: list[list[float]] = Field(description="camera -> base (4x4), optical frame, "
+                                           "looking at the object")
+    gain: float = Field(description="expected depth disagreement (m) of the fit's hypotheses "
+                        "over the object's pixels from there: 0 = they would look alike")
+    azimuth_deg: float = Field(description="about the object, from the base's +x")
+    elevation_deg: float = Field(description="above the base's horizontal")
+    distance: float = Field(description="metres from the object's centre")
+    hypotheses: int = Field(description="hypotheses compared")
+
+
 class CompletionOut(BaseModel):
     """The answer of every completion, from every front end: ``POST /models/{name}/complete``
     (a cloud) and ``/complete-depth`` (a depth frame), ``shapespace complete --json`` (either),
@@ -255,9 +268,10 @@ class CompletionOut(BaseModel):
                                   "given by path); null when not known")
     folder: str | None = Field(description="the model folder that answered (on the machine "
                                "that fitted)")
-    frame: Literal["cloud", "camera"] = Field(
+    frame: Literal["cloud", "camera", "base"] = Field(
         description="the frame of the pose, points and grasps: cloud = the observed cloud's; "
-        "camera = the depth camera's optical frame (x right, y down, z forward)")
+        "camera = the depth camera's optical frame (x right, y down, z forward); base = the "
+        "robot's base frame (several depth frames fitted together)")
     latent: list[float] = Field(description="fitted latent (q,)")
     rotation: list[float] = Field(description="[w, x, y, z]; obs ≈ s R (shape) + t")
     translation: list[float] = Field(description="metres")
@@ -316,6 +330,12 @@ class CompletionOut(BaseModel):
                                                   "base (4x4)")
     base: BaseFrameOut | None = Field(None, description="depth frame with a camera pose: the "
                                       "fit in the base frame")
+    frames: int | None = Field(None, description="depth frame: depth frames fitted (same-pose "
+                               "ones fused)")
+    fused: list[list[int]] | None = Field(None, description="several depth frames: the frames "
+                                          "fused into each view, by index")
+    next_view: NextViewOut | None = Field(
+        None, description="depth frame: on a flagged fit with a camera pose, where to look next")
 
 
 # the names the routes were written with: one schema for both

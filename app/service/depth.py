@@ -6,6 +6,11 @@ viewpoint, judge, warp the grasps; with a camera pose also in the robot's base f
 Server side: :class:`DepthInput` (the staged files and the small fields, checked before a
 worker is taken). Worker side: :func:`fit_depth` (decode, complete, JSON-ready result).
 
+Several frames of one object (each with its camera pose; at most ``MAX_DEPTH_FRAMES`` and
+``max_upload_bytes`` in all) are completed together by ``core.perception.frames.
+complete_frames`` in the base frame (:func:`fit_frames`). A flagged fit with a camera pose
+carries ``next_view``: the camera pose (camera → base) that would best settle it.
+
 The mask used is returned three ways (``core.perception.depth.mask_json``), so that a robot
 pipeline takes whichever it reads: ``pixels`` and ``bbox`` ``[u_min, v_min, u_max, v_max]``
 (inclusive pixel indices), ``rle`` (COCO's uncompressed run-length form: ``{"size": [H, W],
@@ -24,6 +29,8 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 
 from .validation import MAX_COORD_ABS
+
+MAX_DEPTH_FRAMES = 8  # frames in one request (each is segmented in the worker)
 
 
 def _ints(value: Any, n: int, where: str) -> tuple[int, ...] | None:
@@ -161,10 +168,88 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     pose = None if f["camera_pose"] is None else np.asarray(f["camera_pose"], dtype=float)
     grasps = tuple(request.get("grasps") or ())
     params = inference_params(request["overrides"], known)
+    if "frames" in request:
+        return fit_frames(request, model, params, grasps)
     done = complete_depth(
         model, depth, intrinsics, mask=mask, bbox=f["bbox"], seed_pixel=f["seed_pixel"],
         camera_pose=pose, up=f["up"], params=params, grasps=grasps,
     )
+    from shapespace.core.perception.next_view import next_view_of_depth
+
     # one result schema for every front end: DepthCompletion.to_dict (camera frame, and the
-    # base frame under ``base`` when a camera pose was given)
-    return done.to_dict(model, grasps)
+    # base frame under ``base`` when a camera pose was given), with the next view to take
+    return done.to_dict(model, grasps, next_view=next_view_of_depth(done, depth, intrinsics))
+
+
+def _read_frame(f: dict[str, Any]):
+    """A worker request's frame as a :class:`~shapespace.core.perception.frames.Frame`."""
+    from shapespace.core.perception.camera import (
+        intrinsics_from_dict,
+        parse_intrinsics,
+        read_depth,
+        read_mask,
+    )
+    from shapespace.core.perception.frames import Frame
+
+    depth = read_depth(Path(f["depth"][0]).read_bytes(), f["depth"][1], f["depth_scale"])
+    intr = f["intrinsics"]
+    intrinsics = (intrinsics_from_dict(intr) if isinstance(intr, dict)
+                  else parse_intrinsics(intr, f["intrinsics_name"]))
+    mask = None if f["mask"] is None else read_mask(Path(f["mask"][0]).read_bytes(),
+                                                    f["mask"][1])
+    return Frame(depth, intrinsics, np.asarray(f["camera_pose"], dtype=float), mask=mask,
+                 bbox=f["bbox"], seed_pixel=f["seed_pixel"])
+
+
+def fit_frames(request: dict[str, Any], model: Any, params: Any, grasps: tuple
+               ) -> dict[str, Any]:
+    """Several frames (``request["frames"]``, each with its camera pose) completed as one
+    observation in the worker (``core.perception.frames.complete_frames``); the JSON-ready
+    result, in the base frame (``"frame": "base"``; ``base`` repeats it, as for one frame with
+    a pose)."""
+    from shapespace.core.perception.frames import complete_frames
+
+    frames = [_read_frame(f) for f in [request["frame"], *request["frames"]]]
+    done = complete_frames(model, frames, params=params, grasps=grasps)
+    return frames_answer(done, model, grasps)
+
+
+def frames_answer(done: Any, model: Any, grasps: tuple | None = None, *,
+                  folder: Any = None) -> dict[str, Any]:
+    """Several frames completed (``core.perception.frames.complete_frames``) as the one
+    result schema (base frame; ``base`` repeats it), for the service and the CLI alike."""
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.perception.depth import mask_json
+
+    r, obs, a = done.result, done.observation, done.assessment
+    first = obs.observations[0]
+    out = r.to_dict(model, grasps, folder=folder)  # the result's fields, in the base frame
+    out_grasps = grasps_to_json(done.grasps)
+    out.update({
+        "frame": "base",
+        "grasps": out_grasps,
+        "observed_points": int(len(obs.points)),
+        "suspect": bool(a.suspect), "reasons": [str(x) for x in a.reasons],
+        "coverage": float(a.coverage),
+        "free_space": None if a.free_space is None else float(a.free_space),
+        "contact": None if a.contact is None else float(a.contact),
+        "mask": mask_json(first.mask),
+        "viewpoint": np.asarray(obs.viewpoints[0], float).tolist(),
+        "up": [0.0, 0.0, 1.0], "up_source": "camera pose",
+        "plane": None if obs.plane is None else {
+            "normal": np.asarray(obs.plane.normal, float).tolist(),
+            "offset": float(obs.plane.offset),
+            "inlier_rms": float(obs.plane.inlier_rms),
+        },
+        "camera_pose": np.asarray(obs.fused[0].frame.camera_pose, float).tolist(),
+        "base": {"frame": "base", "rotation": out["rotation"],
+                 "translation": out["translation"], "points": out["points"],
+                 "grasps": out_grasps, "alternatives": [
+                     {"rank": h["rank"], "rotation": h["rotation"],
+                      "translation": h["translation"], "grasps": h["grasps"]}
+                     for h in out["alternatives"]]},
+        "frames": sum(len(ff.members) for ff in obs.fused),
+        "fused": [list(ff.members) for ff in obs.fused],
+        "next_view": None if done.next_view is None else done.next_view.to_dict(),
+    })
+    return out

@@ -112,7 +112,7 @@ def upright_rotation(up: object) -> np.ndarray:
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
-                  viewpoint: object | None = None, free_space=None):
+                  viewpoint: object | None = None, free_space=None, point_views=None):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
@@ -120,7 +120,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     the camera stays at the origin), fitted there, and the result turned back: rotation,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
     ``free_space``: as for :func:`~shapespace.core.fit.inference.infer`, in the cloud's frame;
-    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers).
+    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers), and so are
+    ``params.viewpoints`` (several sensors, with ``point_views``: each point's sensor).
     """
     from dataclasses import replace
 
@@ -131,16 +132,19 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params, free_space=free_space)
+        return infer(model, points, params, free_space=free_space, point_views=point_views)
     G = upright_rotation(up)
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
+    if params.viewpoints is not None:
+        params = replace(params, viewpoints=tuple(
+            tuple(float(v) for v in G @ np.asarray(vp, float)) for vp in params.viewpoints))
     if params.prior_rotation is not None:
         params = replace(params, prior_rotation=tuple(float(v) for v in matrix_to_quaternion(
             G @ quaternion_to_matrix(np.asarray(params.prior_rotation, float)))))
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)),
-                free_space=turned)
+                free_space=turned, point_views=point_views)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
@@ -180,13 +184,16 @@ class DepthCompletion:
     completed_base: np.ndarray | None
     assessment: object = None
 
-    def to_dict(self, model=None, grasps=None, *, folder=None) -> dict[str, Any]:
+    def to_dict(self, model=None, grasps=None, *, folder=None,
+                next_view=None) -> dict[str, Any]:
         """JSON-ready, with the field names of every front end (the REST API's completion
         schema, ``shapespace complete --depth --json``): the result's fields
         (:meth:`~shapespace.core.fit.params.InferenceResult.to_dict`, camera frame) with
         this frame's verdict, the mask used (:func:`mask_json`), free space, contact, the
-        viewpoint, up, the support plane and, with a camera pose, ``base``. ``model`` warps
-        the alternatives' ``grasps`` (default: the model's own); ``folder`` as there."""
+        viewpoint, up, the support plane and, with a camera pose, ``base``; ``frames`` (1)
+        and ``next_view`` (the ``core.perception.next_view`` proposal given, e.g.
+        ``next_view_of_depth(done, depth, intrinsics)``, else null). ``model`` warps the
+        alternatives' ``grasps`` (default: the model's own); ``folder`` as there."""
         from shapespace.core.data.grasps import grasps_to_json
         from shapespace.core.grasping.warp import warp_poses
 
@@ -211,6 +218,8 @@ class DepthCompletion:
                 "offset": float(plane.offset), "inlier_rms": float(plane.inlier_rms)},
             "camera_pose": None if obs.camera_pose is None else obs.camera_pose.tolist(),
             "base": None,
+            "frames": 1,
+            "next_view": None if next_view is None else next_view.to_dict(),
         })
         if obs.camera_pose is not None:
             T = obs.camera_pose

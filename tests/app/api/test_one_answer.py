@@ -25,6 +25,7 @@ from shapespace.core.fit import InferenceParams, infer
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at, parse_intrinsics, read_depth
 from shapespace.core.perception.depth import complete_depth
+from shapespace.core.perception.next_view import next_view_of_depth
 from shapespace.core.space import load_model
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
 
@@ -145,7 +146,8 @@ def test_a_depth_frame_gives_one_answer_from_rest_cli_and_python(work, client):
     depth = read_depth((tmp / "depth.png").read_bytes(), "depth.png")
     intr = parse_intrinsics((tmp / "camera.json").read_bytes(), "camera.json")
     done = complete_depth(model, depth, intr, camera_pose=work["pose"])
-    py = done.to_dict(model, folder=SHIPPED_MODELS_DIR / "mug")
+    py = done.to_dict(model, folder=SHIPPED_MODELS_DIR / "mug",
+                      next_view=next_view_of_depth(done, depth, intr))
     assert rest["frame"] == "camera" and rest["base"]["frame"] == "base"
     for key in ("mask", "free_space", "contact", "observed_points", "plane"):
         assert rest[key] is not None, key
