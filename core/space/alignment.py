@@ -1,0 +1,592 @@
+"""A folder of instances brought into one frame before learning: units, up, yaw, outliers.
+
+Real collections come turned every way and in mixed units; ``train`` needs every instance
+upright in the category's frame, in metres. ``align_instances`` takes the instance clouds
+``{name: (N, 3)}`` in their files' own units and frames and finds, per instance, the
+similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
+
+1. **units** — each cloud's length (extent along its first principal axis, rotation-free)
+   against the others': each gets the unit (m, cm, mm, in) that brings it nearest one common
+   metric size (``units`` fixes the unit of all, ``size`` the typical length in metres); a
+   folder whose files needed different units is *mixed* and said so;
+2. **up** — candidates from the resting poses of the cloud's convex hull (the faces it can
+   stand on, weighted by the solid angle they subtend from the centre of mass) and the ± principal
+   axes; the folder votes: each instance takes the candidate whose upright height/radius
+   profile is nearest the folder's median profile (``up`` given: the same for all);
+3. **the rest** — each instance registered rigidly to the canonical (the most typical
+   instance, or a named one) by rigid CPD from ``yaw_starts`` rotations about up, each also
+   upside down; the energy (RMS nearest-neighbour distance both ways, in units of the
+   canonical's RMS radius) picks the start. An instance whose energy stays flat when turned
+   about up is *symmetric* (a cup without a handle): its yaw is kept at 0 (only its up is
+   used);
+4. **outliers** — energies above median + k·MAD (and 1.5× the median) are named.
+
+``overrides`` (per instance ``{"skip": true}``, ``{"scale": s}``, ``{"up": [x, y, z]}``,
+``{"rotation": 3×3 or [w, x, y, z]}``) replace what would be estimated. The report and the
+contact sheet are written by ``core.space.alignment_report``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.registration import rigid_cpd
+from shapespace.core.space.registrations import reduce_cloud
+from shapespace.core.transforms import quaternion_to_matrix
+
+__all__ = [
+    "AlignParams",
+    "Alignment",
+    "MeshAlignment",
+    "UNITS",
+    "align_instances",
+    "folder_warnings",
+    "upright_rotation",
+]
+
+UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+_TYPICAL_LENGTH = 0.15  # m: a hand-held object, the tie-break of an unhinted folder
+_FLIP = np.diag([1.0, -1.0, -1.0])  # 180° about x: upside down
+
+
+@dataclass(frozen=True)
+class AlignParams:
+    """How a folder is aligned.
+
+    ``up``: the up direction of every file, their own frame (default: voted); ``units``: the
+    unit of every file (``m``/``cm``/``mm``/``in``; default: guessed per file); ``size``: the
+    typical length in metres (default: from the files); ``canonical``: the reference
+    instance (default: the most typical); ``yaw_starts``: rigid-CPD starts about up (each also
+    upside down); ``points``: points per cloud in the registrations; ``symmetry``: relative
+    rise of the energy over yaw below which an instance counts as symmetric about up;
+    ``outlier_k``: MADs above the median energy that make an outlier.
+    """
+
+    up: tuple[float, float, float] | None = None
+    units: str | None = None
+    size: float | None = None
+    canonical: str | None = None
+    yaw_starts: int = 8
+    points: int = 300
+    max_iterations: int = 80
+    symmetry: float = 0.22
+    outlier_k: float = 3.0
+
+
+@dataclass(frozen=True, eq=False)
+class MeshAlignment:
+    """What was done to one instance: ``x_aligned = scale · rotation · x + translation``.
+
+    ``rotation (3, 3)``, ``translation (3,)`` metres; ``up (3,)`` the instance's up in its own
+    frame; ``yaw_deg`` the turn about up the registration chose (0 for a symmetric one);
+    ``energy`` the registration's RMS nearest-neighbour distance to the canonical in units of
+    its RMS radius (``nan`` for a skipped one; 0 for the canonical).
+    """
+
+    name: str
+    scale: float
+    unit: str
+    rotation: np.ndarray
+    translation: np.ndarray
+    up: np.ndarray
+    up_source: str
+    yaw_deg: float
+    energy: float
+    symmetric: bool
+    flipped: bool
+    outlier: bool = False
+    skipped: bool = False
+    notes: tuple[str, ...] = ()
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """The aligned ``(K, 3)`` of ``points (K, 3)`` in the file's units."""
+        p = np.asarray(points, dtype=np.float64)
+        return self.scale * p @ self.rotation.T + self.translation
+
+    def matrix(self) -> np.ndarray:
+        """The 4×4 similarity (``scale · rotation`` and ``translation``)."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+
+@dataclass(frozen=True, eq=False)
+class Alignment:
+    """A folder's alignment: one ``MeshAlignment`` per instance, sorted by name."""
+
+    meshes: tuple[MeshAlignment, ...]
+    canonical: str
+    mixed_units: bool
+    energy_threshold: float
+    notes: tuple[str, ...] = field(default=())
+
+    def by_name(self) -> dict[str, MeshAlignment]:
+        return {m.name: m for m in self.meshes}
+
+    def kept(self, drop_outliers: bool = False) -> list[str]:
+        """Names to learn from: not skipped, and not outliers when ``drop_outliers``."""
+        return [m.name for m in self.meshes
+                if not m.skipped and not (drop_outliers and m.outlier)]
+
+    def outliers(self) -> list[str]:
+        return [m.name for m in self.meshes if m.outlier]
+
+
+# --------------------------------------------------------------------------------------------
+# small geometry
+
+
+def upright_rotation(up: np.ndarray) -> np.ndarray:
+    """The smallest rotation ``(3, 3)`` taking the unit vector ``up`` to ``+z``."""
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(u @ z)
+    if c < -1.0 + 1e-12:
+        return _FLIP.copy()
+    v = np.cross(u, z)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def _rot_z(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (descending) and axes (rows) of the cloud's covariance."""
+    c = points - points.mean(axis=0)
+    vals, vecs = np.linalg.eigh(c.T @ c / len(c))
+    order = np.argsort(vals)[::-1]
+    return vals[order], vecs[:, order].T
+
+
+def _length(points: np.ndarray) -> float:
+    """Extent along the first principal axis (rotation-free, input units)."""
+    _, axes = _principal_axes(points)
+    h = points @ axes[0]
+    return float(h.max() - h.min())
+
+
+def _solid_angles(tri: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Solid angle ``(F,)`` of each triangle ``(F, 3, 3)`` seen from ``c`` (Van Oosterom)."""
+    a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
+    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
+    num = np.einsum("ij,ij->i", a, np.cross(b, d))
+    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
+           + np.einsum("ij,ij->i", b, d) * la)
+    return np.abs(2.0 * np.arctan2(num, den))
+
+
+def resting_ups(points: np.ndarray, max_poses: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Up directions ``(K, 3)`` of the poses the cloud can rest in, and their weights ``(K,)``.
+
+    The convex hull's faces, grouped by normal (10°), each weighted by the solid angle it
+    subtends from the centre of mass (the points' mean: a thin shell's), kept when the
+    centre of mass projects inside the hull's footprint on that plane (it stands); the up of a
+    face is minus its outward normal. Weights sum to 1 over the kept poses.
+    """
+    import trimesh
+
+    hull = trimesh.convex.convex_hull(points)
+    com = points.mean(axis=0)
+    omega = _solid_angles(hull.triangles, com)
+    normals = hull.face_normals
+    order = np.argsort(omega)[::-1]
+    used = np.zeros(len(omega), dtype=bool)
+    ups, weights = [], []
+    cos_tol = math.cos(math.radians(10.0))
+    verts = hull.vertices
+    for i in order:
+        if used[i]:
+            continue
+        group = (~used) & (normals @ normals[i] > cos_tol)
+        used |= group
+        n = np.average(normals[group], axis=0, weights=omega[group] + 1e-12)
+        n /= np.linalg.norm(n)
+        # stands: the centre of mass above the footprint (vertices within 2 % of the support)
+        support = verts @ n
+        extent = support.max() - support.min()
+        foot = verts[support > support.max() - 0.02 * extent]
+        if len(foot) >= 3 and _inside_footprint(foot, com, n):
+            ups.append(-n)
+            weights.append(float(omega[group].sum()))
+        if len(ups) >= max_poses:
+            break
+    if not ups:  # nothing stands (a sphere-like hull): the largest face
+        ups, weights = [-normals[order[0]]], [1.0]
+    w = np.asarray(weights)
+    return np.asarray(ups), w / w.sum()
+
+
+def _inside_footprint(foot: np.ndarray, com: np.ndarray, n: np.ndarray) -> bool:
+    """Whether ``com`` projects inside the 2-D convex hull of ``foot`` on the plane ⟂ ``n``."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    if np.linalg.norm(e1) < 0.1:
+        e1 = np.cross(n, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    f2 = np.column_stack([foot @ e1, foot @ e2])
+    c2 = np.array([com @ e1, com @ e2])
+    try:
+        h = ConvexHull(f2)
+    except (QhullError, ValueError):
+        return False
+    return bool(np.all(h.equations[:, :2] @ c2 + h.equations[:, 2] <= 1e-9))
+
+
+def _profile(points: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Yaw-free upright profile: a normalised 2-D histogram of (height, radius) ``(40,)``."""
+    c = points - points.mean(axis=0)
+    r0 = math.sqrt(float(np.mean(np.sum(c * c, axis=1)))) or 1.0
+    h = c @ up / r0
+    rad = np.linalg.norm(c - np.outer(c @ up, up), axis=1) / r0
+    hist, _, _ = np.histogram2d(h, rad, bins=(10, 4), range=((-2.0, 2.0), (0.0, 2.0)))
+    return hist.ravel() / len(points)
+
+
+# --------------------------------------------------------------------------------------------
+# the steps
+
+
+def _guess_units(lengths: np.ndarray, units: str | None, size: float | None):
+    """Per instance ``(unit names, factors)`` and the common metric length."""
+    names = list(UNITS)
+    factors = np.array([UNITS[u] for u in names])
+    if units is not None:
+        if units not in UNITS:
+            raise InvalidInputError(f"units {units!r}: use one of {', '.join(UNITS)}")
+        return [units] * len(lengths), np.full(len(lengths), UNITS[units]), float(
+            np.median(lengths) * UNITS[units])
+    metric = np.outer(lengths, factors)  # (n, U)
+    if size is not None:
+        candidates = [float(size)]
+    else:
+        candidates = [float(v) for v in metric.ravel() if 0.005 <= v <= 5.0] or [_TYPICAL_LENGTH]
+    best = None
+    for ref in candidates:
+        dev = np.abs(np.log(metric / ref))  # (n, U)
+        choice = np.argmin(dev, axis=1)
+        cost = float(dev[np.arange(len(lengths)), choice].sum())
+        agree = int(np.sum(dev[np.arange(len(lengths)), choice] < math.log(1.5)))
+        # most files agreeing, then the smallest spread, then the more typical size
+        key = (-agree, round(cost, 6), abs(math.log(ref / _TYPICAL_LENGTH)))
+        if best is None or key < best[0]:
+            best = (key, ref, choice)
+    assert best is not None
+    _, ref, choice = best
+    chosen = [names[i] for i in choice]
+    return chosen, factors[choice], float(np.median(lengths * factors[choice]))
+
+
+def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarray, str]]:
+    """Each cloud's up ``(3,)`` and where it came from, voted across the folder."""
+    cands = []
+    for p in clouds:
+        ups, w = resting_ups(p)
+        _, axes = _principal_axes(p)
+        extra = np.concatenate([axes, -axes])
+        cu = np.concatenate([ups, extra])
+        cw = np.concatenate([w, np.zeros(len(extra))])
+        src = ["resting pose"] * len(ups) + ["principal axis"] * len(extra)
+        prof = np.array([_profile(p, u) for u in cu])
+        cands.append((cu, cw, src, prof))
+    choice = [0] * len(clouds)  # start: each instance's most likely resting pose
+    for _ in range(rounds):
+        median = np.median([c[3][k] for c, k in zip(cands, choice, strict=True)], axis=0)
+        new = []
+        for _cu, cw, _src, prof in cands:
+            cost = np.abs(prof - median).sum(axis=1) - 0.5 * cw
+            new.append(int(np.argmin(cost)))
+        if new == choice:
+            break
+        choice = new
+    return [(c[0][k], c[2][k]) for c, k in zip(cands, choice, strict=True)]
+
+
+def _energy(moved: np.ndarray, target: np.ndarray, radius: float) -> float:
+    """RMS nearest-neighbour distance both ways, in units of ``radius``."""
+    from scipy.spatial import cKDTree
+
+    d1, _ = cKDTree(target).query(moved)
+    d2, _ = cKDTree(moved).query(target)
+    return float(math.sqrt(0.5 * (np.mean(d1 * d1) + np.mean(d2 * d2))) / radius)
+
+
+def yaw_symmetry(points: np.ndarray, steps: int = 12) -> float:
+    """How far ``points (N, 3)`` (upright) are from symmetric about a vertical axis.
+
+    The cloud turned about the vertical through its centroid by each of ``steps - 1`` angles
+    and slid in x, y onto itself (a few robust steps: a scan's centroid is off its axis), the
+    98th percentile of the turned points' distances to the cloud, the largest over the angles,
+    in units of the cloud's RMS radius: ≤ 0.22 for the YCB stacking cups, ≥ 0.24 for
+    procedural mugs (their handles land in empty space; the YCB mug 0.66).
+    """
+    from scipy.spatial import cKDTree
+
+    p = points - points.mean(axis=0)
+    tree = cKDTree(p)
+    rms = math.sqrt(float(np.mean(np.sum(p * p, axis=1)))) or 1.0
+    worst = 0.0
+    for k in range(1, steps):
+        r = p @ _rot_z(2 * math.pi * k / steps).T
+        for _ in range(6):
+            _, idx = tree.query(r)
+            shift = np.median(p[idx] - r, axis=0)
+            shift[2] = 0.0
+            r = r + shift
+        d, _ = tree.query(r)
+        worst = max(worst, float(np.percentile(d, 98)) / rms)
+    return worst
+
+
+def _upright_dense(points: Any, scale: float, rot: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points of the cloud in metres, turned upright: the symmetry test needs them
+    denser than the registrations (a small handle is ~2 point spacings at 300 points)."""
+    p = scale * reduce_cloud(np.asarray(points, dtype=np.float64), n)
+    return (p - p.mean(axis=0)) @ rot.T
+
+
+def _match_proportions(p: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``p (N, 3)`` upright, centred, stretched to ``ref``'s radial RMS and height.
+
+    Instances of a category differ in proportions (a wide mug, a tall one); compared as they
+    are, a squat mug upside down can fit a tall canonical better than upright. Matched in
+    radius and height first, the registration compares how they are built, not sized.
+    """
+    def stats(q: np.ndarray) -> tuple[float, float]:
+        return (math.sqrt(float(np.mean(q[:, 0] ** 2 + q[:, 1] ** 2))) or 1.0,
+                float(np.ptp(q[:, 2])) or 1.0)
+
+    (a1, b1), (a0, b0) = stats(p), stats(ref)
+    out = p * np.array([a0 / a1, a0 / a1, b0 / b1])
+    return out - out.mean(axis=0)
+
+
+def _register(src: np.ndarray, tgt: np.ndarray, dense: tuple[np.ndarray, np.ndarray],
+              radius: float, params: AlignParams):
+    """Best rotation ``(3, 3)`` of the upright ``src`` onto ``tgt`` (both centred), its
+    energy and whether the upside-down start won.
+
+    Every start on the reduced clouds; the best one refined on the ``dense`` pair
+    ``(source, target)``, which also gives the energy.
+    """
+    starts = [_rot_z(2 * math.pi * k / params.yaw_starts) @ f
+              for f in (np.eye(3), _FLIP) for k in range(params.yaw_starts)]
+    best = None
+    for k, r0 in enumerate(starts):
+        turned = _match_proportions(src @ r0.T, tgt)
+        res = rigid_cpd(turned, tgt, scale=True, max_iterations=params.max_iterations)
+        r, s, t = res.rotation, res.scale, res.translation
+        moved = s * turned @ r.T + t
+        e = _energy(moved, tgt, radius)
+        if best is None or e < best[0]:
+            best = (e, r @ r0, s, moved, k >= params.yaw_starts)
+    assert best is not None
+    _, rot, _s, _moved, flipped = best
+    turned = _match_proportions(dense[0] @ rot.T, dense[1])
+    res = rigid_cpd(turned, dense[1], scale=True, max_iterations=params.max_iterations)
+    e = _energy(res.apply(turned), dense[1], radius)
+    return res.rotation @ rot, e, flipped
+
+
+def _as_rotation(value: Any, where: str) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape == (4,):
+        return quaternion_to_matrix(a)
+    if a.shape == (3, 3) and np.allclose(a @ a.T, np.eye(3), atol=1e-4) and np.linalg.det(a) > 0:
+        return a
+    raise InvalidInputError(f"{where}: a rotation is [w, x, y, z] or a 3×3 rotation matrix")
+
+
+def _check_overrides(overrides: Mapping[str, Any], names: list[str]) -> dict[str, dict]:
+    out = {}
+    for name, o in overrides.items():
+        if name not in names:
+            raise InvalidInputError(f"override for {name!r}: no such instance")
+        if not isinstance(o, Mapping) or not set(o) <= {"skip", "scale", "up", "rotation"}:
+            raise InvalidInputError(
+                f"override for {name!r}: an object with skip, scale, up and/or rotation")
+        o = dict(o)
+        if "scale" in o and not (isinstance(o["scale"], int | float) and o["scale"] > 0):
+            raise InvalidInputError(f"override for {name!r}: scale must be a positive number")
+        if "up" in o:
+            u = np.asarray(o["up"], dtype=np.float64)
+            if u.shape != (3,) or not np.linalg.norm(u) > 0:
+                raise InvalidInputError(f"override for {name!r}: up is [x, y, z]")
+            o["up"] = u / np.linalg.norm(u)
+        if "rotation" in o:
+            o["rotation"] = _as_rotation(o["rotation"], f"override for {name!r}")
+        out[name] = o
+    return out
+
+
+def _finish_frame(rot: np.ndarray, scale: float, p: np.ndarray) -> np.ndarray:
+    """Translation putting ``scale · rot · p`` on the floor (z = 0), centroid's x, y at 0."""
+    q = scale * p @ rot.T
+    return -np.array([q[:, 0].mean(), q[:, 1].mean(), q[:, 2].min()])
+
+
+def align_instances(
+    clouds: Mapping[str, Any],
+    params: AlignParams = AlignParams(),  # noqa: B008 - frozen
+    overrides: Mapping[str, Any] | None = None,
+    progress: bool = False,
+) -> Alignment:
+    """Align a folder's instance clouds ``{name: (N, 3)}`` (their files' units and frames)."""
+    from tqdm import tqdm
+
+    names = sorted(clouds)
+    if len(names) < 2:
+        raise InvalidInputError("alignment needs at least 2 instances")
+    ov = _check_overrides(overrides or {}, names)
+    live = [n for n in names if not ov.get(n, {}).get("skip")]
+    if len(live) < 2:
+        raise InvalidInputError("alignment needs at least 2 instances that are not skipped")
+    if params.canonical is not None and params.canonical not in live:
+        raise InvalidInputError(f"canonical {params.canonical!r} is not among the instances")
+    if params.yaw_starts < 1 or params.points < 20:
+        raise InvalidInputError("yaw_starts must be >= 1 and points >= 20")
+    pts = {n: reduce_cloud(np.asarray(clouds[n], dtype=np.float64), params.points) for n in live}
+    notes: list[str] = []
+
+    lengths = np.array([_length(pts[n]) for n in live])
+    unit, factor, common = _guess_units(lengths, params.units, params.size)
+    units = dict(zip(live, unit, strict=True))
+    scales = dict(zip(live, (float(f) for f in factor), strict=True))
+    for n in live:
+        if "scale" in ov.get(n, {}):
+            scales[n], units[n] = float(ov[n]["scale"]), "override"
+    used = sorted({u for u in units.values() if u != "override"})
+    mixed = len(used) > 1
+    if mixed:
+        counts = ", ".join(f"{sum(v == u for v in units.values())} in {u}" for u in used)
+        notes.append(f"mixed units: {counts}")
+    metric = {n: scales[n] * pts[n] for n in live}
+    for n in live:
+        ratio = _length(metric[n]) / common
+        if ratio > 3.0 or ratio < 1 / 3.0:
+            notes.append(f"{n}: {ratio:.2g}× the folder's typical length after units")
+
+    if params.up is not None:
+        gu = np.asarray(params.up, dtype=np.float64)
+        if gu.shape != (3,) or not np.linalg.norm(gu) > 0:
+            raise InvalidInputError("up must be three numbers, not all zero")
+        ups = {n: (gu / np.linalg.norm(gu), "given") for n in live}
+    else:
+        ups = dict(zip(live, _vote_ups([metric[n] for n in live]), strict=True))
+    for n in live:
+        if "up" in ov.get(n, {}):
+            ups[n] = (ov[n]["up"], "override")
+    upright = {n: upright_rotation(ups[n][0]) for n in live}
+    centred = {n: (metric[n] - metric[n].mean(axis=0)) @ upright[n].T for n in live}
+
+    dense = {n: _upright_dense(clouds[n], scales[n], upright[n], 3 * params.points)
+             for n in live}
+    sym_score = {n: yaw_symmetry(dense[n]) for n in live}
+    symmetric = {n: sym_score[n] < params.symmetry for n in live}
+    if params.canonical is not None:
+        canonical = params.canonical
+    else:  # the most typical: its upright profile nearest the folder's median
+        prof = {n: _profile(centred[n], np.array([0.0, 0.0, 1.0])) for n in live}
+        median = np.median(list(prof.values()), axis=0)
+        pool = [n for n in live if not symmetric[n]]
+        if len(pool) * 2 < len(live):  # most are symmetric: any will do
+            pool = live
+        canonical = min(pool, key=lambda n: float(np.abs(prof[n] - median).sum()))
+    tgt = centred[canonical]
+    radius = math.sqrt(float(np.mean(np.sum(tgt * tgt, axis=1))))
+
+    out: dict[str, MeshAlignment] = {}
+    for n in tqdm(live, desc="aligning", unit="mesh", disable=not progress, leave=False):
+        o = ov.get(n, {})
+        mnotes: list[str] = []
+        if "rotation" in o:
+            rot = o["rotation"]
+            moved = (metric[n] - metric[n].mean(axis=0)) @ rot.T
+            e = _energy(moved - moved.mean(0) + tgt.mean(0), tgt, radius)
+            yaw, flipped, src = 0.0, False, "override"
+            sym = bool(sym_score[n] < params.symmetry)
+            up = rot.T @ np.array([0.0, 0.0, 1.0])
+            mnotes.append("rotation from the override file")
+        else:
+            up, src = ups[n]
+            if n == canonical:
+                r, e, flipped = np.eye(3), 0.0, False
+            else:
+                r, e, flipped = _register(centred[n], tgt, (dense[n], dense[canonical]), radius,
+                                          params)
+            sym = symmetric[n] or symmetric[canonical]
+            if sym:  # no yaw to find: keep its up (as registered), yaw 0
+                up_reg = (r @ upright[n]).T @ np.array([0.0, 0.0, 1.0])
+                rot = upright_rotation(up_reg)
+                yaw = 0.0
+                mnotes.append("symmetric about up: yaw kept at 0" if symmetric[n] else
+                              "the canonical is symmetric about up: yaw kept at 0")
+            else:
+                rot = r @ upright[n]
+                yaw = math.degrees(math.atan2(r[1, 0], r[0, 0]))
+            up = rot.T @ np.array([0.0, 0.0, 1.0])
+            if flipped:
+                mnotes.append("turned upside down by the registration")
+        t = _finish_frame(rot, scales[n], pts[n])
+        out[n] = MeshAlignment(
+            name=n, scale=scales[n], unit=units[n], rotation=rot, translation=t, up=up,
+            up_source=src, yaw_deg=float(yaw), energy=float(e), symmetric=sym,
+            flipped=bool(flipped), notes=tuple(mnotes))
+
+    energies = np.array([out[n].energy for n in live if n != canonical])
+    med = float(np.median(energies))
+    mad = float(np.median(np.abs(energies - med))) * 1.4826
+    threshold = max(med + params.outlier_k * mad, 1.5 * med)
+    for n in live:
+        if n != canonical and out[n].energy > threshold:
+            m = out[n]
+            out[n] = MeshAlignment(**{**m.__dict__, "outlier": True,
+                                      "notes": m.notes + ("did not align: energy far above "
+                                                          "the others'",)})
+    for n in names:
+        if n not in out:
+            out[n] = MeshAlignment(
+                name=n, scale=float("nan"), unit="-", rotation=np.eye(3),
+                translation=np.zeros(3), up=np.array([0.0, 0.0, 1.0]), up_source="-",
+                yaw_deg=0.0, energy=float("nan"), symmetric=False, flipped=False, skipped=True,
+                notes=("skipped by the override file",))
+    return Alignment(meshes=tuple(out[n] for n in names), canonical=canonical,
+                     mixed_units=mixed, energy_threshold=float(threshold), notes=tuple(notes))
+
+
+def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:
+    """What says a folder is not in one frame: sizes > 3× apart, ups that disagree (> 30°).
+
+    ``clouds`` ``{name: (N, 3)}`` as ``train`` would learn them. Each warning names the
+    instances; empty when the folder looks aligned.
+    """
+    names = sorted(clouds)
+    pts = {n: reduce_cloud(np.asarray(clouds[n], dtype=np.float64), points) for n in names}
+    lengths = np.array([_length(pts[n]) for n in names])
+    med = float(np.median(lengths))
+    warnings = []
+    off = [f"{n} ({v / med:.2g}×)" for n, v in zip(names, lengths, strict=True)
+           if v > 3 * med or v < med / 3]
+    if off:
+        warnings.append("sizes disagree by more than 3× the folder's median (units?): "
+                        + ", ".join(off))
+    ups = np.array([u for u, _ in _vote_ups([pts[n] for n in names])])
+    mean = ups.sum(axis=0)
+    ref = mean / np.linalg.norm(mean) if np.linalg.norm(mean) > 1e-9 else ups[0]
+    angles = np.degrees(np.arccos(np.clip(ups @ ref, -1.0, 1.0)))
+    bad = [f"{n} ({a:.0f}°)" for n, a in zip(names, angles, strict=True) if a > 30.0]
+    if bad:
+        warnings.append("up directions disagree with the folder's (angle from it): "
+                        + ", ".join(bad))
+    return warnings
