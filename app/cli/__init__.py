@@ -16,7 +16,7 @@ from pathlib import Path
 from shapespace.core import __version__
 from shapespace.core.errors import NotFoundError, ShapespaceError
 
-COMMANDS = ("generate", "cpd", "train", "info", "complete", "evaluate", "trials", "serve")
+COMMANDS = ("generate", "cpd", "align", "train", "info", "complete", "evaluate", "trials", "serve")
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models"
 MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")  # fullmatch only ("$" allows "x\n")
 

@@ -85,6 +85,12 @@ def add_parser(subparsers) -> None:
         help="what the PCA sees: the displacement field G W (default; generalises better) or "
         "the paper's standardised CPD weights W",
     )
+    p.add_argument("--align", action="store_true",
+                   help="bring the folder into one frame first (units, up, yaw; as "
+                   "`shapespace align`): the report and contact sheet go to MODEL_DIR/alignment/")
+    from shapespace.app.cli.align import add_align_options
+
+    add_align_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -214,6 +220,20 @@ def run(args: argparse.Namespace) -> int:
         f"({sum(v == 'mesh' for v in kinds.values())} meshes sampled with full_view, "
         f"{sum(v == 'cloud' for v in kinds.values())} clouds) in {t_sample:.1f} s"
     )
+    alignment = None
+    if args.align:
+        from shapespace.app.cli.align import align_clouds, print_summary
+
+        canonical = None if args.canonical == "auto" else args.canonical
+        alignment, clouds, opath = align_clouds(clouds, args, folder, canonical, progress)
+        print_summary(alignment, args.drop_outliers)
+        if args.canonical != "auto" and args.canonical not in clouds:
+            raise InvalidInputError(f"canonical {args.canonical!r} was left out by the alignment")
+    else:
+        from shapespace.core.space.alignment import folder_warnings
+
+        for warning in folder_warnings(clouds):
+            print(f"warning: {warning} — train --align brings the folder into one frame")
     category = args.category or _category_guess(list(clouds)) or name
 
     # The canonical instance's grasp annotations travel with it (``<name>.grasps.json``).
@@ -231,8 +251,21 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     model = train(clouds, params, name=name, category=category, progress=progress, log=print)
     grasps = grasps_for(model.card["canonical_instance"])
+    if alignment is not None and grasps:
+        m = alignment.by_name()[model.card["canonical_instance"]]
+        import numpy as np
+
+        if not np.allclose(m.matrix(), np.eye(4), atol=1e-9):
+            print(f"note: the grasps of {m.name} are in its file's frame, which the alignment "
+                  "moved: not carried over (annotate them in the viewer)")
+            grasps = ()
     t_train = time.perf_counter() - t1
     save_model(model, out, grasps=grasps)
+    if alignment is not None:
+        from shapespace.app.cli.align import write_outputs
+
+        write_outputs(alignment, clouds, out / "alignment", args, folder, opath)
+        print(f"alignment report and contact sheet: {out / 'alignment'}")
     card = model.card
     ve = card["variance_explained"]
     print(

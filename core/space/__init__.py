@@ -5,6 +5,8 @@
 - ``training``: ``train`` and ``fit_shape_space`` (the paper's Algorithm 1), built from
   ``params`` (``TrainParams``), ``registrations`` (the CPD runs, in parallel), ``canonical``
   (choosing the canonical instance) and ``pca`` (PCA by EM);
+- ``alignment``: a folder of instances brought into one frame (units, up, yaw, outliers),
+  written up by ``alignment_report`` (a markdown page and a contact sheet);
 - ``store``: model folders (``arrays.npz`` + ``model.json`` + ``grasps.json``), atomic
   saves, checked loads, shipped models by name.
 
@@ -13,6 +15,14 @@
 
 from __future__ import annotations
 
+from shapespace.core.space.alignment import (
+    Alignment,
+    AlignParams,
+    MeshAlignment,
+    align_instances,
+    folder_warnings,
+)
+from shapespace.core.space.alignment_report import contact_sheet, report_text, write_report
 from shapespace.core.space.canonical import (
     CanonicalSelection,
     choose_canonical,
@@ -59,6 +69,14 @@ from shapespace.core.space.store import (
 from shapespace.core.space.training import fit_shape_space, train
 
 __all__ = [
+    "AlignParams",
+    "Alignment",
+    "MeshAlignment",
+    "align_instances",
+    "contact_sheet",
+    "folder_warnings",
+    "report_text",
+    "write_report",
     "ARRAYS_FILE",
     "CARD_FILE",
     "CanonicalSelection",

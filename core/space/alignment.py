@@ -288,29 +288,58 @@ def _guess_units(lengths: np.ndarray, units: str | None, size: float | None):
     return chosen, factors[choice], float(np.median(lengths * factors[choice]))
 
 
+def _turn_score(points: np.ndarray, up: np.ndarray) -> float:
+    """How well most of the cloud maps onto itself turned about ``up`` (90°, 180°, 270°):
+    the median distance, slid in the plane first, in units of the RMS radius. Small about the
+    axis of a cup, a mug's body, a bottle; large about a side (most points move)."""
+    from scipy.spatial import cKDTree
+
+    q = (points - points.mean(axis=0)) @ upright_rotation(up).T
+    rms = math.sqrt(float(np.mean(np.sum(q * q, axis=1)))) or 1.0
+    tree = cKDTree(q)
+    out = []
+    for k in (1, 2, 3):
+        r = q @ _rot_z(k * math.pi / 2).T
+        for _ in range(4):
+            _, idx = tree.query(r)
+            shift = np.median(q[idx] - r, axis=0)
+            shift[2] = 0.0
+            r = r + shift
+        out.append(float(np.median(tree.query(r)[0])) / rms)
+    return float(np.mean(out))
+
+
 def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarray, str]]:
-    """Each cloud's up ``(3,)`` and where it came from, voted across the folder."""
-    cands = []
+    """Each cloud's up ``(3,)`` and where it came from, voted across the folder.
+
+    Candidates: the resting poses and the ± principal axes. The axis: the candidate about
+    which most of the cloud turns onto itself (``_turn_score``, the stability weight breaking
+    ties). The sign: the folder votes — each takes the sign whose upright profile is nearer
+    the folder's median profile, starting from the more stable one.
+    """
+    picks = []
     for p in clouds:
         ups, w = resting_ups(p)
         _, axes = _principal_axes(p)
-        extra = np.concatenate([axes, -axes])
-        cu = np.concatenate([ups, extra])
-        cw = np.concatenate([w, np.zeros(len(extra))])
-        src = ["resting pose"] * len(ups) + ["principal axis"] * len(extra)
-        prof = np.array([_profile(p, u) for u in cu])
-        cands.append((cu, cw, src, prof))
-    choice = [0] * len(clouds)  # start: each instance's most likely resting pose
+        cu = np.concatenate([ups, axes])
+        cw = np.concatenate([w, np.zeros(3)])
+        src = ["resting pose"] * len(ups) + ["principal axis"] * 3
+        score = np.array([_turn_score(p, u) for u in cu]) - 0.05 * cw
+        k = int(np.argmin(score))
+        u = cu[k]
+        # stability of each sign: the resting poses within 15° of it
+        stab = [float(w[ups @ sgn_u > math.cos(math.radians(15.0))].sum())
+                for sgn_u in (u, -u)]
+        prof = np.array([_profile(p, u), _profile(p, -u)])
+        picks.append((u, src[k], np.array(stab), prof))
+    sign = [0 if st[0] >= st[1] else 1 for _, _, st, _ in picks]
     for _ in range(rounds):
-        median = np.median([c[3][k] for c, k in zip(cands, choice, strict=True)], axis=0)
-        new = []
-        for _cu, cw, _src, prof in cands:
-            cost = np.abs(prof - median).sum(axis=1) - 0.5 * cw
-            new.append(int(np.argmin(cost)))
-        if new == choice:
+        median = np.median([pk[3][sg] for pk, sg in zip(picks, sign, strict=True)], axis=0)
+        new = [int(np.argmin(np.abs(pk[3] - median).sum(axis=1) - 0.5 * pk[2])) for pk in picks]
+        if new == sign:
             break
-        choice = new
-    return [(c[0][k], c[2][k]) for c, k in zip(cands, choice, strict=True)]
+        sign = new
+    return [((u if sg == 0 else -u), src) for (u, src, _, _), sg in zip(picks, sign, strict=True)]
 
 
 def _energy(moved: np.ndarray, target: np.ndarray, radius: float) -> float:
