@@ -15,6 +15,21 @@ from pathlib import Path
 from typing import Any
 
 OVERRIDES_FILE = "align_overrides.json"
+MESH_EXTENSIONS = ("obj", "stl", "off", "glb", "gltf")
+CLOUD_EXTENSIONS = ("pcd", "xyz", "txt", "npy")
+# PLY may hold a mesh or a bare cloud; decided per file.
+
+
+def input_files(folder: Path) -> list[Path]:
+    """The mesh and cloud files of ``folder`` (sorted; hidden files left out)."""
+    files = []
+    for path in sorted(folder.iterdir()):
+        if not path.is_file() or path.name.startswith("."):
+            continue
+        ext = path.suffix.lower().lstrip(".")
+        if ext in MESH_EXTENSIONS + CLOUD_EXTENSIONS + ("ply",):
+            files.append(path)
+    return files
 
 
 def add_align_options(p: argparse.ArgumentParser) -> None:
@@ -145,7 +160,6 @@ def print_summary(al, drop_outliers: bool, log=print) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shapespace.app.cli.train import _input_files
     from shapespace.core.data.io import load_mesh, read_cloud
     from shapespace.core.data.sampling import full_view
     from shapespace.core.errors import InvalidInputError, NotFoundError
@@ -157,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.resolve() == folder.resolve():
         raise InvalidInputError("--out must be another folder than DIR (the inputs are kept)")
-    files = _input_files(folder)
+    files = input_files(folder)
     if len(files) < 2:
         raise InvalidInputError(f"{folder}: needs at least 2 mesh or cloud files")
     meshes, clouds, repairs = {}, {}, []

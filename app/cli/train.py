@@ -6,9 +6,9 @@ import argparse
 import re
 from pathlib import Path
 
-MESH_EXTENSIONS = ("obj", "stl", "off", "glb", "gltf")
-CLOUD_EXTENSIONS = ("pcd", "xyz", "txt", "npy")
-# PLY may hold a mesh or a bare cloud; decided per file.
+from shapespace.app.cli.align import CLOUD_EXTENSIONS
+from shapespace.app.cli.align import input_files as _input_files
+
 MODEL_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 
 
@@ -93,17 +93,6 @@ def add_parser(subparsers) -> None:
     add_align_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
-
-
-def _input_files(folder: Path) -> list[Path]:
-    files = []
-    for path in sorted(folder.iterdir()):
-        if not path.is_file() or path.name.startswith("."):
-            continue
-        ext = path.suffix.lower().lstrip(".")
-        if ext in MESH_EXTENSIONS + CLOUD_EXTENSIONS + ("ply",):
-            files.append(path)
-    return files
 
 
 def _load_instance(job: tuple[str, int]):

@@ -24,6 +24,10 @@ similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
 ``overrides`` (per instance ``{"skip": true}``, ``{"scale": s}``, ``{"up": [x, y, z]}``,
 ``{"rotation": 3×3 or [w, x, y, z]}``) replace what would be estimated. The report and the
 contact sheet are written by ``core.space.alignment_report``.
+
+Why this module is long: the four steps share the same small geometry (upright rotations,
+turns about up, profiles, hulls) and each is a few short functions; split apart, every
+piece would import the others' private helpers.
 """
 
 from __future__ import annotations
