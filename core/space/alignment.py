@@ -78,7 +78,7 @@ class AlignParams:
     yaw_starts: int = 8
     points: int = 300
     max_iterations: int = 80
-    symmetry: float = 0.22
+    symmetry: float = 0.20
     outlier_k: float = 3.0
 
 
@@ -361,7 +361,7 @@ def yaw_symmetry(points: np.ndarray, steps: int = 12) -> float:
     The cloud turned about the vertical through its centroid by each of ``steps - 1`` angles
     and slid in x, y onto itself (a few robust steps: a scan's centroid is off its axis), the
     98th percentile of the turned points' distances to the cloud, the largest over the angles,
-    in units of the cloud's RMS radius: ≤ 0.22 for the YCB stacking cups, ≥ 0.24 for
+    in units of the cloud's RMS radius: ≤ 0.22 for the YCB stacking cups, ≥ 0.23 for
     procedural mugs (their handles land in empty space; the YCB mug 0.66).
     """
     from scipy.spatial import cKDTree
@@ -523,7 +523,7 @@ def align_instances(
     upright = {n: upright_rotation(ups[n][0]) for n in live}
     centred = {n: (metric[n] - metric[n].mean(axis=0)) @ upright[n].T for n in live}
 
-    dense = {n: _upright_dense(clouds[n], scales[n], upright[n], 3 * params.points)
+    dense = {n: _upright_dense(clouds[n], scales[n], upright[n], max(3 * params.points, 1000))
              for n in live}
     sym_score = {n: yaw_symmetry(dense[n]) for n in live}
     symmetric = {n: sym_score[n] < params.symmetry for n in live}

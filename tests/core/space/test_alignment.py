@@ -1,0 +1,133 @@
+"""Alignment of a folder of instances: units, up, yaw against known transforms; symmetry,
+outliers, overrides; the report and the contact sheet."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.data.sampling import full_view
+from shapespace.core.errors import InvalidInputError
+from shapespace.core.space import (
+    AlignParams,
+    align_instances,
+    contact_sheet,
+    folder_warnings,
+    report_text,
+)
+from shapespace.core.transforms import random_rotation, rotation_angle
+
+FAST = AlignParams(points=150, yaw_starts=6, max_iterations=60)
+
+
+@pytest.fixture(scope="module")
+def mugs() -> dict[str, np.ndarray]:
+    """Four procedural mugs (handles: no symmetry about up), upright, metres."""
+    mug = CATEGORIES["mug"]
+    rng = np.random.default_rng(3)
+    return {f"mug_{i}": full_view(mug.make_mesh(mug.sample_params(rng)), n_points=1500)
+            for i in range(4)}
+
+
+def _scramble(clouds, seed=0, mm=(1, 3)):
+    rng = np.random.default_rng(seed)
+    out, truth = {}, {}
+    for i, (n, p) in enumerate(sorted(clouds.items())):
+        r = random_rotation(rng)
+        s = 1000.0 if i in mm else 1.0
+        out[n] = s * (p @ r.T + rng.uniform(-0.3, 0.3, 3))
+        truth[n] = r
+    return out, truth
+
+
+def test_known_turns_units_and_moves_are_undone(mugs):
+    scrambled, truth = _scramble(mugs)
+    al = align_instances(scrambled, FAST)
+    by = al.by_name()
+    assert al.mixed_units
+    for i, n in enumerate(sorted(mugs)):
+        assert by[n].unit == ("mm" if i in (1, 3) else "m")
+        assert by[n].scale == pytest.approx(0.001 if i in (1, 3) else 1.0)
+        assert not by[n].symmetric and not by[n].outlier
+    # original → aligned is one rotation for all (the canonical's), within 5°
+    ref = by[al.canonical].rotation @ truth[al.canonical]
+    for n in mugs:
+        comp = by[n].rotation @ truth[n]
+        assert math.degrees(rotation_angle(comp @ ref.T)) < 5.0, n
+        # and upright: the original +z is the aligned +z
+        assert math.degrees(math.acos(min(1.0, (comp @ [0, 0, 1])[2]))) < 5.0, n
+        aligned = by[n].apply(scrambled[n])
+        assert aligned[:, 2].min() == pytest.approx(0.0, abs=2e-3)  # on the floor
+        assert np.ptp(aligned[:, 2]) < 0.2  # metres
+
+
+def test_a_cup_without_handle_keeps_yaw_zero_and_a_stranger_is_an_outlier(mugs):
+    cup = trimesh.creation.cylinder(radius=0.04, height=0.09, sections=48)
+    box = trimesh.creation.box((0.05, 0.2, 0.02))
+    clouds = dict(mugs)
+    clouds["cup"] = full_view(cup, n_points=1500) + [0, 0, 0.045]
+    clouds["zz_box"] = full_view(box, n_points=1500)
+    al = align_instances(clouds, FAST)
+    by = al.by_name()
+    assert by["cup"].symmetric and by["cup"].yaw_deg == 0.0
+    assert any("symmetric" in s for s in by["cup"].notes)
+    assert al.outliers() == ["zz_box"]
+    assert "zz_box" not in al.kept(drop_outliers=True) and "zz_box" in al.kept()
+
+
+def test_overrides_skip_scale_and_rotation(mugs):
+    scrambled, truth = _scramble(mugs, seed=1, mm=())
+    n0, n1, n2 = sorted(mugs)[:3]
+    al = align_instances(scrambled, FAST, overrides={
+        n0: {"skip": True}, n1: {"scale": 0.5}, n2: {"rotation": truth[n2].T.tolist()}})
+    by = al.by_name()
+    assert by[n0].skipped and n0 not in al.kept()
+    assert by[n1].scale == 0.5 and by[n1].unit == "override"
+    assert np.allclose(by[n2].rotation, truth[n2].T)
+    with pytest.raises(InvalidInputError, match="no such instance"):
+        align_instances(scrambled, FAST, overrides={"nope": {"skip": True}})
+    with pytest.raises(InvalidInputError, match="skip, scale, up"):
+        align_instances(scrambled, FAST, overrides={n0: {"yaw": 3}})
+
+
+def test_given_units_and_up(mugs):
+    rng = np.random.default_rng(4)
+    turn = random_rotation(rng)  # every file exported with the same turn, in centimetres
+    clouds = {n: 100.0 * p @ turn.T for n, p in mugs.items()}
+    al = align_instances(clouds, AlignParams(points=150, yaw_starts=4, units="cm",
+                                             up=tuple(turn @ [0, 0, 1])))
+    for m in al.meshes:
+        assert m.unit == "cm" and m.up_source == "given"
+        assert np.degrees(np.arccos(np.clip(m.up @ (turn @ [0, 0, 1]), -1, 1))) < 5.0
+
+
+def test_folder_warnings_name_the_odd_ones(mugs):
+    assert folder_warnings(mugs) == []
+    clouds = dict(mugs)
+    clouds["mug_1"] = 1000.0 * clouds["mug_1"]
+    clouds["mug_2"] = clouds["mug_2"] @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]).T
+    warnings = folder_warnings(clouds)
+    assert any("mug_1" in w and "sizes" in w for w in warnings)
+    assert any("mug_2" in w and "up" in w for w in warnings)
+
+
+def test_report_and_contact_sheet(mugs, tmp_path):
+    scrambled, _ = _scramble(mugs)
+    al = align_instances(scrambled, FAST)
+    text = report_text(al, overrides_path="cups/align_overrides.json")
+    rows = [line for line in text.splitlines() if line.startswith("| mug_")]
+    assert len(rows) == len(mugs)
+    assert "mixed units" in text and "cups/align_overrides.json" in text
+    by = al.by_name()
+    aligned = {n: by[n].apply(p) for n, p in scrambled.items()}
+    png = contact_sheet(al, aligned, tmp_path / "sheet.png")
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    import matplotlib.image
+
+    img = matplotlib.image.imread(png)
+    assert img.shape[1] > img.shape[0] > 100  # a grid: 2 panels per instance
+    assert img[..., :3].std() > 0.02  # something drawn
