@@ -106,9 +106,12 @@ def viewer_companion(host: str = "127.0.0.1", port: int = 8080) -> Companion:
         install_origin_check(handle.server, host, int(handle.port))
         app.state.viewer_port = int(handle.port)
         app.state.viewer = handle
+        # a model trained by the CLI into the user's folder joins the tabs' model lists
+        unwatch = service.watch_models()
         try:
             yield handle
         finally:
+            unwatch()
             handle.stop()
             app.state.viewer_port = None
             app.state.viewer = None

@@ -38,9 +38,11 @@ that changing them on a running service takes effect at once:
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -75,6 +77,7 @@ from .validation import (
 )
 from .workers import DEFAULT_FIT_MEMORY_MB, FitPool
 
+log = logging.getLogger("shapespace.service")
 JOBS_PREFIX = "shapespace-jobs-"
 OWNER_FILE = "owner.pid"
 STALE_UNOWNED_S = 3600.0  # a private jobs folder without an owner file, older than this
@@ -227,8 +230,31 @@ class Service:
         return names[0] if names else None
 
     def list_models(self) -> list[dict[str, Any]]:
-        """``[{name, category, instances, q, points, source}]`` sorted by name."""
+        """``[{name, category, instances, q, points, source}]`` sorted by name (models trained
+        into the user's folder since are loaded first)."""
+        self._registry.refresh()
         return self._registry.list_models()
+
+    def refresh_models(self) -> list[str]:
+        """Load models that appeared in (or were rewritten into) the user's folder since;
+        each notifies ``"model_added"``. The names loaded."""
+        return self._registry.refresh()
+
+    def watch_models(self, interval_s: float = 2.0) -> Callable[[], None]:
+        """Call ``refresh_models`` every ``interval_s`` in a daemon thread (a model trained
+        by the CLI shows in the viewer without a restart); returns the function that stops
+        it."""
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.wait(interval_s):
+                try:
+                    self._registry.refresh()
+                except Exception:  # a watcher never takes the service down
+                    log.exception("model folder watch failed")
+
+        threading.Thread(target=loop, name="shapespace-model-watch", daemon=True).start()
+        return stop.set
 
     def model_info(self, name: str) -> dict[str, Any]:
         """Card, latent spreads, explained variance and the training instances' latents;

@@ -63,6 +63,8 @@ class ModelRegistry:
         self._events = events
         self._lock = threading.Lock()
         self._models: dict[str, ModelEntry] = {}
+        # user folder -> arrays.npz mtime when last loaded (or tried): what refresh() skips
+        self._seen: dict[Path, float] = {}
 
     # ------------------------------------------------------------------ loading
 
@@ -96,6 +98,8 @@ class ModelRegistry:
         from shapespace.core.data.grasps import read_grasp_file
         from shapespace.core.space import load_model
 
+        if source == "user":
+            self._seen[folder.resolve()] = _arrays_mtime(folder)
         model = load_model(folder)
         gpath = folder / GRASPS_FILE
         version, grasps = read_grasp_file(gpath) if gpath.exists() else (0, ())
@@ -109,6 +113,27 @@ class ModelRegistry:
         if notify:
             self._events.notify("model_added", name)
         return name
+
+    def refresh(self) -> list[str]:
+        """Load the user's model folders that appeared or were rewritten since they were last
+        loaded (a model the CLI trained into the folder while the service runs), notifying
+        ``"model_added"`` for each; the names loaded. A folder that fails to load is logged
+        once per version of its arrays."""
+        root = self.models_dir
+        if not root.is_dir():
+            return []
+        loaded = []
+        for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+            if folder.name.startswith(".") or not is_name(folder.name):
+                continue
+            stamp = _arrays_mtime(folder)
+            if stamp == 0.0 or self._seen.get(folder.resolve()) == stamp:
+                continue
+            try:
+                loaded.append(self.add_folder(folder, source="user"))
+            except (ShapespaceError, OSError, ValueError) as exc:
+                log.warning("skipping model folder %s: %s", folder, exc)
+        return loaded
 
     # ------------------------------------------------------------------ lookup
 
@@ -131,6 +156,7 @@ class ModelRegistry:
         # a folder of that name in the user's folder that did not load (broken, or made by
         # another process since) is never overwritten: ConflictError
         dest = copy_model_folder(e.folder, self.models_dir)
+        self._seen[dest.resolve()] = _arrays_mtime(dest)  # the same model: refresh() skips it
         log.info("copied shipped model %s to %s (edits go there)", e.folder.name, dest)
         e.folder, e.source = dest, "user"
 
@@ -222,6 +248,14 @@ class ModelRegistry:
         out = _shape_of(e, x)
         out["alpha"] = float(alpha)
         return out
+
+
+def _arrays_mtime(folder: Path) -> float:
+    """Modification time of a model folder's arrays (0.0 if unreadable)."""
+    try:
+        return (folder / "arrays.npz").stat().st_mtime
+    except OSError:
+        return 0.0
 
 
 def _shape_of(e: ModelEntry, x: np.ndarray) -> dict[str, Any]:

@@ -111,3 +111,38 @@ def test_default_model_is_the_configured_one_if_loaded_else_the_first(models_dir
         assert s.default_model_name() == "zeta"
     with Service(models_dir) as s:  # the default, "mug", is not in this folder
         assert s.default_model_name() == "blob"
+
+
+def test_a_model_trained_into_the_folder_while_serving_is_listed_and_announced(svc, models_dir,
+                                                                               tmp_path):
+    """What ``shapespace train --out <models folder>/<name>`` does while ``serve`` runs: the
+    list has it at once, and the watch announces it to the viewer without a request."""
+    import queue
+    import shutil
+
+    from tests._service_models import train_blob
+
+    events: queue.Queue = queue.Queue()
+    svc.add_listener(lambda event, name: events.put((event, name)))
+    assert "blob2" not in svc.model_names()
+    staged = tmp_path / "staged"
+    train_blob(staged, name="blob2")
+    shutil.copytree(staged / "blob2", models_dir / ".blob2.tmp")  # as save_model: then a rename
+    (models_dir / ".blob2.tmp").rename(models_dir / "blob2")
+    assert "blob2" in [m["name"] for m in svc.list_models()]
+    assert events.get(timeout=1) == ("model_added", "blob2")
+    assert svc.refresh_models() == []  # loaded once, not again
+    # a second one, found by the watch alone
+    train_blob(staged, name="blob3")
+    unwatch = svc.watch_models(interval_s=0.1)
+    try:
+        shutil.copytree(staged / "blob3", models_dir / "blob3")
+        assert events.get(timeout=10) == ("model_added", "blob3")
+    finally:
+        unwatch()
+    assert "blob3" in svc.model_names()
+    # a broken folder is skipped with a log line, once
+    (models_dir / "half_written").mkdir()
+    (models_dir / "half_written" / "arrays.npz").write_bytes(b"not a zip")
+    assert svc.refresh_models() == [] and svc.refresh_models() == []
+    assert "half_written" not in svc.model_names()
