@@ -797,6 +797,27 @@ def test_model_dropdown_switches_model(browser_page, app_server):
     wait_for(lambda: session.model_name == MODEL, 10, "the mug again")
 
 
+def test_a_model_trained_into_the_folder_joins_the_list_without_a_restart(
+        browser_page, app_server, models_dir):
+    """What ``shapespace train --out <models folder>/<name>`` does while the viewer is open:
+    the folder appears in one rename (as ``save_model`` writes it), the tab's model list has it
+    within seconds, and choosing it shows its canonical shape."""
+    page, session, _ = browser_page
+    api, _, _ = app_server
+    staged = models_dir / ".new_cups.tmp"
+    shutil.copytree(models_dir / MODEL, staged)
+    staged.rename(models_dir / "new_cups")
+    wait_for(lambda: "new_cups" in session.model_dropdown.options, 15, "the new model listed")
+    assert "new_cups" in [m["name"] for m in api.get("/models").json()]
+    tab(page, "Explore")
+    choose(page, "Model", "new_cups")
+    wait_for(lambda: session.model_name == "new_cups", 10, "the new model shown")
+    canonical = np.asarray(api.get("/models/new_cups/canonical").json()["points"])
+    np.testing.assert_allclose(displayed(session.layers.canonical_pc), canonical, atol=1e-6)
+    choose(page, "Model", MODEL)
+    wait_for(lambda: session.model_name == MODEL, 10, "the mug again")
+
+
 def test_large_upload_is_subsampled_for_display_only(browser_page, tmp_path):
     from shapespace.core.data.io import cloud_to_bytes
 
