@@ -56,6 +56,7 @@ __all__ = [
 UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 _TYPICAL_LENGTH = 0.15  # m: a hand-held object, the tie-break of an unhinted folder
 _FLIP = np.diag([1.0, -1.0, -1.0])  # 180° about x: upside down
+_CLEAR_AXIS = 0.8  # _turn_score below it: a body axis (mugs, cups ≤ 0.7; drills ≥ 0.9: none)
 
 
 @dataclass(frozen=True)
@@ -293,23 +294,24 @@ def _guess_units(lengths: np.ndarray, units: str | None, size: float | None):
 
 
 def _turn_score(points: np.ndarray, up: np.ndarray) -> float:
-    """How well most of the cloud maps onto itself turned about ``up`` (90°, 180°, 270°):
-    the median distance, slid in the plane first, in units of the RMS radius. Small about the
-    axis of a cup, a mug's body, a bottle; large about a side (most points move)."""
+    """How well most of the cloud maps onto itself turned about ``up`` (by 72°, 144°, 216°,
+    288°: off a voxel grid's right angles): the median distance, slid in the plane first, in
+    units of the cloud's median point spacing. About 1 about the axis of a cup, a mug's body,
+    a bottle (only the sampling differs); large about a side (most points move)."""
     from scipy.spatial import cKDTree
 
     q = (points - points.mean(axis=0)) @ upright_rotation(up).T
-    rms = math.sqrt(float(np.mean(np.sum(q * q, axis=1)))) or 1.0
     tree = cKDTree(q)
+    spacing = float(np.median(tree.query(q, k=2)[0][:, 1])) or 1.0
     out = []
-    for k in (1, 2, 3):
-        r = q @ _rot_z(k * math.pi / 2).T
+    for k in (1, 2, 3, 4):
+        r = q @ _rot_z(k * 2 * math.pi / 5).T
         for _ in range(4):
             _, idx = tree.query(r)
             shift = np.median(q[idx] - r, axis=0)
             shift[2] = 0.0
             r = r + shift
-        out.append(float(np.median(tree.query(r)[0])) / rms)
+        out.append(float(np.median(tree.query(r)[0])) / spacing)
     return float(np.mean(out))
 
 
@@ -599,7 +601,10 @@ def align_instances(
 
 
 def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:
-    """What says a folder is not in one frame: sizes > 3× apart, ups that disagree (> 30°).
+    """What says a folder is not in one frame: sizes > 3× apart, body axes > 30° apart.
+
+    A body axis is the one most of an instance turns onto itself about (a cup's, a mug's,
+    a bottle's); instances without one (a drill) are not compared, nor are flips.
 
     ``clouds`` ``{name: (N, 3)}`` as ``train`` would learn them. Each warning names the
     instances; empty when the folder looks aligned.
@@ -614,12 +619,23 @@ def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:
     if off:
         warnings.append("sizes disagree by more than 3× the folder's median (units?): "
                         + ", ".join(off))
-    ups = np.array([u for u, _ in _vote_ups([pts[n] for n in names])])
-    mean = ups.sum(axis=0)
-    ref = mean / np.linalg.norm(mean) if np.linalg.norm(mean) > 1e-9 else ups[0]
-    angles = np.degrees(np.arccos(np.clip(ups @ ref, -1.0, 1.0)))
-    bad = [f"{n} ({a:.0f}°)" for n, a in zip(names, angles, strict=True) if a > 30.0]
-    if bad:
-        warnings.append("up directions disagree with the folder's (angle from it): "
-                        + ", ".join(bad))
+    # the body axis of each instance that has one (most of it turns onto itself about it),
+    # compared without its sign: an aligned folder's axes agree up to a flip the vote fixes
+    axes = {}
+    for n in names:
+        ups, _ = resting_ups(pts[n])
+        cand = np.concatenate([ups, _principal_axes(pts[n])[1]])
+        score = [_turn_score(pts[n], u) for u in cand]
+        k = int(np.argmin(score))
+        if score[k] < _CLEAR_AXIS:
+            axes[n] = cand[k]
+    if len(axes) >= 2:
+        stack = np.array(list(axes.values()))
+        _, vecs = np.linalg.eigh(stack.T @ stack)
+        ref = vecs[:, -1]  # the mean axis, sign-free
+        bad = [f"{n} ({math.degrees(math.acos(min(1.0, abs(float(u @ ref))))):.0f}°)"
+               for n, u in axes.items() if abs(float(u @ ref)) < math.cos(math.radians(30.0))]
+        if bad:
+            warnings.append("body axes disagree with the folder's (angle from it): "
+                            + ", ".join(bad))
     return warnings

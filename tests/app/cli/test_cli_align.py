@@ -60,6 +60,7 @@ def test_train_warns_without_align_and_aligns_with_it(folder, tmp_path, capsys):
     assert main(["train", str(folder), "--out", str(tmp_path / "raw"), *common]) == 0
     printed = capsys.readouterr().out
     assert "warning: sizes disagree" in printed and "mug_1" in printed
+    assert "body axes disagree" in printed
     assert "--align" in printed
     assert main(["train", str(folder), "--out", str(tmp_path / "m"), "--align", *common]) == 0
     printed = capsys.readouterr().out

@@ -111,7 +111,7 @@ def test_folder_warnings_name_the_odd_ones(mugs):
     clouds["mug_2"] = clouds["mug_2"] @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]).T
     warnings = folder_warnings(clouds)
     assert any("mug_1" in w and "sizes" in w for w in warnings)
-    assert any("mug_2" in w and "up" in w for w in warnings)
+    assert any("mug_2" in w and "axes" in w for w in warnings)
 
 
 def test_report_and_contact_sheet(mugs, tmp_path):
