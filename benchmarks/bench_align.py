@@ -64,7 +64,7 @@ def run_set(label, train_meshes, held, args, rng):
     n = int(args.points * 2.5)
     clean = {k: full_view(m, n_points=n) for k, m in train_meshes.items()}
     messy = {k: full_view(m, n_points=max(n, 1500)) for k, m in scrambled.items()}
-    al = align_instances(messy, AlignParams())
+    al = align_instances(messy, AlignParams(symmetric_yaw=args.symmetric_yaw))
     by = al.by_name()
     ref = by[al.canonical].rotation @ truth[al.canonical]
     rows = []
@@ -77,6 +77,8 @@ def run_set(label, train_meshes, held, args, rng):
     params = TrainParams(points=args.points, workers=args.workers)
     m_clean = train(clean, params, name="clean", category=label, progress=False)
     m_align = train(aligned, params, name="aligned", category=label, progress=False)
+    print(f"{label}: canonical {m_clean.card['canonical_instance']} (aligned by hand), "
+          f"{m_align.card['canonical_instance']} (scrambled + align)", flush=True)
     e_clean = completion_rms(m_clean, held, args.views, np.random.default_rng(1))
     e_align = completion_rms(m_align, held, args.views, np.random.default_rng(1))
     return rows, e_clean, e_align, al, time.perf_counter() - t0
@@ -89,6 +91,8 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--symmetric-yaw", choices=("zero", "registered"), default="zero")
+    ap.add_argument("--only", choices=("mugs", "cups"), default=None)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "align.md"))
     args = ap.parse_args()
     if args.quick:
@@ -100,9 +104,9 @@ def main() -> int:
     train_mugs = {f"mug_{i:03d}": mug.make_mesh(mug.sample_params(r0)) for i in range(n_train)}
     r1 = np.random.default_rng(1000)
     held_mugs = {f"held_{i}": mug.make_mesh(mug.sample_params(r1)) for i in range(n_held)}
-    sets = [("procedural mugs", train_mugs, held_mugs)]
+    sets = [] if args.only == "cups" else [("procedural mugs", train_mugs, held_mugs)]
     cups = next((p for p in CUPS if p.is_dir()), None)
-    if cups is not None:
+    if cups is not None and args.only != "mugs":
         files = sorted(cups.glob("*.ply"))
         meshes = {f.stem: load_mesh(f) for f in files}
         names = sorted(meshes)
@@ -111,7 +115,9 @@ def main() -> int:
                      {k: meshes[k] for k in held}))
     lines = ["# Alignment of a scrambled folder", "",
              "`flock /tmp/shapespace-heavy.lock python benchmarks/bench_align.py"
-             f"{' --quick' if args.quick else ''}`", "",
+             f"{' --quick' if args.quick else ''}"
+             f"{' --symmetric-yaw registered' if args.symmetric_yaw != 'zero' else ''}"
+             f"{f' --only {args.only}' if args.only else ''}`", "",
              "Training meshes turned at random, moved up to 0.5 m, every second one in mm; "
              f"M = {args.points}; completion error = RMS mm from the ground truth's full shape "
              f"to the completion, {args.views} partial views per held-out instance.", ""]

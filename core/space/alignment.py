@@ -69,7 +69,9 @@ class AlignParams:
     instance (default: the most typical); ``yaw_starts``: rigid-CPD starts about up (each also
     upside down); ``points``: points per cloud in the registrations; ``symmetry``: relative
     rise of the energy over yaw below which an instance counts as symmetric about up;
-    ``outlier_k``: MADs above the median energy that make an outlier.
+    ``outlier_k``: MADs above the median energy that make an outlier; ``symmetric_yaw``:
+    what an instance symmetric about up keeps, ``"zero"`` (no turn about up) or
+    ``"registered"`` (the registration's turn: arbitrary, but it lines up a scan's details).
     """
 
     up: tuple[float, float, float] | None = None
@@ -81,6 +83,7 @@ class AlignParams:
     max_iterations: int = 80
     symmetry: float = 0.20
     outlier_k: float = 3.0
+    symmetric_yaw: str = "zero"
 
 
 @dataclass(frozen=True, eq=False)
@@ -561,7 +564,7 @@ def align_instances(
                 r, e, flipped = _register(centred[n], tgt, (dense[n], dense[canonical]), radius,
                                           params)
             sym = symmetric[n] or symmetric[canonical]
-            if sym:  # no yaw to find: keep its up (as registered), yaw 0
+            if sym and params.symmetric_yaw == "zero":  # no yaw to find: its up, yaw 0
                 up_reg = (r @ upright[n]).T @ np.array([0.0, 0.0, 1.0])
                 rot = upright_rotation(up_reg)
                 yaw = 0.0
@@ -570,6 +573,8 @@ def align_instances(
             else:
                 rot = r @ upright[n]
                 yaw = math.degrees(math.atan2(r[1, 0], r[0, 0]))
+                if sym:
+                    mnotes.append("symmetric about up: yaw as registered (arbitrary)")
             up = rot.T @ np.array([0.0, 0.0, 1.0])
             if flipped:
                 mnotes.append("turned upside down by the registration")
