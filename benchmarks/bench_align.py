@@ -76,6 +76,10 @@ def run_set(label, train_meshes, held, args, rng):
     aligned = {k: by[k].apply(messy[k]) for k in al.kept()}
     params = TrainParams(points=args.points, workers=args.workers)
     m_clean = train(clean, params, name="clean", category=label, progress=False)
+    if args.same_canonical:  # the canonical the folder as made chose: alignment alone compared
+        from dataclasses import replace
+
+        params = replace(params, canonical=m_clean.card["canonical_instance"])
     m_align = train(aligned, params, name="aligned", category=label, progress=False)
     print(f"{label}: canonical {m_clean.card['canonical_instance']} (aligned by hand), "
           f"{m_align.card['canonical_instance']} (scrambled + align)", flush=True)
@@ -93,6 +97,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--symmetric-yaw", choices=("zero", "registered"), default="zero")
     ap.add_argument("--only", choices=("mugs", "cups"), default=None)
+    ap.add_argument("--same-canonical", action="store_true",
+                    help="train the aligned folder with the canonical the clean folder chose")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "align.md"))
     args = ap.parse_args()
     if args.quick:
@@ -117,7 +123,8 @@ def main() -> int:
              "`flock /tmp/shapespace-heavy.lock python benchmarks/bench_align.py"
              f"{' --quick' if args.quick else ''}"
              f"{' --symmetric-yaw registered' if args.symmetric_yaw != 'zero' else ''}"
-             f"{f' --only {args.only}' if args.only else ''}`", "",
+             f"{f' --only {args.only}' if args.only else ''}"
+             f"{' --same-canonical' if args.same_canonical else ''}`", "",
              "Training meshes turned at random, moved up to 0.5 m, every second one in mm; "
              f"M = {args.points}; completion error = RMS mm from the ground truth's full shape "
              f"to the completion, {args.views} partial views per held-out instance.", ""]
