@@ -1,9 +1,13 @@
-"""Synthetic RGB-D depth frames: a pinhole depth camera over a table and an object.
+"""Synthetic RGB-D depth frames: a pinhole depth camera over a table and objects.
 
-There is no real depth frame among the test data, so frames are rendered: one ray per pixel
-(the camera of :mod:`shapespace.core.perception.camera`, optical frame) against a table plane and
-the object mesh, then the sensor effects of a Kinect-class camera are applied, each of which a
-real pipeline must survive:
+Frames are rendered: one ray per pixel (the camera of
+:mod:`shapespace.core.perception.camera`, optical frame) against a table and the object meshes,
+then the effects of a sensor are applied, each of which a real pipeline must survive. Two
+sensors: a Kinect-class time-of-flight camera (:class:`SensorNoise`, below) and an active
+stereo camera of the RealSense D4xx class (:class:`StereoNoise`, :func:`render_stereo_frame`,
+its effects and their sources in its docstring).
+
+Kinect-class effects:
 
 - depth-dependent noise, σ(z) = 1.2 mm + 1.9 mm · (z − 0.4 m)² (Kinect v2; Nguyen, Izadi and
   Lovell, 3DIMPVT 2012);
@@ -58,6 +62,7 @@ class DepthFrame:
     flying: np.ndarray
     intrinsics: Intrinsics
     camera_pose: np.ndarray
+    labels: np.ndarray | None = None  # (H, W) int: index of the object hit, -1 none/table
 
 
 def table_mesh(size: float = 1.5, height: float = 0.0):
@@ -202,3 +207,199 @@ def mask_png(mask: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.where(mask, 255, 0).astype(np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- stereo
+
+# A RealSense D415-class camera at 640x480: the intrinsics of the real RealSense frames in
+# ../shared/data/real (fx 616 px), the D415's 55 mm baseline (Intel RealSense D400 Series
+# Product Family Datasheet, doc. 337029, table "Depth module": D415 baseline 55 mm, D435 50 mm).
+STEREO_D415 = make_intrinsics(616.4, 616.2, 310.3, 236.6, 640, 480)
+
+
+@dataclass(frozen=True)
+class Surface:
+    """How an object's surface looks to a stereo camera: ``dark`` the fraction of its pixels
+    lost in blobs (dark or untextured paint the projector pattern does not reach: no match);
+    ``glossy`` whether near-normal incidence saturates (a specular highlight: no match)."""
+
+    dark: float = 0.0
+    glossy: bool = False
+
+
+@dataclass(frozen=True)
+class StereoNoise:
+    """An active-stereo depth camera (defaults: RealSense D415 at 640x480). Lengths in metres.
+
+    - *depth from disparity*: ``z = f b / d``; a disparity error of ``sigma_d`` pixels (RMS)
+      gives ``σ_z = z² σ_d / (f b)`` — the depth-RMS formula of Intel's datasheet (doc.
+      337029, "Depth RMS error = distance² × subpixel / (focal length × baseline)") and of
+      Grunnet-Jepsen et al., "Tuning depth cameras for best performance" (Intel white paper,
+      2019), who give subpixel RMS 0.05–0.1 px on good texture; Ahn et al., "Analysis and
+      noise modeling of the Intel RealSense D435 for mobile robots" (URAI 2019) and
+      Halmetschlager-Funek et al., "An empirical evaluation of ten depth cameras" (IEEE RAM
+      2019) measure the quadratic growth, with ~1–2 mm at 0.5 m and a few mm at 1 m;
+      ``sigma_d = 0.1`` sits in that range;
+    - *spatially correlated noise*: block matching over a window makes neighbours' errors
+      alike; ``correlated_share`` of the disparity variance is white noise blurred over
+      ``correlation_px`` pixels (a bumpy, not a grainy, surface);
+    - *occlusion shadow*: the second imager sits ``baseline`` to the right (+x); background
+      the right imager cannot see (left of every foreground object) and the image's left
+      band whose match would fall outside the right image have no depth (the datasheet's
+      "invalid depth band");
+    - *edge fattening*: a matching window straddling a depth step reports the nearer depth:
+      background pixels up to ``window_px`` from a foreground edge take it
+      (``fattening_fraction`` of them); *flying pixels*: ``flying_fraction`` of the other
+      edge pixels report a depth between the two;
+    - *holes* on dark or glossy surfaces (see :class:`Surface`), at grazing incidence
+      (beyond ``grazing_deg``) and at random (``missing_fraction``);
+    - a slightly *wavy table* (``table_wave`` amplitude, ``table_wavelength``): real table
+      tops and the sensor's own low-frequency depth bias are not a perfect plane (Intel's
+      white paper names a plane-fit RMS of ~0.1–0.3 % of the distance as typical);
+    - quantisation to the 1 mm depth unit of the 16-bit output; range ``min_range`` (the
+      D415's MinZ at this resolution, ~0.16 m) to ``max_range``.
+    """
+
+    baseline: float = 0.055
+    sigma_d: float = 0.1
+    correlated_share: float = 0.6
+    correlation_px: float = 2.0
+    window_px: int = 3
+    fattening_fraction: float = 0.6
+    flying_fraction: float = 0.3
+    edge_jump: float = 0.015
+    grazing_deg: float = 80.0
+    specular_cos: float = 0.99
+    missing_fraction: float = 0.002
+    table_wave: float = 0.0015
+    table_wavelength: float = 0.25
+    quantum: float = 0.001
+    min_range: float = 0.16
+    max_range: float = 3.0
+
+
+STEREO_NO_NOISE = StereoNoise(sigma_d=0.0, window_px=0, fattening_fraction=0.0,
+                              flying_fraction=0.0, grazing_deg=90.0, specular_cos=2.0,
+                              missing_fraction=0.0, table_wave=0.0, quantum=0.0)
+
+
+def stereo_sigma(z: np.ndarray | float, focal_px: float, noise: StereoNoise = StereoNoise()
+                 ) -> np.ndarray:
+    """Depth RMS ``σ_z = z² σ_d / (f b)`` (metres) at depth ``z`` (metres, any shape)."""
+    return np.asarray(z, dtype=float) ** 2 * noise.sigma_d / (focal_px * noise.baseline)
+
+
+def wavy_table_mesh(size: float = 1.5, amplitude: float = 0.0015, wavelength: float = 0.25,
+                    rng: np.random.Generator | None = None, cells: int = 96):
+    """A table top at z ≈ 0, ``size`` metres wide, its height a sum of two sinusoids of
+    ``amplitude`` metres (RMS) and ``wavelength`` metres with random phase and direction."""
+    import trimesh
+
+    rng = np.random.default_rng(0) if rng is None else rng
+    s = np.linspace(-size / 2.0, size / 2.0, cells + 1)
+    x, y = np.meshgrid(s, s)
+    z = np.zeros_like(x)
+    for _ in range(2):
+        a = rng.uniform(0, np.pi)
+        k = 2 * np.pi / wavelength * rng.uniform(0.7, 1.3)
+        z += amplitude * np.sin(k * (np.cos(a) * x + np.sin(a) * y) + rng.uniform(0, 2 * np.pi))
+    v = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    i = np.arange(cells)[:, None] * (cells + 1) + np.arange(cells)[None, :]
+    i = i.ravel()
+    faces = np.concatenate([np.stack([i, i + 1, i + cells + 2], 1),
+                            np.stack([i, i + cells + 2, i + cells + 1], 1)])
+    return trimesh.Trimesh(v, faces, process=False)
+
+
+def _stereo_shadow(z: np.ndarray, focal: float, baseline: float) -> np.ndarray:
+    """``(H, W)`` bool: pixels the right imager (``baseline`` to +x) cannot see, or whose match
+    falls outside its image. ``z`` NaN where nothing was hit (no constraint)."""
+    h, w = z.shape
+    u = np.broadcast_to(np.arange(w, dtype=float), (h, w))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ur = np.where(np.isfinite(z), u - focal * baseline / z, np.inf)
+    # the nearest match position to the right of each pixel (nearer points shift further left)
+    right_min = np.minimum.accumulate(ur[:, ::-1], axis=1)[:, ::-1]
+    nxt = np.full_like(ur, np.inf)
+    nxt[:, :-1] = right_min[:, 1:]
+    return np.isfinite(z) & ((ur > nxt + 0.5) | (ur < 0))
+
+
+def _correlated(shape: tuple[int, int], length: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance Gaussian noise ``shape`` blurred over ``length`` pixels."""
+    from scipy import ndimage
+
+    field = ndimage.gaussian_filter(rng.standard_normal(shape), length)
+    return field / max(float(field.std()), 1e-12)
+
+
+def apply_stereo_noise(depth: np.ndarray, labels: np.ndarray, cosine: np.ndarray,
+                       intrinsics: Intrinsics, noise: StereoNoise, rng: np.random.Generator,
+                       surfaces: tuple[Surface, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """The ideal ``depth (H, W)`` as a stereo camera reports it (NaN = no depth) and the mask
+    ``(H, W)`` of pixels given a wrong depth at an edge (fattened or flying). ``labels`` the
+    object hit per pixel (``surfaces[k]`` describes object ``k``; others are matte)."""
+    from scipy import ndimage
+
+    z = np.array(depth, dtype=float)
+    f = float(intrinsics.fx)
+    valid = np.isfinite(z) & (z >= noise.min_range) & (z <= noise.max_range)
+    if noise.grazing_deg < 90.0:
+        valid &= cosine > math.cos(math.radians(noise.grazing_deg))
+    zv = np.where(valid, z, np.nan)
+    valid &= ~_stereo_shadow(zv, f, noise.baseline)
+    edge_px = np.zeros(z.shape, bool)
+    if noise.window_px > 0 and noise.fattening_fraction > 0:
+        filled = np.where(valid, z, np.inf)
+        reach = rng.integers(1, noise.window_px + 1, z.shape)
+        take = rng.random(z.shape) < noise.fattening_fraction
+        for k in range(1, noise.window_px + 1):
+            near = ndimage.minimum_filter(filled, size=2 * k + 1, mode="nearest")
+            fat = valid & take & (reach == k) & (z - near > noise.edge_jump) & np.isfinite(near)
+            z = np.where(fat, near, z)
+            edge_px |= fat
+    if noise.flying_fraction > 0:
+        edge, far = _depth_edges(np.where(valid & ~edge_px, z, np.nan), noise.edge_jump)
+        fly = edge & (rng.random(z.shape) < noise.flying_fraction)
+        z = np.where(fly, z + rng.random(z.shape) * (far - z), z)
+        edge_px |= fly
+    if noise.sigma_d > 0:
+        c = noise.correlated_share
+        n = math.sqrt(c) * _correlated(z.shape, noise.correlation_px, rng) + \
+            math.sqrt(1.0 - c) * rng.standard_normal(z.shape)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            disparity = f * noise.baseline / z + noise.sigma_d * n
+            z = np.where(disparity > 0, f * noise.baseline / disparity, np.nan)
+    for k, surf in enumerate(surfaces):
+        own = labels == k
+        if surf.dark > 0 and own.any():
+            blobs = _correlated(z.shape, 4.0, rng)
+            valid &= ~(own & (blobs < np.quantile(blobs[own], min(surf.dark, 1.0))))
+        if surf.glossy:
+            valid &= ~ndimage.binary_dilation(own & (cosine > noise.specular_cos))
+    if noise.missing_fraction > 0:
+        valid &= rng.random(z.shape) >= noise.missing_fraction
+    if noise.quantum > 0:
+        z = np.round(z / noise.quantum) * noise.quantum
+    valid &= np.isfinite(z) & (z > 0)
+    z[~valid] = np.nan
+    return z, edge_px & valid
+
+
+def render_stereo_frame(objects, camera_pose: np.ndarray,
+                        intrinsics: Intrinsics = STEREO_D415,
+                        noise: StereoNoise = StereoNoise(),
+                        rng: np.random.Generator | None = None,
+                        surfaces: tuple[Surface, ...] = (), table: bool = True) -> DepthFrame:
+    """A stereo frame of ``objects`` (meshes in world coordinates, the first the target) on a
+    (wavy) table at z ≈ 0; ``labels`` tells which object each pixel saw (−1: table/none)."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    meshes = list(objects)
+    if table:
+        meshes.append(wavy_table_mesh(amplitude=noise.table_wave,
+                                      wavelength=noise.table_wavelength, rng=rng))
+    ideal, label, cosine = render_depth(meshes, intrinsics, camera_pose)
+    label = np.where(label < len(objects), label, -1)
+    depth, wrong = apply_stereo_noise(ideal, label, cosine, intrinsics, noise, rng, surfaces)
+    return DepthFrame(depth, label == 0, wrong, intrinsics, np.asarray(camera_pose, float),
+                      label)
