@@ -17,7 +17,14 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   completed too short or too tall): with the support plane the frame was segmented on, the
   completed shape's lowest point floats above it or sinks into it.
 
-The thresholds were chosen on rendered depth frames of held-out instances (objects of seed
+The thresholds are judged against the noise the frame itself shows at the object's
+distance when the caller knows it (``noise``: a depth frame's support-plane residuals,
+scaled to the object's depth): an observed point counts as explained within
+``NOISE_SIGMAS`` × that noise when that is wider than the fixed distance, and the contact
+and free-space tolerances widen by the same multiple. So a fit on a noisy stereo frame at
+0.9 m is not flagged for noise the camera made, while the fixed thresholds still hold on
+clean frames. The thresholds were chosen on rendered depth frames of held-out instances
+(objects of seed
 1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
 10 mm) are flagged while right ones mostly are not, and checked on frames of other objects
 (``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
@@ -37,6 +44,7 @@ COVERAGE_SUSPECT = 0.33
 COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
 FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
 CONTACT_SUSPECT = 0.015  # metres between the completed shape's lowest point and the support
+NOISE_SIGMAS = 3.0  # an observed point within this many noise σ of the shape is explained
 
 
 @dataclass(frozen=True)
@@ -61,27 +69,49 @@ def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> fl
     return float(np.isfinite(d).mean())
 
 
+def explained(completed: np.ndarray, observed: np.ndarray, distance: float,
+              max_points: int = 2000) -> float:
+    """Fraction of ``observed (N, 3)`` (an evenly strided subset of at most ``max_points``)
+    within ``distance`` of ``completed (M, 3)``."""
+    obs = np.asarray(observed, dtype=float)
+    obs = obs[:: max(1, len(obs) // max_points)]
+    d, _ = cKDTree(np.asarray(completed, dtype=float)).query(obs, distance_upper_bound=distance)
+    return float(np.isfinite(d).mean())
+
+
 def assess(result, observed: np.ndarray, model_scale: float,
            gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
            min_coverage: float = COVERAGE_SUSPECT, *, free_space: float | None = None,
            max_free_space: float = FREE_SPACE_SUSPECT, plane=None,
-           max_contact: float = CONTACT_SUSPECT) -> Assessment:
+           max_contact: float = CONTACT_SUSPECT, noise: float | None = None,
+           extra_reasons: tuple[str, ...] = ()) -> Assessment:
     """Judge an :class:`~shapespace.core.fit.inference.InferenceResult` fitted to ``observed``.
 
     ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
     scaled by the fitted ``result.scale`` too. With the ``depth`` frame ``(H, W)`` and its
     ``intrinsics`` that ``observed`` came from (the result in the camera frame), the
     free-space check runs too; with the support ``plane`` it stood on
-    (``core.perception.segmentation.Plane``, same frame), the contact check.
+    (``core.perception.segmentation.Plane``, same frame), the contact check. ``noise``: the
+    depth noise σ (metres) at the object, as the frame shows it (module docstring); the
+    ``free_space`` fraction should have been measured with the same widened margin.
+    ``extra_reasons``: what the caller saw that makes the fit suspect (a segment cut by its
+    box), reported first.
     """
-    reasons = []
+    reasons = list(extra_reasons)
+    sigma = 0.0 if noise is None or not np.isfinite(noise) else max(float(noise), 0.0)
     if result.energy_gap is not None and result.energy_gap < gap:
         reasons.append(f"another pose explains the view almost as well (energy gap "
                        f"{result.energy_gap:.3f} < {gap:g}): the view may hide what fixes "
                        "the orientation")
-    if result.fit_quality < quality:
-        reasons.append(f"only {result.fit_quality:.0%} of the observed points lie on the "
-                       "completed shape")
+    fit_quality = float(result.fit_quality)
+    near = 0.1 * model_scale  # the fit's own quality distance (InferenceParams default)
+    if fit_quality < quality and NOISE_SIGMAS * sigma > near:
+        fit_quality = max(fit_quality, explained(result.completed, observed,
+                                                 NOISE_SIGMAS * sigma))
+    if fit_quality < quality:
+        within = f" (within {NOISE_SIGMAS:g} x its {sigma * 1000:.1f} mm noise)" if sigma else ""
+        reasons.append(f"only {fit_quality:.0%} of the observed points lie on the "
+                       f"completed shape{within}")
     cov = coverage(result.completed, observed,
                    COVERAGE_DISTANCE * model_scale * float(result.scale))
     if cov < min_coverage:
@@ -95,7 +125,7 @@ def assess(result, observed: np.ndarray, model_scale: float,
     contact = None
     if plane is not None:
         contact = float(np.min(plane.height(np.asarray(result.completed, dtype=float))))
-        if abs(contact) > max_contact:
+        if abs(contact) > max_contact + NOISE_SIGMAS * sigma:
             where = "floats" if contact > 0 else "sinks"
             reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
                            f"{'above' if contact > 0 else 'into'} the surface it stands on: "

@@ -40,6 +40,7 @@ class DepthObservation:
     camera_pose: np.ndarray | None
     plane: Plane | None
     notes: tuple[str, ...]
+    clipped: tuple[str, ...] = ()  # the box edges the object runs into
 
     def to_base(self, points: np.ndarray) -> np.ndarray:
         """Camera-frame points ``(K, 3)`` in the base frame (needs a camera pose)."""
@@ -70,14 +71,16 @@ def observe_depth(
     up: object | None = None,
     up_base: object = (0.0, 0.0, 1.0),
     params: SegmentParams | None = None,
+    mask_label: int | None = None,
 ) -> DepthObservation:
     """The object in ``depth (H, W)`` metres as a :class:`DepthObservation`.
 
     ``up`` is in the camera frame; ``up_base`` is the base frame's up (used with
-    ``camera_pose``, a validated camera → base ``(4, 4)``).
+    ``camera_pose``, a validated camera → base ``(4, 4)``). ``mask`` may be a label image
+    (``mask_label`` picks the object; see :func:`~shapespace.core.perception.segmentation.segment`).
     """
     seg = segment(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
-                  params=SegmentParams() if params is None else params)
+                  params=SegmentParams() if params is None else params, mask_label=mask_label)
     notes = list(seg.notes)
     pose = None if camera_pose is None else np.asarray(camera_pose, dtype=float)
     if up is not None:
@@ -95,7 +98,7 @@ def observe_depth(
     if up_vec is not None:
         notes.append(f"up direction from the {source}")
     return DepthObservation(seg.points, seg.mask, np.zeros(3), up_vec, source, pose,
-                            seg.plane, tuple(notes))
+                            seg.plane, tuple(notes), seg.clipped)
 
 
 def upright_rotation(up: object) -> np.ndarray:
@@ -186,7 +189,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                    seed_pixel: tuple[int, int] | None = None,
                    camera_pose: np.ndarray | None = None, up: object | None = None,
                    params=None, segment_params: SegmentParams | None = None,
-                   grasps=None) -> DepthCompletion:
+                   grasps=None, mask_label: int | None = None) -> DepthCompletion:
     """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
 
     ``grasps`` defaults to the model's own; ``params`` are the
@@ -197,15 +200,16 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     """
     from dataclasses import replace
 
-    from shapespace.core.fit.confidence import assess
+    from shapespace.core.fit.confidence import NOISE_SIGMAS, assess
     from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.fit.params import prior_matrix
     from shapespace.core.grasping.warp import warp_poses
-    from shapespace.core.perception.free_space import free_space_violation
+    from shapespace.core.perception.free_space import FREE_SPACE_MARGIN, free_space_violation
     from shapespace.core.transforms import matrix_to_quaternion
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
-                        camera_pose=camera_pose, up=up, params=segment_params)
+                        camera_pose=camera_pose, up=up, params=segment_params,
+                        mask_label=mask_label)
     params = InferenceParams() if params is None else params
     if params.rotation_prior > 0:
         if obs.camera_pose is None:
@@ -222,13 +226,31 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
+    sigma = frame_noise(obs)
+    clipped = () if not obs.clipped else (
+        f"the segment runs into the box's {' and '.join(obs.clipped)} edge: the box may cut "
+        "the object or hold part of another",)
     verdict = assess(res, obs.points, float(model.scale),
-                     free_space=free_space_violation(res.completed, depth, intrinsics),
-                     plane=obs.plane)
+                     free_space=free_space_violation(
+                         res.completed, depth, intrinsics,
+                         margin=FREE_SPACE_MARGIN + NOISE_SIGMAS * (sigma or 0.0)),
+                     plane=obs.plane, noise=sigma, extra_reasons=clipped)
     if obs.camera_pose is None:
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
                            obs.to_base(res.completed), verdict)
+
+
+def frame_noise(obs: DepthObservation) -> float | None:
+    """The depth noise σ (metres) the frame shows at the object: the support plane's
+    residual RMS where it was seen, grown with the square of the object's depth (both
+    stereo, ``σ ∝ z²``, and time-of-flight cameras grow about so); ``None`` without a plane.
+    """
+    plane = obs.plane
+    if plane is None or not plane.inlier_depth > 0:
+        return None
+    z = float(np.median(obs.points[:, 2]))
+    return float(plane.inlier_rms * max(z / plane.inlier_depth, 0.5) ** 2)
 
 
 def replace_notes(result, notes: tuple[str, ...]):

@@ -45,11 +45,13 @@ class SegmentParams:
 
 @dataclass(frozen=True)
 class Plane:
-    """``normal · p + offset = 0``; ``normal (3,)`` unit, towards the camera (origin)."""
+    """``normal · p + offset = 0``; ``normal (3,)`` unit, towards the camera (origin);
+    ``inlier_rms`` its inliers' residual RMS (the frame's noise, at ``inlier_depth``)."""
 
     normal: np.ndarray
     offset: float
     inlier_rms: float
+    inlier_depth: float = 0.0  # median depth (z, metres) of the inliers: where rms was seen
 
     def height(self, points: np.ndarray) -> np.ndarray:
         """Signed distance ``(N,)`` of points ``(N, 3)`` above the plane (camera side > 0)."""
@@ -65,6 +67,7 @@ class Segmentation:
     points: np.ndarray
     plane: Plane | None
     notes: tuple[str, ...]
+    clipped: tuple[str, ...] = ()  # the box edges the object runs into ("left", ...)
 
 
 def _point_grid(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
@@ -105,7 +108,7 @@ def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 20
     if offset < 0:  # orient towards the camera at the origin: height(0) = offset > 0
         normal, offset = -normal, -offset
     resid = q @ normal + offset
-    return Plane(normal, offset, float(np.sqrt(np.mean(resid**2))))
+    return Plane(normal, offset, float(np.sqrt(np.mean(resid**2))), float(np.median(q[:, 2])))
 
 
 def _components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intrinsics,
@@ -181,11 +184,15 @@ def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int]
 def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None = None,
             bbox: tuple[int, int, int, int] | None = None,
             seed_pixel: tuple[int, int] | None = None,
-            params: SegmentParams = SegmentParams()) -> Segmentation:
+            params: SegmentParams = SegmentParams(),
+            mask_label: int | None = None) -> Segmentation:
     """The object in a depth frame ``depth (H, W)`` metres; see the module docstring.
 
-    ``mask (H, W)`` bool (non-zero = object), ``bbox`` ``(u0, v0, u1, v1)`` pixels
-    (inclusive-exclusive) and ``seed_pixel`` ``(u, v)`` narrow the search.
+    ``mask (H, W)`` bool (non-zero = object) or an instance segmenter's label image (integer
+    ids, 0 = background: the object is ``mask_label``, else the id under ``seed_pixel``,
+    else the id filling most of ``bbox``, else the only id), ``bbox`` ``(u0, v0, u1, v1)``
+    pixels (inclusive-exclusive: the object lies inside it) and ``seed_pixel`` ``(u, v)``
+    narrow the search.
     """
     depth = np.asarray(depth, dtype=float)
     if depth.ndim != 2:
@@ -209,10 +216,9 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         if not (0 <= su < w and 0 <= sv < h):
             raise InvalidInputError(f"seed pixel {seed_pixel} is outside the {w}x{h} image")
     plane: Plane | None = None
+    rng = np.random.default_rng(params.seed)
     if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != (h, w):
-            raise InvalidInputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, depth {w}x{h}")
+        mask = _label_mask(mask, (h, w), mask_label, bbox, seed_pixel)
         keep = valid & mask & region
         labels = _components(grid, keep, intrinsics, params)
         sizes = np.bincount(labels[labels >= 0])
@@ -222,29 +228,42 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         dropped = int(keep.sum() - chosen.sum())
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
+        # the table around the object still says which way is up and how noisy the frame is
+        plane = _support_under(grid, valid & ~mask, chosen, params, rng)
+        if plane is not None:
+            notes.append(f"support plane from the pixels outside the mask "
+                         f"({plane.inlier_rms * 1000:.1f} mm RMS)")
     else:
-        rng = np.random.default_rng(params.seed)
-        flat_valid = np.flatnonzero(valid)
-        # the plane is scored on a sample anyway: draw it here rather than gather every point
-        sample = flat_valid if len(flat_valid) <= 4 * params.plane_sample else \
-            flat_valid[rng.integers(0, len(flat_valid), 4 * params.plane_sample)]
-        plane = fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
-                          params.plane_iterations, rng, params.plane_sample)
+        plane = _plane_of(grid, valid, params, rng)
         height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
         lift = max(params.min_height, 3.0 * plane.inlier_rms)
         above = valid & region & (height > lift) & (height < params.max_height)
         parts = _components(grid, above, intrinsics, params)
         labels = _footprint_groups(grid, parts, plane, params)
-        chosen = _pick(labels, params, seed_pixel)
+        if bbox is not None and seed_pixel is None:
+            chosen = _pick_in_box(labels, height, params)
+            chosen = _split_touching(grid, chosen, plane, params, notes)
+        else:
+            chosen = _pick(labels, params, seed_pixel)
         chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
                                  params)
-        where = "at the seed pixel" if seed_pixel is not None else "nearest the image centre"
+        where = "at the seed pixel" if seed_pixel is not None else \
+            "filling the box" if bbox is not None else "nearest the image centre"
         notes.append(f"removed the support plane (RANSAC, {plane.inlier_rms * 1000:.1f} mm "
                      f"RMS) and kept the cluster {where}")
+    if plane is not None:
+        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
+        lift = max(params.min_height, 3.0 * plane.inlier_rms)
+    else:
+        height, lift = None, 0.0
+    clipped = _runs_into_border(chosen, bbox, grid, height, lift) if bbox is not None else ()
+    if clipped:
+        notes.append("the object runs into the box's " + " and ".join(clipped) +
+                     " edge: it may reach beyond the box, or the box holds part of another")
     points = grid[chosen]
     if len(points) < params.min_pixels:
         raise InvalidInputError(f"the object has only {len(points)} valid depth pixels")
-    return Segmentation(chosen, points, plane, tuple(notes))
+    return Segmentation(chosen, points, plane, tuple(notes), tuple(clipped))
 
 
 def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
@@ -258,11 +277,16 @@ def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
 
 def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
                       params: SegmentParams) -> np.ndarray:
-    """Labels ``(H, W)``: depth-connected ``parts`` grouped by touching footprints (−1 none).
+    """Labels ``(H, W)``: depth-connected ``parts`` grouped into objects (−1 none).
 
-    Parts under ``min_part_pixels`` (flying pixels, speckle) are dropped.
+    Two parts are one object when their filled footprints on the plane overlap (a mug seen
+    from above: its rim and its inner bottom), or when they touch and the smaller is small
+    (under a sixth of the larger: a handle or a trigger cut off by a depth step); two large
+    parts that only touch are two objects standing side by side. Parts under
+    ``min_part_pixels`` (flying pixels, speckle) are dropped.
     """
     from scipy import ndimage
+    from scipy.sparse.csgraph import connected_components as groups_of
 
     keep = parts >= 0
     sizes = np.bincount(parts[keep]) if keep.any() else np.zeros(0, int)
@@ -275,10 +299,31 @@ def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
     shape = tuple(cells.max(axis=0) + 1)
     if shape[0] * shape[1] > 16_000_000:
         raise InvalidInputError("the points above the support plane spread over > 20 m")
-    occupied = np.zeros(shape, bool)
-    occupied[cells[:, 0], cells[:, 1]] = True
-    groups, _ = ndimage.label(ndimage.binary_dilation(occupied), structure=np.ones((3, 3)))
-    labels[keep] = groups[cells[:, 0], cells[:, 1]] - 1
+    ids, part = np.unique(parts[keep], return_inverse=True)
+    n = len(ids)
+    filled, touched = [], []
+    for k in range(n):
+        c = cells[part == k]
+        lo = c.min(axis=0)
+        r = np.zeros(tuple(c.max(axis=0) - lo + 3), bool)
+        r[c[:, 0] - lo[0] + 1, c[:, 1] - lo[1] + 1] = True
+        f = np.argwhere(ndimage.binary_fill_holes(ndimage.binary_closing(r))) + lo - 1
+        d = np.argwhere(ndimage.binary_dilation(r)) + lo - 1
+        filled.append(set((f[:, 0] * shape[1] + f[:, 1]).tolist()))
+        touched.append(set((d[:, 0] * shape[1] + d[:, 1]).tolist()))
+    count = np.bincount(part, minlength=n)
+    rows, cols = [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            small = min(count[i], count[j])
+            overlap = len(filled[i] & filled[j]) >= 0.3 * min(len(filled[i]), len(filled[j]))
+            touch = small < max(count[i], count[j]) / 6 and bool(touched[i] & filled[j])
+            if overlap or touch:
+                rows.append(i)
+                cols.append(j)
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, group = groups_of(graph, directed=False)
+    labels[keep] = group[part]
     return labels
 
 
@@ -340,3 +385,160 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
     vv, uu = np.nonzero(near)
     out[vv[take], uu[take]] = True
     return out
+
+
+def _label_mask(mask: np.ndarray, shape: tuple[int, int], mask_label: int | None,
+                bbox, seed_pixel) -> np.ndarray:
+    """The object's pixels ``(H, W)`` bool of a bool mask or a label image (see ``segment``)."""
+    arr = np.asarray(mask)
+    if arr.shape != shape:
+        raise InvalidInputError(f"mask is {arr.shape[1] if arr.ndim > 1 else '?'}x"
+                                f"{arr.shape[0]}, depth {shape[1]}x{shape[0]}")
+    if arr.dtype == bool:
+        if mask_label is not None and mask_label != 1:
+            raise InvalidInputError("mask_label needs a label image, the mask is boolean")
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise InvalidInputError(f"mask must be boolean or integer labels, got {arr.dtype}")
+    ids = np.unique(arr[arr != 0])
+    if mask_label is not None:
+        if mask_label not in ids:
+            raise InvalidInputError(f"mask_label {mask_label} is not in the label image "
+                                    f"(ids {', '.join(str(int(i)) for i in ids[:20])})")
+        return arr == mask_label
+    if len(ids) <= 1:
+        return arr != 0
+    if seed_pixel is not None:
+        u, v = (int(x) for x in seed_pixel)
+        if 0 <= v < shape[0] and 0 <= u < shape[1] and arr[v, u] != 0:
+            return arr == arr[v, u]
+    if bbox is not None:
+        u0, v0, u1, v1 = (int(x) for x in bbox)
+        inside = arr[max(v0, 0):v1, max(u0, 0):u1]
+        inside = inside[inside != 0]
+        if inside.size:
+            vals, counts = np.unique(inside, return_counts=True)
+            return arr == vals[int(np.argmax(counts))]
+    raise InvalidInputError(f"the mask is a label image with {len(ids)} objects: give "
+                            "mask_label, a seed pixel or a box to say which")
+
+
+def _plane_of(grid: np.ndarray, pixels: np.ndarray, params: SegmentParams,
+              rng: np.random.Generator) -> Plane:
+    """The dominant plane of the ``pixels (H, W)``' points (RANSAC on a sample, refitted)."""
+    flat = np.flatnonzero(pixels)
+    # the plane is scored on a sample anyway: draw it here rather than gather every point
+    sample = flat if len(flat) <= 4 * params.plane_sample else \
+        flat[rng.integers(0, len(flat), 4 * params.plane_sample)]
+    return fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
+                     params.plane_iterations, rng, params.plane_sample)
+
+
+def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
+                   params: SegmentParams, rng: np.random.Generator) -> Plane | None:
+    """The support plane from the pixels ``around`` a masked object, if the object stands on
+    it (its lowest points within 3 cm of it, the rest above); else ``None``."""
+    if int(around.sum()) < 20 * params.min_pixels:
+        return None
+    try:
+        plane = _plane_of(grid, around, params, rng)
+    except InvalidInputError:
+        return None
+    height = grid[chosen] @ plane.normal + plane.offset
+    if np.percentile(height, 2) > 0.03 or np.median(height) < 0.0:
+        return None
+    return plane
+
+
+def _pick_in_box(labels: np.ndarray, height: np.ndarray, params: SegmentParams) -> np.ndarray:
+    """The object a box was drawn around: of the clusters inside it, the largest that stands
+    on the support (its lowest pixels within 3 cm of the plane); a cluster floating above the
+    table (a shelf, an arm) only when nothing stands."""
+    flat = labels.ravel()
+    sizes = np.bincount(flat[flat >= 0]) if (flat >= 0).any() else np.zeros(0, int)
+    big = np.nonzero(sizes >= params.min_pixels)[0]
+    if len(big) == 0:
+        raise InvalidInputError(
+            f"no object found in the box: no cluster of at least {params.min_pixels} pixels "
+            "stands above the support plane there")
+    low = np.array([np.percentile(height[labels == k], 2) for k in big])
+    standing = big[low < 0.03]
+    pool = standing if len(standing) else big
+    return labels == int(pool[np.argmax(sizes[pool])])
+
+
+def _split_touching(grid: np.ndarray, chosen: np.ndarray, plane: Plane,
+                    params: SegmentParams, notes: list[str]) -> np.ndarray:
+    """The largest of the objects in ``chosen (H, W)`` whose footprints on the plane only
+    touch (two mugs side by side): each point is smeared 8 cm away from the camera along the
+    table (the body behind the visible surface), the footprint raster is opened with a 1 cm
+    disc, and each pixel goes to the nearest surviving blob; one blob: unchanged."""
+    from scipy import ndimage
+
+    pts = grid[chosen]
+    if len(pts) < 2 * params.min_pixels:
+        return chosen
+    away = pts - plane.height(pts)[:, None] * plane.normal  # on the plane
+    ray = away / np.linalg.norm(away, axis=1, keepdims=True)
+    ray -= (ray @ plane.normal)[:, None] * plane.normal
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
+    step = max(1, len(pts) // 4000)
+    smear = np.concatenate([away] + [away[::step] + t * ray[::step]
+                                     for t in np.arange(0.01, 0.085, 0.01)])
+    cell = params.footprint_cell
+    xy = _plane_coords(smear, plane)
+    lo = xy.min(axis=0) - 3 * cell
+    cells = np.floor((xy - lo) / cell).astype(int)
+    raster = np.zeros(tuple(cells.max(axis=0) + 4), bool)
+    raster[cells[:, 0], cells[:, 1]] = True
+    raster = ndimage.binary_closing(raster)
+    r = int(np.ceil(0.01 / cell))
+    disc = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
+    blobs, n = ndimage.label(ndimage.binary_opening(raster, structure=disc))
+    if n < 2:
+        return chosen
+    area = np.bincount(blobs.ravel())[1:]
+    if np.sort(area)[-2] < 0.15 * area.max():
+        return chosen
+    _, (iu, iv) = ndimage.distance_transform_edt(blobs == 0, return_indices=True)
+    own = cells[: len(pts)]
+    which = blobs[iu[own[:, 0], own[:, 1]], iv[own[:, 0], own[:, 1]]]
+    counts = np.bincount(which, minlength=n + 1)
+    keep = which == int(np.argmax(counts[1:]) + 1)
+    out = np.zeros_like(chosen)
+    v, u = np.nonzero(chosen)
+    out[v[keep], u[keep]] = True
+    notes.append(f"split {n} objects touching in the box (footprints on the table) and kept "
+                 f"the largest ({int(keep.sum())} of {len(pts)} pixels)")
+    return out
+
+
+def _runs_into_border(chosen: np.ndarray, bbox, grid: np.ndarray,
+                      height: np.ndarray | None, lift: float) -> tuple[str, ...]:
+    """The edges of ``bbox`` the object ``chosen (H, W)`` continues through: of its pixels on
+    the edge (at least 5), more than a third have, 3 pixels outside the box, a pixel that is
+    depth-continuous with them (within 2 cm) and stands clearly above the support
+    (``height (H, W)`` > ``lift`` + 1 cm; any, without a plane). A tight box around a whole
+    object touches it too (or cuts a pixel of its base), but outside it the table follows,
+    or the background."""
+    u0, v0, u1, v1 = (int(x) for x in bbox)
+    h, w = chosen.shape
+    z = grid[..., 2]
+    sides = []
+    for name, (iv, iu), (ov, ou) in (
+            ("left", (slice(v0, v1), u0), (slice(v0, v1), u0 - 3)),
+            ("right", (slice(v0, v1), u1 - 1), (slice(v0, v1), u1 + 2)),
+            ("top", (v0, slice(u0, u1)), (v0 - 3, slice(u0, u1))),
+            ("bottom", (v1 - 1, slice(u0, u1)), (v1 + 2, slice(u0, u1)))):
+        o = ou if isinstance(ou, int) else ov
+        if not 0 <= o < (w if isinstance(ou, int) else h):
+            continue  # the box's edge is the image's: nothing to see beyond
+        on = chosen[iv, iu]
+        if on.sum() < 5:
+            continue
+        beyond = (z[ov, ou] > 0) & (np.abs(z[ov, ou] - z[iv, iu]) < 0.02)
+        if height is not None:
+            beyond &= height[ov, ou] > lift + 0.01
+        if (on & beyond).sum() > on.sum() / 3:
+            sides.append(name)
+    return tuple(sides)

@@ -103,7 +103,9 @@ def test_a_given_mask_keeps_the_connected_object():
     seg = segment(frame.depth, frame.intrinsics, mask=bleed)
     assert not seg.mask[:10, :10].any()
     assert _iou(seg.mask, truth & ~frame.flying) > 0.95
-    assert seg.plane is None
+    # the table around the mask still gives the support plane: the world's up, in the camera
+    up = frame.camera_pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert seg.plane is not None and float(seg.plane.normal @ up) > np.cos(np.radians(1.0))
 
 
 def test_no_object_is_a_clear_error():

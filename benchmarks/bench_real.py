@@ -1,0 +1,400 @@
+"""Real and real-like depth frames → grasps: handle on the handle, flags, lying objects, latency.
+
+    python benchmarks/bench_real.py            # writes benchmarks/results/real.md (+ .csv)
+    python benchmarks/bench_real.py --quick    # fewer rendered frames
+
+Two sets of frames, each fitted with the shipped models (no camera pose: the up direction
+comes from the support plane, as on a robot that does not know where its camera is):
+
+- **real frames**: the frames in ``../shared/data/real`` (RealSense-class and textured-stereo
+  mugs, hand-drawn object and handle boxes; skipped when absent) and those that
+  ``scripts/fetch_real_frames.py`` extracted into ``--real-extra`` (default
+  ``../shared/real_extra``, skipped when absent). Each frame with a published mask is
+  fitted with it; every frame is fitted with only its object box, as a detector gives it
+  (and with that box grown by 15 % each side). The handle grasp is *right* when the warped
+  grasp point projects into the hand-drawn handle box.
+- **rendered stereo frames** (``core.perception.depth_sim.render_stereo_frame``: RealSense
+  D415-class noise, shadows, fattened edges, holes on dark and glossy objects, a wavy table)
+  of held-out instances (procedural mugs and drills of seed 1000, never trained on, and the
+  YCB mug scan when ``../shared`` is there) in clutter (a touching neighbour and one a few
+  centimetres off: YCB cups, bowl, another procedural mug), standing upright or lying on
+  their side, seen from 0.4–0.9 m. Fitted with the true mask and with the mask's box grown
+  by 8 px. A fit is *wrong* when its rotation is > 15° off or the completed shape's RMS
+  distance to the true surface is > 10 mm; the handle grasp is right within 2 cm of the
+  true one (views whose handle is visible: ≥ 40 px of it measured).
+
+The table reports handle-on-handle rates, how often the ``suspect`` flag is raised on wrong
+fits (every one should be) and on right ones (false alarms), lying objects right, and the
+latency depth frame in memory → grasps (one thread).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, markdown_table, write_result
+from scipy.spatial import cKDTree
+from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.perception import depth as perception
+from shapespace.core.perception import depth_sim
+from shapespace.core.perception.camera import intrinsics_from_dict, look_at, project
+from shapespace.core.space import load_model
+from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+SHARED = next((p / "shared" / "data" for p in (ROOT, *ROOT.parents)
+               if (p / "shared" / "data").is_dir()), ROOT.parent / "shared" / "data")
+REAL = SHARED / "real"
+YCB = SHARED / "ycb"
+WRONG_DEG = 15.0
+WRONG_RMS = 0.010
+HANDLE_RIGHT = 0.02  # metres, rendered frames
+HANDLE_VISIBLE_PX = 40
+
+
+# ----------------------------------------------------------------------------- real frames
+
+
+def real_frames(extra: Path | None) -> list[dict]:
+    """Every real frame found: ``{name, category, depth, intrinsics, mask|None, bbox,
+    handle_bbox|None, rgb|None}``; folders hold ``[<prefix>]depth.npy``, ``camera.json``,
+    ``labels.json`` and optionally ``mask.png`` / ``rgb.png``."""
+    from PIL import Image
+
+    out = []
+    roots = [REAL] + ([extra] if extra is not None else [])
+    for root in roots:
+        if not root.is_dir():
+            continue
+        for labels in sorted(root.rglob("*labels.json")):
+            prefix = labels.name[: -len("labels.json")]
+            folder = labels.parent
+            depth_path = folder / f"{prefix}depth.npy"
+            cam_path = folder / f"{prefix}camera.json"
+            if not (depth_path.exists() and cam_path.exists()):
+                continue
+            lab = json.loads(labels.read_text())
+            mask_path = folder / f"{prefix}mask.png"
+            rgb_path = folder / f"{prefix}rgb.png"
+            depth = np.load(depth_path, allow_pickle=False).astype(float)
+            depth[~np.isfinite(depth) | (depth <= 0)] = np.nan
+            out.append({
+                "name": f"{folder.name}/{prefix.rstrip('_') or 'frame'}",
+                "category": lab.get("category", "drill" if "drill" in lab.get("object", "")
+                                    else "mug"),
+                "depth": depth,
+                "intrinsics": intrinsics_from_dict(json.loads(cam_path.read_text())),
+                "mask": np.asarray(Image.open(mask_path)) > 0 if mask_path.exists() else None,
+                "bbox": tuple(int(v) for v in lab["bbox_xyxy"]),
+                "handle_bbox": lab.get("handle_bbox_xyxy"),
+                "rgb": np.asarray(Image.open(rgb_path).convert("RGB")) if rgb_path.exists()
+                else None,
+            })
+    return out
+
+
+def _grown(bbox, frac: float, w: int, h: int) -> tuple[int, int, int, int]:
+    u0, v0, u1, v1 = bbox
+    du, dv = int(round(frac * (u1 - u0))), int(round(frac * (v1 - v0)))
+    return (max(0, u0 - du), max(0, v0 - dv), min(w, u1 + du), min(h, v1 + dv))
+
+
+def _handle_point(done) -> np.ndarray:
+    g = next(g for g in done.grasps if g.name == "handle")
+    return np.asarray(next(p for p in g.poses if p.name == "grasp").position, dtype=float)
+
+
+def _timed(model, depth, intrinsics, **kw):
+    t0 = time.perf_counter()
+    try:
+        done, error = perception.complete_depth(model, depth, intrinsics, **kw), ""
+    except Exception as exc:  # a benchmark records failures rather than stopping
+        done, error = None, f"{type(exc).__name__}: {exc}"
+    return done, error, time.perf_counter() - t0
+
+
+def _flag_fields(done) -> dict:
+    a = done.assessment
+    return {"suspect": bool(a.suspect), "reasons": " | ".join(a.reasons),
+            "fit_quality": float(done.result.fit_quality), "scale": float(done.result.scale),
+            "points": len(done.observation.points),
+            "distance_m": float(np.median(done.observation.points[:, 2]))}
+
+
+def run_real(models, frames) -> list[dict]:
+    rows = []
+    for fr in tqdm(frames, desc="real frames"):
+        h, w = fr["depth"].shape
+        modes = [("mask", {"mask": fr["mask"]})] if fr["mask"] is not None else []
+        modes += [("bbox", {"bbox": fr["bbox"]}),
+                  ("bbox+15%", {"bbox": _grown(fr["bbox"], 0.15, w, h)})]
+        for mode, kw in modes:
+            done, error, seconds = _timed(models[fr["category"]], fr["depth"],
+                                          fr["intrinsics"], **kw)
+            row = {"set": "real", "object": fr["name"], "category": fr["category"],
+                   "pose": "upright", "mode": mode, "seconds": seconds, "error": error,
+                   "handle_visible": fr["handle_bbox"] is not None}
+            if done is None:
+                row.update(handle_right=False, wrong=True, suspect=True)
+            else:
+                row.update(_flag_fields(done))
+                if fr["handle_bbox"] is not None:
+                    u, v = project(_handle_point(done)[None], fr["intrinsics"])[0]
+                    hb = fr["handle_bbox"]
+                    row["handle_right"] = bool(hb[0] <= u <= hb[2] and hb[1] <= v <= hb[3])
+                    row["wrong"] = not row["handle_right"]  # no true pose: the handle decides
+                row.setdefault("handle_right", False)
+                row.setdefault("wrong", False)
+            rows.append(row)
+    return rows
+
+
+# ----------------------------------------------------------------------------- rendered
+
+
+def _targets(quick: bool, seed: int):
+    import trimesh
+
+    out = []
+    for cat, n in (("mug", 2 if quick else 3), ("drill", 1 if quick else 3)):
+        mod = CATEGORIES[cat]
+        for i in range(1, n + 1):
+            p = mod.sample_params(np.random.default_rng([seed, i]))
+            g = next(g for g in mod.ground_truth_grasps(p) if g.name == "handle")
+            handle = np.asarray(next(q for q in g.poses if q.name == "grasp").position)
+            out.append((cat, f"{cat}_{i}", mod.make_mesh(p), handle))
+    ycb_mug = YCB / "mug_025.ply"
+    if ycb_mug.exists():
+        m = trimesh.load(ycb_mug, force="mesh")
+        v = np.asarray(m.vertices)
+        far = v[v[:, 0] > 0.8 * v[:, 0].max()]  # the handle's outer part (+x, canonical)
+        out.append(("mug", "ycb_mug", m, far.mean(axis=0)))
+    return out
+
+
+def _distractors(seed: int):
+    import trimesh
+
+    out = [CATEGORIES["mug"].make_mesh(CATEGORIES["mug"].sample_params(
+        np.random.default_rng([seed + 1000, 1])))]
+    for name in ("cups/065-c.ply", "cups/065-g.ply", "bowl_024.ply"):
+        if (YCB / name).exists():
+            out.append(trimesh.load(YCB / name, force="mesh"))
+    if len(out) == 1:
+        out.append(trimesh.creation.box((0.06, 0.09, 0.12)))
+    return out
+
+
+def _lying(cat: str) -> np.ndarray:
+    """On its side: a drill on the flank of its housing (about the chuck axis, y), a mug on
+    its wall with the handle level (about x)."""
+    return axis_angle_to_matrix(np.array([0.0, 1.0, 0.0] if cat == "drill" else
+                                         [1.0, 0.0, 0.0]), np.radians(90.0))
+
+
+def _radius(mesh) -> float:
+    v = np.asarray(mesh.vertices)
+    c = v.mean(axis=0)
+    return float(np.max(np.hypot(v[:, 0] - c[0], v[:, 1] - c[1])))
+
+
+def _scene(target, distractors, rng, lying: bool, cat: str):
+    """Target at the origin (random yaw), a touching neighbour and one further off."""
+    yaw = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
+    R = yaw @ _lying(cat) if lying else yaw
+    placed, T = depth_sim.place_on_table(target, R)
+    r0 = _radius(placed)
+    meshes, surfaces = [placed], [depth_sim.Surface(dark=float(rng.choice([0.0, 0.05, 0.15])),
+                                                    glossy=bool(rng.random() < 0.5))]
+    picks = rng.choice(len(distractors), 2, replace=False)
+    angle = rng.uniform(0, 2 * np.pi)
+    for k, gap in zip(picks, (rng.uniform(0.0, 0.004), rng.uniform(0.03, 0.08)), strict=True):
+        d = distractors[k]
+        dyaw = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
+        probe, _ = depth_sim.place_on_table(d, dyaw)
+        rd = _radius(probe)
+        xy = (r0 + rd + gap) * np.array([np.cos(angle), np.sin(angle)]) + \
+            placed.bounds.mean(axis=0)[:2]
+        moved, _ = depth_sim.place_on_table(d, dyaw, xy=xy)
+        meshes.append(moved)
+        surfaces.append(depth_sim.Surface(dark=float(rng.choice([0.0, 0.1])), glossy=False))
+        angle += rng.uniform(1.6, 3.0)
+    return meshes, tuple(surfaces), T
+
+
+def _views(quick: bool):
+    n = 3 if quick else 5
+    return [(az, elev, dist) for az, elev, dist in zip(
+        np.linspace(0, 360, n, endpoint=False) + 20, (35, 55, 45, 65, 30)[:n],
+        (0.45, 0.6, 0.75, 0.9, 0.55)[:n], strict=True)]
+
+
+def _handle_visible(frame, handle_cam: np.ndarray) -> bool:
+    uv = np.rint(project(handle_cam[None], frame.intrinsics)[0]).astype(int)
+    h, w = frame.depth.shape
+    r = 12
+    u0, u1 = max(0, uv[0] - r), min(w, uv[0] + r + 1)
+    v0, v1 = max(0, uv[1] - r), min(h, uv[1] + r + 1)
+    if u0 >= u1 or v0 >= v1:
+        return False
+    patch = frame.depth[v0:v1, u0:u1]
+    own = frame.object_mask[v0:v1, u0:u1] & np.isfinite(patch)
+    return int((own & (np.abs(patch - handle_cam[2]) < 0.02)).sum()) >= HANDLE_VISIBLE_PX
+
+
+def run_rendered(models, quick: bool, seed: int) -> list[dict]:
+    rows = []
+    targets, distractors = _targets(quick, seed), _distractors(seed)
+    views = _views(quick)
+    bar = tqdm(total=len(targets) * 2 * len(views), desc="stereo frames")
+    for ti, (cat, name, mesh, handle) in enumerate(targets):
+        samples = mesh.sample(4000, seed=0) if "seed" in mesh.sample.__code__.co_varnames \
+            else mesh.sample(4000)
+        for lying in (False, True):
+            rng = np.random.default_rng([seed, ti, lying])
+            meshes, surfaces, obj_to_world = _scene(mesh, distractors, rng, lying, cat)
+            centre = meshes[0].bounds.mean(axis=0)
+            for az, elev, dist in views:
+                a, e = np.radians(az), np.radians(elev)
+                eye = centre + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a),
+                                                np.sin(e)])
+                frame = depth_sim.render_stereo_frame(meshes, look_at(eye, centre), rng=rng,
+                                                      surfaces=surfaces)
+                bar.update(1)
+                obj_to_cam = np.linalg.inv(frame.camera_pose) @ obj_to_world
+                handle_cam = obj_to_cam[:3, :3] @ handle + obj_to_cam[:3, 3]
+                seen = frame.object_mask & np.isfinite(frame.depth)
+                if seen.sum() < 200:
+                    continue
+                vv, uu = np.nonzero(seen)
+                h, w = seen.shape
+                box = (max(0, uu.min() - 8), max(0, vv.min() - 8), min(w, uu.max() + 9),
+                       min(h, vv.max() + 9))
+                for mode, kw in (("mask", {"mask": seen}), ("bbox", {"bbox": box})):
+                    done, error, seconds = _timed(models[cat], frame.depth, frame.intrinsics,
+                                                  **kw)
+                    row = {"set": "stereo", "object": name, "category": cat,
+                           "pose": "lying" if lying else "upright", "mode": mode,
+                           "seconds": seconds, "error": error, "azimuth": round(az),
+                           "distance_m": dist,
+                           "handle_visible": _handle_visible(frame, handle_cam)}
+                    if done is None:
+                        row.update(handle_right=False, wrong=True, suspect=True)
+                        rows.append(row)
+                        continue
+                    row.update(_flag_fields(done))
+                    res = done.result
+                    true_cam = samples @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
+                    d = cKDTree(res.completed).query(true_cam)[0]
+                    rot = float(np.degrees(rotation_angle(
+                        quaternion_to_matrix(res.rotation).T @ obj_to_cam[:3, :3])))
+                    rms = float(np.sqrt(np.mean(d**2)))
+                    row.update(rot_deg=rot, rms_mm=1000 * rms,
+                               wrong=not (rot <= WRONG_DEG and rms <= WRONG_RMS),
+                               handle_right=bool(np.linalg.norm(_handle_point(done) - handle_cam)
+                                                 <= HANDLE_RIGHT))
+                    rows.append(row)
+    bar.close()
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _rate(k: int, n: int) -> str:
+    return f"{k}/{n} ({k / n:.0%})" if n else "–"
+
+
+def summarise(rows: list[dict], command: str) -> str:
+    out = ["# Real and real-like depth frames → grasps\n",
+           f"Command: `{command}` (one thread, no camera pose: up from the support plane). "
+           "Wrong: rotation > 15° or RMS > 10 mm off (rendered), the handle grasp outside the "
+           "hand-drawn handle box (real). Handle right: inside the handle box (real), within "
+           "2 cm of the true handle grasp (rendered), on views whose handle is visible.\n"]
+    header = ["subset", "fits", "handle right (visible)", "wrong", "flagged wrong",
+              "flagged right (false alarms)", "p50 ms", "p95 ms"]
+    table = []
+
+    def line(label, sel):
+        if not sel:
+            return
+        vis = [r for r in sel if r.get("handle_visible")]
+        wrong = [r for r in sel if r["wrong"]]
+        right = [r for r in sel if not r["wrong"]]
+        lat = 1000 * np.array([r["seconds"] for r in sel])
+        table.append([label, len(sel), _rate(sum(r["handle_right"] for r in vis), len(vis)),
+                      len(wrong), _rate(sum(r["suspect"] for r in wrong), len(wrong)),
+                      _rate(sum(r["suspect"] for r in right), len(right)),
+                      f"{np.median(lat):.0f}", f"{np.percentile(lat, 95):.0f}"])
+
+    for s in ("real", "stereo"):
+        for mode in ("mask", "bbox", "bbox+15%"):
+            line(f"{s}, {mode}", [r for r in rows if r["set"] == s and r["mode"] == mode])
+    st = [r for r in rows if r["set"] == "stereo"]
+    for cat in ("mug", "drill"):
+        for pose in ("upright", "lying"):
+            line(f"stereo {cat}s {pose}", [r for r in st if r["category"] == cat
+                                             and r["pose"] == pose])
+    line("all", rows)
+    out.append(markdown_table(header, table))
+    lying_drills = [r for r in st if r["category"] == "drill" and r["pose"] == "lying"]
+    if lying_drills:
+        out.append(f"\nLying drills right (rotation ≤ 15° and RMS ≤ 10 mm): "
+                   f"{_rate(sum(not r['wrong'] for r in lying_drills), len(lying_drills))}.\n")
+    real = [r for r in rows if r["set"] == "real"]
+    if real:
+        out.append("\nReal frames one by one:\n")
+        out.append(markdown_table(
+            ["frame", "mode", "handle right", "suspect", "fit quality", "scale", "ms", "reasons"],
+            [[r["object"], r["mode"], r.get("handle_right", "–"), r["suspect"],
+              f"{r.get('fit_quality', float('nan')):.2f}", f"{r.get('scale', float('nan')):.2f}",
+              f"{1000 * r['seconds']:.0f}", r.get("reasons", r["error"])[:120]]
+             for r in real]))
+    errors = [r for r in rows if r["error"]]
+    if errors:
+        out.append(f"\n{len(errors)} fits failed: " + "; ".join(
+            sorted({r['error'][:100] for r in errors})) + "\n")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=1000, help="seed of the held-out instances")
+    ap.add_argument("--real-extra", default=str(SHARED.parent / "real_extra"),
+                    help="folder of frames written by scripts/fetch_real_frames.py")
+    ap.add_argument("--no-rendered", action="store_true", help="only the real frames")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "real.md"))
+    args = ap.parse_args()
+    models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
+    extra = Path(args.real_extra)
+    with threadpool_limits(1):
+        frames = real_frames(extra if extra.is_dir() else None)
+        if frames:  # warm up caches (k-d trees, imports) outside the timings
+            perception.complete_depth(models[frames[0]["category"]], frames[0]["depth"],
+                                      frames[0]["intrinsics"], bbox=frames[0]["bbox"])
+        rows = run_real(models, frames)
+        if not args.no_rendered:
+            rows += run_rendered(models, args.quick, args.seed)
+    keys = sorted({k for r in rows for k in r})
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    write_result(Path(args.out).with_suffix(".csv"), buf.getvalue())
+    command = "python benchmarks/bench_real.py" + (" --quick" if args.quick else "") + \
+        (" --no-rendered" if args.no_rendered else "")
+    text = summarise(rows, command)
+    write_result(args.out, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
