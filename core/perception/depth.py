@@ -114,7 +114,8 @@ def upright_rotation(up: object) -> np.ndarray:
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
-                  viewpoint: object | None = None, free_space=None):
+                  viewpoint: object | None = None, free_space=None,
+                  resting: np.ndarray | None = None):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
@@ -123,6 +124,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
     ``free_space``: as for :func:`~shapespace.core.fit.inference.infer`, in the cloud's frame;
     so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers).
+    ``resting (3, 3)``: the object rests in this pose (canonical → resting frame, z up; one of
+    :func:`resting_poses`) instead of upright: the yaw starts turn it about the up direction.
     """
     from dataclasses import replace
 
@@ -135,20 +138,80 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if up is None:
         return infer(model, points, params, free_space=free_space)
     G = upright_rotation(up)
+    axis = np.array([0.0, 0.0, 1.0])
+    if resting is not None:  # fit R' about the model's axis a = Rᵀz; the pose is then R R'
+        R_rest = np.asarray(resting, dtype=float)
+        G, axis = R_rest.T @ G, R_rest.T @ axis
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
     if params.prior_rotation is not None:
         params = replace(params, prior_rotation=tuple(float(v) for v in matrix_to_quaternion(
             G @ quaternion_to_matrix(np.asarray(params.prior_rotation, float)))))
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
-    res = infer(model, np.asarray(points, dtype=float) @ G.T, replace(params, up=(0.0, 0.0, 1.0)),
-                free_space=turned)
+    res = infer(model, np.asarray(points, dtype=float) @ G.T,
+                replace(params, up=tuple(float(v) for v in axis)), free_space=turned)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
                        completed=np.asarray(h.completed) @ G)
 
     return replace(back(res), alternatives=tuple(back(h) for h in res.alternatives))
+
+
+_RESTING: dict[int, tuple] = {}
+
+
+def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
+                  merge_deg: float = 20.0) -> tuple[tuple[float, np.ndarray], ...]:
+    """How the model's mean shape can rest on a table: ``((share, R (3, 3)), ...)``, most
+    likely first, ``R`` taking the canonical frame to a resting one (z up; any yaw about z).
+
+    The stable faces of the convex hull of the mean shape (the centre of mass, of the hull
+    as a solid, projects inside the face), each weighted by the solid angle it subtends from
+    the centre of mass (the share of random drops that land on it, toppling aside), merged
+    when their up directions are within ``merge_deg``; shares under ``min_share`` dropped.
+    The upright pose (the identity) is always first. Cached per model.
+    """
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    key = id(model.canonical)
+    if key in _RESTING and _RESTING[key][0] is model.canonical:
+        return _RESTING[key][1]
+    hull = trimesh.convex.convex_hull(np.asarray(model.canonical) + np.asarray(model.basis0))
+    c = np.asarray(hull.center_mass)
+    V, F, N = np.asarray(hull.vertices), np.asarray(hull.faces), np.asarray(hull.face_normals)
+    a, b, d = V[F[:, 0]] - c, V[F[:, 1]] - c, V[F[:, 2]] - c
+    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
+    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
+           + np.einsum("ij,ij->i", b, d) * la)  # Van Oosterom & Strackee's solid angle
+    omega = 2.0 * np.abs(np.arctan2(np.einsum("ij,ij->i", a, np.cross(b, d)), den))
+    groups = [list(f) for f in hull.facets]
+    grouped = {i for g in groups for i in g}
+    groups += [[i] for i in range(len(F)) if i not in grouped]
+    found = []
+    for g in groups:
+        n = N[g[0]]
+        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        w = np.cross(n, u)
+        vs = V[np.unique(F[g].ravel())]
+        face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
+        if np.all(face.equations[:, :2] @ np.array([c @ u, c @ w]) + face.equations[:, 2] < 0):
+            found.append((float(omega[g].sum() / (4.0 * np.pi)), -n))
+    merged: list[list] = [[0.0, np.array([0.0, 0.0, 1.0])]]
+    for share, up in sorted(found, key=lambda v: -v[0]):
+        for m in merged:
+            if float(up @ m[1]) > np.cos(np.radians(merge_deg)):
+                m[0] += share
+                break
+        else:
+            merged.append([share, up])
+    out = [merged[0]] + sorted((m for m in merged[1:] if m[0] >= min_share),
+                               key=lambda v: -v[0])
+    poses = tuple((float(sh), upright_rotation(up)) for sh, up in out[:max_poses])
+    _RESTING[key] = (model.canonical, poses)
+    return poses
 
 
 def grasps_to_frame(grasps, transform: np.ndarray) -> tuple:
@@ -189,7 +252,8 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                    seed_pixel: tuple[int, int] | None = None,
                    camera_pose: np.ndarray | None = None, up: object | None = None,
                    params=None, segment_params: SegmentParams | None = None,
-                   grasps=None, mask_label: int | None = None) -> DepthCompletion:
+                   grasps=None, mask_label: int | None = None,
+                   resting: bool = True) -> DepthCompletion:
     """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
 
     ``grasps`` defaults to the model's own; ``params`` are the
@@ -197,6 +261,10 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     A ``rotation_prior`` prefers the canonical orientation in the robot's base frame
     (``params.prior_rotation`` is read there, default identity), so it needs the
     ``camera_pose``: the camera's own frame says nothing of how the object stands.
+    ``resting``: when the upright fit does not explain the view well or does not stand on
+    the support plane, the model's other resting poses (:func:`resting_poses`: a drill or a
+    mug on its side) are fitted too, each with its yaw starts, and the table contact and
+    the energy decide (noted).
     """
     from dataclasses import replace
 
@@ -221,8 +289,13 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
             float(v) for v in matrix_to_quaternion(in_camera)))
     # an ambiguous view's pose is chosen by what the frame saw through (the table, the
     # background), which a segmented cloud alone does not show
+    def free(c):
+        return free_space_violation(c, depth, intrinsics)
+
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
-                        free_space=lambda c: free_space_violation(c, depth, intrinsics))
+                        free_space=free)
+    if resting and obs.up is not None and obs.plane is not None:
+        res = _best_resting(model, obs, params, res, free)
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
@@ -239,6 +312,42 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),
                            obs.to_base(res.completed), verdict)
+
+
+RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame's noise), standing
+# on the table, is kept
+
+
+def _best_resting(model, obs: DepthObservation, params, upright, free):
+    """The fit among the model's resting poses that stands on the support plane (lowest
+    point within the contact tolerance + 3 σ of the frame's noise) with the lowest energy;
+    ``upright`` when it explains the view well and stands (see ``complete_depth``)."""
+    from dataclasses import replace
+
+    from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
+
+    sigma = frame_noise(obs) or 0.0
+    tol = CONTACT_SUSPECT + NOISE_SIGMAS * sigma
+
+    def contact(r) -> float:
+        return float(np.min(obs.plane.height(np.asarray(r.completed))))
+
+    quality = max(upright.fit_quality, explained(
+        upright.completed, obs.points, max(0.1 * float(model.scale), NOISE_SIGMAS * sigma)))
+    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol:
+        return upright
+    quick = replace(params, retry_quality=None)
+    tried = [("upright", upright)]
+    for share, R in resting_poses(model)[1:]:
+        tried.append((f"resting pose {len(tried)} ({share:.0%} of drops)",
+                      infer_upright(model, obs.points, obs.up, quick, viewpoint=obs.viewpoint,
+                                    free_space=free, resting=R)))
+    standing = [t for t in tried if abs(contact(t[1])) <= tol] or tried
+    name, best = min(standing, key=lambda t: t[1].energy)
+    return replace(best, notes=best.notes + (
+        "resting poses: " + ", ".join(f"{n} E={r.energy:.4g} contact "
+                                      f"{1000 * contact(r):.0f} mm" for n, r in tried)
+        + f"; kept {name}",))
 
 
 def frame_noise(obs: DepthObservation) -> float | None:

@@ -224,7 +224,7 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         sizes = np.bincount(labels[labels >= 0])
         if len(sizes) == 0 or sizes.max() < params.min_pixels:
             raise InvalidInputError("the mask covers too few valid depth pixels")
-        chosen = labels == int(np.argmax(sizes))
+        chosen = _mask_parts(grid, labels, sizes, params)
         dropped = int(keep.sum() - chosen.sum())
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
@@ -445,9 +445,37 @@ def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
     except InvalidInputError:
         return None
     height = grid[chosen] @ plane.normal + plane.offset
-    if np.percentile(height, 2) > 0.03 or np.median(height) < 0.0:
+    # its lowest part may be hidden behind a neighbour: only a plane far below (a floor) or
+    # one the object does not stand in front of (a wall behind it) is not its support
+    if np.percentile(height, 2) > 0.10 or np.median(height) < 0.0:
         return None
     return plane
+
+
+def _mask_parts(grid: np.ndarray, labels: np.ndarray, sizes: np.ndarray,
+                params: SegmentParams) -> np.ndarray:
+    """The masked object ``(H, W)`` bool: the largest depth-connected part of the mask and
+    every part of at least ``min_part_pixels`` within 3 cm of it, or of a part kept (a
+    drill's battery cut off by a highlight's hole), not the mask's bleeding onto the far
+    background or flying pixels along its edge."""
+    from scipy.spatial import cKDTree
+
+    main = int(np.argmax(sizes))
+    chosen = labels == main
+    others = [int(k) for k in np.nonzero(sizes >= params.min_part_pixels)[0] if k != main]
+    trees = [cKDTree(grid[chosen][:: max(1, int(chosen.sum()) // 3000)])]
+    grew = True
+    while others and grew:
+        grew = False
+        for k in list(others):
+            pts = grid[labels == k]
+            pts = pts[:: max(1, len(pts) // 500)]
+            if any(np.isfinite(t.query(pts, distance_upper_bound=0.03)[0]).any() for t in trees):
+                chosen |= labels == k
+                trees.append(cKDTree(pts))
+                others.remove(k)
+                grew = True
+    return chosen
 
 
 def _pick_in_box(labels: np.ndarray, height: np.ndarray, params: SegmentParams) -> np.ndarray:
