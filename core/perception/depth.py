@@ -325,6 +325,7 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
     from dataclasses import replace
 
     from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
+    from shapespace.core.transforms import quaternion_to_matrix, rotation_angle
 
     sigma = frame_noise(obs) or 0.0
     tol = CONTACT_SUSPECT + NOISE_SIGMAS * sigma
@@ -342,12 +343,25 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
         tried.append((f"resting pose {len(tried)} ({share:.0%} of drops)",
                       infer_upright(model, obs.points, obs.up, quick, viewpoint=obs.viewpoint,
                                     free_space=free, resting=R)))
-    standing = [t for t in tried if abs(contact(t[1])) <= tol] or tried
-    name, best = min(standing, key=lambda t: t[1].energy)
-    return replace(best, notes=best.notes + (
-        "resting poses: " + ", ".join(f"{n} E={r.energy:.4g} contact "
-                                      f"{1000 * contact(r):.0f} mm" for n, r in tried)
-        + f"; kept {name}",))
+    lo, hi = params.scale_bounds
+    standing = [t for t in tried if abs(contact(t[1])) <= tol
+                and lo * 1.05 < t[1].scale < hi / 1.05] or tried  # at a bound: forced
+    standing.sort(key=lambda t: t[1].energy)
+    name, best = standing[0]
+    notes = best.notes + ("resting poses: " + ", ".join(
+        f"{n} E={r.energy:.4g} contact {1000 * contact(r):.0f} mm" for n, r in tried)
+        + f"; kept {name}",)
+    # another resting pose that stands and explains the view almost as well: ambiguous
+    R_best = quaternion_to_matrix(best.rotation)
+    rivals = [r.energy - best.energy for _, r in standing[1:]
+              if rotation_angle(R_best.T @ quaternion_to_matrix(r.rotation)) > np.radians(30)]
+    gap = best.energy_gap
+    if rivals and (gap is None or min(rivals) < gap):
+        gap = float(min(rivals))
+        notes += (f"another resting pose explains the view almost as well (energy gap "
+                  f"{gap:.3g})",)
+    return replace(best, notes=notes, energy_gap=gap,
+                   ambiguous=best.ambiguous or (gap is not None and gap < params.ambiguity_gap))
 
 
 def frame_noise(obs: DepthObservation) -> float | None:
