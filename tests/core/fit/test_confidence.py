@@ -111,3 +111,16 @@ def test_contact_with_the_support_plane():
     sinking = assess(_Fit(shape - [0, 0, 0.02], 0.5, 0.95), shape, 1.0, plane=table)
     assert sinking.suspect and "sinks 20 mm into" in sinking.reasons[-1]
     assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).contact is None
+
+
+def test_quality_is_judged_against_the_frames_noise():
+    """Observed points scattered 10 mm off a unit-scale shape (fixed distance 0.1): with the
+    frame's noise σ = 5 mm they are explained (within 3 σ), without it they are not."""
+    rng = np.random.default_rng(1)
+    shape = rng.normal(size=(3000, 3)) * 0.05
+    seen = shape[:1000] + rng.normal(size=(1000, 3)) * 0.006
+    fit = _Fit(shape, 0.5, 0.2)
+    assert any("observed points" in r for r in assess(fit, seen, model_scale=0.05).reasons)
+    calm = assess(fit, seen, model_scale=0.05, noise=0.005)
+    assert not any("observed points" in r for r in calm.reasons)
+    assert assess(fit, seen, 0.05, noise=0.005, extra_reasons=("cut",)).reasons[0] == "cut"

@@ -158,3 +158,37 @@ def test_a_rotation_prior_on_a_depth_frame_prefers_the_base_frames_orientation(m
     with pytest.raises(InvalidInputError, match="camera_pose"):
         perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
                                   params=InferenceParams(rotation_prior=20.0))
+
+
+def test_resting_poses_start_upright_and_include_lying_on_a_side():
+    from shapespace.core.space import load_model
+
+    drill = load_model(MODELS / "drill")
+    poses = perception.resting_poses(drill)
+    np.testing.assert_allclose(poses[0][1], np.eye(3))
+    ups = np.array([R.T @ [0.0, 0.0, 1.0] for _, R in poses])  # the canonical axis put up
+    assert np.any(np.abs(ups[:, 0]) > 0.9)  # on a flank (±x up): the drill lying on its side
+    for _, R in poses:
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+def test_a_drill_lying_on_its_side_is_found():
+    """A held-out drill on its flank (a quarter turn about its chuck axis), stereo frame, no
+    camera pose: the fit's rotation is within 15 degrees of the true one."""
+    from shapespace.core.space import load_model
+    from shapespace.core.transforms import axis_angle_to_matrix
+
+    drill = CATEGORIES["drill"]
+    mesh = drill.make_mesh(drill.sample_params(np.random.default_rng([1000, 2])))
+    R = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), 0.6) @ axis_angle_to_matrix(
+        np.array([0.0, 1.0, 0.0]), np.pi / 2)
+    placed, obj_to_world = depth_sim.place_on_table(mesh, R)
+    centre = placed.bounds.mean(axis=0)
+    pose = look_at(centre + [0.35, -0.2, 0.35], centre)
+    frame = depth_sim.render_stereo_frame([placed], pose, rng=np.random.default_rng(5))
+    seen = frame.object_mask & np.isfinite(frame.depth)
+    done = perception.complete_depth(load_model(MODELS / "drill"), frame.depth,
+                                     frame.intrinsics, mask=seen)
+    truth = (np.linalg.inv(pose) @ obj_to_world)[:3, :3]
+    err = rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth)
+    assert np.degrees(err) < 15.0, done.result.notes

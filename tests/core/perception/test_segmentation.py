@@ -116,3 +116,53 @@ def test_no_object_is_a_clear_error():
         segment(ideal, intr)
     with pytest.raises(InvalidInputError, match="bbox"):
         segment(ideal, intr, bbox=(0, 0, 10_000, 10))
+
+
+def test_a_label_image_is_a_mask_with_ids():
+    frame = _frame(_mug(), "side")
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    labels = np.zeros(truth.shape, np.uint16)
+    labels[truth] = 7
+    labels[:40, :40] = 3  # another instance
+    v, u = np.argwhere(truth).mean(axis=0)
+    for kw in ({"mask_label": 7}, {"seed_pixel": (int(u), int(v))}):
+        seg = segment(frame.depth, frame.intrinsics, mask=labels, **kw)
+        assert _iou(seg.mask, truth & ~frame.flying) > 0.95
+    with pytest.raises(InvalidInputError, match="label image"):
+        segment(frame.depth, frame.intrinsics, mask=labels)
+    with pytest.raises(InvalidInputError, match="mask_label 5"):
+        segment(frame.depth, frame.intrinsics, mask=labels, mask_label=5)
+
+
+def test_a_box_holds_the_object_that_stands_not_one_floating_above():
+    """A box drawn around a mug that also holds a board floating 25 cm above the table (a
+    shelf, an arm): the mug, though the board has more pixels."""
+    import trimesh
+
+    mug, _ = depth_sim.place_on_table(_mug())
+    plate = trimesh.creation.box((0.02, 0.3, 0.15))
+    plate.apply_translation([-0.1, 0.0, 0.33])
+    pose = look_at((0.7, 0.0, 0.35), (0, 0, 0.15))
+    frame = depth_sim.render_stereo_frame([mug, plate], pose, rng=np.random.default_rng(3))
+    mine = (frame.labels == 0) & np.isfinite(frame.depth)
+    both = (frame.labels >= 0) & np.isfinite(frame.depth)
+    vv, uu = np.nonzero(both)
+    assert (frame.labels == 1).sum() > mine.sum()
+    seg = segment(frame.depth, frame.intrinsics,
+                  bbox=(max(0, uu.min() - 5), max(0, vv.min() - 5), uu.max() + 6,
+                        vv.max() + 6))
+    assert _iou(seg.mask, mine) > 0.85
+
+
+def test_an_object_running_through_the_box_edge_is_noted():
+    frame = _frame(_mug(), "side")
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    vv, uu = np.nonzero(truth)
+    whole = segment(frame.depth, frame.intrinsics,
+                    bbox=(uu.min() - 1, vv.min() - 1, uu.max() + 2, vv.max() + 2))
+    assert whole.clipped == ()  # a tight box: the table follows outside it
+    mid = (uu.min() + uu.max()) // 2
+    cut = segment(frame.depth, frame.intrinsics,
+                  bbox=(uu.min() - 5, vv.min() - 5, mid, vv.max() + 5))
+    assert cut.clipped == ("right",)
+    assert any("runs into the box's right edge" in n for n in cut.notes)
