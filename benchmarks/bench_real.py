@@ -18,8 +18,9 @@ comes from the support plane, as on a robot that does not know where its camera 
   of held-out instances (procedural mugs and drills of seed 1000, never trained on, and the
   YCB mug scan when ``../shared`` is there) in clutter (a touching neighbour and one a few
   centimetres off: YCB cups, bowl, another procedural mug), standing upright or lying on
-  their side, seen from 0.4–0.9 m. Fitted with the true mask and with the mask's box grown
-  by 8 px. A fit is *wrong* when its rotation is > 15° off or the completed shape's RMS
+  their side as they would come to rest (a mug tipped over and rolled onto its handle, a
+  drill on a flank: the lowest centre of mass), seen from 0.4–0.9 m. Fitted with the true
+  mask and with the mask's box grown by 8 px. A fit is *wrong* when its rotation is > 15° off or the completed shape's RMS
   distance to the true surface is > 10 mm; the handle grasp is right within 2 cm of the
   true one (views whose handle is visible: ≥ 40 px of it measured).
 
@@ -192,11 +193,21 @@ def _distractors(seed: int):
     return out
 
 
-def _lying(cat: str) -> np.ndarray:
-    """On its side: a drill on the flank of its housing (about the chuck axis, y), a mug on
-    its wall with the handle level (about x)."""
-    return axis_angle_to_matrix(np.array([0.0, 1.0, 0.0] if cat == "drill" else
-                                         [1.0, 0.0, 0.0]), np.radians(90.0))
+def _lying(cat: str, mesh) -> np.ndarray:
+    """On its side, as it would come to rest: a mug tipped over (a quarter turn about x) and
+    rolled about its own axis, a drill turned 50–130° about its chuck axis (y) onto a flank;
+    of those, the orientation whose centre of mass sits lowest above the table (the
+    potential energy's minimum: where the object stops rolling)."""
+    c = np.asarray(mesh.vertices).mean(axis=0)
+    v = np.asarray(mesh.vertices) - c
+    if cat == "drill":
+        cands = [axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]), np.radians(a))
+                 for a in range(50, 131, 5)]
+    else:
+        tip = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.radians(90.0))
+        cands = [tip @ axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), np.radians(a))
+                 for a in range(0, 360, 5)]
+    return min(cands, key=lambda R: float(-(v @ R.T)[:, 2].min()))
 
 
 def _radius(mesh) -> float:
@@ -208,7 +219,7 @@ def _radius(mesh) -> float:
 def _scene(target, distractors, rng, lying: bool, cat: str):
     """Target at the origin (random yaw), a touching neighbour and one further off."""
     yaw = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
-    R = yaw @ _lying(cat) if lying else yaw
+    R = yaw @ _lying(cat, target) if lying else yaw
     placed, T = depth_sim.place_on_table(target, R)
     r0 = _radius(placed)
     meshes, surfaces = [placed], [depth_sim.Surface(dark=float(rng.choice([0.0, 0.05, 0.15])),

@@ -277,16 +277,11 @@ def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
 
 def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
                       params: SegmentParams) -> np.ndarray:
-    """Labels ``(H, W)``: depth-connected ``parts`` grouped into objects (−1 none).
+    """Labels ``(H, W)``: depth-connected ``parts`` grouped by touching footprints (−1 none).
 
-    Two parts are one object when their filled footprints on the plane overlap (a mug seen
-    from above: its rim and its inner bottom), or when they touch and the smaller is small
-    (under a sixth of the larger: a handle or a trigger cut off by a depth step); two large
-    parts that only touch are two objects standing side by side. Parts under
-    ``min_part_pixels`` (flying pixels, speckle) are dropped.
+    Parts under ``min_part_pixels`` (flying pixels, speckle) are dropped.
     """
     from scipy import ndimage
-    from scipy.sparse.csgraph import connected_components as groups_of
 
     keep = parts >= 0
     sizes = np.bincount(parts[keep]) if keep.any() else np.zeros(0, int)
@@ -299,31 +294,10 @@ def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
     shape = tuple(cells.max(axis=0) + 1)
     if shape[0] * shape[1] > 16_000_000:
         raise InvalidInputError("the points above the support plane spread over > 20 m")
-    ids, part = np.unique(parts[keep], return_inverse=True)
-    n = len(ids)
-    filled, touched = [], []
-    for k in range(n):
-        c = cells[part == k]
-        lo = c.min(axis=0)
-        r = np.zeros(tuple(c.max(axis=0) - lo + 3), bool)
-        r[c[:, 0] - lo[0] + 1, c[:, 1] - lo[1] + 1] = True
-        f = np.argwhere(ndimage.binary_fill_holes(ndimage.binary_closing(r))) + lo - 1
-        d = np.argwhere(ndimage.binary_dilation(r)) + lo - 1
-        filled.append(set((f[:, 0] * shape[1] + f[:, 1]).tolist()))
-        touched.append(set((d[:, 0] * shape[1] + d[:, 1]).tolist()))
-    count = np.bincount(part, minlength=n)
-    rows, cols = [], []
-    for i in range(n):
-        for j in range(i + 1, n):
-            small = min(count[i], count[j])
-            overlap = len(filled[i] & filled[j]) >= 0.3 * min(len(filled[i]), len(filled[j]))
-            touch = small < max(count[i], count[j]) / 6 and bool(touched[i] & filled[j])
-            if overlap or touch:
-                rows.append(i)
-                cols.append(j)
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    _, group = groups_of(graph, directed=False)
-    labels[keep] = group[part]
+    occupied = np.zeros(shape, bool)
+    occupied[cells[:, 0], cells[:, 1]] = True
+    groups, _ = ndimage.label(ndimage.binary_dilation(occupied), structure=np.ones((3, 3)))
+    labels[keep] = groups[cells[:, 0], cells[:, 1]] - 1
     return labels
 
 
