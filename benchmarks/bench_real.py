@@ -20,9 +20,10 @@ comes from the support plane, as on a robot that does not know where its camera 
   centimetres off: YCB cups, bowl, another procedural mug), standing upright or lying on
   their side as they would come to rest (a mug tipped over and rolled onto its handle, a
   drill on a flank: the lowest centre of mass), seen from 0.4–0.9 m. Fitted with the true
-  mask and with the mask's box grown by 8 px. A fit is *wrong* when its rotation is > 15° off or the completed shape's RMS
-  distance to the true surface is > 10 mm; the handle grasp is right within 2 cm of the
-  true one (views whose handle is visible: ≥ 40 px of it measured).
+  mask and with the mask's box grown by 8 px. A fit is *wrong* when its rotation is > 15°
+  off or the completed shape's RMS distance to the true surface is > 10 mm; the handle
+  grasp is right within 2 cm of the true one (views whose handle is visible: ≥ 40 px of it
+  measured).
 
 The table reports handle-on-handle rates, how often the ``suspect`` flag is raised on wrong
 fits (every one should be) and on right ones (false alarms), lying objects right, and the
