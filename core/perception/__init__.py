@@ -7,7 +7,8 @@ free-space check, the fit in the robot's frames, and a simulator of depth sensor
 - ``free_space``: how much of a completion stands where the camera saw through;
 - ``depth``: depth frame -> observation -> upright fit -> grasps in camera and base frames
   (``complete_depth``);
-- ``depth_sim``: synthetic Kinect-class frames for tests and benchmarks.
+- ``depth_sim``: synthetic Kinect-class and RealSense-class stereo frames for tests and
+  benchmarks.
 """
 
 from __future__ import annotations
@@ -31,9 +32,11 @@ from shapespace.core.perception.depth import (
     DepthCompletion,
     DepthObservation,
     complete_depth,
+    frame_noise,
     grasps_to_frame,
     infer_upright,
     observe_depth,
+    resting_poses,
     upright_rotation,
 )
 from shapespace.core.perception.free_space import free_space_violation
@@ -55,6 +58,7 @@ __all__ = [
     "back_project",
     "complete_depth",
     "fit_plane",
+    "frame_noise",
     "free_space_violation",
     "grasps_to_frame",
     "infer_upright",
@@ -68,6 +72,7 @@ __all__ = [
     "project",
     "read_depth",
     "read_mask",
+    "resting_poses",
     "segment",
     "to_frame",
     "up_in_camera",
