@@ -242,7 +242,6 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         labels = _footprint_groups(grid, parts, plane, params)
         if bbox is not None and seed_pixel is None:
             chosen = _pick_in_box(labels, height, params)
-            chosen = _split_touching(grid, chosen, plane, params, notes)
         else:
             chosen = _pick(labels, params, seed_pixel)
         chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
@@ -467,52 +466,6 @@ def _pick_in_box(labels: np.ndarray, height: np.ndarray, params: SegmentParams) 
     standing = big[low < 0.03]
     pool = standing if len(standing) else big
     return labels == int(pool[np.argmax(sizes[pool])])
-
-
-def _split_touching(grid: np.ndarray, chosen: np.ndarray, plane: Plane,
-                    params: SegmentParams, notes: list[str]) -> np.ndarray:
-    """The largest of the objects in ``chosen (H, W)`` whose footprints on the plane only
-    touch (two mugs side by side): each point is smeared 8 cm away from the camera along the
-    table (the body behind the visible surface), the footprint raster is opened with a 1 cm
-    disc, and each pixel goes to the nearest surviving blob; one blob: unchanged."""
-    from scipy import ndimage
-
-    pts = grid[chosen]
-    if len(pts) < 2 * params.min_pixels:
-        return chosen
-    away = pts - plane.height(pts)[:, None] * plane.normal  # on the plane
-    ray = away / np.linalg.norm(away, axis=1, keepdims=True)
-    ray -= (ray @ plane.normal)[:, None] * plane.normal
-    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-9)
-    step = max(1, len(pts) // 4000)
-    smear = np.concatenate([away] + [away[::step] + t * ray[::step]
-                                     for t in np.arange(0.01, 0.085, 0.01)])
-    cell = params.footprint_cell
-    xy = _plane_coords(smear, plane)
-    lo = xy.min(axis=0) - 3 * cell
-    cells = np.floor((xy - lo) / cell).astype(int)
-    raster = np.zeros(tuple(cells.max(axis=0) + 4), bool)
-    raster[cells[:, 0], cells[:, 1]] = True
-    raster = ndimage.binary_closing(raster)
-    r = int(np.ceil(0.01 / cell))
-    disc = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
-    blobs, n = ndimage.label(ndimage.binary_opening(raster, structure=disc))
-    if n < 2:
-        return chosen
-    area = np.bincount(blobs.ravel())[1:]
-    if np.sort(area)[-2] < 0.15 * area.max():
-        return chosen
-    _, (iu, iv) = ndimage.distance_transform_edt(blobs == 0, return_indices=True)
-    own = cells[: len(pts)]
-    which = blobs[iu[own[:, 0], own[:, 1]], iv[own[:, 0], own[:, 1]]]
-    counts = np.bincount(which, minlength=n + 1)
-    keep = which == int(np.argmax(counts[1:]) + 1)
-    out = np.zeros_like(chosen)
-    v, u = np.nonzero(chosen)
-    out[v[keep], u[keep]] = True
-    notes.append(f"split {n} objects touching in the box (footprints on the table) and kept "
-                 f"the largest ({int(keep.sum())} of {len(pts)} pixels)")
-    return out
 
 
 def _runs_into_border(chosen: np.ndarray, bbox, grid: np.ndarray,
