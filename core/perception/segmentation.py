@@ -1,14 +1,18 @@
 """Finding the object in a depth frame: support-plane removal and clustering.
 
-With a mask, the object is the largest depth-connected part of the masked pixels (a mask
-that bleeds onto the background, or flying pixels along its edge, do not survive). Without
-one, the dominant plane (the table) is found by RANSAC and refitted by least squares, the
-pixels standing above it are grouped into depth-connected clusters on the image grid (two
-neighbouring pixels join when their 3-D distance is small for their depth), and the cluster
-nearest the image centre (or holding a given seed pixel, or inside a bounding box) is the
-object. The object's lowest few millimetres lie within the table's noise band; they are
-taken back when they sit on the object's own footprint. The plane's normal, pointing to the
-camera's side, is the up direction when no camera pose is known.
+With a mask (or an instance segmenter's label image and the id wanted), the object is the
+largest depth-connected part of the masked pixels and the parts within 3 cm of it (a mask
+that bleeds onto the far background, or flying pixels along its edge, do not survive); the
+support plane is still fitted on the pixels around the mask, for the up direction and the
+frame's noise. Without one, the dominant plane (the table) is found by RANSAC and refitted
+by least squares, the pixels standing above it are grouped into depth-connected clusters on
+the image grid (two neighbouring pixels join when their 3-D distance is small for their
+depth), and the cluster nearest the image centre (or holding a given seed pixel) is the
+object; with a bounding box, the object lies inside it: the largest cluster in the box that
+stands on the table. A segment that continues through the box's edge is noted
+(``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
+band; they are taken back when they sit on the object's own footprint. The plane's normal,
+pointing to the camera's side, is the up direction when no camera pose is known.
 """
 
 from __future__ import annotations
