@@ -13,6 +13,9 @@ stands on the table. A segment that continues through the box's edge is noted
 (``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
 band; they are taken back when they sit on the object's own footprint. The plane's normal,
 pointing to the camera's side, is the up direction when no camera pose is known.
+
+Why this module is long: the mask, box and plane paths share the point grid, the
+components and the footprints; apart, they would hand those around.
 """
 
 from __future__ import annotations
