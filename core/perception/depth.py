@@ -114,7 +114,7 @@ def upright_rotation(up: object) -> np.ndarray:
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
-                  viewpoint: object | None = None, free_space=None,
+                  viewpoint: object | None = None, free_space=None, point_views=None,
                   resting: np.ndarray | None = None):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
@@ -123,7 +123,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     the camera stays at the origin), fitted there, and the result turned back: rotation,
     translation and completed shape are in the cloud's own frame. ``up=None``: plain infer.
     ``free_space``: as for :func:`~shapespace.core.fit.inference.infer`, in the cloud's frame;
-    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers).
+    so is ``params.prior_rotation`` (the orientation ``rotation_prior`` prefers), and so are
+    ``params.viewpoints`` (several sensors, with ``point_views``: each point's sensor).
     ``resting (3, 3)``: the object rests in this pose (canonical → resting frame, z up; one of
     :func:`resting_poses`) instead of upright: the yaw starts turn it about the up direction.
     """
@@ -136,7 +137,7 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params, free_space=free_space)
+        return infer(model, points, params, free_space=free_space, point_views=point_views)
     G = upright_rotation(up)
     axis = np.array([0.0, 0.0, 1.0])
     if resting is not None:  # fit R' about the model's axis a = Rᵀz; the pose is then R R'
@@ -144,12 +145,16 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
         G, axis = R_rest.T @ G, R_rest.T @ axis
     if params.viewpoint is not None:
         params = replace(params, viewpoint=tuple(G @ np.asarray(params.viewpoint, float)))
+    if params.viewpoints is not None:
+        params = replace(params, viewpoints=tuple(
+            tuple(float(v) for v in G @ np.asarray(vp, float)) for vp in params.viewpoints))
     if params.prior_rotation is not None:
         params = replace(params, prior_rotation=tuple(float(v) for v in matrix_to_quaternion(
             G @ quaternion_to_matrix(np.asarray(params.prior_rotation, float)))))
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T,
-                replace(params, up=tuple(float(v) for v in axis)), free_space=turned)
+                replace(params, up=tuple(float(v) for v in axis)), free_space=turned,
+                point_views=point_views)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
