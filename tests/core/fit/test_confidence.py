@@ -151,3 +151,16 @@ def test_infer_carries_its_verdict_and_each_note_once():
     d = fit.to_dict(model)
     assert (d["suspect"], d["reasons"], d["coverage"]) == (
         fit.suspect, list(fit.reasons), fit.coverage)
+
+
+def test_quality_is_judged_against_the_frames_noise():
+    """Observed points scattered 10 mm off a unit-scale shape (fixed distance 0.1): with the
+    frame's noise σ = 5 mm they are explained (within 3 σ), without it they are not."""
+    rng = np.random.default_rng(1)
+    shape = rng.normal(size=(3000, 3)) * 0.05
+    seen = shape[:1000] + rng.normal(size=(1000, 3)) * 0.006
+    fit = _Fit(shape, 0.5, 0.2)
+    assert any("observed points" in r for r in assess(fit, seen, model_scale=0.05).reasons)
+    calm = assess(fit, seen, model_scale=0.05, noise=0.005)
+    assert not any("observed points" in r for r in calm.reasons)
+    assert assess(fit, seen, 0.05, noise=0.005, extra_reasons=("cut",)).reasons[0] == "cut"
