@@ -28,6 +28,9 @@ VALID = {
     "evaluate": ["mug", "d", "--out", "r"],
     "serve": [],
     "trials": ["mug", "--out", "r"],
+    "track": ["mug", "run.bag", "--depth-topic", "/d", "--info-topic", "/i", "--base-frame",
+              "base", "--out", "r.mcap"],
+    "align": ["d", "--out", "a"],
 }
 
 
