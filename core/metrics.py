@@ -3,12 +3,19 @@
 Nearest-neighbour metrics on point clouds ``(N, 3)`` (metres in, m² or fractions out) and the
 grasp-transfer errors (mm, degrees). Used by the experiments (``core.evaluation.fits``) and by the
 fit's own quality figure (``core.fit.inference``).
+
+Surface distances (:func:`surface_distances`): true ↔ completed *surface*, both directions,
+RMS and 95th percentile, metres. Each surface is sampled uniformly by area (seeded) and each
+sample's exact distance to the other surface's triangles is taken (``trimesh.proximity``
+point-to-triangle, not to the other's vertices): what a point metric on M = 1,000 dots
+cannot see, since even a perfect 1,000-point sample of a mug lies mm from its own surface.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -97,3 +104,63 @@ def grasp_errors(
         raise InvalidInputError("no grasp name is shared by prediction and truth")
     deg = math.degrees(float(np.mean(ang))) if orientation else math.nan
     return 1000.0 * float(np.mean(pos)), deg
+
+
+@dataclass(frozen=True)
+class SurfaceDistances:
+    """Distances between a true and a completed surface, metres: from samples of the true
+    surface to the completed one (``true_to_completed_*``: what is missed) and back
+    (``completed_to_true_*``: what is invented), RMS and 95th percentile."""
+
+    true_to_completed_rms: float
+    true_to_completed_p95: float
+    completed_to_true_rms: float
+    completed_to_true_p95: float
+
+    @property
+    def rms(self) -> float:
+        """Both directions together: ``sqrt((a² + b²) / 2)`` of the two RMS distances."""
+        return math.sqrt(0.5 * (self.true_to_completed_rms**2 + self.completed_to_true_rms**2))
+
+
+def _mesh(x: Any, where: str):
+    import trimesh
+
+    if not isinstance(x, trimesh.Trimesh) or len(x.faces) == 0:
+        raise InvalidInputError(f"{where}: expected a non-empty triangle mesh")
+    if not np.all(np.isfinite(x.vertices)):
+        raise InvalidInputError(f"{where}: vertices must be finite")
+    return x
+
+
+def point_to_mesh(points: np.ndarray, mesh: Any) -> np.ndarray:
+    """Exact distance ``(N,)`` (metres) from every point ``(N, 3)`` to the nearest point on
+    ``mesh``'s triangles (a ``trimesh.Trimesh``; open meshes are fine)."""
+    from trimesh.proximity import closest_point
+
+    pts = _cloud(points, "points")
+    _, d, _ = closest_point(_mesh(mesh, "mesh"), pts)
+    return np.asarray(d, dtype=float)
+
+
+def sample_surface(mesh: Any, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` points ``(n, 3)`` uniform by area on ``mesh``'s triangles (seeded)."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface(_mesh(mesh, "mesh"), int(n), seed=seed)
+    return np.asarray(pts, dtype=float)
+
+
+def surface_distances(
+    true_mesh: Any, completed: Any, samples: int = 4000, seed: int = 0
+) -> SurfaceDistances:
+    """True ↔ completed surface distances (``trimesh.Trimesh`` each, metres), from
+    ``samples`` area-uniform points of each surface (module docstring)."""
+    if not isinstance(samples, int) or samples < 10:
+        raise InvalidInputError("samples must be an integer >= 10")
+    a = point_to_mesh(sample_surface(true_mesh, samples, seed), completed)
+    b = point_to_mesh(sample_surface(completed, samples, seed + 1), true_mesh)
+    return SurfaceDistances(
+        float(np.sqrt(np.mean(a * a))), float(np.percentile(a, 95)),
+        float(np.sqrt(np.mean(b * b))), float(np.percentile(b, 95)),
+    )

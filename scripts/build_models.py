@@ -70,6 +70,7 @@ def build(category: str, out_dir: Path, *, workers: int, progress: bool) -> dict
         model = train(
             clouds,
             params,
+            meshes={m.stem: m for m in meshes},
             name=category,
             category=category,
             progress=progress,

@@ -38,7 +38,10 @@ The cloud can be sent three ways:
 `output=json` (default) answers JSON; `output=ply|pcd|xyz|npy` answers the completed cloud as a
 file download (`application/octet-stream`) with the fit summary (everything except `points` and
 `grasps`; the alternatives without their grasps) as JSON in the `X-Shapespace-Fit` response
-header. Bodies over the limit give 413.
+header. `output=mesh` answers the completed *mesh* (the model's closed canonical surface
+through the fitted field; `mesh_format=ply` binary PLY, default, or `glb`) the same way, its
+summary with `mesh` (vertex and face counts, `folded`, notes); a model with points only gives
+422. Bodies over the limit give 413.
 """
 
 CLOUD_BODY = {
@@ -98,9 +101,14 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             ),
         ] = None,
         output: Annotated[
-            Literal["json", "ply", "pcd", "xyz", "npy"],
-            Query(description="json, or a cloud file format for the completed shape"),
+            Literal["json", "ply", "pcd", "xyz", "npy", "mesh"],
+            Query(description="json, a cloud file format for the completed shape, or mesh "
+                  "(the completed surface, see mesh_format)"),
         ] = "json",
+        mesh_format: Annotated[
+            Literal["ply", "glb"],
+            Query(description="file format of output=mesh: binary PLY or GLB"),
+        ] = "ply",
         estimate_scale: Annotated[bool | None, Query(description="fit a uniform scale")] = None,
         starts: Annotated[int | None, Query(ge=1, le=64, description="starting rotations")] = None,
         max_iterations: Annotated[
@@ -177,7 +185,11 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "viewpoint": viewpoint,
             "rescale": rescale,
         }
-        svc.get_model(name)  # 404 before reading a large body
+        model = svc.get_model(name)  # 404 before reading a large body
+        if output == "mesh" and model.surface is None:  # 422 before the fit, not after it
+            from shapespace.core.space.surface import POINTS_ONLY
+
+            raise InvalidInputError(POINTS_ONLY.format(name=name))
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype == "application/json" or ctype.endswith("+json"):
             raw = await request.body()
@@ -200,6 +212,8 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                 path.unlink(missing_ok=True)
         if output == "json":
             return JSONResponse(result)
+        if output == "mesh":
+            return await mesh_response(svc, name, result, mesh_format)
         from shapespace.core.data.io import cloud_to_bytes
 
         payload = await anyio.to_thread.run_sync(cloud_to_bytes, result["points"], output)
@@ -217,6 +231,20 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             },
         )
 
+
+
+async def mesh_response(svc: Service, name: str, result: dict, fmt: str) -> Response:
+    """The completed mesh of a fit's ``result`` as a download (``output=mesh``), its summary
+    in the ``X-Shapespace-Fit`` header."""
+    payload, summary = await anyio.to_thread.run_sync(svc.completed_mesh, name, result, fmt)
+    return Response(
+        payload,
+        media_type="model/gltf-binary" if fmt == "glb" else "application/octet-stream",
+        headers={
+            "Content-Disposition": f'attachment; filename="{name}-completed-mesh.{fmt}"',
+            "X-Shapespace-Fit": json.dumps(summary, separators=(",", ":"), ensure_ascii=True),
+        },
+    )
 
 
 async def _stream_upload(request: Request, ctype: str, path: Path) -> str | None:

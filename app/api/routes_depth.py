@@ -11,9 +11,10 @@ from typing import Annotated, Any, Literal
 import anyio
 import anyio.to_thread
 from fastapi import FastAPI, Query, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from shapespace.app.api.errors import error_responses
 from shapespace.app.api.forms import check_parts, number, stage, text, value
+from shapespace.app.api.routes_complete import mesh_response
 from shapespace.app.api.schemas import DepthCompleteOut
 from shapespace.app.service import DepthInput, Service
 from shapespace.core.errors import InvalidInputError
@@ -140,14 +141,26 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   "in the robot's base frame (a weight, e.g. 20; needs the camera_pose part): "
                   "what the view leaves open, e.g. a hidden handle's yaw, is decided towards it"),
         ] = None,
-    ) -> JSONResponse:
+        output: Annotated[
+            Literal["json", "mesh"],
+            Query(description="json, or mesh: the completed surface (camera frame) as a file "
+                  "download, the fit's summary in the X-Shapespace-Fit header"),
+        ] = "json",
+        mesh_format: Annotated[
+            Literal["ply", "glb"], Query(description="file format of output=mesh")
+        ] = "ply",
+    ) -> Response:
         options = {
             "estimate_scale": estimate_scale, "starts": starts,
             "max_iterations": max_iterations, "energy": energy, "rotations": rotations,
             "retry": retry, "occlusion": occlusion, "free_space": free_space,
             "rotation_prior": rotation_prior,
         }
-        svc.get_model(name)  # 404 before reading a large body
+        model = svc.get_model(name)  # 404 before reading a large body
+        if output == "mesh" and model.surface is None:  # 422 before the fit
+            from shapespace.core.space.surface import POINTS_ONLY
+
+            raise InvalidInputError(POINTS_ONLY.format(name=name))
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "multipart/form-data":
             raise InvalidInputError(
@@ -162,6 +175,8 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             await form.close()
             for p in paths:
                 p.unlink(missing_ok=True)
+        if output == "mesh":
+            return await mesh_response(svc, name, result, mesh_format)
         return JSONResponse(result)
 
 

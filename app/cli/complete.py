@@ -40,7 +40,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="the up direction in the cloud's (or camera's) frame; with a depth "
                    "frame it defaults to the camera pose's or the support plane's")
-    p.add_argument("--out", metavar="FILE", help="write the completed shape (format from suffix)")
+    p.add_argument("--out", metavar="FILE",
+                   help="write the completed shape (format from suffix): .obj/.stl/.glb the "
+                   "completed mesh (closed surface), .ply/.pcd/.xyz/.txt/.npy the completed "
+                   "points (.ply the mesh with --mesh)")
+    p.add_argument("--mesh", action="store_true",
+                   help="with --out FILE.ply: write the completed mesh, not the points")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--starts", type=int, default=8, help="starting rotations (default 8)")
     p.add_argument("--no-scale", action="store_true", help="do not estimate a uniform scale")
@@ -163,11 +168,31 @@ def _depth_completion(args: argparse.Namespace, model, params):
                           params=params)
 
 
+def _write_out(args: argparse.Namespace, model, result):
+    """Write ``--out``: the completed mesh (returned) for a mesh suffix or ``--mesh``, else
+    the completed points (``None`` returned)."""
+    from pathlib import Path
+
+    from shapespace.core.data.io import atomic_write_bytes, write_cloud
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.space.surface import completed_mesh, mesh_bytes
+
+    ext = Path(args.out).suffix.lower().lstrip(".")
+    if ext in ("obj", "stl", "glb") or (args.mesh and ext == "ply"):
+        surface = completed_mesh(model, result)
+        atomic_write_bytes(args.out, mesh_bytes(surface, ext))
+        return surface
+    if args.mesh:
+        raise InvalidInputError("--mesh writes .ply, .obj, .stl or .glb files")
+    write_cloud(args.out, result.completed)
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import math
 
-    from shapespace.core.data.io import read_cloud, write_cloud
+    from shapespace.core.data.io import read_cloud
     from shapespace.core.errors import InvalidInputError
     from shapespace.core.fit.inference import InferenceParams, infer
     from shapespace.core.grasping.warp import warp_poses
@@ -180,6 +205,11 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(resolve_model(args.model))
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
+    wants_mesh = args.out and (args.mesh or args.out.lower().endswith((".obj", ".stl", ".glb")))
+    if wants_mesh and model.surface is None:  # before the fit, not after it
+        from shapespace.core.space.surface import POINTS_ONLY
+
+        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
     params = InferenceParams(
         energy=args.energy,
         starts=args.starts,
@@ -214,10 +244,15 @@ def run(args: argparse.Namespace) -> int:
         from shapespace.core.fit.confidence import assess
 
         verdict = assess(result, cloud, float(model.scale))
-    if args.out:
-        write_cloud(args.out, result.completed)
+    surface = _write_out(args, model, result) if args.out else None
     if args.json:
         out = result_json(result, grasps, verdict)
+        if surface is not None:
+            out["mesh"] = {"vertices": len(surface.vertices), "faces": len(surface.faces),
+                           "folded": surface.folded, "notes": list(surface.notes)}
+            if surface.folded:
+                out["suspect"] = True
+                out["reasons"] = [*out.get("reasons", []), surface.suspect_reason]
         out["frame"] = frame
         if base is not None:
             from shapespace.core.data.grasps import grasps_to_json
@@ -240,6 +275,8 @@ def run(args: argparse.Namespace) -> int:
     if verdict.suspect:
         for reason in verdict.reasons:
             print(f"SUSPECT      {reason}")
+    if surface is not None and surface.folded:
+        print(f"SUSPECT      {surface.suspect_reason}")
     for h in result.alternatives:
         print(f"alternative  start {h.start}, energy gap {h.energy_gap:.3f}, fit quality "
               f"{h.fit_quality:.2f}")
@@ -255,7 +292,12 @@ def run(args: argparse.Namespace) -> int:
             for p in g.poses:
                 print(f"grasp (base) {g.name}/{p.name}: position "
                       f"{[round(float(v), 4) for v in p.position]}")
-    if args.out:
+    if surface is not None:
+        print(f"completed    mesh of {len(surface.vertices)} vertices, {len(surface.faces)} "
+              f"faces -> {args.out}")
+        for note in surface.notes:
+            print(f"note         {note}")
+    elif args.out:
         print(f"completed    {len(result.completed)} points -> {args.out}")
     for note in result.notes:
         print(f"note         {note}")

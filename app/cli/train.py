@@ -229,7 +229,9 @@ def run(args: argparse.Namespace) -> int:
             raise InvalidInputError(f"{path}: not valid JSON ({exc})") from None
 
     t1 = time.perf_counter()
-    model = train(clouds, params, name=name, category=category, progress=progress, log=print)
+    meshes = {f.stem: f for f in files if kinds.get(f.stem) == "mesh"}
+    model = train(clouds, params, name=name, category=category, progress=progress, log=print,
+                  meshes=meshes)
     grasps = grasps_for(model.card["canonical_instance"])
     t_train = time.perf_counter() - t1
     save_model(model, out, grasps=grasps)

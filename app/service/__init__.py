@@ -212,6 +212,12 @@ class Service:
 
     # ------------------------------------------------------------------ models
 
+    def completed_mesh(self, name: str, result: dict, fmt: str) -> tuple[bytes, dict]:
+        """The completed mesh file of a completion ``result`` of model ``name`` (``meshes``)."""
+        from .meshes import mesh_download
+
+        return mesh_download(self._registry.entry(name).model, result, fmt)
+
     def get_model(self, name: str) -> Any:
         """The loaded ``ShapeModel`` (immutable; for fast in-process use by the viewer)."""
         return self._registry.entry(name).model

@@ -62,6 +62,7 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
     opts = spec["options"]
     meshes = spec["meshes"]
     clouds: dict[str, np.ndarray] = {}
+    loaded: dict[str, Any] = {}  # the canonical instance's becomes the model's surface
     _emit(out, progress=0.01, stage="sampling meshes")
     for i, (inst, path) in enumerate(meshes):
         try:
@@ -73,6 +74,7 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
             _emit(out, stage=f"decimated mesh {inst!r} to {len(mesh.faces)} faces")
         # about twice M: train() reduces instance clouds to ~1.5 M points
         clouds[inst] = np.asarray(full_view(mesh, n_points=2 * opts["points"]), dtype=float)
+        loaded[inst] = Path(path)
         _emit(out, progress=0.3 * (i + 1) / len(meshes))
     _emit(out, progress=0.3, stage="registering and PCA")
     known = {f.name for f in fields(TrainParams)}
@@ -85,6 +87,7 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
         name=spec["name"],
         category=spec["category"],
         progress=False,
+        meshes=loaded,
         log=lambda msg: _emit(out, stage=str(msg)[:200]),
     )
     _emit(out, progress=0.95, stage="saving")

@@ -40,7 +40,8 @@ class ShapeModel:
     ``= G (s * A_k)`` (orthonormal when ``features == "displacement"``), ``features`` (what
     the PCA was run on), ``explained_variance (q,)`` (ratio per
     component), ``latent_std (q,)`` (spread of the training latents), ``training_latents
-    (n, q)``, ``instances`` (n names), ``card`` (the JSON card), ``grasps`` (canonical grasps).
+    (n, q)``, ``instances`` (n names), ``card`` (the JSON card), ``grasps`` (canonical grasps),
+    ``surface`` (the closed canonical mesh, ``core.space.surface``; ``None``: points only).
     """
 
     name: str
@@ -63,6 +64,8 @@ class ShapeModel:
     # core.data.grasps.Grasp, not imported here: grasps depends on this module (no circle)
     grasps: tuple[Any, ...] = ()
     features: str = "weights"
+    # core.space.surface.CanonicalSurface (closed canonical mesh), or None: points only
+    surface: Any = None
 
     @property
     def q(self) -> int:

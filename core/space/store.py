@@ -1,10 +1,15 @@
 """Model folders: ``arrays.npz``, ``model.json`` (the card) and ``grasps.json``.
 
 A model on disk is a folder: ``arrays.npz`` (loaded with ``allow_pickle=False``; the basis is
-recomputed on load, not stored), ``model.json`` (the card: format, parameters, variance,
+recomputed on load, not stored; since format version 2 also the closed canonical surface,
+``surface_vertices (V, 3)`` normalised frame and ``surface_faces (F, 3)`` int64, when the
+model has one: ``core/space/surface.py``), ``model.json`` (the card: format, parameters, variance,
 normalisation, provenance) and ``grasps.json`` (canonical grasp annotations, schema in
 ``core/data/grasps.py``). ``save_model`` replaces a folder atomically; ``load_model`` refuses a
 broken one with ``ModelFormatError`` and also takes the name of a shipped model (``"mug"``).
+
+Older folders: format version 1 (before the surface) still loads, *points-only* (``surface``
+``None``; asking it for a completed mesh says so and to retrain from meshes).
 """
 
 from __future__ import annotations
@@ -29,9 +34,11 @@ from shapespace.core.data.grasps import Grasp, grasps_from_json, grasps_to_json,
 from shapespace.core.data.io import atomic_write_bytes
 from shapespace.core.errors import InvalidInputError, ModelFormatError, NotFoundError
 from shapespace.core.space.model import ShapeModel, compute_basis
+from shapespace.core.space.surface import CanonicalSurface
 
 FORMAT = "shapespace-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)  # 1: before the canonical surface (loads points-only)
 ARRAYS_FILE = "arrays.npz"
 CARD_FILE = "model.json"
 GRASPS_FILE = "grasps.json"
@@ -131,7 +138,11 @@ def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
 
 def model_arrays(model: ShapeModel) -> dict[str, np.ndarray]:
     """The arrays stored in ``arrays.npz`` (the basis is recomputed on load)."""
-    return {
+    surface = {} if model.surface is None else {
+        "surface_vertices": np.asarray(model.surface.vertices, dtype=np.float64),
+        "surface_faces": np.asarray(model.surface.faces, dtype=np.int64),
+    }
+    return surface | {
         "canonical": model.canonical,
         "center": np.asarray(model.center, dtype=float),
         "scale": np.asarray(model.scale, dtype=float),
@@ -172,6 +183,12 @@ def save_model(
             "q": model.q,
             "points": model.points,
             "instances": list(model.instances),
+            "surface": None if model.surface is None else {
+                "vertices": int(len(model.surface.vertices)),
+                "faces": int(len(model.surface.faces)),
+                "source": model.surface.source,
+                "notes": list(model.surface.notes),
+            },
         }
     )
     grasp_list = tuple(grasps) if grasps is not None else tuple(model.grasps)
@@ -213,10 +230,11 @@ def _read_card(folder: Path) -> dict[str, Any]:
     if card.get("format") != FORMAT:
         raise ModelFormatError(f"{path}: not a shapespace model card")
     version = card.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise ModelFormatError(
             f"{path}: model format version {version!r} is not supported "
-            f"(this shapespace {__version__} reads version {FORMAT_VERSION})"
+            f"(this shapespace {__version__} reads versions "
+            f"{', '.join(map(str, READABLE_VERSIONS))})"
         )
     for key, kind in (("name", str), ("category", str), ("instances", list)):
         if not isinstance(card.get(key), kind):
@@ -247,6 +265,9 @@ def _read_arrays(folder: Path) -> dict[str, np.ndarray]:
                 raise ModelFormatError(f"{path}: missing arrays {missing}")
             for key in _ARRAY_SHAPES:
                 arrays[key] = npz[key]
+            for key in ("surface_vertices", "surface_faces"):
+                if key in npz.files:
+                    arrays[key] = npz[key]
     except ModelFormatError:
         raise
     except Exception as exc:  # zipfile/npy errors of a truncated or foreign file
@@ -281,6 +302,32 @@ def _check_arrays(path: Path, arrays: Mapping[str, np.ndarray], card: Mapping) -
             raise ModelFormatError(f"{path}: card says {key}={card[key]}, arrays have {dims[sym]}")
     if not float(arrays["scale"]) > 0 or not np.all(arrays["weights_std"] > 0):
         raise ModelFormatError(f"{path}: scale and weights_std must be positive")
+
+
+def _read_surface(path: Path, arrays: Mapping[str, np.ndarray],
+                  card: Mapping) -> CanonicalSurface | None:
+    """The canonical surface of a version-2 folder, checked; ``None`` when it has none."""
+    has = [k in arrays for k in ("surface_vertices", "surface_faces")]
+    if not any(has):
+        return None
+    if not all(has):
+        raise ModelFormatError(f"{path}: surface_vertices and surface_faces come together")
+    V, F = arrays["surface_vertices"], arrays["surface_faces"]
+    if V.dtype != np.float64 or V.ndim != 2 or V.shape[1] != 3 or len(V) < 4:
+        raise ModelFormatError(f"{path}: surface_vertices must be (V >= 4, 3) float64")
+    if not np.all(np.isfinite(V)):
+        raise ModelFormatError(f"{path}: surface_vertices has non-finite values")
+    if F.dtype.kind not in "iu" or F.ndim != 2 or F.shape[1] != 3 or len(F) < 4:
+        raise ModelFormatError(f"{path}: surface_faces must be (F >= 4, 3) integers")
+    if F.min() < 0 or F.max() >= len(V):
+        raise ModelFormatError(f"{path}: surface_faces index vertices that are not there")
+    info = card.get("surface") if isinstance(card.get("surface"), dict) else {}
+    notes = info.get("notes", [])
+    return CanonicalSurface(
+        np.ascontiguousarray(V), np.ascontiguousarray(F, dtype=np.int64),
+        str(info.get("source", "canonical instance mesh")),
+        tuple(str(n) for n in notes) if isinstance(notes, list) else (),
+    )
 
 
 def _read_grasps(folder: Path) -> tuple[Grasp, ...]:
@@ -359,6 +406,8 @@ def load_model(name_or_folder: str | os.PathLike) -> ShapeModel:
     if features not in ("displacement", "weights"):
         raise ModelFormatError(f"{folder}: unknown features {features!r} in the card")
     canonical = arrays["canonical"]
+    surface = (_read_surface(folder / ARRAYS_FILE, arrays, card)
+               if card["format_version"] >= 2 else None)
     basis0, basis = compute_basis(
         canonical, beta, arrays["weights_mean"], arrays["weights_std"], arrays["components"]
     )
@@ -382,4 +431,5 @@ def load_model(name_or_folder: str | os.PathLike) -> ShapeModel:
         card=card,
         features=features,
         grasps=_read_grasps(folder),
+        surface=surface,
     )

@@ -15,6 +15,8 @@ runs PCA (EM algorithm, Roweis 1998) on the weights. Two feature choices
   (points sliding along the surface) that standardisation then weights like signal.
 
 The result is a ``core.space.model.ShapeModel`` whose card follows ``core.space.store``.
+Given the instances' ``meshes``, the canonical instance's mesh becomes the model's closed
+canonical surface (``core.space.surface.build_surface``); without it the model has points only.
 
 Its parts live beside it: ``params`` (``TrainParams``), ``registrations`` (the CPD runs),
 ``canonical`` (the canonical search) and ``pca`` (PCA-EM).
@@ -36,6 +38,7 @@ from shapespace.core.space.params import TrainParams, validate_params, worker_co
 from shapespace.core.space.pca import pca_em, standardise
 from shapespace.core.space.registrations import reduce_cloud, rms_frame, run_jobs
 from shapespace.core.space.store import iso_time, make_card
+from shapespace.core.space.surface import build_surface
 
 __all__ = ["TrainParams", "fit_shape_space", "train"]
 
@@ -52,6 +55,7 @@ def train(
     created: float | None = None,
     log: Callable[[str], None] | None = None,
     executor: Executor | None = None,
+    meshes: Mapping[str, Any] | None = None,
 ) -> ShapeModel:
     """Learn a latent shape space from instance clouds ``{name: (N, 3)}`` metres.
 
@@ -61,6 +65,9 @@ def train(
     creation time for reproducible builds. ``grasps`` are the canonical grasp annotations.
     ``executor``: where the CPD runs go (default: one made from ``params.scheduler`` and
     ``params.workers`` by ``core.executors.make_executor``, shut down at the end).
+    ``meshes``: ``{name: trimesh.Trimesh or mesh file path}`` of (some of) the instances; the
+    canonical instance's becomes the model's closed canonical surface (repaired if open or
+    in parts, simplified; its notes go to the card and to ``log``).
     """
     if not isinstance(clouds, Mapping) or len(clouds) < 2:
         raise InvalidInputError("training needs at least 2 instances")
@@ -100,6 +107,17 @@ def train(
     fit = {k: results[k][1] for k in names}
     iterations = {k: results[k][2] for k in names}
 
+    surface = None
+    if meshes and canonical_name in meshes:
+        mesh = meshes[canonical_name]
+        if not hasattr(mesh, "faces"):  # a path
+            from shapespace.core.data.io import load_mesh
+
+            mesh = load_mesh(mesh)
+        surface = build_surface(mesh, center, scale, source=f"mesh of {canonical_name}")
+        if log is not None:
+            log(f"canonical surface: {len(surface.vertices)} vertices, {len(surface.faces)} "
+                f"faces{''.join('; ' + n for n in surface.notes)}")
     model = fit_shape_space(
         weights,
         canonical,
@@ -127,11 +145,7 @@ def train(
     )
     if card_extra:
         card.update(card_extra)
-    return _replace_card(model, card)
-
-
-def _replace_card(model: ShapeModel, card: Mapping[str, Any]) -> ShapeModel:
-    return replace(model, card=card)
+    return replace(model, card=card, surface=surface)
 
 
 def fit_shape_space(
