@@ -67,8 +67,8 @@ class SurfaceField:
 
     vertices: np.ndarray  # (V, 3) canonical vertices, metres
     faces: np.ndarray  # (F, 3)
-    displacement: np.ndarray  # (q + 1, V, 3) metres
-    jacobian: np.ndarray  # (q + 1, V, 3, 3) ∂d/∂p, dimensionless
+    displacement: np.ndarray  # (q + 1, 3 V): (V, 3) rows flattened, metres
+    jacobian: np.ndarray  # (q + 1, 9 V) float32: ∂d/∂p (V, 3, 3) flattened, dimensionless
     normals: np.ndarray  # (F, 3) canonical face normals (not normalised)
 
 
@@ -127,7 +127,18 @@ def build_surface(
 
 
 def _face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    u, w = b - a, c - a
+    return np.stack([u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1],
+                     u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2],
+                     u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]], axis=1)
+
+
+def _det3(J: np.ndarray) -> np.ndarray:
+    """Determinants ``(V,)`` of ``J (V, 9)`` (row-major 3 x 3 each), written out: no LAPACK
+    call per matrix."""
+    a, b, c, d, e, f, g, h, i = J.T
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def prepare_surface(model: ShapeModel) -> SurfaceField:
@@ -144,7 +155,12 @@ def prepare_surface(model: ShapeModel) -> SurfaceField:
     gwc = (g @ wc).reshape(len(stacked), -1, 3, 3)
     jacobian = -(gw[..., :, None] * pts[None, :, None, :] - gwc) / model.beta**2
     V = model.center + model.scale * pts
-    return SurfaceField(V, surface.faces, model.scale * gw, jacobian,
+    n = len(stacked)
+    # flat, contiguous rows: one (q + 1) x 3V and one (q + 1) x 9V product per warp
+    return SurfaceField(V, surface.faces,
+                        np.ascontiguousarray((model.scale * gw).reshape(n, -1)),
+                        # float32: only the determinant's sign is used; half the bytes to read
+                        np.ascontiguousarray(jacobian.reshape(n, -1), dtype=np.float32),
                         _face_normals(V, surface.faces))
 
 
@@ -187,9 +203,10 @@ def warp_surface(
         raise InvalidInputError("translation must be 3 finite numbers")
     f = surface_field(model)
     coef = np.concatenate([[1.0], x])
-    moved = f.vertices + np.tensordot(coef, f.displacement, axes=1)  # (V, 3) canonical frame
-    J = np.eye(3) + np.tensordot(coef, f.jacobian, axes=1)
-    folded = int(np.count_nonzero(np.linalg.det(J) <= 0.0))
+    moved = f.vertices + (coef @ f.displacement).reshape(-1, 3)  # (V, 3) canonical frame
+    J = (coef.astype(np.float32) @ f.jacobian).reshape(-1, 9)
+    J[:, [0, 4, 8]] += 1.0  # I + ∂d/∂p
+    folded = int(np.count_nonzero(_det3(J) <= 0.0))
     inverted = int(np.count_nonzero(
         np.einsum("ij,ij->i", _face_normals(moved, f.faces), f.normals) < 0.0))
     notes = []

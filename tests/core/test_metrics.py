@@ -99,3 +99,53 @@ def test_rms_radius_closed_form(rng):
     p = rng.normal(size=(500, 3))
     ref = math.sqrt(np.mean(np.linalg.norm(p - p.mean(0), axis=1) ** 2))
     assert rms_radius(p) == pytest.approx(ref, rel=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# surface distances (closed forms: concentric spheres, points off a box's face)
+
+
+def test_surface_distances_of_concentric_spheres_are_the_radius_gap():
+    import trimesh
+    from shapespace.core.metrics import surface_distances
+
+    a = trimesh.creation.icosphere(5, radius=0.05)
+    b = trimesh.creation.icosphere(5, radius=0.053)
+    d = surface_distances(a, b, samples=2000)
+    for v in (d.true_to_completed_rms, d.true_to_completed_p95,
+              d.completed_to_true_rms, d.completed_to_true_p95):
+        assert v == pytest.approx(0.003, abs=5e-5)  # icosphere facets: ~1e-5 off the sphere
+    assert d.rms == pytest.approx(0.003, abs=5e-5)
+
+
+def test_point_to_mesh_is_exact_to_triangles_not_vertices():
+    import trimesh
+    from shapespace.core.metrics import point_to_mesh
+
+    box = trimesh.creation.box((0.2, 0.2, 0.2))  # 12 triangles: vertices only at the corners
+    pts = np.array([[0.0, 0.0, 0.13], [0.01, -0.02, 0.1], [0.0, 0.0, 0.0], [0.15, 0.15, 0.0]])
+    expected = [0.03, 0.0, 0.1, np.hypot(0.05, 0.05)]
+    np.testing.assert_allclose(point_to_mesh(pts, box), expected, atol=1e-12)
+
+
+def test_surface_distances_are_one_sided_where_a_part_is_missing():
+    import trimesh
+    from shapespace.core.metrics import surface_distances
+
+    two = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.1, 0.1)),
+                                    trimesh.creation.box((0.1, 0.1, 0.1)).apply_translation(
+                                        (0.5, 0, 0))])
+    one = trimesh.creation.box((0.1, 0.1, 0.1))
+    d = surface_distances(two, one, samples=1000)
+    assert d.completed_to_true_rms == pytest.approx(0.0, abs=1e-12)  # nothing invented
+    assert d.true_to_completed_p95 > 0.3  # the missing box is missed
+
+
+def test_surface_distances_refuse_bad_input():
+    import trimesh
+    from shapespace.core.metrics import surface_distances
+
+    with pytest.raises(InvalidInputError):
+        surface_distances("mesh", trimesh.creation.box())
+    with pytest.raises(InvalidInputError):
+        surface_distances(trimesh.creation.box(), trimesh.creation.box(), samples=3)

@@ -107,3 +107,27 @@ def test_rotation_prior_on_a_depth_frame_needs_its_camera_pose(frame_files, caps
     code, out, err = _run(capsys, *args, "--camera-pose", str(tmp / "pose.json"), "--json")
     assert code == 0, err
     assert json.loads(out)["base"]["frame"] == "base"  # where the prior was read
+
+
+def test_out_obj_writes_the_closed_completed_mesh(tmp_path, capsys):
+    import trimesh
+    from shapespace.core.data.io import write_cloud
+    from shapespace.core.data.sampling import partial_view
+
+    mug = CATEGORIES["mug"]
+    mesh = mug.make_mesh(mug.sample_params(np.random.default_rng(1002)))
+    write_cloud(tmp_path / "v.ply", partial_view(mesh, np.array([1.0, 0.4, 0.6])))
+    code, out, _ = _run(capsys, str(tmp_path / "v.ply"), "--out", str(tmp_path / "c.obj"),
+                        "--starts", "4", "--no-retry", "--json")
+    assert code == 0
+    res = json.loads(out)
+    got = trimesh.load(tmp_path / "c.obj", force="mesh", process=True)
+    assert got.is_watertight and res["mesh"]["faces"] == len(got.faces)
+    from shapespace.core.metrics import surface_distances
+
+    assert surface_distances(mesh, got, samples=1000).rms < 0.006  # a mug, not a blob
+    # .ply is points unless --mesh asks for the surface
+    code, _, _ = _run(capsys, str(tmp_path / "v.ply"), "--out", str(tmp_path / "c.ply"),
+                      "--starts", "2", "--no-retry", "--mesh")
+    assert code == 0
+    assert len(trimesh.load(tmp_path / "c.ply", process=False).faces) == len(got.faces)

@@ -1,0 +1,166 @@
+"""Completed surfaces: accuracy to the true surface, and what warping a mesh adds to a fit.
+
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py   # ~5 min
+
+Accuracy: the shipped mug model on partial views (``view_directions(6)[:3]``) of held-out
+procedural mugs (seed 1000, indices 1..``--mugs``) and of the real YCB mug scan
+(``../shared/data/ycb/mug_025.ply``, when present), default ``InferenceParams``. For each fit,
+the completed *mesh* (``core.space.surface.completed_mesh``) against the true mesh
+(``core.metrics.surface_distances``: RMS and 95th percentile both ways, 4,000 area samples
+each), beside the point metric (RMS of the true surface's samples to the nearest of the
+M completed points). The model's floor: the same on a clean full view (``full_view``).
+
+Speed: the canonical surface subdivided to ≥ 5,000 vertices; the per-fit cost of
+``warp_surface`` (latent-linear maps, prepared once per model) against evaluating the field
+at the vertices directly (``space.displacement``: kernel rows of every vertex, O(V M)) and
+against a fit's own time. Writes ``benchmarks/results/surface.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+
+import numpy as np
+import trimesh
+from _common import ROOT, markdown_table, write_result
+from shapespace.core.data.categories import CATEGORIES, instance_params
+from shapespace.core.data.sampling import full_view, partial_view, view_directions
+from shapespace.core.fit.inference import infer
+from shapespace.core.metrics import sample_surface, surface_distances
+from shapespace.core.space import displacement, load_model
+from shapespace.core.space.surface import (
+    CanonicalSurface,
+    completed_mesh,
+    surface_field,
+    warp_surface,
+)
+
+YCB = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
+if not YCB.exists():
+    YCB = ROOT.parents[1] / "shared" / "data" / "ycb" / "mug_025.ply"
+
+
+def _cases(mugs: int) -> list[tuple[str, str, trimesh.Trimesh]]:
+    out = []
+    for i in range(1, mugs + 1):
+        out.append((f"mug_{i:03d} (seed 1000)", "procedural",
+                    CATEGORIES["mug"].make_mesh(instance_params("mug", i, 1000))))
+    if YCB.exists():
+        out.append(("YCB mug_025 (real scan)", "real", trimesh.load(YCB, process=False)))
+    return out
+
+
+def _measure(model, mesh, observed) -> dict:
+    t0 = time.perf_counter()
+    r = infer(model, observed)
+    fit_s = time.perf_counter() - t0
+    cm = completed_mesh(model, r)
+    d = surface_distances(mesh, cm.to_trimesh(), samples=4000)
+    truth = sample_surface(mesh, 4000, seed=0)
+    from scipy.spatial import cKDTree
+
+    pts_rms = float(np.sqrt(np.mean(cKDTree(r.completed).query(truth)[0] ** 2)))
+    return {"d": d, "points_rms": pts_rms, "fit_s": fit_s, "folded": cm.folded}
+
+
+def accuracy(model, mugs: int) -> tuple[str, dict]:
+    rows, per_kind = [], {}
+    for name, kind, mesh in _cases(mugs):
+        views = [("full (floor)", full_view(mesh, n_points=3000))]
+        views += [(f"partial {k}", partial_view(mesh, d))
+                  for k, d in enumerate(view_directions(6)[:3])]
+        for label, obs in views:
+            m = _measure(model, mesh, obs)
+            d = m["d"]
+            rows.append([name, label, f"{1000 * d.rms:.2f}",
+                         f"{1000 * d.true_to_completed_rms:.2f}",
+                         f"{1000 * d.true_to_completed_p95:.2f}",
+                         f"{1000 * d.completed_to_true_rms:.2f}",
+                         f"{1000 * d.completed_to_true_p95:.2f}", f"{1000 * m['points_rms']:.2f}",
+                         "yes" if m["folded"] else "no"])
+            key = (kind, "full" if label.startswith("full") else "partial")
+            per_kind.setdefault(key, []).append((d.rms, m["points_rms"]))
+            print(rows[-1], flush=True)
+    table = markdown_table(
+        ["instance", "view", "surface RMS mm (both ways)", "true→completed RMS",
+         "true→completed p95", "completed→true RMS", "completed→true p95",
+         "points RMS mm (true→M points)", "folded"], rows)
+    return table, per_kind
+
+
+def speed(model, repeats: int) -> str:
+    tm = trimesh.Trimesh(model.surface.vertices, model.surface.faces, process=False)
+    while len(tm.vertices) < 5000:
+        v, f = trimesh.remesh.subdivide(tm.vertices, tm.faces)
+        tm = trimesh.Trimesh(v, f, process=False)
+    big = replace(model, surface=CanonicalSurface(np.asarray(tm.vertices), np.asarray(tm.faces)))
+    V = big.center + big.scale * big.surface.vertices
+    t0 = time.perf_counter()
+    surface_field(big)
+    prep = time.perf_counter() - t0
+    rng = np.random.default_rng(0)
+    xs = rng.normal(size=(repeats, big.q)) * big.latent_std
+    q = np.array([0.9, 0.1, 0.3, 0.2])
+    q /= np.linalg.norm(q)
+    times, direct = [], []
+    for x in xs:
+        t0 = time.perf_counter()
+        warp_surface(big, x, q, (0.1, 0.2, 0.3), 1.1)
+        times.append(time.perf_counter() - t0)
+    for x in xs[: max(3, repeats // 20)]:
+        t0 = time.perf_counter()
+        V + displacement(big, x, V)
+        direct.append(time.perf_counter() - t0)
+    mesh = CATEGORIES["mug"].make_mesh(instance_params("mug", 1, 1000))
+    obs = partial_view(mesh, view_directions(6)[0])
+    fits = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        infer(model, obs)
+        fits.append(time.perf_counter() - t0)
+    w, dd, f = np.median(times), np.median(direct), np.median(fits)
+    rows = [[f"{len(V)}", f"{len(tm.faces)}", f"{1000 * w:.2f}",
+             f"{1000 * np.percentile(times, 95):.2f}",
+             f"{1000 * dd:.1f}", f"{dd / w:.0f}×", f"{1000 * f:.0f}", f"{100 * w / f:.3f} %",
+             f"{1000 * prep:.0f}"]]
+    return markdown_table(
+        ["vertices", "faces", "warp p50 ms (with fold checks)", "warp p95 ms",
+         "direct field ms (V x M kernel)", "direct / warp", "fit p50 ms", "warp / fit",
+         "prepare once ms"], rows)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mugs", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "surface.md"))
+    args = ap.parse_args()
+    model = load_model(ROOT / "models" / "mug")
+    speed_table = speed(model, args.repeats)
+    print(speed_table, flush=True)
+    table, per_kind = accuracy(model, args.mugs)
+    med = [[kind, view, f"{len(v)}", f"{1000 * np.median([a for a, _ in v]):.2f}",
+            f"{1000 * np.max([a for a, _ in v]):.2f}", f"{1000 * np.median([b for _, b in v]):.2f}"]
+           for (kind, view), v in sorted(per_kind.items())]
+    text = "\n".join([
+        "# Completed surfaces", "",
+        "The shipped mug model's completed *mesh* (the closed canonical surface through the "
+        "fitted field) against the true mesh, beside the point metric on its M = "
+        f"{model.points} points; held-out procedural mugs (seed 1000) and the real YCB mug "
+        "scan. Surface RMS = sqrt of the mean of the two directions' squared RMS.", "",
+        markdown_table(["instances", "view", "fits", "median surface RMS mm", "max mm",
+                        "median points RMS mm"], med), "",
+        "## Every fit", "", table, "",
+        "## Warping the surface (per fit)", "", speed_table, "",
+        "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py` (this "
+        "machine: 2 shared cores).", ""])
+    write_result(args.out, text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
