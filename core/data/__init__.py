@@ -5,6 +5,7 @@ procedural categories.
 - ``formats``: one reader and one writer per cloud format (PLY, PCD, XYZ/TXT, NPY);
 - ``sampling``: full and partial views of meshes, voxel filters, the paper's perturbations,
   the occlusion and silhouette tests;
+- ``repair``: real-world meshes made one closed solid (``repair_mesh``);
 - ``grasps``: grasp poses on the canonical shape and their versioned JSON files;
 - ``categories/``: procedural mugs and drills with ground-truth grasps.
 
@@ -34,6 +35,7 @@ from shapespace.core.data.io import (
     sniff_format,
     write_cloud,
 )
+from shapespace.core.data.repair import RepairedMesh, repair_mesh
 from shapespace.core.data.sampling import (
     add_noise,
     farthest_point_indices,
@@ -53,6 +55,7 @@ from shapespace.core.data.sampling import (
 __all__ = [
     "Grasp",
     "Pose",
+    "RepairedMesh",
     "add_noise",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -72,6 +75,7 @@ __all__ = [
     "random_translation",
     "read_cloud",
     "read_grasp_file",
+    "repair_mesh",
     "silhouette_violation",
     "sniff_format",
     "unoccluded_indices",

@@ -267,6 +267,9 @@ class Case:
     observed: np.ndarray  # (N, 3)
     gt: np.ndarray  # (K, 3)
     gt_grasps: tuple[Grasp, ...] = ()
+    # the rigid map (rotation (3, 3), centre (3,), translation (3,)) that takes the instance's
+    # mesh into the observation's frame, ``R (x - c) + c + t``: surface metrics need the mesh
+    gt_pose: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def mesh_files_in(folder: str | os.PathLike) -> list[Path]:
@@ -369,6 +372,8 @@ def make_cases(
                         observed=observed,
                         gt=pert.rigid(gt, center),
                         gt_grasps=transform_grasps(grasps, pert, center),
+                        gt_pose=(np.asarray(pert.rotation, float), np.asarray(center, float),
+                                 np.asarray(pert.translation, float)),
                     )
                 )
     return cases

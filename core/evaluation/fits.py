@@ -19,9 +19,9 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ class Fit:
     orientation: bool  # whether the grasp frames are meaningful
     seconds: float
     start: str = ""
+    surface: Any = None  # core.space.surface.CompletedMesh (CLS with a model that has one)
 
 
 def field_jacobian_fd(warp: Callable[[np.ndarray], np.ndarray], points: np.ndarray, h: float):
@@ -86,6 +87,9 @@ class TrialContext:
     model: Any
     canonical_m: np.ndarray  # (M, 3) metres
     params: EvalParams
+    # instance -> (vertices (V, 3), faces (F, 3)) of its mesh in its own frame: the true
+    # surface of the surface metrics (empty: no surface metrics)
+    meshes: Mapping[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
 def _inference_params(params: EvalParams, method: str):
@@ -120,7 +124,12 @@ def fit(method: str, ctx: TrialContext, observed: np.ndarray) -> Fit:
                 warp_poses(model, r.latent, grasps, rotation=r.rotation,
                            translation=r.translation, scale=r.scale)
             )
-        return Fit(r.completed, warped, True, seconds, r.start)
+        surface = None
+        if getattr(model, "surface", None) is not None and ctx.meshes:
+            from shapespace.core.space.surface import completed_mesh
+
+            surface = completed_mesh(model, r)
+        return Fit(r.completed, warped, True, seconds, r.start, surface)
     from shapespace.core.registration.cpd import nonrigid_cpd, rigid_cpd
 
     t0 = time.perf_counter()
@@ -166,6 +175,7 @@ def _row(ctx: TrialContext, case: Case, method: str) -> dict[str, Any]:
         seconds=f.seconds,
         start=f.start,
     )
+    row.update(_surface_columns(ctx, case, f))
     truth_names = {g.name for g in case.gt_grasps}
     if f.grasps and truth_names & {g.name for g in f.grasps}:
         mm, deg = grasp_errors(f.grasps, case.gt_grasps, orientation=f.orientation)
@@ -175,6 +185,31 @@ def _row(ctx: TrialContext, case: Case, method: str) -> dict[str, Any]:
         row.update(grasp_position_mm=mm, grasp_orientation_deg=deg, grasp_final_mm=mm_last,
                    grasp_final_deg=deg_last)
     return row
+
+
+SURFACE_SAMPLES = 2000  # area samples of each surface per row
+
+
+def _surface_columns(ctx: TrialContext, case: Case, f: Fit) -> dict[str, float]:
+    """True ↔ completed surface distances (mm) of a fit that has a completed mesh and a case
+    whose mesh is known; ``{}`` otherwise (CPD rows, points-only models)."""
+    mesh = ctx.meshes.get(case.instance)
+    if f.surface is None or mesh is None or case.gt_pose is None:
+        return {}
+    import trimesh
+    from shapespace.core.metrics import surface_distances
+
+    R, c, t = case.gt_pose
+    true = trimesh.Trimesh((np.asarray(mesh[0]) - c) @ R.T + c + t, mesh[1], process=False)
+    d = surface_distances(true, f.surface.to_trimesh(), samples=SURFACE_SAMPLES)
+    return {
+        "surface_rms_mm": 1000.0 * d.rms,
+        "surface_t2c_rms_mm": 1000.0 * d.true_to_completed_rms,
+        "surface_t2c_p95_mm": 1000.0 * d.true_to_completed_p95,
+        "surface_c2t_rms_mm": 1000.0 * d.completed_to_true_rms,
+        "surface_c2t_p95_mm": 1000.0 * d.completed_to_true_p95,
+        "surface_folded": int(f.surface.folded),
+    }
 
 
 _WORKER: dict[str, TrialContext] = {}  # per worker process: the context set by the initializer

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.evaluation.experiments import (
     MESH_SUFFIXES,
@@ -78,6 +79,20 @@ class EvalReport:
     seconds: float
 
 
+def _true_meshes(model, paths) -> dict:
+    """``{instance: (vertices, faces)}`` of the test meshes, for the surface metrics (none
+    for a points-only model)."""
+    if getattr(model, "surface", None) is None:
+        return {}
+    from shapespace.core.data.io import load_mesh
+
+    out = {}
+    for p in paths:
+        m = load_mesh(p)
+        out[Path(p).stem] = (np.asarray(m.vertices, float), np.asarray(m.faces))
+    return out
+
+
 def evaluate(
     model,
     test_meshes: Sequence[str | os.PathLike],
@@ -98,7 +113,8 @@ def evaluate(
     workers = params.workers or os.cpu_count() or 1
     out = Path(out_dir)
     cases = make_cases(paths, params, progress=params.progress)
-    ctx = TrialContext(model=model, canonical_m=canonical_shape(model), params=params)
+    ctx = TrialContext(model=model, canonical_m=canonical_shape(model), params=params,
+                       meshes=_true_meshes(model, paths))
     rows = _fits(ctx, cases, params, workers)
     seconds = time.perf_counter() - t0
     info = {

@@ -22,6 +22,9 @@ CSV_COLUMNS = (
     "model", "instance", "method", "view", "view_type", "perturbation", "level",
     "error", "chamfer", "rms_mm", "success", "grasp_position_mm", "grasp_orientation_deg",
     "grasp_final_mm", "grasp_final_deg", "seconds", "observed_points", "start", "failed",
+    # the completed mesh against the true mesh (CLS with a model that has a surface), mm
+    "surface_rms_mm", "surface_t2c_rms_mm", "surface_t2c_p95_mm", "surface_c2t_rms_mm",
+    "surface_c2t_p95_mm", "surface_folded",
 )  # fmt: skip
 
 # Colours/styles of the paper's Fig. 7 (CLS dotted blue, CPD red) plus the variants.
@@ -58,7 +61,9 @@ def rows_to_csv(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 _FLOAT_COLUMNS = ("level", "error", "chamfer", "rms_mm", "grasp_position_mm",
-                  "grasp_orientation_deg", "grasp_final_mm", "grasp_final_deg", "seconds")
+                  "grasp_orientation_deg", "grasp_final_mm", "grasp_final_deg", "seconds",
+                  "surface_rms_mm", "surface_t2c_rms_mm", "surface_t2c_p95_mm",
+                  "surface_c2t_rms_mm", "surface_c2t_p95_mm")
 
 
 def rows_from_csv(text: str) -> list[dict[str, Any]]:
@@ -71,7 +76,7 @@ def rows_from_csv(text: str) -> list[dict[str, Any]]:
                 continue
             if k in _FLOAT_COLUMNS:
                 row[k] = float(v)
-            elif k in ("success", "observed_points"):
+            elif k in ("success", "observed_points", "surface_folded"):
                 row[k] = int(v)
             else:
                 row[k] = v
@@ -166,6 +171,24 @@ def _group_table(
     return lines
 
 
+def _surface_lines(rows, view_types, groups, methods) -> list[str]:
+    """The completed *mesh* against the true mesh (rows with surface columns only)."""
+    with_surface = [m for m in methods if _select(rows, method=m)
+                    and any("surface_rms_mm" in r for r in _select(rows, method=m))]
+    if not with_surface:
+        return []
+    L = ["## Completed surface: median distance to the true surface (mm)\n",
+         "The model's closed canonical surface through the fitted field against the true "
+         "mesh, both ways (RMS of the two directions' RMS) [95th percentile true → completed]; "
+         "the clean full view is the model's floor. Points metrics above see mostly the "
+         "spacing of the M dots.\n"]
+    L += _group_table(rows, view_types, groups, with_surface,
+                      lambda sel: f"{_num(_median(sel, 'surface_rms_mm'))} "
+                      f"[{_num(_median(sel, 'surface_t2c_p95_mm'))}]")
+    L.append("")
+    return L
+
+
 def summary_markdown(
     rows: Sequence[Mapping[str, Any]], params: EvalParams, info: Mapping[str, Any]
 ) -> str:
@@ -238,6 +261,8 @@ def summary_markdown(
     L += _group_table(rows, view_types, groups, methods,
                       lambda sel: _num(_mean(sel, "chamfer", mm2)))
     L.append("")
+
+    L += _surface_lines(rows, view_types, groups, methods)
 
     # all fits of a view type, and success rates
     L.append("## Over all conditions: mean error (mm²), success rate, seconds per fit\n")

@@ -6,7 +6,9 @@
   ``params`` (``TrainParams``), ``registrations`` (the CPD runs, in parallel), ``canonical``
   (choosing the canonical instance) and ``pca`` (PCA by EM);
 - ``store``: model folders (``arrays.npz`` + ``model.json`` + ``grasps.json``), atomic
-  saves, checked loads, shipped models by name.
+  saves, checked loads, shipped models by name;
+- ``surface``: the closed canonical surface and the completed mesh (``completed_mesh``,
+  ``warp_surface``), its fold checks and mesh files.
 
 ``from shapespace.core.space import load_model, deform`` is the usual entry point.
 """
@@ -56,12 +58,23 @@ from shapespace.core.space.store import (
     shipped_model_dir,
     shipped_models,
 )
+from shapespace.core.space.surface import (
+    CanonicalSurface,
+    CompletedMesh,
+    build_surface,
+    completed_mesh,
+    mesh_bytes,
+    surface_field,
+    warp_surface,
+)
 from shapespace.core.space.training import fit_shape_space, train
 
 __all__ = [
     "ARRAYS_FILE",
     "CARD_FILE",
     "CanonicalSelection",
+    "CanonicalSurface",
+    "CompletedMesh",
     "FORMAT",
     "FORMAT_VERSION",
     "FRAME_DESCRIPTION",
@@ -69,9 +82,11 @@ __all__ = [
     "SHIPPED_MODELS_DIR",
     "ShapeModel",
     "TrainParams",
+    "build_surface",
     "canonical_shape",
     "check_points",
     "choose_canonical",
+    "completed_mesh",
     "compute_basis",
     "deform",
     "deformation",
@@ -84,6 +99,7 @@ __all__ = [
     "latent_to_weights",
     "load_model",
     "log_likelihood",
+    "mesh_bytes",
     "mahalanobis",
     "make_card",
     "model_arrays",
@@ -98,5 +114,7 @@ __all__ = [
     "shipped_models",
     "shortlist_sizes",
     "standardise",
+    "surface_field",
     "train",
+    "warp_surface",
 ]

@@ -11,13 +11,22 @@ import inspect
 from pathlib import Path
 
 from shapespace.core import space
-from shapespace.core.space import canonical, model, params, pca, registrations, store, training
+from shapespace.core.space import (
+    canonical,
+    model,
+    params,
+    pca,
+    registrations,
+    store,
+    surface,
+    training,
+)
 
 SPACE = Path(__file__).resolve().parents[3] / "core" / "space"
 
 
 def test_every_public_name_is_the_owning_modules_object():
-    owners = (model, training, store, params, pca, registrations, canonical)
+    owners = (model, training, store, params, pca, registrations, canonical, surface)
     for name in space.__all__:
         obj = getattr(space, name)
         homes = [m for m in owners if getattr(m, name, None) is obj]
