@@ -98,7 +98,9 @@ class CompleteTab:
             self.hypothesis = gui.add_dropdown("Hypothesis", ["1: best fit"], visible=False,
                                                hint="Other poses that explain the view")
             self.download_button = gui.add_button(
-                "Download result (PLY + JSON)", disabled=True, icon=viser.Icon.DOWNLOAD
+                "Download result (PLY + JSON + mesh)", disabled=True, icon=viser.Icon.DOWNLOAD,
+                hint="the completed points (PLY), the fit (JSON) and, when the model has a "
+                "surface, the completed mesh (GLB)"
             )
         self.complete_button.on_click(lambda _: guard(self.on_complete))
         self.hypothesis.on_update(lambda _: guard(self.on_hypothesis))
@@ -400,10 +402,21 @@ class CompleteTab:
         doc["completed_ply"] = "completed.ply"
         return ply, (json.dumps(doc, indent=1) + "\n").encode()
 
+    def mesh_file(self) -> bytes | None:
+        """The completed mesh as GLB (``None`` for a model with points only)."""
+        result, model = self.s.result, self.s.model
+        if result is None or model is None or model.surface is None:
+            return None
+        data, _ = self.s.service.completed_mesh(self.s.model_name, result, "glb")
+        return data
+
     def on_download(self) -> None:
         ply, doc = self.result_files()
         self.s.client.send_file_download("completed.ply", ply, save_immediately=True)
         self.s.client.send_file_download("completion.json", doc, save_immediately=True)
+        mesh = self.mesh_file()
+        if mesh is not None:
+            self.s.client.send_file_download("completed_mesh.glb", mesh, save_immediately=True)
 
 
 def sensor_position(text: str) -> list[float] | None:

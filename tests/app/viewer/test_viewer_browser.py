@@ -451,12 +451,13 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
 
     downloads = []
     page.on("download", downloads.append)
-    button(page, "Download result (PLY + JSON)").click()
+    button(page, "Download result (PLY + JSON + mesh)").click()
+    expected = 3 if session.model.surface is not None else 2  # the mesh: a model with one
     for _ in range(200):  # page.wait_for_timeout lets Playwright deliver the events
-        if len(downloads) == 2:
+        if len(downloads) == expected:
             break
         page.wait_for_timeout(100)
-    assert len(downloads) == 2, "two downloads"
+    assert len(downloads) == expected, f"{expected} downloads"
     for d in downloads:
         d.path()  # waits for the file
     page.remove_listener("download", downloads.append)
@@ -467,6 +468,15 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     np.testing.assert_allclose(got, res["points"], atol=1e-6)
     doc = json.loads(files["completion.json"])
     assert doc["latent"] == res["latent"] and doc["grasps"] == res["grasps"]
+    if expected == 3:  # the closed completed mesh, around the completed points
+        import io
+
+        import trimesh
+
+        mesh = trimesh.load(io.BytesIO(files["completed_mesh.glb"]), file_type="glb",
+                            force="mesh", process=True)
+        assert mesh.is_watertight
+        assert np.abs(mesh.bounds - [got.min(0), got.max(0)]).max() < 0.01
 
 
 def test_clouds_toggle_together_or_separately(browser_page):
