@@ -321,6 +321,8 @@ class TrialOut(BaseModel):
     hulls: int = Field(description="convex pieces of the object's collision geometry")
     trajectory: Trajectory
     wait_seconds: float
+    mesh_notes: list[str] = Field(default_factory=list, description="what was done to make "
+                                  "the uploaded mesh one closed solid (open, in parts, mm)")
 
 
 class JobOut(BaseModel):

@@ -157,6 +157,7 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
     """The trial in the worker; JSON-ready ``{grasp, method, frame, tried, fit?, ...outcome,
     trajectory}`` (see :func:`trial_json`)."""
     from shapespace.core.data.io import parse_mesh
+    from shapespace.core.data.repair import repair_mesh
     from shapespace.core.evaluation.experiments import EvalParams
     from shapespace.core.evaluation.grasp_trials import (
         homogeneous_inverse,
@@ -165,6 +166,7 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
     )
     from shapespace.core.fit.params import InferenceParams
     from shapespace.core.grasping.physics import TrialParams, run_trial
+    from shapespace.core.grasping.physics.collision import prepare_mesh
     from shapespace.core.grasping.warp import warp_poses
 
     from .tasks import cached_model
@@ -181,6 +183,12 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
                                 f"{', '.join(g.name for g in model.grasps) or 'none'})")
     mesh_path, ext = t["mesh"]
     mesh = parse_mesh(Path(mesh_path).read_bytes(), ext, "mesh")
+    mesh_notes: tuple[str, ...] = ()
+    try:  # a mesh the physics takes as it is stays as it is
+        prepare_mesh(mesh, "mesh")
+    except InvalidInputError:  # open, double-walled, in parts, mm: made one closed solid
+        repaired = repair_mesh(mesh, where="mesh")
+        mesh, mesh_notes = repaired.mesh, repaired.notes
     params = TrialParams(shake=bool(t["shake"]), seed=int(t["seed"]))
     T = np.eye(4) if t["to_observation"] is None else np.asarray(t["to_observation"], float)
     cache_dir = request.get("hulls_cache_dir")
@@ -206,7 +214,7 @@ def run_grasp_trial(request: dict[str, Any], cache: dict, known: set[str]) -> di
                                 params=params, cache_dir=cache_dir, fit=fit,
                                 viewpoint=None if vp is None else np.asarray(vp, float))
         method = t["method"]
-    return trial_json(result, name, method)
+    return {**trial_json(result, name, method), "mesh_notes": list(mesh_notes)}
 
 
 def trial_json(result: Any, grasp: str, method: str) -> dict[str, Any]:

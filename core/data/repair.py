@@ -76,17 +76,18 @@ def _trimesh(man):
 
 def simplify_solid(mesh, max_faces: int, tolerance: float = 2e-4):
     """``mesh`` (a closed solid) simplified by ``manifold3d`` to at most ``max_faces``
-    triangles, the tolerance (metres) doubling from ``tolerance`` until it fits."""
+    triangles, the tolerance (metres) doubling from ``tolerance`` until it fits (each step
+    simplifies the previous one's result: the error bound is the sum, under twice the last
+    tolerance)."""
     if len(mesh.faces) <= max_faces:
         return mesh
-    man = _manifold(mesh.vertices, mesh.faces)
     tol = float(tolerance)
-    simple = man.simplify(tol)
+    simple = _manifold(mesh.vertices, mesh.faces).simplify(tol)
     for _ in range(16):
         if simple.num_tri() <= max_faces:
             break
         tol *= 2.0
-        simple = man.simplify(tol)
+        simple = simple.simplify(tol)
     return _trimesh(simple)
 
 
@@ -190,7 +191,8 @@ def voxel_solid(surface_points: np.ndarray, pitch: float):
         return (c00 * (1 - ay) + c01 * ay) * (1 - ax) + (c10 * (1 - ay) + c11 * ay) * ax
 
     bounds = [*(lo + h).tolist(), *(hi - h).tolist()]
-    man = manifold3d.Manifold.level_set(field, bounds, h)
+    # triangles of about 1.5 h: the field's own resolution is h, finer triangles only cost
+    man = manifold3d.Manifold.level_set(field, bounds, 1.5 * h)
     parts = man.decompose()
     if not parts:
         raise InvalidInputError("voxel remesh: the mesh encloses nothing at this resolution")
@@ -242,7 +244,7 @@ def repair_mesh(
     slivers = len(_components(m)) - len(parts)
     closed = [p for p in parts if p.is_watertight and p.is_winding_consistent
               and abs(p.volume) > 1e-12]
-    solid, method = None, "voxel"
+    solid, method, h = None, "voxel", 0.0
     if len(closed) == len(parts):
         solid = _union(closed)
         method = "union"
@@ -259,7 +261,7 @@ def repair_mesh(
         if not (math.isfinite(h) and h > 0):
             raise InvalidInputError("pitch must be a positive number of metres")
         open_parts = len(parts) - len(closed)
-        count = max(20_000, int(40 * m.area / (h * h)))  # ~40 samples per voxel face
+        count = max(20_000, int(12 * m.area / (h * h)))  # spacing ~h/3: no gaps in the shell
         pts, _ = trimesh.sample.sample_surface(m, count, seed=0)
         solid = voxel_solid(np.asarray(pts, dtype=float), h)
         method = "voxel"
@@ -268,7 +270,8 @@ def repair_mesh(
             f"voxel remeshed at {1000 * h:.2g} mm (surface about that much outside the input)"
         )
     n_before = len(solid.faces)
-    solid = simplify_solid(solid, max_faces)
+    # a voxel solid is only good to about its pitch: simplify from a third of it
+    solid = simplify_solid(solid, max_faces, h / 3 if method == "voxel" else 2e-4)
     if len(solid.faces) < n_before:
         notes.append(f"simplified from {n_before} to {len(solid.faces)} faces")
     if not (solid.is_watertight and solid.volume > 0):

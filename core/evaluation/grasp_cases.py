@@ -92,8 +92,8 @@ def ycb_mug_instance(path: str | os.PathLike) -> Instance:
     a = YCB_MUG_HANDLE
     g = approach_grasp("handle", np.array(a["position"]), np.array(a["approach"]),
                        np.array(a["closing"]), float(a["width"]))
-    return Instance("ycb_mug", load_mesh(path), (g,),
-                    f"YCB scan {Path(path).name}, handle grasp annotated by hand")
+    return _solid(Instance("ycb_mug", load_mesh(path), (g,),
+                           f"YCB scan {Path(path).name}, handle grasp annotated by hand"))
 
 
 def folder_instances(folder: str | os.PathLike) -> tuple[Instance, ...]:
@@ -105,8 +105,28 @@ def folder_instances(folder: str | os.PathLike) -> tuple[Instance, ...]:
     kept, _ = held_out(mesh_files_in(folder))
     if not kept:
         raise InvalidInputError(f"{folder}: no held-out meshes (only canonical instances)")
-    return tuple(Instance(p.stem, load_mesh(p), ground_truth_grasps(p), f"file {p.name}")
+    return tuple(_solid(Instance(p.stem, load_mesh(p), ground_truth_grasps(p), f"file {p.name}"))
                  for p in kept)
+
+
+def _solid(inst: Instance) -> Instance:
+    """``inst`` with its mesh made one closed solid (``core.data.repair``): real-world meshes
+    (open, double-walled, in parts, millimetres) are repaired, not refused; what was done goes
+    into ``source``. A mesh the physics accepts as it is stays as it is (same hulls, same
+    outcomes as before)."""
+    from dataclasses import replace
+
+    from shapespace.core.data.repair import repair_mesh
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.grasping.physics.collision import prepare_mesh
+
+    try:
+        prepare_mesh(inst.mesh, inst.name)
+        return inst
+    except InvalidInputError:
+        pass
+    r = repair_mesh(inst.mesh, where=inst.name)
+    return replace(inst, mesh=r.mesh, source=f"{inst.source} ({'; '.join(r.notes)})")
 
 
 # --------------------------------------------------------------------------------------------

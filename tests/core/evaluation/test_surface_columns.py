@@ -55,3 +55,18 @@ def test_no_columns_without_a_mesh(model):
     ctx = TrialContext(model, ss.canonical_shape(model), EvalParams(), {})
     f = Fit(np.zeros((1, 3)), (), True, 0.0, "", warp_surface(model, np.zeros(model.q)))
     assert _surface_columns(ctx, _case(np.eye(3), np.zeros(3), np.zeros(3)), f) == {}
+
+
+def test_trial_instances_from_open_meshes_are_repaired_not_refused(tmp_path):
+    import trimesh
+    from shapespace.core.evaluation.grasp_cases import folder_instances
+
+    box = trimesh.creation.box((0.06, 0.06, 0.1))
+    box.apply_translation((0, 0, 0.05))
+    box.export(tmp_path / "closed_001.ply")
+    top = box.triangles_center[:, 2] > 0.099
+    trimesh.Trimesh(box.vertices, box.faces[~top]).export(tmp_path / "open_001.ply")  # no lid
+    inst = {i.name: i for i in folder_instances(tmp_path)}
+    assert inst["closed_001"].source == "file closed_001.ply"  # accepted as it is: untouched
+    assert inst["open_001"].mesh.is_watertight and inst["open_001"].mesh.volume > 0
+    assert "voxel remeshed" in inst["open_001"].source
