@@ -32,6 +32,10 @@ def format_card(card: dict, grasps: int) -> str:
         f"{[round(float(v), 6) for v in norm.get('center', [])]} scale="
         f"{float(norm.get('scale', float('nan'))):.6g}",
         f"grasps        {grasps}",
+        "surface       " + (f"closed canonical mesh, {surf['vertices']} vertices, "
+                            f"{surf['faces']} faces ({surf.get('source')})"
+                            if isinstance(surf := card.get("surface"), dict)
+                            else "none: points only (trained from clouds, or format 1)"),
         f"created       {card.get('created')}  (shapespace {card.get('software_version')}, "
         f"format {card.get('format_version')})",
     ]
