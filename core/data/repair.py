@@ -200,6 +200,37 @@ def voxel_solid(surface_points: np.ndarray, pitch: float):
     return _trimesh(biggest)
 
 
+def _closed(mesh):
+    """``mesh`` with coincident vertices merged (as every consumer's ``process=True`` does),
+    or ``None`` if that leaves it open (a simplification pinched two sheets together)."""
+    import trimesh
+
+    for candidate in (mesh, _unpinched(mesh)):
+        merged = trimesh.Trimesh(candidate.vertices, candidate.faces, process=True)
+        if merged.is_watertight and merged.is_winding_consistent and merged.volume > 0:
+            return merged
+    return None
+
+
+def _unpinched(mesh):
+    """``mesh`` with each vertex that coincides with another (a pinch ``manifold3d`` keeps
+    apart by topology, which merging would glue) moved 1 µm into its own one-ring."""
+    import trimesh
+
+    V = np.array(mesh.vertices, dtype=float)
+    _, first, inverse = np.unique(np.round(V / 1e-7), axis=0, return_index=True,
+                                  return_inverse=True)
+    dup = np.flatnonzero(first[inverse.ravel()] != np.arange(len(V)))
+    if len(dup):
+        neighbours = mesh.vertex_neighbors
+        for i in dup:
+            step = V[list(neighbours[i])].mean(axis=0) - V[i]
+            norm = float(np.linalg.norm(step))
+            if norm > 0:
+                V[i] += 1e-6 * step / norm
+    return trimesh.Trimesh(V, mesh.faces, process=False)
+
+
 def repair_mesh(
     mesh,
     *,
@@ -271,9 +302,17 @@ def repair_mesh(
         )
     n_before = len(solid.faces)
     # a voxel solid is only good to about its pitch: simplify from a third of it
-    solid = simplify_solid(solid, max_faces, h / 3 if method == "voxel" else 2e-4)
-    if len(solid.faces) < n_before:
-        notes.append(f"simplified from {n_before} to {len(solid.faces)} faces")
-    if not (solid.is_watertight and solid.volume > 0):
+    tol0 = h / 3 if method == "voxel" else 2e-4
+    simple = None
+    for limit in (max_faces, 4 * max_faces, None):  # a simplification that pinches is undone
+        candidate = solid if limit is None else simplify_solid(solid, limit, tol0)
+        merged = _closed(candidate)
+        if merged is not None:
+            simple = merged
+            break
+    if simple is None:
         raise InvalidInputError(f"{where}: could not be made a closed solid")
+    if len(simple.faces) < n_before:
+        notes.append(f"simplified from {n_before} to {len(simple.faces)} faces")
+    solid = simple
     return RepairedMesh(solid, tuple(notes), method, unit)

@@ -94,25 +94,25 @@ def test_a_given_fit_places_the_grasp_and_a_wrong_frame_map_fails(client, mug, f
     assert off.json()["detail"]
 
 
-def test_bad_meshes_get_a_clear_4xx(client, mug):
-    open_mesh = mug["mesh"].copy()
-    open_mesh.update_faces(np.arange(len(open_mesh.faces)) > 40)  # holes
+def test_bad_meshes_get_a_clear_4xx_and_real_world_ones_are_repaired(client, mug):
     millimetres = mug["mesh"].copy()
     millimetres.apply_scale(1000.0)
     empty = b"ply\nformat ascii 1.0\nelement vertex 0\nelement face 0\nend_header\n"
     view = {"view": ("v.ply", mug["view"])}
     cases = {
-        "not watertight": post_trial(client, open_mesh.export(file_type="ply"), files=view,
-                                     grasp="handle"),
         "millimetres": post_trial(client, millimetres.export(file_type="ply"), files=view,
                                   grasp="handle"),
         "empty": post_trial(client, empty, files=view, grasp="handle"),
         "garbage": post_trial(client, b"\x00not a mesh" * 10, files=view, grasp="handle"),
     }
-    for what, r in cases.items():
-        assert r.status_code == 422, (what, r.status_code, r.text)
-    assert "watertight" in cases["not watertight"].json()["detail"]
-    assert "metres" in cases["millimetres"].json()["detail"]
+    for what in ("empty", "garbage"):
+        assert cases[what].status_code == 422, (what, cases[what].text)
+    # real-world meshes are repaired, not refused: the trial runs and says what was done (an
+    # open mesh's voxel remesh: tests/core/evaluation/test_surface_columns.py, quicker there)
+    r = cases["millimetres"]
+    assert r.status_code == 200, r.text
+    assert "millimetres" in " ".join(r.json()["mesh_notes"]), r.json()["mesh_notes"]
+    assert post_trial(client, mug["ply"], files=view, grasp="handle").json()["mesh_notes"] == []
     r = post_trial(client, mug["ply"], name="m.blend", files=view, grasp="handle")
     assert r.status_code == 415, r.text
     huge = trimesh.creation.icosphere(subdivisions=2, radius=0.05).export(file_type="ply")
