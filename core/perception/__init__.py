@@ -7,7 +7,8 @@ free-space check, the fit in the robot's frames, and a simulator of depth sensor
 - ``free_space``: how much of a completion stands where the camera saw through;
 - ``depth``: depth frame -> observation -> upright fit -> grasps in camera and base frames
   (``complete_depth``);
-- ``depth_sim``: synthetic Kinect-class frames for tests and benchmarks;
+- ``depth_sim``: synthetic Kinect-class and RealSense-class stereo frames for tests and
+  benchmarks;
 - ``frames``: several frames with their camera poses fitted as one observation in the base
   frame (``complete_frames``);
 - ``next_view``: the view that would best settle a flagged fit (``propose_next_view``).
@@ -34,9 +35,11 @@ from shapespace.core.perception.depth import (
     DepthCompletion,
     DepthObservation,
     complete_depth,
+    frame_noise,
     grasps_to_frame,
     infer_upright,
     observe_depth,
+    resting_poses,
     upright_rotation,
 )
 from shapespace.core.perception.frames import (
@@ -79,6 +82,7 @@ __all__ = [
     "complete_depth",
     "complete_frames",
     "fit_plane",
+    "frame_noise",
     "free_space_violation",
     "fuse_frames",
     "grasps_to_frame",
@@ -97,6 +101,7 @@ __all__ = [
     "propose_view",
     "read_depth",
     "read_mask",
+    "resting_poses",
     "segment",
     "to_frame",
     "up_in_camera",

@@ -1,14 +1,21 @@
 """Finding the object in a depth frame: support-plane removal and clustering.
 
-With a mask, the object is the largest depth-connected part of the masked pixels (a mask
-that bleeds onto the background, or flying pixels along its edge, do not survive). Without
-one, the dominant plane (the table) is found by RANSAC and refitted by least squares, the
-pixels standing above it are grouped into depth-connected clusters on the image grid (two
-neighbouring pixels join when their 3-D distance is small for their depth), and the cluster
-nearest the image centre (or holding a given seed pixel, or inside a bounding box) is the
-object. The object's lowest few millimetres lie within the table's noise band; they are
-taken back when they sit on the object's own footprint. The plane's normal, pointing to the
-camera's side, is the up direction when no camera pose is known.
+With a mask (or an instance segmenter's label image and the id wanted), the object is the
+largest depth-connected part of the masked pixels and the parts within 3 cm of it (a mask
+that bleeds onto the far background, or flying pixels along its edge, do not survive); the
+support plane is still fitted on the pixels around the mask, for the up direction and the
+frame's noise. Without one, the dominant plane (the table) is found by RANSAC and refitted
+by least squares, the pixels standing above it are grouped into depth-connected clusters on
+the image grid (two neighbouring pixels join when their 3-D distance is small for their
+depth), and the cluster nearest the image centre (or holding a given seed pixel) is the
+object; with a bounding box, the object lies inside it: the largest cluster in the box that
+stands on the table. A segment that continues through the box's edge is noted
+(``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
+band; they are taken back when they sit on the object's own footprint. The plane's normal,
+pointing to the camera's side, is the up direction when no camera pose is known.
+
+Why this module is long: the mask, box and plane paths share the point grid, the
+components and the footprints; apart, they would hand those around.
 """
 
 from __future__ import annotations
@@ -45,11 +52,13 @@ class SegmentParams:
 
 @dataclass(frozen=True)
 class Plane:
-    """``normal · p + offset = 0``; ``normal (3,)`` unit, towards the camera (origin)."""
+    """``normal · p + offset = 0``; ``normal (3,)`` unit, towards the camera (origin);
+    ``inlier_rms`` its inliers' residual RMS (the frame's noise, at ``inlier_depth``)."""
 
     normal: np.ndarray
     offset: float
     inlier_rms: float
+    inlier_depth: float = 0.0  # median depth (z, metres) of the inliers: where rms was seen
 
     def height(self, points: np.ndarray) -> np.ndarray:
         """Signed distance ``(N,)`` of points ``(N, 3)`` above the plane (camera side > 0)."""
@@ -65,6 +74,7 @@ class Segmentation:
     points: np.ndarray
     plane: Plane | None
     notes: tuple[str, ...]
+    clipped: tuple[str, ...] = ()  # the box edges the object runs into ("left", ...)
 
 
 def _point_grid(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
@@ -105,7 +115,7 @@ def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 20
     if offset < 0:  # orient towards the camera at the origin: height(0) = offset > 0
         normal, offset = -normal, -offset
     resid = q @ normal + offset
-    return Plane(normal, offset, float(np.sqrt(np.mean(resid**2))))
+    return Plane(normal, offset, float(np.sqrt(np.mean(resid**2))), float(np.median(q[:, 2])))
 
 
 def _components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intrinsics,
@@ -181,11 +191,15 @@ def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int]
 def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None = None,
             bbox: tuple[int, int, int, int] | None = None,
             seed_pixel: tuple[int, int] | None = None,
-            params: SegmentParams = SegmentParams()) -> Segmentation:
+            params: SegmentParams = SegmentParams(),
+            mask_label: int | None = None) -> Segmentation:
     """The object in a depth frame ``depth (H, W)`` metres; see the module docstring.
 
-    ``mask (H, W)`` bool (non-zero = object), ``bbox`` ``(u0, v0, u1, v1)`` pixels
-    (inclusive-exclusive) and ``seed_pixel`` ``(u, v)`` narrow the search.
+    ``mask (H, W)`` bool (non-zero = object) or an instance segmenter's label image (integer
+    ids, 0 = background: the object is ``mask_label``, else the id under ``seed_pixel``,
+    else the id filling most of ``bbox``, else the only id), ``bbox`` ``(u0, v0, u1, v1)``
+    pixels (inclusive-exclusive: the object lies inside it) and ``seed_pixel`` ``(u, v)``
+    narrow the search.
     """
     depth = np.asarray(depth, dtype=float)
     if depth.ndim != 2:
@@ -209,42 +223,53 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         if not (0 <= su < w and 0 <= sv < h):
             raise InvalidInputError(f"seed pixel {seed_pixel} is outside the {w}x{h} image")
     plane: Plane | None = None
+    rng = np.random.default_rng(params.seed)
     if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != (h, w):
-            raise InvalidInputError(f"mask is {mask.shape[1]}x{mask.shape[0]}, depth {w}x{h}")
+        mask = _label_mask(mask, (h, w), mask_label, bbox, seed_pixel)
         keep = valid & mask & region
         labels = _components(grid, keep, intrinsics, params)
         sizes = np.bincount(labels[labels >= 0])
         if len(sizes) == 0 or sizes.max() < params.min_pixels:
             raise InvalidInputError("the mask covers too few valid depth pixels")
-        chosen = labels == int(np.argmax(sizes))
+        chosen = _mask_parts(grid, labels, sizes, params)
         dropped = int(keep.sum() - chosen.sum())
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
+        # the table around the object still says which way is up and how noisy the frame is
+        plane = _support_under(grid, valid & ~mask, chosen, params, rng)
+        if plane is not None:
+            notes.append(f"support plane from the pixels outside the mask "
+                         f"({plane.inlier_rms * 1000:.1f} mm RMS)")
     else:
-        rng = np.random.default_rng(params.seed)
-        flat_valid = np.flatnonzero(valid)
-        # the plane is scored on a sample anyway: draw it here rather than gather every point
-        sample = flat_valid if len(flat_valid) <= 4 * params.plane_sample else \
-            flat_valid[rng.integers(0, len(flat_valid), 4 * params.plane_sample)]
-        plane = fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
-                          params.plane_iterations, rng, params.plane_sample)
+        plane = _plane_of(grid, valid, params, rng)
         height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
         lift = max(params.min_height, 3.0 * plane.inlier_rms)
         above = valid & region & (height > lift) & (height < params.max_height)
         parts = _components(grid, above, intrinsics, params)
         labels = _footprint_groups(grid, parts, plane, params)
-        chosen = _pick(labels, params, seed_pixel)
+        if bbox is not None and seed_pixel is None:
+            chosen = _pick_in_box(labels, height, params)
+        else:
+            chosen = _pick(labels, params, seed_pixel)
         chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
                                  params)
-        where = "at the seed pixel" if seed_pixel is not None else "nearest the image centre"
+        where = "at the seed pixel" if seed_pixel is not None else \
+            "filling the box" if bbox is not None else "nearest the image centre"
         notes.append(f"removed the support plane (RANSAC, {plane.inlier_rms * 1000:.1f} mm "
                      f"RMS) and kept the cluster {where}")
+    if plane is not None:
+        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
+        lift = max(params.min_height, 3.0 * plane.inlier_rms)
+    else:
+        height, lift = None, 0.0
+    clipped = _runs_into_border(chosen, bbox, grid, height, lift) if bbox is not None else ()
+    if clipped:
+        notes.append("the object runs into the box's " + " and ".join(clipped) +
+                     " edge: it may reach beyond the box, or the box holds part of another")
     points = grid[chosen]
     if len(points) < params.min_pixels:
         raise InvalidInputError(f"the object has only {len(points)} valid depth pixels")
-    return Segmentation(chosen, points, plane, tuple(notes))
+    return Segmentation(chosen, points, plane, tuple(notes), tuple(clipped))
 
 
 def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
@@ -340,3 +365,142 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
     vv, uu = np.nonzero(near)
     out[vv[take], uu[take]] = True
     return out
+
+
+def _label_mask(mask: np.ndarray, shape: tuple[int, int], mask_label: int | None,
+                bbox, seed_pixel) -> np.ndarray:
+    """The object's pixels ``(H, W)`` bool of a bool mask or a label image (see ``segment``)."""
+    arr = np.asarray(mask)
+    if arr.shape != shape:
+        raise InvalidInputError(f"mask is {arr.shape[1] if arr.ndim > 1 else '?'}x"
+                                f"{arr.shape[0]}, depth {shape[1]}x{shape[0]}")
+    if arr.dtype == bool:
+        if mask_label is not None and mask_label != 1:
+            raise InvalidInputError("mask_label needs a label image, the mask is boolean")
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise InvalidInputError(f"mask must be boolean or integer labels, got {arr.dtype}")
+    ids = np.unique(arr[arr != 0])
+    if mask_label is not None:
+        if mask_label not in ids:
+            raise InvalidInputError(f"mask_label {mask_label} is not in the label image "
+                                    f"(ids {', '.join(str(int(i)) for i in ids[:20])})")
+        return arr == mask_label
+    if len(ids) <= 1:
+        return arr != 0
+    if seed_pixel is not None:
+        u, v = (int(x) for x in seed_pixel)
+        if 0 <= v < shape[0] and 0 <= u < shape[1] and arr[v, u] != 0:
+            return arr == arr[v, u]
+    if bbox is not None:
+        u0, v0, u1, v1 = (int(x) for x in bbox)
+        inside = arr[max(v0, 0):v1, max(u0, 0):u1]
+        inside = inside[inside != 0]
+        if inside.size:
+            vals, counts = np.unique(inside, return_counts=True)
+            return arr == vals[int(np.argmax(counts))]
+    raise InvalidInputError(f"the mask is a label image with {len(ids)} objects: give "
+                            "mask_label, a seed pixel or a box to say which")
+
+
+def _plane_of(grid: np.ndarray, pixels: np.ndarray, params: SegmentParams,
+              rng: np.random.Generator) -> Plane:
+    """The dominant plane of the ``pixels (H, W)``' points (RANSAC on a sample, refitted)."""
+    flat = np.flatnonzero(pixels)
+    # the plane is scored on a sample anyway: draw it here rather than gather every point
+    sample = flat if len(flat) <= 4 * params.plane_sample else \
+        flat[rng.integers(0, len(flat), 4 * params.plane_sample)]
+    return fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
+                     params.plane_iterations, rng, params.plane_sample)
+
+
+def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
+                   params: SegmentParams, rng: np.random.Generator) -> Plane | None:
+    """The support plane from the pixels ``around`` a masked object, if the object stands on
+    it (its lowest points within 3 cm of it, the rest above); else ``None``."""
+    if int(around.sum()) < 20 * params.min_pixels:
+        return None
+    try:
+        plane = _plane_of(grid, around, params, rng)
+    except InvalidInputError:
+        return None
+    height = grid[chosen] @ plane.normal + plane.offset
+    # its lowest part may be hidden behind a neighbour: only a plane far below (a floor) or
+    # one the object does not stand in front of (a wall behind it) is not its support
+    if np.percentile(height, 2) > 0.10 or np.median(height) < 0.0:
+        return None
+    return plane
+
+
+def _mask_parts(grid: np.ndarray, labels: np.ndarray, sizes: np.ndarray,
+                params: SegmentParams) -> np.ndarray:
+    """The masked object ``(H, W)`` bool: the largest depth-connected part of the mask and
+    every part of at least ``min_part_pixels`` within 3 cm of it, or of a part kept (a
+    drill's battery cut off by a highlight's hole), not the mask's bleeding onto the far
+    background or flying pixels along its edge."""
+    from scipy.spatial import cKDTree
+
+    main = int(np.argmax(sizes))
+    chosen = labels == main
+    others = [int(k) for k in np.nonzero(sizes >= params.min_part_pixels)[0] if k != main]
+    trees = [cKDTree(grid[chosen][:: max(1, int(chosen.sum()) // 3000)])]
+    grew = True
+    while others and grew:
+        grew = False
+        for k in list(others):
+            pts = grid[labels == k]
+            pts = pts[:: max(1, len(pts) // 500)]
+            if any(np.isfinite(t.query(pts, distance_upper_bound=0.03)[0]).any() for t in trees):
+                chosen |= labels == k
+                trees.append(cKDTree(pts))
+                others.remove(k)
+                grew = True
+    return chosen
+
+
+def _pick_in_box(labels: np.ndarray, height: np.ndarray, params: SegmentParams) -> np.ndarray:
+    """The object a box was drawn around: of the clusters inside it, the largest that stands
+    on the support (its lowest pixels within 3 cm of the plane); a cluster floating above the
+    table (a shelf, an arm) only when nothing stands."""
+    flat = labels.ravel()
+    sizes = np.bincount(flat[flat >= 0]) if (flat >= 0).any() else np.zeros(0, int)
+    big = np.nonzero(sizes >= params.min_pixels)[0]
+    if len(big) == 0:
+        raise InvalidInputError(
+            f"no object found in the box: no cluster of at least {params.min_pixels} pixels "
+            "stands above the support plane there")
+    low = np.array([np.percentile(height[labels == k], 2) for k in big])
+    standing = big[low < 0.03]
+    pool = standing if len(standing) else big
+    return labels == int(pool[np.argmax(sizes[pool])])
+
+
+def _runs_into_border(chosen: np.ndarray, bbox, grid: np.ndarray,
+                      height: np.ndarray | None, lift: float) -> tuple[str, ...]:
+    """The edges of ``bbox`` the object ``chosen (H, W)`` continues through: of its pixels on
+    the edge (at least 5), more than a third have, 3 pixels outside the box, a pixel that is
+    depth-continuous with them (within 2 cm) and stands clearly above the support
+    (``height (H, W)`` > ``lift`` + 1 cm; any, without a plane). A tight box around a whole
+    object touches it too (or cuts a pixel of its base), but outside it the table follows,
+    or the background."""
+    u0, v0, u1, v1 = (int(x) for x in bbox)
+    h, w = chosen.shape
+    z = grid[..., 2]
+    sides = []
+    for name, (iv, iu), (ov, ou) in (
+            ("left", (slice(v0, v1), u0), (slice(v0, v1), u0 - 3)),
+            ("right", (slice(v0, v1), u1 - 1), (slice(v0, v1), u1 + 2)),
+            ("top", (v0, slice(u0, u1)), (v0 - 3, slice(u0, u1))),
+            ("bottom", (v1 - 1, slice(u0, u1)), (v1 + 2, slice(u0, u1)))):
+        o = ou if isinstance(ou, int) else ov
+        if not 0 <= o < (w if isinstance(ou, int) else h):
+            continue  # the box's edge is the image's: nothing to see beyond
+        on = chosen[iv, iu]
+        if on.sum() < 5:
+            continue
+        beyond = (z[ov, ou] > 0) & (np.abs(z[ov, ou] - z[iv, iu]) < 0.02)
+        if height is not None:
+            beyond &= height[ov, ou] > lift + 0.01
+        if (on & beyond).sum() > on.sum() / 3:
+            sides.append(name)
+    return tuple(sides)
