@@ -12,6 +12,8 @@ from pathlib import Path
 
 from shapespace.core import space
 from shapespace.core.space import (
+    alignment,
+    alignment_report,
     canonical,
     model,
     params,
@@ -26,7 +28,8 @@ SPACE = Path(__file__).resolve().parents[3] / "core" / "space"
 
 
 def test_every_public_name_is_the_owning_modules_object():
-    owners = (model, training, store, params, pca, registrations, canonical, surface)
+    owners = (model, training, store, params, pca, registrations, canonical, surface, alignment,
+              alignment_report)
     for name in space.__all__:
         obj = getattr(space, name)
         homes = [m for m in owners if getattr(m, name, None) is obj]
