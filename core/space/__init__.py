@@ -8,7 +8,9 @@
 - ``alignment``: a folder of instances brought into one frame (units, up, yaw, outliers),
   written up by ``alignment_report`` (a markdown page and a contact sheet);
 - ``store``: model folders (``arrays.npz`` + ``model.json`` + ``grasps.json``), atomic
-  saves, checked loads, shipped models by name.
+  saves, checked loads, shipped models by name;
+- ``surface``: the closed canonical surface and the completed mesh (``completed_mesh``,
+  ``warp_surface``), its fold checks and mesh files.
 
 ``from shapespace.core.space import load_model, deform`` is the usual entry point.
 """
@@ -66,6 +68,15 @@ from shapespace.core.space.store import (
     shipped_model_dir,
     shipped_models,
 )
+from shapespace.core.space.surface import (
+    CanonicalSurface,
+    CompletedMesh,
+    build_surface,
+    completed_mesh,
+    mesh_bytes,
+    surface_field,
+    warp_surface,
+)
 from shapespace.core.space.training import fit_shape_space, train
 
 __all__ = [
@@ -80,6 +91,8 @@ __all__ = [
     "ARRAYS_FILE",
     "CARD_FILE",
     "CanonicalSelection",
+    "CanonicalSurface",
+    "CompletedMesh",
     "FORMAT",
     "FORMAT_VERSION",
     "FRAME_DESCRIPTION",
@@ -87,9 +100,11 @@ __all__ = [
     "SHIPPED_MODELS_DIR",
     "ShapeModel",
     "TrainParams",
+    "build_surface",
     "canonical_shape",
     "check_points",
     "choose_canonical",
+    "completed_mesh",
     "compute_basis",
     "deform",
     "deformation",
@@ -102,6 +117,7 @@ __all__ = [
     "latent_to_weights",
     "load_model",
     "log_likelihood",
+    "mesh_bytes",
     "mahalanobis",
     "make_card",
     "model_arrays",
@@ -116,5 +132,7 @@ __all__ = [
     "shipped_models",
     "shortlist_sizes",
     "standardise",
+    "surface_field",
     "train",
+    "warp_surface",
 ]
