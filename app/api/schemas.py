@@ -247,6 +247,15 @@ class NextViewOut(BaseModel):
     hypotheses: int = Field(description="hypotheses compared")
 
 
+class MeshOut(BaseModel):
+    """The completed mesh: the model's canonical surface through the fitted field."""
+
+    vertices: int
+    faces: int
+    folded: bool = Field(description="the field folds the surface over itself (then suspect)")
+    notes: list[str]
+
+
 class CompletionOut(BaseModel):
     """The answer of every completion, from every front end: ``POST /models/{name}/complete``
     (a cloud) and ``/complete-depth`` (a depth frame), ``shapespace complete --json`` (either),
@@ -336,6 +345,8 @@ class CompletionOut(BaseModel):
                                           "fused into each view, by index")
     next_view: NextViewOut | None = Field(
         None, description="depth frame: on a flagged fit with a camera pose, where to look next")
+    mesh: MeshOut | None = Field(None, description="the completed mesh written (`shapespace "
+                                 "complete --out x.obj`; a model with a surface)")
 
 
 # the names the routes were written with: one schema for both
@@ -379,6 +390,8 @@ class TrialOut(BaseModel):
     hulls: int = Field(description="convex pieces of the object's collision geometry")
     trajectory: Trajectory
     wait_seconds: float
+    mesh_notes: list[str] = Field(default_factory=list, description="what was done to make "
+                                  "the uploaded mesh one closed solid (open, in parts, mm)")
 
 
 class JobOut(BaseModel):

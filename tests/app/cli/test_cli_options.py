@@ -25,12 +25,13 @@ VALID = {
     "train": ["d", "--out", "m"],
     "info": ["mug"],
     "models": ["list"],
-    "align": ["d", "--out", "a"],
-    "track": ["mug", "b.bag", "--base-frame", "base", "--out", "r.mcap"],
     "complete": ["mug", "view.ply"],
     "evaluate": ["mug", "d", "--out", "r"],
     "serve": [],
     "trials": ["mug", "--out", "r"],
+    "track": ["mug", "run.bag", "--depth-topic", "/d", "--info-topic", "/i", "--base-frame",
+              "base", "--out", "r.mcap"],
+    "align": ["d", "--out", "a"],
 }
 
 
