@@ -81,8 +81,21 @@ def repair(mesh: Any, name: str) -> tuple[Any, tuple[str, ...]]:
         from shapespace.core.data.repair import repair_mesh  # type: ignore[import-not-found]
     except ImportError:
         return mesh, ()
-    fixed = repair_mesh(mesh)
-    return fixed.mesh, tuple(f"{name}: {n}" for n in getattr(fixed, "notes", ()))
+    import numpy as np
+
+    # Units are the alignment's to find (against the folder, with the user's hints), not the
+    # repair's: repair a copy brought to a metre-like size, then give it back its file units.
+    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices, dtype=float), axis=0)))
+    if not diag > 0:
+        return mesh, ()
+    size = 0.2 / diag
+    scaled = mesh.copy()
+    scaled.apply_scale(size)
+    fixed = repair_mesh(scaled, where=name)
+    out = fixed.mesh.copy()
+    out.apply_scale(1.0 / (size * fixed.unit_scale))
+    notes = [n for n in fixed.notes if "millimetres" not in n]
+    return out, tuple(f"{name}: {n}" for n in notes)
 
 
 def load_overrides(folder: Path, path: str | None) -> tuple[dict, Path | None]:

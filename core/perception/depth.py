@@ -164,7 +164,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     return replace(back(res), alternatives=tuple(back(h) for h in res.alternatives))
 
 
-_RESTING: dict[int, tuple] = {}
+_RESTING_CACHE = 8  # models whose resting poses are kept (content-keyed, oldest out)
+_RESTING: dict[bytes, tuple] = {}
 
 
 def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
@@ -178,12 +179,18 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     when their up directions are within ``merge_deg``; shares under ``min_share`` dropped.
     The upright pose (the identity) is always first. Cached per model.
     """
+    import hashlib
+
     import trimesh
     from scipy.spatial import ConvexHull
 
-    key = id(model.canonical)
-    if key in _RESTING and _RESTING[key][0] is model.canonical:
-        return _RESTING[key][1]
+    # keyed by the mean shape's bytes (an id() can be reused), bounded (a service reloads
+    # models): a cache, not state, since the value is a pure function of the key
+    key = hashlib.sha1(np.ascontiguousarray(model.canonical).tobytes()
+                       + np.ascontiguousarray(model.basis0).tobytes()).digest()
+    cached = _RESTING.get(key)
+    if cached is not None:
+        return cached
     hull = trimesh.convex.convex_hull(np.asarray(model.canonical) + np.asarray(model.basis0))
     c = np.asarray(hull.center_mass)
     V, F, N = np.asarray(hull.vertices), np.asarray(hull.faces), np.asarray(hull.face_normals)
@@ -216,7 +223,9 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     out = [merged[0]] + sorted((m for m in merged[1:] if m[0] >= min_share),
                                key=lambda v: -v[0])
     poses = tuple((float(sh), upright_rotation(up)) for sh, up in out[:max_poses])
-    _RESTING[key] = (model.canonical, poses)
+    _RESTING[key] = poses
+    for old in list(_RESTING)[:-_RESTING_CACHE]:  # the oldest beyond the bound
+        _RESTING.pop(old, None)
     return poses
 
 
