@@ -410,7 +410,14 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     assert session.layers.observed_pc.visible
     t0 = time.perf_counter()
     button(page, "Complete shape").click()
-    page.get_by_text("Fitting").first.wait_for(timeout=5000)  # visible progress
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:  # visible progress while it fits
+        page.get_by_text("Fitting").first.wait_for(timeout=5000)
+    except PlaywrightTimeout:
+        # a fit of a few hundred ms can start and finish between two of the page's frames;
+        # then the result must already be there (no progress and no result is a failure)
+        assert session.result is not None, "neither progress nor a result 5 s after Complete"
     wait_for(lambda: session.result is not None, 60, "the completion")
     settle(session)
     page.get_by_text("Completed", exact=True).first.wait_for(timeout=5000)
