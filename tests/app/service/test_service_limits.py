@@ -193,11 +193,19 @@ def test_training_runs_in_a_separate_process_with_a_time_limit(models_dir: Path)
         me = os.getpid()
         job_id = svc.start_training("quick", "blob", train_files(), OPTS)
         children = set()
+
+        def command(p: psutil.Process) -> str:
+            # a child killed at its time limit can be a zombie (or gone) before it is reaped
+            try:
+                return " ".join(p.cmdline())
+            except (psutil.ZombieProcess, psutil.NoSuchProcess, psutil.AccessDenied):
+                return ""
+
         t0 = time.monotonic()
         while svc.job(job_id)["state"] in ("queued", "running") and time.monotonic() - t0 < 30:
             children |= {
                 p.pid for p in psutil.Process(me).children()
-                if "training_worker" in " ".join(p.cmdline())
+                if "training_worker" in command(p)
             }
             time.sleep(0.05)
         j = wait_job(svc, job_id)
