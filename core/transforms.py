@@ -158,3 +158,19 @@ def apply_rigid(
     return scale * np.asarray(points, dtype=float) @ np.asarray(rotation).T + np.asarray(
         translation, dtype=float
     )
+
+
+def check_similarity(
+    rotation: np.ndarray, translation: np.ndarray, scale: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(R (3, 3), t (3,), s)`` of a fit's ``x' = s R x + t`` given as ``rotation (4,)``
+    wxyz, ``translation (3,)`` and ``scale``; ``InvalidInputError`` for a non-positive or
+    non-finite scale or a translation that is not 3 finite numbers."""
+    s = float(scale)
+    if not np.isfinite(s) or s <= 0:
+        raise InvalidInputError("scale must be a positive finite number")
+    R = quaternion_to_matrix(np.asarray(rotation, dtype=float))
+    t = np.asarray(translation, dtype=float).reshape(-1)
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise InvalidInputError("translation must be 3 finite numbers")
+    return R, t, s

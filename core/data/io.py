@@ -295,3 +295,37 @@ def write_cloud(
     if f is None:
         raise UnsupportedFormatError(f"{path.name}: no format given and no file extension")
     return atomic_write_bytes(path, cloud_to_bytes(points, f, encoding))
+
+
+def triangle_mesh_arrays(mesh, where: str, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(V (N, 3) float, F (K, 3) int64)`` of a ``trimesh.Trimesh`` checked at the boundary:
+    a triangle mesh, not empty, at most ``max_faces`` faces, finite vertices, faces that index
+    existing vertices; ``InvalidInputError`` naming ``where`` otherwise."""
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise InvalidInputError(f"{where}: expected a triangle mesh, got {type(mesh).__name__}")
+    V = np.asarray(mesh.vertices, dtype=float)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    if len(F) == 0 or len(V) < 4:
+        raise InvalidInputError(f"{where}: the mesh is empty")
+    if len(F) > max_faces:
+        raise InvalidInputError(f"{where}: {len(F)} faces, at most {max_faces} accepted")
+    if not np.all(np.isfinite(V)):
+        raise InvalidInputError(f"{where}: vertices must be finite")
+    if F.min() < 0 or F.max() >= len(V):
+        raise InvalidInputError(f"{where}: faces index missing vertices")
+    return V, F
+
+
+def mesh_components(mesh, *, ordered: bool = False) -> list:
+    """The face-connected parts of a ``trimesh.Trimesh`` (scipy, no networkx); ``ordered``:
+    by their lowest face index (a stable order for notes and repairs)."""
+    import trimesh
+
+    groups = trimesh.graph.connected_components(
+        mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1, engine="scipy"
+    )
+    if ordered:
+        groups = sorted(groups, key=min)
+    return [mesh.submesh([g], append=True, repair=False) for g in groups]

@@ -32,6 +32,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from shapespace.core.data.io import mesh_components, triangle_mesh_arrays
 from shapespace.core.errors import InvalidInputError
 
 MIN_SIZE = 0.005  # metres, bounding-box diagonal
@@ -102,15 +103,6 @@ def _units(V: np.ndarray, where: str) -> tuple[float, list[str]]:
         f"{where}: size {diag:.4g} (bounding-box diagonal) is neither metres in "
         f"[{MIN_SIZE}, {MAX_SIZE}] nor millimetres"
     )
-
-
-def _components(mesh) -> list:
-    import trimesh
-
-    groups = trimesh.graph.connected_components(
-        mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1, engine="scipy"
-    )
-    return [mesh.submesh([g], append=True, repair=False) for g in sorted(groups, key=min)]
 
 
 def _union(parts: list):
@@ -243,18 +235,7 @@ def repair_mesh(
     ``InvalidInputError`` for what cannot be a solid (empty, non-finite, absurd size)."""
     import trimesh
 
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise InvalidInputError(f"{where}: expected a triangle mesh, got {type(mesh).__name__}")
-    V = np.asarray(mesh.vertices, dtype=float)
-    F = np.asarray(mesh.faces, dtype=np.int64)
-    if len(F) == 0 or len(V) < 4:
-        raise InvalidInputError(f"{where}: the mesh is empty")
-    if len(F) > MAX_INPUT_FACES:
-        raise InvalidInputError(f"{where}: {len(F)} faces, at most {MAX_INPUT_FACES} accepted")
-    if not np.all(np.isfinite(V)):
-        raise InvalidInputError(f"{where}: vertices must be finite")
-    if F.min() < 0 or F.max() >= len(V):
-        raise InvalidInputError(f"{where}: faces index missing vertices")
+    V, F = triangle_mesh_arrays(mesh, where, MAX_INPUT_FACES)
     unit, notes = _units(V, where)
     m = trimesh.Trimesh(V * unit, F, process=True)  # merges coincident vertices
     n0 = len(m.faces)
@@ -271,8 +252,9 @@ def repair_mesh(
     if len(m.faces) < 4:
         raise InvalidInputError(f"{where}: the mesh encloses no volume (too few faces)")
 
-    parts = [p for p in _components(m) if len(p.faces) >= 4]
-    slivers = len(_components(m)) - len(parts)
+    components = mesh_components(m, ordered=True)
+    parts = [p for p in components if len(p.faces) >= 4]
+    slivers = len(components) - len(parts)
     closed = [p for p in parts if p.is_watertight and p.is_winding_consistent
               and abs(p.volume) > 1e-12]
     solid, method, h = None, "voxel", 0.0

@@ -46,6 +46,7 @@ from shapespace.core.data.grasps import Grasp, Pose, is_length_param
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.space.model import ShapeModel, canonical_shape, check_latent, field_kernel
 from shapespace.core.transforms import (
+    check_similarity,
     matrix_to_quaternion,
     nearest_rotation,
     quaternion_to_matrix,
@@ -89,13 +90,7 @@ class GraspWarp:
         if not self.grasps or not len(self.positions):
             return self.grasps
         x = check_latent(self.model, latent)
-        s = float(scale)
-        if not math.isfinite(s) or s <= 0:
-            raise InvalidInputError("scale must be a positive finite number")
-        Rg = quaternion_to_matrix(np.asarray(rotation, dtype=float))
-        t = np.asarray(translation, dtype=float).reshape(-1)
-        if t.shape != (3,) or not np.all(np.isfinite(t)):
-            raise InvalidInputError("translation must be 3 finite numbers")
+        Rg, t, s = check_similarity(rotation, translation, scale)
 
         coef = np.concatenate([[1.0], x])
         disp = np.tensordot(coef, self.displacement, axes=1)  # (E, 3)

@@ -30,7 +30,6 @@ one solid) is the canonical surface's.
 from __future__ import annotations
 
 import io
-import math
 import threading
 import weakref
 from dataclasses import dataclass
@@ -38,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.space.model import ShapeModel, check_latent, field_kernel
-from shapespace.core.transforms import quaternion_to_matrix
+from shapespace.core.transforms import check_similarity
 
 MAX_VERTICES = 5000
 MESH_FORMATS = ("obj", "stl", "glb", "ply")
@@ -194,13 +193,7 @@ def warp_surface(
     """The canonical surface carried to the instance ``latent (q,)`` and then ``x' = s R x +
     t`` (``rotation (4,)`` wxyz, ``translation (3,)`` metres), with the fold checks."""
     x = check_latent(model, latent)
-    s = float(scale)
-    if not math.isfinite(s) or s <= 0:
-        raise InvalidInputError("scale must be a positive finite number")
-    R = quaternion_to_matrix(np.asarray(rotation, dtype=float))
-    t = np.asarray(translation, dtype=float).reshape(-1)
-    if t.shape != (3,) or not np.all(np.isfinite(t)):
-        raise InvalidInputError("translation must be 3 finite numbers")
+    R, t, s = check_similarity(rotation, translation, scale)
     f = surface_field(model)
     coef = np.concatenate([[1.0], x])
     moved = f.vertices + (coef @ f.displacement).reshape(-1, 3)  # (V, 3) canonical frame

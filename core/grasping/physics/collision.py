@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from shapespace.core.data.io import mesh_components, triangle_mesh_arrays
 from shapespace.core.errors import InvalidInputError
 
 MAX_FACES = 500_000
@@ -78,16 +79,7 @@ def prepare_mesh(mesh: trimesh.Trimesh, where: str = "mesh") -> trimesh.Trimesh:
     """
     import manifold3d
 
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise InvalidInputError(f"{where}: expected a triangle mesh, got {type(mesh).__name__}")
-    V = np.asarray(mesh.vertices, dtype=float)
-    F = np.asarray(mesh.faces)
-    if len(F) == 0 or len(V) < 4:
-        raise InvalidInputError(f"{where}: the mesh is empty")
-    if len(F) > MAX_FACES:
-        raise InvalidInputError(f"{where}: {len(F)} faces, at most {MAX_FACES} accepted")
-    if not np.all(np.isfinite(V)):
-        raise InvalidInputError(f"{where}: vertices must be finite")
+    V, F = triangle_mesh_arrays(mesh, where, MAX_FACES)
     diag = float(np.linalg.norm(V.max(0) - V.min(0)))
     if not MIN_SIZE <= diag <= MAX_SIZE:
         raise InvalidInputError(
@@ -96,7 +88,7 @@ def prepare_mesh(mesh: trimesh.Trimesh, where: str = "mesh") -> trimesh.Trimesh:
         )
     solids = None
     m = trimesh.Trimesh(V, F, process=True)
-    for part in _components(m):
+    for part in mesh_components(m):
         if len(part.faces) < 4 or abs(part.volume) < 1e-12:
             continue  # zero-volume slivers (double-sided flaps of scans)
         if not part.is_watertight:
@@ -122,14 +114,6 @@ def prepare_mesh(mesh: trimesh.Trimesh, where: str = "mesh") -> trimesh.Trimesh:
     if result.volume <= 0:
         raise InvalidInputError(f"{where}: the mesh encloses no volume")
     return result
-
-
-def _components(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
-    """The face-connected components of ``mesh`` (scipy, no networkx)."""
-    groups = trimesh.graph.connected_components(
-        mesh.face_adjacency, nodes=np.arange(len(mesh.faces)), min_len=1, engine="scipy"
-    )
-    return [mesh.submesh([g], append=True, repair=False) for g in groups]
 
 
 def _simplified(solid: trimesh.Trimesh, params: DecompositionParams) -> trimesh.Trimesh:
