@@ -146,7 +146,7 @@ def test_drill_frame(params):
     assert np.all(np.abs(front[:, 0]) < params.chuck_radius)
     # handle axis near the z axis through the origin: the handle's cross-section at mid
     # height is centred on the tilted axis (measured with rays from +-x and +-y)
-    z = 0.5 * (params.battery_height + params.trigger_z)
+    z = 0.5 * (params.grip_bottom_z + params.trigger_z)
     c = params.axis_point(z)
     assert np.linalg.norm(c[:2]) < 0.05
     dx = [_first_hit_distance(m, c + [s * 0.3, 0, 0], [-s, 0, 0]) for s in (1, -1)]
@@ -154,6 +154,72 @@ def test_drill_frame(params):
     assert 0.3 - dx[0] == pytest.approx(0.5 * params.handle_width, abs=2e-4)
     ext = v.max(0) - v.min(0)
     assert 0.18 < ext.max() < 0.32
+
+
+def _drill_samples(n=20):
+    return [drill.canonical_params(), *[drill.sample_params(np.random.default_rng([77, i]))
+                                        for i in range(n)]]
+
+
+@pytest.mark.parametrize("params", _drill_samples())
+def test_drill_is_shaped_like_a_cordless_drill_as_sold(params):
+    """Sizes of drill/drivers on sale (compact to full size: 15–28 cm long, 20–28 cm high,
+    7–10 cm wide battery packs), measured on the mesh with rays, not read from the params:
+    a battery pack wider and longer than the grip, the chuck at the front on the housing's
+    axis, the trigger at the top front of the grip."""
+    m = drill.make_mesh(params)
+    ext = m.extents
+    assert 0.15 <= ext[1] <= 0.29 and 0.20 <= ext[2] <= 0.28 and ext[0] <= 0.10 + 1e-9
+    far = 0.5
+
+    def across(point, direction):
+        point = np.asarray(point, dtype=float)
+        d = np.asarray(direction, dtype=float)
+        return 2 * far - sum(_first_hit_distance(m, point + s * far * d, -s * d) for s in (1, -1))
+
+    # battery: measured across x and along y at half its height
+    yb = params.axis_point(params.battery_height)[1] + params.battery_offset
+    mid = [0.0, yb, 0.5 * params.battery_height]
+    battery_w, battery_l = across(mid, [1, 0, 0]), across(mid, [0, 1, 0])
+    assert 0.07 - 1e-6 <= battery_w <= 0.10 + 1e-6 and battery_l >= 0.095 - 1e-6
+    # the grip, across x and front to back (horizontally) at its middle
+    zg = 0.5 * (params.grip_bottom_z + params.housing_bottom_z)
+    grip_w = across(params.axis_point(zg), [1, 0, 0])
+    grip_d = across(params.axis_point(zg), [0, 1, 0])
+    assert battery_w > grip_w + 0.025 and battery_l > grip_d + 0.03
+    assert 0.030 - 1e-4 <= grip_w <= 0.040 + 1e-4
+    # the housing sits on the grip: the grip's top is covered by it (a ray down from above the
+    # drill at the grip axis first meets the housing's top, a body height above its underside)
+    top = params.axis_point(params.housing_bottom_z)
+    drop = _first_hit_distance(m, [0.0, top[1], 1.0], [0.0, 0.0, -1.0])
+    assert 1.0 - drop == pytest.approx(params.housing_bottom_z + params.body_height, abs=2e-3)
+    # the chuck: the front 1 cm is a solid of revolution about the housing's axis, 3–4.6 cm
+    # across, and the drill's front end
+    y_tip = m.vertices[:, 1].max()
+    tip = [0.0, y_tip - 0.01, params.motor_z]
+    assert across(tip, [1, 0, 0]) == pytest.approx(across(tip, [0, 0, 1]), abs=1e-3)
+    assert 0.5 * 0.030 <= params.chuck_radius and 2 * params.chuck_radius <= 0.046
+    assert y_tip > params.axis_point(params.motor_z)[1] + 0.09
+    # the trigger: at the top front of the grip, in its upper quarter, below the housing
+    span = params.housing_bottom_z - params.grip_bottom_z
+    assert params.trigger_z > params.grip_bottom_z + 0.75 * span
+    assert params.trigger_z + 0.5 * params.trigger_length < params.housing_bottom_z
+    assert 0.0 <= params.handle_tilt <= 20.0
+
+
+def test_every_drill_is_one_closed_solid_that_stands_on_its_battery():
+    """Like a drill put down on a bench: the centre of mass (uniform density, of the parts
+    unioned into one solid) lies over the battery's footprint, at least 1 cm inside it."""
+    from shapespace.core.data.repair import repair_mesh
+
+    for params in _drill_samples(30):
+        solid = repair_mesh(drill.make_mesh(params))
+        assert solid.mesh.is_watertight and solid.mesh.volume > 0, solid.notes
+        assert len(solid.mesh.split(only_watertight=False)) == 1
+        com = solid.mesh.center_mass
+        yb = params.axis_point(params.battery_height)[1] + params.battery_offset
+        assert abs(com[1] - yb) < 0.5 * params.battery_length - 0.01
+        assert abs(com[0]) < 1e-6
 
 
 # ------------------------------------------------------------------ grasps
