@@ -13,6 +13,11 @@ automatic rule); its ground-truth grasps become the model's ``grasps.json``.
 Held-out test instances must come from a different seed: ``HELD_OUT_SEED`` (1000), indices
 1 and above (index 0 of every seed is the canonical shape itself, which is in training).
 
+The shipped drill is a full build (``--only drill``: points, shape space and canonical surface
+from the current drill generator); the shipped mug keeps its earlier point arrays with the
+surface added by ``--surface-only`` (a full mug build on another machine samples differently,
+and tests calibrated on the shipped mug's arrays would move).
+
 Reproducibility: fixed seeds, deterministic sampling and CPD, results keyed by instance name
 (the worker count and completion order do not matter), no timestamps inside the npz, and the
 card's creation time is ``SOURCE_DATE_EPOCH`` (default: a fixed date), so ``model.json`` is

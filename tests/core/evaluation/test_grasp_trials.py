@@ -235,11 +235,18 @@ def test_a_top_heavy_object_does_not_stand(cache):
 
 
 @pytest.mark.slow
-def test_the_top_heavy_held_out_drill_is_found(cache):
-    # drill_003 at the held-out seed falls over by itself (uniform density), drill_001 stands
+def test_held_out_drills_stand_and_a_top_heavy_one_is_found(cache):
+    # Procedural drills stand on their battery pack as real ones do (their centre of mass
+    # over it: tests/core/data/test_categories.py); a drill whose battery is moved back out
+    # from under its housing (its centre of mass 2 cm ahead of the battery's front edge)
+    # falls over by itself, and the stand check says so.
+    from shapespace.core.data.categories import drill
     from shapespace.core.evaluation.grasp_trials import stands
 
-    one, _, three = procedural_instances("drill", 3)
-    assert stands(one.mesh, TrialParams(), cache_dir=cache)[0]
-    ok, tilt = stands(three.mesh, TrialParams(), cache_dir=cache)
+    for inst in procedural_instances("drill", 2):
+        assert stands(inst.mesh, TrialParams(), cache_dir=cache)[0], inst.name
+    top_heavy = dataclasses.replace(drill.canonical_params(), battery_offset=-0.055,
+                                    battery_length=0.095, body_back=0.25, body_length=0.15,
+                                    chuck_length=0.06)
+    ok, tilt = stands(drill.make_mesh(top_heavy), TrialParams(), cache_dir=cache)
     assert not ok and tilt > 30.0

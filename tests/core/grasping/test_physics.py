@@ -163,7 +163,7 @@ def test_drill_handle_grasp_lifts_and_weak_grip_drops_it(cache):
     mesh = drill.make_mesh(params)
     (g,) = drill.ground_truth_grasps(params)
     assert run_trial(mesh, g, cache_dir=cache).success
-    # 0.95 kg on two pads: 2 μ F = 2 N < 9.3 N
+    # 1.18 kg (1.18 l at 1000 kg/m³, a cordless drill's weight) on two pads: 2 μ F = 2 N < 11.6 N
     r = run_trial(mesh, g, TrialParams(friction=0.2, grip_force=5.0), cache_dir=cache)
     assert r.cause == "slip"
 
