@@ -3,13 +3,20 @@
 - ``measure(fn, *args, **kwargs) -> Measured``: wall seconds and the peak of memory allocated
   by Python/numpy during the call (``tracemalloc``; C++ allocations such as k-d trees are not
   counted), plus the process's peak RSS so far.
-- ``markdown_table(header, rows) -> str``; ``write_result(path, text)`` (atomic);
+- ``markdown_table(header, rows) -> str``; ``write_result(path, text)`` (atomic; a Markdown
+  page gains a ``Recorded: DATE on MACHINE`` line under its title when it has none, which
+  ``scripts/readme_figures.py`` prints beside every figure it copies into the README);
+  ``machine_note()``: that MACHINE text;
   ``write_table_report(path, title, intro, header, rows, script)``: a one-table report.
 - ``fmt_seconds``, ``fmt_ratio``: consistent number formatting.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import os
+import platform
+import re
 import resource
 import sys
 import time
@@ -74,11 +81,47 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> s
     return "\n".join(lines) + "\n"
 
 
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine_note() -> str:
+    """What ran a benchmark, for its ``Recorded:`` line: architecture, CPUs, CPU model and
+    the load average when the page is written (these machines are shared: a load near the
+    CPU count means the timings were taken on a busy machine)."""
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{platform.machine()}, {os.cpu_count()} CPUs ({_cpu_model()}), "
+            f"load average {load:.1f}")
+
+
+RECORDED = re.compile(r"^Recorded: \d{4}-\d{2}-\d{2} on .+$", re.M)
+
+
+def with_recorded(text: str, today: _dt.date | None = None) -> str:
+    """``text`` (a Markdown page) with a ``Recorded: DATE on MACHINE`` line after its first
+    line, unless it has one already (a script that writes its own is left alone)."""
+    if RECORDED.search(text):
+        return text
+    day = (today or _dt.datetime.now(_dt.UTC).date()).isoformat()
+    first, sep, rest = text.partition("\n")
+    return f"{first}\n\nRecorded: {day} on {machine_note()}\n{sep}{rest}"
+
+
 def write_result(path: str | Path, text: str) -> Path:
-    """Write ``text`` atomically (``core.data.io.atomic_write_text``), creating the folder."""
+    """Write ``text`` atomically (``core.data.io.atomic_write_text``), creating the folder;
+    a ``.md`` page gets its ``Recorded:`` line (:func:`with_recorded`)."""
     from shapespace.core.data.io import atomic_write_text
 
     path = Path(path)
+    if path.suffix == ".md":
+        text = with_recorded(text)
     path.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, text)
 

@@ -1,8 +1,10 @@
 """Run every benchmark in turn (on demand, never in CI); each prints a Markdown table and
-writes it to benchmarks/results/<name>.md.
+writes it to benchmarks/results/<name>.md, then the README's figures are regenerated from
+those pages (``scripts/readme_figures.py``).
 
-    python benchmarks/run_all.py            # all, full size
+    python benchmarks/run_all.py            # all, full size (an hour or more on 2 cores)
     python benchmarks/run_all.py --quick    # short versions where a benchmark has one
+    python benchmarks/run_all.py bench_depth.py bench_real.py   # a subset
 """
 
 from __future__ import annotations
@@ -13,15 +15,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = (
-    "bench_cpd.py",
-    "bench_shape_space.py",
-    "bench_features.py",
-    "bench_inference.py",
-    "bench_load.py",
-    "bench_retry.py",
-)
-HAS_QUICK = {"bench_features.py", "bench_inference.py", "bench_load.py"}
+BENCHMARKS = tuple(sorted(p.name for p in HERE.glob("bench_*.py")))
+HAS_QUICK = {p.name for p in HERE.glob("bench_*.py") if "--quick" in p.read_text()}
 
 
 def main() -> int:
@@ -36,6 +31,7 @@ def main() -> int:
         print(f"\n=== {' '.join(cmd)}", flush=True)
         if subprocess.call(cmd) != 0:
             failed.append(name)
+    subprocess.call([sys.executable, str(HERE.parent / "scripts" / "readme_figures.py")])
     if failed:
         print(f"failed: {', '.join(failed)}", file=sys.stderr)
     return 1 if failed else 0

@@ -230,6 +230,214 @@ def verdict() -> str:
             + "; ".join(parts) + ".\n")
 
 
+def _all_row(text: str) -> dict[str, str]:
+    head, *rows = _tables(text)[0]
+    return dict(zip(head, next(r for r in rows if r[0] == "all"), strict=True))
+
+
+def _latency(text: str) -> tuple[str, str, str, str]:
+    m = re.search(r"p50 (\d+) ms, p95 (\d+) ms \(segmentation.*?without the free-space yaw "
+                  r"sweep, timed in the same run: p50 (\d+) ms, p95 (\d+) ms", text, re.S)
+    if not m:
+        raise ValueError("no latency line in a depth results page")
+    return m[1], m[2], m[3], m[4]
+
+
+def depth() -> str:
+    """The depth-frame table: wrong fits, flag rates and latency on both seeds."""
+    rows = [["frames", "wrong fits", "flagged of the wrong", "flagged of the right",
+             "depth → grasps p50 / p95"]]
+    for md, label in (("depth.md", "seed 1000 (thresholds chosen here)"),
+                      ("depth_seed3000.md", "seed 3000 (held out)")):
+        text = (RESULTS / md).read_text()
+        a = _all_row(text)
+        p50, p95, b50, b95 = _latency(text)
+        rows.append([f"{label}, {_recorded(text, md)}", f"{a['wrong']} of {a['fits']}",
+                     a["flag hits (wrong)"], a["false alarms (right)"],
+                     f"{p50} / {p95} ms (no sweep, same run: {b50} / {b95})"])
+    return _render(rows)
+
+
+def _value_table(name: str) -> dict[str, str]:
+    """The ``| measure | value |`` rows of a results page, by their first cell."""
+    text = (RESULTS / name).read_text()
+    return {r[0]: r[1] for r in _tables(text)[0][1:]}
+
+
+def load() -> str:
+    text = (RESULTS / "load.md").read_text()
+    v = _value_table("load.md")
+    ok, err = v["successful / errors"].split(" / ")
+    lat = v["latency p50 / p95 / p99 / max"].replace(" ms", "").split(" / ")
+    health = v["GET /health during load p50 / p99 / max (n)"].split(" / ")
+    clients, calls = v["clients / calls"].split(" / ")
+    return (
+        f"{_recorded(text, 'load.md')}: `flock /tmp/shapespace-heavy.lock python "
+        f"benchmarks/bench_load.py` — {clients} concurrent clients, {calls} "
+        f"`complete` calls on generated partial views against a real `shapespace serve`: "
+        f"{ok} succeeded, {err} errors, {v['throughput (server)']} "
+        f"({v['throughput ratio server / direct sequential']} a sequential in-process loop), "
+        f"latency p50 / p95 / p99 {' / '.join(lat[:3])} ms (queueing behind 2 fit workers; fit "
+        f"time in the worker p50 {v['fit time in worker p50 / p95'].split(' / ')[0]} ms), "
+        f"`/health` p99 {health[1]} ms during the load, peak RSS "
+        f"{v['peak RSS server + 2 fit workers']} server + workers.\n")
+
+
+def soak() -> str:
+    text = (RESULTS / "soak.md").read_text()
+    head, *rows = _tables(text)[0]
+    v = {r[0]: r[1] for r in rows}
+    good, failed = v["good requests"], v["good requests failed"]
+    attacks = len(_tables(text)[1]) - 1
+    rss = v["server RSS cold / start (after warm-up) / peak / end (MiB)"].split(" / ")
+    growth = 100 * (float(rss[3]) - float(rss[1])) / float(rss[1])
+    out = [["figure", "measured", "goal"],
+           ["good requests failed", f"{failed} of {int(good):,}", "0"],
+           [f"attacks sent ({attacks} kinds)", v["attacks sent"], "—"],
+           ["`/health` p50 / p99 / max, probe in a process of its own",
+            v["/health p50 / p99 / max (ms), probe process of its own"] + " ms", "p99 ≤ 100 ms"],
+           ["the same, probe thread inside the load generator",
+            v["/health p50 / p99 / max (ms), probe thread inside the load generator"] + " ms",
+            "—"],
+           ["server RSS cold / after warm-up / peak / end",
+            f"{' / '.join(rss)} MiB ({growth:+.1f} %)", "end within 20 % of start"]]
+    return f"{_recorded(text, 'soak.md')}: `{_command(text)}`\n\n" + _render(out)
+
+
+TRIAL_METHODS = (("cls", "CLS"), ("cls-prior", "CLS, orientation prior"),
+                 ("truth", "ground truth"), ("rigid", "rigid pose only"), ("cpd", "CPD"),
+                 ("cls-full", "CLS, full view"))
+
+
+def trials() -> str:
+    """Success rates of the grasp trials on partial views, objects that fall over by
+    themselves left out (the goals' rule), from the per-trial rows ``trials.csv``."""
+    import csv
+
+    text = (RESULTS / "trials.md").read_text()
+    with open(RESULTS / "trials.csv", newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r["stands"] == "1"]
+    methods = [(m, label) for m, label in TRIAL_METHODS if any(r["method"] == m for r in rows)]
+    out = [["grasp"] + [label for _, label in methods]]
+    for model, grasp in sorted({(r["model"], r["grasp"]) for r in rows}, key=lambda k: k):
+        sel = [r for r in rows if (r["model"], r["grasp"]) == (model, grasp)]
+        objects = sorted({r["instance"] for r in sel})
+        cells = [f"{model} {grasp} ({len(objects)} objects)"]
+        for m, _ in methods:
+            got = [int(r["success"]) for r in sel if r["method"] == m]
+            cells.append(f"{sum(got) / len(got):.2f} ({sum(got)}/{len(got)})" if got else "–")
+        out.append(cells)
+    return f"{_recorded(text, 'trials.md')}:\n\n" + _render(out)
+
+
+def trials_time() -> str:
+    """How long a trial takes, from the per-trial timings ``trials_timings.csv``."""
+    import csv
+
+    text = (RESULTS / "trials.md").read_text()
+    with open(RESULTS / "trials_timings.csv", newline="") as fh:
+        sim = [float(r["sim_seconds"]) for r in csv.DictReader(fh)]
+    m = re.search(r"(\d+) trials in (\d+) s on (\d+) worker", text)
+    if not m:
+        raise ValueError("trials.md lacks its 'N trials in S s on W worker(s)' line")
+    return (f"A trial takes {sum(sim) / len(sim):.2f} s of simulation on average (max "
+            f"{max(sim):.2f} s; goal ≤ 2 s); the {m[1]} trials took {m[2]} s on {m[3]} "
+            f"workers ({_recorded(text, 'trials.md')}).\n")
+
+
+def viewer_speed() -> str:
+    """Slider release → shape on screen, from ``bench_viewer.py``'s page."""
+    text = (RESULTS / "viewer_speed.md").read_text()
+    head, *rows = _tables(text)[0]
+    parts = [f"{r[0]} (M = {r[1]}): on screen p50 {r[2]} ms, p95 {r[3]} ms; server side "
+             f"**p50 {r[4]} ms**, p95 {r[5]} ms" for r in rows]
+    return (f"{_recorded(text, 'viewer_speed.md')}, `{_command(text)}`: "
+            + "; ".join(parts) + " (goal: server side p50 ≤ 5 ms).\n")
+
+
+EVALUATION = ROOT / "docs" / "evaluation"
+
+
+def _evaluation(name: str) -> tuple[str, dict, dict]:
+    """A recorded evaluation summary: its text, the headline means by (view, condition) and
+    the over-all means by (view, method), both as ``{key: {method: mean}}``."""
+    text = (EVALUATION / f"{name}.md").read_text()
+    head, *rows = _tables(_section(text, "Headline"))[0]
+    headline = {(r[0], r[1]): {h: r[i].split(" [")[0] for i, h in enumerate(head)} for r in rows}
+    head, *rows = _tables(_section(text, "Over all conditions"))[0]
+    overall = {(r[0], r[1]): r[head.index("mean error")] for r in rows}
+    return text, headline, overall
+
+
+def paper() -> str:
+    """CLS against CPD, the paper's metric, from the recorded ``docs/evaluation`` summaries."""
+    out = [["", "CLS", "CPD", "CLS / CPD"]]
+    dates = set()
+
+    def row(label: str, cls: str, cpd: str) -> None:
+        ratio = float(cls) / float(cpd)
+        cell = f"{ratio:.2g}" if ratio >= 1 else f"**{ratio:.2g}**"
+        out.append([label, cls, cpd, cell])
+
+    for name, label, views in (("mug", "mug", ("full", "partial")),
+                               ("drill", "drill", ("full", "partial")),
+                               ("ycb_mug", "YCB mug scan", ("full",))):
+        text, headline, overall = _evaluation(name)
+        dates.add(_recorded(text, f"../../docs/evaluation/{name}.md"))
+        row(f"{label}, full view, clean", headline[("full", "clean")]["cls"],
+            headline[("full", "clean")]["cpd"])
+        if "partial" in views:
+            row(f"{label}, partial views, clean", headline[("partial", "clean")]["cls"],
+                headline[("partial", "clean")]["cpd"])
+        row(f"{label}, partial views, all conditions", overall[("partial", "cls")],
+            overall[("partial", "cpd")])
+    return "; ".join(sorted(dates)) + " (`docs/evaluation/`):\n\n" + _render(out)
+
+
+def paper_grasps() -> str:
+    """Median final grasp pose and seconds per fit, CLS against CPD, partial views."""
+    parts, speed = [], []
+    for name in ("mug", "drill"):
+        text = (EVALUATION / f"{name}.md").read_text()
+        head, *rows = _tables(_section(text, "Over all conditions"))[0]
+        by = {(r[0], r[1]): dict(zip(head, r, strict=True)) for r in rows}
+        cls, cpd = by[("partial", "cls")], by[("partial", "cpd")]
+        key = "final pose, median (mm / °)"
+        parts.append(f"CLS {cls[key].replace(' / ', ' mm / ')}° against CPD's "
+                     f"{cpd[key].replace(' / ', ' mm / ')}° ({name}s)")
+        speed.append(f"{float(cls['s/fit (mean)']):.2f} s per fit against CPD's "
+                     f"{float(cpd['s/fit (mean)']):.2f} s ({name}s)")
+    return ("Grasps on partial views, median final grasp pose over all conditions: "
+            + "; ".join(parts) + ". CLS runs at " + ", ".join(speed) + ".\n")
+
+
+def _cold_start(text: str) -> str:
+    m = re.search(r"^CLI cold start .*$", text, re.M)
+    if not m:
+        raise ValueError("no 'CLI cold start' line in a CPD results page")
+    return m[0]
+
+
+def cpd_bcpd() -> str:
+    """The full CPD table (BCPD -A, threads, the CLI) and the CLI's cold start."""
+    text = (RESULTS / "cpd.md").read_text()
+    return (f"{_recorded(text, 'cpd.md')}: `{_command(text)}`\n\n"
+            + _render(_tables(text)[0]) + "\n" + _cold_start(text) + "\n")
+
+
+def cpd_small() -> str:
+    """The smaller rerun (after the CLI began importing only the subcommand it runs)."""
+    text = (RESULTS / "cpd_small.md").read_text()
+    head, *rows = _tables(text)[0]
+    col = {h: i for i, h in enumerate(head)}
+    parts = [f"{r[col['M']]} points: CLI wall {r[col['CLI wall s']]} s against BCPD -A "
+             f"{r[col['BCPD -A s']]} s ({r[col['CLI / BCPD (1 thread)']]}×), in process "
+             f"{r[col['shapespace s']]} s, 2 threads {r[col['shapespace 2 threads s']]} s, NN "
+             f"error {r[col['NN error ss']]} (BCPD {r[col['NN error BCPD']]})" for r in rows]
+    return (f"{_recorded(text, 'cpd_small.md')}: `{_command(text)}` — "
+            + "; ".join(parts) + ". " + _cold_start(text) + "\n")
+
+
 GENERATORS: dict[str, Callable[[], str]] = {
     "completion-fields": completion_fields,
     "verdict": verdict,
@@ -238,6 +446,16 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "inference": inference,
     "yaw": yaw,
     "inference-summary": inference_summary,
+    "depth": depth,
+    "load": load,
+    "soak": soak,
+    "trials": trials,
+    "trials-time": trials_time,
+    "viewer-speed": viewer_speed,
+    "paper": paper,
+    "paper-grasps": paper_grasps,
+    "cpd-bcpd": cpd_bcpd,
+    "cpd-small": cpd_small,
 }
 
 

@@ -1,0 +1,57 @@
+"""The benchmark results pages: every page says when and on what it was recorded, and a page
+written by ``benchmarks/_common.write_result`` gets that line by itself."""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib.util
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _common():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location("_common", ROOT / "benchmarks" / "_common.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules["_common"] = mod  # its dataclasses look their module up
+        spec.loader.exec_module(mod)
+        return mod
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
+def test_every_results_page_says_when_and_where():
+    pages = sorted(RESULTS.glob("*.md"))
+    assert pages
+    lacking = [p.name for p in pages if not _common().RECORDED.search(p.read_text())]
+    assert not lacking, f"results pages without a 'Recorded: DATE on MACHINE' line: {lacking}"
+
+
+def test_write_result_adds_the_recorded_line_once(tmp_path):
+    common = _common()
+    page = tmp_path / "x.md"
+    common.write_result(page, "# Title\n\n| a |\n|---|\n| 1 |\n")
+    text = page.read_text()
+    lines = text.splitlines()
+    assert lines[0] == "# Title"
+    m = re.fullmatch(r"Recorded: (\d{4}-\d{2}-\d{2}) on (.+)", lines[2])
+    assert m, text
+    assert dt.date.fromisoformat(m[1]) <= dt.datetime.now(dt.UTC).date()
+    assert "CPUs" in m[2] and "load average" in m[2]
+    # a page that has its line keeps it, and gets no second one
+    common.write_result(page, text)
+    assert page.read_text().count("Recorded:") == 1
+    # other files (CSV) are written as given
+    common.write_result(tmp_path / "x.csv", "a,b\n1,2\n")
+    assert (tmp_path / "x.csv").read_text() == "a,b\n1,2\n"
+
+
+def test_with_recorded_uses_the_given_day():
+    text = _common().with_recorded("# T\nbody\n", today=dt.date(2026, 1, 2))
+    assert text.startswith("# T\n\nRecorded: 2026-01-02 on ")
+    assert text.endswith("\nbody\n")
