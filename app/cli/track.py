@@ -29,7 +29,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--info-topic", help="sensor_msgs/CameraInfo topic")
     p.add_argument("--base-frame", required=True,
                    help="the tf frame the results are given in (e.g. base_link)")
-    p.add_argument("--out", required=True, metavar="RESULTS.mcap", help="result file")
+    p.add_argument("--out", required=True, metavar="RESULTS.mcap|DIR/",
+                   help="result file (.mcap), or a new folder (DIR/) written as a ROS 2 bag: "
+                   "DIR/DIR_0.mcap + metadata.yaml, for `ros2 bag play DIR`")
     p.add_argument("--mask-topic", default=None, help="object mask Image topic (mono8)")
     p.add_argument("--color-topic", default=None, help="colour Image topic (rgb8/bgr8)")
     p.add_argument("--every", type=int, default=1, help="fit every N-th depth frame")
@@ -42,6 +44,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1,
                    help="processes fitting frames in parallel")
     p.add_argument("--starts", type=int, default=8, help="starting rotations per fit")
+    p.add_argument("--warm", action="store_true",
+                   help="warm-start each fit from an earlier frame's orientation in the base "
+                   "frame (4 starts, 1 finalist; redone cold when the warm fit is suspect, "
+                   "turns > 30 degrees or explains the frame worse)")
     p.add_argument("--live", type=int, default=None, metavar="PORT",
                    help="also serve the results to Foxglove on ws://127.0.0.1:PORT")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -56,6 +62,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import os
     import sys
     from pathlib import Path
 
@@ -64,13 +71,17 @@ def run(args: argparse.Namespace) -> int:
     from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.robot.recordings import FrameTopics, read_frames, recording_topics
     from shapespace.core.robot.results import ResultWriter
-    from shapespace.core.robot.track import track
+    from shapespace.core.robot.track import WarmStart, track
     from tqdm import tqdm
 
     if args.starts < 1:
         raise InvalidInputError("--starts must be at least 1")
-    if not args.out.endswith(".mcap"):
-        raise InvalidInputError("--out must name an .mcap file")
+    bag = not args.out.endswith(".mcap")
+    if bag and not args.out.endswith(("/", os.sep)):
+        raise InvalidInputError("--out must name an .mcap file, or a folder ending in / "
+                                "(a ROS 2 bag)")
+    if bag and Path(args.out).exists():
+        raise InvalidInputError(f"{args.out} exists: a ROS 2 bag folder is written new")
     model_path = resolve_model(args.model)
     if args.realsense is not None:
         frames, count, source = _realsense(args)
@@ -115,16 +126,17 @@ def run(args: argparse.Namespace) -> int:
     meta = {"model": Path(model_path).name, "recording": source,
             "base_frame": args.base_frame, "depth_topic": args.depth_topic or ""}
     try:
-        with ResultWriter(args.out, meta) as writer:
+        with ResultWriter(args.out, meta, bag=bag) as writer:
             summary = track(model_path, chained(), args.base_frame, sink=sink,
                             on_skip=skip, params=params, workers=args.workers,
-                            progress=bar)
+                            progress=bar, warm=WarmStart() if args.warm else None)
     finally:
         bar.close()
         if live is not None:
             live.stop()
     fps = summary.frames / summary.seconds if summary.seconds > 0 else 0.0
-    print(f"{summary.fitted} frames fitted, {len(summary.skipped)} skipped, "
+    warm = (f" ({summary.warm} warm, {summary.fallbacks} redone cold)" if args.warm else "")
+    print(f"{summary.fitted} frames fitted{warm}, {len(summary.skipped)} skipped, "
           f"{summary.seconds:.1f} s ({fps:.1f} frames/s) -> {args.out}")
     return 0 if summary.fitted or not summary.frames else 1
 

@@ -142,16 +142,75 @@ def pose_array(stamp: int, frame: str, poses) -> object:
         header=_header(stamp, frame), poses=[_pose(p, q) for p, q in poses])
 
 
-def point_cloud2(stamp: int, frame: str, points: np.ndarray) -> object:
-    """A ``sensor_msgs/PointCloud2`` of ``points (N, 3)`` metres: float32 x, y, z, unorganised."""
-    pts = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
+def point_cloud2(stamp: int, frame: str, points: np.ndarray,
+                 rgb: np.ndarray | None = None) -> object:
+    """A ``sensor_msgs/PointCloud2`` of ``points (N, 3)`` metres: float32 x, y, z, unorganised;
+    with ``rgb (N, 3)`` uint8 also an ``rgb`` field, PCL's packing (a float32 whose bits are
+    ``0x00RRGGBB``), which RViz and Foxglove colour by."""
+    pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
     field = _T["sensor_msgs/msg/PointField"]
+    names = "xyz" if rgb is None else ("x", "y", "z", "rgb")
     fields = [field(name=n, offset=4 * i, datatype=field.FLOAT32, count=1)
-              for i, n in enumerate("xyz")]
+              for i, n in enumerate(names)]
+    if rgb is None:
+        data = np.ascontiguousarray(pts)
+    else:
+        c = np.asarray(rgb, dtype=np.uint32).reshape(-1, 3)
+        if len(c) != len(pts):
+            raise InvalidInputError(f"{len(c)} colours for {len(pts)} points")
+        packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4")
+        data = np.concatenate([pts.view("<u4"), packed[:, None]], axis=1)
+    step = 4 * len(names)
     return _T["sensor_msgs/msg/PointCloud2"](
         header=_header(stamp, frame), height=1, width=len(pts), fields=fields,
-        is_bigendian=False, point_step=12, row_step=12 * len(pts),
-        data=pts.view(np.uint8).ravel(), is_dense=True)
+        is_bigendian=False, point_step=step, row_step=step * len(pts),
+        data=np.ascontiguousarray(data).view(np.uint8).ravel(), is_dense=True)
+
+
+_SENTINEL = (1.2345678901234567e-300, -2.3456789012345678e-300, 3.4567890123456789e-300)
+
+
+def triangle_marker_cdr(stamp: int, frame: str, vertices: np.ndarray, faces: np.ndarray,
+                        rgba: tuple[float, float, float, float], ns: str = "shapespace",
+                        marker_id: int = 0) -> bytes:
+    """The CDR bytes of a ``visualization_msgs/Marker`` ``TRIANGLE_LIST`` of a mesh:
+    ``vertices (V, 3)`` metres, ``faces (F, 3)`` indices; three points per triangle, one
+    colour ``rgba`` (0..1), identity pose, unit scale, kept until replaced (zero lifetime,
+    same ``ns``/``id``).
+
+    A mug's mesh is ~10,000 points: as ``rosbags`` message objects that costs ~100 ms a
+    frame. So the marker is serialised once with a single sentinel point, and the points
+    array (CDR: a uint32 count, then float64 triples 8-aligned) is spliced in from numpy:
+    24 bytes a point keep everything after it on the same alignment.
+    """
+    V = np.asarray(vertices, dtype=float).reshape(-1, 3)
+    F = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    if F.size and (F.min() < 0 or F.max() >= len(V)):
+        raise InvalidInputError("mesh faces index vertices that do not exist")
+    if not len(F):
+        raise InvalidInputError("a triangle marker needs at least one face")
+    point = _T["geometry_msgs/msg/Point"]
+    r, g, b, a = (float(v) for v in rgba)
+    marker = _T["visualization_msgs/msg/Marker"]
+    msg = marker(
+        header=_header(stamp, frame), ns=ns, id=int(marker_id), type=marker.TRIANGLE_LIST,
+        action=marker.ADD, pose=_pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+        scale=_T["geometry_msgs/msg/Vector3"](x=1.0, y=1.0, z=1.0),
+        color=_T["std_msgs/msg/ColorRGBA"](r=r, g=g, b=b, a=a),
+        lifetime=_T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False,
+        points=[point(x=_SENTINEL[0], y=_SENTINEL[1], z=_SENTINEL[2])], colors=[],
+        texture_resource="", texture=_T["sensor_msgs/msg/CompressedImage"](
+            header=_header(stamp, frame), format="", data=np.zeros(0, np.uint8)),
+        uv_coordinates=[], text="", mesh_resource="",
+        mesh_file=_T["visualization_msgs/msg/MeshFile"](filename="",
+                                                        data=np.zeros(0, np.uint8)),
+        mesh_use_embedded_materials=False)
+    one = bytes(TYPESTORE.serialize_cdr(msg, "visualization_msgs/msg/Marker"))
+    at = one.index(np.asarray(_SENTINEL, "<f8").tobytes())
+    count = next(c for c in (at - 4, at - 8) if one[c:c + 4] == b"\x01\x00\x00\x00")
+    corners = np.ascontiguousarray(V[F.ravel()], dtype="<f8")
+    return b"".join([one[:count], np.uint32(len(corners)).astype("<u4").tobytes(),
+                     one[count + 4:at], corners.tobytes(), one[at + 24:]])
 
 
 def string_msg(text: str) -> object:
