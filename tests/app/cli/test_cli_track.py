@@ -2,7 +2,10 @@
 one result per frame in the MCAP, the grasps in the base frame equal to ``shapespace
 complete --depth --camera-pose`` on the same frame, near the instance's true grasps; the
 file reads back with a second reader (rosbags); a bag without the topics gets the topics
-it has and leaves no output."""
+it has and leaves no output. The mesh marker decodes with Foxglove's own decoder and lies on
+the completed shape; the observed cloud takes the colour image's colours; ``--out DIR/``
+is a ROS 2 bag folder that rosbags' rosbag2 reader opens through its metadata.yaml;
+``--warm`` agrees with the cold run."""
 
 from __future__ import annotations
 
@@ -47,13 +50,16 @@ def tracked(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("track")
     sc = scene(3)
     runs = {}
-    for name, bag in (("ros2", write_ros2_bag(tmp / "r2", sc)),
-                      ("ros1", write_ros1_bag(tmp / "r1.bag", sc))):
-        out = tmp / f"{name}.mcap"
-        proc = _cli("track", "mug", str(bag), *ARGS, "--out", str(out))
+    ros2 = write_ros2_bag(tmp / "r2", sc, with_color=True)
+    for name, bag, out, extra in (
+            ("ros2", ros2, tmp / "ros2.mcap", ["--color-topic", "/camera/color"]),
+            ("ros1", write_ros1_bag(tmp / "r1.bag", sc), tmp / "ros1bag", []),
+            ("warm", ros2, tmp / "warm.mcap", ["--warm"])):
+        target = str(out) if out.suffix == ".mcap" else f"{out}/"  # DIR/: a ROS 2 bag
+        proc = _cli("track", "mug", str(bag), *ARGS, "--out", target, *extra)
         assert proc.returncode == 0, proc.stderr
-        assert "3 frames fitted, 0 skipped" in proc.stdout
-        runs[name] = _read_results(out)
+        assert "3 frames fitted" in proc.stdout and ", 0 skipped" in proc.stdout
+        runs[name] = _read_results(out / "ros1bag_0.mcap" if name == "ros1" else out)
     return tmp, sc, runs
 
 
@@ -112,7 +118,97 @@ def test_rosbags_reads_the_result_back(tracked):
     with AnyReader([tmp / "ros2.mcap"]) as reader:
         counts = {t: i.msgcount for t, i in reader.topics.items()}
         assert counts == {"/shapespace/grasps": 3, "/shapespace/completed": 3,
+                          "/shapespace/mesh": 3, "/shapespace/observed": 3,
                           "/shapespace/verdict": 3, "/tf": 3}
+
+
+@pytest.mark.slow
+def test_the_bag_folder_opens_as_a_ros2_bag(tracked):
+    """``--out DIR/``: rosbags' rosbag2 Reader (the metadata.yaml path, as ``ros2 bag
+    play DIR`` takes it) lists every topic with its type and count, CDR, and its messages
+    are those of the MCAP inside; the metadata's times span the frames."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    tmp, sc, runs = tracked
+    folder = tmp / "ros1bag"
+    assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", "ros1bag_0.mcap"]
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with Reader(folder) as reader:
+        assert reader.message_count == 18 and reader.start_time == sc.stamps[0]
+        assert reader.end_time == sc.stamps[-1] + 1  # rosbags' end is exclusive
+        types = {c.topic: (c.msgtype, c.msgcount, c.ext.serialization_format)
+                 for c in reader.connections}
+        assert types["/shapespace/mesh"] == ("visualization_msgs/msg/Marker", 3, "cdr")
+        assert types["/tf"] == ("tf2_msgs/msg/TFMessage", 3, "cdr")
+        assert len(types) == 6
+        poses = [ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()
+                 if c.topic == "/shapespace/grasps"]
+    ours = [m for _, m in runs["ros1"]["/shapespace/grasps"]]
+    assert [p.poses[0].position.x for p in poses] == [p.poses[0].position.x for p in ours]
+
+
+def test_an_existing_bag_folder_is_refused(tmp_path):
+    (tmp_path / "out").mkdir()
+    proc = _cli("track", "mug", str(tmp_path / "b"), *ARGS, "--out", f"{tmp_path / 'out'}/")
+    assert proc.returncode == 2 and "exists" in proc.stderr
+    proc = _cli("track", "mug", str(tmp_path / "b"), *ARGS, "--out", str(tmp_path / "o.txt"))
+    assert proc.returncode == 2 and "folder ending in /" in proc.stderr
+
+
+@pytest.mark.slow
+def test_mesh_marker_is_the_completed_mesh(tracked):
+    """Foxglove's decoder reads a TRIANGLE_LIST marker per frame in the base frame, whose
+    triangles lie on the completed shape (each corner within 1 cm of the completed cloud,
+    most much closer) and near the true mug (standing on the table, z from 0)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from scipy.spatial import cKDTree
+
+    tmp, _, runs = tracked
+    with open(tmp / "ros2.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        markers = [d for _, _, _, d in reader.iter_decoded_messages(topics=["/shapespace/mesh"])]
+    assert len(markers) == 3
+    for marker, (_, cloud) in zip(markers, runs["ros2"]["/shapespace/completed"], strict=True):
+        assert marker.type == 11 and marker.action == 0 and marker.header.frame_id == "base_link"
+        assert marker.scale.x == marker.pose.orientation.w == 1.0 and marker.color.a > 0.5
+        corners = np.array([[p.x, p.y, p.z] for p in marker.points])
+        assert len(corners) % 3 == 0 and len(corners) > 3000
+        pts = np.frombuffer(cloud.data.tobytes(), "<f4").reshape(-1, 3)
+        d = cKDTree(pts).query(corners)[0]
+        assert d.max() < 0.01 and np.median(d) < 0.004
+        assert -0.01 < corners[:, 2].min() < 0.01  # the mug's foot on the table
+
+
+@pytest.mark.slow
+def test_observed_cloud_takes_the_colour_image(tracked):
+    """With ``--color-topic`` the observed points carry the colour image's pixels (the bag
+    paints the rendered object blue, the rest grey): nearly all are the object's blue."""
+    _, _, runs = tracked
+    for _, cloud in runs["ros2"]["/shapespace/observed"]:
+        assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"]
+        assert cloud.point_step == 16 and cloud.header.frame_id == "base_link"
+        raw = np.frombuffer(cloud.data.tobytes(), "<u4").reshape(-1, 4)
+        rgb = np.stack([(raw[:, 3] >> 16) & 255, (raw[:, 3] >> 8) & 255, raw[:, 3] & 255], 1)
+        blue = np.all(rgb == [0, 0, 200], axis=1).mean()
+        assert len(raw) > 100 and blue > 0.9
+    _, plain = runs["ros1"]["/shapespace/observed"][0]  # no colour topic: x, y, z only
+    assert [f.name for f in plain.fields] == ["x", "y", "z"]
+
+
+@pytest.mark.slow
+def test_warm_run_agrees_with_the_cold_one(tracked):
+    _, _, runs = tracked
+    for (_, c), (_, w) in zip(runs["ros2"]["/shapespace/grasps"],
+                              runs["warm"]["/shapespace/grasps"], strict=True):
+        a = np.array([[p.position.x, p.position.y, p.position.z] for p in c.poses])
+        b = np.array([[p.position.x, p.position.y, p.position.z] for p in w.poses])
+        assert np.abs(a - b).max() < 0.005
+    verdicts = [(json.loads(c.data), json.loads(w.data)) for (_, c), (_, w) in zip(
+        runs["ros2"]["/shapespace/verdict"], runs["warm"]["/shapespace/verdict"], strict=True)]
+    assert [c["suspect"] for c, _ in verdicts] == [w["suspect"] for _, w in verdicts]
+    assert [w["start"].split(" ")[0] for _, w in verdicts][0] == "cold"
 
 
 def test_missing_topics_are_listed_and_nothing_is_written(tmp_path):
