@@ -7,6 +7,10 @@ types, which its 3D panel draws without a ROS install):
   base frame;
 - ``/shapespace/completed`` (``foxglove.PointCloud``): the completed shape (float32 x, y, z),
   base frame;
+- ``/shapespace/mesh`` (``foxglove.SceneUpdate``, one triangle list, indexed): the completed
+  mesh, base frame, when the model has a surface; green, orange when the fit is suspect;
+- ``/shapespace/observed`` (``foxglove.PointCloud``): the object's points as seen, base frame,
+  with ``red``/``green``/``blue`` uint8 fields from the colour image when there is one;
 - ``/tf`` (``foxglove.FrameTransforms``): the camera pose (base → camera frame);
 - ``/shapespace/verdict`` (JSON): each frame's verdict (the result MCAP's JSON), skips too.
 
@@ -46,6 +50,7 @@ class LiveResults:
             FrameTransformsChannel,
             PointCloudChannel,
             PosesInFrameChannel,
+            SceneUpdateChannel,
         )
 
         self.server = server
@@ -53,6 +58,8 @@ class LiveResults:
         self.port = int(server.port)
         self._grasps = PosesInFrameChannel("/shapespace/grasps", context=context)
         self._cloud = PointCloudChannel("/shapespace/completed", context=context)
+        self._mesh = SceneUpdateChannel("/shapespace/mesh", context=context)
+        self._observed = PointCloudChannel("/shapespace/observed", context=context)
         self._tf = FrameTransformsChannel("/tf", context=context)
         self._verdict = foxglove.Channel("/shapespace/verdict", message_encoding="json",
                                          context=context)
@@ -106,6 +113,11 @@ class LiveResults:
             point_stride=12, fields=[PackedElementField(name=n, offset=4 * i, type=f32)
                                      for i, n in enumerate("xyz")],
             data=pts.tobytes()), log_time=s)
+        if result.mesh_vertices is not None and len(result.mesh_faces):
+            self._mesh.log(_scene(result, ts), log_time=s)
+        if result.observed is not None and len(result.observed):
+            self._observed.log(_cloud(result.observed, result.observed_rgb, ts,
+                                      result.base_frame), log_time=s)
         self._verdict.log(json.dumps(result.verdict()), log_time=s)
 
     def skip(self, index: int, stamp_ns: int, reason: str) -> None:
@@ -115,3 +127,39 @@ class LiveResults:
 
     def stop(self) -> None:
         self.server.stop()
+
+
+def _scene(result, ts):
+    """A ``foxglove.SceneUpdate`` of the result's completed mesh (base frame)."""
+    from foxglove.messages import Color, Point3, SceneEntity, SceneUpdate, TriangleListPrimitive
+    from shapespace.core.robot.results import MESH_RGBA, SUSPECT_RGBA
+
+    r, g, b, a = SUSPECT_RGBA if result.suspect else MESH_RGBA
+    V = np.asarray(result.mesh_vertices, dtype=float)
+    tri = TriangleListPrimitive(
+        pose=_pose((0, 0, 0), (1, 0, 0, 0)), points=[Point3(x=x, y=y, z=z) for x, y, z in
+                                                     V.tolist()],
+        color=Color(r=r, g=g, b=b, a=a),
+        indices=[int(i) for i in np.asarray(result.mesh_faces).ravel()])
+    return SceneUpdate(entities=[SceneEntity(timestamp=ts, frame_id=result.base_frame,
+                                             id="completed", triangles=[tri])])
+
+
+def _cloud(points, rgb, ts, frame: str):
+    """A ``foxglove.PointCloud`` of ``points (N, 3)`` (float32 x, y, z) with, given ``rgb
+    (N, 3)`` uint8, ``red``/``green``/``blue`` fields."""
+    from foxglove.messages import PackedElementField, PackedElementFieldNumericType, PointCloud
+
+    pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
+    kind = PackedElementFieldNumericType
+    fields = [PackedElementField(name=n, offset=4 * i, type=kind.Float32)
+              for i, n in enumerate("xyz")]
+    data, stride = pts.tobytes(), 12
+    if rgb is not None:
+        rows = np.zeros(len(pts), dtype=[("p", "<f4", 3), ("c", "u1", 3), ("pad", "u1")])
+        rows["p"], rows["c"] = pts, np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
+        fields += [PackedElementField(name=n, offset=12 + i, type=kind.Uint8)
+                   for i, n in enumerate(("red", "green", "blue"))]
+        data, stride = rows.tobytes(), 16
+    return PointCloud(timestamp=ts, frame_id=frame, pose=_pose((0, 0, 0), (1, 0, 0, 0)),
+                      point_stride=stride, fields=fields, data=data)
