@@ -8,9 +8,9 @@ results written as ROS 2 messages in MCAP; a thin live RealSense camera.
   (PoseArray, PointCloud2, String, TFMessage) built for CDR;
 - ``recordings``: a recording as a stream of depth frames paired with their CameraInfo,
   mask, colour and camera pose (memory bounded; clear errors for broken files);
-- ``results``: the result MCAP (atomic: finished or removed);
-- ``track``: the loop: frames → ``complete_depth`` → results in frame order (worker
-  processes optional);
+- ``results``: the result MCAP, or a ROS 2 bag folder of it (atomic: finished or removed);
+- ``track``: the loop: frames (read ahead in a thread) → ``complete_depth`` → results in
+  frame order (worker processes optional; an opt-in warm start from an earlier frame);
 - ``realsense``: live frames from an Intel RealSense camera (``pyrealsense2``, optional).
 """
 
@@ -24,9 +24,21 @@ from shapespace.core.robot.recordings import (
     read_frames,
     recording_topics,
 )
-from shapespace.core.robot.results import TOPICS, FrameResult, ResultWriter
+from shapespace.core.robot.results import (
+    TOPICS,
+    FrameResult,
+    ResultWriter,
+    write_rosbag2_metadata,
+)
 from shapespace.core.robot.tf_tree import TfTree, interpolate, transform_matrix
-from shapespace.core.robot.track import TrackSummary, fit_frame, track
+from shapespace.core.robot.track import (
+    TrackSummary,
+    WarmStart,
+    fit_frame,
+    point_colors,
+    prefetch,
+    track,
+)
 
 __all__ = [
     "TOPICS",
@@ -38,11 +50,15 @@ __all__ = [
     "SkippedFrame",
     "TfTree",
     "TrackSummary",
+    "WarmStart",
     "fit_frame",
     "interpolate",
+    "point_colors",
+    "prefetch",
     "read_frames",
     "realsense_frames",
     "recording_topics",
     "track",
     "transform_matrix",
+    "write_rosbag2_metadata",
 ]
