@@ -33,8 +33,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 REGION = re.compile(
-    r"(<!-- figures:(?P<name>[a-z-]+) -->\n)(?P<body>.*?)(<!-- /figures:(?P=name) -->)", re.S
+    r"(<!-- figures:(?P<name>[a-z0-9_:.-]+) -->\n)(?P<body>.*?)(<!-- /figures:(?P=name) -->)",
+    re.S,
 )
+# ``<!-- figures:table:PAGE:K -->``: table K (from 1) of ``benchmarks/results/PAGE.md`` as
+# recorded, with the page's Recorded line and command; for pages whose table is the figure.
+PAGE_TABLE = re.compile(r"table:(?P<page>[a-z0-9_]+):(?P<k>[1-9])")
 
 
 def _tables(text: str) -> list[list[list[str]]]:
@@ -459,6 +463,21 @@ GENERATORS: dict[str, Callable[[], str]] = {
 }
 
 
+def page_table(page: str, k: int) -> str:
+    """Table ``k`` (from 1) of a results page, as recorded, with its Recorded line and the
+    command that wrote it (when the page names one)."""
+    name = f"{page}.md"
+    text = (RESULTS / name).read_text()
+    tables = _tables(text)
+    if not 1 <= k <= len(tables):
+        raise ValueError(f"benchmarks/results/{name} has {len(tables)} tables, not {k}")
+    try:
+        command = f": `{_command(text)}`"
+    except ValueError:
+        command = ""
+    return f"{_recorded(text, name)}{command}\n\n" + _render(tables[k - 1])
+
+
 def fill(readme: str) -> str:
     """``readme`` with every marked region regenerated; KeyError for an unknown region."""
     seen = set()
@@ -466,6 +485,9 @@ def fill(readme: str) -> str:
     def one(m: re.Match) -> str:
         name = m["name"]
         seen.add(name)
+        table = PAGE_TABLE.fullmatch(name)
+        if table:
+            return m.group(1) + page_table(table["page"], int(table["k"])) + m.group(4)
         return m.group(1) + GENERATORS[name]() + m.group(4)
 
     out = REGION.sub(one, readme)

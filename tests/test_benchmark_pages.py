@@ -9,6 +9,8 @@ import re
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -55,3 +57,30 @@ def test_with_recorded_uses_the_given_day():
     text = _common().with_recorded("# T\nbody\n", today=dt.date(2026, 1, 2))
     assert text.startswith("# T\n\nRecorded: 2026-01-02 on ")
     assert text.endswith("\nbody\n")
+
+
+def _figures():
+    spec = importlib.util.spec_from_file_location("readme_figures",
+                                                  ROOT / "scripts" / "readme_figures.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_page_table_region_copies_the_recorded_table():
+    figures = _figures()
+    page = (RESULTS / "load.md").read_text()
+    region = "<!-- figures:table:load:1 -->\nstale\n<!-- /figures:table:load:1 -->"
+    out = figures.fill(figures.README.read_text() + "\n" + region + "\n")
+    body = out.rsplit("<!-- figures:table:load:1 -->\n", 1)[1].split("<!-- /figures")[0]
+    assert "stale" not in body
+    recorded = re.search(r"^Recorded: (\S+) on ", page, re.M)[1]
+    assert body.startswith(f"Recorded {recorded} on "), body
+    rows = [line for line in body.splitlines() if line.startswith("| ")]
+    page_rows = [line for line in page.splitlines()
+                 if line.startswith("| ") and not line.startswith("|---")]
+    assert rows == page_rows  # the page's first (and only) table, row for row
+    with pytest.raises(ValueError, match="has 1 tables, not 9"):
+        figures.page_table("load", 9)
+    with pytest.raises(FileNotFoundError):
+        figures.page_table("nosuchpage", 1)
