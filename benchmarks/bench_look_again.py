@@ -53,7 +53,7 @@ def sensors() -> dict:
     out = {"kinect": lambda mesh, pose, rng: depth_sim.render_frame(mesh, pose, rng=rng)}
     stereo = getattr(depth_sim, "render_stereo_frame", None)
     if stereo is not None:
-        out["stereo"] = lambda mesh, pose, rng: stereo(mesh, pose, rng=rng)
+        out["stereo"] = lambda mesh, pose, rng: stereo([mesh], pose, rng=rng)
     return out
 
 
@@ -144,6 +144,8 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--mugs", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sensors", nargs="+", choices=sorted(sensors()), default=sorted(sensors()),
+                    help="sensor models to render with (default: all of depth_sim's)")
     ap.add_argument("--ycb-mug", default=str(YCB_MUG),
                     help="the YCB mug scan (mug_025.ply), used when the file is there")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "look_again.md"))
@@ -155,6 +157,8 @@ def main() -> int:
     table = []
     with threadpool_limits(1):
         for name, render in sensors().items():
+            if name not in args.sensors:
+                continue
             rows = run(model, instances, render, args.seed)
             for r in rows:
                 print(name, r["instance"], r["azimuth"], r["elevation"], r["flagged"],

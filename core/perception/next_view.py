@@ -30,7 +30,12 @@ __all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextV
            "candidate_poses", "depth_disagreement", "hypotheses", "propose_next_view",
            "next_view_of_depth", "propose_view", "render_points", "RENDER_POINTS"]
 
-TURNS_DEG = (-40.0, -20.0, 20.0, 40.0)  # the result turned about the up axis: yaw left open
+# The result turned about the up axis: the yaw an ambiguous view leaves open. A body hides a
+# handle anywhere in an arc of ~70°, and the result may sit at either end of it, so the turns
+# reach ±90°: with ±40° the proposal chose views that separate turns of a wrong result (often
+# only ~40° round the body, the handle still at the silhouette's edge) rather than ones that
+# show where the handle can be.
+TURNS_DEG = (-90.0, -60.0, -30.0, 30.0, 60.0, 90.0)
 GAP_SCALE = 0.05  # energy per point: an alternative 0.15 worse (the ambiguity gap) is e^-3
 FREE_SCALE = 0.02  # 2 % of the shape in a frame's free space: e^-1
 RENDER_WIDTH = 80  # pixels across the coarse depth maps (640 → 80: one pixel ≈ 1 cm at 1 m)
