@@ -127,7 +127,10 @@ def _flag_fields(done) -> dict:
     return {"suspect": bool(a.suspect), "reasons": " | ".join(a.reasons),
             "fit_quality": float(done.result.fit_quality), "scale": float(done.result.scale),
             "points": len(done.observation.points),
-            "distance_m": float(np.median(done.observation.points[:, 2]))}
+            "distance_m": float(np.median(done.observation.points[:, 2])),
+            "energy_gap": done.result.energy_gap, "coverage": float(a.coverage),
+            "free_space": a.free_space, "contact": a.contact,
+            "notes": " | ".join(done.result.notes)}
 
 
 def run_real(models, frames) -> list[dict]:

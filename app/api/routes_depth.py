@@ -20,10 +20,10 @@ from shapespace.app.service import DepthInput, PayloadTooLargeError, Service
 from shapespace.app.service.depth import MAX_DEPTH_FRAMES
 from shapespace.core.errors import InvalidInputError
 
-FILE_PARTS = ("depth", "mask")  # always files
+FILE_PARTS = ("depth", "mask", "rgb")  # always files
 TEXT_OR_FILE_PARTS = ("intrinsics", "camera_pose")  # a small file or a text field
 TEXT_PARTS = ("depth_scale", "fx", "fy", "cx", "cy", "width", "height", "K", "bbox",
-              "seed_pixel", "up")
+              "seed_pixel", "up", "mask_label")
 PARTS = (*FILE_PARTS, *TEXT_OR_FILE_PARTS, *TEXT_PARTS)
 # several frames of one object: these parts repeated, the k-th of each belonging together
 # (intrinsics once for all frames or once per frame; mask none or once per frame)
@@ -43,7 +43,12 @@ else the support plane), in the fit worker under its time and memory limits.
   a ROS CameraInfo `K`/`k` with `width`/`height`, or `camera_matrix.data`; or plain
   `fx fy cx cy [width height]`), or the fields `fx`, `fy`, `cx`, `cy` (+ `width`, `height`),
   or `K` (JSON 3×3 or 9 numbers). A size given must match the depth image's;
-- `mask` (file, optional): PNG/NPY/TIFF, non-zero = object, the depth image's size;
+- `mask` (file, optional): PNG/NPY/TIFF, non-zero = object, the depth image's size; or an
+  instance segmenter's label image (integer ids, 0 = background) with `mask_label` (text,
+  optional): the id of the object;
+- `rgb` (file, optional): the colour image registered to the depth (PNG/JPEG/TIFF, the depth
+  image's size, within the upload limit): with `bbox`, a touching neighbour of another colour
+  that the depth alone merges with the object is split off (one frame only);
 - `bbox` (optional): `[u_min, v_min, u_max, v_max]` pixels; `seed_pixel`: `[u, v]`;
 - `camera_pose` (file or text, optional): camera → base as a 4×4 (`[[...], ...]` or
   `{"matrix": ...}`) or `{"position": [x, y, z], "quaternion": [w, x, y, z]}`;
@@ -94,7 +99,12 @@ DEPTH_BODY = {
                         "K": {"type": "string", "description": "JSON 3x3 or 9 numbers",
                               "example": "[[365, 0, 256], [0, 365, 212], [0, 0, 1]]"},
                         "mask": {"type": "string", "format": "binary",
-                                 "description": "non-zero = object"},
+                                 "description": "non-zero = object (or a label image, with "
+                                 "mask_label)"},
+                        "mask_label": {"type": "integer", "example": 3,
+                                       "description": "the object's id in a label-image mask"},
+                        "rgb": {"type": "string", "format": "binary",
+                                "description": "colour image registered to the depth"},
                         "bbox": {"type": "string", "example": "[200, 150, 320, 280]",
                                  "description": "[u_min, v_min, u_max, v_max] pixels"},
                         "seed_pixel": {"type": "string", "example": "[256, 212]"},
@@ -112,6 +122,7 @@ DEPTH_BODY = {
                 "encoding": {
                     "depth": {"contentType": "image/png, application/octet-stream"},
                     "mask": {"contentType": "image/png, application/octet-stream"},
+                    "rgb": {"contentType": "image/png, image/jpeg"},
                 },
             },
         },
@@ -241,7 +252,7 @@ def _frames_from_form(svc: Service, form: Any, paths: list[Path]
     if counts["intrinsics"] not in (0, 1, n) or counts["mask"] not in (0, n):
         raise InvalidInputError(f"give intrinsics once or once per frame ({n}), and no mask "
                                 "or one per frame")
-    once = [k for k in ("bbox", "seed_pixel", "up") if k in form]
+    once = [k for k in ("bbox", "seed_pixel", "up", "rgb") if k in form]
     if once:
         raise InvalidInputError(f"{', '.join(once)}: for one frame only (several frames: a "
                                 "mask per frame; up is the base frame's +z)")
@@ -258,6 +269,8 @@ def _frame_from_form(svc: Service, form: Any, paths: list[Path]) -> DepthInput:
     depth_path = stage(svc, depth, "depth", paths)
     mask = form.get("mask")
     mask_path = stage(svc, mask, "mask", paths) if mask is not None else None
+    rgb = form.get("rgb")
+    rgb_path = stage(svc, rgb, "rgb", paths) if rgb is not None else None
 
     fields = {k: form[k] for k in ("fx", "fy", "cx", "cy") if k in form}
     given = [k for k in ("intrinsics", "K") if k in form] + (["fx, fy, cx, cy"] if fields else [])
@@ -296,6 +309,9 @@ def _frame_from_form(svc: Service, form: Any, paths: list[Path]) -> DepthInput:
                      if "depth_scale" in form else 0.001),
         mask=mask_path,
         mask_name=None if mask is None else mask.filename,
+        mask_label=opt("mask_label"),
+        rgb=rgb_path,
+        rgb_name=None if rgb is None else rgb.filename,
         bbox=opt("bbox"),
         seed_pixel=opt("seed_pixel"),
         camera_pose=pose,

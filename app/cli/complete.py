@@ -37,6 +37,13 @@ def add_parser(subparsers) -> None:
                    help="metres per unit of an integer depth image (default 0.001)")
     d.add_argument("--mask", metavar="FILE", action="append",
                    help="object mask image (non-zero = object); none or one per --depth")
+    d.add_argument("--mask-label", type=int, metavar="ID",
+                   help="the masks are label images (an instance segmenter's ids, 0 = "
+                   "background): the object is the pixels of this id")
+    d.add_argument("--rgb", metavar="FILE",
+                   help="the colour image registered to the depth (PNG/JPEG, the depth's "
+                   "size): with --bbox, splits a touching neighbour of another colour off the "
+                   "object; one frame only")
     d.add_argument("--bbox", type=int, nargs=4, metavar=("U0", "V0", "U1", "V1"),
                    help="object bounding box in pixels")
     d.add_argument("--seed-pixel", type=int, nargs=2, metavar=("U", "V"),
@@ -139,6 +146,7 @@ def _depth_completion(args: argparse.Namespace, model, params):
         parse_intrinsics,
         read_depth,
         read_mask,
+        read_rgb,
     )
     from shapespace.core.perception.depth import complete_depth
     from shapespace.core.perception.frames import MAX_FRAMES, Frame, complete_frames
@@ -177,16 +185,19 @@ def _depth_completion(args: argparse.Namespace, model, params):
     depths = [read_depth(data(d), d, args.depth_scale) for d in args.depth]
     intrs = [parse_intrinsics(data(i), i) for i in args.intrinsics]
     intrs = intrs * n if len(intrs) == 1 else intrs
-    masks = [read_mask(data(m), m) for m in masks_given] or [None] * n
+    if args.mask_label is not None and not masks_given:
+        raise InvalidInputError("--mask-label needs --mask (the label image)")
+    masks = [read_mask(data(m), m, label=args.mask_label) for m in masks_given] or [None] * n
+    rgb = None if args.rgb is None else read_rgb(data(args.rgb), args.rgb)
     poses = [pose_of(p) for p in poses_given]
     if n == 1:
         done = complete_depth(model, depths[0], intrs[0], mask=masks[0], bbox=args.bbox,
                               seed_pixel=args.seed_pixel, camera_pose=poses[0] if poses else None,
-                              up=args.up, params=params)
+                              up=args.up, params=params, rgb=rgb)
         return done, next_view_of_depth(done, depths[0], intrs[0])
-    if args.bbox or args.seed_pixel or args.up:
-        raise InvalidInputError("--bbox, --seed-pixel and --up are for one frame; with several, "
-                                "give a --mask per frame (up is the base frame's +z)")
+    if args.bbox or args.seed_pixel or args.up or args.rgb:
+        raise InvalidInputError("--bbox, --seed-pixel, --up and --rgb are for one frame; with "
+                                "several, give a --mask per frame (up is the base frame's +z)")
     done = complete_frames(model, [Frame(d, i, p, mask=m) for d, i, p, m
                                    in zip(depths, intrs, poses, masks, strict=True)],
                            params=params)

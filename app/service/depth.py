@@ -66,8 +66,10 @@ class DepthInput:
     or float32 ``.npy``/TIFF in metres) and ``depth_name`` its client file name (only the
     extension is used); ``intrinsics``: text (JSON / YAML / ``fx fy cx cy``) or a mapping
     (``fx fy cx cy [width height]``, ``K``, CameraInfo ``k``); ``mask``/``mask_name``: an
-    optional mask image (non-zero = object); ``bbox`` ``(u0, v0, u1, v1)``, ``seed_pixel``
-    ``(u, v)``; ``camera_pose``: a parsed JSON 4×4 or ``{position, quaternion [w, x, y,
+    optional mask image (non-zero = object; a label image with ``mask_label``, the object's
+    id); ``rgb``/``rgb_name``: an optional colour image registered to the depth (splits a
+    touching neighbour of another colour off a boxed object); ``bbox`` ``(u0, v0, u1, v1)``,
+    ``seed_pixel`` ``(u, v)``; ``camera_pose``: a parsed JSON 4×4 or ``{position, quaternion [w, x, y,
     z]}`` (camera → base); ``up`` in the camera frame.
     """
 
@@ -82,6 +84,9 @@ class DepthInput:
     seed_pixel: tuple[int, int] | None = None
     camera_pose: Any = None
     up: tuple[float, float, float] | None = None
+    mask_label: int | None = None
+    rgb: Path | None = None
+    rgb_name: str | None = None
 
     def validated(self) -> DepthInput:
         """Checks that need no decoding (types, ranges, the pose); ``InvalidInputError``."""
@@ -109,6 +114,7 @@ class DepthInput:
             seed_pixel=_ints(self.seed_pixel, 2, "seed_pixel"),
             up=_vec3(self.up, "up"),
             camera_pose=pose,
+            mask_label=_label(self.mask_label, self.mask is not None),
         )
 
     def as_request(self) -> dict[str, Any]:
@@ -126,7 +132,20 @@ class DepthInput:
             "seed_pixel": self.seed_pixel,
             "camera_pose": self.camera_pose,
             "up": self.up,
+            "mask_label": self.mask_label,
+            "rgb": None if self.rgb is None else (str(self.rgb), _safe_name(self.rgb_name)),
         }
+
+
+def _label(value: Any, has_mask: bool) -> int | None:
+    """A label image's object id (a positive integer), or ``InvalidInputError``."""
+    if value is None:
+        return None
+    if not has_mask:
+        raise InvalidInputError("mask_label: needs a mask part (the label image)")
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 < value < 2**31:
+        raise InvalidInputError("mask_label: expected a positive integer id (0 is background)")
+    return int(value)
 
 
 def _safe_name(filename: str | None) -> str | None:
@@ -151,6 +170,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         parse_intrinsics,
         read_depth,
         read_mask,
+        read_rgb,
     )
     from shapespace.core.perception.depth import complete_depth
 
@@ -164,7 +184,11 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
                   else parse_intrinsics(intr, f["intrinsics_name"]))
     mask = None
     if f["mask"] is not None:
-        mask = read_mask(Path(f["mask"][0]).read_bytes(), f["mask"][1])
+        mask = read_mask(Path(f["mask"][0]).read_bytes(), f["mask"][1],
+                         label=f.get("mask_label"))
+    rgb = None
+    if f.get("rgb") is not None:
+        rgb = read_rgb(Path(f["rgb"][0]).read_bytes(), f["rgb"][1])
     pose = None if f["camera_pose"] is None else np.asarray(f["camera_pose"], dtype=float)
     grasps = tuple(request.get("grasps") or ())
     params = inference_params(request["overrides"], known)
@@ -172,7 +196,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         return fit_frames(request, model, params, grasps)
     done = complete_depth(
         model, depth, intrinsics, mask=mask, bbox=f["bbox"], seed_pixel=f["seed_pixel"],
-        camera_pose=pose, up=f["up"], params=params, grasps=grasps,
+        camera_pose=pose, up=f["up"], params=params, grasps=grasps, rgb=rgb,
     )
     from shapespace.core.perception.next_view import next_view_of_depth
 
@@ -196,7 +220,7 @@ def _read_frame(f: dict[str, Any]):
     intrinsics = (intrinsics_from_dict(intr) if isinstance(intr, dict)
                   else parse_intrinsics(intr, f["intrinsics_name"]))
     mask = None if f["mask"] is None else read_mask(Path(f["mask"][0]).read_bytes(),
-                                                    f["mask"][1])
+                                                    f["mask"][1], label=f.get("mask_label"))
     return Frame(depth, intrinsics, np.asarray(f["camera_pose"], dtype=float), mask=mask,
                  bbox=f["bbox"], seed_pixel=f["seed_pixel"])
 

@@ -73,8 +73,10 @@ class Assessment:
 
 def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
     """Fraction of ``completed (M, 3)`` within ``distance`` of some ``observed (N, 3)``."""
-    d, _ = cKDTree(np.asarray(observed, dtype=float)).query(
-        np.asarray(completed, dtype=float), distance_upper_bound=distance)
+    # built once per verdict and queried once: the unbalanced, uncompacted tree builds in
+    # about half the time and answers the same exact distances
+    tree = cKDTree(np.asarray(observed, dtype=float), balanced_tree=False, compact_nodes=False)
+    d, _ = tree.query(np.asarray(completed, dtype=float), distance_upper_bound=distance)
     return float(np.isfinite(d).mean())
 
 

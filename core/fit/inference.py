@@ -108,6 +108,7 @@ def infer(
     *,
     free_space: Callable[[np.ndarray], float] | None = None,
     point_views: np.ndarray | None = None,
+    judge: bool = True,
 ) -> InferenceResult:
     """Fit latent and rigid transform of ``model`` to ``observed`` ``(N, 3)`` metres.
 
@@ -130,6 +131,11 @@ def infer(
     sensor's points are thinned to its share of ``max_points`` (and its strays left out) on
     their own; the occlusion step and the default free-space check use each sensor with its
     own points.
+
+    ``judge``: set ``suspect``, ``reasons`` and ``coverage`` from the cloud alone
+    (:func:`~shapespace.core.fit.confidence.assess`); ``False`` leaves them unset (not
+    suspect, coverage ``None``) for a caller that judges the fit itself with more than the cloud
+    (a depth frame's free space, support and noise), so that the verdict is computed once.
     """
     t0 = time.perf_counter()
     validate_params(params)
@@ -168,10 +174,12 @@ def infer(
             f"{params.retry_quality:g}): retried with tilted starts; kept the "
             f"{'tilted' if kept is alt else 'yaw'} fit (E {kept.energy:.4g} vs "
             f"{other.energy:.4g})",))
-    verdict = assess(res, Y_m, float(model.scale))
-    return replace(res, seconds=time.perf_counter() - t0, notes=tuple(dict.fromkeys(res.notes)),
-                   suspect=verdict.suspect, reasons=verdict.reasons, coverage=verdict.coverage,
-                   observed_points=len(Y_m))
+    res = replace(res, notes=tuple(dict.fromkeys(res.notes)), observed_points=len(Y_m))
+    if judge:
+        verdict = assess(res, Y_m, float(model.scale))
+        res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
+                      coverage=verdict.coverage)
+    return replace(res, seconds=time.perf_counter() - t0)
 
 
 def _fit(model, Y_fit: np.ndarray, params: InferenceParams, notes: list[str],

@@ -28,6 +28,7 @@ from shapespace.core.perception.camera import (
     project,
     read_depth,
     read_mask,
+    read_rgb,
     to_frame,
     up_in_camera,
 )
@@ -100,7 +101,7 @@ __all__ = [
     "propose_next_view",
     "propose_view",
     "read_depth",
-    "read_mask",
+    "read_mask", "read_rgb",
     "resting_poses",
     "segment",
     "to_frame",

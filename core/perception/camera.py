@@ -170,8 +170,9 @@ def _sniff_depth(data: bytes, filename: str | None) -> str:
     )
 
 
-def _image_array(data: bytes, what: str) -> np.ndarray:
-    """A single-channel image ``(H, W)`` from PNG/TIFF bytes, size checked before decoding."""
+def _image_array(data: bytes, what: str, palette: bool = False) -> np.ndarray:
+    """A single-channel image ``(H, W)`` from PNG/TIFF bytes, size checked before decoding;
+    ``palette``: a palette image's indices (a label image saved with a colour map)."""
     from PIL import Image
 
     try:
@@ -184,6 +185,8 @@ def _image_array(data: bytes, what: str) -> np.ndarray:
         raise
     except Exception as exc:  # PIL raises many types for corrupt files
         raise InvalidInputError(f"{what} could not be decoded: {exc}") from exc
+    if palette and img.mode == "P":
+        return np.asarray(img)
     if img.mode in ("RGB", "RGBA", "P", "LA"):
         raise InvalidInputError(f"{what} must have one channel, not {img.mode}")
     return np.asarray(img)
@@ -235,16 +238,72 @@ def read_depth(data: bytes, filename: str | None = None, depth_scale: float = 0.
     return depth
 
 
-def read_mask(data: bytes, filename: str | None = None) -> np.ndarray:
-    """An object mask ``(H, W)`` bool from PNG/NPY/TIFF: non-zero = object."""
+def read_mask(data: bytes, filename: str | None = None, label: int | None = None
+              ) -> np.ndarray:
+    """An object mask ``(H, W)`` bool from PNG/NPY/TIFF: non-zero = object; with ``label``
+    the image is an instance segmenter's label image (integer ids, 0 = background) and the
+    object is the pixels of that id."""
     if not data:
         raise InvalidInputError("mask is empty")
     fmt = _sniff_depth(data, filename)
-    arr = _npy_array(data, "mask") if fmt == "npy" else _image_array(data, "mask")
-    mask = np.asarray(arr) != 0
+    arr = np.asarray(_npy_array(data, "mask") if fmt == "npy"
+                     else _image_array(data, "mask", palette=label is not None))
+    if label is not None:
+        if isinstance(label, bool) or not isinstance(label, (int, np.integer)) or label <= 0:
+            raise InvalidInputError("mask label must be a positive integer id (0 is background)")
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) & (arr == np.round(arr))):
+            raise InvalidInputError("a label image must hold integer ids")
+        mask = arr == int(label)
+        if not mask.any():
+            ids = np.unique(arr[arr != 0])[:20]
+            raise InvalidInputError(f"mask label {int(label)} is not in the label image (ids "
+                                    f"{', '.join(str(int(i)) for i in ids) or 'none'})")
+        return mask
+    mask = arr != 0
     if not mask.any():
         raise InvalidInputError("mask selects no pixel")
     return mask
+
+
+MAX_RGB_BYTES = 64 * 1024 * 1024  # a 4096 x 4096 RGB PNG stays well under this
+
+
+def read_rgb(data: bytes, filename: str | None = None) -> np.ndarray:
+    """A colour image ``(H, W, 3)`` uint8 from PNG/JPEG/TIFF (or an ``(H, W, 3)`` uint8
+    ``.npy``), size checked before decoding (at most ``MAX_PIXELS``); grey or alpha images
+    are converted to RGB."""
+    from PIL import Image
+
+    if not data:
+        raise InvalidInputError("rgb image is empty")
+    if len(data) > MAX_RGB_BYTES:
+        raise InvalidInputError(f"rgb image of {len(data)} bytes is over the "
+                                f"{MAX_RGB_BYTES} byte limit")
+    if data.startswith(b"\x93NUMPY"):
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except Exception as exc:
+            raise InvalidInputError(f"rgb is not a readable .npy array: {exc}") from exc
+        if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8 or \
+                arr.shape[0] * arr.shape[1] > MAX_PIXELS:
+            raise InvalidInputError(f"rgb .npy must be (H, W, 3) uint8, got {arr.shape} "
+                                    f"{arr.dtype}")
+        return arr
+    try:
+        img = Image.open(io.BytesIO(data))
+        w, h = img.size
+        if w * h > MAX_PIXELS or w < 1 or h < 1:
+            raise InvalidInputError(f"rgb image of {w}x{h} pixels is out of range")
+        if img.format not in ("PNG", "JPEG", "TIFF", "BMP"):
+            raise UnsupportedFormatError(
+                f"rgb image{f' {filename}' if filename else ''} is {img.format}, not PNG, "
+                "JPEG or TIFF")
+        img = img.convert("RGB")
+    except (InvalidInputError, UnsupportedFormatError):
+        raise
+    except Exception as exc:  # PIL raises many types for corrupt or unknown files
+        raise UnsupportedFormatError(f"rgb image could not be decoded: {exc}") from exc
+    return np.asarray(img, dtype=np.uint8)
 
 
 def back_project(

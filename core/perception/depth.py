@@ -73,15 +73,19 @@ def observe_depth(
     up_base: object = (0.0, 0.0, 1.0),
     params: SegmentParams | None = None,
     mask_label: int | None = None,
+    rgb: np.ndarray | None = None,
 ) -> DepthObservation:
     """The object in ``depth (H, W)`` metres as a :class:`DepthObservation`.
 
     ``up`` is in the camera frame; ``up_base`` is the base frame's up (used with
     ``camera_pose``, a validated camera → base ``(4, 4)``). ``mask`` may be a label image
     (``mask_label`` picks the object; see :func:`~shapespace.core.perception.segmentation.segment`).
+    ``rgb (H, W, 3)`` uint8, the registered colour image: with a box, it splits a touching
+    neighbour of another colour off the object (``segment``).
     """
     seg = segment(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
-                  params=SegmentParams() if params is None else params, mask_label=mask_label)
+                  params=SegmentParams() if params is None else params, mask_label=mask_label,
+                  rgb=rgb)
     notes = list(seg.notes)
     pose = None if camera_pose is None else np.asarray(camera_pose, dtype=float)
     if up is not None:
@@ -116,7 +120,7 @@ def upright_rotation(up: object) -> np.ndarray:
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
                   viewpoint: object | None = None, free_space=None, point_views=None,
-                  resting: np.ndarray | None = None):
+                  resting: np.ndarray | None = None, judge: bool = True):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
@@ -128,6 +132,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     ``params.viewpoints`` (several sensors, with ``point_views``: each point's sensor).
     ``resting (3, 3)``: the object rests in this pose (canonical → resting frame, z up; one of
     :func:`resting_poses`) instead of upright: the yaw starts turn it about the up direction.
+    ``judge``: as for :func:`~shapespace.core.fit.inference.infer` (``False``: the caller
+    judges the fit itself).
     """
     from dataclasses import replace
 
@@ -138,7 +144,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params, free_space=free_space, point_views=point_views)
+        return infer(model, points, params, free_space=free_space, point_views=point_views,
+                     judge=judge)
     G = upright_rotation(up)
     axis = np.array([0.0, 0.0, 1.0])
     if resting is not None:  # fit R' about the model's axis a = Rᵀz; the pose is then R R'
@@ -155,7 +162,7 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T,
                 replace(params, up=tuple(float(v) for v in axis)), free_space=turned,
-                point_views=point_views)
+                point_views=point_views, judge=judge)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
@@ -364,7 +371,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                    camera_pose: np.ndarray | None = None, up: object | None = None,
                    params=None, segment_params: SegmentParams | None = None,
                    grasps=None, mask_label: int | None = None,
-                   resting: bool = True) -> DepthCompletion:
+                   resting: bool = True, rgb: np.ndarray | None = None) -> DepthCompletion:
     """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
 
     ``grasps`` defaults to the model's own; ``params`` are the
@@ -375,7 +382,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     ``resting``: when the upright fit does not explain the view well or does not stand on
     the support plane, the model's other resting poses (:func:`resting_poses`: a drill or a
     mug on its side) are fitted too, each with its yaw starts, and the table contact and
-    the energy decide (noted).
+    the energy decide (noted). ``rgb (H, W, 3)`` uint8: the colour image registered to the
+    depth, used with a ``bbox`` to split a touching neighbour off the object
+    (:func:`observe_depth`).
     """
     from dataclasses import replace
 
@@ -388,7 +397,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params,
-                        mask_label=mask_label)
+                        mask_label=mask_label, rgb=rgb)
     params = InferenceParams() if params is None else params
     if params.rotation_prior > 0:
         if obs.camera_pose is None:
@@ -403,8 +412,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     def free(c):
         return free_space_violation(c, depth, intrinsics)
 
+    # judged once, below, with the frame (free space, support, noise): not here as a cloud
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
-                        free_space=free)
+                        free_space=free, judge=False)
     if resting and obs.up is not None and obs.plane is not None:
         res = _best_resting(model, obs, params, res, free)
     res = replace_notes(res, obs.notes)
@@ -456,7 +466,7 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
     for share, R in resting_poses(model)[1:]:
         tried.append((f"resting pose {len(tried)} ({share:.0%} of drops)",
                       infer_upright(model, obs.points, obs.up, quick, viewpoint=obs.viewpoint,
-                                    free_space=free, resting=R)))
+                                    free_space=free, resting=R, judge=False)))
     lo, hi = params.scale_bounds
     standing = [t for t in tried if abs(contact(t[1])) <= tol
                 and lo * 1.05 < t[1].scale < hi / 1.05] or tried  # at a bound: forced

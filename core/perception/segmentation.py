@@ -192,19 +192,27 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
             bbox: tuple[int, int, int, int] | None = None,
             seed_pixel: tuple[int, int] | None = None,
             params: SegmentParams = SegmentParams(),
-            mask_label: int | None = None) -> Segmentation:
+            mask_label: int | None = None, rgb: np.ndarray | None = None) -> Segmentation:
     """The object in a depth frame ``depth (H, W)`` metres; see the module docstring.
 
     ``mask (H, W)`` bool (non-zero = object) or an instance segmenter's label image (integer
     ids, 0 = background: the object is ``mask_label``, else the id under ``seed_pixel``,
     else the id filling most of ``bbox``, else the only id), ``bbox`` ``(u0, v0, u1, v1)``
     pixels (inclusive-exclusive: the object lies inside it) and ``seed_pixel`` ``(u, v)``
-    narrow the search.
+    narrow the search. ``rgb (H, W, 3)`` uint8, the colour image registered to the depth:
+    with a box, a cluster that runs through the box's edge is split by colour when one
+    colour part of it stays inside the box (:func:`split_by_colour`: a touching neighbour
+    of another colour).
     """
     depth = np.asarray(depth, dtype=float)
     if depth.ndim != 2:
         raise InvalidInputError(f"depth must be (H, W), got {depth.shape}")
     h, w = depth.shape
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (h, w, 3):
+            raise InvalidInputError(f"rgb must be ({h}, {w}, 3) like the depth image, got "
+                                    f"{rgb.shape}")
     intrinsics = intrinsics.with_size(w, h)
     valid = np.isfinite(depth) & (depth > 0)
     if int(valid.sum()) < params.min_pixels:
@@ -251,18 +259,25 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
             chosen = _pick_in_box(labels, height, params)
         else:
             chosen = _pick(labels, params, seed_pixel)
+        if rgb is not None and bbox is not None:
+            split = split_by_colour(chosen, rgb, bbox, grid, height, lift)
+            if split is not None:
+                notes.append(f"split the cluster by colour: kept {int(split.sum())} of "
+                             f"{int(chosen.sum())} pixels, the part that stays inside the box")
+                chosen = split
         chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
                                  params)
         where = "at the seed pixel" if seed_pixel is not None else \
             "filling the box" if bbox is not None else "nearest the image centre"
         notes.append(f"removed the support plane (RANSAC, {plane.inlier_rms * 1000:.1f} mm "
                      f"RMS) and kept the cluster {where}")
-    if plane is not None:
-        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
-        lift = max(params.min_height, 3.0 * plane.inlier_rms)
-    else:
-        height, lift = None, 0.0
-    clipped = _runs_into_border(chosen, bbox, grid, height, lift) if bbox is not None else ()
+    clipped: tuple[str, ...] = ()
+    if bbox is not None:  # the heights above the plane, once (the box path has them)
+        if mask is not None:
+            height, lift = (None, 0.0) if plane is None else (
+                np.where(valid, grid @ plane.normal + plane.offset, 0.0),
+                max(params.min_height, 3.0 * plane.inlier_rms))
+        clipped = _runs_into_border(chosen, bbox, grid, height, lift)
     if clipped:
         notes.append("the object runs into the box's " + " and ".join(clipped) +
                      " edge: it may reach beyond the box, or the box holds part of another")
@@ -504,3 +519,70 @@ def _runs_into_border(chosen: np.ndarray, bbox, grid: np.ndarray,
         if (on & beyond).sum() > on.sum() / 3:
             sides.append(name)
     return tuple(sides)
+
+
+COLOUR_SEPARATION = 4.0  # Fisher ratio of two colour clusters that are two objects
+COLOUR_MIN_SHARE = 0.02  # of the cluster's pixels, each colour part (a neighbour's corner)
+
+
+def split_by_colour(chosen: np.ndarray, rgb: np.ndarray, bbox, grid: np.ndarray,
+                    height: np.ndarray | None, lift: float) -> np.ndarray | None:
+    """The part of a box's cluster ``chosen (H, W)`` that is the object, split by colour
+    ``rgb (H, W, 3)``, or ``None`` (no split).
+
+    A cluster that runs through the box's edge (see ``_runs_into_border``) may be the object
+    and a touching neighbour, depth-continuous where they touch. Its pixels' colours
+    (opponent colour axes, brightness at half weight: shading does not split an object) are
+    split in two by 2-means; the split is kept only when the two colours are clearly apart
+    (Fisher ratio > ``COLOUR_SEPARATION``), each holds at least ``COLOUR_MIN_SHARE`` of the
+    pixels, and the largest connected part of one colour stays off the edges the cluster ran
+    into while the other does not: that part (its holes filled) is the object. A two-tone
+    object the box holds whole never runs into the box's edge, so it is never split."""
+    from scipy import ndimage
+
+    if bbox is None or not chosen.any():
+        return None
+    clipped = set(_runs_into_border(chosen, bbox, grid, height, lift))
+    if not clipped:
+        return None
+    c = np.asarray(rgb, dtype=float)[chosen] / 255.0  # (N, 3)
+    feat = np.stack([(c[:, 0] - c[:, 1]) / np.sqrt(2.0),
+                     (c[:, 0] + c[:, 1] - 2.0 * c[:, 2]) / np.sqrt(6.0),
+                     0.5 * c.sum(axis=1) / np.sqrt(3.0)], axis=1)
+    centre = feat.mean(axis=0)
+    axis = np.linalg.svd(feat - centre, full_matrices=False)[2][0]
+    side = (feat - centre) @ axis > 0
+    for _ in range(10):  # 2-means from the principal axis' split
+        if side.all() or not side.any():
+            return None
+        m1, m0 = feat[side].mean(axis=0), feat[~side].mean(axis=0)
+        new = ((feat - m1) ** 2).sum(axis=1) < ((feat - m0) ** 2).sum(axis=1)
+        if np.array_equal(new, side):
+            break
+        side = new
+    share = float(side.mean())
+    if not COLOUR_MIN_SHARE <= share <= 1.0 - COLOUR_MIN_SHARE or \
+            min(int(side.sum()), int((~side).sum())) < 20:
+        return None
+    d = m1 - m0
+    d /= max(float(np.linalg.norm(d)), 1e-12)
+    p1, p0 = feat[side] @ d, feat[~side] @ d
+    fisher = (p1.mean() - p0.mean()) ** 2 / max(p1.var() + p0.var(), 1e-12)
+    if fisher < COLOUR_SEPARATION:
+        return None
+    parts = []
+    for which in (True, False):
+        part = np.zeros_like(chosen)
+        vv, uu = np.nonzero(chosen)
+        part[vv[side == which], uu[side == which]] = True
+        part = ndimage.binary_opening(part, structure=np.ones((3, 3)))  # colour speckle
+        lab, n = ndimage.label(part, structure=np.ones((3, 3)))
+        if n == 0:
+            return None
+        largest = lab == int(np.argmax(np.bincount(lab.ravel())[1:]) + 1)
+        runs = set(_runs_into_border(largest, bbox, grid, height, lift)) & clipped
+        parts.append((largest, runs))
+    inside = [p for p, runs in parts if not runs]
+    if len(inside) != 1:
+        return None
+    return ndimage.binary_fill_holes(inside[0]) & chosen

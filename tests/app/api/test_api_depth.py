@@ -316,3 +316,65 @@ def test_a_rotation_prior_puts_a_hidden_handle_on_its_true_side_in_the_base_fram
     assert handle_error(prior) < 0.015
     no_pose = post_depth(client, png, "?rotation_prior=20", intrinsics=CAMERA_INFO)
     assert no_pose.status_code == 422 and "camera_pose" in no_pose.text
+
+
+def test_a_label_image_mask_and_a_colour_image_over_rest(client):
+    """A mug with a box touching it (stereo frame): the ``mask`` part as a label image with
+    ``mask_label`` fits that id's pixels; ``bbox`` with an ``rgb`` part splits the box off
+    the mug, as core does on the same inputs; bad ``mask_label`` / ``rgb`` answer 422."""
+    import trimesh
+    from shapespace.core.perception.segmentation import segment
+
+    mug = CATEGORIES["mug"]
+    placed, _ = depth_sim.place_on_table(mug.make_mesh(mug.canonical_params()))
+    r = float(np.max(np.hypot(*placed.vertices[:, :2].T)))
+    a, d = np.radians(200.0), r + 0.048
+    box, _ = depth_sim.place_on_table(trimesh.creation.box((0.08, 0.08, 0.12)),
+                                      xy=(d * np.cos(a), d * np.sin(a)))
+    f = depth_sim.render_stereo_frame([placed, box], look_at((0.6, 0.05, 0.35), (0, 0, 0.05)),
+                                      rng=np.random.default_rng(2))
+    colours = np.array([[200, 40, 30], [40, 60, 190], [150, 140, 130]], np.uint8)
+    rgb = colours[np.where(f.labels >= 0, f.labels, 2)]
+    labels = np.select([f.labels == 0, f.labels == 1], [5, 9], 0).astype(np.uint16)
+
+    def png(arr):
+        buf = io.BytesIO()
+        Image.fromarray(arr).save(buf, format="PNG")
+        return buf.getvalue()
+
+    depth = io.BytesIO()
+    np.save(depth, f.depth.astype(np.float32))
+    i = f.intrinsics
+    cam = json.dumps({"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy, "width": i.width,
+                      "height": i.height})
+    parts = {"depth": ("d.npy", depth.getvalue())}
+
+    def post(files, **data):
+        return client.post("/models/mug/complete-depth", files={**parts, **files},
+                           data={"intrinsics": cam, **data})
+
+    def used(resp):
+        assert resp.status_code == 200, resp.text
+        return np.asarray(Image.open(io.BytesIO(base64.b64decode(
+            resp.json()["mask"]["png"])))) != 0
+
+    by_id = used(post({"mask": ("l.png", png(labels))}, mask_label="9"))
+    assert (by_id & (f.labels == 1)).sum() > 0.95 * by_id.sum() > 500
+    vv, uu = np.nonzero((f.labels == 0) & np.isfinite(f.depth))
+    bbox = [int(uu.min() - 4), int(vv.min() - 4), int(uu.max() + 5), int(vv.max() + 5)]
+    split = used(post({"rgb": ("c.png", png(rgb))}, bbox=json.dumps(bbox)))
+    ref = segment(f.depth.astype(np.float32).astype(float), f.intrinsics, bbox=tuple(bbox),
+                  rgb=rgb)
+    np.testing.assert_array_equal(split, ref.mask)
+    assert (split & (f.labels == 1)).sum() < 20
+    merged = used(post({}, bbox=json.dumps(bbox)))
+    assert (merged & (f.labels == 1)).sum() > 200
+    for files, data, says in (
+            ({"mask": ("l.png", png(labels))}, {"mask_label": "4"}, "mask label 4"),
+            ({}, {"mask_label": "5"}, "needs a mask"),
+            ({"mask": ("l.png", png(labels))}, {"mask_label": "0"}, "positive"),
+            ({"rgb": ("c.png", png(rgb[:, :-2]))}, {"bbox": json.dumps(bbox)}, "rgb must be"),
+            ({"rgb": ("c.png", b"GIF89a....")}, {"bbox": json.dumps(bbox)}, "rgb")):
+        resp = post(files, **data)
+        assert resp.status_code in (415, 422), resp.text
+        assert says in resp.text, resp.text

@@ -131,3 +131,71 @@ def test_out_obj_writes_the_closed_completed_mesh(tmp_path, capsys):
                       "--starts", "2", "--no-retry", "--mesh")
     assert code == 0
     assert len(trimesh.load(tmp_path / "c.ply", process=False).faces) == len(got.faces)
+
+
+@pytest.fixture(scope="module")
+def touching_files(tmp_path_factory):
+    """A stereo frame of a mug with a box touching it, as files: float .npy depth, a colour
+    PNG (red mug, blue box, grey table), a 16-bit label image (mug 5, box 9), the mug's box."""
+    import trimesh
+    from PIL import Image
+
+    tmp = tmp_path_factory.mktemp("touching")
+    mug = CATEGORIES["mug"]
+    placed, _ = depth_sim.place_on_table(mug.make_mesh(mug.canonical_params()))
+    r = float(np.max(np.hypot(*placed.vertices[:, :2].T)))
+    a, d = np.radians(200.0), r + 0.048
+    box, _ = depth_sim.place_on_table(trimesh.creation.box((0.08, 0.08, 0.12)),
+                                      xy=(d * np.cos(a), d * np.sin(a)))
+    f = depth_sim.render_stereo_frame([placed, box], look_at((0.6, 0.05, 0.35), (0, 0, 0.05)),
+                                      rng=np.random.default_rng(2))
+    rng = np.random.default_rng(0)
+    colours = np.array([[200, 40, 30], [40, 60, 190], [150, 140, 130]], float)
+    rgb = colours[np.where(f.labels >= 0, f.labels, 2)]
+    rgb *= (0.75 + 0.25 * rng.random(f.labels.shape))[..., None]
+    Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(tmp / "rgb.png")
+    labels = np.select([f.labels == 0, f.labels == 1], [5, 9], 0).astype(np.uint16)
+    Image.fromarray(labels).save(tmp / "labels.png")
+    np.save(tmp / "d.npy", f.depth.astype(np.float32))
+    i = f.intrinsics
+    (tmp / "cam.json").write_text(json.dumps({"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
+                                              "width": i.width, "height": i.height}))
+    vv, uu = np.nonzero((f.labels == 0) & np.isfinite(f.depth))
+    bbox = (uu.min() - 4, vv.min() - 4, uu.max() + 5, vv.max() + 5)
+    return tmp, f, bbox
+
+
+def _mask_used(out: dict) -> np.ndarray:
+    import base64
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(out["mask"]["png"])))) != 0
+
+
+def test_depth_with_a_label_image_and_a_colour_image(touching_files, capsys):
+    """``--mask L --mask-label 9`` fits the pixels of id 9 (those core keeps of them);
+    ``--bbox --rgb`` splits the touching box off the mug that depth alone merges; a label
+    not in the image, or ``--mask-label`` without ``--mask``, exit 2."""
+    tmp, f, bbox = touching_files
+    frame = ("--depth", str(tmp / "d.npy"), "--intrinsics", str(tmp / "cam.json"), "--json")
+    code, out, _ = _run(capsys, *frame, "--mask", str(tmp / "labels.png"), "--mask-label", "5")
+    assert code == 0
+    used = _mask_used(json.loads(out))
+    assert (used & (f.labels == 0)).sum() > 0.95 * used.sum() > 5000
+    box_args = ("--bbox", *(str(int(v)) for v in bbox))
+    code, out, _ = _run(capsys, *frame, *box_args)
+    assert code == 0
+    merged = json.loads(out)
+    assert (_mask_used(merged) & (f.labels == 1)).sum() > 200
+    assert any("runs into the box" in r for r in merged["reasons"])
+    code, out, _ = _run(capsys, *frame, *box_args, "--rgb", str(tmp / "rgb.png"))
+    assert code == 0
+    split = json.loads(out)
+    assert (_mask_used(split) & (f.labels == 1)).sum() < 20
+    assert any("split the cluster by colour" in n for n in split["notes"])
+    code, _, err = _run(capsys, *frame, "--mask", str(tmp / "labels.png"), "--mask-label", "7")
+    assert code == 2 and "mask label 7" in err and "5, 9" in err
+    code, _, err = _run(capsys, *frame, "--mask-label", "5")
+    assert code == 2 and "--mask" in err

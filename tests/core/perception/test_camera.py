@@ -19,6 +19,7 @@ from shapespace.core.perception.camera import (
     parse_intrinsics,
     read_depth,
     read_mask,
+    read_rgb,
 )
 
 K = [[525.0, 0.0, 319.5], [0.0, 530.0, 239.5], [0.0, 0.0, 1.0]]
@@ -114,6 +115,63 @@ def test_mask():
     assert read_mask(_png(m)).sum() == 6
     with pytest.raises(InvalidInputError, match="no pixel"):
         read_mask(_png(np.zeros((8, 8), np.uint8)))
+
+
+def test_a_label_image_mask_keeps_the_pixels_of_its_id():
+    """16-bit, 8-bit palette and .npy label images: the id's pixels exactly; an id that is
+    not there, or a non-positive one, is a clear error."""
+    from PIL import Image
+
+    labels = np.zeros((8, 10), np.uint16)
+    labels[1:3, 2:5], labels[5:7, 6:9], labels[0, 0] = 3, 700, 3
+    want = labels == 3
+    np.testing.assert_array_equal(read_mask(_png(labels), label=3), want)
+    np.testing.assert_array_equal(read_mask(_png(labels), label=700), labels == 700)
+    pal = Image.fromarray((labels == 3).astype(np.uint8) * 2 + (labels == 700), mode="P")
+    pal.putpalette([0, 0, 0, 255, 0, 0, 0, 255, 0] + [0] * 759)
+    buf = io.BytesIO()
+    pal.save(buf, format="PNG")
+    np.testing.assert_array_equal(read_mask(buf.getvalue(), label=2), want)
+    buf = io.BytesIO()
+    np.save(buf, labels.astype(np.int32))
+    np.testing.assert_array_equal(read_mask(buf.getvalue(), "l.npy", label=3), want)
+    assert read_mask(_png(labels)).sum() == (labels != 0).sum()  # no label: any object
+    with pytest.raises(InvalidInputError, match="ids 3, 700"):
+        read_mask(_png(labels), label=5)
+    with pytest.raises(InvalidInputError, match="positive"):
+        read_mask(_png(labels), label=0)
+
+
+def test_rgb_images_are_read_as_colour_and_bounded():
+    from PIL import Image
+
+    rgb = np.random.default_rng(0).integers(0, 256, (6, 9, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(read_rgb(_png(rgb)), rgb)
+    buf = io.BytesIO()
+    flat = np.full((16, 16, 3), (200, 40, 30), np.uint8)
+    Image.fromarray(flat).save(buf, format="JPEG", quality=95)
+    assert np.abs(read_rgb(buf.getvalue()).astype(int) - flat).max() < 8  # lossy
+    grey = read_rgb(_png(rgb[..., 0]))
+    assert grey.shape == (6, 9, 3) and (grey[..., 0] == rgb[..., 0]).all()
+    buf = io.BytesIO()
+    np.save(buf, rgb)
+    np.testing.assert_array_equal(read_rgb(buf.getvalue()), rgb)
+    buf = io.BytesIO()
+    np.save(buf, rgb.astype(float))
+    with pytest.raises(InvalidInputError, match="uint8"):
+        read_rgb(buf.getvalue())
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, format="GIF")
+    with pytest.raises(UnsupportedFormatError):
+        read_rgb(buf.getvalue(), "x.gif")
+    with pytest.raises((InvalidInputError, UnsupportedFormatError)):
+        read_rgb(b"not an image")
+    with pytest.raises(InvalidInputError, match="empty"):
+        read_rgb(b"")
+    big = io.BytesIO()  # a header claiming more pixels than any camera: refused undecoded
+    Image.new("RGB", (5000, 4000)).save(big, format="PNG")
+    with pytest.raises(InvalidInputError, match="out of range"):
+        read_rgb(big.getvalue())
 
 
 def test_back_projection_matches_ray_casting_to_the_quantisation():

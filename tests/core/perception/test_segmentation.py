@@ -166,3 +166,57 @@ def test_an_object_running_through_the_box_edge_is_noted():
                   bbox=(uu.min() - 5, vv.min() - 5, mid, vv.max() + 5))
     assert cut.clipped == ("right",)
     assert any("runs into the box's right edge" in n for n in cut.notes)
+
+
+def _touching_scene(seed: int = 2):
+    """A mug and a box touching it behind-left, a stereo frame, and a colour image made from
+    the renderer's labels (red mug, blue box, grey table; shading and sensor noise)."""
+    import trimesh
+
+    mug, _ = depth_sim.place_on_table(_mug())
+    r = float(np.max(np.hypot(*mug.vertices[:, :2].T)))
+    a, d = np.radians(200.0), r + 0.048
+    box, _ = depth_sim.place_on_table(trimesh.creation.box((0.08, 0.08, 0.12)),
+                                      xy=(d * np.cos(a), d * np.sin(a)))
+    frame = depth_sim.render_stereo_frame([mug, box], look_at((0.6, 0.05, 0.35), (0, 0, 0.05)),
+                                          rng=np.random.default_rng(seed))
+    rng = np.random.default_rng(0)
+    colours = np.array([[200, 40, 30], [40, 60, 190], [150, 140, 130]], float)
+    rgb = colours[np.where(frame.labels >= 0, frame.labels, 2)]
+    rgb *= (0.75 + 0.25 * rng.random(frame.labels.shape))[..., None]
+    rgb = np.clip(rgb + rng.normal(0, 6, rgb.shape), 0, 255).astype(np.uint8)
+    truth = (frame.labels == 0) & np.isfinite(frame.depth)
+    vv, uu = np.nonzero(truth)
+    return frame, rgb, truth, (uu.min() - 4, vv.min() - 4, uu.max() + 5, vv.max() + 5)
+
+
+def test_the_colour_image_splits_a_touching_neighbour_off_the_boxed_object():
+    """Depth alone merges the box touching the mug (the segment runs through the box's
+    edges); with the colour image the mug alone is kept and nothing runs out of the box."""
+    frame, rgb, truth, box = _touching_scene()
+    merged = segment(frame.depth, frame.intrinsics, bbox=box)
+    assert (merged.mask & (frame.labels == 1)).sum() > 200 and merged.clipped
+    split = segment(frame.depth, frame.intrinsics, bbox=box, rgb=rgb)
+    assert (split.mask & (frame.labels == 1)).sum() < 20
+    assert split.clipped == ()
+    assert _iou(split.mask, truth, frame.flying) > _iou(merged.mask, truth, frame.flying)
+    assert _iou(split.mask, truth, frame.flying) > 0.9
+    assert any("split the cluster by colour" in n for n in split.notes)
+
+
+def test_colour_never_splits_an_object_the_box_holds_whole():
+    """A two-tone mug (top half another colour) in its own box, and one colour everywhere:
+    the segment is the depth's, with or without the colour image."""
+    frame = _frame(_mug(), "side")
+    truth = frame.object_mask & np.isfinite(frame.depth)
+    vv, uu = np.nonzero(truth)
+    box = (uu.min() - 4, vv.min() - 4, uu.max() + 5, vv.max() + 5)
+    rgb = np.full(frame.depth.shape + (3,), 140, np.uint8)
+    rgb[truth] = (30, 160, 40)
+    top = truth & (np.arange(truth.shape[0])[:, None] < (vv.min() + vv.max()) // 2)
+    rgb[top] = (220, 30, 200)
+    plain = segment(frame.depth, frame.intrinsics, bbox=box)
+    coloured = segment(frame.depth, frame.intrinsics, bbox=box, rgb=rgb)
+    np.testing.assert_array_equal(plain.mask, coloured.mask)
+    with pytest.raises(InvalidInputError, match="rgb must be"):
+        segment(frame.depth, frame.intrinsics, bbox=box, rgb=rgb[:, :-1])
