@@ -69,8 +69,8 @@ class DepthInput:
     optional mask image (non-zero = object; a label image with ``mask_label``, the object's
     id); ``rgb``/``rgb_name``: an optional colour image registered to the depth (splits a
     touching neighbour of another colour off a boxed object); ``bbox`` ``(u0, v0, u1, v1)``,
-    ``seed_pixel`` ``(u, v)``; ``camera_pose``: a parsed JSON 4×4 or ``{position, quaternion [w, x, y,
-    z]}`` (camera → base); ``up`` in the camera frame.
+    ``seed_pixel`` ``(u, v)``; ``camera_pose``: a parsed JSON 4×4 or ``{position,
+    quaternion [w, x, y, z]}`` (camera → base); ``up`` in the camera frame.
     """
 
     depth: Path
