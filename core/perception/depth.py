@@ -439,13 +439,18 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 
 
 RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame's noise), standing
-# on the table, is kept
+# on the table, with its axis within RESTING_TILT degrees of the table's normal, is kept
+RESTING_TILT = 30.0
 
 
 def _best_resting(model, obs: DepthObservation, params, upright, free):
     """The fit among the model's resting poses that stands on the support plane (lowest
     point within the contact tolerance + 3 σ of the frame's noise) with the lowest energy;
-    ``upright`` when it explains the view well and stands (see ``complete_depth``)."""
+    ``upright`` when it explains the view well, stands and is upright (its axis within
+    ``RESTING_TILT`` of the table's normal: a tilted fit is one resting pose among others,
+    and on the stereo calibration frames a lying mug kept tilted early was the wrong way up
+    in 7 of 23 fits, each with a resting pose 0.1–1.0 lower in energy; see
+    ``complete_depth``)."""
     from dataclasses import replace
 
     from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
@@ -459,7 +464,11 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
 
     quality = max(upright.fit_quality, explained(
         upright.completed, obs.points, max(0.1 * float(model.scale), NOISE_SIGMAS * sigma)))
-    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol:
+    # the model's up axis as fitted, against the table's: a fit that tilted the object (the
+    # tilted retry) says it is not upright, and then the resting poses are its rivals
+    axis = quaternion_to_matrix(upright.rotation)[:, 2]
+    tilt = float(np.degrees(np.arccos(np.clip(axis @ np.asarray(obs.up, float), -1.0, 1.0))))
+    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol and tilt <= RESTING_TILT:
         return upright
     quick = replace(params, retry_quality=None)
     tried = [("upright", upright)]

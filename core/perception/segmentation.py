@@ -244,7 +244,7 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
         # the table around the object still says which way is up and how noisy the frame is
-        plane = _support_under(grid, valid & ~mask, chosen, params, rng)
+        plane = _support_under(grid, valid & ~mask, chosen, params, rng, keep)
         if plane is not None:
             notes.append(f"support plane from the pixels outside the mask "
                          f"({plane.inlier_rms * 1000:.1f} mm RMS)")
@@ -430,9 +430,13 @@ def _plane_of(grid: np.ndarray, pixels: np.ndarray, params: SegmentParams,
 
 
 def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
-                   params: SegmentParams, rng: np.random.Generator) -> Plane | None:
+                   params: SegmentParams, rng: np.random.Generator,
+                   masked: np.ndarray | None = None) -> Plane | None:
     """The support plane from the pixels ``around`` a masked object, if the object stands on
-    it (its lowest points within 3 cm of it, the rest above); else ``None``."""
+    it (the lowest of the ``masked`` pixels, default ``chosen``, within 10 cm of it, the
+    ``chosen`` part above it); else ``None``. The whole mask's lowest pixels count: the part
+    kept may be the top of an object whose base a depth step cut off (a drill's body above
+    its battery), and the mask says the base is the object's too."""
     if int(around.sum()) < 20 * params.min_pixels:
         return None
     try:
@@ -440,9 +444,10 @@ def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
     except InvalidInputError:
         return None
     height = grid[chosen] @ plane.normal + plane.offset
+    low = height if masked is None else grid[masked] @ plane.normal + plane.offset
     # its lowest part may be hidden behind a neighbour: only a plane far below (a floor) or
     # one the object does not stand in front of (a wall behind it) is not its support
-    if np.percentile(height, 2) > 0.10 or np.median(height) < 0.0:
+    if np.percentile(low, 2) > 0.10 or np.median(height) < 0.0:
         return None
     return plane
 

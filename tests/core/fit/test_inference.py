@@ -487,3 +487,19 @@ def test_occlusion_uses_a_given_viewpoint_and_skips_full_views():
             infer(model, view, InferenceParams(viewpoint=bad))
     with pytest.raises(InvalidInputError, match="occlusion_margin"):
         infer(model, view, InferenceParams(occlusion_margin=0.0))
+
+
+def test_judge_false_leaves_the_verdict_to_the_caller(mug_model, rng):
+    """``infer(judge=False)`` fits exactly as ``judge=True`` but sets no verdict (a depth
+    frame judges its fit once, with the frame); ``judge=True`` gives the cloud's verdict,
+    the one :func:`assess` gives the same result and cloud."""
+    from shapespace.core.fit.confidence import assess
+
+    x = np.zeros(mug_model.q)
+    obs, _ = synthetic_view(mug_model, x, axis_angle_to_matrix([0, 0, 1], 0.7), np.zeros(3))
+    judged = infer(mug_model, obs)
+    bare = infer(mug_model, obs, judge=False)
+    np.testing.assert_array_equal(judged.completed, bare.completed)
+    assert bare.coverage is None and not bare.suspect and bare.reasons == ()
+    verdict = assess(bare, obs, float(mug_model.scale))
+    assert judged.coverage == verdict.coverage and judged.reasons == verdict.reasons

@@ -192,3 +192,31 @@ def test_a_drill_lying_on_its_side_is_found():
     truth = (np.linalg.inv(pose) @ obj_to_world)[:3, :3]
     err = rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth)
     assert np.degrees(err) < 15.0, done.result.notes
+
+
+@pytest.mark.parametrize("view", [(20, 35, 0.45)])
+def test_a_lying_mug_fitted_tilted_is_checked_against_its_resting_poses(mug_model, view):
+    """A held-out mug tipped over and rolled to rest (stereo frame, its mask, no camera
+    pose): the tilted retry explains it well but the wrong way up (found so on these views
+    before); a tilted fit is one resting pose among the others, and the lowest energy among
+    them is the true pose, within 15 degrees."""
+    from shapespace.core.transforms import axis_angle_to_matrix
+
+    mug = CATEGORIES["mug"]
+    mesh = mug.make_mesh(mug.sample_params(np.random.default_rng([2000, 2])))
+    v = np.asarray(mesh.vertices) - np.asarray(mesh.vertices).mean(axis=0)
+    tip = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), np.pi / 2)
+    R = min((tip @ axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), np.radians(a))
+             for a in range(0, 360, 5)), key=lambda R: float(-(v @ R.T)[:, 2].min()))
+    placed, obj_to_world = depth_sim.place_on_table(mesh, R)
+    c = placed.bounds.mean(axis=0)
+    az, el, dist = np.radians(view[0]), np.radians(view[1]), view[2]
+    eye = c + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    frame = depth_sim.render_stereo_frame([placed], look_at(eye, c),
+                                          rng=np.random.default_rng(1))
+    seen = frame.object_mask & np.isfinite(frame.depth)
+    done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics, mask=seen)
+    truth = (np.linalg.inv(frame.camera_pose) @ obj_to_world)[:3, :3]
+    err = np.degrees(rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth))
+    assert any("resting poses:" in n for n in done.result.notes)
+    assert err < 15.0, done.result.notes

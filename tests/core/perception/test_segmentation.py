@@ -220,3 +220,23 @@ def test_colour_never_splits_an_object_the_box_holds_whole():
     np.testing.assert_array_equal(plain.mask, coloured.mask)
     with pytest.raises(InvalidInputError, match="rgb must be"):
         segment(frame.depth, frame.intrinsics, bbox=box, rgb=rgb[:, :-1])
+
+
+def test_a_mask_whose_base_a_depth_step_cuts_off_still_stands_on_the_table():
+    """A masked object whose largest depth-connected part floats 15 cm above the table (a
+    drill's body seen over its battery) and whose other part stands on it: the mask's lowest
+    pixels stand on the table, so its plane is the support (up and noise known)."""
+    import trimesh
+
+    body = trimesh.creation.box((0.04, 0.16, 0.05))
+    body.apply_translation([0.0, 0.0, 0.20])
+    base, _ = depth_sim.place_on_table(trimesh.creation.box((0.05, 0.05, 0.05)),
+                                       xy=(-0.10, 0.0))
+    pose = look_at((0.5, 0.0, 0.45), (0, 0, 0.1))
+    frame = depth_sim.render_stereo_frame([body, base], pose, rng=np.random.default_rng(4))
+    mask = (frame.labels >= 0) & np.isfinite(frame.depth)
+    assert (frame.labels == 0).sum() > (frame.labels == 1).sum() > 200
+    seg = segment(frame.depth, frame.intrinsics, mask=mask)
+    assert seg.plane is not None
+    up_world = frame.camera_pose[:3, :3] @ seg.plane.normal
+    assert up_world[2] > np.cos(np.radians(3))
