@@ -448,9 +448,10 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
     point within the contact tolerance + 3 σ of the frame's noise) with the lowest energy;
     ``upright`` when it explains the view well, stands and is upright (its axis within
     ``RESTING_TILT`` of the table's normal: a tilted fit is one resting pose among others,
-    and on the stereo calibration frames a lying mug kept tilted early was the wrong way up
-    in 7 of 23 fits, each with a resting pose 0.1–1.0 lower in energy; see
-    ``complete_depth``)."""
+    and on the stereo calibration frames, objects of seed 2000 of ``bench_real.py``, 13 of
+    the 31 fits kept tilted without this were wrong, 11 of them with a resting pose more
+    than 30° away 0.1–1.3 lower in energy, while every right one's was 0.13 or more above
+    it; see ``complete_depth``)."""
     from dataclasses import replace
 
     from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
