@@ -132,10 +132,9 @@ def infer(
     their own; the occlusion step and the default free-space check use each sensor with its
     own points.
 
-    ``judge``: set ``suspect``, ``reasons`` and ``coverage`` from the cloud alone
-    (:func:`~shapespace.core.fit.confidence.assess`); ``False`` leaves them unset (not
-    suspect, coverage ``None``) for a caller that judges the fit itself with more than the cloud
-    (a depth frame's free space, support and noise), so that the verdict is computed once.
+    ``judge``: the verdict from the cloud alone (``suspect``, ``reasons``, ``coverage``:
+    :func:`~shapespace.core.fit.confidence.assess`); ``False``: unset, for a caller that
+    judges the fit once itself, with more (a depth frame's free space, support, noise).
     """
     t0 = time.perf_counter()
     validate_params(params)
@@ -176,9 +175,8 @@ def infer(
             f"{other.energy:.4g})",))
     res = replace(res, notes=tuple(dict.fromkeys(res.notes)), observed_points=len(Y_m))
     if judge:
-        verdict = assess(res, Y_m, float(model.scale))
-        res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
-                      coverage=verdict.coverage)
+        v = assess(res, Y_m, float(model.scale))
+        res = replace(res, suspect=v.suspect, reasons=v.reasons, coverage=v.coverage)
     return replace(res, seconds=time.perf_counter() - t0)
 
 
