@@ -162,11 +162,15 @@ def _crop_components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intr
     return labels
 
 
-def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int] | None
+def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int] | None,
+          image: tuple[int, int] | None = None, origin: np.ndarray | None = None
           ) -> np.ndarray:
     """The chosen cluster's mask: the one holding (or nearest to) ``seed_pixel``, else the
-    one nearest the image centre; clusters under ``min_pixels`` never count."""
-    h, w = labels.shape
+    one nearest the image centre; clusters under ``min_pixels`` never count. ``labels`` may
+    be a window of an ``image (H, W)`` starting at pixel ``origin (u, v)`` (the seed pixel
+    then in the window's coordinates)."""
+    h, w = labels.shape if image is None else image
+    origin = np.zeros(2) if origin is None else origin
     flat = labels.ravel()
     sizes = np.bincount(flat[flat >= 0]) if (flat >= 0).any() else np.zeros(0, int)
     big = np.nonzero(sizes >= params.min_pixels)[0]
@@ -177,7 +181,7 @@ def _pick(labels: np.ndarray, params: SegmentParams, seed_pixel: tuple[int, int]
         )
     v, u = np.nonzero(labels >= 0)
     lab = labels[v, u]
-    target = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) if seed_pixel is None else \
+    target = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) - origin if seed_pixel is None else \
         np.asarray(seed_pixel, dtype=float)
     dist = np.hypot(u - target[0], v - target[1])
     best, best_d = -1, np.inf
@@ -250,23 +254,34 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
                          f"({plane.inlier_rms * 1000:.1f} mm RMS)")
     else:
         plane = _plane_of(grid, valid, params, rng)
-        height = np.where(valid, grid @ plane.normal + plane.offset, 0.0)
         lift = max(params.min_height, 3.0 * plane.inlier_rms)
-        above = valid & region & (height > lift) & (height < params.max_height)
-        parts = _components(grid, above, intrinsics, params)
-        labels = _footprint_groups(grid, parts, plane, params)
+        # with a box, all that follows reads the box and 4 pixels around it (the edge check
+        # looks 3 outside): work on that window only, the same pixels in the same order
+        win = (slice(None), slice(None)) if bbox is None else (
+            slice(max(0, v0 - 4), min(h, v1 + 4)), slice(max(0, u0 - 4), min(w, u1 + 4)))
+        g, ok, inside = grid[win], valid[win], region[win]
+        height = np.zeros((h, w))
+        height[win] = np.where(ok, g @ plane.normal + plane.offset, 0.0)
+        hw = height[win]
+        above = ok & inside & (hw > lift) & (hw < params.max_height)
+        parts = _components(g, above, intrinsics, params)
+        labels = _footprint_groups(g, parts, plane, params)
+        origin = np.array([win[1].start or 0, win[0].start or 0])
         if bbox is not None and seed_pixel is None:
-            chosen = _pick_in_box(labels, height, params)
+            picked = _pick_in_box(labels, hw, params)
         else:
-            chosen = _pick(labels, params, seed_pixel)
+            picked = _pick(labels, params, None if seed_pixel is None else
+                           tuple(np.asarray(seed_pixel) - origin), (h, w), origin)
+        chosen = np.zeros((h, w), bool)
+        chosen[win] = picked
         if rgb is not None and bbox is not None:
             split = split_by_colour(chosen, rgb, bbox, grid, height, lift)
             if split is not None:
                 notes.append(f"split the cluster by colour: kept {int(split.sum())} of "
                              f"{int(chosen.sum())} pixels, the part that stays inside the box")
                 chosen = split
-        chosen = _take_back_base(grid, valid & region & ~chosen, chosen, height, lift, plane,
-                                 params)
+        chosen[win] = _take_back_base(g, ok & inside & ~chosen[win], chosen[win], hw, lift,
+                                      plane, params)
         where = "at the seed pixel" if seed_pixel is not None else \
             "filling the box" if bbox is not None else "nearest the image centre"
         notes.append(f"removed the support plane (RANSAC, {plane.inlier_rms * 1000:.1f} mm "
