@@ -6,7 +6,10 @@ training meshes are each turned by a random rotation, moved, and every second on
 millimetres; ``align_instances`` brings them back and a model is trained on the result.
 Measured: the alignment error (original → aligned rotation against the canonical's, degrees;
 the up alone for instances symmetric about up) and the completion error (RMS mm, ground
-truth → completion) on partial views of held-out instances, for both models.
+truth → completion) on partial views of held-out instances, for both models. Both pick
+their canonical with ``pose_free_canonical`` (``train``'s criterion on farthest-point samples:
+the same instance whatever the folder's pose), as ``train --align`` does; the folder as made
+is also trained with ``train``'s own search, whose pick moves with the folder's frame.
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_align.py [--quick]
 
@@ -18,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +31,7 @@ from shapespace.core.data.sampling import full_view, partial_view, view_directio
 from shapespace.core.fit import InferenceParams, infer
 from shapespace.core.metrics import completion_error
 from shapespace.core.space import AlignParams, TrainParams, align_instances, train
+from shapespace.core.space.alignment import pose_free_canonical
 from shapespace.core.transforms import random_rotation, rotation_angle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,17 +80,26 @@ def run_set(label, train_meshes, held, args, rng):
         rows.append((k, by[k].unit, by[k].symmetric, by[k].outlier, full, up))
     aligned = {k: by[k].apply(messy[k]) for k in al.kept()}
     params = TrainParams(points=args.points, workers=args.workers)
-    m_clean = train(clean, params, name="clean", category=label, progress=False)
+    # the folder as made, with train's own canonical search (its voxel grid is fixed to the
+    # axes: the pick depends on the folder's frame) and with the pose-free choice
+    m_auto = train(clean, params, name="clean", category=label, progress=False)
+    c_clean, _ = pose_free_canonical(clean, params)
+    c_align, _ = pose_free_canonical(aligned, params)
     if args.same_canonical:  # the canonical the folder as made chose: alignment alone compared
-        from dataclasses import replace
-
-        params = replace(params, canonical=m_clean.card["canonical_instance"])
-    m_align = train(aligned, params, name="aligned", category=label, progress=False)
-    print(f"{label}: canonical {m_clean.card['canonical_instance']} (aligned by hand), "
-          f"{m_align.card['canonical_instance']} (scrambled + align)", flush=True)
-    e_clean = completion_rms(m_clean, held, args.views, np.random.default_rng(1))
+        c_align = m_auto.card["canonical_instance"]
+    m_clean = (m_auto if c_clean == m_auto.card["canonical_instance"] else
+               train(clean, replace(params, canonical=c_clean), name="clean", category=label,
+                     progress=False))
+    m_align = train(aligned, replace(params, canonical=c_align), name="aligned",
+                    category=label, progress=False)
+    print(f"{label}: canonical as made: {m_auto.card['canonical_instance']} (train auto), "
+          f"{c_clean} (pose-free); scrambled + align: {c_align}", flush=True)
+    e_auto = completion_rms(m_auto, held, args.views, np.random.default_rng(1))
+    e_clean = (e_auto if m_clean is m_auto else
+               completion_rms(m_clean, held, args.views, np.random.default_rng(1)))
     e_align = completion_rms(m_align, held, args.views, np.random.default_rng(1))
-    return rows, e_clean, e_align, al, time.perf_counter() - t0
+    canon = (m_auto.card["canonical_instance"], c_clean, c_align)
+    return rows, (e_auto, e_clean, e_align), canon, al, time.perf_counter() - t0
 
 
 def main() -> int:
@@ -129,7 +143,7 @@ def main() -> int:
              f"M = {args.points}; completion error = RMS mm from the ground truth's full shape "
              f"to the completion, {args.views} partial views per held-out instance.", ""]
     for label, tr, held, in sets:
-        rows, e_clean, e_align, al, secs = run_set(label, tr, held, args, rng)
+        rows, (e_auto, e_clean, e_align), canon, al, secs = run_set(label, tr, held, args, rng)
         asym = [r[4] for r in rows if not r[2]]
         lines += [f"## {label} ({len(tr)} training, {len(held)} held out; {secs:.0f} s)", "",
                   "| mesh | unit | symmetric | outlier | rotation error ° | up error ° |",
@@ -141,9 +155,13 @@ def main() -> int:
                   f"- rotation error, instances not symmetric about up: max "
                   f"{max(asym) if asym else float('nan'):.1f}° (goal ≤ 5°); up error max "
                   f"{max(r[5] for r in rows):.1f}°",
+                  f"- canonical: as made {canon[1]} (pose-free choice; train's own search "
+                  f"{canon[0]}), scrambled + align {canon[2]}",
                   f"- completion error: aligned-by-hand model {e_clean:.2f} mm, scrambled + "
-                  f"align {e_align:.2f} mm: **{ratio:.3f}×** (goal ≤ 1.15×)", ""]
-        print("\n".join(lines[-(len(rows) + 8):]), flush=True)
+                  f"align {e_align:.2f} mm: **{ratio:.3f}×** (goal ≤ 1.15×); the aligned-by-"
+                  f"hand model with train's own canonical search {e_auto:.2f} mm "
+                  f"({e_align / e_auto:.3f}×)", ""]
+        print("\n".join(lines[-(len(rows) + 9):]), flush=True)
     text = "\n".join(lines) + "\n"
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)

@@ -218,6 +218,15 @@ def run(args: argparse.Namespace) -> int:
         print_summary(alignment, args.drop_outliers)
         if args.canonical != "auto" and args.canonical not in clouds:
             raise InvalidInputError(f"canonical {args.canonical!r} was left out by the alignment")
+        if args.canonical == "auto":  # chosen after aligning, the same whatever the files' pose
+            from dataclasses import replace
+
+            from shapespace.core.space.alignment import pose_free_canonical
+
+            chosen, _ = pose_free_canonical(clouds, params, progress=progress)
+            print(f"canonical: {chosen} (train's criterion on the aligned folder, "
+                  "farthest-point samples: the same choice whatever the files' pose and units)")
+            params = replace(params, canonical=chosen)
     else:
         from shapespace.core.space.alignment import folder_warnings
 
@@ -242,14 +251,10 @@ def run(args: argparse.Namespace) -> int:
     model = train(clouds, params, name=name, category=category, progress=progress, log=print,
                   meshes=meshes)
     grasps = grasps_for(model.card["canonical_instance"])
-    if alignment is not None and grasps:
+    if alignment is not None and grasps:  # annotated in the file's frame: moved with it
         m = alignment.by_name()[model.card["canonical_instance"]]
-        import numpy as np
-
-        if not np.allclose(m.matrix(), np.eye(4), atol=1e-9):
-            print(f"note: the grasps of {m.name} are in its file's frame, which the alignment "
-                  "moved: not carried over (annotate them in the viewer)")
-            grasps = ()
+        grasps = m.apply_grasps(grasps)
+        print(f"the {len(grasps)} grasps of {m.name} moved into the aligned frame")
     t_train = time.perf_counter() - t1
     save_model(model, out, grasps=grasps)
     if alignment is not None:

@@ -23,6 +23,7 @@ from shapespace.core.space.alignment import (
     MeshAlignment,
     align_instances,
     folder_warnings,
+    pose_free_canonical,
 )
 from shapespace.core.space.alignment_report import contact_sheet, report_text, write_report
 from shapespace.core.space.canonical import (
@@ -86,6 +87,7 @@ __all__ = [
     "align_instances",
     "contact_sheet",
     "folder_warnings",
+    "pose_free_canonical",
     "report_text",
     "write_report",
     "ARRAYS_FILE",

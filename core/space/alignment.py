@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.registration import rigid_cpd
+from shapespace.core.space.params import TrainParams
 from shapespace.core.space.registrations import reduce_cloud
 from shapespace.core.transforms import quaternion_to_matrix
 
@@ -50,6 +51,7 @@ __all__ = [
     "UNITS",
     "align_instances",
     "folder_warnings",
+    "pose_free_canonical",
     "upright_rotation",
 ]
 
@@ -115,6 +117,27 @@ class MeshAlignment:
         """The aligned ``(K, 3)`` of ``points (K, 3)`` in the file's units."""
         p = np.asarray(points, dtype=np.float64)
         return self.scale * p @ self.rotation.T + self.translation
+
+    def apply_grasps(self, grasps: Any) -> tuple:
+        """``grasps`` (``core.data.grasps.Grasp``, in the file's frame and units) in the
+        aligned frame: positions mapped like points, orientations turned by ``rotation``,
+        length parameters (``opening``, ``width``, ...) times ``scale``."""
+        from dataclasses import replace
+
+        from shapespace.core.data.grasps import Grasp, is_length_param
+        from shapespace.core.transforms import matrix_to_quaternion
+
+        out = []
+        for g in grasps:
+            poses = tuple(
+                replace(p, position=self.apply(np.asarray(p.position)[None])[0],
+                        quaternion=matrix_to_quaternion(
+                            self.rotation @ quaternion_to_matrix(p.quaternion)),
+                        params={k: float(v) * self.scale if is_length_param(k) else v
+                                for k, v in p.params.items()})
+                for p in g.poses)
+            out.append(Grasp(g.name, poses))
+        return tuple(out)
 
     def matrix(self) -> np.ndarray:
         """The 4×4 similarity (``scale · rotation`` and ``translation``)."""
@@ -603,6 +626,41 @@ def align_instances(
                 notes=("skipped by the override file",))
     return Alignment(meshes=tuple(out[n] for n in names), canonical=canonical,
                      mixed_units=mixed, energy_threshold=float(threshold), notes=tuple(notes))
+
+
+def _fps(points: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points of ``points (N, 3)`` by farthest-point sampling from the point nearest the
+    centroid: turning or scaling the cloud turns or scales the sample (no grid)."""
+    from shapespace.core.data.sampling import farthest_point_indices
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) <= n:
+        return p.copy()
+    start = int(np.argmin(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))
+    return p[np.sort(farthest_point_indices(p, n, start=start))]
+
+
+def pose_free_canonical(
+    clouds: Mapping[str, Any],
+    params: TrainParams = TrainParams(),  # noqa: B008 - frozen
+    progress: bool = False,
+) -> tuple[str, dict[str, float]]:
+    """The canonical ``train`` would choose, chosen the same whatever the folder's frame.
+
+    ``train``'s criterion (``core.space.canonical.choose_canonical``: the instance whose
+    reduced registrations explain the others best) on clouds ``{name: (N, 3)}`` in one frame,
+    each first reduced to ``params.selection_points`` points by farthest-point sampling. The
+    voxel grid ``train`` reduces with is fixed to the axes, so its choice moves when the whole
+    folder turns (the YCB cups as made: 065-b; the same cups turned 30° about up: 065-d);
+    farthest-point samples turn with the shape, and the choice stays. Returns the winner and
+    the total energy of each fully searched candidate.
+    """
+    from shapespace.core.space.canonical import choose_canonical
+
+    n = min(params.selection_points, params.points)
+    small = {k: _fps(v, n) for k, v in clouds.items()}
+    sel = choose_canonical(small, params, progress=progress)
+    return sel.winner, dict(sel.energy)
 
 
 def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:

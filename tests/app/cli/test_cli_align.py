@@ -5,12 +5,13 @@ report and contact sheet, the overrides file applied on the next run, the warnin
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 from shapespace.app.cli import main
 from shapespace.core.data.categories import CATEGORIES
-from shapespace.core.transforms import random_rotation
+from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix, random_rotation
 
 
 @pytest.fixture(scope="module")
@@ -23,10 +24,19 @@ def folder(tmp_path_factory):
         t = np.eye(4)
         t[:3, :3] = random_rotation(rng)
         t[:3, 3] = rng.uniform(-0.2, 0.2, 3)
+        # a grasp annotated on the rim (the mesh's top vertex), approaching straight down
+        top = mesh.vertices[int(np.argmax(mesh.vertices[:, 2]))]
+        down = matrix_to_quaternion(t[:3, :3] @ np.diag([1.0, -1.0, -1.0]))
+        pos = t[:3, :3] @ top + t[:3, 3]
         mesh.apply_transform(t)
+        unit = 1000.0 if i == 1 else 1.0
         if i == 1:
             mesh.apply_scale(1000.0)  # exported in millimetres
         mesh.export(root / f"mug_{i}.ply")
+        (root / f"mug_{i}.grasps.json").write_text(json.dumps({"grasps": [{
+            "name": "rim", "poses": [{"name": "grasp", "position": (unit * pos).tolist(),
+                                      "quaternion": down.tolist(),
+                                      "params": {"opening": unit * 0.04}}]}]}))
     return root
 
 
@@ -72,3 +82,12 @@ def test_train_warns_without_align_and_aligns_with_it(folder, tmp_path, capsys):
     shape = canonical_shape(load_model(tmp_path / "m"))
     assert shape[:, 2].min() == pytest.approx(0.0, abs=5e-3)  # on the floor
     assert 0.05 < float(np.ptp(shape[:, 2])) < 0.2  # a mug's height in metres, upright
+    # the canonical's grasp came along, moved like its mesh: on the rim, pointing down, in m
+    printed_canonical = load_model(tmp_path / "m").card["canonical_instance"]
+    (grasp,) = load_model(tmp_path / "m").grasps
+    pose = grasp.poses[0]
+    assert "grasps of " + printed_canonical + " moved into the aligned frame" in printed
+    assert pose.position[2] == pytest.approx(float(shape[:, 2].max()), abs=6e-3)
+    approach = quaternion_to_matrix(pose.quaternion) @ [0.0, 0.0, 1.0]
+    assert approach[2] < math.cos(math.radians(175.0))  # straight down, within 5°
+    assert pose.params["opening"] == pytest.approx(0.04)

@@ -131,3 +131,40 @@ def test_report_and_contact_sheet(mugs, tmp_path):
     img = matplotlib.image.imread(png)
     assert img.shape[1] > img.shape[0] > 100  # a grid: 2 panels per instance
     assert img[..., :3].std() > 0.02  # something drawn
+
+
+def test_pose_free_canonical_ignores_the_folders_pose_and_units(mugs):
+    from shapespace.core.space import TrainParams, pose_free_canonical
+
+    params = TrainParams(points=150, workers=1, selection_iterations=20)
+    win, energy = pose_free_canonical(mugs, params)
+    r = random_rotation(np.random.default_rng(11))  # the whole folder turned, moved, in mm
+    moved = {n: 1000.0 * (p @ r.T + [0.4, -0.2, 0.1]) for n, p in mugs.items()}
+    win2, energy2 = pose_free_canonical(moved, params)
+    assert win2 == win
+    assert set(energy2) == set(energy)
+    for n in energy:
+        assert energy2[n] == pytest.approx(energy[n], rel=1e-6)
+
+
+def test_grasps_follow_the_similarity():
+    from shapespace.core.data.grasps import Grasp, Pose
+    from shapespace.core.space import MeshAlignment
+    from shapespace.core.transforms import quaternion_to_matrix
+
+    rot = random_rotation(np.random.default_rng(2))
+    m = MeshAlignment(name="a", scale=0.001, unit="mm", rotation=rot,
+                      translation=np.array([0.1, 0.2, 0.3]), up=np.array([0.0, 0.0, 1.0]),
+                      up_source="given", yaw_deg=0.0, energy=0.1, symmetric=False,
+                      flipped=False)
+    q = np.array([math.cos(0.3), 0.0, math.sin(0.3), 0.0])  # 0.6 rad about y
+    g = Grasp("top", (Pose("pre", np.array([10.0, 20.0, 30.0]), q,
+                           {"opening": 80.0, "depth_index": 2.0}),))
+    (moved,) = m.apply_grasps([g])
+    p = moved.poses[0]
+    np.testing.assert_allclose(p.position, 0.001 * rot @ [10.0, 20.0, 30.0] + [0.1, 0.2, 0.3],
+                               atol=1e-12)
+    c, s = math.cos(0.6), math.sin(0.6)
+    ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    np.testing.assert_allclose(quaternion_to_matrix(p.quaternion), rot @ ry, atol=1e-9)
+    assert p.params == {"opening": pytest.approx(0.08), "depth_index": 2.0}
