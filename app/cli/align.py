@@ -133,30 +133,10 @@ def align_clouds(clouds: dict, args: argparse.Namespace, folder: Path, canonical
 def write_outputs(al, aligned: dict, out: Path, args: argparse.Namespace, folder: Path,
                   opath: Path | None) -> str:
     """``alignment.md``, ``contact_sheet.png`` and ``alignment.json`` in ``out``; the text."""
-    from shapespace.core.data.io import atomic_write_text
-    from shapespace.core.space.alignment_report import contact_sheet, report_text
+    from shapespace.core.space.alignment_report import write_outputs as write
 
-    out.mkdir(parents=True, exist_ok=True)
-    text = report_text(al, drop_outliers=args.drop_outliers,
-                       overrides_path=str(opath or folder / OVERRIDES_FILE))
-    atomic_write_text(out / "alignment.md", text)
-    contact_sheet(al, aligned, out / "contact_sheet.png")
-    record = {
-        "canonical": al.canonical,
-        "mixed_units": al.mixed_units,
-        "energy_threshold": al.energy_threshold,
-        "notes": list(al.notes),
-        "meshes": {
-            m.name: {"unit": m.unit, "scale": None if m.skipped else m.scale,
-                     "matrix": None if m.skipped else m.matrix().tolist(),
-                     "up": m.up.tolist(), "up_source": m.up_source, "yaw_deg": m.yaw_deg,
-                     "energy": None if m.skipped else m.energy, "symmetric": m.symmetric,
-                     "outlier": m.outlier, "skipped": m.skipped, "notes": list(m.notes)}
-            for m in al.meshes
-        },
-    }
-    atomic_write_text(out / "alignment.json", json.dumps(record, indent=2) + "\n")
-    return text
+    return write(al, aligned, out, drop_outliers=args.drop_outliers,
+                 overrides_path=str(opath or folder / OVERRIDES_FILE))
 
 
 def print_summary(al, drop_outliers: bool, log=print) -> None:

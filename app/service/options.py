@@ -112,6 +112,14 @@ class TrainingOptions:
     beta: float = TrainParams.beta
     lam: float = TrainParams.lam
     max_iterations: int = 150
+    # bring the meshes into one frame first (core.space.alignment): units, up, yaw, outliers;
+    # ``units`` m/cm/mm/in for every file, ``up`` [x, y, z] of every file, ``overrides``
+    # {instance: {skip, scale, up, rotation}}, ``drop_outliers``: leave them out
+    align: bool = False
+    units: str | None = None
+    up: tuple[float, float, float] | None = None
+    overrides: Mapping[str, Any] | None = None
+    drop_outliers: bool = False
 
     def validated(self) -> TrainingOptions:
         def _int(v: Any, lo: int, hi: int, key: str) -> None:
@@ -133,6 +141,25 @@ class TrainingOptions:
             self.canonical == "auto" or is_name(self.canonical)
         ):
             raise InvalidInputError("canonical must be 'auto' or an instance name")
+        for key in ("align", "drop_outliers"):
+            if not isinstance(getattr(self, key), bool):
+                raise InvalidInputError(f"{key} must be true or false")
+        if not self.align and (self.units is not None or self.up is not None
+                               or self.overrides is not None or self.drop_outliers):
+            raise InvalidInputError("units, up, overrides and drop_outliers need align")
+        if self.units is not None and self.units not in ("m", "cm", "mm", "in"):
+            raise InvalidInputError("units must be one of m, cm, mm, in")
+        if self.up is not None:
+            up = self.up
+            if (not isinstance(up, (list, tuple)) or len(up) != 3
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               and math.isfinite(v) for v in up)
+                    or not any(v != 0 for v in up)):
+                raise InvalidInputError("up must be three finite numbers [x, y, z], not all 0")
+            object.__setattr__(self, "up", tuple(float(v) for v in up))
+        if self.overrides is not None and not isinstance(self.overrides, Mapping):
+            raise InvalidInputError("overrides must be an object {instance: {skip, scale, up, "
+                                    "rotation}}")
         return self
 
 

@@ -182,6 +182,10 @@ class TrainingJobs:
             ))
         if opts.canonical != "auto" and opts.canonical not in used:
             raise InvalidInputError(f"canonical: no uploaded instance named {opts.canonical!r}")
+        if opts.overrides:  # before any work: each names an uploaded instance, known keys
+            from shapespace.core.space.alignment import check_overrides
+
+            check_overrides(opts.overrides, sorted(used))
 
         models_dir = self._registry.models_dir
         with self._lock:
@@ -428,3 +432,22 @@ def _child_env() -> dict[str, str]:
     for key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env.setdefault(key, "1")  # one core per job
     return env
+
+
+ALIGNMENT_FILES = {"alignment.md": "text/markdown; charset=utf-8",
+                   "contact_sheet.png": "image/png",
+                   "alignment.json": "application/json"}
+
+
+def alignment_file(models_dir: Path, name: str, file: str) -> tuple[Path, str]:
+    """``(path, media type)`` of a trained model's alignment output (``MODEL/alignment/``:
+    the report, the contact sheet, the record); ``NotFoundError`` for an unknown model or
+    file, or a model trained without ``align``. Neither name becomes a path unchecked."""
+    if not is_name(name) or file not in ALIGNMENT_FILES:
+        raise NotFoundError(f"no alignment file {file!r} of model {name!r} (files: "
+                            f"{', '.join(ALIGNMENT_FILES)})")
+    path = Path(models_dir) / name / "alignment" / file
+    if not path.is_file():
+        raise NotFoundError(f"model {name!r} has no {file} (trained without align?)")
+    return path, ALIGNMENT_FILES[file]
+

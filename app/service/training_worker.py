@@ -76,11 +76,15 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
         clouds[inst] = np.asarray(full_view(mesh, n_points=2 * opts["points"]), dtype=float)
         loaded[inst] = Path(path)
         _emit(out, progress=0.3 * (i + 1) / len(meshes))
-    _emit(out, progress=0.3, stage="registering and PCA")
     known = {f.name for f in fields(TrainParams)}
     tp = replace(TrainParams(), **{k: v for k, v in opts.items() if k in known})
     if "workers" in known:
         tp = replace(tp, workers=1)  # one core per job; the server bounds the jobs
+    alignment = None
+    if opts.get("align"):
+        alignment, clouds, tp = _align(clouds, opts, tp, out)
+        loaded = {k: v for k, v in loaded.items() if k in clouds}
+    _emit(out, progress=0.3, stage="registering and PCA")
     model = train(
         clouds,
         tp,
@@ -91,14 +95,76 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
         log=lambda msg: _emit(out, stage=str(msg)[:200]),
     )
     _emit(out, progress=0.95, stage="saving")
-    save_model(model, Path(spec["target"]))  # atomic: the model appears whole or not at all
-    return {
+    target = Path(spec["target"])
+    if alignment is None:
+        save_model(model, target)  # atomic: the model appears whole or not at all
+    else:  # the report and contact sheet inside the model folder, saved with it
+        import shutil
+        import tempfile
+
+        from shapespace.core.space.alignment_report import write_outputs
+
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{target.name}.",
+                                         suffix=".tmp") as tmp:
+            write_outputs(alignment, clouds, Path(tmp) / "alignment",
+                          drop_outliers=bool(opts.get("drop_outliers")))
+            save_model(model, target)
+            shutil.move(str(Path(tmp) / "alignment"), target / "alignment")
+    result = {
         "model": spec["name"],
         "category": spec["category"],
         "instances": len(model.instances),
         "q": int(model.q),
         "points": int(model.points),
+        "canonical": model.card["canonical_instance"],
     }
+    if alignment is not None:
+        from shapespace.core.space.alignment_report import alignment_record
+
+        rec = alignment_record(alignment, bool(opts.get("drop_outliers")))
+        result["alignment"] = {
+            "reference": rec["canonical"], "mixed_units": rec["mixed_units"],
+            "outliers": rec["outliers"], "notes": rec["notes"],
+            "dropped": sorted(set(rec["meshes"]) - set(clouds)),
+            "lines": [m["line"] for m in rec["meshes"].values()],
+            "meshes": rec["meshes"],
+            "report": f"/models/{spec['name']}/alignment/alignment.md",
+            "contact_sheet": f"/models/{spec['name']}/alignment/contact_sheet.png",
+        }
+    return result
+
+
+def _align(clouds: dict, opts: dict[str, Any], tp: Any, out: Any):
+    """``(Alignment, kept aligned clouds, train params)``: the clouds in one frame (units, up,
+    yaw; outliers left out with ``drop_outliers``), the canonical chosen after aligning
+    (``pose_free_canonical``) unless one is named."""
+    from dataclasses import replace
+
+    from shapespace.core.space.alignment import (
+        AlignParams,
+        align_instances,
+        pose_free_canonical,
+    )
+
+    _emit(out, progress=0.3, stage="aligning the meshes (units, up, yaw)")
+    named = opts.get("canonical", "auto")
+    params = AlignParams(up=tuple(opts["up"]) if opts.get("up") else None,
+                         units=opts.get("units"),
+                         canonical=None if named == "auto" else named)
+    al = align_instances(clouds, params, overrides=opts.get("overrides") or {})
+    by = al.by_name()
+    kept = {n: by[n].apply(clouds[n]) for n in al.kept(bool(opts.get("drop_outliers")))}
+    if named != "auto" and named not in kept:
+        from shapespace.core.errors import InvalidInputError
+
+        raise InvalidInputError(f"canonical {named!r} was left out by the alignment")
+    for note in al.notes:
+        _emit(out, stage=f"alignment: {note}"[:200])
+    if named == "auto":
+        chosen, _ = pose_free_canonical(kept, tp)
+        tp = replace(tp, canonical=chosen)
+        _emit(out, stage=f"canonical after aligning: {chosen}")
+    return al, kept, tp
 
 
 def main(spec_path: str, memory_mb: int) -> None:

@@ -50,6 +50,7 @@ __all__ = [
     "MeshAlignment",
     "UNITS",
     "align_instances",
+    "check_overrides",
     "folder_warnings",
     "pose_free_canonical",
     "upright_rotation",
@@ -469,7 +470,13 @@ def _as_rotation(value: Any, where: str) -> np.ndarray:
     raise InvalidInputError(f"{where}: a rotation is [w, x, y, z] or a 3×3 rotation matrix")
 
 
-def _check_overrides(overrides: Mapping[str, Any], names: list[str]) -> dict[str, dict]:
+def check_overrides(overrides: Mapping[str, Any], names: list[str]) -> dict[str, dict]:
+    """The overrides ``{name: {skip, scale, up, rotation}}`` checked against the instance
+    ``names`` (``InvalidInputError`` naming the first bad one); ups normalised, rotations as
+    3×3 matrices."""
+    if not isinstance(overrides, Mapping):
+        raise InvalidInputError("overrides: an object {instance name: {skip, scale, up, "
+                                "rotation}}")
     out = {}
     for name, o in overrides.items():
         if name not in names:
@@ -509,7 +516,7 @@ def align_instances(
     names = sorted(clouds)
     if len(names) < 2:
         raise InvalidInputError("alignment needs at least 2 instances")
-    ov = _check_overrides(overrides or {}, names)
+    ov = check_overrides(overrides or {}, names)
     live = [n for n in names if not ov.get(n, {}).get("skip")]
     if len(live) < 2:
         raise InvalidInputError("alignment needs at least 2 instances that are not skipped")

@@ -18,7 +18,8 @@ import numpy as np
 from shapespace.core.data.io import atomic_write_bytes, atomic_write_text
 from shapespace.core.space.alignment import Alignment
 
-__all__ = ["OVERRIDES_EXAMPLE", "contact_sheet", "report_text", "write_report"]
+__all__ = ["OVERRIDES_EXAMPLE", "alignment_record", "contact_sheet", "mesh_line", "report_text",
+           "write_outputs", "write_report"]
 
 OVERRIDES_EXAMPLE = ('{"<name>": {"skip": true}, "<name>": {"scale": 0.001}, '
                      '"<name>": {"up": [0, 1, 0]}, "<name>": {"rotation": [1, 0, 0, 0]}}')
@@ -71,6 +72,55 @@ def report_text(alignment: Alignment, *, drop_outliers: bool = False,
         "",
     ]
     return "\n".join(lines)
+
+
+def mesh_line(m: Any, drop_outliers: bool = False) -> str:
+    """One instance's alignment in a line: unit, up, yaw, energy, status and notes."""
+    if m.skipped:
+        return f"{m.name}: skipped (override file)"
+    status = ("OUTLIER, dropped" if drop_outliers else "OUTLIER, kept") if m.outlier else "ok"
+    sym = "symmetric about up, " if m.symmetric else ""
+    notes = f" — {'; '.join(m.notes)}" if m.notes else ""
+    return (f"{m.name}: {m.unit} (×{m.scale:g}), up {_vec(m.up)} from {m.up_source}, yaw "
+            f"{m.yaw_deg:.1f}°, {sym}energy {m.energy:.3f}: {status}{notes}")
+
+
+def alignment_record(alignment: Alignment, drop_outliers: bool = False) -> dict[str, Any]:
+    """The alignment as JSON-ready data: the folder's findings and, per instance, the 4×4
+    similarity applied (``matrix``), unit, up, energy, flags, notes and its ``line``."""
+    return {
+        "canonical": alignment.canonical,
+        "mixed_units": alignment.mixed_units,
+        "energy_threshold": alignment.energy_threshold,
+        "outliers": alignment.outliers(),
+        "notes": list(alignment.notes),
+        "meshes": {
+            m.name: {"unit": m.unit, "scale": None if m.skipped else m.scale,
+                     "matrix": None if m.skipped else m.matrix().tolist(),
+                     "up": m.up.tolist(), "up_source": m.up_source, "yaw_deg": m.yaw_deg,
+                     "energy": None if m.skipped else m.energy, "symmetric": m.symmetric,
+                     "outlier": m.outlier, "skipped": m.skipped, "notes": list(m.notes),
+                     "line": mesh_line(m, drop_outliers)}
+            for m in alignment.meshes
+        },
+    }
+
+
+def write_outputs(alignment: Alignment, aligned: Mapping[str, np.ndarray],
+                  out: str | os.PathLike, *, drop_outliers: bool = False,
+                  overrides_path: str | None = None) -> str:
+    """``alignment.md``, ``contact_sheet.png`` and ``alignment.json`` in the folder ``out``
+    (each written atomically); returns the report's text."""
+    import json
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = report_text(alignment, drop_outliers=drop_outliers, overrides_path=overrides_path)
+    atomic_write_text(out / "alignment.md", text)
+    contact_sheet(alignment, aligned, out / "contact_sheet.png")
+    atomic_write_text(out / "alignment.json",
+                      json.dumps(alignment_record(alignment, drop_outliers), indent=2) + "\n")
+    return text
 
 
 def write_report(alignment: Alignment, path: str | os.PathLike, **kwargs: Any) -> Path:
