@@ -181,8 +181,7 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     """
     import hashlib
 
-    import trimesh
-    from scipy.spatial import ConvexHull
+    from shapespace.core.data.stable_poses import stable_faces
 
     # keyed by the mean shape's bytes (an id() can be reused), bounded (a service reloads
     # models): a cache, not state, since the value is a pure function of the key
@@ -191,29 +190,9 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     cached = _RESTING.get(key)
     if cached is not None:
         return cached
-    hull = trimesh.convex.convex_hull(np.asarray(model.canonical) + np.asarray(model.basis0))
-    c = np.asarray(hull.center_mass)
-    V, F, N = np.asarray(hull.vertices), np.asarray(hull.faces), np.asarray(hull.face_normals)
-    a, b, d = V[F[:, 0]] - c, V[F[:, 1]] - c, V[F[:, 2]] - c
-    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
-    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
-           + np.einsum("ij,ij->i", b, d) * la)  # Van Oosterom & Strackee's solid angle
-    omega = 2.0 * np.abs(np.arctan2(np.einsum("ij,ij->i", a, np.cross(b, d)), den))
-    groups = [list(f) for f in hull.facets]
-    grouped = {i for g in groups for i in g}
-    groups += [[i] for i in range(len(F)) if i not in grouped]
-    found = []
-    for g in groups:
-        n = N[g[0]]
-        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        w = np.cross(n, u)
-        vs = V[np.unique(F[g].ravel())]
-        face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
-        if np.all(face.equations[:, :2] @ np.array([c @ u, c @ w]) + face.equations[:, 2] < 0):
-            found.append((float(omega[g].sum() / (4.0 * np.pi)), -n))
+    ups, shares = stable_faces(np.asarray(model.canonical) + np.asarray(model.basis0))
     merged: list[list] = [[0.0, np.array([0.0, 0.0, 1.0])]]
-    for share, up in sorted(found, key=lambda v: -v[0]):
+    for share, up in zip(shares, ups, strict=True):  # most likely first
         for m in merged:
             if float(up @ m[1]) > np.cos(np.radians(merge_deg)):
                 m[0] += share

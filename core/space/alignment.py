@@ -10,7 +10,8 @@ similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
    metric size (``units`` fixes the unit of all, ``size`` the typical length in metres); a
    folder whose files needed different units is *mixed* and said so;
 2. **up** — candidates from the resting poses of the cloud's convex hull (the faces it can
-   stand on, weighted by the solid angle they subtend from the centre of mass) and the ± principal
+   stand on, weighted by the solid angle they subtend from the centre of mass:
+   ``core.data.stable_poses``, shared with the fit) and the ± principal
    axes; the folder votes: each instance takes the candidate whose upright height/radius
    profile is nearest the folder's median profile (``up`` given: the same for all);
 3. **the rest** — each instance registered rigidly to the canonical (the most typical
@@ -207,73 +208,31 @@ def _length(points: np.ndarray) -> float:
     return float(h.max() - h.min())
 
 
-def _solid_angles(tri: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Solid angle ``(F,)`` of each triangle ``(F, 3, 3)`` seen from ``c`` (Van Oosterom)."""
-    a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
-    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
-    num = np.einsum("ij,ij->i", a, np.cross(b, d))
-    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
-           + np.einsum("ij,ij->i", b, d) * la)
-    return np.abs(2.0 * np.arctan2(num, den))
-
-
 def resting_ups(points: np.ndarray, max_poses: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the poses the cloud can rest in, and their weights ``(K,)``.
 
-    The convex hull's faces, grouped by normal (10°), each weighted by the solid angle it
-    subtends from the centre of mass (the points' mean: a thin shell's), kept when the
-    centre of mass projects inside the hull's footprint on that plane (it stands); the up of a
-    face is minus its outward normal. Weights sum to 1 over the kept poses.
+    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``: the hull's
+    centre of mass, as a solid, inside the face; weighted by the solid angle the face subtends
+    from it), merged when their ups are within 10°, the ``max_poses`` most likely kept.
+    Weights sum to 1 over the kept poses.
     """
-    import trimesh
+    from shapespace.core.data.stable_poses import stable_faces
 
-    hull = trimesh.convex.convex_hull(points)
-    com = points.mean(axis=0)
-    omega = _solid_angles(hull.triangles, com)
-    normals = hull.face_normals
-    order = np.argsort(omega)[::-1]
-    used = np.zeros(len(omega), dtype=bool)
-    ups, weights = [], []
+    ups, shares = stable_faces(points)
     cos_tol = math.cos(math.radians(10.0))
-    verts = hull.vertices
-    for i in order:
-        if used[i]:
-            continue
-        group = (~used) & (normals @ normals[i] > cos_tol)
-        used |= group
-        n = np.average(normals[group], axis=0, weights=omega[group] + 1e-12)
-        n /= np.linalg.norm(n)
-        # stands: the centre of mass above the footprint (vertices within 2 % of the support)
-        support = verts @ n
-        extent = support.max() - support.min()
-        foot = verts[support > support.max() - 0.02 * extent]
-        if len(foot) >= 3 and _inside_footprint(foot, com, n):
-            ups.append(-n)
-            weights.append(float(omega[group].sum()))
-        if len(ups) >= max_poses:
-            break
-    if not ups:  # nothing stands (a sphere-like hull): the largest face
-        ups, weights = [-normals[order[0]]], [1.0]
-    w = np.asarray(weights)
-    return np.asarray(ups), w / w.sum()
-
-
-def _inside_footprint(foot: np.ndarray, com: np.ndarray, n: np.ndarray) -> bool:
-    """Whether ``com`` projects inside the 2-D convex hull of ``foot`` on the plane ⟂ ``n``."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    e1 = np.cross(n, [1.0, 0.0, 0.0])
-    if np.linalg.norm(e1) < 0.1:
-        e1 = np.cross(n, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
-    f2 = np.column_stack([foot @ e1, foot @ e2])
-    c2 = np.array([com @ e1, com @ e2])
-    try:
-        h = ConvexHull(f2)
-    except (QhullError, ValueError):
-        return False
-    return bool(np.all(h.equations[:, :2] @ c2 + h.equations[:, 2] <= 1e-9))
+    merged: list[list] = []
+    for up, share in zip(ups, shares, strict=True):  # most likely first
+        for m in merged:
+            if float(up @ m[0]) > cos_tol:
+                m[1] += float(share)
+                break
+        else:
+            merged.append([up, float(share)])
+    merged = sorted(merged, key=lambda m: -m[1])[:max_poses]
+    if not merged:  # nothing stands (degenerate hull): the longest principal axis
+        return _principal_axes(points)[1][:1], np.ones(1)
+    w = np.array([m[1] for m in merged])
+    return np.array([m[0] for m in merged]), w / w.sum()
 
 
 def _profile(points: np.ndarray, up: np.ndarray) -> np.ndarray:
