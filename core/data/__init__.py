@@ -6,6 +6,7 @@ procedural categories.
 - ``sampling``: full and partial views of meshes, voxel filters, the paper's perturbations,
   the occlusion and silhouette tests;
 - ``repair``: real-world meshes made one closed solid (``repair_mesh``);
+- ``stable_poses``: the faces a convex hull can rest on and their shares (``stable_faces``);
 - ``grasps``: grasp poses on the canonical shape and their versioned JSON files;
 - ``categories/``: procedural mugs and drills with ground-truth grasps.
 
@@ -51,6 +52,7 @@ from shapespace.core.data.sampling import (
     voxel_downsample,
     voxel_filter,
 )
+from shapespace.core.data.stable_poses import solid_angles, stable_faces
 
 __all__ = [
     "Grasp",
@@ -78,6 +80,8 @@ __all__ = [
     "repair_mesh",
     "silhouette_violation",
     "sniff_format",
+    "solid_angles",
+    "stable_faces",
     "unoccluded_indices",
     "view_directions",
     "view_eye",

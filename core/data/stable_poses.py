@@ -9,7 +9,8 @@ walk): a box lands on each face in proportion to the solid angle of that face fr
 centre.
 
 ``stable_faces(points)`` returns the up direction of each stable face (minus its outward
-normal) and its share, for the hull of ``points (N, 3)`` taken as a uniform solid. Used by
+normal) and its share, for the hull of ``points (N, 3)`` taken as a uniform solid (or a given
+centre of mass: a thin shell's sits lower). Used by
 the fit (``core.perception.depth.resting_poses``: the poses a model's mean shape can lie in)
 and by the folder alignment (``core.space.alignment.resting_ups``: up candidates of a mesh).
 """
@@ -34,15 +35,24 @@ def solid_angles(triangles: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return 2.0 * np.abs(np.arctan2(np.einsum("ij,ij->i", a, np.cross(b, d)), den))
 
 
-def stable_faces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def stable_faces(points: np.ndarray, centre: np.ndarray | None = None,
+                 tolerance_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the faces the convex hull of ``points (N, 3)`` can rest
     on, and their shares ``(K,)`` of random drops, most likely first.
 
-    Faces: the hull's coplanar facets (each a polygon of triangles) and its lone triangles.
-    A face is stable when the hull's centre of mass (a uniform solid) projects strictly
-    inside it; its share is its solid angle from the centre of mass over 4π, so the shares
-    of all faces, stable or not, sum to 1 (the unstable ones' drops topple onto others and
-    are not redistributed). Ties keep the hull's face order.
+    ``centre (3,)``: the body's centre of mass; default the hull's as a uniform solid. A
+    thin-walled body (a mug: its mass is its shell, the bottom the heaviest part) is better
+    given the mean of points spread evenly over its surface, which sits lower.
+
+    Faces: the hull's coplanar facets (each a polygon of triangles) and its lone triangles;
+    with ``tolerance_deg`` > 0, the hull's triangles grouped greedily (largest solid angle
+    first) with every unused triangle whose normal is within ``tolerance_deg`` of the seed's
+    — the hull of a sampled cloud has a flat foot made of many nearly coplanar triangles,
+    none of which alone holds the centre of mass. A face's normal: its triangles' normals
+    weighted by their solid angles. A face is stable when the centre of mass projects
+    strictly inside the polygon of its vertices; its share is its solid angle from the centre
+    of mass over 4π, so the shares of all faces, stable or not, sum to 1 (the unstable ones'
+    drops topple onto others and are not redistributed). Ties keep the hull's face order.
     """
     import trimesh
     from scipy.spatial import ConvexHull, QhullError
@@ -57,20 +67,28 @@ def stable_faces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         hull = trimesh.convex.convex_hull(p)
     except (QhullError, ValueError) as exc:
         raise InvalidInputError(f"the points span no volume: {exc}") from None
-    c = np.asarray(hull.center_mass)
+    c = np.asarray(hull.center_mass if centre is None else centre, dtype=np.float64)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise InvalidInputError("centre must be three finite numbers")
     V, F, N = np.asarray(hull.vertices), np.asarray(hull.faces), np.asarray(hull.face_normals)
     omega = solid_angles(V[F], c)
-    groups = [list(f) for f in hull.facets]
-    grouped = {i for g in groups for i in g}
-    groups += [[i] for i in range(len(F)) if i not in grouped]
+    if tolerance_deg > 0:
+        groups, normals = _near_coplanar(N, omega, tolerance_deg)
+    else:
+        groups = [list(f) for f in hull.facets]
+        grouped = {i for g in groups for i in g}
+        groups += [[i] for i in range(len(F)) if i not in grouped]
+        normals = [N[g[0]] for g in groups]
     ups, shares = [], []
-    for g in groups:
-        n = N[g[0]]
+    for g, n in zip(groups, normals, strict=True):
         u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
         u /= np.linalg.norm(u)
         w = np.cross(n, u)
         vs = V[np.unique(F[g].ravel())]
-        face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
+        try:
+            face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
+        except (QhullError, ValueError):  # a sliver: holds nothing
+            continue
         if np.all(face.equations[:, :2] @ np.array([c @ u, c @ w]) + face.equations[:, 2] < 0):
             ups.append(-n)
             shares.append(float(omega[g].sum() / (4.0 * np.pi)))
@@ -79,3 +97,22 @@ def stable_faces(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     s = np.asarray(shares)
     order = np.argsort(-s, kind="stable")
     return np.asarray(ups)[order], s[order]
+
+
+def _near_coplanar(normals: np.ndarray, omega: np.ndarray, tolerance_deg: float
+                   ) -> tuple[list[list[int]], list[np.ndarray]]:
+    """Triangles grouped greedily by normal (seeds in order of solid angle), and each
+    group's solid-angle-weighted unit normal."""
+    cos_tol = np.cos(np.radians(tolerance_deg))
+    used = np.zeros(len(omega), dtype=bool)
+    groups, out = [], []
+    for i in np.argsort(omega, kind="stable")[::-1]:
+        if used[i]:
+            continue
+        member = (~used) & (normals @ normals[i] > cos_tol)
+        used |= member
+        n = np.average(normals[member], axis=0, weights=omega[member] + 1e-12)
+        groups.append([int(k) for k in np.flatnonzero(member)])
+        out.append(n / np.linalg.norm(n))
+    return groups, out
+

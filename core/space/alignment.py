@@ -211,14 +211,17 @@ def _length(points: np.ndarray) -> float:
 def resting_ups(points: np.ndarray, max_poses: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the poses the cloud can rest in, and their weights ``(K,)``.
 
-    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``: the hull's
-    centre of mass, as a solid, inside the face; weighted by the solid angle the face subtends
-    from it), merged when their ups are within 10°, the ``max_poses`` most likely kept.
-    Weights sum to 1 over the kept poses.
+    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``: the centre
+    of mass inside the face; weighted by the solid angle the face subtends from it), the
+    centre of mass a thin shell's (the points' mean: a mug's bottom weighs it down, so it
+    stands on its foot rather than its rim), the hull's triangles grouped within 10° (a
+    sampled foot is many nearly coplanar triangles), merged when their ups are within 10°,
+    the ``max_poses`` most likely kept. Weights sum to 1 over the kept poses.
     """
     from shapespace.core.data.stable_poses import stable_faces
 
-    ups, shares = stable_faces(points)
+    p = np.asarray(points, dtype=np.float64)
+    ups, shares = stable_faces(p, centre=p.mean(axis=0), tolerance_deg=10.0)
     cos_tol = math.cos(math.radians(10.0))
     merged: list[list] = []
     for up, share in zip(ups, shares, strict=True):  # most likely first

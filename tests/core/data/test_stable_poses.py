@@ -74,3 +74,39 @@ def test_solid_angle_of_an_octant():
 def test_bad_points_are_refused(bad):
     with pytest.raises(InvalidInputError):
         stable_faces(bad)
+
+
+def test_a_lower_centre_of_mass_favours_the_foot():
+    # a cone frustum: the hull's solid centre vs a centre near the wide foot
+    t = np.linspace(0.0, 2 * math.pi, 64, endpoint=False)
+    foot = np.column_stack([0.05 * np.cos(t), 0.05 * np.sin(t), np.zeros(64)])
+    rim = np.column_stack([0.04 * np.cos(t), 0.04 * np.sin(t), np.full(64, 0.1)])
+    pts = np.vstack([foot, rim])
+
+    def share(c, z):
+        ups, shares = stable_faces(pts, centre=c)
+        return float(shares[int(np.argmax(ups @ [0.0, 0.0, z]))])
+
+    low = np.array([0.0, 0.0, 0.01])
+    assert share(low, 1.0) > share(None, 1.0)  # more drops land on the foot
+    assert share(low, -1.0) < share(None, -1.0)
+    want = 2 * math.pi * (1 - 0.01 / math.hypot(0.01, 0.05)) / (4 * math.pi)
+    assert share(low, 1.0) == pytest.approx(want, rel=2e-3)
+
+
+def test_a_sampled_foot_holds_once_its_triangles_are_grouped():
+    # a cylinder's surface sampled at random: its flat foot is many nearly coplanar
+    # triangles of the hull; grouped within 10°, the foot is one face under the centre
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0, 2 * math.pi, 400)
+    rad = 0.04 * np.sqrt(rng.uniform(0, 1, 400))
+    z = rng.normal(0.0, 2e-4, 400)  # a scan's noise on the foot
+    foot = np.column_stack([rad * np.cos(t), rad * np.sin(t), z])
+    s = rng.uniform(0, 2 * math.pi, 400)
+    wall = np.column_stack([0.04 * np.cos(s), 0.04 * np.sin(s), rng.uniform(0, 0.1, 400)])
+    pts = np.vstack([foot, wall])
+    ups, shares = stable_faces(pts, tolerance_deg=10.0)
+    k = int(np.argmax(ups @ [0.0, 0.0, 1.0]))
+    assert ups[k][2] > math.cos(math.radians(2.0))
+    want = 2 * math.pi * (1 - 0.05 / math.hypot(0.05, 0.04)) / (4 * math.pi)
+    assert shares[k] == pytest.approx(want, rel=0.05)
