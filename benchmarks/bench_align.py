@@ -25,6 +25,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _common import write_result
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.data.io import load_mesh
 from shapespace.core.data.sampling import full_view, partial_view, view_directions
@@ -162,9 +163,7 @@ def main() -> int:
                   f"hand model with train's own canonical search {e_auto:.2f} mm "
                   f"({e_align / e_auto:.3f}×)", ""]
         print("\n".join(lines[-(len(rows) + 9):]), flush=True)
-    text = "\n".join(lines) + "\n"
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(text)
+    write_result(args.out, "\n".join(lines) + "\n")
     print(f"wrote {args.out}")
     return 0
 
