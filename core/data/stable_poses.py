@@ -36,9 +36,11 @@ def solid_angles(triangles: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 def stable_faces(points: np.ndarray, centre: np.ndarray | None = None,
-                 tolerance_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                 tolerance_deg: float = 0.0, contact: float | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the faces the convex hull of ``points (N, 3)`` can rest
-    on, and their shares ``(K,)`` of random drops, most likely first.
+    on, and their shares ``(K,)`` of random drops, in the order the faces were formed (the
+    hull's facets; with ``tolerance_deg``, the groups' seeds by solid angle, largest first).
 
     ``centre (3,)``: the body's centre of mass; default the hull's as a uniform solid. A
     thin-walled body (a mug: its mass is its shell, the bottom the heaviest part) is better
@@ -50,12 +52,14 @@ def stable_faces(points: np.ndarray, centre: np.ndarray | None = None,
     — the hull of a sampled cloud has a flat foot made of many nearly coplanar triangles,
     none of which alone holds the centre of mass. A face's normal: its triangles' normals
     weighted by their solid angles. A face is stable when the centre of mass projects
-    strictly inside the polygon of its vertices; its share is its solid angle from the centre
+    strictly inside the polygon of its vertices (``contact``: of every hull vertex within
+    ``contact`` × the hull's extent along the normal of the supporting plane — the patch a
+    noisy sampled foot touches the table with); its share is its solid angle from the centre
     of mass over 4π, so the shares of all faces, stable or not, sum to 1 (the unstable ones'
     drops topple onto others and are not redistributed). Ties keep the hull's face order.
     """
     import trimesh
-    from scipy.spatial import ConvexHull, QhullError
+    from scipy.spatial import QhullError
 
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4 or not np.isfinite(p).all():
@@ -81,22 +85,32 @@ def stable_faces(points: np.ndarray, centre: np.ndarray | None = None,
         normals = [N[g[0]] for g in groups]
     ups, shares = [], []
     for g, n in zip(groups, normals, strict=True):
-        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        w = np.cross(n, u)
-        vs = V[np.unique(F[g].ravel())]
-        try:
-            face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
-        except (QhullError, ValueError):  # a sliver: holds nothing
-            continue
-        if np.all(face.equations[:, :2] @ np.array([c @ u, c @ w]) + face.equations[:, 2] < 0):
+        if contact is None:
+            vs = V[np.unique(F[g].ravel())]
+        else:
+            support = V @ n
+            vs = V[support > support.max() - contact * float(np.ptp(support))]
+        if len(vs) >= 3 and _projects_inside(vs, c, n):
             ups.append(-n)
             shares.append(float(omega[g].sum() / (4.0 * np.pi)))
     if not ups:
         return np.zeros((0, 3)), np.zeros(0)
-    s = np.asarray(shares)
-    order = np.argsort(-s, kind="stable")
-    return np.asarray(ups)[order], s[order]
+    return np.asarray(ups), np.asarray(shares)
+
+
+def _projects_inside(vs: np.ndarray, c: np.ndarray, n: np.ndarray) -> bool:
+    """Whether ``c`` projects strictly inside the 2-D hull of ``vs`` on the plane ⟂ ``n``."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(n, u)
+    try:
+        face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
+    except (QhullError, ValueError):  # a sliver: holds nothing
+        return False
+    return bool(np.all(face.equations[:, :2] @ np.array([c @ u, c @ w])
+                       + face.equations[:, 2] < 0))
 
 
 def _near_coplanar(normals: np.ndarray, omega: np.ndarray, tolerance_deg: float
@@ -106,7 +120,7 @@ def _near_coplanar(normals: np.ndarray, omega: np.ndarray, tolerance_deg: float
     cos_tol = np.cos(np.radians(tolerance_deg))
     used = np.zeros(len(omega), dtype=bool)
     groups, out = [], []
-    for i in np.argsort(omega, kind="stable")[::-1]:
+    for i in np.argsort(omega)[::-1]:
         if used[i]:
             continue
         member = (~used) & (normals @ normals[i] > cos_tol)

@@ -191,6 +191,8 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     if cached is not None:
         return cached
     ups, shares = stable_faces(np.asarray(model.canonical) + np.asarray(model.basis0))
+    order = np.argsort(-shares, kind="stable")
+    ups, shares = ups[order], shares[order]
     merged: list[list] = [[0.0, np.array([0.0, 0.0, 1.0])]]
     for share, up in zip(shares, ups, strict=True):  # most likely first
         for m in merged:

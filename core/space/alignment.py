@@ -211,31 +211,21 @@ def _length(points: np.ndarray) -> float:
 def resting_ups(points: np.ndarray, max_poses: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the poses the cloud can rest in, and their weights ``(K,)``.
 
-    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``: the centre
-    of mass inside the face; weighted by the solid angle the face subtends from it), the
-    centre of mass a thin shell's (the points' mean: a mug's bottom weighs it down, so it
-    stands on its foot rather than its rim), the hull's triangles grouped within 10° (a
-    sampled foot is many nearly coplanar triangles), merged when their ups are within 10°,
-    the ``max_poses`` most likely kept. Weights sum to 1 over the kept poses.
+    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``, weighted by
+    the solid angle each subtends from the centre of mass) with the settings of a sampled,
+    thin-walled body: the centre of mass a thin shell's (the points' mean: a mug's bottom
+    weighs it down), the hull's triangles grouped within 10° (a sampled foot is many nearly
+    coplanar triangles), the foot the hull vertices within 2 % of the extent of the support
+    plane; the first ``max_poses`` faces (seeds by solid angle) kept, weights summing to 1.
     """
     from shapespace.core.data.stable_poses import stable_faces
 
     p = np.asarray(points, dtype=np.float64)
-    ups, shares = stable_faces(p, centre=p.mean(axis=0), tolerance_deg=10.0)
-    cos_tol = math.cos(math.radians(10.0))
-    merged: list[list] = []
-    for up, share in zip(ups, shares, strict=True):  # most likely first
-        for m in merged:
-            if float(up @ m[0]) > cos_tol:
-                m[1] += float(share)
-                break
-        else:
-            merged.append([up, float(share)])
-    merged = sorted(merged, key=lambda m: -m[1])[:max_poses]
-    if not merged:  # nothing stands (degenerate hull): the longest principal axis
-        return _principal_axes(points)[1][:1], np.ones(1)
-    w = np.array([m[1] for m in merged])
-    return np.array([m[0] for m in merged]), w / w.sum()
+    ups, shares = stable_faces(p, centre=p.mean(axis=0), tolerance_deg=10.0, contact=0.02)
+    ups, shares = ups[:max_poses], shares[:max_poses]
+    if not len(ups):  # nothing stands (degenerate hull): the longest principal axis
+        return _principal_axes(p)[1][:1], np.ones(1)
+    return ups, shares / shares.sum()
 
 
 def _profile(points: np.ndarray, up: np.ndarray) -> np.ndarray:

@@ -33,8 +33,10 @@ def test_box_rests_on_six_faces_in_proportion_to_their_solid_angle():
             k = int(np.argmax(ups @ e))
             assert ups[k] @ e == pytest.approx(1.0, abs=1e-9)
             assert shares[k] == pytest.approx(want, rel=1e-9)
-    assert np.all(np.diff(shares) <= 1e-12)  # most likely first: the largest faces (x)
-    assert abs(ups[0][0]) == pytest.approx(1.0)
+    # grouped within 10° (a box's faces are 90° apart): the same six, the largest seed first
+    ups10, shares10 = stable_faces(corners, tolerance_deg=10.0, contact=0.02)
+    assert len(ups10) == 6 and abs(ups10[0][0]) == pytest.approx(1.0)
+    np.testing.assert_allclose(np.sort(shares10), np.sort(shares), rtol=1e-9)
 
 
 def test_tall_cylinder_caps_take_their_solid_angle():
