@@ -73,15 +73,19 @@ def observe_depth(
     up_base: object = (0.0, 0.0, 1.0),
     params: SegmentParams | None = None,
     mask_label: int | None = None,
+    rgb: np.ndarray | None = None,
 ) -> DepthObservation:
     """The object in ``depth (H, W)`` metres as a :class:`DepthObservation`.
 
     ``up`` is in the camera frame; ``up_base`` is the base frame's up (used with
     ``camera_pose``, a validated camera → base ``(4, 4)``). ``mask`` may be a label image
     (``mask_label`` picks the object; see :func:`~shapespace.core.perception.segmentation.segment`).
+    ``rgb (H, W, 3)`` uint8, the registered colour image: with a box, it splits a touching
+    neighbour of another colour off the object (``segment``).
     """
     seg = segment(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
-                  params=SegmentParams() if params is None else params, mask_label=mask_label)
+                  params=SegmentParams() if params is None else params, mask_label=mask_label,
+                  rgb=rgb)
     notes = list(seg.notes)
     pose = None if camera_pose is None else np.asarray(camera_pose, dtype=float)
     if up is not None:
@@ -116,7 +120,7 @@ def upright_rotation(up: object) -> np.ndarray:
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,
                   viewpoint: object | None = None, free_space=None, point_views=None,
-                  resting: np.ndarray | None = None):
+                  resting: np.ndarray | None = None, judge: bool = True):
     """:func:`~shapespace.core.fit.inference.infer` on a cloud whose up direction is known.
 
     The fit's yaw starts assume the object stands along the cloud's +z; a camera's frame has
@@ -128,6 +132,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     ``params.viewpoints`` (several sensors, with ``point_views``: each point's sensor).
     ``resting (3, 3)``: the object rests in this pose (canonical → resting frame, z up; one of
     :func:`resting_poses`) instead of upright: the yaw starts turn it about the up direction.
+    ``judge``: as for :func:`~shapespace.core.fit.inference.infer` (``False``: the caller
+    judges the fit itself).
     """
     from dataclasses import replace
 
@@ -138,7 +144,8 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     if viewpoint is not None:
         params = replace(params, viewpoint=tuple(float(v) for v in np.reshape(viewpoint, 3)))
     if up is None:
-        return infer(model, points, params, free_space=free_space, point_views=point_views)
+        return infer(model, points, params, free_space=free_space, point_views=point_views,
+                     judge=judge)
     G = upright_rotation(up)
     axis = np.array([0.0, 0.0, 1.0])
     if resting is not None:  # fit R' about the model's axis a = Rᵀz; the pose is then R R'
@@ -155,7 +162,7 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     turned = None if free_space is None else (lambda c: free_space(np.asarray(c) @ G))
     res = infer(model, np.asarray(points, dtype=float) @ G.T,
                 replace(params, up=tuple(float(v) for v in axis)), free_space=turned,
-                point_views=point_views)
+                point_views=point_views, judge=judge)
     def back(h):  # the same pose and shape in the cloud's own frame
         return replace(h, rotation=matrix_to_quaternion(G.T @ quaternion_to_matrix(h.rotation)),
                        translation=G.T @ np.asarray(h.translation, dtype=float),
@@ -181,8 +188,7 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     """
     import hashlib
 
-    import trimesh
-    from scipy.spatial import ConvexHull
+    from shapespace.core.data.stable_poses import stable_faces
 
     # keyed by the mean shape's bytes (an id() can be reused), bounded (a service reloads
     # models): a cache, not state, since the value is a pure function of the key
@@ -191,29 +197,11 @@ def resting_poses(model, max_poses: int = 5, min_share: float = 0.02,
     cached = _RESTING.get(key)
     if cached is not None:
         return cached
-    hull = trimesh.convex.convex_hull(np.asarray(model.canonical) + np.asarray(model.basis0))
-    c = np.asarray(hull.center_mass)
-    V, F, N = np.asarray(hull.vertices), np.asarray(hull.faces), np.asarray(hull.face_normals)
-    a, b, d = V[F[:, 0]] - c, V[F[:, 1]] - c, V[F[:, 2]] - c
-    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
-    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
-           + np.einsum("ij,ij->i", b, d) * la)  # Van Oosterom & Strackee's solid angle
-    omega = 2.0 * np.abs(np.arctan2(np.einsum("ij,ij->i", a, np.cross(b, d)), den))
-    groups = [list(f) for f in hull.facets]
-    grouped = {i for g in groups for i in g}
-    groups += [[i] for i in range(len(F)) if i not in grouped]
-    found = []
-    for g in groups:
-        n = N[g[0]]
-        u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        w = np.cross(n, u)
-        vs = V[np.unique(F[g].ravel())]
-        face = ConvexHull(np.stack([vs @ u, vs @ w], axis=1))
-        if np.all(face.equations[:, :2] @ np.array([c @ u, c @ w]) + face.equations[:, 2] < 0):
-            found.append((float(omega[g].sum() / (4.0 * np.pi)), -n))
+    ups, shares = stable_faces(np.asarray(model.canonical) + np.asarray(model.basis0))
+    order = np.argsort(-shares, kind="stable")
+    ups, shares = ups[order], shares[order]
     merged: list[list] = [[0.0, np.array([0.0, 0.0, 1.0])]]
-    for share, up in sorted(found, key=lambda v: -v[0]):
+    for share, up in zip(shares, ups, strict=True):  # most likely first
         for m in merged:
             if float(up @ m[1]) > np.cos(np.radians(merge_deg)):
                 m[0] += share
@@ -364,7 +352,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                    camera_pose: np.ndarray | None = None, up: object | None = None,
                    params=None, segment_params: SegmentParams | None = None,
                    grasps=None, mask_label: int | None = None,
-                   resting: bool = True) -> DepthCompletion:
+                   resting: bool = True, rgb: np.ndarray | None = None) -> DepthCompletion:
     """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
 
     ``grasps`` defaults to the model's own; ``params`` are the
@@ -375,7 +363,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     ``resting``: when the upright fit does not explain the view well or does not stand on
     the support plane, the model's other resting poses (:func:`resting_poses`: a drill or a
     mug on its side) are fitted too, each with its yaw starts, and the table contact and
-    the energy decide (noted).
+    the energy decide (noted). ``rgb (H, W, 3)`` uint8: the colour image registered to the
+    depth, used with a ``bbox`` to split a touching neighbour off the object
+    (:func:`observe_depth`).
     """
     from dataclasses import replace
 
@@ -388,7 +378,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params,
-                        mask_label=mask_label)
+                        mask_label=mask_label, rgb=rgb)
     params = InferenceParams() if params is None else params
     if params.rotation_prior > 0:
         if obs.camera_pose is None:
@@ -403,8 +393,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     def free(c):
         return free_space_violation(c, depth, intrinsics)
 
+    # judged once, below, with the frame (free space, support, noise): not here as a cloud
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
-                        free_space=free)
+                        free_space=free, judge=False)
     if resting and obs.up is not None and obs.plane is not None:
         res = _best_resting(model, obs, params, res, free)
     res = replace_notes(res, obs.notes)
@@ -429,13 +420,19 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 
 
 RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame's noise), standing
-# on the table, is kept
+# on the table, with its axis within RESTING_TILT degrees of the table's normal, is kept
+RESTING_TILT = 30.0
 
 
 def _best_resting(model, obs: DepthObservation, params, upright, free):
     """The fit among the model's resting poses that stands on the support plane (lowest
     point within the contact tolerance + 3 σ of the frame's noise) with the lowest energy;
-    ``upright`` when it explains the view well and stands (see ``complete_depth``)."""
+    ``upright`` when it explains the view well, stands and is upright (its axis within
+    ``RESTING_TILT`` of the table's normal: a tilted fit is one resting pose among others,
+    and on the stereo calibration frames, objects of seed 2000 of ``bench_real.py``, 13 of
+    the 31 fits kept tilted without this were wrong, 11 of them with a resting pose more
+    than 30° away 0.1–1.3 lower in energy, while every right one's was 0.13 or more above
+    it; see ``complete_depth``)."""
     from dataclasses import replace
 
     from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
@@ -449,14 +446,18 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
 
     quality = max(upright.fit_quality, explained(
         upright.completed, obs.points, max(0.1 * float(model.scale), NOISE_SIGMAS * sigma)))
-    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol:
+    # the model's up axis as fitted, against the table's: a fit that tilted the object (the
+    # tilted retry) says it is not upright, and then the resting poses are its rivals
+    axis = quaternion_to_matrix(upright.rotation)[:, 2]
+    tilt = float(np.degrees(np.arccos(np.clip(axis @ np.asarray(obs.up, float), -1.0, 1.0))))
+    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol and tilt <= RESTING_TILT:
         return upright
     quick = replace(params, retry_quality=None)
     tried = [("upright", upright)]
     for share, R in resting_poses(model)[1:]:
         tried.append((f"resting pose {len(tried)} ({share:.0%} of drops)",
                       infer_upright(model, obs.points, obs.up, quick, viewpoint=obs.viewpoint,
-                                    free_space=free, resting=R)))
+                                    free_space=free, resting=R, judge=False)))
     lo, hi = params.scale_bounds
     standing = [t for t in tried if abs(contact(t[1])) <= tol
                 and lo * 1.05 < t[1].scale < hi / 1.05] or tried  # at a bound: forced
