@@ -188,7 +188,7 @@ def completion_fields() -> str:
 
     rows = [["field", "in", "meaning"]]
     for name, f in CompletionOut.model_fields.items():
-        where = "every answer" if f.is_required() else "a depth frame's"
+        where = "every answer" if f.is_required() else "where it applies"
         text = " ".join(str(f.description or "").split()).replace("|", "/")
         rows.append([f"`{name}`", where, text])
     return _render(rows)

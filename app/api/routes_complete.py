@@ -171,6 +171,12 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   "trials'): what the view leaves open is decided towards it, e.g. a hidden "
                   "handle's yaw"),
         ] = None,
+        refine: Annotated[
+            bool | None,
+            Query(description="refine the grasps on the completed mesh (a model with a "
+                  "surface): centred on the part, opened to its width + a margin, backed off "
+                  "until the gripper is free; `refinement` says what changed (default false)"),
+        ] = None,
     ) -> Response:
         options: dict[str, Any] = {
             "up": up,
@@ -185,6 +191,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "free_space": free_space,
             "viewpoint": viewpoint,
             "rescale": rescale,
+            "refine": refine,
         }
         model = svc.get_model(name)  # 404 before reading a large body
         if output == "mesh" and model.surface is None:  # 422 before the fit, not after it

@@ -158,6 +158,12 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
                   "in the robot's base frame (a weight, e.g. 20; needs the camera_pose part): "
                   "what the view leaves open, e.g. a hidden handle's yaw, is decided towards it"),
         ] = None,
+        refine: Annotated[
+            bool | None,
+            Query(description="refine the grasps on the completed mesh (a model with a "
+                  "surface): centred on the part, opened to its width + a margin, backed off "
+                  "until the gripper is free; `refinement` says what changed (default false)"),
+        ] = None,
         output: Annotated[
             Literal["json", "mesh"],
             Query(description="json, or mesh: the completed surface (camera frame) as a file "
@@ -171,7 +177,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "estimate_scale": estimate_scale, "starts": starts,
             "max_iterations": max_iterations, "energy": energy, "rotations": rotations,
             "retry": retry, "occlusion": occlusion, "free_space": free_space,
-            "rotation_prior": rotation_prior,
+            "rotation_prior": rotation_prior, "refine": refine,
         }
         model = svc.get_model(name)  # 404 before reading a large body
         if output == "mesh" and model.surface is None:  # 422 before the fit

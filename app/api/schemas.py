@@ -182,6 +182,9 @@ class CompleteJSON(_Strict):
         None, ge=0, le=1000, description="the object stands roughly in the model's canonical "
         "orientation in the cloud's frame (a weight; 0: none, the default; 20: the grasp "
         "trials'): what the view leaves open (a hidden handle's yaw) is decided towards it")
+    refine: bool | None = Field(
+        None, description="refine the grasps on the completed mesh (a model with a surface; "
+        "default false): see `refinement` in the answer")
 
 
 class Alternative(BaseModel):
@@ -254,6 +257,29 @@ class MeshOut(BaseModel):
     faces: int
     folded: bool = Field(description="the field folds the surface over itself (then suspect)")
     notes: list[str]
+
+
+class GraspRefinementOut(BaseModel):
+    """What refining one grasp on the completed mesh changed (``core.grasping.refine``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="the grasp")
+    feasible: bool = Field(description="contacts found, the part fits the jaw, and the gripper "
+                           "is free within the back-off limit; an infeasible grasp is left "
+                           "as warped")
+    backoff: float = Field(description="metres moved back along the approach until the "
+                           "gripper (palm, fingers at the travel opening) is free")
+    shift: float = Field(description="metres moved along the closing axis to the middle of "
+                         "the contacts")
+    opening_before: float = Field(description="the grasp pose's opening as warped, metres")
+    opening_after: float = Field(description="the local width between the contacts + the "
+                                 "margin, metres")
+    width: float | None = Field(description="the part between the fingers, metres (null: "
+                                "none found)")
+    contacts: list[list[float]] = Field(description="(2, 3) the contact points on the "
+                                        "completed surface, `frame` (empty: none)")
+    reason: str = Field(description="why not feasible (empty when feasible)")
 
 
 class CompletionOut(BaseModel):
@@ -347,6 +373,9 @@ class CompletionOut(BaseModel):
         None, description="depth frame: on a flagged fit with a camera pose, where to look next")
     mesh: MeshOut | None = Field(None, description="the completed mesh written (`shapespace "
                                  "complete --out x.obj`; a model with a surface)")
+    refinement: list[GraspRefinementOut] | None = Field(
+        None, description="with refine: per grasp, what refining it on the completed mesh "
+        "changed (`grasps` are then the refined ones; the alternatives' are as warped)")
 
 
 # the names the routes were written with: one schema for both

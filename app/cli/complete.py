@@ -102,10 +102,17 @@ def add_parser(subparsers) -> None:
         "frame (with --depth: the base frame of --camera-pose) (weight W, e.g. 20; default 0: "
         "none): what the view leaves open, such as a hidden handle's yaw, is decided towards it",
     )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the grasps on the completed mesh (a model with a surface): centred on "
+        "the part between the fingers, opened to its width + a margin, backed off along the "
+        "approach until the gripper is free; the answer's refinement says what changed",
+    )
     p.set_defaults(func=run)
 
 
-def result_json(done, model, folder, next_view=None) -> dict:
+def result_json(done, model, folder, next_view=None, refine: bool = False) -> dict:
     """The JSON object printed by ``--json``: the one result schema
     (``app.api.schemas.CompletionOut``), from the core result's own ``to_dict`` (an
     ``InferenceResult`` of a cloud or a ``DepthCompletion`` of a depth frame), or for several
@@ -113,12 +120,12 @@ def result_json(done, model, folder, next_view=None) -> dict:
     from shapespace.core.perception.depth import DepthCompletion
 
     if isinstance(done, DepthCompletion):
-        return done.to_dict(model, folder=folder, next_view=next_view)
+        return done.to_dict(model, folder=folder, next_view=next_view, refine=refine)
     if hasattr(done, "to_dict"):
-        return done.to_dict(model, folder=folder)
+        return done.to_dict(model, folder=folder, refine=refine)
     from shapespace.app.service.depth import frames_answer
 
-    return frames_answer(done, model, folder=folder)
+    return frames_answer(done, model, folder=folder, refine=refine)
 
 
 def _copy_line(out: dict) -> str:
@@ -230,7 +237,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
     wants_mesh = args.out and (args.mesh or args.out.lower().endswith((".obj", ".stl", ".glb")))
-    if wants_mesh and model.surface is None:  # before the fit, not after it
+    if (wants_mesh or args.refine) and model.surface is None:  # before the fit, not after it
         from shapespace.core.space.surface import POINTS_ONLY
 
         raise InvalidInputError(POINTS_ONLY.format(name=model.name))
@@ -257,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
         result = done = infer(model, cloud, params) if args.up is None else \
             infer_upright(model, cloud, args.up, params)
     surface = _write_out(args, model, result) if args.out else None
-    out = result_json(done, model, folder, next_view)
+    out = result_json(done, model, folder, next_view, refine=args.refine)
     if surface is not None:
         out["mesh"] = {"vertices": len(surface.vertices), "faces": len(surface.faces),
                        "folded": bool(surface.folded), "notes": list(surface.notes)}
@@ -297,6 +304,13 @@ def _print_text(out: dict, model, written: str | None) -> None:
         for p in g["poses"]:
             print(f"grasp        {g['name']}/{p['name']}: position "
                   f"{[round(v, 4) for v in p['position']]}")
+    for r in out.get("refinement") or ():
+        if r["feasible"]:
+            print(f"refined      {r['name']}: backed off {1000 * r['backoff']:.1f} mm, moved "
+                  f"{1000 * r['shift']:+.1f} mm across, opening {1000 * r['opening_before']:.1f}"
+                  f" -> {1000 * r['opening_after']:.1f} mm")
+        else:
+            print(f"refined      {r['name']}: not feasible, kept as warped ({r['reason']})")
     if out.get("base") is not None:
         for g in out["base"]["grasps"]:
             for p in g["poses"]:

@@ -104,6 +104,7 @@ class Completion:
         result is JSON-ready (camera frame; ``base`` with a camera pose)."""
         e = self._registry.entry(name)
         opts = complete_options(options)
+        _check_refine(e, opts)
         for key in ("viewpoint", "rescale", "up"):
             if getattr(opts, key) is not None:
                 raise InvalidInputError(
@@ -170,6 +171,7 @@ class Completion:
         queue_timeout_s: float,
     ) -> dict[str, Any]:
         e = self._registry.entry(name)
+        _check_refine(e, opts)
         with e.lock:
             grasps, folder, copy = e.grasps, str(e.folder), e.source
         request = {
@@ -202,3 +204,11 @@ class Completion:
             "the fit result",
         )
         return out
+
+
+def _check_refine(entry, opts: CompleteOptions) -> None:
+    """``refine`` needs the model's surface: a points-only model is refused before the fit."""
+    if opts.refine and entry.model.surface is None:
+        from shapespace.core.space.surface import POINTS_ONLY
+
+        raise InvalidInputError(POINTS_ONLY.format(name=entry.model.name))

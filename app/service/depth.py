@@ -178,7 +178,8 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
 
     # one result schema for every front end: DepthCompletion.to_dict (camera frame, and the
     # base frame under ``base`` when a camera pose was given), with the next view to take
-    return done.to_dict(model, grasps, next_view=next_view_of_depth(done, depth, intrinsics))
+    return done.to_dict(model, grasps, next_view=next_view_of_depth(done, depth, intrinsics),
+                        refine=bool(request["overrides"].get("refine")))
 
 
 def _read_frame(f: dict[str, Any]):
@@ -211,13 +212,14 @@ def fit_frames(request: dict[str, Any], model: Any, params: Any, grasps: tuple
 
     frames = [_read_frame(f) for f in [request["frame"], *request["frames"]]]
     done = complete_frames(model, frames, params=params, grasps=grasps)
-    return frames_answer(done, model, grasps)
+    return frames_answer(done, model, grasps, refine=bool(request["overrides"].get("refine")))
 
 
 def frames_answer(done: Any, model: Any, grasps: tuple | None = None, *,
-                  folder: Any = None) -> dict[str, Any]:
+                  folder: Any = None, refine: bool = False) -> dict[str, Any]:
     """Several frames completed (``core.perception.frames.complete_frames``) as the one
-    result schema (base frame; ``base`` repeats it), for the service and the CLI alike."""
+    result schema (base frame; ``base`` repeats it), for the service and the CLI alike;
+    ``refine``: the grasps refined on the completed mesh (``core.grasping.refine``)."""
     from shapespace.core.data.grasps import grasps_to_json
     from shapespace.core.perception.depth import mask_json
 
@@ -252,4 +254,8 @@ def frames_answer(done: Any, model: Any, grasps: tuple | None = None, *,
         "fused": [list(ff.members) for ff in obs.fused],
         "next_view": None if done.next_view is None else done.next_view.to_dict(),
     })
+    if refine:
+        from shapespace.core.grasping.refine import refine_answer
+
+        out = refine_answer(model, out)
     return out

@@ -38,7 +38,11 @@ class CompleteOptions:
     the object stands roughly in the model's canonical orientation in the cloud's frame (a
     depth frame: in the robot's base frame, so it needs ``camera_pose``), so what the view
     leaves open is decided towards it (a hidden handle: the free yaw nearest to the
-    canonical one).
+    canonical one); ``refine``: the grasps refined on the completed mesh (a model with a
+    surface): centred on the part between the fingers, opened to its width plus a margin,
+    backed off along the approach until the gripper is free, with ``refinement`` (what
+    changed, per grasp) in the answer (``core.grasping.refine``; default false: the grasps as
+    transferred).
     """
 
     estimate_scale: bool | None = None
@@ -53,6 +57,7 @@ class CompleteOptions:
     rescale: bool | None = None
     up: tuple[float, float, float] | None = None
     rotation_prior: float | None = None
+    refine: bool | None = None
 
     def validated(self) -> CompleteOptions:
         if self.viewpoint is not None:
@@ -74,7 +79,7 @@ class CompleteOptions:
             v = validate_rotation_prior(self.rotation_prior)
             if v != self.rotation_prior or not isinstance(self.rotation_prior, float):
                 return replace(self, rotation_prior=v).validated()
-        for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale"):
+        for key in ("estimate_scale", "retry", "occlusion", "free_space", "rescale", "refine"):
             v = getattr(self, key)
             if v is not None and not isinstance(v, bool):
                 raise InvalidInputError(f"{key} must be true or false")

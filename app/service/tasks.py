@@ -101,7 +101,8 @@ def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     if up is not None:
         notes.append("yaw starts about the given up direction")
     # one result schema for every front end: InferenceResult.to_dict, in the cloud's units
-    out = in_units(r, k).to_dict(model, tuple(request.get("grasps") or ()))
+    out = in_units(r, k).to_dict(model, tuple(request.get("grasps") or ()),
+                                 refine=bool(request["overrides"].get("refine")))
     out["notes"] = [*notes, *out["notes"]]
     out["observed_points"] = int(len(points))
     return out

@@ -32,7 +32,8 @@ from shapespace.core.evaluation.experiments import (
 from shapespace.core.grasping.physics import TrialParams
 from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
-GRASP_METHODS = ("cls", "cls-prior", "truth", "rigid", "cpd", "cls-full", "cls-look-again")
+GRASP_METHODS = ("cls", "cls-prior", "truth", "rigid", "cpd", "cls-full", "cls-look-again",
+                 "cls-refined", "rigid-refined")
 CONDITION_KINDS = ("none", "noise", "translation", "rotation", "occlusion", "yaw")
 DEFAULT_CONDITIONS = (("none", 0.0), ("noise", 0.004), ("translation", 0.03),
                       ("rotation", PI / 8))

@@ -24,20 +24,23 @@ import numpy as np
 KEYS = ("model", "instance", "view", "perturbation", "level", "method", "grasp")
 CSV_COLUMNS = KEYS + ("success", "cause", "detail", "lifted", "grip_opening", "position_mm",
                       "orientation_deg", "travel_opening_mm", "truth_width_mm", "fit_quality",
-                      "ambiguous", "stands")
+                      "ambiguous", "stands", "handle_in_view")
 TIMING_COLUMNS = KEYS + ("sim_seconds", "fit_seconds")
 CAUSE_ORDER = ("success", "collision", "empty_closure", "slip", "fit_failed", "error")
 STYLE = {"cls": "#1f77b4", "cls-prior": "#aec7e8", "truth": "#2ca02c", "rigid": "#9467bd",
-         "cpd": "#d62728", "cls-full": "#17becf", "cls-look-again": "#ff7f0e"}
+         "cpd": "#d62728", "cls-full": "#17becf", "cls-look-again": "#ff7f0e",
+         "cls-refined": "#08306b", "rigid-refined": "#54278f"}
 LABEL = {"cls": "CLS (partial)", "cls-prior": "CLS (partial, orientation prior)",
          "truth": "ground truth", "rigid": "rigid pose only", "cpd": "CPD",
-         "cls-full": "CLS (full view)", "cls-look-again": "CLS (partial, + proposed view)"}
-CLS_METHODS = ("cls", "cls-prior")  # the product on partial views: the goals are theirs
-_SETTING = {"cls": "", "cls-prior": " (orientation prior)"}
+         "cls-full": "CLS (full view)", "cls-look-again": "CLS (partial, + proposed view)",
+         "cls-refined": "CLS, refined on the completed mesh",
+         "rigid-refined": "rigid pose, refined on the canonical mesh"}
+CLS_METHODS = ("cls", "cls-prior", "cls-refined")  # the product on partial views: the goals
+_SETTING = {"cls": "", "cls-prior": " (orientation prior)", "cls-refined": " (refined)"}
 _FLOATS = ("level", "lifted", "grip_opening", "position_mm", "orientation_deg", "fit_quality",
            "travel_opening_mm", "truth_width_mm", "sim_seconds", "fit_seconds")
 HIDDEN_MM = 20.0  # a failed grasp this far off on a view CLS flags ambiguous: pose not seen
-_INTS = ("success", "ambiguous", "stands")
+_INTS = ("success", "ambiguous", "stands", "handle_in_view")
 
 
 def _fmt(v: Any) -> str:
@@ -152,6 +155,20 @@ def goals(rows: Sequence[Mapping[str, Any]],
             if seen:  # where the view fixes the pose (CLS's own flag): what is left
                 out.append((f"{model} handle, views CLS does not flag ambiguous{_SETTING[m]} "
                             "(not a goal)", f"{_rate(seen):.2f} ({len(seen)} trials)", None))
+    for model in _ordered(r["model"] for r in rows):
+        # refined grasps where the view shows the handle: every grasp >= 0.9, and against
+        # the rigid pose refined the same way
+        for grasp in _ordered(r["grasp"] for r in sel(model=model, method="cls-refined")):
+            seen = sel(model=model, grasp=grasp, method="cls-refined", handle_in_view=1)
+            if seen:
+                out.append((f"{model} {grasp}: CLS refined, views that show the handle, ≥ 0.9",
+                            f"{_rate(seen):.2f} ({len(seen)} trials)", _rate(seen) >= 0.9))
+            rigid = sel(model=model, grasp=grasp, method="rigid-refined", handle_in_view=1)
+            if seen and rigid:
+                d = _rate(seen) - _rate(rigid)
+                out.append((f"{model} {grasp}: CLS refined − rigid refined, views that show "
+                            "the handle (not a goal)",
+                            f"{_rate(seen):.2f} − {_rate(rigid):.2f} = {d:+.2f}", None))
     for model in _ordered(r["model"] for r in rows):
         # the gap on the (instance, grasp) pairs that have a ground truth
         pairs = {(r["instance"], r["grasp"]) for r in sel(model=model, method="truth")}

@@ -23,7 +23,14 @@ views:
   map and noise level);
 * ``cls-look-again``: ``cls``, and when its fit is flagged (ambiguous or suspect) a second
   partial view from the view ``core.perception.next_view`` proposes (the current distance,
-  10–70° elevation, all around), both fitted as one observation with their own viewpoints.
+  10–70° elevation, all around), both fitted as one observation with their own viewpoints;
+* ``cls-refined``: ``cls``'s grasps refined on its completed mesh (the model's closed
+  canonical surface through the fitted field, ``core.space.surface.warp_surface``) by
+  ``core.grasping.refine``: centred on the part between the fingers, opened to its width
+  plus a margin, backed off along the approach until the gripper is free (an infeasible grasp
+  is tried as warped); a model without a surface makes these rows ``fit_failed``;
+* ``rigid-refined``: ``rigid``'s grasps refined the same way on the canonical surface under
+  the same rigid pose (no deformation): what the latent adds once both are refined.
 
 Frames. A case's observation is ``T(x) = R (x - c) + c + t`` of the instance's own (upright)
 frame. The true mesh is placed in the observation's frame by ``T``; the perturbation is a
@@ -87,12 +94,14 @@ __all__ = [
     "YCB_MUG_HANDLE", "GraspCase", "GraspTrialParams", "GraspTrialReport", "Instance",
     "Prediction", "folder_instances", "grasp_pose_error", "grasp_trial_rows",
     "homogeneous_inverse", "make_grasp_cases", "pose_opening", "predict_grasps",
-    "procedural_instances", "quick_grasp_params", "rigid_grasps", "run_grasp_trials",
+    "handle_in_view", "procedural_instances", "quick_grasp_params", "refine_on_surface",
+    "rigid_grasps",
+    "run_grasp_trials",
     "run_info", "stands", "travel_opening", "trial_for_view", "validate_grasp_params",
     "ycb_mug_instance",
 ]  # fmt: skip
 
-VIEW_METHODS = ("cls", "rigid", "cpd", "truth")  # what trial_for_view accepts
+VIEW_METHODS = ("cls", "rigid", "cpd", "truth", "cls-refined", "rigid-refined")  # trial_for_view
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,10 +120,12 @@ class Prediction:
 
 def _cls(model, observed: np.ndarray, fit: EvalParams,
          viewpoint: np.ndarray | None = None,
-         rotation_prior: float | None = None) -> tuple[Prediction, Prediction]:
+         rotation_prior: float | None = None, refined: bool = False,
+         ) -> tuple[Prediction, ...]:
     """One CLS fit (with the sensor's ``viewpoint`` ``(3,)`` when known, and
     ``rotation_prior`` instead of the fit's own when given): its warped grasps (``cls``) and
-    the canonical grasps under its pose only (``rigid``)."""
+    the canonical grasps under its pose only (``rigid``); with ``refined`` also both refined
+    on the model's surface (``cls-refined``, ``rigid-refined``: :func:`refine_on_surface`)."""
     from shapespace.core.fit.inference import infer
     from shapespace.core.fit.params import InferenceParams
     from shapespace.core.grasping.warp import warp_poses
@@ -133,7 +144,36 @@ def _cls(model, observed: np.ndarray, fit: EvalParams,
     rigid = rigid_grasps(canonical, quaternion_to_matrix(np.asarray(r.rotation)),
                          r.translation, r.scale)
     q, amb = float(r.fit_quality), bool(r.ambiguous)
-    return Prediction(warped, seconds, q, amb), Prediction(rigid, seconds, q, amb)
+    out = (Prediction(warped, seconds, q, amb), Prediction(rigid, seconds, q, amb))
+    if not refined:
+        return out
+    t1 = time.perf_counter()
+    cls_r = refine_on_surface(model, warped, r)
+    t2 = time.perf_counter()
+    rigid_r = refine_on_surface(model, rigid, r, deformed=False)
+    t3 = time.perf_counter()
+    return (*out, Prediction(cls_r, seconds + t2 - t1, q, amb),
+            Prediction(rigid_r, seconds + t3 - t2, q, amb))
+
+
+def refine_on_surface(model, grasps: Sequence[Grasp], fit, deformed: bool = True,
+                      ) -> tuple[Grasp, ...]:
+    """``grasps`` (observation frame) refined (``core.grasping.refine``) on the model's closed
+    surface placed by ``fit`` (``latent``, ``rotation``, ``translation``, ``scale``): deformed
+    by its latent (the completed mesh), or with ``deformed=False`` the canonical surface under
+    its rigid pose only. ``InvalidInputError`` for a model with points only."""
+    from shapespace.core.grasping.refine import refine_for_fit, refine_grasps
+    from shapespace.core.space.surface import POINTS_ONLY, surface_field
+
+    if deformed:
+        return refine_for_fit(model, grasps, fit.latent, fit.rotation, fit.translation,
+                              fit.scale).grasps
+    if model.surface is None:
+        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
+    f = surface_field(model)
+    R = quaternion_to_matrix(np.asarray(fit.rotation, float))
+    V = float(fit.scale) * f.vertices @ R.T + np.asarray(fit.translation, float)
+    return refine_grasps(trimesh.Trimesh(V, f.faces, process=False), grasps).grasps
 
 
 def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams) -> Prediction:
@@ -189,9 +229,13 @@ def predict_grasps(
     if method in ("cls", "rigid"):
         cls, rigid = _cls(model, observed, fit, viewpoint)
         return cls if method == "cls" else rigid
+    if method in ("cls-refined", "rigid-refined"):
+        _, _, cls, rigid = _cls(model, observed, fit, viewpoint, refined=True)
+        return cls if method == "cls-refined" else rigid
     if method == "cpd":
         return _cpd(model, observed, fit)
-    raise InvalidInputError(f"method {method!r}: expected one of cls, rigid, cpd")
+    raise InvalidInputError(f"method {method!r}: expected one of cls, rigid, cpd, cls-refined, "
+                            "rigid-refined")
 
 
 def trial_for_view(
@@ -301,13 +345,15 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
     p, model = shared.params, shared.model
     preds: dict[str, Prediction | str] = {}
     wanted = set(p.methods) - {"truth"}
-    for key, run in (("cls", lambda: _cls(model, case.observed, p.fit, case.viewpoint)),
+    refined = bool(wanted & {"cls-refined", "rigid-refined"})
+    for key, run in (("cls", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
+                                          refined=refined)),
                      ("cls-prior", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
                                                 ORIENTATION_PRIOR)),
                      ("cls-full", lambda: _cls(model, case.full, p.fit)),
                      ("cls-look-again", lambda: (_cls_look_again(model, inst, case, p),)),
                      ("cpd", lambda: _cpd(model, case.observed, p.fit, shared.canonical_m))):
-        names = {"cls": ("cls", "rigid")}.get(key, (key,))
+        names = {"cls": ("cls", "rigid", "cls-refined", "rigid-refined")}.get(key, (key,))
         if not wanted & set(names):
             continue
         try:
@@ -317,15 +363,18 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
                 preds[n] = f"{type(exc).__name__}: {exc}"[:200]
             continue
         if key == "cls":
-            preds["cls"], preds["rigid"] = out
+            preds["cls"], preds["rigid"] = out[:2]
+            if refined:
+                preds["cls-refined"], preds["rigid-refined"] = out[2:]
         else:
             preds[key] = out if key == "cpd" else out[0]
     truth = {g.name: g for g in inst.grasps}
+    seen = handle_in_view(case, truth.get("handle"))
     rows = []
     for method in (m for m in p.methods if m != "truth"):
         pred = preds[method]
         for g in model.grasps or ():
-            row: dict[str, Any] = {"method": method, "grasp": g.name}
+            row: dict[str, Any] = {"method": method, "grasp": g.name, "handle_in_view": seen}
             if isinstance(pred, str):
                 row.update(success=0, cause="fit_failed", detail=pred)
                 rows.append(row)
@@ -342,6 +391,23 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
                            truth_width_mm=1000.0 * pose_opening(truth[g.name].poses[-1]))
             rows.append(row)
     return rows
+
+
+HANDLE_VIEW_RADIUS = 0.015  # m around the true handle grasp's point
+HANDLE_VIEW_POINTS = 5
+
+
+def handle_in_view(case: GraspCase, handle: Grasp | None) -> int | None:
+    """1 when the case's partial view shows the handle (at least ``HANDLE_VIEW_POINTS``
+    observed points within ``HANDLE_VIEW_RADIUS`` of the true handle grasp's point, which
+    lies on the handle's centreline), 0 when not, ``None`` without a true handle grasp."""
+    if handle is None:
+        return None
+    p = np.asarray(handle.poses[-1].position, float)
+    T = case.to_observation
+    q = T[:3, :3] @ p + T[:3, 3]
+    near = np.linalg.norm(np.asarray(case.observed, float) - q, axis=1) < HANDLE_VIEW_RADIUS
+    return int(np.count_nonzero(near) >= HANDLE_VIEW_POINTS)
 
 
 @dataclass(frozen=True)
@@ -419,7 +485,8 @@ def grasp_trial_rows(
         for r in done[k]:
             by_method.setdefault(r["method"], []).append(r)
         if "truth" in params.methods:
-            by_method["truth"] = [{"method": "truth", "grasp": g, **o}
+            seen = done[k][0].get("handle_in_view") if done[k] else None
+            by_method["truth"] = [{"method": "truth", "grasp": g, "handle_in_view": seen, **o}
                                   for g, o in truth[c.instance].items()]
         for m in params.methods:
             rows += [{**key, **r} for r in by_method.get(m, [])]

@@ -171,7 +171,8 @@ class InferenceResult:
     coverage: float | None = None
     observed_points: int = 0  # points of the cloud given to infer (before any downsampling)
 
-    def to_dict(self, model=None, grasps=None, *, folder=None) -> dict[str, Any]:
+    def to_dict(self, model=None, grasps=None, *, folder=None,
+                refine: bool = False) -> dict[str, Any]:
         """The result as JSON-ready plain types, with the field names of every front end
         (the REST API's completion schema, ``shapespace complete --json``).
 
@@ -179,8 +180,15 @@ class InferenceResult:
         the model's own) into the observation's frame, for the result and each alternative;
         without it ``grasps`` are empty. ``folder``: the model folder it was loaded from, for
         ``source`` (``"shipped"`` or ``"user"``) and ``folder`` (both ``None`` without it).
+        ``refine``: the result's grasps refined on its completed mesh, with ``refinement``
+        (``core.grasping.refine.refine_answer``; a model with a surface, else
+        ``InvalidInputError``).
         """
         chosen = () if model is None else tuple(model.grasps if grasps is None else grasps)
+        if refine:
+            from shapespace.core.grasping.refine import refine_answer
+
+            return refine_answer(model, self.to_dict(model, grasps, folder=folder))
         return {
             **result_envelope(model, folder),
             "frame": "cloud",

@@ -18,6 +18,8 @@ from shapespace.core.grasping.refine import (
     GraspRefinement,
     RefinedGrasps,
     RefineParams,
+    refine_answer,
+    refine_for_fit,
     refine_grasps,
 )
 from shapespace.core.grasping.warp import GraspWarp, prepare_warp, warp_poses
@@ -27,6 +29,8 @@ __all__ = [
     "GraspWarp",
     "RefineParams",
     "RefinedGrasps",
+    "refine_answer",
+    "refine_for_fit",
     "refine_grasps",
     "prepare_warp",
     "warp_poses",

@@ -49,7 +49,7 @@ import numpy as np
 from shapespace.core.data.grasps import Grasp, Pose
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.grasping.physics.gripper import MAX_OPENING
-from shapespace.core.transforms import quaternion_to_matrix
+from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
 MAX_FACES = 500_000
 _EPS = 1e-12
@@ -401,6 +401,53 @@ def refine_grasps(mesh: Any, grasps: Sequence[Grasp],
     return RefinedGrasps(tuple(r.grasp for r in reports), tuple(reports))
 
 
+def refine_for_fit(model: Any, grasps: Sequence[Grasp], latent: np.ndarray,
+                   rotation: np.ndarray = (1.0, 0.0, 0.0, 0.0),
+                   translation: np.ndarray = (0.0, 0.0, 0.0), scale: float = 1.0,
+                   params: RefineParams = RefineParams()) -> RefinedGrasps:
+    """``grasps`` (the fit's frame) refined on the fit's completed mesh: the model's closed
+    canonical surface through the field of ``latent`` ``(q,)`` and the pose ``s R x + t``
+    (``core.space.surface.warp_surface``). ``InvalidInputError`` for a model with points
+    only."""
+    from shapespace.core.space.surface import POINTS_ONLY, warp_surface
+
+    if getattr(model, "surface", None) is None:
+        raise InvalidInputError(POINTS_ONLY.format(name=getattr(model, "name", None)))
+    mesh = warp_surface(model, np.asarray(latent, float), np.asarray(rotation, float),
+                        np.asarray(translation, float), float(scale))
+    return refine_grasps(mesh, grasps, params)
+
+
+def refine_answer(model: Any, answer: dict[str, Any], camera_pose: np.ndarray | None = None,
+                  params: RefineParams = RefineParams()) -> dict[str, Any]:
+    """A completion's JSON answer (the one result schema) with its ``grasps`` refined on its
+    completed mesh (:func:`refine_for_fit`, in the answer's frame) and ``refinement``: the
+    report of each grasp. ``base.grasps`` follow: through ``camera_pose`` ``(4, 4)`` (camera
+    -> base) when given, else (an answer in the base frame) the same grasps. The
+    alternatives keep their warped grasps."""
+    from shapespace.core.data.grasps import grasps_from_json, grasps_to_json
+
+    grasps = grasps_from_json({"grasps": answer.get("grasps") or []})
+    done = refine_for_fit(model, grasps, answer["latent"], answer["rotation"],
+                          answer["translation"], answer["scale"], params)
+    out = {**answer, "grasps": grasps_to_json(done.grasps),
+           "refinement": [r.to_dict() for r in done.reports]}
+    base = answer.get("base")
+    if base is not None:
+        if camera_pose is None:
+            moved = out["grasps"]
+        else:
+            T = np.asarray(camera_pose, float)
+            R, t = T[:3, :3], T[:3, 3]
+            moved = grasps_to_json(tuple(
+                Grasp(g.name, tuple(Pose(q.name, R @ np.asarray(q.position) + t,
+                                         matrix_to_quaternion(R @ quaternion_to_matrix(
+                                             np.asarray(q.quaternion))), dict(q.params))
+                                    for q in g.poses)) for g in done.grasps))
+        out["base"] = {**base, "grasps": moved}
+    return out
+
+
 __all__ = [
     "GraspRefinement",
     "RefineParams",
@@ -409,6 +456,8 @@ __all__ = [
     "gripper_boxes_at",
     "line_intervals",
     "mesh_arrays",
+    "refine_answer",
+    "refine_for_fit",
     "refine_grasp",
     "refine_grasps",
     "smallest_backoff",

@@ -261,7 +261,7 @@ class DepthCompletion:
     assessment: object = None
 
     def to_dict(self, model=None, grasps=None, *, folder=None,
-                next_view=None) -> dict[str, Any]:
+                next_view=None, refine: bool = False) -> dict[str, Any]:
         """JSON-ready, with the field names of every front end (the REST API's completion
         schema, ``shapespace complete --depth --json``): the result's fields
         (:meth:`~shapespace.core.fit.params.InferenceResult.to_dict`, camera frame) with
@@ -269,7 +269,9 @@ class DepthCompletion:
         viewpoint, up, the support plane and, with a camera pose, ``base``; ``frames`` (1)
         and ``next_view`` (the ``core.perception.next_view`` proposal given, e.g.
         ``next_view_of_depth(done, depth, intrinsics)``, else null). ``model`` warps the
-        alternatives' ``grasps`` (default: the model's own); ``folder`` as there."""
+        alternatives' ``grasps`` (default: the model's own); ``folder`` as there; ``refine``:
+        the grasps (camera and base frame) refined on the completed mesh, with
+        ``refinement`` (``core.grasping.refine.refine_answer``)."""
         from shapespace.core.data.grasps import grasps_to_json
         from shapespace.core.grasping.warp import warp_poses
 
@@ -314,6 +316,10 @@ class DepthCompletion:
                 "points": np.asarray(self.completed_base, float).tolist(),
                 "grasps": grasps_to_json(self.grasps_base), "alternatives": alternatives,
             }
+        if refine:
+            from shapespace.core.grasping.refine import refine_answer
+
+            out = refine_answer(model, out, camera_pose=obs.camera_pose)
         return out
 
 

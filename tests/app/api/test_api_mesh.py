@@ -1,6 +1,7 @@
 """``output=mesh`` of ``POST /models/{name}/complete`` through the real app: the completed
 mesh as PLY or GLB, its summary header, closed, and where the fitted field puts it (checked
-against the model's own field evaluated directly); a points-only model answers 422."""
+against the model's own field evaluated directly); a points-only model answers 422 (and to
+``refine=true``, before the fit)."""
 
 from __future__ import annotations
 
@@ -66,6 +67,9 @@ def test_complete_answers_the_completed_mesh(client: TestClient, mesh_models: Pa
 
 def test_points_only_model_and_bad_format_are_422(client: TestClient):
     r = client.post("/models/dots/complete?output=mesh",
+                    json={"points": np.random.default_rng(0).normal(size=(50, 3)).tolist()})
+    assert r.status_code == 422 and "points only" in r.json()["detail"]
+    r = client.post("/models/dots/complete?refine=true",
                     json={"points": np.random.default_rng(0).normal(size=(50, 3)).tolist()})
     assert r.status_code == 422 and "points only" in r.json()["detail"]
     r = client.post("/models/solid/complete?output=mesh&mesh_format=dae",

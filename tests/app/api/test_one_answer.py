@@ -182,3 +182,24 @@ def test_a_new_optional_field_is_one_line(work):
     assert extended.model_validate(d).next_view is None
     with pytest.raises(ValidationError):
         CompletionOut.model_validate({**d, "nxt_view": [0.0]})
+
+
+def test_refined_grasps_give_one_answer_from_rest_cli_and_python(work, client):
+    """``refine`` (REST ``?refine=true``, ``--refine``, ``to_dict(refine=True)``): the same
+    refined grasps and the same report of each, from every door."""
+    with open(work["view"], "rb") as f:
+        r = client.post("/models/mug/complete?refine=true",
+                        files={"file": ("view.ply", f.read())})
+    assert r.status_code == 200, r.text
+    rest = r.json()
+    cli = _cli(work, str(work["view"]), "--refine")
+    model = load_model("mug")
+    fit = infer(model, read_cloud(work["view"]), InferenceParams())
+    py = fit.to_dict(model, folder=SHIPPED_MODELS_DIR / "mug", refine=True)
+    assert [g["name"] for g in rest["refinement"]] == [g.name for g in model.grasps]
+    for rep, g in zip(rest["refinement"], rest["grasps"], strict=True):
+        assert rep["feasible"], rep
+        grasp_pose = [p for p in g["poses"] if p["name"] == "grasp"][-1]
+        assert grasp_pose["params"]["opening"] == pytest.approx(rep["opening_after"])
+        assert rep["opening_after"] == pytest.approx(rep["width"] + 0.002)
+    _three_alike(rest, cli, py)
