@@ -35,8 +35,10 @@ worker under its memory bound and the trial time limit (504 past it).
 - `grasp` (text, required): the model's grasp name, e.g. `handle`;
 - the placement, one of: `view` (file: a cloud of the object, PLY/PCD/XYZ/NPY, fitted here
   with `method`: `cls` (default: warped through the fitted latent and pose), `rigid` (the
-  pose only) or `cpd` (plain CPD)), or `fit` (JSON text: `{"latent": [...], "rotation":
-  [w, x, y, z], "translation": [...], "scale": s}`, e.g. from `/complete`);
+  pose only), `cpd` (plain CPD) or `cls-refined` (`cls`, then refined on the completed mesh
+  as `/complete?refine=true` does; a model with a surface)), or `fit` (JSON text:
+  `{"latent": [...], "rotation": [w, x, y, z], "translation": [...], "scale": s}`, e.g.
+  from `/complete`);
 - `to_observation` (JSON 4×4, optional): the rigid map of the mesh's frame into the view's /
   fit's frame (default identity);
 - `viewpoint` (JSON `[x, y, z]`, optional, with a `view`): the sensor's position in the
@@ -71,7 +73,8 @@ TRIAL_BODY = {
                         "fit": {"type": "string", "description": "JSON fit",
                                 "example": '{"latent": [0, 0, 0, 0, 0], "rotation": [1, 0, 0, '
                                 '0], "translation": [0, 0, 0], "scale": 1.0}'},
-                        "method": {"type": "string", "enum": ["cls", "rigid", "cpd"],
+                        "method": {"type": "string",
+                                   "enum": ["cls", "rigid", "cpd", "cls-refined"],
                                    "default": "cls"},
                         "to_observation": {"type": "string", "description": "JSON 4x4",
                                            "example": "[[1,0,0,0],[0,1,0,0],[0,0,1,0],"

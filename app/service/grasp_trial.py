@@ -4,7 +4,8 @@ memory bound and the trial's time limit.
 
 The grasp is placed either by fitting the model to a ``view`` (a cloud of the object) with
 ``method`` (``cls``: warped through the fitted latent and pose, the product; ``rigid``: the
-fitted pose only; ``cpd``: plain non-rigid CPD) through
+fitted pose only; ``cpd``: plain non-rigid CPD; ``cls-refined``: ``cls`` refined on the
+completed mesh, ``core.grasping.refine``) through
 ``core.evaluation.grasp_trials.trial_for_view``, or by a ``fit`` the client already has (``{latent,
 rotation, translation, scale}``, e.g. from ``/complete``), through which the model's grasp is warped
 here. ``to_observation`` (4×4) maps the mesh's frame into the view's / fit's frame (default: the
@@ -33,7 +34,7 @@ from .validation import (
     validate_viewpoint,
 )
 
-METHODS = ("cls", "rigid", "cpd")
+METHODS = ("cls", "rigid", "cpd", "cls-refined")
 DEFAULT_TRIAL_TIMEOUT_S = 120.0  # a decomposition (<= 20 s) plus a few seconds of simulation
 
 

@@ -8,7 +8,8 @@ A simulated view uses ``core.data.categories`` (a new instance's mesh) and ``cor
 (partial view, noise, misalignment); it keeps its sensor position, moved by the same
 misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
 A new instance's view also keeps its true mesh and the misalignment (mesh → view) for
-**Try grasp** (``try_grasp``); uploads try grasps on the completed shape's convex hull.
+**Try grasp** (``try_grasp``); uploads try grasps on the completed mesh (a model with a surface;
+else the completed shape's convex hull).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from shapespace.app.viewer.try_grasp import (
     TrialObject,
     TryGrasp,
     hull_object,
+    surface_object,
     view_transform,
 )
 from shapespace.core.errors import InvalidInputError, NotFoundError, ShapespaceError
@@ -363,9 +365,13 @@ class CompleteTab:
         if kind == "depth" and up is None:
             return None, ("The up direction of this frame is unknown (no camera pose, no "
                           "table found): the simulation needs gravity.")
+        up = (0.0, 0.0, 1.0) if up is None else up
+        model = s.service.get_model(s.model_name)
+        if model.surface is not None:  # the shown hypothesis's completed mesh
+            return surface_object(model, self.shown_fit(), up), ""
         with s.lock:  # the shown hypothesis's completed shape (observation frame)
             shape = np.asarray(s.shape_points if len(s.shape_points) else result["points"])
-        return hull_object(shape, (0.0, 0.0, 1.0) if up is None else up), ""
+        return hull_object(shape, up), ""
 
     def shown_fit(self) -> dict[str, Any]:
         """The shown hypothesis as a fit ``{latent, rotation, translation, scale}``."""

@@ -6,9 +6,11 @@ What the trial runs on (``TrialObject``) is said in the panel every time:
 - a simulated view of a new instance: its **true mesh** (the mesh the view was cut from),
   with ``to_observation`` = the view's misalignment (mesh → view frame, ``view_transform``);
 - an uploaded cloud or depth frame: the true object is unknown, so the trial runs on the
-  **convex hull of the completed shape** (``hull_object``), turned so that the fit's up
-  direction is +z (the trial's gravity is along the mesh's -z). A hull fills a mug's cup
-  and the hole of its handle, so a grasp that would hold the real object may fail on it.
+  **completed mesh** (``surface_object``: the model's closed surface through the shown fit)
+  when the model has a surface, else on the **convex hull of the completed shape**
+  (``hull_object``), turned so that the fit's up direction is +z (the trial's gravity is
+  along the mesh's -z). A hull fills a mug's cup and the hole of its handle, so a grasp that
+  would hold the real object may fail on it.
 - a view of a training instance has no mesh (the model keeps clouds only): no trial.
 """
 
@@ -26,6 +28,7 @@ from shapespace.core.errors import InvalidInputError, ShapespaceError
 
 TRUE_MESH = "the true mesh of the simulated instance"
 HULL = "the convex hull of the completed shape (not the real object)"
+SURFACE = "the completed mesh (the model's surface through the fit; not the real object)"
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,22 @@ def hull_object(points: np.ndarray, up: Any = (0.0, 0.0, 1.0)) -> TrialObject:
     hull = trimesh.PointCloud(pts @ U[:3, :3].T).convex_hull
     return TrialObject(np.asarray(hull.vertices, float), np.asarray(hull.faces, np.int64),
                        np.linalg.inv(U), HULL)
+
+
+def surface_object(model: Any, fit: dict[str, Any], up: Any = (0.0, 0.0, 1.0)) -> TrialObject:
+    """The completed mesh of ``fit`` (``{latent, rotation, translation, scale}``, observation
+    frame; ``core.space.surface.warp_surface``) as a trial object in the upright frame of
+    ``up`` (observation frame; default +z)."""
+    from shapespace.core.space.surface import POINTS_ONLY, warp_surface
+
+    if model.surface is None:
+        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
+    mesh = warp_surface(model, np.asarray(fit["latent"], float),
+                        np.asarray(fit["rotation"], float),
+                        np.asarray(fit["translation"], float), float(fit["scale"]))
+    U = upright_transform(up)
+    return TrialObject(np.asarray(mesh.vertices, float) @ U[:3, :3].T,
+                       np.asarray(mesh.faces, np.int64), np.linalg.inv(U), SURFACE)
 
 
 class TryGrasp:

@@ -255,7 +255,7 @@ def test_depth_frame_upload_shows_image_frustum_and_completes(browser_page, fram
     card = session.complete.result_card.content
     assert "shapespace-badge" in card
     page.get_by_text("Depth frame completed").first.wait_for(timeout=5000)
-    # the trial on an upload runs on the completed shape's hull, and says so
+    # the trial on an upload runs on the completed mesh (the model has a surface), and says so
     session.complete.trial.refresh()
-    assert "convex hull of the completed shape" in session.complete.trial.info.content
+    assert "the completed mesh" in session.complete.trial.info.content
     shot(page, "11_depth_frame")

@@ -1,6 +1,7 @@
 """The Complete tab's depth frame and grasp trial helpers, without a browser: the depth
 preview and its mask tint, the frustum's field of view, the mask round trip, the
-misalignment as a 4×4, the convex hull's upright frame, the trajectory and the outcome."""
+misalignment as a 4×4, the convex hull's and the completed mesh's upright frame, the
+trajectory and the outcome."""
 
 from __future__ import annotations
 
@@ -16,7 +17,14 @@ from shapespace.app.viewer.playback import (
     outcome_markdown,
     phase_at,
 )
-from shapespace.app.viewer.try_grasp import HULL, hull_object, upright_transform, view_transform
+from shapespace.app.viewer.try_grasp import (
+    HULL,
+    SURFACE,
+    hull_object,
+    surface_object,
+    upright_transform,
+    view_transform,
+)
 from shapespace.core.data.sampling import misalign, random_axis_rotation
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.transforms import quaternion_to_matrix
@@ -97,6 +105,30 @@ def test_hull_object_is_upright_and_maps_back(rng):
     assert d.max() < 1e-9 and len(obj.vertices) == 8
     with pytest.raises(InvalidInputError):
         hull_object(np.zeros((2, 3)))
+
+
+def test_surface_object_is_the_completed_mesh_upright_and_maps_back():
+    import trimesh
+    from shapespace.core.space import deform, load_model
+
+    from tests.conftest import ROOT
+
+    model = load_model(ROOT / "models" / "mug")
+    x = np.asarray(model.training_latents[3], float)
+    q = np.array([np.cos(0.3), 0.0, 0.0, np.sin(0.3)])  # 34° about z
+    fit = {"latent": x.tolist(), "rotation": q.tolist(), "translation": [0.1, -0.2, 0.5],
+           "scale": 1.1}
+    up = np.array([0.0, 0.0, 1.0])
+    obj = surface_object(model, fit, up)
+    assert obj.label == SURFACE and len(obj.faces) == len(model.surface.faces)
+    mesh = trimesh.Trimesh(obj.vertices, obj.faces, process=False)
+    assert mesh.is_watertight and mesh.volume > 0
+    # mapped back it lies on the instance's completed points (the same field and pose)
+    back = obj.vertices @ obj.to_observation[:3, :3].T + obj.to_observation[:3, 3]
+    pts = 1.1 * deform(model, x) @ quaternion_to_matrix(q).T + [0.1, -0.2, 0.5]
+    _, d, _ = trimesh.proximity.closest_point(
+        trimesh.Trimesh(back, obj.faces, process=False), pts)
+    assert np.median(d) < 0.003
 
 
 def test_hull_object_ply_is_a_watertight_mesh():
