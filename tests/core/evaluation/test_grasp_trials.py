@@ -26,8 +26,10 @@ from shapespace.core.evaluation.grasp_trials import (
     GRASP_METHODS,
     GraspTrialParams,
     grasp_pose_error,
+    handle_in_view,
     homogeneous_inverse,
     make_grasp_cases,
+    predict_grasps,
     procedural_instances,
     quick_grasp_params,
     rigid_grasps,
@@ -181,6 +183,48 @@ def test_trial_for_view_rejects_bad_requests(mug_model, one_mug):
                        to_observation=np.diag([1.0, 1.0, -1.0, 1.0]))
     with pytest.raises(InvalidInputError, match="ground-truth"):
         trial_for_view(mug_model, inst.mesh, obs, "spout", "truth", truth=inst.grasps)
+
+
+def test_handle_in_view_follows_the_camera(one_mug):
+    from shapespace.core.data.sampling import view_directions
+
+    p = quick_grasp_params(partial_views=6, conditions=(("none", 0.0),))
+    cases = make_grasp_cases(one_mug, p)
+    (handle,) = [g for g in one_mug[0].grasps if g.name == "handle"]
+    seen = [handle_in_view(c, handle) for c in cases]
+    x = view_directions(6)[:, 0]  # the handle points to +x
+    assert seen[int(np.argmax(x))] == 1 and seen[int(np.argmin(x))] == 0
+    assert handle_in_view(cases[0], None) is None
+
+
+def test_refined_grasps_open_to_the_completed_width(mug_model, one_mug):
+    """``cls-refined``: each grasp centred on the completed mesh between its fingers, its
+    opening that width (measured here by trimesh's own ray casts) + the 2 mm margin."""
+    from shapespace.core.fit.inference import infer
+    from shapespace.core.fit.params import InferenceParams
+    from shapespace.core.space.surface import warp_surface
+    from shapespace.core.transforms import quaternion_to_matrix as q2m
+
+    (case,) = make_grasp_cases(one_mug, quick_grasp_params(partial_views=1,
+                                                            conditions=(("none", 0.0),)))
+    vp = np.asarray(case.viewpoint)
+    cls = predict_grasps("cls", mug_model, case.observed, viewpoint=vp).grasps
+    ref = predict_grasps("cls-refined", mug_model, case.observed, viewpoint=vp).grasps
+    r = infer(mug_model, case.observed, InferenceParams(viewpoint=tuple(vp)))
+    mesh = warp_surface(mug_model, r.latent, r.rotation, r.translation, r.scale).to_trimesh()
+    for a, b in zip(cls, ref, strict=True):
+        pa, pb = a.poses[-1], b.poses[-1]
+        assert np.linalg.norm(pb.position - pa.position) < 0.005
+        x = q2m(pb.quaternion)[:, 0]
+        hits, _, _ = mesh.ray.intersects_location([pb.position - 0.05 * x,
+                                                   pb.position + 0.05 * x], [x, -x])
+        s = (hits - pb.position) @ x
+        width = s[s > 0].min() - s[s < 0].max()  # the first surface on each side
+        assert pb.params["opening"] == pytest.approx(width + 0.002, abs=1e-6)
+        assert abs(s[s > 0].min() + s[s < 0].max()) < 1e-6  # centred between them
+    with pytest.raises(InvalidInputError, match="points only"):
+        predict_grasps("cls-refined", dataclasses.replace(mug_model, surface=None),
+                       case.observed)
 
 
 def test_report_labels_and_goals():
