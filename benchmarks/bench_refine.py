@@ -1,0 +1,157 @@
+"""Grasps refined on the completed surface, tried in MuJoCo: do rim and handle grasps hold on
+the views that show the handle, and where does CLS beat the rigid pose alone?
+
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_refine.py            # run + page
+    python benchmarks/bench_refine.py --from-csv DIR/trials.csv                   # page only
+
+Runs ``core.evaluation.grasp_trials`` for the shipped ``mug`` model on held-out procedural mugs
+(seed 1000, indices 1..``--mugs``) and the YCB mug scan from ../shared (made one closed solid
+by ``core.data.repair`` when the physics refuses it; its handle grasp annotated by hand),
+every partial view (6) clean and with noise σ = 4 mm, with the methods ``cls``,
+``cls-refined`` (its grasps refined on the completed mesh, ``core.grasping.refine``),
+``rigid``, ``rigid-refined`` (the rigid pose's grasps refined on the canonical surface under
+that pose) and ``truth``. ``handle_in_view`` marks the views that show the handle (≥ 5
+observed points within 15 mm of the true handle grasp). Writes
+``benchmarks/results/trials_refined.md`` and ``trials_refined.csv``; ``--from-csv`` writes the
+page from a finished run's ``trials.csv`` (``shapespace trials mug --methods cls cls-refined
+rigid rigid-refined truth ...``) instead of running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from _common import ROOT, markdown_table, write_result
+from shapespace.core.evaluation.grasp_report import rows_from_csv, rows_to_csv, summary_markdown
+
+YCB_MUG = ROOT.parent / "shared" / "data" / "ycb" / "mug_025.ply"
+RESULTS = ROOT / "benchmarks" / "results"
+METHODS = ("cls", "cls-refined", "rigid", "rigid-refined", "truth")
+
+
+def _rate(rows: Sequence[Mapping[str, Any]]) -> str:
+    if not rows:
+        return "–"
+    ok = sum(int(r.get("success", 0)) for r in rows)
+    return f"{ok / len(rows):.2f} ({ok}/{len(rows)})"
+
+
+def _kind(r: Mapping[str, Any]) -> str:
+    return "YCB mug (real scan)" if r["instance"].startswith("ycb") else "procedural mugs"
+
+
+def analysis(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Markdown: success on the views that show the handle / hide it, per object kind, grasp
+    and method; paired comparisons CLS vs the rigid pose and refined vs as warped."""
+    kinds = [k for k in ("procedural mugs", "YCB mug (real scan)")
+             if any(_kind(r) == k for r in rows)]
+    grasps = sorted({r["grasp"] for r in rows})
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    out = ["## Views that show the handle", "",
+           "Success rate per object kind and grasp, on the views that show the handle "
+           "(`handle_in_view` = 1) and on those that hide it (0):", ""]
+    body = []
+    for k in kinds:
+        for g in grasps:
+            for seen in (1, 0):
+                sel = [r for r in rows if _kind(r) == k and r["grasp"] == g
+                       and r.get("handle_in_view") == seen]
+                if sel:
+                    body.append([k, g, "shows" if seen else "hides",
+                                 *(_rate([r for r in sel if r["method"] == m])
+                                   for m in methods)])
+    out += [markdown_table(["objects", "grasp", "view", *methods], body), ""]
+    # paired: the same case (instance, view, condition, grasp) under two methods
+    by = {}
+    for r in rows:
+        by[(r["instance"], r["view"], r["perturbation"], r["level"], r["grasp"],
+            r["method"])] = int(r.get("success", 0))
+    cases = sorted({k[:5] for k in by})
+    out += ["## Paired: the same case under two methods", "",
+            "Each case is one (instance, view, condition, grasp); `A only` counts the cases "
+            "where A lifted and B did not.", ""]
+    body = []
+    for a, b in (("cls-refined", "rigid-refined"), ("cls", "rigid"), ("cls-refined", "cls"),
+                 ("rigid-refined", "rigid")):
+        if a not in methods or b not in methods:
+            continue
+        for k in kinds:
+            for g in grasps:
+                for seen in (1, 0):
+                    cs = [c for c in cases if c[4] == g and (c[0].startswith("ycb")) == (
+                        k.startswith("YCB")) and any(
+                        r.get("handle_in_view") == seen for r in rows
+                        if (r["instance"], r["view"], r["perturbation"], r["level"],
+                            r["grasp"]) == c)]
+                    pairs = [(by.get((*c, a)), by.get((*c, b))) for c in cs]
+                    pairs = [(x, y) for x, y in pairs if x is not None and y is not None]
+                    if not pairs:
+                        continue
+                    a_only = sum(1 for x, y in pairs if x and not y)
+                    b_only = sum(1 for x, y in pairs if y and not x)
+                    body.append([f"{a} vs {b}", k, g, "shows" if seen else "hides",
+                                 len(pairs), a_only, b_only,
+                                 f"{(a_only - b_only) / len(pairs):+.2f}"])
+    out += [markdown_table(["A vs B", "objects", "grasp", "view", "cases", "A only",
+                            "B only", "A − B"], body), ""]
+    return "\n".join(out)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--mugs", type=int, default=4)
+    ap.add_argument("--views", type=int, default=6)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--from-csv", type=Path, default=None,
+                    help="write the page from this trials.csv instead of running")
+    ap.add_argument("--command", default=None, help="the command to name on the page")
+    ap.add_argument("--out", type=Path, default=RESULTS)
+    args = ap.parse_args()
+    if args.from_csv is not None:
+        rows = rows_from_csv(args.from_csv.read_text())
+        import json
+
+        run = args.from_csv.with_name("run.json")
+        info = json.loads(run.read_text()) if run.exists() else {"models": ["mug"]}
+        command = args.command or f"python benchmarks/bench_refine.py --from-csv {args.from_csv}"
+    else:
+        from shapespace.core.evaluation.grasp_trials import (
+            GraspTrialParams,
+            grasp_trial_rows,
+            procedural_instances,
+            run_info,
+            ycb_mug_instance,
+        )
+        from shapespace.core.space import load_model
+
+        model = load_model(ROOT / "models" / "mug")
+        instances = procedural_instances("mug", args.mugs)
+        if YCB_MUG.exists():
+            instances += (ycb_mug_instance(YCB_MUG),)
+        params = GraspTrialParams(methods=METHODS, partial_views=args.views,
+                                  conditions=(("none", 0.0), ("noise", 0.004)),
+                                  workers=args.workers, seed=args.seed)
+        t0 = time.perf_counter()
+        rows = grasp_trial_rows(model, instances, params)
+        info = run_info(model, instances, params, time.perf_counter() - t0)
+        command = args.command or (f"flock /tmp/shapespace-heavy.lock python "
+                                   f"benchmarks/bench_refine.py --mugs {args.mugs} --views "
+                                   f"{args.views}")
+    write_result(args.out / "trials_refined.csv", rows_to_csv(rows))
+    text = summary_markdown(rows, info)
+    text = text.replace("# Grasp trials:", "# Grasp trials, refined on the completed surface:", 1)
+    text += "\n" + analysis(rows)
+    text += f"\nCommand: `{command}` (this machine: 2 shared cores).\n"
+    write_result(args.out / "trials_refined.md", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
