@@ -285,19 +285,20 @@ def _grasp_index(grasp: Grasp) -> int:
     return len(names) - 1 - names[::-1].index("grasp") if "grasp" in names else len(names) - 1
 
 
-def _contacts(V, F, p, Rf, levels, max_shift, after: float = 0.0):
-    """``(a, b, level)`` of the part between the fingers: the inside interval nearest to the
-    line's point on the hand's z ``level`` (tried in order, each ``level - after`` from the
-    current tool centre point), or ``None``."""
+def _contacts(V, F, p, Rf, levels, max_shift):
+    """``(a, b, level)`` of the part between the fingers: on the first line ``p + level z +
+    s x`` (``levels`` in order; hand frame ``Rf`` at ``p``) that meets the solid within
+    ``max_shift`` of ``s = 0``, the inside interval ``[a, b]`` of ``s`` nearest to 0; or
+    ``None``."""
     x, z = Rf[:, 0], Rf[:, 2]
     for lev in levels:
-        iv = line_intervals(V, F, p + (lev + after) * z, x)
+        iv = line_intervals(V, F, p + lev * z, x)
         if not len(iv):
             continue
         gap = np.maximum(0.0, np.maximum(iv[:, 0], -iv[:, 1]))
         k = int(np.argmin(gap))
         if gap[k] <= max_shift:
-            return float(iv[k, 0]), float(iv[k, 1]), lev + after
+            return float(iv[k, 0]), float(iv[k, 1]), float(lev)
     return None
 
 
