@@ -13,8 +13,8 @@ every partial view (6) clean and with noise σ = 4 mm, with the methods ``cls``,
 that pose) and ``truth``. ``handle_in_view`` marks the views that show the handle (≥ 5
 observed points within 15 mm of the true handle grasp). Writes
 ``benchmarks/results/trials_refined.md`` and ``trials_refined.csv``; ``--from-csv`` writes the
-page from a finished run's ``trials.csv`` (``shapespace trials mug --methods cls cls-refined
-rigid rigid-refined truth ...``) instead of running.
+page from finished runs' ``trials.csv`` (``shapespace trials mug --methods cls cls-refined
+rigid rigid-refined truth ...``, e.g. one run per pair of conditions) instead of running.
 """
 
 from __future__ import annotations
@@ -108,18 +108,27 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--from-csv", type=Path, default=None,
-                    help="write the page from this trials.csv instead of running")
+    ap.add_argument("--from-csv", type=Path, nargs="+", default=None,
+                    help="write the page from these trials.csv files (runs of other "
+                    "conditions, concatenated) instead of running")
     ap.add_argument("--command", default=None, help="the command to name on the page")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
     if args.from_csv is not None:
-        rows = rows_from_csv(args.from_csv.read_text())
         import json
 
-        run = args.from_csv.with_name("run.json")
-        info = json.loads(run.read_text()) if run.exists() else {"models": ["mug"]}
-        command = args.command or f"python benchmarks/bench_refine.py --from-csv {args.from_csv}"
+        rows, info = [], None
+        for path in args.from_csv:
+            rows += rows_from_csv(path.read_text())
+            run = path.with_name("run.json")
+            part = json.loads(run.read_text()) if run.exists() else {"models": ["mug"]}
+            if info is None:
+                info = part
+            else:  # the runs' conditions and seconds add up; the rest is the first's
+                info["conditions"] = info.get("conditions", []) + part.get("conditions", [])
+                info["seconds"] = info.get("seconds", 0) + part.get("seconds", 0)
+        command = args.command or ("python benchmarks/bench_refine.py --from-csv "
+                                   + " ".join(map(str, args.from_csv)))
     else:
         from shapespace.core.evaluation.grasp_trials import (
             GraspTrialParams,
