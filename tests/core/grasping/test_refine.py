@@ -136,3 +136,37 @@ def test_bad_input_is_refused():
         refine_grasps("not a mesh", [g])
     with pytest.raises(InvalidInputError):
         refine_grasps(box, ["not a grasp"])
+
+
+def test_refine_answer_refines_the_grasps_and_carries_them_to_the_base_frame():
+    import dataclasses
+
+    from shapespace.core.data.grasps import grasps_to_json
+    from shapespace.core.grasping import refine_answer, warp_poses
+    from shapespace.core.space import load_model
+    from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix
+
+    from tests.conftest import ROOT
+
+    model = load_model(ROOT / "models" / "mug")
+    x = np.asarray(model.training_latents[1], float)
+    fit = {"latent": x.tolist(), "rotation": [1.0, 0.0, 0.0, 0.0],
+           "translation": [0.0, 0.0, 0.5], "scale": 1.0}
+    warped = warp_poses(model, x, model.grasps, translation=fit["translation"])
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(np.array([1.0, 0.0, 0.0]), 2.0)
+    T[:3, 3] = [0.3, -0.1, 0.8]
+    answer = {**fit, "grasps": grasps_to_json(warped), "base": {"frame": "base", "grasps": []}}
+    out = refine_answer(model, answer, camera_pose=T)
+    assert [r["name"] for r in out["refinement"]] == [g.name for g in model.grasps]
+    assert all(r["feasible"] for r in out["refinement"]), out["refinement"]
+    for g, gb, rep in zip(out["grasps"], out["base"]["grasps"], out["refinement"], strict=True):
+        assert g["poses"][-1]["params"]["opening"] == pytest.approx(rep["opening_after"])
+        for p, pb in zip(g["poses"], gb["poses"], strict=True):  # base = T (camera)
+            np.testing.assert_allclose(pb["position"], T[:3, :3] @ p["position"] + T[:3, 3],
+                                       atol=1e-12)
+            np.testing.assert_allclose(quaternion_to_matrix(np.asarray(pb["quaternion"])),
+                                       T[:3, :3] @ quaternion_to_matrix(
+                                           np.asarray(p["quaternion"])), atol=1e-9)
+    with pytest.raises(InvalidInputError, match="points only"):
+        refine_answer(dataclasses.replace(model, surface=None), answer)
