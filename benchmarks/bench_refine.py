@@ -98,6 +98,12 @@ def analysis(rows: Sequence[Mapping[str, Any]]) -> str:
                                  f"{(a_only - b_only) / len(pairs):+.2f}"])
     out += [markdown_table(["A vs B", "objects", "grasp", "view", "cases", "A only",
                             "B only", "A − B"], body), ""]
+    for a, b in (("cls-refined", "cls"), ("rigid-refined", "rigid")):
+        pairs = [(by.get((*c, a)), by.get((*c, b))) for c in cases]
+        pairs = [(x, y) for x, y in pairs if x is not None and y is not None]
+        if pairs:
+            out += [f"Refining changed the outcome of {sum(x != y for x, y in pairs)} of "
+                    f"{len(pairs)} `{b}` trials.", ""]
     return "\n".join(out)
 
 
