@@ -162,6 +162,18 @@ def line_intervals(V: np.ndarray, F: np.ndarray, origin: np.ndarray,
     mesh ``(V (N, 3), F (K, 3))`` (outward faces; ``direction`` unit): exact line-triangle
     crossings (Möller-Trumbore), entering +1 / leaving -1, inside where the running sum > 0.
     """
+    # only the triangles whose shadow across the line holds its point can be crossed
+    u = np.cross(direction, [1.0, 0.0, 0.0] if abs(direction[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(direction, u)
+    pu, pw = (V - origin) @ u, (V - origin) @ w
+    tu, tw = pu[F], pw[F]
+    tol = 1e-9
+    near = ((tu.min(1) <= tol) & (tu.max(1) >= -tol) & (tw.min(1) <= tol)
+            & (tw.max(1) >= -tol))
+    F = F[near]
+    if not len(F):
+        return np.zeros((0, 2))
     A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     e1, e2 = B - A, C - A
     p = np.cross(direction, e2)
@@ -242,16 +254,21 @@ def forbidden_backoffs(V: np.ndarray, F: np.ndarray, origin: np.ndarray, frame: 
     ``(3,)`` minus ``d`` times its z axis, overlaps the closed mesh ``(V, F)`` (exact)."""
     H = (V - origin) @ frame  # vertices in the hand frame
     T = H[F]
+    tmin, tmax = T.min(axis=1), T.max(axis=1)  # (K, 3) each triangle's box
+    ez = np.array([0.0, 0.0, 1.0])
     out = []
     for c, h in gripper_boxes_at(opening):
         lo, hi = c - h, c + h
-        sel = ~((T[..., 0].max(1) < lo[0]) | (T[..., 0].min(1) > hi[0])
-                | (T[..., 1].max(1) < lo[1]) | (T[..., 1].min(1) > hi[1]))
+        sel = ((tmax[:, 0] >= lo[0]) & (tmin[:, 0] <= hi[0]) & (tmax[:, 1] >= lo[1])
+               & (tmin[:, 1] <= hi[1]))
         if np.any(sel):
             zmin, zmax, ok = _triangle_extent(T[sel], lo, hi)
             out.append(np.stack([lo[2] - zmax[ok], hi[2] - zmin[ok]], axis=1))
-        # a box inside the solid touches no triangle: its centre's line says so
-        inside = line_intervals(H, F, c, np.array([0.0, 0.0, 1.0]))
+        # a box inside the solid touches no triangle: its centre's line says so (only the
+        # triangles across that line can cut it)
+        on = sel & (tmin[:, 0] <= c[0]) & (tmax[:, 0] >= c[0]) & (tmin[:, 1] <= c[1]) & (
+            tmax[:, 1] >= c[1])
+        inside = line_intervals(H, F[on], c, ez) if np.any(on) else np.zeros((0, 2))
         if len(inside):
             out.append(np.stack([-inside[:, 1], -inside[:, 0]], axis=1))
     return np.concatenate(out) if out else np.zeros((0, 2))
