@@ -3,6 +3,7 @@ the views that show the handle, and where does CLS beat the rigid pose alone?
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_refine.py            # run + page
     python benchmarks/bench_refine.py --from-csv DIR/trials.csv                   # page only
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_refine.py --timing   # its cost
 
 Runs ``core.evaluation.grasp_trials`` for the shipped ``mug`` model on held-out procedural mugs
 (seed 1000, indices 1..``--mugs``) and the YCB mug scan from ../shared (made one closed solid
@@ -107,6 +108,43 @@ def analysis(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def timing() -> str:
+    """One line: p50 of a fit and of the refinement (surface warp + both mug grasps) over the
+    clean partial views of two held-out mugs and the YCB scan, in the same run."""
+    import numpy as np
+    from shapespace.core.evaluation.grasp_trials import (
+        make_grasp_cases,
+        procedural_instances,
+        quick_grasp_params,
+        ycb_mug_instance,
+    )
+    from shapespace.core.fit.inference import InferenceParams, infer
+    from shapespace.core.grasping import refine_for_fit, warp_poses
+    from shapespace.core.space import load_model
+
+    m = load_model(ROOT / "models" / "mug")
+    insts = procedural_instances("mug", 2)
+    if YCB_MUG.exists():
+        insts += (ycb_mug_instance(YCB_MUG),)
+    cases = make_grasp_cases(insts, quick_grasp_params(partial_views=6,
+                                                       conditions=(("none", 0.0),)))
+    refine_for_fit(m, m.grasps, np.zeros(len(m.training_latents[0])))  # surface maps, once
+    fit_t, ref_t = [], []
+    for c in cases:
+        t = time.perf_counter()
+        r = infer(m, c.observed, InferenceParams(viewpoint=tuple(c.viewpoint)))
+        fit_t.append(time.perf_counter() - t)
+        w = warp_poses(m, r.latent, m.grasps, rotation=r.rotation, translation=r.translation,
+                       scale=r.scale)
+        t = time.perf_counter()
+        refine_for_fit(m, w, r.latent, r.rotation, r.translation, r.scale)
+        ref_t.append(time.perf_counter() - t)
+    return (f"{len(cases)} fits: fit p50 {1000 * np.median(fit_t):.0f} ms; surface warp + "
+            f"refinement of {len(m.grasps)} grasps p50 {1000 * np.median(ref_t):.1f} ms (max "
+            f"{1000 * max(ref_t):.1f}); ratio {np.median(ref_t) / np.median(fit_t):.2f}; "
+            f"{len(m.surface.faces)} surface faces")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -119,7 +157,12 @@ def main() -> int:
                     "conditions, concatenated) instead of running")
     ap.add_argument("--command", default=None, help="the command to name on the page")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--timing", action="store_true",
+                    help="only time the refinement against a fit (printed, no page)")
     args = ap.parse_args()
+    if args.timing:
+        print(timing())
+        return 0
     if args.from_csv is not None:
         import json
 
