@@ -3,7 +3,9 @@ of a training or a new instance), its completion through the service, a grasp tr
 simulation, and the result's download.
 
 Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``);
-depth frames by ``Service.complete_depth`` (``depth_upload``), in the camera frame.
+depth frames by ``Service.complete_depth`` (``depth_upload``): the fit comes back in the
+camera frame and is shown table-down (``self.display``: camera → displayed frame, composed
+with every fit frame); several frames (``look_again``) come back in the base frame.
 A simulated view uses ``core.data.categories`` (a new instance's mesh) and ``core.data.sampling``
 (partial view, noise, misalignment); it keeps its sensor position, moved by the same
 misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
@@ -25,6 +27,7 @@ import viser
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.depth_upload import DepthUpload, mask_from_json
 from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.app.viewer.look_again import LookAgain
 from shapespace.app.viewer.results import hypotheses, hypothesis_option, result_card_html
 from shapespace.app.viewer.tab import Session
 from shapespace.app.viewer.try_grasp import (
@@ -65,7 +68,8 @@ class CompleteTab:
         )
         self.upload.on_upload(lambda _: guard(self.on_upload))
         self.depth = DepthUpload(session, gui, self.on_depth_frame)
-        self.kind: str | None = None  # "cloud", "view" or "depth": what is observed
+        self.kind: str | None = None  # "cloud", "view", "depth" or "frames": what is observed
+        self.display = Rigid()  # the observation's frame -> the displayed one
         self.true_object: TrialObject | None = None  # a new instance's mesh, mesh -> view
         with gui.add_folder("Simulate a view"):
             self.view_source = gui.add_dropdown("Source", [NEW_INSTANCE])
@@ -77,6 +81,7 @@ class CompleteTab:
             self.view_seed = gui.add_number("Seed", 0, min=0, max=2**31 - 1, step=1)
             self.view_button = gui.add_button("Make view")
         self.view_button.on_click(lambda _: guard(self.on_make_view))
+        self.look_again = LookAgain(session, gui, self)
         with gui.add_folder("Fit"):
             self.fit_energy = gui.add_dropdown("Energy", ["cpd", "paper"], initial_value="cpd")
             self.fit_scale = gui.add_checkbox("Estimate scale", True)
@@ -133,10 +138,14 @@ class CompleteTab:
         ``view`` or ``depth``; ``true_object``: the view's mesh for Try grasp."""
         s, layers = self.s, self.s.layers
         pts = np.asarray(points, dtype=float)
-        if kind != "depth":
+        if kind not in ("depth", "frames"):
             self.depth.hide()
-        layers.set_depth_view(kind == "depth")
+        self.display = Rigid.from_matrix(self.depth.display) if kind == "depth" else Rigid()
+        # a depth frame is framed from its camera's side (the side it saw)
+        layers.view_from = self.depth.display[:3, 3].copy() if kind == "depth" else (
+            layers.view_from if kind == "frames" else None)
         self.trial.playback.clear()
+        self.look_again.on_observed(kind)
         with s.lock:
             s.result = None
             self.kind, self.true_object = kind, true_object
@@ -174,7 +183,7 @@ class CompleteTab:
         self.set_observed(points, f"{f.name}{extra}")
 
     def on_depth_frame(self, points: np.ndarray, label: str) -> None:
-        """A depth frame was uploaded: its back-projected points (camera frame)."""
+        """A depth frame was uploaded: its back-projected points (displayed frame)."""
         self.set_observed(points, label, kind="depth")
 
     def on_make_view(self) -> None:
@@ -244,14 +253,9 @@ class CompleteTab:
 
     # ------------------------------------------------------------------ fit
 
-    def on_complete(self) -> None:
+    def fit_options(self, kind: str | None, viewpoint: Any) -> dict[str, Any] | None:
+        """The fit's options from the panel (None: an error was said)."""
         s = self.s
-        with s.lock:
-            if self._fitting or s.observed is None or s.model is None:
-                return
-            self._fitting = True
-            observed, name, viewpoint = s.observed, s.model_name, s.observed_viewpoint
-            kind = self.kind
         options: dict[str, Any] = {
             "energy": self.fit_energy.value, "estimate_scale": bool(self.fit_scale.value)}
         if viewpoint is not None:  # a simulated view: its sensor is known
@@ -260,10 +264,8 @@ class CompleteTab:
             try:
                 sensor = sensor_position(self.fit_sensor.value)
             except InvalidInputError as exc:
-                with s.lock:
-                    self._fitting = False
                 s.say(str(exc), error=True, where=self.fit_info)
-                return
+                return None
             if sensor is not None:
                 options["viewpoint"] = sensor
         if self.fit_prior.value and kind == "depth" and self.depth.frame.camera_pose is None:
@@ -271,6 +273,33 @@ class CompleteTab:
                   "is the robot base's); not used")
         elif self.fit_prior.value:
             options["rotation_prior"] = ORIENTATION_PRIOR
+        return options
+
+    def on_complete(self) -> None:
+        kind = self.kind
+        if kind == "frames":
+            self.look_again.refit()
+            return
+        self.run_fit(kind, lambda name, observed, options: (
+            self.depth.complete(name, options) if kind == "depth"
+            else self.s.service.complete(name, observed, options)))
+
+    def run_fit(self, kind: str | None, call: Any,
+                show: Any = None) -> dict[str, Any] | None:
+        """Run ``call(name, observed, options)`` (a completion through the service) with
+        progress in the panel, then show its answer (``show(out)`` first, for what only this
+        kind of observation has); the answer, or None."""
+        s = self.s
+        with s.lock:
+            if self._fitting or s.observed is None or s.model is None:
+                return None
+            self._fitting = True
+            observed, name, viewpoint = s.observed, s.model_name, s.observed_viewpoint
+        options = self.fit_options(kind, viewpoint)
+        if options is None:
+            with s.lock:
+                self._fitting = False
+            return None
         stop = threading.Event()
         t0 = time.perf_counter()
 
@@ -286,15 +315,12 @@ class CompleteTab:
         ticker = threading.Thread(target=tick, daemon=True, name="viewer-fit-ticker")
         ticker.start()
         try:
-            if kind == "depth":
-                out = self.depth.complete(name, options)
-            else:
-                out = s.service.complete(name, observed, options)
+            out = call(name, observed, options)
         except ShapespaceError as exc:
             stop.set()
             ticker.join()
             s.say(f"completion failed: {exc}", error=True, where=self.fit_info)
-            return
+            return None
         finally:
             stop.set()
             with s.client.atomic():
@@ -305,9 +331,11 @@ class CompleteTab:
         ticker.join()
         with s.lock:
             if s.model_name != name or s.observed is not observed:
-                return  # the user moved on while it ran
+                return None  # the user moved on while it ran
         if kind == "depth":
             self.show_depth_result(out)
+        if show is not None:
+            show(out)
         with s.lock:
             s.result = out
         self.alternatives = hypotheses(out)
@@ -322,29 +350,43 @@ class CompleteTab:
             self.fit_info.content = ""
         self.show_hypothesis(0)
         self.trial.refresh()
-        if kind == "depth" and self.depth.draw_next_view(out):
-            s.say("Depth frame completed, in the camera frame; the fit is flagged: the green "
-                  "frustum is the view that would best settle it (next_view in the download).")
+        where = "in the base frame" if out.get("camera_pose") is not None else (
+            "table down (the support plane's up)" if out.get("up") is not None else
+            "image up")
+        if kind == "frames":
+            s.say(f"Fused result: {out.get('frames')} depth frames fitted together, in the "
+                  "base frame (each camera an orange frustum).")
+        elif kind == "depth" and self.depth.draw_next_view(out):
+            s.say(f"Depth frame completed, shown {where}; the fit is flagged: the green "
+                  "frustum is the view that would best settle it (next_view in the download"
+                  "; Take this view on a simulated scene).")
         elif kind == "depth":
-            s.say("Depth frame completed, in the camera frame: the mask used is red in the "
+            s.say(f"Depth frame completed, shown {where}: the mask used is red in the "
                   "image, the camera is the orange frustum.")
         elif out.get("ambiguous"):
             s.say("Completion done, but the pose is ambiguous from this view (see the "
                   "notes): check the grasps, or look from another side.")
         else:
             s.say("Completion done: observed (blue), completed (green), canonical (red).")
+        self.look_again.on_result(kind, out)
+        return out
 
     def show_depth_result(self, out: dict[str, Any]) -> None:
         """The mask the fit used: tinted in the image, and the blue points it selects."""
         mask = mask_from_json(out["mask"])
         self.depth.show_image(mask)
+        self.display = Rigid.from_matrix(self.depth.show_result(out))
+        self.s.layers.view_from = self.depth.display[:3, 3].copy()
         pts = self.depth.masked_points(mask)
         s = self.s
         with s.client.atomic():
             s.layers.draw_observed(pts)
         with s.lock:
             s.observed = pts
-        s.set_references({"observed": pts})
+        refs = {"observed": pts}
+        if "true shape" in s.references:  # a simulated scene's
+            refs["true shape"] = s.references["true shape"].points
+        s.set_references(refs)
         s.apply_visibility()
 
     def trial_object(self) -> tuple[TrialObject | None, str]:
@@ -359,7 +401,9 @@ class CompleteTab:
             return true_object, ""
         if result is None:
             return None, "Complete the shape first."
-        up = result.get("up") if kind == "depth" else None
+        up = result.get("up") if kind in ("depth", "frames") else None
+        if up is not None:  # the answer's frame -> the displayed one
+            up = self.display.rotation @ np.asarray(up, dtype=float)
         if kind == "depth" and up is None:
             return None, ("The up direction of this frame is unknown (no camera pose, no "
                           "table found): the simulation needs gravity.")
@@ -368,10 +412,12 @@ class CompleteTab:
         return hull_object(shape, (0.0, 0.0, 1.0) if up is None else up), ""
 
     def shown_fit(self) -> dict[str, Any]:
-        """The shown hypothesis as a fit ``{latent, rotation, translation, scale}``."""
+        """The shown hypothesis as a fit ``{latent, rotation, translation, scale}`` in the
+        displayed frame (the frame of ``trial_object``)."""
         h = self.alternatives[self.shown]
-        return {"latent": h.latent.tolist(), "rotation": h.rotation.tolist(),
-                "translation": h.translation.tolist(), "scale": float(h.scale)}
+        f = self.display.after(Rigid.from_fit(h.rotation, h.translation, h.scale))
+        return {"latent": h.latent.tolist(), "rotation": f.wxyz.tolist(),
+                "translation": f.translation.tolist(), "scale": float(f.scale)}
 
     def show_hypothesis(self, k: int) -> None:
         """Show alternative ``k`` (0: the result) in 3D: its frame, latent, grasps."""
@@ -379,7 +425,7 @@ class CompleteTab:
         h = self.alternatives[k]
         self.shown = k
         with s.lock:
-            s.frame = Rigid.from_fit(h.rotation, h.translation, h.scale)
+            s.frame = self.display.after(Rigid.from_fit(h.rotation, h.translation, h.scale))
         s.layers.draw_canonical(s.frame)
         s.set_latent(h.latent)
         s.zoom_to_fit()

@@ -30,6 +30,19 @@ class Rigid:
             float(scale),
         )
 
+    @staticmethod
+    def from_matrix(matrix) -> Rigid:
+        """The rigid motion of a 4×4 transform ``matrix`` (rotation and translation)."""
+        m = np.asarray(matrix, dtype=float)
+        return Rigid(m[:3, :3].copy(), m[:3, 3].copy(), 1.0)
+
+    def after(self, inner: Rigid) -> Rigid:
+        """``self ∘ inner``: ``inner`` first, then ``self`` (e.g. a fit in the camera frame,
+        then the camera frame into the displayed one)."""
+        return Rigid(self.rotation @ inner.rotation,
+                     self.scale * self.rotation @ inner.translation + self.translation,
+                     self.scale * inner.scale)
+
     @property
     def is_identity(self) -> bool:
         return (

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.frames import Rigid
+from shapespace.app.viewer.surface_layer import SurfaceLayer
 from shapespace.core.data.grasps import Grasp
 
 POINT_LAYERS = ("canonical", "shape", "observed")
@@ -49,6 +50,19 @@ def grid_spec(points: np.ndarray) -> tuple[float, float, np.ndarray]:
     return float(size), cell, np.array([center[0], center[1], lo[2]])
 
 
+def view_direction(center: np.ndarray, camera: np.ndarray, default: np.ndarray,
+                   turn_deg: float = 30.0, elevation_deg: float = 35.0) -> np.ndarray:
+    """Unit direction ``(3,)`` (object to viewer) that looks at ``center`` from the side of
+    a ``camera`` position (z up): its azimuth turned by ``turn_deg``, at ``elevation_deg``
+    (``default`` when the camera is straight above)."""
+    d = np.asarray(camera, dtype=float) - np.asarray(center, dtype=float)
+    if np.hypot(d[0], d[1]) < 1e-9:
+        return np.asarray(default, dtype=float)
+    a = np.arctan2(d[1], d[0]) + np.radians(turn_deg)
+    e = np.radians(elevation_deg)
+    return np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+
+
 class Layers:
     """Scene nodes and layer controls of one client (``client.scene``, ``client.gui``)."""
 
@@ -66,9 +80,10 @@ class Layers:
         self.style = {k: list(v) for k, v in DEFAULT_STYLE.items()}
         self.shape_colors: np.ndarray | None = None  # the error overlay's, or None: green
         self.grid_cell = 0.01
-        # a depth frame is shown in the camera frame (z forward, y down): no ground grid,
-        # the camera (origin) framed with the object, seen from behind the camera
-        self.depth_view = False
+        self.surface = SurfaceLayer(client)  # the completed surface (after a completion)
+        # a depth frame's camera position (displayed frame, z up): the object is framed from
+        # that side, so that what the camera saw faces the viewer; None: the default side
+        self.view_from: np.ndarray | None = None
 
     # ------------------------------------------------------------------ building
 
@@ -79,6 +94,7 @@ class Layers:
             self.zoom_button = gui.add_button("Zoom to fit", hint="Frame everything shown")
             self.show_canonical = gui.add_checkbox("Canonical (red)", True)
             self.show_shape = gui.add_checkbox("Shape / completed (green)", True)
+            self.surface.add_controls(gui)
             self.show_observed = gui.add_checkbox("Observed (blue)", True)
             self.show_grasps = gui.add_checkbox("Grasps", True)
             self.show_error = gui.add_checkbox(
@@ -257,15 +273,7 @@ class Layers:
         if self.gripper_node is not None:
             self.gripper_node.visible = self.segment_count > 0 and self.show_grasps.value
         for node in (self.grid_node, self.up_node, self.up_label, self.grid_label):
-            node.visible = self.show_grid.value and not self.depth_view
-
-    def set_depth_view(self, on: bool) -> None:
-        """Camera-frame display of a depth frame (see ``__init__``) on or off."""
-        self.depth_view = bool(on)
-
-    def framing_extra(self) -> np.ndarray:
-        """Points ``(K, 3)`` that the framing must include besides the layers."""
-        return np.zeros((1, 3)) if self.depth_view else np.zeros((0, 3))
+            node.visible = self.show_grid.value
 
     # ------------------------------------------------------------------ grid and camera
 
@@ -273,8 +281,7 @@ class Layers:
         """The ground grid (metres) under ``points (N, 3)``, the up axis at its corner."""
         size, cell, pos = grid_spec(points)
         scene = self.client.scene
-        visible = (getattr(self, "show_grid", None) is None or self.show_grid.value) and (
-            not self.depth_view)
+        visible = getattr(self, "show_grid", None) is None or self.show_grid.value
         self.grid_cell = cell
         self.grid_node = scene.add_grid(
             "/grid", size, size, plane="xy", cell_size=cell, section_size=10 * cell,
@@ -297,17 +304,16 @@ class Layers:
 
     def frame_camera(self, points: np.ndarray) -> None:
         """Point the client's camera so that all of ``points`` ``(N, 3)`` fill the view, and
-        put the grid under them."""
+        put the grid under them (from ``view_from``'s side when set)."""
         f = drawing.framing(points)
         cam = self.client.camera
         # the bounding sphere just inside the vertical field of view (with a 10% margin)
         half = 0.5 * float(getattr(cam, "fov", np.radians(75.0)))
         dist = 1.1 * f.radius / np.sin(half)
         direction = (f.position - f.center) / np.linalg.norm(f.position - f.center)
+        if self.view_from is not None:
+            direction = view_direction(f.center, self.view_from, direction)
         up = (0.0, 0.0, 1.0)
-        if self.depth_view:  # from behind and above the depth camera, image up (-y) up
-            direction = np.array([0.25, -0.45, -1.0]) / np.linalg.norm([0.25, -0.45, -1.0])
-            up = (0.0, -1.0, 0.0)
         with self.client.atomic():
             self.place_grid(points)
             cam.up_direction = up

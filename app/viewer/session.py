@@ -38,6 +38,7 @@ from shapespace.app.viewer.explore import ExploreTab
 from shapespace.app.viewer.frames import Rigid
 from shapespace.app.viewer.layers import Layers
 from shapespace.app.viewer.overlay import Reference, colorbar_html, distance_colors, scale_max_mm
+from shapespace.app.viewer.surface_layer import POINTS_ONLY_NOTE
 from shapespace.app.viewer.tab import Suspension, counting
 from shapespace.core.data.grasps import Grasp
 from shapespace.core.errors import ShapespaceError
@@ -121,6 +122,7 @@ class TabSession:
         self.layers.add_controls(gui, self.apply_visibility, lambda: self.guard(self.zoom_to_fit))
         self.layers.show_error.on_update(lambda _: self.guard(self._on_error_controls))
         self.layers.error_against.on_update(lambda _: self.guard(self._on_error_controls))
+        self.layers.surface.show.on_update(lambda _: self.guard(self.request_update))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Explore"):
             self.explore = ExploreTab(self, gui)
@@ -179,8 +181,6 @@ class TabSession:
                 parts.append(np.asarray(L.observed_pc.points, dtype=float))
             if self.model is not None and (L.show_canonical.value or not parts):
                 parts.append(self.frame.apply(L.canonical))
-            if parts:
-                parts.append(L.framing_extra())
         if parts:
             L.frame_camera(np.vstack(parts))
 
@@ -210,6 +210,30 @@ class TabSession:
         d = ref.distances(L.shown_shape(points))
         self.error_median_mm = float(np.median(d) * 1000.0)
         return distance_colors(d, scale_max_mm(L.radius))
+
+    def vertex_colors(self, vertices: np.ndarray) -> np.ndarray | None:
+        """Error colours of surface ``vertices (V, 3)`` on the points' colour bar, or None."""
+        L = self.layers
+        ref = self.references.get(L.error_against.value) if L.show_error.value else None
+        if ref is None:
+            return None
+        return distance_colors(ref.distances(vertices), scale_max_mm(L.radius))
+
+    def _surface(self, model: Any, x: np.ndarray, frame: Rigid) -> Any:
+        """The completed mesh at latent ``x`` in the displayed ``frame`` (None: nothing
+        completed, the layer off, or a points-only model, which the note says)."""
+        from shapespace.core.space.surface import warp_surface
+
+        surface = self.layers.surface
+        with self.lock:
+            done = self.result is not None
+        if not done or model.surface is None:
+            surface.say(POINTS_ONLY_NOTE if done else "")
+            return None
+        surface.say("")
+        if not surface.show.value:
+            return None
+        return warp_surface(model, x, frame.wxyz, frame.translation, frame.scale)
 
     def _show_colorbar(self) -> None:
         L = self.layers
@@ -302,7 +326,13 @@ class TabSession:
         model_points = deform(model, x)
         points = frame.apply(model_points)
         warped = self._warp(grasps_key, x, frame)
+        mesh = self._surface(model, x, frame)
         with self.client.atomic():
+            if mesh is None:
+                self.layers.surface.clear()
+            else:
+                self.layers.surface.draw(mesh.vertices, mesh.faces,
+                                         self.vertex_colors(mesh.vertices))
             self.layers.draw_shape(points, warped, self.overlay_colors(points))
             self._show_colorbar()
             self.explore.on_shape(model_points, x)

@@ -223,9 +223,10 @@ def test_depth_frame_upload_shows_image_frustum_and_completes(browser_page, fram
     upload_file(page, tmp / "cam.json", "Upload intrinsics")
     wait_for(lambda: session.observed is not old and session.complete.kind == "depth", 20,
              "the frame to be shown")
-    # the frame is an image in the panel and the camera a frustum at the scene's origin
+    # the frame is an image in the panel and the camera a frustum where its pose puts it:
+    # with a camera pose the scene is the base frame (the table down)
     assert depth.image.visible and depth.frustum is not None
-    np.testing.assert_allclose(depth.frustum.position, 0.0)
+    np.testing.assert_allclose(depth.frustum.position, frame.camera_pose[:3, 3], atol=1e-6)
     img = page.locator("img[src^='data:'], img[src^='blob:']")
     wait_for(lambda: img.count() > 0, 10, "the frame image in the page")
     h, w = frame.depth.shape
@@ -251,7 +252,9 @@ def test_depth_frame_upload_shows_image_frustum_and_completes(browser_page, fram
     centre = session.observed.mean(axis=0)
     wait_for(lambda: np.linalg.norm(session.shape_points.mean(axis=0) - centre) < 0.05, 10,
              "the completed shape on the observed points")
-    assert centre[2] > 0.3  # in front of the camera
+    in_camera = np.linalg.solve(frame.camera_pose[:3, :3], centre - frame.camera_pose[:3, 3])
+    assert in_camera[2] > 0.3  # in front of the camera
+    assert abs(centre[2] - 0.05) < 0.06  # on the table (z = 0) of the base frame
     card = session.complete.result_card.content
     assert "shapespace-badge" in card
     page.get_by_text("Depth frame completed").first.wait_for(timeout=5000)
