@@ -10,7 +10,8 @@ similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
    metric size (``units`` fixes the unit of all, ``size`` the typical length in metres); a
    folder whose files needed different units is *mixed* and said so;
 2. **up** — candidates from the resting poses of the cloud's convex hull (the faces it can
-   stand on, weighted by the solid angle they subtend from the centre of mass) and the ± principal
+   stand on, weighted by the solid angle they subtend from the centre of mass:
+   ``core.data.stable_poses``, shared with the fit) and the ± principal
    axes; the folder votes: each instance takes the candidate whose upright height/radius
    profile is nearest the folder's median profile (``up`` given: the same for all);
 3. **the rest** — each instance registered rigidly to the canonical (the most typical
@@ -40,6 +41,7 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.registration import rigid_cpd
+from shapespace.core.space.params import TrainParams
 from shapespace.core.space.registrations import reduce_cloud
 from shapespace.core.transforms import quaternion_to_matrix
 
@@ -49,7 +51,9 @@ __all__ = [
     "MeshAlignment",
     "UNITS",
     "align_instances",
+    "check_overrides",
     "folder_warnings",
+    "pose_free_canonical",
     "upright_rotation",
 ]
 
@@ -115,6 +119,27 @@ class MeshAlignment:
         """The aligned ``(K, 3)`` of ``points (K, 3)`` in the file's units."""
         p = np.asarray(points, dtype=np.float64)
         return self.scale * p @ self.rotation.T + self.translation
+
+    def apply_grasps(self, grasps: Any) -> tuple:
+        """``grasps`` (``core.data.grasps.Grasp``, in the file's frame and units) in the
+        aligned frame: positions mapped like points, orientations turned by ``rotation``,
+        length parameters (``opening``, ``width``, ...) times ``scale``."""
+        from dataclasses import replace
+
+        from shapespace.core.data.grasps import Grasp, is_length_param
+        from shapespace.core.transforms import matrix_to_quaternion
+
+        out = []
+        for g in grasps:
+            poses = tuple(
+                replace(p, position=self.apply(np.asarray(p.position)[None])[0],
+                        quaternion=matrix_to_quaternion(
+                            self.rotation @ quaternion_to_matrix(p.quaternion)),
+                        params={k: float(v) * self.scale if is_length_param(k) else v
+                                for k, v in p.params.items()})
+                for p in g.poses)
+            out.append(Grasp(g.name, poses))
+        return tuple(out)
 
     def matrix(self) -> np.ndarray:
         """The 4×4 similarity (``scale · rotation`` and ``translation``)."""
@@ -183,73 +208,24 @@ def _length(points: np.ndarray) -> float:
     return float(h.max() - h.min())
 
 
-def _solid_angles(tri: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Solid angle ``(F,)`` of each triangle ``(F, 3, 3)`` seen from ``c`` (Van Oosterom)."""
-    a, b, d = tri[:, 0] - c, tri[:, 1] - c, tri[:, 2] - c
-    la, lb, ld = (np.linalg.norm(x, axis=1) for x in (a, b, d))
-    num = np.einsum("ij,ij->i", a, np.cross(b, d))
-    den = (la * lb * ld + np.einsum("ij,ij->i", a, b) * ld + np.einsum("ij,ij->i", a, d) * lb
-           + np.einsum("ij,ij->i", b, d) * la)
-    return np.abs(2.0 * np.arctan2(num, den))
-
-
 def resting_ups(points: np.ndarray, max_poses: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """Up directions ``(K, 3)`` of the poses the cloud can rest in, and their weights ``(K,)``.
 
-    The convex hull's faces, grouped by normal (10°), each weighted by the solid angle it
-    subtends from the centre of mass (the points' mean: a thin shell's), kept when the
-    centre of mass projects inside the hull's footprint on that plane (it stands); the up of a
-    face is minus its outward normal. Weights sum to 1 over the kept poses.
+    The stable faces of the convex hull (``core.data.stable_poses.stable_faces``, weighted by
+    the solid angle each subtends from the centre of mass) with the settings of a sampled,
+    thin-walled body: the centre of mass a thin shell's (the points' mean: a mug's bottom
+    weighs it down), the hull's triangles grouped within 10° (a sampled foot is many nearly
+    coplanar triangles), the foot the hull vertices within 2 % of the extent of the support
+    plane; the first ``max_poses`` faces (seeds by solid angle) kept, weights summing to 1.
     """
-    import trimesh
+    from shapespace.core.data.stable_poses import stable_faces
 
-    hull = trimesh.convex.convex_hull(points)
-    com = points.mean(axis=0)
-    omega = _solid_angles(hull.triangles, com)
-    normals = hull.face_normals
-    order = np.argsort(omega)[::-1]
-    used = np.zeros(len(omega), dtype=bool)
-    ups, weights = [], []
-    cos_tol = math.cos(math.radians(10.0))
-    verts = hull.vertices
-    for i in order:
-        if used[i]:
-            continue
-        group = (~used) & (normals @ normals[i] > cos_tol)
-        used |= group
-        n = np.average(normals[group], axis=0, weights=omega[group] + 1e-12)
-        n /= np.linalg.norm(n)
-        # stands: the centre of mass above the footprint (vertices within 2 % of the support)
-        support = verts @ n
-        extent = support.max() - support.min()
-        foot = verts[support > support.max() - 0.02 * extent]
-        if len(foot) >= 3 and _inside_footprint(foot, com, n):
-            ups.append(-n)
-            weights.append(float(omega[group].sum()))
-        if len(ups) >= max_poses:
-            break
-    if not ups:  # nothing stands (a sphere-like hull): the largest face
-        ups, weights = [-normals[order[0]]], [1.0]
-    w = np.asarray(weights)
-    return np.asarray(ups), w / w.sum()
-
-
-def _inside_footprint(foot: np.ndarray, com: np.ndarray, n: np.ndarray) -> bool:
-    """Whether ``com`` projects inside the 2-D convex hull of ``foot`` on the plane ⟂ ``n``."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    e1 = np.cross(n, [1.0, 0.0, 0.0])
-    if np.linalg.norm(e1) < 0.1:
-        e1 = np.cross(n, [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
-    f2 = np.column_stack([foot @ e1, foot @ e2])
-    c2 = np.array([com @ e1, com @ e2])
-    try:
-        h = ConvexHull(f2)
-    except (QhullError, ValueError):
-        return False
-    return bool(np.all(h.equations[:, :2] @ c2 + h.equations[:, 2] <= 1e-9))
+    p = np.asarray(points, dtype=np.float64)
+    ups, shares = stable_faces(p, centre=p.mean(axis=0), tolerance_deg=10.0, contact=0.02)
+    ups, shares = ups[:max_poses], shares[:max_poses]
+    if not len(ups):  # nothing stands (degenerate hull): the longest principal axis
+        return _principal_axes(p)[1][:1], np.ones(1)
+    return ups, shares / shares.sum()
 
 
 def _profile(points: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -446,7 +422,13 @@ def _as_rotation(value: Any, where: str) -> np.ndarray:
     raise InvalidInputError(f"{where}: a rotation is [w, x, y, z] or a 3×3 rotation matrix")
 
 
-def _check_overrides(overrides: Mapping[str, Any], names: list[str]) -> dict[str, dict]:
+def check_overrides(overrides: Mapping[str, Any], names: list[str]) -> dict[str, dict]:
+    """The overrides ``{name: {skip, scale, up, rotation}}`` checked against the instance
+    ``names`` (``InvalidInputError`` naming the first bad one); ups normalised, rotations as
+    3×3 matrices."""
+    if not isinstance(overrides, Mapping):
+        raise InvalidInputError("overrides: an object {instance name: {skip, scale, up, "
+                                "rotation}}")
     out = {}
     for name, o in overrides.items():
         if name not in names:
@@ -486,7 +468,7 @@ def align_instances(
     names = sorted(clouds)
     if len(names) < 2:
         raise InvalidInputError("alignment needs at least 2 instances")
-    ov = _check_overrides(overrides or {}, names)
+    ov = check_overrides(overrides or {}, names)
     live = [n for n in names if not ov.get(n, {}).get("skip")]
     if len(live) < 2:
         raise InvalidInputError("alignment needs at least 2 instances that are not skipped")
@@ -603,6 +585,41 @@ def align_instances(
                 notes=("skipped by the override file",))
     return Alignment(meshes=tuple(out[n] for n in names), canonical=canonical,
                      mixed_units=mixed, energy_threshold=float(threshold), notes=tuple(notes))
+
+
+def _fps(points: np.ndarray, n: int) -> np.ndarray:
+    """``n`` points of ``points (N, 3)`` by farthest-point sampling from the point nearest the
+    centroid: turning or scaling the cloud turns or scales the sample (no grid)."""
+    from shapespace.core.data.sampling import farthest_point_indices
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) <= n:
+        return p.copy()
+    start = int(np.argmin(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))
+    return p[np.sort(farthest_point_indices(p, n, start=start))]
+
+
+def pose_free_canonical(
+    clouds: Mapping[str, Any],
+    params: TrainParams = TrainParams(),  # noqa: B008 - frozen
+    progress: bool = False,
+) -> tuple[str, dict[str, float]]:
+    """The canonical ``train`` would choose, chosen the same whatever the folder's frame.
+
+    ``train``'s criterion (``core.space.canonical.choose_canonical``: the instance whose
+    reduced registrations explain the others best) on clouds ``{name: (N, 3)}`` in one frame,
+    each first reduced to ``params.selection_points`` points by farthest-point sampling. The
+    voxel grid ``train`` reduces with is fixed to the axes, so its choice moves when the whole
+    folder turns (the YCB cups as made: 065-b; the same cups turned 30° about up: 065-d);
+    farthest-point samples turn with the shape, and the choice stays. Returns the winner and
+    the total energy of each fully searched candidate.
+    """
+    from shapespace.core.space.canonical import choose_canonical
+
+    n = min(params.selection_points, params.points)
+    small = {k: _fps(v, n) for k, v in clouds.items()}
+    sel = choose_canonical(small, params, progress=progress)
+    return sel.winner, dict(sel.energy)
 
 
 def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:
