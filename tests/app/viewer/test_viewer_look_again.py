@@ -209,9 +209,10 @@ def test_a_real_frame_is_shown_table_down_and_framed_on_the_object(browser_page)
              "the completed shape on the observed points")
     # the mug stands on the grid: its lowest point near the plane, the grid under it
     assert abs(float(out["contact"])) < 0.02
-    assert _grid_z(session) <= session.shape_points[:, 2].min() + 1e-6
     assert depth.picture_image() is None  # the picture is off by default
-    _check_framing(session, [depth.frustum])
+    _check_framing(session, [depth.frustum])  # (the framing also places the grid)
+    wait_for(lambda: _grid_z(session) <= session.shape_points[:, 2].min() + 1e-6, 10,
+             "the grid under the mug")
     # the picture on: the colour image on a small frustum, still out of the way
     set_checkbox(page, depth.picture, "Picture on the camera", True)
     wait_for(lambda: depth.picture_image() is not None, 5, "the picture")
