@@ -426,6 +426,8 @@ def test_upload_and_complete_shows_three_clouds_and_grasps(browser_page, app_ser
     assert session.observed_viewpoint is None  # an upload: the fit estimates the sensor
     assert not any("given viewpoint" in n for n in res["notes"])
     # the green cloud (the latent shape in the fit's frame) is the service's completed shape
+    wait_for(lambda: np.allclose(session.shape_points, np.asarray(res["points"]), atol=1e-6),
+             10, "the completed shape drawn")  # the recompute after the result is shown
     np.testing.assert_allclose(session.shape_points, np.asarray(res["points"]), atol=1e-6)
     np.testing.assert_allclose(session.latent, res["latent"], atol=1e-12)
     for pc in (session.layers.observed_pc, session.layers.shape_pc, session.layers.canonical_pc):
