@@ -37,6 +37,13 @@ def add_parser(subparsers) -> None:
                    help="metres per unit of an integer depth image (default 0.001)")
     d.add_argument("--mask", metavar="FILE", action="append",
                    help="object mask image (non-zero = object); none or one per --depth")
+    d.add_argument("--mask-label", type=int, metavar="ID",
+                   help="the masks are label images (an instance segmenter's ids, 0 = "
+                   "background): the object is the pixels of this id")
+    d.add_argument("--rgb", metavar="FILE",
+                   help="the colour image registered to the depth (PNG/JPEG, the depth's "
+                   "size): with --bbox, splits a touching neighbour of another colour off the "
+                   "object; one frame only")
     d.add_argument("--bbox", type=int, nargs=4, metavar=("U0", "V0", "U1", "V1"),
                    help="object bounding box in pixels")
     d.add_argument("--seed-pixel", type=int, nargs=2, metavar=("U", "V"),
@@ -102,10 +109,17 @@ def add_parser(subparsers) -> None:
         "frame (with --depth: the base frame of --camera-pose) (weight W, e.g. 20; default 0: "
         "none): what the view leaves open, such as a hidden handle's yaw, is decided towards it",
     )
+    p.add_argument(
+        "--refine",
+        action="store_true",
+        help="refine the grasps on the completed mesh (a model with a surface): centred on "
+        "the part between the fingers, opened to its width + a margin, backed off along the "
+        "approach until the gripper is free; the answer's refinement says what changed",
+    )
     p.set_defaults(func=run)
 
 
-def result_json(done, model, folder, next_view=None) -> dict:
+def result_json(done, model, folder, next_view=None, refine: bool = False) -> dict:
     """The JSON object printed by ``--json``: the one result schema
     (``app.api.schemas.CompletionOut``), from the core result's own ``to_dict`` (an
     ``InferenceResult`` of a cloud or a ``DepthCompletion`` of a depth frame), or for several
@@ -113,12 +127,12 @@ def result_json(done, model, folder, next_view=None) -> dict:
     from shapespace.core.perception.depth import DepthCompletion
 
     if isinstance(done, DepthCompletion):
-        return done.to_dict(model, folder=folder, next_view=next_view)
+        return done.to_dict(model, folder=folder, next_view=next_view, refine=refine)
     if hasattr(done, "to_dict"):
-        return done.to_dict(model, folder=folder)
+        return done.to_dict(model, folder=folder, refine=refine)
     from shapespace.app.service.depth import frames_answer
 
-    return frames_answer(done, model, folder=folder)
+    return frames_answer(done, model, folder=folder, refine=refine)
 
 
 def _copy_line(out: dict) -> str:
@@ -139,6 +153,7 @@ def _depth_completion(args: argparse.Namespace, model, params):
         parse_intrinsics,
         read_depth,
         read_mask,
+        read_rgb,
     )
     from shapespace.core.perception.depth import complete_depth
     from shapespace.core.perception.frames import MAX_FRAMES, Frame, complete_frames
@@ -177,16 +192,19 @@ def _depth_completion(args: argparse.Namespace, model, params):
     depths = [read_depth(data(d), d, args.depth_scale) for d in args.depth]
     intrs = [parse_intrinsics(data(i), i) for i in args.intrinsics]
     intrs = intrs * n if len(intrs) == 1 else intrs
-    masks = [read_mask(data(m), m) for m in masks_given] or [None] * n
+    if args.mask_label is not None and not masks_given:
+        raise InvalidInputError("--mask-label needs --mask (the label image)")
+    masks = [read_mask(data(m), m, label=args.mask_label) for m in masks_given] or [None] * n
+    rgb = None if args.rgb is None else read_rgb(data(args.rgb), args.rgb)
     poses = [pose_of(p) for p in poses_given]
     if n == 1:
         done = complete_depth(model, depths[0], intrs[0], mask=masks[0], bbox=args.bbox,
                               seed_pixel=args.seed_pixel, camera_pose=poses[0] if poses else None,
-                              up=args.up, params=params)
+                              up=args.up, params=params, rgb=rgb)
         return done, next_view_of_depth(done, depths[0], intrs[0])
-    if args.bbox or args.seed_pixel or args.up:
-        raise InvalidInputError("--bbox, --seed-pixel and --up are for one frame; with several, "
-                                "give a --mask per frame (up is the base frame's +z)")
+    if args.bbox or args.seed_pixel or args.up or args.rgb:
+        raise InvalidInputError("--bbox, --seed-pixel, --up and --rgb are for one frame; with "
+                                "several, give a --mask per frame (up is the base frame's +z)")
     done = complete_frames(model, [Frame(d, i, p, mask=m) for d, i, p, m
                                    in zip(depths, intrs, poses, masks, strict=True)],
                            params=params)
@@ -230,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
     wants_mesh = args.out and (args.mesh or args.out.lower().endswith((".obj", ".stl", ".glb")))
-    if wants_mesh and model.surface is None:  # before the fit, not after it
+    if (wants_mesh or args.refine) and model.surface is None:  # before the fit, not after it
         from shapespace.core.space.surface import POINTS_ONLY
 
         raise InvalidInputError(POINTS_ONLY.format(name=model.name))
@@ -257,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         result = done = infer(model, cloud, params) if args.up is None else \
             infer_upright(model, cloud, args.up, params)
     surface = _write_out(args, model, result) if args.out else None
-    out = result_json(done, model, folder, next_view)
+    out = result_json(done, model, folder, next_view, refine=args.refine)
     if surface is not None:
         out["mesh"] = {"vertices": len(surface.vertices), "faces": len(surface.faces),
                        "folded": bool(surface.folded), "notes": list(surface.notes)}
@@ -297,6 +315,13 @@ def _print_text(out: dict, model, written: str | None) -> None:
         for p in g["poses"]:
             print(f"grasp        {g['name']}/{p['name']}: position "
                   f"{[round(v, 4) for v in p['position']]}")
+    for r in out.get("refinement") or ():
+        if r["feasible"]:
+            print(f"refined      {r['name']}: backed off {1000 * r['backoff']:.1f} mm, moved "
+                  f"{1000 * r['shift']:+.1f} mm across, opening {1000 * r['opening_before']:.1f}"
+                  f" -> {1000 * r['opening_after']:.1f} mm")
+        else:
+            print(f"refined      {r['name']}: not feasible, kept as warped ({r['reason']})")
     if out.get("base") is not None:
         for g in out["base"]["grasps"]:
             for p in g["poses"]:
