@@ -442,6 +442,30 @@ def cpd_small() -> str:
             + "; ".join(parts) + ". " + _cold_start(text) + "\n")
 
 
+ALIGN_ROTATION = re.compile(r"^- rotation error, instances not symmetric about up: max (\S+)° "
+                            r".*?up error max (\S+)°$", re.M)
+ALIGN_ERROR = re.compile(r"^- completion error: aligned-by-hand model ([\d.]+) mm, scrambled \+ "
+                         r"align ([\d.]+) mm: \*\*([\d.]+)×\*\*", re.M)
+
+
+def align() -> str:
+    """Folder alignment: per set, rotation/up error and the completion-error ratio."""
+    text = (RESULTS / "align.md").read_text()
+    parts = []
+    for sec in re.split(r"^## ", text, flags=re.M)[1:]:
+        title = sec.splitlines()[0].split(" (")[0]
+        rot, err = ALIGN_ROTATION.search(sec), ALIGN_ERROR.search(sec)
+        if not (rot and err):
+            raise ValueError(f"align.md: section {title!r} lacks its rotation or error line")
+        turn = (f"rotation error at most {rot[1]}°, " if rot[1] != "nan"
+                else "all symmetric about up, ")
+        parts.append(f"{title}: {turn}up error at most {rot[2]}°, completion error "
+                     f"{err[2]} mm scrambled + aligned against {err[1]} mm as made "
+                     f"(**{err[3]}×**)")
+    return (f"{_recorded(text, 'align.md')}, `flock /tmp/shapespace-heavy.lock python "
+            f"benchmarks/bench_align.py`: " + "; ".join(parts) + " (goal ≤ 1.15×).\n")
+
+
 GENERATORS: dict[str, Callable[[], str]] = {
     "completion-fields": completion_fields,
     "verdict": verdict,
@@ -460,6 +484,7 @@ GENERATORS: dict[str, Callable[[], str]] = {
     "paper-grasps": paper_grasps,
     "cpd-bcpd": cpd_bcpd,
     "cpd-small": cpd_small,
+    "align": align,
 }
 
 
