@@ -181,7 +181,12 @@ def test_every_readme_block_runs_in_order(tmp_path):
             f"--- stdout\n{out.stdout[-3000:]}\n--- stderr\n{out.stderr[-3000:]}"
         )
         ran += 1
-        if server:
+        if server and "align=true" in b.code:
+            # REST training with align: one report line per mesh, and the contact sheet
+            sheet = work / "data" / "messy_sheet.png"
+            assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", "no contact sheet"
+            assert len([ln for ln in out.stdout.splitlines() if "mug_" in ln]) >= 2, out.stdout
+        elif server:
             # the saved grasps went to a user copy in the scratch folder (the shipped model is
             # checked untouched below), round-tripped unchanged in content, and said so
             saved = json.loads((server.models / "mug" / "grasps.json").read_text())
