@@ -20,6 +20,7 @@ from shapespace.core.perception.depth import observe_depth
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
 from shapespace.core.transforms import quaternion_to_matrix
 
+from tests._touching import label_image, touching_frame
 from tests.conftest import ROOT
 
 pytestmark = pytest.mark.skipif(
@@ -322,20 +323,12 @@ def test_a_label_image_mask_and_a_colour_image_over_rest(client):
     """A mug with a box touching it (stereo frame): the ``mask`` part as a label image with
     ``mask_label`` fits that id's pixels; ``bbox`` with an ``rgb`` part splits the box off
     the mug, as core does on the same inputs; bad ``mask_label`` / ``rgb`` answer 422."""
-    import trimesh
     from shapespace.core.perception.segmentation import segment
 
-    mug = CATEGORIES["mug"]
-    placed, _ = depth_sim.place_on_table(mug.make_mesh(mug.canonical_params()))
-    r = float(np.max(np.hypot(*placed.vertices[:, :2].T)))
-    a, d = np.radians(200.0), r + 0.048
-    box, _ = depth_sim.place_on_table(trimesh.creation.box((0.08, 0.08, 0.12)),
-                                      xy=(d * np.cos(a), d * np.sin(a)))
-    f = depth_sim.render_stereo_frame([placed, box], look_at((0.6, 0.05, 0.35), (0, 0, 0.05)),
-                                      rng=np.random.default_rng(2))
+    f = touching_frame()
     colours = np.array([[200, 40, 30], [40, 60, 190], [150, 140, 130]], np.uint8)
     rgb = colours[np.where(f.labels >= 0, f.labels, 2)]
-    labels = np.select([f.labels == 0, f.labels == 1], [5, 9], 0).astype(np.uint16)
+    labels = label_image(f)
 
     def png(arr):
         buf = io.BytesIO()

@@ -11,6 +11,8 @@ from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
 
+from tests._touching import label_image, touching_frame
+
 
 @pytest.fixture(scope="module")
 def frame_files(tmp_path_factory):
@@ -137,25 +139,16 @@ def test_out_obj_writes_the_closed_completed_mesh(tmp_path, capsys):
 def touching_files(tmp_path_factory):
     """A stereo frame of a mug with a box touching it, as files: float .npy depth, a colour
     PNG (red mug, blue box, grey table), a 16-bit label image (mug 5, box 9), the mug's box."""
-    import trimesh
     from PIL import Image
 
     tmp = tmp_path_factory.mktemp("touching")
-    mug = CATEGORIES["mug"]
-    placed, _ = depth_sim.place_on_table(mug.make_mesh(mug.canonical_params()))
-    r = float(np.max(np.hypot(*placed.vertices[:, :2].T)))
-    a, d = np.radians(200.0), r + 0.048
-    box, _ = depth_sim.place_on_table(trimesh.creation.box((0.08, 0.08, 0.12)),
-                                      xy=(d * np.cos(a), d * np.sin(a)))
-    f = depth_sim.render_stereo_frame([placed, box], look_at((0.6, 0.05, 0.35), (0, 0, 0.05)),
-                                      rng=np.random.default_rng(2))
+    f = touching_frame()
     rng = np.random.default_rng(0)
     colours = np.array([[200, 40, 30], [40, 60, 190], [150, 140, 130]], float)
     rgb = colours[np.where(f.labels >= 0, f.labels, 2)]
     rgb *= (0.75 + 0.25 * rng.random(f.labels.shape))[..., None]
     Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8)).save(tmp / "rgb.png")
-    labels = np.select([f.labels == 0, f.labels == 1], [5, 9], 0).astype(np.uint16)
-    Image.fromarray(labels).save(tmp / "labels.png")
+    Image.fromarray(label_image(f)).save(tmp / "labels.png")
     np.save(tmp / "d.npy", f.depth.astype(np.float32))
     i = f.intrinsics
     (tmp / "cam.json").write_text(json.dumps({"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
