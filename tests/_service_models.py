@@ -138,3 +138,17 @@ def wait_job(svc: Service, job_id: str, timeout: float = 120.0) -> dict:
             return j
         time.sleep(0.1)
     raise AssertionError(f"job {job_id} did not finish: {svc.job(job_id)}")
+
+
+def assert_surface_on_points(model) -> None:
+    """The model's closed canonical surface lies where its canonical points are (both in
+    metres): the surface must come from the canonical mesh in the aligned frame."""
+    import trimesh
+    from shapespace.core.metrics import point_to_mesh
+    from shapespace.core.space import canonical_shape
+
+    assert model.surface is not None
+    mesh = trimesh.Trimesh(model.center + model.scale * np.asarray(model.surface.vertices),
+                           np.asarray(model.surface.faces), process=False)
+    d = point_to_mesh(canonical_shape(model), mesh)
+    assert float(np.median(d)) < 0.003, f"surface {np.median(d) * 1000:.1f} mm off its points"

@@ -15,6 +15,10 @@ from shapespace.app.service import Service
 from shapespace.core.errors import InvalidInputError
 
 MAX_TEXT_PART = 64 * 1024  # intrinsics / pose / fit files are a few hundred bytes
+# the ``refine`` query parameter of the cloud and depth completions: one meaning, one text
+REFINE_HELP = ("refine the grasps on the completed mesh (a model with a surface): centred on "
+               "the part, opened to its width + a margin, backed off until the gripper is "
+               "free; `refinement` says what changed (default false)")
 
 
 def check_parts(form: Any, known: Sequence[str], hint: str = "") -> None:

@@ -15,6 +15,7 @@ from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from shapespace.app.api.bodies import complete_json
 from shapespace.app.api.errors import error_responses
+from shapespace.app.api.forms import REFINE_HELP
 from shapespace.app.api.schemas import CompletionOut
 from shapespace.app.service import Service
 from shapespace.core.errors import InvalidInputError
@@ -173,9 +174,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
         ] = None,
         refine: Annotated[
             bool | None,
-            Query(description="refine the grasps on the completed mesh (a model with a "
-                  "surface): centred on the part, opened to its width + a margin, backed off "
-                  "until the gripper is free; `refinement` says what changed (default false)"),
+            Query(description=REFINE_HELP),
         ] = None,
     ) -> Response:
         options: dict[str, Any] = {

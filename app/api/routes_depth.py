@@ -13,7 +13,7 @@ import anyio.to_thread
 from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from shapespace.app.api.errors import error_responses
-from shapespace.app.api.forms import check_parts, number, stage, text, value
+from shapespace.app.api.forms import REFINE_HELP, check_parts, number, stage, text, value
 from shapespace.app.api.routes_complete import mesh_response
 from shapespace.app.api.schemas import CompletionOut
 from shapespace.app.service import DepthInput, PayloadTooLargeError, Service
@@ -171,9 +171,7 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
         ] = None,
         refine: Annotated[
             bool | None,
-            Query(description="refine the grasps on the completed mesh (a model with a "
-                  "surface): centred on the part, opened to its width + a margin, backed off "
-                  "until the gripper is free; `refinement` says what changed (default false)"),
+            Query(description=REFINE_HELP),
         ] = None,
         output: Annotated[
             Literal["json", "mesh"],

@@ -191,8 +191,7 @@ def run(args: argparse.Namespace) -> int:
     for name in aligned:
         m = al.by_name()[name]
         if name in meshes:
-            mesh = meshes[name].copy()
-            mesh.apply_transform(m.matrix())
+            mesh = m.apply_mesh(meshes[name])
             atomic_write_bytes(out / f"{name}.ply", mesh.export(file_type="ply"))
         else:
             write_cloud(out / f"{name}.ply", aligned[name])

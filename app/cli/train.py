@@ -248,6 +248,11 @@ def run(args: argparse.Namespace) -> int:
 
     t1 = time.perf_counter()
     meshes = {f.stem: f for f in files if kinds.get(f.stem) == "mesh"}
+    if alignment is not None and params.canonical in meshes:  # its surface, moved like its points
+        from shapespace.core.data.io import load_mesh
+
+        m = alignment.by_name()[params.canonical]
+        meshes = {params.canonical: m.apply_mesh(load_mesh(meshes[params.canonical]))}
     model = train(clouds, params, name=name, category=category, progress=progress, log=print,
                   meshes=meshes)
     grasps = grasps_for(model.card["canonical_instance"])

@@ -83,7 +83,11 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
     alignment = None
     if opts.get("align"):
         alignment, clouds, tp = _align(clouds, opts, tp, out)
-        loaded = {k: v for k, v in loaded.items() if k in clouds}
+        if tp.canonical in loaded:  # its surface, moved like its points
+            m = alignment.by_name()[tp.canonical]
+            loaded = {tp.canonical: m.apply_mesh(load_mesh(Path(loaded[tp.canonical])))}
+        else:
+            loaded = {}
     _emit(out, progress=0.3, stage="registering and PCA")
     model = train(
         clouds,

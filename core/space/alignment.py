@@ -148,6 +148,13 @@ class MeshAlignment:
         m[:3, 3] = self.translation
         return m
 
+    def apply_mesh(self, mesh: Any) -> Any:
+        """A copy of ``mesh`` (a ``trimesh.Trimesh`` in the file's frame and units) moved into
+        the aligned frame by :meth:`matrix`, like its points."""
+        out = mesh.copy()
+        out.apply_transform(self.matrix())
+        return out
+
 
 @dataclass(frozen=True, eq=False)
 class Alignment:

@@ -15,7 +15,10 @@ import pytest
 from fastapi.testclient import TestClient
 from shapespace.app.api import create_app
 from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.space import load_model
 from shapespace.core.transforms import random_rotation
+
+from tests._service_models import assert_surface_on_points
 
 
 def _ply(mesh) -> bytes:
@@ -56,7 +59,7 @@ def _files(items):
 FORM = {"name": "mugs", "category": "mug", "points": "100", "max_iterations": "30"}
 
 
-def test_training_with_align_reports_and_serves_the_contact_sheet(client, scrambled):
+def test_training_with_align_reports_and_serves_the_contact_sheet(client, scrambled, tmp_path):
     r = client.post("/models", files=_files(scrambled), data={**FORM, "align": "true"})
     assert r.status_code == 202, r.text
     job = r.json()
@@ -83,6 +86,7 @@ def test_training_with_align_reports_and_serves_the_contact_sheet(client, scramb
     shape = np.asarray(client.get("/models/mugs/canonical").json()["points"])
     assert shape[:, 2].min() == pytest.approx(0.0, abs=5e-3)
     assert 0.05 < float(np.ptp(shape[:, 2])) < 0.2
+    assert_surface_on_points(load_model(tmp_path / "models" / "mugs"))  # mesh aligned too
     for bad in ("/models/mugs/alignment/arrays.npz", "/models/mugs/alignment/..%2Fmodel.json",
                 "/models/nothere/alignment/contact_sheet.png"):
         assert client.get(bad).status_code == 404, bad

@@ -13,6 +13,8 @@ from shapespace.app.cli import main
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix, random_rotation
 
+from tests._service_models import assert_surface_on_points
+
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
@@ -82,6 +84,7 @@ def test_train_warns_without_align_and_aligns_with_it(folder, tmp_path, capsys):
     shape = canonical_shape(load_model(tmp_path / "m"))
     assert shape[:, 2].min() == pytest.approx(0.0, abs=5e-3)  # on the floor
     assert 0.05 < float(np.ptp(shape[:, 2])) < 0.2  # a mug's height in metres, upright
+    assert_surface_on_points(load_model(tmp_path / "m"))  # the mesh was aligned with its points
     # the canonical's grasp came along, moved like its mesh: on the rim, pointing down, in m
     printed_canonical = load_model(tmp_path / "m").card["canonical_instance"]
     (grasp,) = load_model(tmp_path / "m").grasps
@@ -91,3 +94,4 @@ def test_train_warns_without_align_and_aligns_with_it(folder, tmp_path, capsys):
     approach = quaternion_to_matrix(pose.quaternion) @ [0.0, 0.0, 1.0]
     assert approach[2] < math.cos(math.radians(175.0))  # straight down, within 5°
     assert pose.params["opening"] == pytest.approx(0.04)
+
