@@ -15,8 +15,9 @@ def install(app: FastAPI, svc: Service) -> None:
     """``GET /models``, ``GET /models/{name}``, ``/canonical``, ``/shape``, ``/interpolate``."""
 
     @app.get("/models", response_model=list[ModelSummary], tags=["models"])
-    async def list_models() -> list[dict[str, Any]]:
-        """The loaded models."""
+    def list_models() -> list[dict[str, Any]]:
+        """The loaded models (a plain ``def``: FastAPI runs it in its thread pool, since
+        listing looks at the models folder and may load a model that appeared there)."""
         return svc.list_models()
 
     @app.get(

@@ -85,9 +85,6 @@ class LiveResults:
         from foxglove.messages import (
             FrameTransform,
             FrameTransforms,
-            PackedElementField,
-            PackedElementFieldNumericType,
-            PointCloud,
             PosesInFrame,
             Quaternion,
             Vector3,
@@ -106,13 +103,7 @@ class LiveResults:
         self._grasps.log(PosesInFrame(timestamp=ts, frame_id=result.base_frame, poses=[
             _pose(p.position, p.quaternion) for g in result.grasps for p in g.poses]),
             log_time=s)
-        pts = np.ascontiguousarray(np.asarray(result.completed, dtype="<f4").reshape(-1, 3))
-        f32 = PackedElementFieldNumericType.Float32
-        self._cloud.log(PointCloud(
-            timestamp=ts, frame_id=result.base_frame, pose=_pose((0, 0, 0), (1, 0, 0, 0)),
-            point_stride=12, fields=[PackedElementField(name=n, offset=4 * i, type=f32)
-                                     for i, n in enumerate("xyz")],
-            data=pts.tobytes()), log_time=s)
+        self._cloud.log(_cloud(result.completed, None, ts, result.base_frame), log_time=s)
         if result.mesh_vertices is not None and len(result.mesh_faces):
             self._mesh.log(_scene(result, ts), log_time=s)
         if result.observed is not None and len(result.observed):

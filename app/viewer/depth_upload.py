@@ -44,9 +44,11 @@ MAX_RGB_PIXELS = 40_000_000  # a colour image larger than this is refused before
 
 
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``points (N, 3)`` through the 4×4 rigid ``pose``."""
+    """``points (N, 3)`` through the 4×4 rigid ``pose`` (``core.transforms.apply_rigid``)."""
+    from shapespace.core.transforms import apply_rigid
+
     T = np.asarray(pose, dtype=float)
-    return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+    return apply_rigid(points, T[:3, :3], T[:3, 3])
 
 
 def display_pose(camera_pose: Any = None, up: Any = None) -> np.ndarray:

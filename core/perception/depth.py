@@ -402,12 +402,12 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     # judged once, below, with the frame (free space, support, noise): not here as a cloud
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
                         free_space=free, judge=False)
+    sigma = frame_noise(obs)  # the frame's own noise: for the resting poses and the verdict
     if resting and obs.up is not None and obs.plane is not None:
-        res = _best_resting(model, obs, params, res, free)
+        res = _best_resting(model, obs, params, res, free, sigma or 0.0)
     res = replace_notes(res, obs.notes)
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
-    sigma = frame_noise(obs)
     clipped = () if not obs.clipped else (
         f"the segment runs into the box's {' and '.join(obs.clipped)} edge: the box may cut "
         "the object or hold part of another",)
@@ -430,9 +430,10 @@ RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame'
 RESTING_TILT = 30.0
 
 
-def _best_resting(model, obs: DepthObservation, params, upright, free):
+def _best_resting(model, obs: DepthObservation, params, upright, free, sigma: float):
     """The fit among the model's resting poses that stands on the support plane (lowest
-    point within the contact tolerance + 3 σ of the frame's noise) with the lowest energy;
+    point within the contact tolerance + 3 σ of the frame's noise ``sigma``, metres, from
+    :func:`frame_noise`, 0 when unknown) with the lowest energy;
     ``upright`` when it explains the view well, stands and is upright (its axis within
     ``RESTING_TILT`` of the table's normal: a tilted fit is one resting pose among others,
     and on the stereo calibration frames, objects of seed 2000 of ``bench_real.py``, 13 of
@@ -444,7 +445,6 @@ def _best_resting(model, obs: DepthObservation, params, upright, free):
     from shapespace.core.fit.confidence import CONTACT_SUSPECT, NOISE_SIGMAS, explained
     from shapespace.core.transforms import quaternion_to_matrix, rotation_angle
 
-    sigma = frame_noise(obs) or 0.0
     tol = CONTACT_SUSPECT + NOISE_SIGMAS * sigma
 
     def contact(r) -> float:

@@ -335,12 +335,11 @@ def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarra
 
 
 def _energy(moved: np.ndarray, target: np.ndarray, radius: float) -> float:
-    """RMS nearest-neighbour distance both ways, in units of ``radius``."""
-    from scipy.spatial import cKDTree
+    """RMS nearest-neighbour distance both ways (half the symmetric Chamfer distance, its
+    root), in units of ``radius``."""
+    from shapespace.core.metrics import chamfer
 
-    d1, _ = cKDTree(target).query(moved)
-    d2, _ = cKDTree(moved).query(target)
-    return float(math.sqrt(0.5 * (np.mean(d1 * d1) + np.mean(d2 * d2))) / radius)
+    return float(math.sqrt(0.5 * chamfer(moved, target)) / radius)
 
 
 def yaw_symmetry(points: np.ndarray, steps: int = 12) -> float:
