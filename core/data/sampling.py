@@ -192,21 +192,65 @@ def view_directions(k: int) -> np.ndarray:
 
 
 def _voxel_keys(
-    points: np.ndarray, voxel_size: float, bounds: tuple[np.ndarray, np.ndarray] | None = None
-) -> np.ndarray:
-    """One int64 key per point identifying its voxel of the grid ``floor(p / voxel_size)``.
+    points: np.ndarray, voxel_size: float, bounds: tuple[np.ndarray, np.ndarray] | None = None,
+    columns: np.ndarray | None = None,
+) -> tuple[np.ndarray, int | None]:
+    """One int64 key per point identifying its voxel of the grid ``floor(p / voxel_size)``,
+    and the number of cells of the grid the keys index (``None``: the keys of a huge grid,
+    distinct but not cell indices).
 
-    ``bounds`` (the points' min and max, ``(3,)`` each) may be passed to save two passes.
+    ``bounds`` (the points' min and max, ``(3,)`` each) may be passed to save two passes,
+    ``columns`` ``(3, N)`` the points' coordinates as contiguous rows (the same values: a
+    caller that keys one cloud at many sizes transposes it once).
     """
     lo, hi = bounds if bounds is not None else (points.min(axis=0), points.max(axis=0))
     # floor is monotonic, so the smallest and largest index per axis come from the bounds
     first = np.floor(lo / voxel_size)
-    idx = (np.floor(points / voxel_size) - first).astype(np.int64)
     dims = (np.floor(hi / voxel_size) - first).astype(np.int64) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) < 2.0**62:
-        return (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]
-    # A huge grid (tiny voxels): fall back to unique rows.
-    return np.unique(idx, axis=0, return_inverse=True)[1].reshape(-1)
+    cells = float(dims[0]) * float(dims[1]) * float(dims[2])
+    if cells >= 2.0**62:  # a huge grid (tiny voxels): fall back to unique rows
+        idx = (np.floor(points / voxel_size) - first).astype(np.int64)
+        return np.unique(idx, axis=0, return_inverse=True)[1].reshape(-1), None
+    # in place on contiguous coordinate rows: the same values as floor(p / size) - first
+    # elementwise, a few passes fewer
+    cols = np.ascontiguousarray(np.asarray(points).T) if columns is None else columns
+    buf = np.divide(cols, voxel_size)
+    np.floor(buf, out=buf)
+    np.subtract(buf, first[:, None], out=buf)
+    idx = buf.astype(np.int64)
+    keys = idx[0] * dims[1]
+    keys += idx[1]
+    keys *= dims[2]
+    keys += idx[2]
+    return keys, int(cells)
+
+
+# below this many cells per point the voxel grid is counted on an occupancy array (one
+# pass) instead of by sorting the keys; the counts are the same
+_DENSE_CELLS_PER_POINT = 16
+
+
+def _distinct_keys(keys: np.ndarray, cells: int | None) -> int:
+    """How many distinct values ``keys (N,)`` hold (cell indices below ``cells``)."""
+    if cells is not None and cells <= _DENSE_CELLS_PER_POINT * max(len(keys), 1024):
+        occupied = np.zeros(cells, dtype=bool)
+        occupied[keys] = True
+        return int(np.count_nonzero(occupied))
+    keys = np.sort(keys)
+    return int(np.count_nonzero(keys[1:] != keys[:-1])) + 1
+
+
+def _voxel_ranks(keys: np.ndarray, cells: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(keys, return_inverse=True, return_counts=True)[1:]``: each key's rank
+    among the distinct keys ``(N,)`` and each distinct key's count ``(K,)``."""
+    if cells is not None and cells <= _DENSE_CELLS_PER_POINT * max(len(keys), 1024):
+        occupied = np.zeros(cells, dtype=bool)
+        occupied[keys] = True
+        rank = np.cumsum(occupied, dtype=np.int64) - 1
+        inv = rank[keys]
+        return inv, np.bincount(inv)
+    _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return inv.reshape(-1), counts
 
 
 def farthest_point_indices(points: np.ndarray, k: int, start: int | None = None) -> np.ndarray:
@@ -260,8 +304,7 @@ def voxel_filter(points: np.ndarray, voxel_size: float) -> np.ndarray:
     p = _check_points(points)
     if not np.isfinite(voxel_size) or voxel_size <= 0:
         raise InvalidInputError("voxel_size must be positive")
-    _, inv, counts = np.unique(_voxel_keys(p, voxel_size), return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    inv, counts = _voxel_ranks(*_voxel_keys(p, voxel_size))
     sums = np.stack([np.bincount(inv, weights=p[:, k]) for k in range(3)], axis=1)
     return sums / counts[:, None]
 
@@ -285,31 +328,39 @@ def voxel_downsample(
     if extent <= 0:  # all points identical
         return p[:1].copy()
 
-    def count(log_size: float) -> int:
-        # distinct keys by a sort: the same count as np.unique, several times faster
-        keys = np.sort(_voxel_keys(p, math.exp(log_size), bounds))
-        return int(np.count_nonzero(keys[1:] != keys[:-1])) + 1
+    columns = np.ascontiguousarray(p.T)  # keyed at every size: transposed once
+
+    def count(log_size: float) -> tuple[int, tuple[np.ndarray, int | None]]:
+        # distinct keys on an occupancy array or by a sort: the same count as np.unique
+        keyed = _voxel_keys(p, math.exp(log_size), bounds, columns)
+        return _distinct_keys(*keyed), keyed
 
     hi = math.log(extent * 2.0)  # one voxel
     # A set spanning ``extent`` occupies at least ~extent/size voxels (more for surfaces), so
     # extent / (4 n) usually gives too many voxels already; else fall back to tiny voxels.
     lo = math.log(extent / (4.0 * n_target))
-    if count(lo) < n_target:
+    if count(lo)[0] < n_target:
         lo = math.log(extent * 1e-7)
-    best_size, best_err = math.exp(hi), n_target - 1
+    one_voxel = math.exp(hi)
+    best_keys, best_err = None, n_target - 1  # None: one voxel
     for _ in range(max_iterations):
         mid = 0.5 * (lo + hi)
-        c = count(mid)
+        c, keyed = count(mid)
         err = abs(c - n_target)
         if err < best_err:
-            best_size, best_err = math.exp(mid), err
+            best_keys, best_err = keyed, err
         if err <= tolerance * n_target:
             break
         if c > n_target:
             lo = mid
         else:
             hi = mid
-    return voxel_filter(p, best_size)
+    if best_keys is None:
+        return voxel_filter(p, one_voxel)
+    # the closest count's grid, keyed once already: voxel_filter's centroids of it
+    inv, counts = _voxel_ranks(*best_keys)
+    return np.stack([np.bincount(inv, weights=p[:, k]) for k in range(3)], axis=1) / \
+        counts[:, None]
 
 
 # --------------------------------------------------------------------------------------------

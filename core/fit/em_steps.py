@@ -95,10 +95,8 @@ def _kernel(
     K, L = (M, N) if energy == "cpd" else (N, M)
     c = math.exp(1.5 * math.log(2.0 * math.pi * sigma2) + math.log(w / (1.0 - w))
                  + math.log(K / L))
-    # -d²/2σ² straight from the product (the factor folded into the small left operand);
-    # min 0: rounding can make tiny distances negative
+    # -d²/2σ² straight from the product (the factor folded into the small left operand)
     E = np.dot((-0.5 / sigma2) * augment_left(T), augment_right(Y) if Y_aug is None else Y_aug)
-    np.minimum(E, 0.0, out=E)
     # exp(-60) ~ 1e-26: next to the outlier constant c in every sum (c >= ~1e-6 at the default
     # sigma floor, >= ~1e-12 at SIGMA2_FLOOR) even thousands of such terms are below float64
     # rounding (resp. 1e-11 relative), so they are set to 0 without an exp. On a converged
@@ -108,7 +106,11 @@ def _kernel(
     # density, unlike a ``where=`` mask, whose masked loop costs more than the exp it saves)
     flat = E.reshape(-1)  # a view: np.dot's result is contiguous
     keep = np.flatnonzero(flat >= KERNEL_CUTOFF)
-    values = np.exp(flat[keep])
+    values = flat[keep]
+    # min 0 (rounding can make tiny distances negative) on the kept entries only: the
+    # same bits as on all of them, one pass over the (M, N) array fewer
+    np.minimum(values, 0.0, out=values)
+    np.exp(values, out=values)
     E.fill(0.0)
     flat[keep] = values
     return E, c, K, L
