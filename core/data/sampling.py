@@ -203,7 +203,9 @@ def _voxel_keys(
     ``columns`` ``(3, N)`` the points' coordinates as contiguous rows (the same values: a
     caller that keys one cloud at many sizes transposes it once).
     """
-    lo, hi = bounds if bounds is not None else (points.min(axis=0), points.max(axis=0))
+    cols = np.ascontiguousarray(np.asarray(points).T) if columns is None else columns
+    # (min / max along contiguous rows: the same values as along axis 0, many times faster)
+    lo, hi = bounds if bounds is not None else (cols.min(axis=1), cols.max(axis=1))
     # floor is monotonic, so the smallest and largest index per axis come from the bounds
     first = np.floor(lo / voxel_size)
     dims = (np.floor(hi / voxel_size) - first).astype(np.int64) + 1
@@ -213,7 +215,6 @@ def _voxel_keys(
         return np.unique(idx, axis=0, return_inverse=True)[1].reshape(-1), None
     # in place on contiguous coordinate rows: the same values as floor(p / size) - first
     # elementwise, a few passes fewer
-    cols = np.ascontiguousarray(np.asarray(points).T) if columns is None else columns
     buf = np.divide(cols, voxel_size)
     np.floor(buf, out=buf)
     np.subtract(buf, first[:, None], out=buf)
@@ -323,12 +324,13 @@ def voxel_downsample(
         raise InvalidInputError("n_target must be >= 1")
     if len(p) <= n_target:
         return p.copy()
-    bounds = (p.min(axis=0), p.max(axis=0))
+    # keyed at every size: transposed once (and min / max along contiguous rows: the same
+    # values as along axis 0 of (N, 3), many times faster)
+    columns = np.ascontiguousarray(p.T)
+    bounds = (columns.min(axis=1), columns.max(axis=1))
     extent = float(np.max(bounds[1] - bounds[0]))
     if extent <= 0:  # all points identical
         return p[:1].copy()
-
-    columns = np.ascontiguousarray(p.T)  # keyed at every size: transposed once
 
     def count(log_size: float) -> tuple[int, tuple[np.ndarray, int | None]]:
         # distinct keys on an occupancy array or by a sort: the same count as np.unique

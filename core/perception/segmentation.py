@@ -105,7 +105,11 @@ def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 20
         raise InvalidInputError("the points are collinear: no plane")
     n = n[ok] / norm[ok, None]
     d = -np.einsum("ij,ij->i", n, tri[ok, 0])
-    counts = (np.abs(score_set @ n.T + d) < threshold).sum(axis=0)
+    dist = score_set @ n.T  # (sample, iterations); in place: the same values, fewer passes
+    dist += d
+    np.abs(dist, out=dist)
+    # counted along axis 0 by count_nonzero: a bool sum over axis 0 is ~7x slower
+    counts = np.count_nonzero(dist < threshold, axis=0)
     best = int(np.argmax(counts))
     # the refit on the scored sample: as good a plane, at a fraction of the cost
     q = score_set[np.abs(score_set @ n[best] + d[best]) < threshold]
@@ -143,12 +147,20 @@ def _crop_components(points_grid: np.ndarray, keep: np.ndarray, intrinsics: Intr
     idx = np.full(keep.shape, -1)
     idx[keep] = np.arange(int(keep.sum()))
     z = points_grid[..., 2]
+    xyz = [points_grid[..., k] for k in range(3)]
     rows, cols = [], []
     for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
         a = (slice(0, h - dv), slice(max(0, -du), w - max(0, du)))
         b = (slice(dv, h), slice(max(0, du), w - max(0, -du) if du < 0 else w))
         both = keep[a] & keep[b]
-        dist = np.linalg.norm(points_grid[a] - points_grid[b], axis=-1)
+        # |p_a - p_b| coordinate plane by coordinate plane: the bits of np.linalg.norm over
+        # the last axis ((dx² + dy²) + dz², then the root), without its slow length-3 reduce
+        dist = np.zeros(both.shape)
+        for c in xyz:
+            d = c[a] - c[b]
+            d *= d
+            dist += d
+        np.sqrt(dist, out=dist)
         pixel = z[a] / intrinsics.fx * np.hypot(dv, du)  # the pixels' spacing on the surface
         near = both & (dist < params.join_factor * pixel + params.join_floor)
         rows.append(idx[a][near])
@@ -311,6 +323,17 @@ def _plane_coords(points: np.ndarray, plane: Plane) -> np.ndarray:
     return np.stack([points @ a, points @ b], axis=1)
 
 
+def _lowest(a: np.ndarray) -> np.ndarray:
+    """``a.min(axis=0)`` of ``a (N, D)``, column by column: the same values, and numpy's
+    reduction over the long axis of an ``(N, 2)`` array is many times slower."""
+    return np.array([a[:, j].min() for j in range(a.shape[1])], dtype=a.dtype)
+
+
+def _highest(a: np.ndarray) -> np.ndarray:
+    """``a.max(axis=0)`` of ``a (N, D)``, column by column (see :func:`_lowest`)."""
+    return np.array([a[:, j].max() for j in range(a.shape[1])], dtype=a.dtype)
+
+
 def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
                       params: SegmentParams) -> np.ndarray:
     """Labels ``(H, W)``: depth-connected ``parts`` grouped by touching footprints (−1 none).
@@ -326,8 +349,8 @@ def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
     if not keep.any():
         return labels
     xy = _plane_coords(grid[keep], plane)
-    cells = np.floor((xy - xy.min(axis=0)) / params.footprint_cell).astype(int)
-    shape = tuple(cells.max(axis=0) + 1)
+    cells = np.floor((xy - _lowest(xy)) / params.footprint_cell).astype(int)
+    shape = tuple(_highest(cells) + 1)
     if shape[0] * shape[1] > 16_000_000:
         raise InvalidInputError("the points above the support plane spread over > 20 m")
     occupied = np.zeros(shape, bool)
@@ -337,17 +360,33 @@ def _footprint_groups(grid: np.ndarray, parts: np.ndarray, plane: Plane,
     return labels
 
 
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``scipy.ndimage.binary_fill_holes(mask)`` of ``mask (A, B)`` bool, by one labelling:
+    the background parts (4-connected, as there) that touch no edge of the array are holes.
+    The same pixels, without the iterated dilation."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(~mask)
+    if n == 0:
+        return mask.copy()
+    outside = np.zeros(n + 1, bool)
+    outside[0] = True  # the mask itself
+    for edge in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        outside[edge] = True
+    return ~outside[lab] | mask
+
+
 def _footprint(points2d: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
     """The filled, rim-eroded raster ``(A, B)`` bool of 2-D points and its origin ``(2,)``."""
     from scipy import ndimage
 
-    lo = points2d.min(axis=0) - 3 * cell
+    lo = _lowest(points2d) - 3 * cell
     cells = np.floor((points2d - lo) / cell).astype(int)
-    raster = np.zeros(tuple(cells.max(axis=0) + 4), bool)
+    raster = np.zeros(tuple(_highest(cells) + 4), bool)
     raster[cells[:, 0], cells[:, 1]] = True
     # close the gaps between samples, fill what the outline encloses, keep off its rim:
     # there a wall's lowest millimetres and the table beside it project alike
-    raster = ndimage.binary_fill_holes(ndimage.binary_closing(raster, iterations=2))
+    raster = _fill_holes(ndimage.binary_closing(raster, iterations=2))
     return ndimage.binary_erosion(raster, iterations=2), lo
 
 
@@ -369,7 +408,6 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
     footprint), and pixels the object's image encloses that lie on its whole footprint (the
     inner bottom of a mug seen from above).
     """
-    from scipy import ndimage
 
     v, u = np.nonzero(chosen)
     box = np.zeros_like(chosen)
@@ -386,7 +424,7 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
         take |= _inside(raster, lo, near_xy, cell)
     crop = (slice(max(0, v.min() - 3), v.max() + 4), slice(max(0, u.min() - 3), u.max() + 4))
     filled = np.zeros_like(chosen)
-    filled[crop] = ndimage.binary_fill_holes(chosen[crop])
+    filled[crop] = _fill_holes(chosen[crop])
     enclosed = filled[near]
     if enclosed.any():
         raster, lo = _footprint(_plane_coords(grid[chosen], plane), cell)
@@ -605,4 +643,4 @@ def split_by_colour(chosen: np.ndarray, rgb: np.ndarray, bbox, grid: np.ndarray,
     inside = [p for p, runs in parts if not runs]
     if len(inside) != 1:
         return None
-    return ndimage.binary_fill_holes(inside[0]) & chosen
+    return _fill_holes(inside[0]) & chosen
