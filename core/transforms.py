@@ -138,6 +138,27 @@ def nearest_rotation(A: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
+def upright_rotation(up: object) -> np.ndarray:
+    """The smallest rotation ``(3, 3)`` taking the direction ``up`` ``(3,)`` (any non-zero
+    length) onto +z: Rodrigues' formula about ``up × z``; half a turn about x when ``up``
+    is -z. ``InvalidInputError`` for anything but 3 finite numbers of non-zero length."""
+    try:
+        u = np.asarray(up, dtype=float).reshape(3)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError("up must be 3 numbers") from exc
+    n = float(np.linalg.norm(u))
+    if not np.isfinite(n) or n < 1e-9:
+        raise InvalidInputError("up must be a finite non-zero vector")
+    u = u / n
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(u @ z)
+    if c < -1.0 + 1e-12:  # upside down: half a turn about x
+        return np.diag([1.0, -1.0, -1.0])
+    k = np.cross(u, z)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
 def random_unit_vector(rng: np.random.Generator, size: int | None = None) -> np.ndarray:
     """Uniformly distributed unit vector(s) on the sphere: ``(3,)`` or ``(size, 3)``."""
     v = rng.normal(size=(1 if size is None else size, 3))

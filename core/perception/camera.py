@@ -242,27 +242,69 @@ def read_mask(data: bytes, filename: str | None = None, label: int | None = None
               ) -> np.ndarray:
     """An object mask ``(H, W)`` bool from PNG/NPY/TIFF: non-zero = object; with ``label``
     the image is an instance segmenter's label image (integer ids, 0 = background) and the
-    object is the pixels of that id."""
+    object is the pixels of that id (:func:`label_pixels`)."""
     if not data:
         raise InvalidInputError("mask is empty")
     fmt = _sniff_depth(data, filename)
     arr = np.asarray(_npy_array(data, "mask") if fmt == "npy"
                      else _image_array(data, "mask", palette=label is not None))
+    mask = label_pixels(arr, label, any_id=True, name="mask label")
+    if not mask.any():
+        raise InvalidInputError("mask selects no pixel")
+    return mask
+
+
+def label_pixels(labels: np.ndarray, label: int | None = None, *,
+                 bbox: tuple[int, int, int, int] | None = None,
+                 seed_pixel: tuple[int, int] | None = None, any_id: bool = False,
+                 name: str = "mask_label") -> np.ndarray:
+    """The object's pixels ``(H, W)`` bool of a mask or an instance segmenter's label image
+    ``labels (H, W)`` (bool: the mask itself; integer ids, 0 = background).
+
+    The object is the pixels of ``label`` (a positive id that must be there; on a bool mask
+    only 1, its pixels), else every non-zero pixel when ``any_id`` or the image holds one
+    id, else the id under ``seed_pixel`` ``(u, v)``, else the id filling most of ``bbox``
+    ``(u0, v0, u1, v1)``; else the choice is unclear: :class:`InvalidInputError`, as for
+    a non-integer label image. ``name`` is how the messages call ``label``.
+    """
+    arr = np.asarray(labels)
+    if arr.dtype == bool:
+        if label is not None and label != 1:
+            raise InvalidInputError(f"{name} needs a label image, the mask is boolean")
+        return arr
+    if arr.dtype.kind not in "iuf":
+        raise InvalidInputError(f"mask must be boolean or integer labels, got {arr.dtype}")
     if label is not None:
         if isinstance(label, bool) or not isinstance(label, (int, np.integer)) or label <= 0:
-            raise InvalidInputError("mask label must be a positive integer id (0 is background)")
+            raise InvalidInputError(f"{name} must be a positive integer id (0 is background)")
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr) & (arr == np.round(arr))):
             raise InvalidInputError("a label image must hold integer ids")
         mask = arr == int(label)
         if not mask.any():
             ids = np.unique(arr[arr != 0])[:20]
-            raise InvalidInputError(f"mask label {int(label)} is not in the label image (ids "
+            raise InvalidInputError(f"{name} {int(label)} is not in the label image (ids "
                                     f"{', '.join(str(int(i)) for i in ids) or 'none'})")
         return mask
-    mask = arr != 0
-    if not mask.any():
-        raise InvalidInputError("mask selects no pixel")
-    return mask
+    nonzero = arr != 0
+    if any_id:
+        return nonzero
+    ids = np.unique(arr[nonzero])
+    if len(ids) <= 1:
+        return nonzero
+    h, w = arr.shape[:2]
+    if seed_pixel is not None:
+        u, v = (int(x) for x in seed_pixel)
+        if 0 <= v < h and 0 <= u < w and arr[v, u] != 0:
+            return arr == arr[v, u]
+    if bbox is not None:
+        u0, v0, u1, v1 = (int(x) for x in bbox)
+        inside = arr[max(v0, 0):v1, max(u0, 0):u1]
+        inside = inside[inside != 0]
+        if inside.size:
+            vals, counts = np.unique(inside, return_counts=True)
+            return arr == vals[int(np.argmax(counts))]
+    raise InvalidInputError(f"the mask is a label image with {len(ids)} objects: give "
+                            f"{name}, a seed pixel or a box to say which")
 
 
 MAX_RGB_BYTES = 64 * 1024 * 1024  # a 4096 x 4096 RGB PNG stays well under this

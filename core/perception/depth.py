@@ -20,6 +20,7 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import Intrinsics, to_frame, up_in_camera
 from shapespace.core.perception.segmentation import Plane, SegmentParams, segment
+from shapespace.core.transforms import upright_rotation
 
 UP_SOURCES = ("given", "camera pose", "support plane")
 
@@ -104,18 +105,6 @@ def observe_depth(
         notes.append(f"up direction from the {source}")
     return DepthObservation(seg.points, seg.mask, np.zeros(3), up_vec, source, pose,
                             seg.plane, tuple(notes), seg.clipped)
-
-
-def upright_rotation(up: object) -> np.ndarray:
-    """The smallest rotation ``(3, 3)`` taking the unit ``up`` onto +z."""
-    u = _unit(up, "up")
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(u @ z)
-    if c < -1.0 + 1e-12:  # upside down: half a turn about x
-        return np.diag([1.0, -1.0, -1.0])
-    k = np.cross(u, z)
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + K + K @ K / (1.0 + c)
 
 
 def infer_upright(model, points: np.ndarray, up: object | None, params=None,

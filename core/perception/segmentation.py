@@ -26,7 +26,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from shapespace.core.errors import InvalidInputError
-from shapespace.core.perception.camera import Intrinsics
+from shapespace.core.perception.camera import Intrinsics, label_pixels
 
 MIN_OBJECT_PIXELS = 50
 
@@ -437,38 +437,13 @@ def _take_back_base(grid: np.ndarray, candidates: np.ndarray, chosen: np.ndarray
 
 def _label_mask(mask: np.ndarray, shape: tuple[int, int], mask_label: int | None,
                 bbox, seed_pixel) -> np.ndarray:
-    """The object's pixels ``(H, W)`` bool of a bool mask or a label image (see ``segment``)."""
+    """The object's pixels ``(H, W)`` bool of a bool mask or a label image (see ``segment``
+    and :func:`~shapespace.core.perception.camera.label_pixels`), of the depth's ``shape``."""
     arr = np.asarray(mask)
     if arr.shape != shape:
         raise InvalidInputError(f"mask is {arr.shape[1] if arr.ndim > 1 else '?'}x"
                                 f"{arr.shape[0]}, depth {shape[1]}x{shape[0]}")
-    if arr.dtype == bool:
-        if mask_label is not None and mask_label != 1:
-            raise InvalidInputError("mask_label needs a label image, the mask is boolean")
-        return arr
-    if arr.dtype.kind not in "iuf":
-        raise InvalidInputError(f"mask must be boolean or integer labels, got {arr.dtype}")
-    ids = np.unique(arr[arr != 0])
-    if mask_label is not None:
-        if mask_label not in ids:
-            raise InvalidInputError(f"mask_label {mask_label} is not in the label image "
-                                    f"(ids {', '.join(str(int(i)) for i in ids[:20])})")
-        return arr == mask_label
-    if len(ids) <= 1:
-        return arr != 0
-    if seed_pixel is not None:
-        u, v = (int(x) for x in seed_pixel)
-        if 0 <= v < shape[0] and 0 <= u < shape[1] and arr[v, u] != 0:
-            return arr == arr[v, u]
-    if bbox is not None:
-        u0, v0, u1, v1 = (int(x) for x in bbox)
-        inside = arr[max(v0, 0):v1, max(u0, 0):u1]
-        inside = inside[inside != 0]
-        if inside.size:
-            vals, counts = np.unique(inside, return_counts=True)
-            return arr == vals[int(np.argmax(counts))]
-    raise InvalidInputError(f"the mask is a label image with {len(ids)} objects: give "
-                            "mask_label, a seed pixel or a box to say which")
+    return label_pixels(arr, mask_label, bbox=bbox, seed_pixel=seed_pixel)
 
 
 def _plane_of(grid: np.ndarray, pixels: np.ndarray, params: SegmentParams,

@@ -43,7 +43,7 @@ from shapespace.core.errors import InvalidInputError
 from shapespace.core.registration import rigid_cpd
 from shapespace.core.space.params import TrainParams
 from shapespace.core.space.registrations import reduce_cloud
-from shapespace.core.transforms import quaternion_to_matrix
+from shapespace.core.transforms import quaternion_to_matrix, upright_rotation
 
 __all__ = [
     "AlignParams",
@@ -54,7 +54,6 @@ __all__ = [
     "check_overrides",
     "folder_warnings",
     "pose_free_canonical",
-    "upright_rotation",
 ]
 
 UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -180,19 +179,6 @@ class Alignment:
 
 # --------------------------------------------------------------------------------------------
 # small geometry
-
-
-def upright_rotation(up: np.ndarray) -> np.ndarray:
-    """The smallest rotation ``(3, 3)`` taking the unit vector ``up`` to ``+z``."""
-    u = np.asarray(up, dtype=np.float64)
-    u = u / np.linalg.norm(u)
-    z = np.array([0.0, 0.0, 1.0])
-    c = float(u @ z)
-    if c < -1.0 + 1e-12:
-        return _FLIP.copy()
-    v = np.cross(u, z)
-    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    return np.eye(3) + vx + vx @ vx / (1.0 + c)
 
 
 def _rot_z(theta: float) -> np.ndarray:

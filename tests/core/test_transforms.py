@@ -150,3 +150,22 @@ def test_random_draws_and_apply_rigid(rng):
     pts = rng.normal(size=(10, 3))
     out = T.apply_rigid(pts, _rz(0.4), [1.0, 2.0, 3.0], scale=2.0)
     np.testing.assert_allclose(out, 2.0 * (_rz(0.4) @ pts.T).T + [1, 2, 3], atol=1e-14)
+
+
+def test_upright_rotation_is_the_smallest_turn_onto_z(rng):
+    """Against scipy's ``align_vectors`` with one pair (the smallest such rotation): up lands
+    on +z, the angle is arccos(up · z); -z is half a turn; a zero or non-finite up is an
+    error."""
+    z = np.array([0.0, 0.0, 1.0])
+    for up in [*rng.normal(size=(30, 3)), np.array([0.0, 0.0, 2.0]), np.array([1e-3, 0, -1])]:
+        G = T.upright_rotation(up)
+        u = up / np.linalg.norm(up)
+        ref = Rotation.align_vectors([z], [u])[0].as_matrix()
+        np.testing.assert_allclose(G, ref, atol=1e-9)
+        np.testing.assert_allclose(G @ u, z, atol=1e-12)
+        assert np.isclose(T.rotation_angle(G), np.arccos(np.clip(u @ z, -1, 1)), atol=1e-9)
+    np.testing.assert_allclose(T.upright_rotation([0, 0, -3.0]) @ [0, 0, -1.0], z)
+    assert np.isclose(T.rotation_angle(T.upright_rotation([0, 0, -1.0])), np.pi)
+    for bad in ([0, 0, 0], [np.nan, 0, 1], [1, 2]):
+        with pytest.raises(InvalidInputError):
+            T.upright_rotation(bad)

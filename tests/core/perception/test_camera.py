@@ -238,3 +238,27 @@ def test_look_at_is_an_optical_frame():
     assert camera.project(above, intr)[0, 1] < 240  # world up is image up (smaller v)
     np.testing.assert_allclose(np.linalg.det(T[:3, :3]), 1.0)
     np.testing.assert_allclose(camera.up_in_camera(T), T[:3, :3].T @ [0, 0, 1])
+
+
+def test_label_pixels_picks_the_id_asked_for_under_the_seed_or_filling_the_box():
+    """One rule for label images (read_mask's and segment's): an id asked for, else the
+    only id, else the id under the seed pixel, else the one filling most of the box, else
+    an error; a bool mask is itself."""
+    from shapespace.core.perception.camera import label_pixels
+
+    labels = np.zeros((8, 10), np.int32)
+    labels[1:4, 1:4], labels[4:8, 5:10] = 2, 9
+    np.testing.assert_array_equal(label_pixels(labels, 9), labels == 9)
+    np.testing.assert_array_equal(label_pixels(labels, seed_pixel=(2, 2)), labels == 2)
+    np.testing.assert_array_equal(label_pixels(labels, bbox=(3, 2, 10, 8)), labels == 9)
+    np.testing.assert_array_equal(label_pixels(labels, any_id=True), labels != 0)
+    np.testing.assert_array_equal(label_pixels(labels == 2), labels == 2)
+    np.testing.assert_array_equal(label_pixels(np.where(labels == 9, 4, 0)), labels == 9)
+    with pytest.raises(InvalidInputError, match="2 objects"):
+        label_pixels(labels)
+    with pytest.raises(InvalidInputError, match="mask_label 5 is not in the label image"):
+        label_pixels(labels, 5)
+    with pytest.raises(InvalidInputError, match="boolean"):
+        label_pixels(labels == 2, 3)
+    with pytest.raises(InvalidInputError, match="integer ids"):
+        label_pixels(labels + 0.5, 2)
