@@ -2,6 +2,7 @@
 
     python benchmarks/bench_real.py            # writes benchmarks/results/real.md (+ .csv)
     python benchmarks/bench_real.py --quick    # fewer rendered frames
+    python benchmarks/bench_real.py --timing-only  # latency alone: results/real_latency.md
 
 Two sets of frames, each fitted with the shipped models (no camera pose: the up direction
 comes from the support plane, as on a robot that does not know where its camera is):
@@ -28,6 +29,12 @@ comes from the support plane, as on a robot that does not know where its camera 
 The table reports handle-on-handle rates, how often the ``suspect`` flag is raised on wrong
 fits (every one should be) and on right ones (false alarms), lying objects right, and the
 latency depth frame in memory → grasps (one thread).
+
+``--timing-only`` measures that latency alone, on the real frames' fits (each with its mask,
+box and grown box), ``--rounds`` times each, round-robin, one thread: per fit the median
+and the fastest run, and over the fits the median of their medians and of their fastest
+runs (a shared machine's load only ever adds time: the fastest run is the code's own cost,
+the median what a busy machine gives).
 """
 
 from __future__ import annotations
@@ -133,31 +140,38 @@ def _flag_fields(done) -> dict:
             "notes": " | ".join(done.result.notes)}
 
 
-def run_real(models, frames) -> list[dict]:
-    rows = []
-    for fr in tqdm(frames, desc="real frames"):
+def _real_jobs(frames) -> list[tuple[str, str, dict, dict]]:
+    """``(frame, mode, frame dict, keywords)`` of every real fit (as :func:`run_real`)."""
+    jobs = []
+    for fr in frames:
         h, w = fr["depth"].shape
         modes = [("mask", {"mask": fr["mask"]})] if fr["mask"] is not None else []
         modes += [("bbox", {"bbox": fr["bbox"]}),
                   ("bbox+15%", {"bbox": _grown(fr["bbox"], 0.15, w, h)})]
-        for mode, kw in modes:
-            done, error, seconds = _timed(models[fr["category"]], fr["depth"],
-                                          fr["intrinsics"], **kw)
-            row = {"set": "real", "object": fr["name"], "category": fr["category"],
-                   "pose": "upright", "mode": mode, "seconds": seconds, "error": error,
-                   "handle_visible": fr["handle_bbox"] is not None}
-            if done is None:
-                row.update(handle_right=False, wrong=True, suspect=True)
-            else:
-                row.update(_flag_fields(done))
-                if fr["handle_bbox"] is not None:
-                    u, v = project(_handle_point(done)[None], fr["intrinsics"])[0]
-                    hb = fr["handle_bbox"]
-                    row["handle_right"] = bool(hb[0] <= u <= hb[2] and hb[1] <= v <= hb[3])
-                    row["wrong"] = not row["handle_right"]  # no true pose: the handle decides
-                row.setdefault("handle_right", False)
-                row.setdefault("wrong", False)
-            rows.append(row)
+        jobs += [(fr["name"], mode, fr, kw) for mode, kw in modes]
+    return jobs
+
+
+def run_real(models, frames) -> list[dict]:
+    rows = []
+    for _, mode, fr, kw in tqdm(_real_jobs(frames), desc="real fits"):
+        done, error, seconds = _timed(models[fr["category"]], fr["depth"],
+                                      fr["intrinsics"], **kw)
+        row = {"set": "real", "object": fr["name"], "category": fr["category"],
+               "pose": "upright", "mode": mode, "seconds": seconds, "error": error,
+               "handle_visible": fr["handle_bbox"] is not None}
+        if done is None:
+            row.update(handle_right=False, wrong=True, suspect=True)
+        else:
+            row.update(_flag_fields(done))
+            if fr["handle_bbox"] is not None:
+                u, v = project(_handle_point(done)[None], fr["intrinsics"])[0]
+                hb = fr["handle_bbox"]
+                row["handle_right"] = bool(hb[0] <= u <= hb[2] and hb[1] <= v <= hb[3])
+                row["wrong"] = not row["handle_right"]  # no true pose: the handle decides
+            row.setdefault("handle_right", False)
+            row.setdefault("wrong", False)
+        rows.append(row)
     return rows
 
 
@@ -379,6 +393,40 @@ def summarise(rows: list[dict], command: str) -> str:
     return "\n".join(out)
 
 
+def run_timing(models, frames, rounds: int) -> list[dict]:
+    """Seconds of every real fit, ``rounds`` times round-robin: ``{object, mode, runs}``."""
+    jobs = _real_jobs(frames)
+    runs: list[list[float]] = [[] for _ in jobs]
+    for _ in tqdm(range(rounds), desc="timing rounds"):
+        for k, (_, _, fr, kw) in enumerate(jobs):
+            t0 = time.perf_counter()
+            perception.complete_depth(models[fr["category"]], fr["depth"], fr["intrinsics"],
+                                      **kw)
+            runs[k].append(time.perf_counter() - t0)
+    return [{"object": name, "mode": mode, "runs": r}
+            for (name, mode, _, _), r in zip(jobs, runs, strict=True)]
+
+
+def summarise_timing(rows: list[dict], command: str) -> str:
+    """The latency page: per fit the median and fastest run, over the fits the medians."""
+    med = [1000 * float(np.median(r["runs"])) for r in rows]
+    best = [1000 * float(np.min(r["runs"])) for r in rows]
+    out = ["# Real depth frames → grasps: latency\n",
+           f"Command: `{command}` (one thread, in process, depth frame in memory → grasps; "
+           f"{len(rows[0]['runs']) if rows else 0} runs of each fit, round-robin).\n"]
+    out.append(markdown_table(
+        ["fits", "median over fits of each fit's median ms", "median over fits of each "
+         "fit's fastest ms", "fastest ms (range over fits)", "goal"],
+        [[len(rows), f"{np.median(med):.0f}" if rows else "–",
+          f"{np.median(best):.0f}" if rows else "–",
+          f"{min(best):.0f}–{max(best):.0f}" if rows else "–", "p50 ≤ 100 ms"]]))
+    out.append("\nFit by fit:\n")
+    out.append(markdown_table(["frame", "mode", "median ms", "fastest ms"],
+                              [[r["object"], r["mode"], f"{m:.0f}", f"{b:.0f}"]
+                               for r, m, b in zip(rows, med, best, strict=True)]))
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -386,8 +434,14 @@ def main() -> None:
     ap.add_argument("--real-extra", default=str(SHARED.parent / "real_extra"),
                     help="folder of frames written by scripts/fetch_real_frames.py")
     ap.add_argument("--no-rendered", action="store_true", help="only the real frames")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "real.md"))
+    ap.add_argument("--timing-only", action="store_true",
+                    help="only the latency of the real frames' fits (writes real_latency.md)")
+    ap.add_argument("--rounds", type=int, default=5, help="runs of each fit (--timing-only)")
+    ap.add_argument("--out", default=None,
+                    help="results page (default benchmarks/results/real.md, or "
+                         "real_latency.md with --timing-only)")
     args = ap.parse_args()
+    results = ROOT / "benchmarks" / "results"
     models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
     extra = Path(args.real_extra)
     with threadpool_limits(1):
@@ -395,6 +449,15 @@ def main() -> None:
         if frames:  # warm up caches (k-d trees, imports) outside the timings
             perception.complete_depth(models[frames[0]["category"]], frames[0]["depth"],
                                       frames[0]["intrinsics"], bbox=frames[0]["bbox"])
+        if args.timing_only:
+            if not frames:
+                raise SystemExit(f"no real frames under {REAL} or {extra}: nothing to time")
+            text = summarise_timing(run_timing(models, frames, max(1, args.rounds)),
+                                    f"python benchmarks/bench_real.py --timing-only "
+                                    f"--rounds {max(1, args.rounds)}")
+            write_result(args.out or results / "real_latency.md", text)
+            print(text)
+            return
         rows = run_real(models, frames)
         if not args.no_rendered:
             rows += run_rendered(models, args.quick, args.seed)
@@ -403,11 +466,12 @@ def main() -> None:
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
     w.writerows(rows)
-    write_result(Path(args.out).with_suffix(".csv"), buf.getvalue())
+    out = Path(args.out or results / "real.md")
+    write_result(out.with_suffix(".csv"), buf.getvalue())
     command = "python benchmarks/bench_real.py" + (" --quick" if args.quick else "") + \
         (" --no-rendered" if args.no_rendered else "")
     text = summarise(rows, command)
-    write_result(args.out, text)
+    write_result(out, text)
     print(text)
 
 
