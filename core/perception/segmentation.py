@@ -77,16 +77,31 @@ class Segmentation:
     clipped: tuple[str, ...] = ()  # the box edges the object runs into ("left", ...)
 
 
-def _point_grid(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """Camera-frame points of every pixel ``(H, W, 3)`` (as ``camera.back_project``, on
-    the grid: zeros where the depth is 0)."""
+def _point_grid(depth: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics,
+                window: tuple[slice, slice] = (slice(None), slice(None))) -> np.ndarray:
+    """Camera-frame points of the pixels ``(H, W, 3)`` (as ``camera.back_project``, on the
+    grid: zeros where not ``valid``), computed on the ``window`` of rows and columns only:
+    elsewhere the array is left unset (its memory never touched), and only the window may
+    be read. The window's points are a view of the full grid, as before, so every product
+    on them runs as on the full grid's."""
     h, w = depth.shape
     grid = np.empty((h, w, 3))
+    rows, cols = window
+    z = np.where(valid[window], depth[window], 0.0)
     # the same expression, and so the same bits, as camera.back_project: (u - cx) z / fx
-    grid[..., 0] = (np.arange(w) - intrinsics.cx)[None, :] * depth / intrinsics.fx
-    grid[..., 1] = (np.arange(h) - intrinsics.cy)[:, None] * depth / intrinsics.fy
-    grid[..., 2] = depth
+    grid[rows, cols, 0] = (np.arange(w)[cols] - intrinsics.cx)[None, :] * z / intrinsics.fx
+    grid[rows, cols, 1] = (np.arange(h)[rows] - intrinsics.cy)[:, None] * z / intrinsics.fy
+    grid[rows, cols, 2] = z
     return grid
+
+
+def _points_at(depth: np.ndarray, intrinsics: Intrinsics, flat: np.ndarray) -> np.ndarray:
+    """The camera-frame points ``(K, 3)`` of the valid pixels at the flat indices ``flat
+    (K,)`` of ``depth (H, W)``: the bits :func:`_point_grid` gives them."""
+    v, u = np.divmod(flat, depth.shape[1])
+    z = depth.reshape(-1)[flat]
+    return np.stack([(u - intrinsics.cx) * z / intrinsics.fx,
+                     (v - intrinsics.cy) * z / intrinsics.fy, z], axis=1)
 
 
 def fit_plane(points: np.ndarray, threshold: float = 0.008, iterations: int = 200,
@@ -233,7 +248,6 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
     valid = np.isfinite(depth) & (depth > 0)
     if int(valid.sum()) < params.min_pixels:
         raise InvalidInputError(f"only {int(valid.sum())} valid depth pixels")
-    grid = _point_grid(np.where(valid, depth, 0.0), intrinsics)
     notes: list[str] = []
     region = np.ones((h, w), bool)
     if bbox is not None:
@@ -251,6 +265,14 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
     if mask is not None:
         mask = _label_mask(mask, (h, w), mask_label, bbox, seed_pixel)
         keep = valid & mask & region
+        if not keep.any():
+            raise InvalidInputError("the mask covers too few valid depth pixels")
+        # the points of the masked pixels' rows and columns (all of them with a box too: its
+        # border check reads heights of the whole grid), the plane's sample on its own
+        rows_any, cols_any = np.nonzero(keep.any(axis=1))[0], np.nonzero(keep.any(axis=0))[0]
+        grid = _point_grid(depth, valid, intrinsics, (slice(None), slice(None)) if bbox
+                           is not None else (slice(rows_any[0], rows_any[-1] + 1),
+                                             slice(cols_any[0], cols_any[-1] + 1)))
         labels = _components(grid, keep, intrinsics, params)
         sizes = np.bincount(labels[labels >= 0])
         if len(sizes) == 0 or sizes.max() < params.min_pixels:
@@ -260,17 +282,19 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
         # the table around the object still says which way is up and how noisy the frame is
-        plane = _support_under(grid, valid & ~mask, chosen, params, rng, keep)
+        plane = _support_under(grid, depth, intrinsics, valid & ~mask, chosen, params, rng,
+                               keep)
         if plane is not None:
             notes.append(f"support plane from the pixels outside the mask "
                          f"({plane.inlier_rms * 1000:.1f} mm RMS)")
     else:
-        plane = _plane_of(grid, valid, params, rng)
+        plane = _plane_of(depth, intrinsics, valid, params, rng)
         lift = max(params.min_height, 3.0 * plane.inlier_rms)
         # with a box, all that follows reads the box and 4 pixels around it (the edge check
         # looks 3 outside): work on that window only, the same pixels in the same order
         win = (slice(None), slice(None)) if bbox is None else (
             slice(max(0, v0 - 4), min(h, v1 + 4)), slice(max(0, u0 - 4), min(w, u1 + 4)))
+        grid = _point_grid(depth, valid, intrinsics, win)
         g, ok, inside = grid[win], valid[win], region[win]
         height = np.zeros((h, w))
         height[win] = np.where(ok, g @ plane.normal + plane.offset, 0.0)
@@ -446,20 +470,22 @@ def _label_mask(mask: np.ndarray, shape: tuple[int, int], mask_label: int | None
     return label_pixels(arr, mask_label, bbox=bbox, seed_pixel=seed_pixel)
 
 
-def _plane_of(grid: np.ndarray, pixels: np.ndarray, params: SegmentParams,
-              rng: np.random.Generator) -> Plane:
-    """The dominant plane of the ``pixels (H, W)``' points (RANSAC on a sample, refitted)."""
+def _plane_of(depth: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray,
+              params: SegmentParams, rng: np.random.Generator) -> Plane:
+    """The dominant plane of the points of the valid ``pixels (H, W)`` of ``depth``
+    (RANSAC on a sample, refitted)."""
     flat = np.flatnonzero(pixels)
-    # the plane is scored on a sample anyway: draw it here rather than gather every point
+    # the plane is scored on a sample anyway: draw it here and back-project only the sample
     sample = flat if len(flat) <= 4 * params.plane_sample else \
         flat[rng.integers(0, len(flat), 4 * params.plane_sample)]
-    return fit_plane(grid.reshape(-1, 3)[sample], params.plane_threshold,
+    return fit_plane(_points_at(depth, intrinsics, sample), params.plane_threshold,
                      params.plane_iterations, rng, params.plane_sample)
 
 
-def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
-                   params: SegmentParams, rng: np.random.Generator,
-                   masked: np.ndarray | None = None) -> Plane | None:
+def _support_under(grid: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
+                   around: np.ndarray, chosen: np.ndarray, params: SegmentParams,
+                   rng: np.random.Generator, masked: np.ndarray | None = None
+                   ) -> Plane | None:
     """The support plane from the pixels ``around`` a masked object, if the object stands on
     it (the lowest of the ``masked`` pixels, default ``chosen``, within 10 cm of it, the
     ``chosen`` part above it); else ``None``. The whole mask's lowest pixels count: the part
@@ -468,7 +494,7 @@ def _support_under(grid: np.ndarray, around: np.ndarray, chosen: np.ndarray,
     if int(around.sum()) < 20 * params.min_pixels:
         return None
     try:
-        plane = _plane_of(grid, around, params, rng)
+        plane = _plane_of(depth, intrinsics, around, params, rng)
     except InvalidInputError:
         return None
     height = grid[chosen] @ plane.normal + plane.offset
