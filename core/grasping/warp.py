@@ -198,8 +198,25 @@ def warp_poses(
 ) -> tuple[Grasp, ...]:
     """Grasps of the canonical shape transferred to the instance ``latent`` ``(q,)`` and the
     rigid transform ``x' = s R x + t``: ``prepare_warp(...).warp(...)`` (module docstring)."""
-    warp = prepare_warp(model, grasps, orientation=orientation, radius=radius, carry=carry)
-    return warp.warp(latent, rotation, translation, scale)
+    return _prepared(model, grasps, orientation, radius, carry).warp(latent, rotation,
+                                                                     translation, scale)
+
+
+def _prepared(model: ShapeModel, grasps: Sequence[Grasp], orientation: str, radius: float,
+              carry: str) -> GraspWarp:
+    """:func:`prepare_warp`, kept in the model object's ``memo`` for the grasps tuple it was
+    last prepared for with these options (a depth frame → grasps path warps the model's own
+    grasps on every fit; the preparation is most of a warp's time). The same object, so the
+    same warps, bit for bit; other grasps (or a list) are prepared afresh."""
+    memo = getattr(model, "memo", None)
+    if not isinstance(memo, dict) or not isinstance(grasps, tuple):
+        return prepare_warp(model, grasps, orientation=orientation, radius=radius, carry=carry)
+    key = ("grasp_warp", orientation, radius, carry)
+    hit = memo.get(key)
+    if hit is None or hit.grasps is not grasps:
+        hit = prepare_warp(model, grasps, orientation=orientation, radius=radius, carry=carry)
+        memo[key] = hit
+    return hit
 
 
 def _anchor_indices(model: ShapeModel, grasps: Sequence[Grasp], P: np.ndarray) -> np.ndarray:

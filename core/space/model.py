@@ -86,6 +86,13 @@ class ShapeModel:
         return farthest_point_indices(self.canonical + self.basis0, self.points)
 
     @cached_property
+    def memo(self) -> dict:
+        """Values derived from this model object alone, kept for its lifetime by the layers
+        that use it (``core.grasping.warp`` keeps the prepared warp of the grasps it warps):
+        a per-object memo, not global state; empty at load, gone with the object."""
+        return {}
+
+    @cached_property
     def canonical_tree(self) -> Any:
         """``scipy.spatial.cKDTree`` of the canonical points in metres (nearest-point queries
         of the grasp warp), built once per model object."""

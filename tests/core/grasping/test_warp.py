@@ -224,3 +224,30 @@ def test_warp_rejects_bad_arguments(rng):
     with pytest.raises(InvalidInputError):
         warp_poses(model, np.zeros(model.q + 1), grasps)
     assert warp_poses(model, np.zeros(model.q), ()) == ()
+
+
+def test_a_models_own_grasps_are_prepared_once_and_warp_as_prepared_afresh(rng):
+    """``warp_poses`` keeps the preparation in the model object's memo for the grasps tuple
+    it was given: the same warps, bit for bit, as a fresh ``prepare_warp``; other grasps (or
+    other options) are prepared for themselves, never served another's."""
+    model = make_model(rng)
+    grasps, other = tuple(sample_grasps(rng)), tuple(sample_grasps(rng))
+    latent = rng.standard_normal(model.q) * model.latent_std
+    pose = (matrix_to_quaternion(random_rotation(rng)), np.array([0.1, -0.2, 0.3]), 0.9)
+
+    def flat(gs):
+        return np.concatenate([np.r_[p.position, p.quaternion, list(p.params.values())]
+                               for g in gs for p in g.poses])
+
+    fresh = flat(prepare_warp(model, grasps).warp(latent, *pose))
+    first = flat(warp_poses(model, latent, grasps, *pose))
+    warp = model.memo[("grasp_warp", "local", 0.5, "anchor")]
+    again = flat(warp_poses(model, latent, grasps, *pose))
+    assert model.memo[("grasp_warp", "local", 0.5, "anchor")] is warp
+    np.testing.assert_array_equal(first, fresh)
+    np.testing.assert_array_equal(again, fresh)
+    np.testing.assert_array_equal(flat(warp_poses(model, latent, other, *pose)),
+                                  flat(prepare_warp(model, other).warp(latent, *pose)))
+    np.testing.assert_array_equal(
+        flat(warp_poses(model, latent, grasps, *pose, orientation="jacobian")),
+        flat(prepare_warp(model, grasps, orientation="jacobian").warp(latent, *pose)))
