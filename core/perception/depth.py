@@ -439,13 +439,16 @@ def _best_resting(model, obs: DepthObservation, params, upright, free, sigma: fl
     def contact(r) -> float:
         return float(np.min(obs.plane.height(np.asarray(r.completed))))
 
-    quality = max(upright.fit_quality, explained(
-        upright.completed, obs.points, max(0.1 * float(model.scale), NOISE_SIGMAS * sigma)))
+    def explains() -> bool:  # within the frame's noise too (a k-d tree: only when needed)
+        return upright.fit_quality >= RESTING_QUALITY or explained(
+            upright.completed, obs.points,
+            max(0.1 * float(model.scale), NOISE_SIGMAS * sigma)) >= RESTING_QUALITY
+
     # the model's up axis as fitted, against the table's: a fit that tilted the object (the
     # tilted retry) says it is not upright, and then the resting poses are its rivals
     axis = quaternion_to_matrix(upright.rotation)[:, 2]
     tilt = float(np.degrees(np.arccos(np.clip(axis @ np.asarray(obs.up, float), -1.0, 1.0))))
-    if quality >= RESTING_QUALITY and abs(contact(upright)) <= tol and tilt <= RESTING_TILT:
+    if abs(contact(upright)) <= tol and tilt <= RESTING_TILT and explains():
         return upright
     quick = replace(params, retry_quality=None)
     tried = [("upright", upright)]
