@@ -189,10 +189,10 @@ def install(app: FastAPI, svc: Service, run_fit: Callable[..., Awaitable[Any]]) 
             "rotation_prior": rotation_prior, "refine": refine,
         }
         model = svc.get_model(name)  # 404 before reading a large body
-        if output == "mesh" and model.surface is None:  # 422 before the fit
-            from shapespace.core.space.surface import POINTS_ONLY
+        if output == "mesh":  # a points-only model: 422 before the fit
+            from shapespace.core.space.surface import require_surface
 
-            raise InvalidInputError(POINTS_ONLY.format(name=name))
+            require_surface(model)
         ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
         if ctype != "multipart/form-data":
             raise InvalidInputError(

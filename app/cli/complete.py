@@ -248,10 +248,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.cloud and not args.depth:
         raise InvalidInputError("give a CLOUD file or --depth with --intrinsics")
     wants_mesh = args.out and (args.mesh or args.out.lower().endswith((".obj", ".stl", ".glb")))
-    if (wants_mesh or args.refine) and model.surface is None:  # before the fit, not after it
-        from shapespace.core.space.surface import POINTS_ONLY
+    if wants_mesh or args.refine:  # a points-only model: refused before the fit, not after it
+        from shapespace.core.space.surface import require_surface
 
-        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
+        require_surface(model)
     params = InferenceParams(
         energy=args.energy,
         starts=args.starts,

@@ -208,7 +208,7 @@ class Completion:
 
 def _check_refine(entry, opts: CompleteOptions) -> None:
     """``refine`` needs the model's surface: a points-only model is refused before the fit."""
-    if opts.refine and entry.model.surface is None:
-        from shapespace.core.space.surface import POINTS_ONLY
+    if opts.refine:
+        from shapespace.core.space.surface import require_surface
 
-        raise InvalidInputError(POINTS_ONLY.format(name=entry.model.name))
+        require_surface(entry.model)

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from shapespace.core.errors import InvalidInputError
 
-from .validation import MAX_COORD_ABS
+from .validation import MAX_COORD_ABS, validate_direction
 
 MAX_DEPTH_FRAMES = 8  # frames in one request (each is segmented in the worker)
 
@@ -43,19 +43,6 @@ def _ints(value: Any, n: int, where: str) -> tuple[int, ...] | None:
     if any(abs(v) > 1_000_000 for v in value):
         raise InvalidInputError(f"{where}: pixel indices out of range")
     return tuple(int(v) for v in value)
-
-
-def _vec3(value: Any, where: str) -> tuple[float, float, float] | None:
-    if value is None:
-        return None
-    if not isinstance(value, (list, tuple)) or len(value) != 3 or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
-    ):
-        raise InvalidInputError(f"{where}: expected 3 numbers [x, y, z]")
-    vec = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(vec)) or np.linalg.norm(vec) < 1e-9:
-        raise InvalidInputError(f"{where}: expected a finite non-zero vector")
-    return tuple(float(v) for v in vec)
 
 
 @dataclass(frozen=True)
@@ -112,7 +99,7 @@ class DepthInput:
             depth_scale=scale,
             bbox=_ints(self.bbox, 4, "bbox"),
             seed_pixel=_ints(self.seed_pixel, 2, "seed_pixel"),
-            up=_vec3(self.up, "up"),
+            up=None if self.up is None else validate_direction(self.up, "up"),
             camera_pose=pose,
             mask_label=_label(self.mask_label, self.mask is not None),
         )

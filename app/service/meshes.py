@@ -23,12 +23,11 @@ def mesh_download(model: Any, result: Mapping[str, Any], fmt: str) -> tuple[byte
     result: ``latent``, ``rotation``, ``translation``, ``scale``); ``fmt`` ply or glb. The
     summary is ``result`` without ``points`` and ``grasps``, with ``mesh`` (counts, folds,
     notes) and the fold's reason among ``reasons``."""
-    from shapespace.core.space.surface import POINTS_ONLY, mesh_bytes, warp_surface
+    from shapespace.core.space.surface import mesh_bytes, require_surface, warp_surface
 
     if fmt not in MESH_DOWNLOADS:
         raise InvalidInputError(f"mesh_format must be one of {', '.join(MESH_DOWNLOADS)}")
-    if model.surface is None:
-        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
+    require_surface(model)
     mesh = warp_surface(model, np.asarray(result["latent"], float),
                         np.asarray(result["rotation"], float),
                         np.asarray(result["translation"], float), float(result["scale"]))

@@ -65,6 +65,9 @@ class ModelRegistry:
         self._models: dict[str, ModelEntry] = {}
         # user folder -> arrays.npz mtime when last loaded (or tried): what refresh() skips
         self._seen: dict[Path, float] = {}
+        # one folder scan at a time: the watch thread and a request scanning at once would
+        # both see a new folder unseen and load (and announce) it twice
+        self._refresh_lock = threading.Lock()
 
     # ------------------------------------------------------------------ loading
 
@@ -123,16 +126,17 @@ class ModelRegistry:
         if not root.is_dir():
             return []
         loaded = []
-        for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-            if folder.name.startswith(".") or not is_name(folder.name):
-                continue
-            stamp = _arrays_mtime(folder)
-            if stamp == 0.0 or self._seen.get(folder.resolve()) == stamp:
-                continue
-            try:
-                loaded.append(self.add_folder(folder, source="user"))
-            except (ShapespaceError, OSError, ValueError) as exc:
-                log.warning("skipping model folder %s: %s", folder, exc)
+        with self._refresh_lock:
+            for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+                if folder.name.startswith(".") or not is_name(folder.name):
+                    continue
+                stamp = _arrays_mtime(folder)
+                if stamp == 0.0 or self._seen.get(folder.resolve()) == stamp:
+                    continue
+                try:
+                    loaded.append(self.add_folder(folder, source="user"))
+                except (ShapespaceError, OSError, ValueError) as exc:
+                    log.warning("skipping model folder %s: %s", folder, exc)
         return loaded
 
     # ------------------------------------------------------------------ lookup
@@ -155,8 +159,9 @@ class ModelRegistry:
             return
         # a folder of that name in the user's folder that did not load (broken, or made by
         # another process since) is never overwritten: ConflictError
-        dest = copy_model_folder(e.folder, self.models_dir)
-        self._seen[dest.resolve()] = _arrays_mtime(dest)  # the same model: refresh() skips it
+        with self._refresh_lock:  # a scan between the copy and the mark would load it again
+            dest = copy_model_folder(e.folder, self.models_dir)
+            self._seen[dest.resolve()] = _arrays_mtime(dest)  # the same model: refresh() skips it
         log.info("copied shipped model %s to %s (edits go there)", e.folder.name, dest)
         e.folder, e.source = dest, "user"
 

@@ -3,7 +3,6 @@ each validated, and their construction from a JSON object (unknown keys are an e
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Any
@@ -11,7 +10,12 @@ from typing import Any
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.space import TrainParams
 
-from .validation import is_name, validate_rotation_prior, validate_viewpoint
+from .validation import (
+    is_name,
+    validate_direction,
+    validate_rotation_prior,
+    validate_viewpoint,
+)
 
 
 @dataclass(frozen=True)
@@ -65,14 +69,7 @@ class CompleteOptions:
             if vp != self.viewpoint:
                 return replace(self, viewpoint=vp).validated()
         if self.up is not None:
-            up = self.up
-            if isinstance(up, (str, bytes)) or not isinstance(up, (list, tuple)) or len(up) != 3 \
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in up):
-                raise InvalidInputError("up must be 3 numbers [x, y, z]")
-            vec = tuple(float(v) for v in up)
-            norm = math.sqrt(sum(v * v for v in vec))
-            if not math.isfinite(norm) or norm < 1e-9:
-                raise InvalidInputError("up must be a finite non-zero vector")
+            vec = validate_direction(self.up, "up")
             if vec != self.up:
                 return replace(self, up=vec).validated()
         if self.rotation_prior is not None:
@@ -155,13 +152,7 @@ class TrainingOptions:
         if self.units is not None and self.units not in ("m", "cm", "mm", "in"):
             raise InvalidInputError("units must be one of m, cm, mm, in")
         if self.up is not None:
-            up = self.up
-            if (not isinstance(up, (list, tuple)) or len(up) != 3
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                               and math.isfinite(v) for v in up)
-                    or not any(v != 0 for v in up)):
-                raise InvalidInputError("up must be three finite numbers [x, y, z], not all 0")
-            object.__setattr__(self, "up", tuple(float(v) for v in up))
+            object.__setattr__(self, "up", validate_direction(self.up, "up"))
         if self.overrides is not None and not isinstance(self.overrides, Mapping):
             raise InvalidInputError("overrides must be an object {instance: {skip, scale, up, "
                                     "rotation}}")

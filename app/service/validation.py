@@ -155,6 +155,20 @@ def validate_viewpoint(viewpoint: Any) -> tuple[float, float, float]:
     return vp
 
 
+def validate_direction(value: Any, where: str = "up") -> tuple[float, float, float]:
+    """A direction (e.g. ``up``): 3 finite numbers, not all zero (JSON booleans and strings
+    refused), as floats; its length is kept (callers normalise where they need to)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)) \
+            or len(value) != 3 or not all(isinstance(v, (int, float))
+                                          and not isinstance(v, bool) for v in value):
+        raise InvalidInputError(f"{where} must be 3 numbers [x, y, z]")
+    vec = tuple(float(v) for v in value)
+    norm = math.sqrt(sum(v * v for v in vec))
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise InvalidInputError(f"{where} must be a finite non-zero vector")
+    return vec
+
+
 def validate_latent(q: int, latent: Any) -> np.ndarray:
     """``(q,)`` float64 latent within ``±MAX_LATENT_ABS`` for a model with ``q`` components."""
     x = numbers(latent, "latent")

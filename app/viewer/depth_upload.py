@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 import viser
 from shapespace.core.errors import InvalidInputError, ShapespaceError
+from shapespace.core.perception.camera import read_rgb  # the one reader: REST and CLI use it too
 
 MASK_TINT = np.array([230.0, 30.0, 30.0])
 MASK_ALPHA = 0.55  # how strongly mask pixels turn red
 INVALID = (30, 40, 70)  # pixels without depth
 MAX_PREVIEW_WIDTH = 640  # the panel image is shrunk to this width (display only)
 FRUSTUM_SCALE = 0.05  # m: the camera drawn small beside a table-top object
-MAX_RGB_PIXELS = 40_000_000  # a colour image larger than this is refused before decoding
 
 
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -67,21 +67,6 @@ def display_pose(camera_pose: Any = None, up: Any = None) -> np.ndarray:
     out = np.eye(4)
     out[:3, :3] = np.stack([np.cross(y, z), y, z])  # rows: displayed axes in the camera frame
     return out
-
-
-def read_rgb(data: bytes, name: str | None) -> np.ndarray:
-    """A colour image file (PNG/JPEG, ...) as ``(H, W, 3)`` uint8; ``InvalidInputError`` for
-    anything else or one over ``MAX_RGB_PIXELS`` (checked before decoding)."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        img = Image.open(io.BytesIO(data))
-        if img.size[0] * img.size[1] > MAX_RGB_PIXELS:
-            raise InvalidInputError(f"colour image {name!r}: {img.size[0]}×{img.size[1]} "
-                                    "pixels is too large")
-        return np.asarray(img.convert("RGB"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise InvalidInputError(f"colour image {name!r}: not an image ({exc})") from None
 
 
 def depth_preview(depth: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

@@ -84,10 +84,8 @@ def surface_object(model: Any, fit: dict[str, Any], up: Any = (0.0, 0.0, 1.0)) -
     """The completed mesh of ``fit`` (``{latent, rotation, translation, scale}``, observation
     frame; ``core.space.surface.warp_surface``) as a trial object in the upright frame of
     ``up`` (observation frame; default +z)."""
-    from shapespace.core.space.surface import POINTS_ONLY, warp_surface
+    from shapespace.core.space.surface import warp_surface
 
-    if model.surface is None:
-        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
     mesh = warp_surface(model, np.asarray(fit["latent"], float),
                         np.asarray(fit["rotation"], float),
                         np.asarray(fit["translation"], float), float(fit["scale"]))

@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -346,15 +346,18 @@ def conditions(params: EvalParams) -> list[tuple[int, str, float]]:
 
 
 def make_cases(
-    mesh_paths: Sequence[Path], params: EvalParams, progress: bool = False
+    mesh_paths: Sequence[Path], params: EvalParams, progress: bool = False,
+    meshes: Mapping[Path, Any] | None = None,
 ) -> list[Case]:
-    """Every observation of the run (deterministic for ``params.seed``)."""
+    """Every observation of the run (deterministic for ``params.seed``); ``meshes``: the
+    files already loaded (``{path: trimesh.Trimesh}``), so a caller that needs them too reads
+    each file once."""
     from shapespace.core.data.io import load_mesh
     from tqdm import tqdm
 
     cases = []
     for ii, path in enumerate(tqdm(mesh_paths, desc="views", disable=not progress)):
-        mesh = load_mesh(path)
+        mesh = meshes[path] if meshes is not None and path in meshes else load_mesh(path)
         gt, views = _views(mesh, params)
         grasps = ground_truth_grasps(path)
         for vi, (view, cloud) in enumerate(views):

@@ -120,12 +120,14 @@ class Prediction:
 
 def _cls(model, observed: np.ndarray, fit: EvalParams,
          viewpoint: np.ndarray | None = None,
-         rotation_prior: float | None = None, refined: bool = False,
-         ) -> tuple[Prediction, ...]:
+         rotation_prior: float | None = None, refined: tuple[str, ...] = (),
+         ) -> tuple[Prediction | None, ...]:
     """One CLS fit (with the sensor's ``viewpoint`` ``(3,)`` when known, and
     ``rotation_prior`` instead of the fit's own when given): its warped grasps (``cls``) and
-    the canonical grasps under its pose only (``rigid``); with ``refined`` also both refined
-    on the model's surface (``cls-refined``, ``rigid-refined``: :func:`refine_on_surface`)."""
+    the canonical grasps under its pose only (``rigid``); with ``refined`` naming ``"cls"``
+    and/or ``"rigid"`` also those refined on the model's surface (``cls-refined``,
+    ``rigid-refined``: :func:`refine_on_surface`; ``None`` for one not named: refining costs
+    tens of ms, so only what is asked for is done)."""
     from shapespace.core.fit.inference import infer
     from shapespace.core.fit.params import InferenceParams
     from shapespace.core.grasping.warp import warp_poses
@@ -147,13 +149,13 @@ def _cls(model, observed: np.ndarray, fit: EvalParams,
     out = (Prediction(warped, seconds, q, amb), Prediction(rigid, seconds, q, amb))
     if not refined:
         return out
-    t1 = time.perf_counter()
-    cls_r = refine_on_surface(model, warped, r)
-    t2 = time.perf_counter()
-    rigid_r = refine_on_surface(model, rigid, r, deformed=False)
-    t3 = time.perf_counter()
-    return (*out, Prediction(cls_r, seconds + t2 - t1, q, amb),
-            Prediction(rigid_r, seconds + t3 - t2, q, amb))
+    done: dict[str, Prediction] = {}
+    for key, grasps, deformed in (("cls", warped, True), ("rigid", rigid, False)):
+        if key in refined:
+            t1 = time.perf_counter()
+            g = refine_on_surface(model, grasps, r, deformed=deformed)
+            done[key] = Prediction(g, seconds + time.perf_counter() - t1, q, amb)
+    return (*out, done.get("cls"), done.get("rigid"))
 
 
 def refine_on_surface(model, grasps: Sequence[Grasp], fit, deformed: bool = True,
@@ -163,14 +165,12 @@ def refine_on_surface(model, grasps: Sequence[Grasp], fit, deformed: bool = True
     by its latent (the completed mesh), or with ``deformed=False`` the canonical surface under
     its rigid pose only. ``InvalidInputError`` for a model with points only."""
     from shapespace.core.grasping.refine import refine_for_fit, refine_grasps
-    from shapespace.core.space.surface import POINTS_ONLY, surface_field
+    from shapespace.core.space.surface import surface_field
 
     if deformed:
         return refine_for_fit(model, grasps, fit.latent, fit.rotation, fit.translation,
                               fit.scale).grasps
-    if model.surface is None:
-        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
-    f = surface_field(model)
+    f = surface_field(model)  # InvalidInputError for a points-only model
     R = quaternion_to_matrix(np.asarray(fit.rotation, float))
     V = float(fit.scale) * f.vertices @ R.T + np.asarray(fit.translation, float)
     return refine_grasps(trimesh.Trimesh(V, f.faces, process=False), grasps).grasps
@@ -230,8 +230,9 @@ def predict_grasps(
         cls, rigid = _cls(model, observed, fit, viewpoint)
         return cls if method == "cls" else rigid
     if method in ("cls-refined", "rigid-refined"):
-        _, _, cls, rigid = _cls(model, observed, fit, viewpoint, refined=True)
-        return cls if method == "cls-refined" else rigid
+        base = method.removesuffix("-refined")
+        _, _, cls, rigid = _cls(model, observed, fit, viewpoint, refined=(base,))
+        return cls if base == "cls" else rigid
     if method == "cpd":
         return _cpd(model, observed, fit)
     raise InvalidInputError(f"method {method!r}: expected one of cls, rigid, cpd, cls-refined, "
@@ -345,7 +346,8 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
     p, model = shared.params, shared.model
     preds: dict[str, Prediction | str] = {}
     wanted = set(p.methods) - {"truth"}
-    refined = bool(wanted & {"cls-refined", "rigid-refined"})
+    refined = tuple(m.removesuffix("-refined") for m in ("cls-refined", "rigid-refined")
+                    if m in wanted)
     for key, run in (("cls", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
                                           refined=refined)),
                      ("cls-prior", lambda: _cls(model, case.observed, p.fit, case.viewpoint,
@@ -364,8 +366,9 @@ def _case_task(shared: _Shared, inst: Instance, hulls, case: GraspCase) -> list[
             continue
         if key == "cls":
             preds["cls"], preds["rigid"] = out[:2]
-            if refined:
-                preds["cls-refined"], preds["rigid-refined"] = out[2:]
+            for n, pred in zip(("cls-refined", "rigid-refined"), out[2:], strict=False):
+                if pred is not None:
+                    preds[n] = pred
         else:
             preds[key] = out if key == "cpd" else out[0]
     truth = {g.name: g for g in inst.grasps}

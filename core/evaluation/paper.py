@@ -79,18 +79,13 @@ class EvalReport:
     seconds: float
 
 
-def _true_meshes(model, paths) -> dict:
-    """``{instance: (vertices, faces)}`` of the test meshes, for the surface metrics (none
-    for a points-only model)."""
+def _true_meshes(model, meshes: dict) -> dict:
+    """``{instance: (vertices, faces)}`` of the loaded test meshes ``{path: trimesh}``, for the
+    surface metrics (none for a points-only model)."""
     if getattr(model, "surface", None) is None:
         return {}
-    from shapespace.core.data.io import load_mesh
-
-    out = {}
-    for p in paths:
-        m = load_mesh(p)
-        out[Path(p).stem] = (np.asarray(m.vertices, float), np.asarray(m.faces))
-    return out
+    return {Path(p).stem: (np.asarray(m.vertices, float), np.asarray(m.faces))
+            for p, m in meshes.items()}
 
 
 def evaluate(
@@ -112,9 +107,12 @@ def evaluate(
     paths = sorted(paths)[: params.instances] if params.instances else sorted(paths)
     workers = params.workers or os.cpu_count() or 1
     out = Path(out_dir)
-    cases = make_cases(paths, params, progress=params.progress)
+    from shapespace.core.data.io import load_mesh
+
+    meshes = {p: load_mesh(p) for p in paths}  # read once: the views and the surface metrics
+    cases = make_cases(paths, params, progress=params.progress, meshes=meshes)
     ctx = TrialContext(model=model, canonical_m=canonical_shape(model), params=params,
-                       meshes=_true_meshes(model, paths))
+                       meshes=_true_meshes(model, meshes))
     rows = _fits(ctx, cases, params, workers)
     seconds = time.perf_counter() - t0
     info = {

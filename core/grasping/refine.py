@@ -427,10 +427,9 @@ def refine_for_fit(model: Any, grasps: Sequence[Grasp], latent: np.ndarray,
     canonical surface through the field of ``latent`` ``(q,)`` and the pose ``s R x + t``
     (``core.space.surface.warp_surface``). ``InvalidInputError`` for a model with points
     only."""
-    from shapespace.core.space.surface import POINTS_ONLY, warp_surface
+    from shapespace.core.space.surface import require_surface, warp_surface
 
-    if getattr(model, "surface", None) is None:
-        raise InvalidInputError(POINTS_ONLY.format(name=getattr(model, "name", None)))
+    require_surface(model)  # before any work
     mesh = warp_surface(model, np.asarray(latent, float), np.asarray(rotation, float),
                         np.asarray(translation, float), float(scale))
     return refine_grasps(mesh, grasps, params)

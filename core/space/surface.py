@@ -140,12 +140,18 @@ def _det3(J: np.ndarray) -> np.ndarray:
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
+def require_surface(model: ShapeModel) -> CanonicalSurface:
+    """The model's canonical surface; ``InvalidInputError`` (with :data:`POINTS_ONLY`'s words)
+    for a points-only model — callers check before a fit, so nothing is fitted in vain."""
+    if getattr(model, "surface", None) is None:
+        raise InvalidInputError(POINTS_ONLY.format(name=getattr(model, "name", None)))
+    return model.surface
+
+
 def prepare_surface(model: ShapeModel) -> SurfaceField:
     """The latent-linear maps of the model's surface (module docstring); O((q + 1) V M).
     ``InvalidInputError`` for a points-only model. :func:`surface_field` caches it."""
-    surface = model.surface
-    if surface is None:
-        raise InvalidInputError(POINTS_ONLY.format(name=model.name))
+    surface = require_surface(model)
     pts = surface.vertices  # normalised frame, where the field is defined
     stacked = np.concatenate([model.weights_mean[None], model.weights_std * model.components])
     g = field_kernel(pts, model.canonical, model.beta)  # (V, M)

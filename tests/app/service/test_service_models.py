@@ -146,3 +146,31 @@ def test_a_model_trained_into_the_folder_while_serving_is_listed_and_announced(s
     (models_dir / "half_written" / "arrays.npz").write_bytes(b"not a zip")
     assert svc.refresh_models() == [] and svc.refresh_models() == []
     assert "half_written" not in svc.model_names()
+
+
+def test_scans_at_once_load_a_new_folder_once(svc, models_dir, tmp_path):
+    """The watch thread and a request scanning at the same moment: one load, one announcement."""
+    import queue
+    import threading
+
+    from tests._service_models import train_blob
+
+    events: queue.Queue = queue.Queue()
+    svc.add_listener(lambda event, name: events.put((event, name)))
+    train_blob(tmp_path / "staged", name="blob4")
+    shutil.copytree(tmp_path / "staged" / "blob4", models_dir / "blob4")
+    start = threading.Barrier(4)
+    found: list[list[str]] = []
+
+    def scan() -> None:
+        start.wait()
+        found.append(svc.refresh_models())
+
+    threads = [threading.Thread(target=scan) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    assert sorted(sum(found, [])) == ["blob4"]  # loaded by exactly one of the four scans
+    assert events.get(timeout=1) == ("model_added", "blob4")
+    assert events.empty()

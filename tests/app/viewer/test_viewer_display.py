@@ -141,5 +141,6 @@ def test_read_rgb_decodes_and_refuses(tmp_path):
     buf = io.BytesIO()
     Image.fromarray(img).save(buf, format="PNG")
     np.testing.assert_array_equal(read_rgb(buf.getvalue(), "c.png"), img)
-    with pytest.raises(InvalidInputError, match="not an image"):
+    # the viewer's upload goes through the core reader REST and the CLI use (one set of limits)
+    with pytest.raises(InvalidInputError, match="could not be decoded"):
         read_rgb(b"not a png", "c.png")
