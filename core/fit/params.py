@@ -278,7 +278,9 @@ def validate_observation(observed: np.ndarray) -> np.ndarray:
         raise InvalidInputError(f"observed cloud has {len(Y)} points; at least {MIN_POINTS} needed")
     if not np.isfinite(Y).all():
         raise InvalidInputError("observed cloud contains NaN or infinite coordinates")
-    extent = float(np.ptp(Y, axis=0).max())
+    # column by column: the same extent, and numpy's min / max over axis 0 of an (N, 3)
+    # array is many times slower than over one strided column
+    extent = max(float(np.ptp(Y[:, j])) for j in range(3))
     if extent < 1e-9:
         raise InvalidInputError("observed cloud has zero extent (all points are equal)")
     return Y

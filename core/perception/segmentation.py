@@ -270,20 +270,23 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
         # the points of the masked pixels' rows and columns (all of them with a box too: its
         # border check reads heights of the whole grid), the plane's sample on its own
         rows_any, cols_any = np.nonzero(keep.any(axis=1))[0], np.nonzero(keep.any(axis=0))[0]
-        grid = _point_grid(depth, valid, intrinsics, (slice(None), slice(None)) if bbox
-                           is not None else (slice(rows_any[0], rows_any[-1] + 1),
-                                             slice(cols_any[0], cols_any[-1] + 1)))
-        labels = _components(grid, keep, intrinsics, params)
+        win = (slice(None), slice(None)) if bbox is not None else (
+            slice(rows_any[0], rows_any[-1] + 1), slice(cols_any[0], cols_any[-1] + 1))
+        grid = _point_grid(depth, valid, intrinsics, win)
+        g, keep_w = grid[win], keep[win]  # the masked pixels are all inside: the same order
+        labels = _components(g, keep_w, intrinsics, params)
         sizes = np.bincount(labels[labels >= 0])
         if len(sizes) == 0 or sizes.max() < params.min_pixels:
             raise InvalidInputError("the mask covers too few valid depth pixels")
-        chosen = _mask_parts(grid, labels, sizes, params)
-        dropped = int(keep.sum() - chosen.sum())
+        picked = _mask_parts(g, labels, sizes, params)
+        chosen = np.zeros((h, w), bool)
+        chosen[win] = picked
+        dropped = int(keep_w.sum() - picked.sum())
         if dropped:
             notes.append(f"left out {dropped} masked pixels not connected to the object")
         # the table around the object still says which way is up and how noisy the frame is
-        plane = _support_under(grid, depth, intrinsics, valid & ~mask, chosen, params, rng,
-                               keep)
+        plane = _support_under(g, depth, intrinsics, valid & ~mask, picked, params, rng,
+                               keep_w)
         if plane is not None:
             notes.append(f"support plane from the pixels outside the mask "
                          f"({plane.inlier_rms * 1000:.1f} mm RMS)")
@@ -332,7 +335,7 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
     if clipped:
         notes.append("the object runs into the box's " + " and ".join(clipped) +
                      " edge: it may reach beyond the box, or the box holds part of another")
-    points = grid[chosen]
+    points = grid[win][chosen[win]]  # the object lies in the window: the same rows, in order
     if len(points) < params.min_pixels:
         raise InvalidInputError(f"the object has only {len(points)} valid depth pixels")
     return Segmentation(chosen, points, plane, tuple(notes), tuple(clipped))
@@ -490,7 +493,8 @@ def _support_under(grid: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
     it (the lowest of the ``masked`` pixels, default ``chosen``, within 10 cm of it, the
     ``chosen`` part above it); else ``None``. The whole mask's lowest pixels count: the part
     kept may be the top of an object whose base a depth step cut off (a drill's body above
-    its battery), and the mask says the base is the object's too."""
+    its battery), and the mask says the base is the object's too. ``around`` is of the whole
+    frame ``depth (H, W)``; ``chosen`` and ``masked`` index ``grid`` (a window of it)."""
     if int(around.sum()) < 20 * params.min_pixels:
         return None
     try:
