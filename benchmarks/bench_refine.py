@@ -41,15 +41,55 @@ def _rate(rows: Sequence[Mapping[str, Any]]) -> str:
     return f"{ok / len(rows):.2f} ({ok}/{len(rows)})"
 
 
+KINDS = ("procedural mugs", "YCB mug (real scan)", "GSO mugs (real scans)")
+
+
+def _kind_of(instance: str) -> str:
+    if instance.startswith("ycb"):
+        return KINDS[1]
+    return KINDS[0] if instance.startswith("mug_") else KINDS[2]
+
+
 def _kind(r: Mapping[str, Any]) -> str:
-    return "YCB mug (real scan)" if r["instance"].startswith("ycb") else "procedural mugs"
+    return _kind_of(r["instance"])
+
+
+def per_instance(rows: Sequence[Mapping[str, Any]]) -> str:
+    """Markdown: the real scans one by one, on the views that show the handle: success per
+    grasp and method, and CLS refined against the rigid pose refined (paired)."""
+    real = sorted({r["instance"] for r in rows if _kind(r) != KINDS[0]})
+    if not real:
+        return ""
+    grasps = sorted({r["grasp"] for r in rows})
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    body = []
+    for inst in real:
+        for g in grasps:
+            sel = [r for r in rows if r["instance"] == inst and r["grasp"] == g
+                   and r.get("handle_in_view") == 1]
+            if not sel:
+                continue
+            by = {(r["view"], r["perturbation"], r["level"], r["method"]): int(r["success"])
+                  for r in sel}
+            cases = sorted({k[:3] for k in by})
+            pairs = [(by.get((*c, "cls-refined")), by.get((*c, "rigid-refined"))) for c in cases]
+            pairs = [(x, y) for x, y in pairs if x is not None and y is not None]
+            a = sum(1 for x, y in pairs if x and not y)
+            b = sum(1 for x, y in pairs if y and not x)
+            body.append([inst, g, *(_rate([r for r in sel if r["method"] == m])
+                                    for m in methods),
+                         f"{a} / {b} ({(a - b) / len(pairs):+.2f})" if pairs else "–"])
+    return "\n".join([
+        "## Real scans one by one (views that show the handle)", "",
+        "`CLS-r only / rigid-r only`: cases where refined CLS lifted and the refined rigid pose "
+        "did not, and the reverse (paired, same view and condition).", "",
+        markdown_table(["instance", "grasp", *methods, "CLS-r only / rigid-r only"], body), ""])
 
 
 def analysis(rows: Sequence[Mapping[str, Any]]) -> str:
     """Markdown: success on the views that show the handle / hide it, per object kind, grasp
     and method; paired comparisons CLS vs the rigid pose and refined vs as warped."""
-    kinds = [k for k in ("procedural mugs", "YCB mug (real scan)")
-             if any(_kind(r) == k for r in rows)]
+    kinds = [k for k in KINDS if any(_kind(r) == k for r in rows)]
     grasps = sorted({r["grasp"] for r in rows})
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     out = ["## Views that show the handle", "",
@@ -83,8 +123,7 @@ def analysis(rows: Sequence[Mapping[str, Any]]) -> str:
         for k in kinds:
             for g in grasps:
                 for seen in (1, 0):
-                    cs = [c for c in cases if c[4] == g and (c[0].startswith("ycb")) == (
-                        k.startswith("YCB")) and any(
+                    cs = [c for c in cases if c[4] == g and _kind_of(c[0]) == k and any(
                         r.get("handle_in_view") == seen for r in rows
                         if (r["instance"], r["view"], r["perturbation"], r["level"],
                             r["grasp"]) == c)]
@@ -157,6 +196,12 @@ def main() -> int:
                     "conditions, concatenated) instead of running")
     ap.add_argument("--command", default=None, help="the command to name on the page")
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--page", default="trials_refined",
+                    help="name of the page (and CSV) written into --out")
+    ap.add_argument("--real", type=Path, default=None,
+                    help="also the real mug scans of this folder (scripts/extract_real_mugs.py)")
+    ap.add_argument("--no-procedural", action="store_true",
+                    help="without the procedural mugs and the YCB scan (with --real)")
     ap.add_argument("--timing", action="store_true",
                     help="only time the refinement against a fit (printed, no page)")
     args = ap.parse_args()
@@ -181,6 +226,7 @@ def main() -> int:
     else:
         from shapespace.core.evaluation.grasp_trials import (
             GraspTrialParams,
+            folder_instances,
             grasp_trial_rows,
             procedural_instances,
             run_info,
@@ -189,9 +235,13 @@ def main() -> int:
         from shapespace.core.space import load_model
 
         model = load_model(ROOT / "models" / "mug")
-        instances = procedural_instances("mug", args.mugs)
-        if YCB_MUG.exists():
+        instances = () if args.no_procedural else procedural_instances("mug", args.mugs)
+        if YCB_MUG.exists() and not args.no_procedural:
             instances += (ycb_mug_instance(YCB_MUG),)
+        if args.real is not None and args.real.is_dir():
+            instances += folder_instances(args.real)
+        if not instances:
+            raise SystemExit("no instances (is --real a folder of scans?)")
         params = GraspTrialParams(methods=METHODS, partial_views=args.views,
                                   conditions=(("none", 0.0), ("noise", 0.004)),
                                   workers=args.workers, seed=args.seed)
@@ -201,12 +251,13 @@ def main() -> int:
         command = args.command or (f"flock /tmp/shapespace-heavy.lock python "
                                    f"benchmarks/bench_refine.py --mugs {args.mugs} --views "
                                    f"{args.views}")
-    write_result(args.out / "trials_refined.csv", rows_to_csv(rows))
+    write_result(args.out / f"{args.page}.csv", rows_to_csv(rows))
     text = summary_markdown(rows, info)
     text = text.replace("# Grasp trials:", "# Grasp trials, refined on the completed surface:", 1)
     text += "\n" + analysis(rows)
+    text += "\n" + per_instance(rows)
     text += f"\nCommand: `{command}` (this machine: 2 shared cores).\n"
-    write_result(args.out / "trials_refined.md", text)
+    write_result(args.out / f"{args.page}.md", text)
     print(text)
     return 0
 

@@ -4,7 +4,9 @@
 
 Accuracy: the shipped mug model on partial views (``view_directions(6)[:3]``) of held-out
 procedural mugs (seed 1000, indices 1..``--mugs``) and of the real YCB mug scan
-(``../shared/data/ycb/mug_025.ply``, when present), default ``InferenceParams``. For each fit,
+(``../shared/data/ycb/mug_025.ply``, when present) and of the real mug scans of ``--real DIR``
+(default ``../shared_extra/mugs``, written by ``scripts/extract_real_mugs.py``; skipped when
+absent), default ``InferenceParams``. For each fit,
 the completed *mesh* (``core.space.surface.completed_mesh``) against the true mesh
 (``core.metrics.surface_distances``: RMS and 95th percentile both ways, 4,000 area samples
 each), beside the point metric (RMS of the true surface's samples to the nearest of the
@@ -42,14 +44,30 @@ if not YCB.exists():
     YCB = ROOT.parents[1] / "shared" / "data" / "ycb" / "mug_025.ply"
 
 
-def _cases(mugs: int) -> list[tuple[str, str, trimesh.Trimesh]]:
+REAL = ROOT.parent / "shared_extra" / "mugs"
+
+
+def _real_scans(folder) -> list[tuple[str, str, trimesh.Trimesh]]:
+    """The mug scans of ``folder`` (canonical frame, ``scripts/extract_real_mugs.py``); none
+    when it is absent."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return [(f"{p.stem} (GSO scan)", "real: GSO scans", trimesh.load(p, process=False))
+            for p in sorted(folder.glob("*.ply"))]
+
+
+def _cases(mugs: int, real=None) -> list[tuple[str, str, trimesh.Trimesh]]:
     out = []
     for i in range(1, mugs + 1):
         out.append((f"mug_{i:03d} (seed 1000)", "procedural",
                     CATEGORIES["mug"].make_mesh(instance_params("mug", i, 1000))))
     if YCB.exists():
-        out.append(("YCB mug_025 (real scan)", "real", trimesh.load(YCB, process=False)))
-    return out
+        out.append(("YCB mug_025 (real scan)", "real: YCB scan",
+                    trimesh.load(YCB, process=False)))
+    return out + (_real_scans(real) if real is not None else [])
 
 
 def _measure(model, mesh, observed) -> dict:
@@ -65,9 +83,9 @@ def _measure(model, mesh, observed) -> dict:
     return {"d": d, "points_rms": pts_rms, "fit_s": fit_s, "folded": cm.folded}
 
 
-def accuracy(model, mugs: int) -> tuple[str, dict]:
+def accuracy(model, mugs: int, real=None) -> tuple[str, dict]:
     rows, per_kind = [], {}
-    for name, kind, mesh in _cases(mugs):
+    for name, kind, mesh in _cases(mugs, real):
         views = [("full (floor)", full_view(mesh, n_points=3000))]
         views += [(f"partial {k}", partial_view(mesh, d))
                   for k, d in enumerate(view_directions(6)[:3])]
@@ -137,11 +155,13 @@ def main() -> int:
     ap.add_argument("--mugs", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "surface.md"))
+    ap.add_argument("--real", default=str(REAL),
+                    help="folder of real mug scans in the canonical frame (skipped if absent)")
     args = ap.parse_args()
     model = load_model(ROOT / "models" / "mug")
     speed_table = speed(model, args.repeats)
     print(speed_table, flush=True)
-    table, per_kind = accuracy(model, args.mugs)
+    table, per_kind = accuracy(model, args.mugs, args.real)
     med = [[kind, view, f"{len(v)}", f"{1000 * np.median([a for a, _ in v]):.2f}",
             f"{1000 * np.max([a for a, _ in v]):.2f}", f"{1000 * np.median([b for _, b in v]):.2f}"]
            for (kind, view), v in sorted(per_kind.items())]
@@ -149,8 +169,10 @@ def main() -> int:
         "# Completed surfaces", "",
         "The shipped mug model's completed *mesh* (the closed canonical surface through the "
         "fitted field) against the true mesh, beside the point metric on its M = "
-        f"{model.points} points; held-out procedural mugs (seed 1000) and the real YCB mug "
-        "scan. Surface RMS = sqrt of the mean of the two directions' squared RMS.", "",
+        f"{model.points} points; held-out procedural mugs (seed 1000), the real YCB mug "
+        "scan and real Google Scanned Objects mug scans (when `--real` has them: "
+        "`scripts/extract_real_mugs.py`, sources in its manifest). Surface RMS = sqrt of the "
+        "mean of the two directions' squared RMS.", "",
         markdown_table(["instances", "view", "fits", "median surface RMS mm", "max mm",
                         "median points RMS mm"], med), "",
         "## Every fit", "", table, "",

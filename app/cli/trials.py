@@ -3,7 +3,9 @@
 Held-out instances: by default procedural ones of the model's category at the held-out seed
 (1000, indices 1..N; the shipped models trained on seed 0), or the meshes of ``--test-dir``
 (with ``<mesh>.grasps.json``), plus the YCB mug scan with ``--ycb-mug PATH`` (its handle grasp
-annotated by hand in ``core.evaluation.grasp_trials``).
+annotated by hand in ``core.evaluation.grasp_trials``) and real meshes with ``--real-mesh PATH``
+(repeated; each with its ``<name>.grasps.json``, e.g. the scans of
+``scripts/extract_real_mugs.py``).
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ def add_parser(subparsers) -> None:
                    "many meshes of --test-dir")
     p.add_argument("--ycb-mug", default=None, metavar="PATH",
                    help="also the YCB mug scan (mug_025.ply) with its hand-annotated handle")
+    p.add_argument("--real-mesh", action="append", default=None, metavar="PATH",
+                   help="also this real mesh (canonical frame) with its <name>.grasps.json "
+                   "beside it; repeat for several")
     p.add_argument("--views", type=_positive, default=None,
                    help="partial views per instance, 1-6 (default 6, 2 with --quick)")
     p.add_argument("--conditions", nargs="+", type=_condition, default=None,
@@ -87,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from shapespace.core.evaluation.grasp_trials import (
         GraspTrialParams,
         folder_instances,
+        mesh_instance,
         procedural_instances,
         quick_grasp_params,
         run_grasp_trials,
@@ -111,13 +117,14 @@ def run(args: argparse.Namespace) -> int:
     elif model.category in CATEGORIES:
         count = args.instances or (1 if args.quick else 4)
         instances = procedural_instances(model.category, count)
-    elif not args.ycb_mug:
+    elif not (args.ycb_mug or args.real_mesh):
         raise InvalidInputError(f"model category {model.category!r} has no procedural "
                                 "instances: pass --test-dir")
     else:
         instances = ()
     if args.ycb_mug:
         instances += (ycb_mug_instance(args.ycb_mug),)
+    instances += tuple(mesh_instance(p) for p in args.real_mesh or ())
     report = run_grasp_trials(model, instances, params, args.out)
     ok = sum(int(r.get("success", 0)) for r in report.rows)
     print(f"{len(report.rows)} trials ({ok} lifted) on {len(instances)} instance(s) in "

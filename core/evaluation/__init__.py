@@ -6,7 +6,10 @@
 - ``paper``: ``evaluate``, ``write_report``, ``rewrite_report``;
 - ``grasp_cases``, ``grasp_trials``, ``grasp_report``: each method's grasps tried in MuJoCo
   on held-out instances (``run_grasp_trials``; ``trial_for_view`` for the front ends), and
-  their write-up.
+  their write-up;
+- ``real_mugs``: real mug scans moved into the canonical frame, their grasps annotated from the
+  geometry (``scripts/extract_real_mugs.py`` writes them; ``grasp_cases.mesh_instance`` reads
+  them).
 
 The top package: it may use everything below it.
 """

@@ -2,7 +2,8 @@
 cases.
 
 * instances: procedural ones of a category at the held-out seed (never trained on), the YCB
-  mug scan with its hand-annotated handle grasp, or the meshes of a folder;
+  mug scan with its hand-annotated handle grasp, real meshes with their grasp files, or the
+  meshes of a folder;
 * :class:`GraspTrialParams`: views, conditions, fit and physics settings of a run;
 * frames: rigid maps of grasps (``x -> s R x + t``), their inverse, grasp-pose errors;
 * :class:`GraspCase`: one partial view of an instance (and its full view) under one condition
@@ -95,6 +96,21 @@ def ycb_mug_instance(path: str | os.PathLike) -> Instance:
                        np.array(a["closing"]), float(a["width"]))
     return _solid(Instance("ycb_mug", load_mesh(path), (g,),
                            f"YCB scan {Path(path).name}, handle grasp annotated by hand"))
+
+
+def mesh_instance(path: str | os.PathLike) -> Instance:
+    """One real-world mesh at ``path`` (in the category's canonical frame) with its
+    ``<name>.grasps.json`` beside it (e.g. the scans ``scripts/extract_real_mugs.py`` writes,
+    grasps annotated from the geometry by ``core.evaluation.real_mugs``), made solid like the
+    others; ``InvalidInputError`` when it has no grasp file."""
+    from shapespace.core.data.io import load_mesh
+    from shapespace.core.evaluation.experiments import ground_truth_grasps
+
+    p = Path(path)
+    grasps = ground_truth_grasps(p)
+    if not grasps:
+        raise InvalidInputError(f"{p.name}: no {p.stem}.grasps.json beside it")
+    return _solid(Instance(p.stem, load_mesh(p), grasps, f"real mesh {p.name}"))
 
 
 def folder_instances(folder: str | os.PathLike) -> tuple[Instance, ...]:
