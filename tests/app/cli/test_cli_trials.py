@@ -45,6 +45,31 @@ def test_trials_on_a_test_folder_with_some_methods(tmp_path, cache, capsys):
     assert '"shake": false' in (out / "run.json").read_text()
 
 
+def test_real_meshes_join_the_procedural_instances(tmp_path, cache, capsys):
+    meshes = tmp_path / "meshes"
+    generate("drill", 1, 1000, meshes, start=3)  # with its drill_003.grasps.json
+    mesh = meshes / "drill_003.ply"
+    out = tmp_path / "report"
+    code = main(["trials", "drill", "--out", str(out), "--instances", "1", "--real-mesh",
+                 str(mesh), "--methods", "truth", "--no-shake", *TINY, "--cache-dir", cache])
+    assert code == 0
+    rows = rows_from_csv((out / "trials.csv").read_text())
+    assert [r["instance"] for r in rows] == ["drill_001", "drill_003"]
+    assert all(r["success"] == 1 for r in rows)
+
+
+def test_a_real_mesh_without_grasps_is_a_clear_error(tmp_path, capsys):
+    import trimesh
+
+    path = tmp_path / "scan.ply"
+    trimesh.creation.box((0.05, 0.05, 0.1)).export(path)
+    code = main(["trials", "drill", "--out", str(tmp_path / "r"), "--real-mesh", str(path),
+                 *TINY])
+    assert code == 2
+    assert "scan.grasps.json" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize(
     "argv",
     [

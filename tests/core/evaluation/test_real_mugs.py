@@ -57,7 +57,7 @@ def test_annotated_grasps_match_the_closed_form(i):
     mesh, truth = _mug(i)
     got = annotate_mug_grasps(mesh)
     assert [g.name for g in got] == [g.name for g in truth] == ["handle", "rim"]
-    for a, b in zip(got, truth):
+    for a, b in zip(got, truth, strict=True):
         pa, pb = a.poses[-1], b.poses[-1]
         assert np.linalg.norm(pa.position - pb.position) < 0.0005
         assert abs(pa.params["opening"] - pb.params["opening"]) < 0.0003
