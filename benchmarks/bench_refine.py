@@ -200,6 +200,8 @@ def main() -> int:
                     help="name of the page (and CSV) written into --out")
     ap.add_argument("--real", type=Path, default=None,
                     help="also the real mug scans of this folder (scripts/extract_real_mugs.py)")
+    ap.add_argument("--note", default=None,
+                    help="a paragraph under the page's title (e.g. where real scans come from)")
     ap.add_argument("--no-procedural", action="store_true",
                     help="without the procedural mugs and the YCB scan (with --real)")
     ap.add_argument("--timing", action="store_true",
@@ -254,6 +256,9 @@ def main() -> int:
     write_result(args.out / f"{args.page}.csv", rows_to_csv(rows))
     text = summary_markdown(rows, info)
     text = text.replace("# Grasp trials:", "# Grasp trials, refined on the completed surface:", 1)
+    if args.note:
+        head, _, rest = text.partition("\n")
+        text = f"{head}\n\n{args.note}\n{rest}"
     text += "\n" + analysis(rows)
     text += "\n" + per_instance(rows)
     text += f"\nCommand: `{command}` (this machine: 2 shared cores).\n"

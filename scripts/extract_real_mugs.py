@@ -15,8 +15,9 @@ For each mug the script writes, in ``--out``:
 * ``<name>.ply``: the scan's geometry only (texture dropped), moved into the canonical frame of
   ``core.data.categories.mug`` by ``core.evaluation.real_mugs.to_canonical_mug`` (metres as
   published, z up, opening at +z, bottom at z = 0, body axis through the origin, handle
-  towards +x); the rigid map is in the manifest; nothing else is changed (the scans stay open
-  — the trials make them solid with ``core.data.repair``);
+  towards +x); the rigid map is in the manifest; nothing else is changed (duplicate vertices
+  merged; the manifest says whether the result is closed — the trials make an open one solid
+  with ``core.data.repair``);
 * ``<name>.grasps.json``: the handle and rim grasps annotated from the geometry by
   ``core.evaluation.real_mugs.annotate_mug_grasps`` (the procedural mugs' definitions,
   measured by ray casts);

@@ -38,7 +38,7 @@ REGION = re.compile(
 )
 # ``<!-- figures:table:PAGE:K -->``: table K (from 1) of ``benchmarks/results/PAGE.md`` as
 # recorded, with the page's Recorded line and command; for pages whose table is the figure.
-PAGE_TABLE = re.compile(r"table:(?P<page>[a-z0-9_]+):(?P<k>[1-9])")
+PAGE_TABLE = re.compile(r"table:(?P<page>[a-z0-9_]+):(?P<k>[1-9][0-9]*)")
 
 
 def _tables(text: str) -> list[list[list[str]]]:
