@@ -89,3 +89,19 @@ def test_mesh_instance_reads_its_grasp_file(tmp_path):
     inst = mesh_instance(path)
     assert inst.name == "scan" and [g.name for g in inst.grasps] == ["handle", "rim"]
     assert np.allclose(inst.grasps[0].poses[-1].position, truth[0].poses[-1].position)
+
+
+def test_on_the_ycb_scan_the_rule_finds_the_hand_annotated_handle():
+    from shapespace.core.data.io import load_mesh
+    from shapespace.core.evaluation.grasp_trials import YCB_MUG_HANDLE
+
+    from tests.conftest import shared_path
+
+    mesh = load_mesh(shared_path("data", "ycb", "mug_025.ply"))  # in the canonical frame
+    frame = canonical_mug_transform(mesh)
+    assert abs(frame.handle_azimuth) < math.radians(5) and not frame.flipped
+    assert np.abs(frame.transform[:3, 3]).max() < 0.002
+    handle, _ = annotate_mug_grasps(mesh)
+    p = handle.poses[-1]
+    assert np.linalg.norm(p.position - np.array(YCB_MUG_HANDLE["position"])) < 0.006
+    assert abs(p.params["opening"] - YCB_MUG_HANDLE["width"]) < 0.002
