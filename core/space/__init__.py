@@ -22,6 +22,7 @@ from shapespace.core.space.alignment import (
     AlignParams,
     MeshAlignment,
     align_instances,
+    closed_end,
     folder_warnings,
     pose_free_canonical,
 )
@@ -85,6 +86,7 @@ __all__ = [
     "Alignment",
     "MeshAlignment",
     "align_instances",
+    "closed_end",
     "contact_sheet",
     "folder_warnings",
     "pose_free_canonical",

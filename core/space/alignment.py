@@ -52,6 +52,7 @@ __all__ = [
     "UNITS",
     "align_instances",
     "check_overrides",
+    "closed_end",
     "folder_warnings",
     "pose_free_canonical",
     "upright_rotation",
@@ -301,13 +302,39 @@ def _turn_score(points: np.ndarray, up: np.ndarray) -> float:
     return float(np.mean(out))
 
 
+def closed_end(points: np.ndarray, up: np.ndarray, axial: float = 0.35) -> float:
+    """Which end of ``points (N, 3)`` along ``up`` is closed: +1 the lower one, −1 the upper.
+
+    The points near the body axis (the vertical through the median x, y, within ``axial``
+    of the median radius) are a container's floor, inside and out; an open end has none.
+    Returned: (those in the lowest 30 % of the height − those in the highest 30 %) / all of
+    them; +1 for a cup, mug or bowl standing on its base (every YCB cup, the YCB mug and
+    bowl, procedural mugs), −1 upside down, near 0 for a shape closed at both ends (a box,
+    a closed can; the YCB pitcher with its lid: −0.37) or with nothing on its axis (a
+    tube). A stacking cup rests more stably on its wide rim than on its small foot ring:
+    this, not stability, says which way up it belongs.
+    """
+    q = np.asarray(points, dtype=np.float64) @ upright_rotation(up).T
+    xy = q[:, :2] - np.median(q[:, :2], axis=0)
+    rad = np.linalg.norm(xy, axis=1)
+    near = rad < axial * (float(np.median(rad)) or 1.0)
+    if not near.any():
+        return 0.0
+    z = q[:, 2]
+    h = (z[near] - z.min()) / (float(np.ptp(z)) or 1.0)
+    return float((np.sum(h < 0.3) - np.sum(h > 0.7)) / near.sum())
+
+
 def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarray, str]]:
     """Each cloud's up ``(3,)`` and where it came from, voted across the folder.
 
     Candidates: the resting poses and the ± principal axes. The axis: the candidate about
     which most of the cloud turns onto itself (``_turn_score``, the stability weight breaking
-    ties). The sign: the folder votes — each takes the sign whose upright profile is nearer
-    the folder's median profile, starting from the more stable one.
+    ties). The sign: each instance's evidence is its closed end down (``closed_end``, a
+    container's floor) and, half as much, the more stable side; then the folder votes —
+    each takes the sign whose upright profile is nearer the folder's median profile, less
+    its evidence. (Stability alone stood every YCB stacking cup on its rim: a model learnt
+    upside down.)
     """
     picks = []
     for p in clouds:
@@ -323,11 +350,14 @@ def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarra
         stab = [float(w[ups @ sgn_u > math.cos(math.radians(15.0))].sum())
                 for sgn_u in (u, -u)]
         prof = np.array([_profile(p, u), _profile(p, -u)])
-        picks.append((u, src[k], np.array(stab), prof))
-    sign = [0 if st[0] >= st[1] else 1 for _, _, st, _ in picks]
+        closed = closed_end(p, u)  # counted only when one end is clearly open
+        closed = math.copysign(max(0.0, 2.0 * (abs(closed) - 0.5)), closed)
+        evidence = 0.5 * np.array(stab) + np.array([closed, -closed])
+        picks.append((u, src[k], evidence, prof))
+    sign = [0 if ev[0] >= ev[1] else 1 for _, _, ev, _ in picks]
     for _ in range(rounds):
         median = np.median([pk[3][sg] for pk, sg in zip(picks, sign, strict=True)], axis=0)
-        new = [int(np.argmin(np.abs(pk[3] - median).sum(axis=1) - 0.5 * pk[2])) for pk in picks]
+        new = [int(np.argmin(np.abs(pk[3] - median).sum(axis=1) - pk[2])) for pk in picks]
         if new == sign:
             break
         sign = new

@@ -20,6 +20,8 @@ from shapespace.core.space import (
 )
 from shapespace.core.transforms import random_rotation, rotation_angle
 
+from tests.conftest import SHARED
+
 FAST = AlignParams(points=150, yaw_starts=6, max_iterations=60)
 
 
@@ -168,3 +170,59 @@ def test_grasps_follow_the_similarity():
     ry = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
     np.testing.assert_allclose(quaternion_to_matrix(p.quaternion), rot @ ry, atol=1e-9)
     assert p.params == {"opening": pytest.approx(0.08), "depth_index": 2.0}
+
+
+def _stacking_cup(rb: float, rt: float, h: float, foot: float = 0.006, t: float = 0.002):
+    """A thin-walled tapered cup revolved from its wall's section: a small foot ring under a
+    recessed floor, a flared rim wider than the foot (it rests more stably on the rim)."""
+    prof = np.array([[0, foot], [rb - 0.002, foot], [rb - 0.002, 0], [rb, 0], [rb, foot],
+                     [rt, h], [rt + 0.003, h], [rt + 0.003, h + t], [rt - t, h + t],
+                     [rb - t, foot + t], [0, foot + t]])
+    return trimesh.creation.revolve(prof, sections=64)
+
+
+def test_closed_end_says_which_end_is_open():
+    from shapespace.core.space import closed_end
+
+    z = np.array([0.0, 0.0, 1.0])
+    cup = full_view(_stacking_cup(0.022, 0.036, 0.07), n_points=1500)
+    assert closed_end(cup, z) > 0.9 and closed_end(cup, -z) < -0.9
+    box = full_view(trimesh.creation.box((0.06, 0.06, 0.08)), n_points=1500)
+    assert abs(closed_end(box, z)) < 0.2  # closed at both ends: no say
+    tube = full_view(trimesh.creation.annulus(0.03, 0.035, 0.08), n_points=1500)
+    assert closed_end(tube, z) == 0.0  # nothing on its axis
+
+
+def test_stacking_cups_come_out_opening_up_though_their_rim_is_steadier():
+    from shapespace.core.space.alignment import resting_ups
+
+    sizes = [(0.020, 0.032, 0.062), (0.022, 0.036, 0.07), (0.025, 0.040, 0.074),
+             (0.027, 0.044, 0.078)]
+    clouds = {f"cup_{i}": full_view(_stacking_cup(*s), n_points=1500)
+              for i, s in enumerate(sizes)}
+    ups, _ = resting_ups(clouds["cup_1"])
+    assert ups[0] @ [0, 0, 1] < -0.99  # the steadiest pose: upside down, on the rim
+    scrambled, truth = _scramble(clouds, seed=5)
+    al = align_instances(scrambled, FAST)
+    by = al.by_name()
+    for n in clouds:
+        assert by[n].symmetric
+        comp = by[n].rotation @ truth[n]  # the file's +z must become the aligned +z
+        assert math.degrees(math.acos(min(1.0, (comp @ [0, 0, 1])[2]))) < 3.0, n
+
+
+YCB_CUPS = SHARED / "data" / "ycb" / "cups"
+
+
+@pytest.mark.skipif(not YCB_CUPS.is_dir(), reason="needs ../shared/data/ycb/cups")
+def test_ycb_cups_scrambled_come_out_upright():
+    from shapespace.core.data.io import load_mesh
+
+    clouds = {f.stem: full_view(load_mesh(f), n_points=1500)
+              for f in sorted(YCB_CUPS.glob("*.ply"))[:5]}
+    scrambled, truth = _scramble(clouds, seed=7)
+    al = align_instances(scrambled, FAST)
+    by = al.by_name()
+    for n in clouds:  # the scans are z up, opening at +z
+        comp = by[n].rotation @ truth[n]
+        assert math.degrees(math.acos(min(1.0, (comp @ [0, 0, 1])[2]))) < 2.0, n
