@@ -4,7 +4,8 @@ Units, up, yaw and outliers by ``core.space.alignment``; the aligned meshes (PLY
 (``alignment.md``, also printed), a contact sheet (``contact_sheet.png``) and the transforms
 (``alignment.json``) are written to ``--out``. Corrections go in an overrides file (default
 ``DIR/align_overrides.json``) and are applied on the next run. ``train --align`` runs the
-same steps (``add_align_options``, ``align_clouds``) before learning.
+same steps (``add_align_options``, ``align_params``, ``core.space.align_for_training``)
+before learning.
 """
 
 from __future__ import annotations
@@ -116,14 +117,23 @@ def load_overrides(folder: Path, path: str | None) -> tuple[dict, Path | None]:
     return data, p
 
 
+def align_params(args: argparse.Namespace):
+    """The ``AlignParams`` of the command line's ``--up``, ``--units`` and ``--size``."""
+    from shapespace.core.space.alignment import AlignParams
+
+    return AlignParams(up=tuple(args.up) if args.up else None, units=args.units,
+                       size=args.size)
+
+
 def align_clouds(clouds: dict, args: argparse.Namespace, folder: Path, canonical: str | None,
                  progress: bool):
     """``(Alignment, kept {name: aligned (N, 3)}, overrides path)`` of the folder's clouds."""
-    from shapespace.core.space.alignment import AlignParams, align_instances
+    from dataclasses import replace
+
+    from shapespace.core.space.alignment import align_instances
 
     overrides, opath = load_overrides(folder, args.overrides)
-    params = AlignParams(up=tuple(args.up) if args.up else None, units=args.units,
-                         size=args.size, canonical=canonical)
+    params = replace(align_params(args), canonical=canonical)
     al = align_instances(clouds, params, overrides=overrides, progress=progress)
     by = al.by_name()
     kept = {n: by[n].apply(clouds[n]) for n in al.kept(args.drop_outliers)}

@@ -211,22 +211,17 @@ def run(args: argparse.Namespace) -> int:
     )
     alignment = None
     if args.align:
-        from shapespace.app.cli.align import align_clouds, print_summary
+        from shapespace.app.cli.align import align_params, load_overrides, print_summary
+        from shapespace.core.space.alignment import align_for_training
 
-        canonical = None if args.canonical == "auto" else args.canonical
-        alignment, clouds, opath = align_clouds(clouds, args, folder, canonical, progress)
+        overrides, opath = load_overrides(folder, args.overrides)
+        alignment, clouds, params = align_for_training(
+            clouds, align_params(args), params, overrides=overrides,
+            drop_outliers=args.drop_outliers, progress=progress)
         print_summary(alignment, args.drop_outliers)
-        if args.canonical != "auto" and args.canonical not in clouds:
-            raise InvalidInputError(f"canonical {args.canonical!r} was left out by the alignment")
         if args.canonical == "auto":  # chosen after aligning, the same whatever the files' pose
-            from dataclasses import replace
-
-            from shapespace.core.space.alignment import pose_free_canonical
-
-            chosen, _ = pose_free_canonical(clouds, params, progress=progress)
-            print(f"canonical: {chosen} (train's criterion on the aligned folder, "
+            print(f"canonical: {params.canonical} (train's criterion on the aligned folder, "
                   "farthest-point samples: the same choice whatever the files' pose and units)")
-            params = replace(params, canonical=chosen)
     else:
         from shapespace.core.space.alignment import folder_warnings
 

@@ -139,36 +139,22 @@ def run(spec: dict[str, Any], out: Any) -> dict[str, Any]:
 
 
 def _align(clouds: dict, opts: dict[str, Any], tp: Any, out: Any):
-    """``(Alignment, kept aligned clouds, train params)``: the clouds in one frame (units, up,
-    yaw; outliers left out with ``drop_outliers``), the canonical chosen after aligning
-    (``pose_free_canonical``) unless one is named."""
-    from dataclasses import replace
-
-    from shapespace.core.space.alignment import (
-        AlignParams,
-        align_instances,
-        pose_free_canonical,
-    )
+    """``(Alignment, kept aligned clouds, train params)``: ``core.space.align_for_training``
+    (units, up, yaw; outliers left out with ``drop_outliers``; the canonical chosen after
+    aligning unless one is named), as ``train --align`` runs it."""
+    from shapespace.core.space.alignment import AlignParams, align_for_training
 
     _emit(out, progress=0.3, stage="aligning the meshes (units, up, yaw)")
-    named = opts.get("canonical", "auto")
     params = AlignParams(up=tuple(opts["up"]) if opts.get("up") else None,
-                         units=opts.get("units"),
-                         canonical=None if named == "auto" else named)
-    al = align_instances(clouds, params, overrides=opts.get("overrides") or {})
-    by = al.by_name()
-    kept = {n: by[n].apply(clouds[n]) for n in al.kept(bool(opts.get("drop_outliers")))}
-    if named != "auto" and named not in kept:
-        from shapespace.core.errors import InvalidInputError
-
-        raise InvalidInputError(f"canonical {named!r} was left out by the alignment")
+                         units=opts.get("units"))
+    al, kept, chosen = align_for_training(clouds, params, tp,
+                                          overrides=opts.get("overrides") or {},
+                                          drop_outliers=bool(opts.get("drop_outliers")))
     for note in al.notes:
         _emit(out, stage=f"alignment: {note}"[:200])
-    if named == "auto":
-        chosen, _ = pose_free_canonical(kept, tp)
-        tp = replace(tp, canonical=chosen)
-        _emit(out, stage=f"canonical after aligning: {chosen}")
-    return al, kept, tp
+    if tp.canonical == "auto":
+        _emit(out, stage=f"canonical after aligning: {chosen.canonical}")
+    return al, kept, chosen
 
 
 def main(spec_path: str, memory_mb: int) -> None:

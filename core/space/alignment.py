@@ -12,8 +12,11 @@ similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
 2. **up** — candidates from the resting poses of the cloud's convex hull (the faces it can
    stand on, weighted by the solid angle they subtend from the centre of mass:
    ``core.data.stable_poses``, shared with the fit) and the ± principal
-   axes; the folder votes: each instance takes the candidate whose upright height/radius
-   profile is nearest the folder's median profile (``up`` given: the same for all);
+   axes; the axis the cloud turns onto itself about; which way up from the closed end
+   (``closed_end``: a container's floor is on its axis, its opening empty) and, less, the
+   steadier side; then the folder votes: each instance takes the sign whose upright
+   height/radius profile is nearest the folder's median profile (``up`` given: the same
+   for all);
 3. **the rest** — each instance registered rigidly to the canonical (the most typical
    instance, or a named one) by rigid CPD from ``yaw_starts`` rotations about up, each also
    upside down; the energy (RMS nearest-neighbour distance both ways, in units of the
@@ -50,6 +53,7 @@ __all__ = [
     "Alignment",
     "MeshAlignment",
     "UNITS",
+    "align_for_training",
     "align_instances",
     "check_overrides",
     "closed_end",
@@ -656,6 +660,39 @@ def pose_free_canonical(
     small = {k: _fps(v, n) for k, v in clouds.items()}
     sel = choose_canonical(small, params, progress=progress)
     return sel.winner, dict(sel.energy)
+
+
+def align_for_training(
+    clouds: Mapping[str, Any],
+    params: AlignParams,
+    train_params: TrainParams,
+    overrides: Mapping[str, Any] | None = None,
+    drop_outliers: bool = False,
+    progress: bool = False,
+) -> tuple[Alignment, dict[str, np.ndarray], TrainParams]:
+    """What ``train --align`` learns from (the CLI and the REST service alike):
+    ``(alignment, {name: aligned (N, 3)} of the kept instances, train params)``.
+
+    ``clouds`` ``{name: (N, 3)}`` in their files' units and frames are aligned
+    (``align_instances``; a canonical named in ``train_params`` is the alignment's reference
+    too, ``params.canonical`` is then ignored); outliers are left out with ``drop_outliers``.
+    With ``train_params.canonical == "auto"`` the canonical is chosen after aligning by
+    ``pose_free_canonical`` (the same whatever the files' pose and units) and the returned
+    params name it. A named canonical left out by the alignment is an ``InvalidInputError``.
+    """
+    from dataclasses import replace
+
+    named = train_params.canonical
+    params = replace(params, canonical=None if named == "auto" else named)
+    al = align_instances(clouds, params, overrides=overrides, progress=progress)
+    by = al.by_name()
+    kept = {n: by[n].apply(clouds[n]) for n in al.kept(drop_outliers)}
+    if named != "auto" and named not in kept:
+        raise InvalidInputError(f"canonical {named!r} was left out by the alignment")
+    if named == "auto":
+        chosen, _ = pose_free_canonical(kept, train_params, progress=progress)
+        train_params = replace(train_params, canonical=chosen)
+    return al, kept, train_params
 
 
 def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:

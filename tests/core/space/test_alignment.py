@@ -4,6 +4,7 @@ outliers, overrides; the report and the contact sheet."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -226,3 +227,24 @@ def test_ycb_cups_scrambled_come_out_upright():
     for n in clouds:  # the scans are z up, opening at +z
         comp = by[n].rotation @ truth[n]
         assert math.degrees(math.acos(min(1.0, (comp @ [0, 0, 1])[2]))) < 2.0, n
+
+
+def test_align_for_training_keeps_names_and_chooses_the_canonical(mugs):
+    from shapespace.core.space import TrainParams, align_for_training, pose_free_canonical
+
+    scrambled, _ = _scramble(mugs, seed=2)
+    clouds = dict(scrambled)
+    clouds["zz_box"] = full_view(trimesh.creation.box((0.05, 0.2, 0.02)), n_points=1500)
+    tp = TrainParams(points=150, workers=1, selection_iterations=20)
+    al, kept, chosen = align_for_training(clouds, FAST, tp, drop_outliers=True)
+    assert al.outliers() == ["zz_box"] and sorted(kept) == sorted(mugs)
+    by = al.by_name()
+    for n in kept:
+        np.testing.assert_allclose(kept[n], by[n].apply(clouds[n]))
+    assert chosen.canonical == pose_free_canonical(kept, tp)[0]
+    assert replace(chosen, canonical="auto") == tp  # nothing else changed
+    named = replace(tp, canonical="mug_2")
+    al2, _, same = align_for_training(clouds, FAST, named)
+    assert al2.canonical == "mug_2" and same == named
+    with pytest.raises(InvalidInputError, match="canonical 'mug_2'"):  # skipped: not learnt
+        align_for_training(clouds, FAST, named, overrides={"mug_2": {"skip": True}})
