@@ -442,14 +442,17 @@ def cpd_small() -> str:
             + "; ".join(parts) + ". " + _cold_start(text) + "\n")
 
 
-ALIGN_ROTATION = re.compile(r"^- rotation error, instances not symmetric about up: max (\S+)° "
-                            r".*?up error max (\S+)°$", re.M)
-ALIGN_ERROR = re.compile(r"^- completion error: aligned-by-hand model ([\d.]+) mm, scrambled \+ "
-                         r"align ([\d.]+) mm: \*\*([\d.]+)×\*\*", re.M)
+ALIGN_ROTATION = re.compile(r"^- over all (\d+) scrambles: rotation error, instances not "
+                            r"symmetric about up: max (\S+)° .*?up error \(from the files' "
+                            r"\+z\) max (\S+)°; found symmetric about up: (\d+ of \d+)", re.M)
+ALIGN_ERROR = re.compile(r"^- completion error: aligned-by-hand model ([\d.]+) mm .*?; scrambled "
+                         r"\+ align ([\d., ]+) mm: .*?\*\*mean ([\d.]+)×, worst ([\d.]+)×\*\*",
+                         re.M)
 
 
 def align() -> str:
-    """Folder alignment: per set, rotation/up error and the completion-error ratio."""
+    """Folder alignment: per set, rotation/up error and the completion-error ratios over the
+    scrambles (mean and worst)."""
     text = (RESULTS / "align.md").read_text()
     parts = []
     for sec in re.split(r"^## ", text, flags=re.M)[1:]:
@@ -457,13 +460,17 @@ def align() -> str:
         rot, err = ALIGN_ROTATION.search(sec), ALIGN_ERROR.search(sec)
         if not (rot and err):
             raise ValueError(f"align.md: section {title!r} lacks its rotation or error line")
-        turn = (f"rotation error at most {rot[1]}°, " if rot[1] != "nan"
-                else "all symmetric about up, ")
-        parts.append(f"{title}: {turn}up error at most {rot[2]}°, completion error "
-                     f"{err[2]} mm scrambled + aligned against {err[1]} mm as made "
-                     f"(**{err[3]}×**)")
-    return (f"{_recorded(text, 'align.md')}, `flock /tmp/shapespace-heavy.lock python "
-            f"benchmarks/bench_align.py`: " + "; ".join(parts) + " (goal ≤ 1.15×).\n")
+        turn = (f"rotation error at most {rot[2]}°, " if rot[2] != "nan"
+                else f"no handle ({rot[4]} found symmetric about up), ")
+        parts.append(f"{title} ({rot[1]} scrambles): {turn}up error from the files' +z at most "
+                     f"{rot[3]}°, completion error {err[2]} mm scrambled + aligned against "
+                     f"{err[1]} mm as made (**mean {err[3]}×, worst {err[4]}×**)")
+    command = re.search(r"^`(OPENBLAS_NUM_THREADS=1 flock [^`]*bench_align\.py[^`]*)`$", text,
+                        re.M)
+    if not command:
+        raise ValueError("align.md lacks its command line")
+    return (f"{_recorded(text, 'align.md')}, `{command[1]}`: " + "; ".join(parts)
+            + " (goal ≤ 1.15×).\n")
 
 
 GENERATORS: dict[str, Callable[[], str]] = {
