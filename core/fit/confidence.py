@@ -15,7 +15,14 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   shape lies in front of the measured depth at its pixel — a free-space violation;
 - *the completion does not stand where the object stands* (a drill seen from straight above,
   completed too short or too tall): with the support plane the frame was segmented on, the
-  completed shape's lowest point floats above it or sinks into it.
+  completed shape's lowest point floats above it or sinks into it;
+- *the model extrapolates* (a drill fitted back to front, its chuck where the battery is):
+  a latent coordinate lies further from the training instances' mean than
+  ``LATENT_SUSPECT`` (3.5) of its standard deviations, beyond every training instance (the
+  shipped drill and mug models' training instances reach 2.6 and 2.9). On the stereo
+  calibration frames (``benchmarks/bench_real.py --seed 2000`` with eight drills, and drills
+  of ``--seed 3000``) no right fit reached 3.1, while two unflagged back-to-front drill fits
+  (179° off, RMS 9.6-9.9 mm: the RMS alone did not call them wrong) read 4.4 and 4.6.
 
 What the verdict means, with the fit's own ``ambiguous``: ``ambiguous`` (energy gap below the
 fit's ``ambiguity_gap``, 0.15 per point) says the view leaves the pose open, so the fit lists the
@@ -54,6 +61,7 @@ COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's dista
 FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
 CONTACT_SUSPECT = 0.015  # metres between the completed shape's lowest point and the support
 NOISE_SIGMAS = 3.0  # an observed point within this many noise σ of the shape is explained
+LATENT_SUSPECT = 3.5  # latent standard deviations (a coordinate): beyond the training span
 
 
 @dataclass(frozen=True)
@@ -95,7 +103,8 @@ def assess(result, observed: np.ndarray, model_scale: float,
            min_coverage: float = COVERAGE_SUSPECT, *, free_space: float | None = None,
            max_free_space: float = FREE_SPACE_SUSPECT, plane=None,
            max_contact: float = CONTACT_SUSPECT, noise: float | None = None,
-           extra_reasons: tuple[str, ...] = ()) -> Assessment:
+           extra_reasons: tuple[str, ...] = (), latent_std: np.ndarray | None = None,
+           max_latent: float = LATENT_SUSPECT) -> Assessment:
     """Judge an :class:`~shapespace.core.fit.inference.InferenceResult` fitted to ``observed``.
 
     ``model_scale`` is the model's RMS radius in metres (``model.scale``); distances are
@@ -106,7 +115,9 @@ def assess(result, observed: np.ndarray, model_scale: float,
     depth noise σ (metres) at the object, as the frame shows it (module docstring); the
     ``free_space`` fraction should have been measured with the same widened margin.
     ``extra_reasons``: what the caller saw that makes the fit suspect (a segment cut by its
-    box), reported first.
+    box), reported first. ``latent_std (q,)``: the model's latent standard deviations
+    (``model.latent_std``); with it a ``result.latent`` coordinate beyond ``max_latent`` of
+    them is flagged (the model extrapolates: module docstring).
     """
     reasons = list(extra_reasons)
     sigma = 0.0 if noise is None or not np.isfinite(noise) else max(float(noise), 0.0)
@@ -141,4 +152,12 @@ def assess(result, observed: np.ndarray, model_scale: float,
             reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
                            f"{'above' if contact > 0 else 'into'} the surface it stands on: "
                            "its size along the view is probably wrong")
+    if latent_std is not None:
+        z = np.abs(np.asarray(result.latent, dtype=float) / np.asarray(latent_std, dtype=float))
+        k = int(np.argmax(z))
+        if z[k] > max_latent:
+            reasons.append(f"the completed shape lies outside the shapes the model was trained "
+                           f"on (its shape coordinate {k + 1} is {z[k]:.1f} standard deviations "
+                           f"from the mean, beyond {max_latent:g}): the model is extrapolating, "
+                           "so the shape and perhaps the pose are guesses")
     return Assessment(bool(reasons), tuple(reasons), cov, free, contact)

@@ -404,7 +404,8 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                      free_space=free_space_violation(
                          res.completed, depth, intrinsics,
                          margin=FREE_SPACE_MARGIN + NOISE_SIGMAS * (sigma or 0.0)),
-                     plane=obs.plane, noise=sigma, extra_reasons=clipped)
+                     plane=obs.plane, noise=sigma, extra_reasons=clipped,
+                     latent_std=np.asarray(model.latent_std, dtype=float))
     # the frame's verdict (free space, contact, noise) is the result's: one answer
     res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
                   coverage=verdict.coverage)
