@@ -3,6 +3,8 @@
 The API and the viewer do not know each other (they meet only in ``app.service``); this command
 wires them: one Service, the FastAPI app over it, and the viewer as a companion of the app's
 lifespan (started after the service, stopped on shutdown before the service closes).
+``--live-source`` gives the service its live source (a RealSense camera, or a recording
+replayed as one), which the viewer's Complete tab fits frame after frame (Live camera).
 """
 
 from __future__ import annotations
@@ -86,7 +88,68 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds a client has to send a request's head (default 10)")
     g.add_argument("--body-timeout", type=float, default=30.0,
                    help="seconds a request body may stall before 408 (default 30)")
+    v = p.add_argument_group(
+        "live feed (the viewer's Complete tab, Live camera: the source is chosen here, never "
+        "by a client)")
+    v.add_argument("--live-source", metavar="realsense|BAG", default=None,
+                   help="'realsense': the first Intel RealSense camera (pip install "
+                   "'shapespace[realsense]'; needs --camera-pose); else a recording (ROS 1 "
+                   ".bag, ROS 2 bag folder or .db3, .mcap) replayed at its own rate as if it "
+                   "were a camera (needs --depth-topic, --info-topic, --base-frame)")
+    v.add_argument("--camera-pose", metavar="FILE",
+                   help="the camera's fixed pose in --base-frame (JSON: 4x4, or position + "
+                   "quaternion [w, x, y, z]); with --live-source realsense")
+    v.add_argument("--depth-topic", help="a recording's depth Image topic (16UC1 mm / 32FC1 m)")
+    v.add_argument("--info-topic", help="a recording's CameraInfo topic")
+    v.add_argument("--mask-topic", default=None, help="a recording's mask Image topic")
+    v.add_argument("--base-frame", default=None,
+                   help="the tf frame results are drawn in (a recording: required; "
+                   "realsense: default base_link)")
+    v.add_argument("--tolerance", type=float, default=0.02, metavar="S",
+                   help="how far apart (seconds) a recording's paired stamps may be")
+    v.add_argument("--live-speed", type=float, default=1.0, metavar="X",
+                   help="a recording's replay speed (1: its own rate)")
+    v.add_argument("--live-loop", action="store_true",
+                   help="replay a recording from its start again when it ends")
     p.set_defaults(func=run)
+
+
+def live_source(args: argparse.Namespace) -> Any:
+    """The ``LiveSource`` of ``--live-source`` (``None`` without), checked now: a
+    recording's topics and first frame, a camera pose file (``InvalidInputError``)."""
+    import json
+
+    from shapespace.app.service import LiveSource
+    from shapespace.core.errors import InvalidInputError
+
+    if args.live_source is None:
+        for flag in ("camera_pose", "depth_topic", "info_topic", "mask_topic", "base_frame"):
+            if getattr(args, flag) is not None:
+                raise InvalidInputError(f"--{flag.replace('_', '-')} belongs to --live-source")
+        return None
+    if args.live_source == "realsense":
+        if not args.camera_pose:
+            raise InvalidInputError("--live-source realsense needs --camera-pose FILE (a live "
+                                    "camera has no tf)")
+        try:
+            pose = json.loads(Path(args.camera_pose).read_text())
+        except (OSError, ValueError) as exc:
+            raise InvalidInputError(f"cannot read the camera pose {args.camera_pose}: {exc}"
+                                    ) from None
+        return LiveSource.realsense(pose, args.base_frame or "base_link")
+    from shapespace.core.robot.recordings import FrameTopics
+
+    missing = [f for f, v in (("--depth-topic", args.depth_topic),
+                              ("--info-topic", args.info_topic),
+                              ("--base-frame", args.base_frame)) if not v]
+    if missing:
+        raise InvalidInputError(f"--live-source {args.live_source}: a recording needs "
+                                f"{', '.join(missing)}")
+    topics = FrameTopics(args.depth_topic, args.info_topic, args.base_frame, args.mask_topic)
+    source = LiveSource.recording(args.live_source, topics, tolerance_s=args.tolerance,
+                                  speed=args.live_speed, loop=args.live_loop)
+    source.check()
+    return source
 
 
 def viewer_companion(host: str = "127.0.0.1", port: int = 8080) -> Companion:
@@ -174,6 +237,13 @@ def run(args: argparse.Namespace) -> int:
     for flag, value in (("--fits", args.fits), ("--port", args.port)):
         if value < 0 or (flag == "--fits" and value < 1):
             raise SystemExit(f"shapespace serve: error: {flag} must be positive")
+    live = live_source(args)
+    if live is not None and live.kind == "realsense":
+        import importlib.util
+
+        if importlib.util.find_spec("pyrealsense2") is None:
+            print("note: the live feed needs pyrealsense2 (pip install 'shapespace[realsense]');"
+                  " the viewer says so when it is started", flush=True)
     # bind first so that the printed URL has the real port (also for --port 0)
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
@@ -195,6 +265,8 @@ def run(args: argparse.Namespace) -> int:
         if vport is not None:
             vshown = f"[{viewer_host}]" if ":" in viewer_host else viewer_host
             print(f"shapespace viewer: http://{vshown}:{vport}/", flush=True)
+            if live is not None:
+                print(f"live feed (Complete tab, Live camera): {live.describe()}", flush=True)
         else:
             print("shapespace viewer: not running", flush=True)
 
@@ -221,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
         trial_timeout_s=args.trial_timeout,
         queue_timeout_s=args.queue_timeout,
         default_model=args.default_model,
+        live_source=live,
         on_started=announce,
     )
     config = uvicorn.Config(

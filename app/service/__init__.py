@@ -32,7 +32,8 @@ that changing them on a running service takes effect at once:
 - ``options``: ``CompleteOptions``, ``TrainingOptions``; ``events``: the listeners;
 - ``models``: the registry of loaded models and the queries on them; ``grasps``: read, save,
   warp; ``workers``: the fit worker processes and their pool; ``completion``: cloud parsing
-  and fits; ``training``: training jobs.
+  and fits; ``training``: training jobs; ``live``: the live feed of a camera or a
+  recording (``live_feed``).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, Servi
 from .events import Listener, Listeners
 from .grasp_trial import DEFAULT_TRIAL_TIMEOUT_S, TrialInput
 from .grasps import Grasps
+from .live import LiveFeed, LiveSource, LiveUpdate, start_live_feed
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
 from .training import DEFAULT_TRAIN_MEMORY_MB, DEFAULT_TRAIN_TIMEOUT_S, TrainingJobs
@@ -98,6 +100,9 @@ __all__ = [
     "FitFailedError",
     "FitTimeoutError",
     "Listener",
+    "LiveFeed",
+    "LiveSource",
+    "LiveUpdate",
     "PayloadTooLargeError",
     "Service",
     "ServiceBusyError",
@@ -128,6 +133,7 @@ class Service:
     ``train_memory_mb``: time limit and address-space bound of each training process.
     ``trial_timeout_s``: time limit of a grasp trial (in a fit worker); ``hulls_cache_dir``:
     where trial meshes' convex decompositions are cached (default: the user cache folder).
+    ``live_source``: the camera or recording ``live_feed`` fits (``live.LiveSource``).
     """
 
     def __init__(
@@ -147,6 +153,7 @@ class Service:
         train_memory_mb: int = DEFAULT_TRAIN_MEMORY_MB,
         trial_timeout_s: float = DEFAULT_TRIAL_TIMEOUT_S,
         hulls_cache_dir: Path | str | None = None,
+        live_source: LiveSource | None = None,
     ) -> None:
         # first: it checks max_concurrent_fits >= 1
         self._pool = FitPool(max_concurrent_fits, fit_memory_mb)
@@ -160,6 +167,7 @@ class Service:
         self.trial_timeout_s = float(trial_timeout_s)
         # convex decompositions of trial meshes, by content hash (None: the user cache folder)
         self.hulls_cache_dir = None if hulls_cache_dir is None else str(hulls_cache_dir)
+        self.live_source = live_source  # the operator's live camera / recording (live.py)
         self._own_jobs_dir = jobs_dir is None
         if jobs_dir is None:
             remove_stale_job_folders()
@@ -353,13 +361,8 @@ class Service:
         the observation's frame, grasps (warped into the observation's frame),
         observed_points, wait_seconds}``.
         """
-        return self._completion.complete(
-            name,
-            points,
-            options,
-            fit_timeout_s=self.fit_timeout_s,
-            queue_timeout_s=self.queue_timeout_s,
-        )
+        return self._completion.complete(name, points, options, fit_timeout_s=self.fit_timeout_s,
+                                         queue_timeout_s=self.queue_timeout_s)
 
     def complete_bytes(
         self,
@@ -406,15 +409,8 @@ class Service:
         """``complete`` on an uploaded file at ``path`` (streamed to disk by the caller, who
         removes it); the fit worker reads and decodes it."""
         return self._completion.complete_file(
-            name,
-            Path(path),
-            filename,
-            fmt,
-            options,
-            max_upload_bytes=self.max_upload_bytes,
-            fit_timeout_s=self.fit_timeout_s,
-            queue_timeout_s=self.queue_timeout_s,
-        )
+            name, Path(path), filename, fmt, options, max_upload_bytes=self.max_upload_bytes,
+            fit_timeout_s=self.fit_timeout_s, queue_timeout_s=self.queue_timeout_s)
 
     def complete_depth(
         self,
@@ -436,13 +432,18 @@ class Service:
         (``frame: "base"``: rotation, translation, points, grasps, alternatives in the robot's
         base frame): ``DepthCompletion.to_dict``, the one result schema."""
         return self._completion.complete_depth(
-            name,
-            frame,
-            options,
-            max_upload_bytes=self.max_upload_bytes,
-            fit_timeout_s=self.fit_timeout_s,
-            queue_timeout_s=self.queue_timeout_s,
-        )
+            name, frame, options, max_upload_bytes=self.max_upload_bytes,
+            fit_timeout_s=self.fit_timeout_s, queue_timeout_s=self.queue_timeout_s)
+
+    def live_feed(self, name: str, on_update: Callable[[LiveUpdate], None], *,
+                  every: int = 1, rate_hz: float | None = None) -> LiveFeed:
+        """Start fitting model ``name`` to the frames of ``live_source`` in the fit workers,
+        as ``shapespace track`` fits them; ``on_update(LiveUpdate)`` gets each newest result,
+        skip and end (``live.LiveFeed``: bounded, frames dropped when the fit is slower;
+        ``stop()`` ends it). ``NotFoundError`` without a live source."""
+        return start_live_feed(self._registry, self._pool, self.live_source, name, on_update,
+                               fit_timeout_s=self.fit_timeout_s, every=every, rate_hz=rate_hz,
+                               queue_timeout_s=self.queue_timeout_s)
 
     def grasp_trial(self, name: str, trial: TrialInput) -> dict[str, Any]:
         """Try one of model ``name``'s grasps in MuJoCo on an uploaded mesh

@@ -2,7 +2,8 @@
 memory limits; ``workers._fit_one`` dispatches on the request's kind).
 
 A request is a dict with ``kind``: ``"cloud"`` (default: a cloud fit, :func:`fit_cloud`),
-``"depth"`` (a depth frame, ``depth.fit_depth``), ``"trial"`` (a grasp trial,
+``"depth"`` (a depth frame, ``depth.fit_depth``), ``"live"`` (a live feed's frame, as
+``shapespace track`` fits it: :func:`fit_live_frame`), ``"trial"`` (a grasp trial,
 ``grasp_trial.run_grasp_trial``) or ``"decode"`` (an uploaded file's points only, for the
 viewer to show before it fits: :func:`decode_file`), plus ``folder``/``stamp`` (the model,
 cached per worker by folder and file stamp) and ``grasps`` (the service's current grasps of
@@ -106,3 +107,22 @@ def fit_cloud(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
     out["notes"] = [*notes, *out["notes"]]
     out["observed_points"] = int(len(points))
     return out
+
+
+def fit_live_frame(request: dict[str, Any], cache: dict) -> dict[str, Any]:
+    """One live frame fitted in the worker as ``shapespace track`` fits it
+    (``core.robot.track.fit_or_reason``, default parameters, BLAS on one thread), with the
+    service's current grasps of the model: ``{"result": FrameResult}`` or ``{"skipped":
+    reason}``."""
+    from shapespace.core.robot.track import fit_or_reason
+    from threadpoolctl import threadpool_limits
+
+    model, _ = cached_model(request, cache)
+    key = ("live", request["grasps_key"], request["stamp"])
+    hit = cache.get("live-grasps")
+    if hit is None or hit[0] != key or hit[1] is not model:  # the grasps of this version
+        cache["live-grasps"] = (key, model, replace(model, grasps=tuple(request["grasps"])))
+    model = cache["live-grasps"][2]
+    with threadpool_limits(limits=1, user_api="blas"):
+        outcome = fit_or_reason(model, request["frame"], request["base_frame"])
+    return {"skipped": outcome} if isinstance(outcome, str) else {"result": outcome}

@@ -3,7 +3,7 @@ most ``size`` fits at once, each under a time limit (a fit past it is killed, so
 never leave the server hung).
 
 Protocol (one request at a time over a socket pair): the server sends a request dict (a
-cloud fit, a depth frame or a grasp trial: ``tasks.py``) and receives
+cloud fit, a depth frame, a live frame or a grasp trial: ``tasks.py``) and receives
 ``("ok", result dict)``, ``("error", core.errors type name, message)`` (bad input) or
 ``("crash", traceback)`` (a bug in core); ``None`` asks the worker to exit.
 """
@@ -98,6 +98,10 @@ def _fit_one(request: dict[str, Any], cache: dict[str, tuple[float, Any]], known
         from .grasp_trial import run_grasp_trial
 
         return run_grasp_trial(request, cache, known)
+    if kind == "live":
+        from .tasks import fit_live_frame
+
+        return fit_live_frame(request, cache)
     if kind == "decode":
         from .tasks import decode_file
 

@@ -5,7 +5,8 @@ simulation, and the result's download.
 Uploads are parsed and completed by the ``Service`` (as ``POST /models/{name}/complete``);
 depth frames by ``Service.complete_depth`` (``depth_upload``): the fit comes back in the
 camera frame and is shown table-down (``self.display``: camera → displayed frame, composed
-with every fit frame); several frames (``look_again``) come back in the base frame.
+with every fit frame); several frames (``look_again``) and the live feed (``live``) come
+back in the base frame.
 A simulated view uses ``core.data.categories`` (a new instance's mesh) and ``core.data.sampling``
 (partial view, noise, misalignment); it keeps its sensor position, moved by the same
 misalignment, and passes it to the fit as ``viewpoint``; uploads leave it to the fit.
@@ -28,6 +29,7 @@ import viser
 from shapespace.app.viewer import drawing
 from shapespace.app.viewer.depth_upload import DepthUpload, mask_from_json
 from shapespace.app.viewer.frames import Rigid, visible_points
+from shapespace.app.viewer.live import LiveCamera
 from shapespace.app.viewer.look_again import LookAgain
 from shapespace.app.viewer.results import hypotheses, hypothesis_option, result_card_html
 from shapespace.app.viewer.tab import Session
@@ -70,7 +72,7 @@ class CompleteTab:
         )
         self.upload.on_upload(lambda _: guard(self.on_upload))
         self.depth = DepthUpload(session, gui, self.on_depth_frame)
-        self.kind: str | None = None  # "cloud", "view", "depth" or "frames": what is observed
+        self.kind: str | None = None  # "cloud", "view", "depth", "frames", "live": observed
         self.display = Rigid()  # the observation's frame -> the displayed one
         self.true_object: TrialObject | None = None  # a new instance's mesh, mesh -> view
         with gui.add_folder("Simulate a view"):
@@ -84,6 +86,7 @@ class CompleteTab:
             self.view_button = gui.add_button("Make view")
         self.view_button.on_click(lambda _: guard(self.on_make_view))
         self.look_again = LookAgain(session, gui, self)
+        self.live = LiveCamera(session, gui, self)
         with gui.add_folder("Fit"):
             self.fit_energy = gui.add_dropdown("Energy", ["cpd", "paper"], initial_value="cpd")
             self.fit_scale = gui.add_checkbox("Estimate scale", True)
@@ -120,12 +123,14 @@ class CompleteTab:
 
     def close(self) -> None:
         self.trial.playback.pause()
+        self.live.close()
 
     def on_model(self, name: str, model: Any, info: dict[str, Any]) -> None:
         """Views of this model's instances; no result to download yet."""
         self.view_source.options = [NEW_INSTANCE, *model.instances]
         self.download_button.disabled = True
         self.trial.on_model([str(g["name"]) for g in self.s.grasps_json])
+        self.live.on_model(name)
 
     # ------------------------------------------------------------------ observed cloud
 
@@ -137,7 +142,7 @@ class CompleteTab:
         """Show an observed cloud (blue) with the model centred on it (unfitted), and frame
         both. ``viewpoint (3,)``: the sensor position of a simulated view, ``true_shape
         (K, 3)``: its true surface, both in the cloud's frame; ``kind``: ``cloud``,
-        ``view`` or ``depth``; ``true_object``: the view's mesh for Try grasp."""
+        ``view``, ``depth`` or ``live``; ``true_object``: the view's mesh for Try grasp."""
         s, layers = self.s, self.s.layers
         pts = np.asarray(points, dtype=float)
         if kind not in ("depth", "frames"):
@@ -148,6 +153,7 @@ class CompleteTab:
             layers.view_from if kind == "frames" else None)
         self.trial.playback.clear()
         self.look_again.on_observed(kind)
+        self.live.on_observed(kind)
         with s.lock:
             s.result = None
             self.kind, self.true_object = kind, true_object
@@ -403,6 +409,8 @@ class CompleteTab:
             return true_object, ""
         if result is None:
             return None, "Complete the shape first."
+        if kind == "live":
+            return None, "Stop the live feed and complete a frame to try a grasp."
         up = result.get("up") if kind in ("depth", "frames") else None
         if up is not None:  # the answer's frame -> the displayed one
             up = self.display.rotation @ np.asarray(up, dtype=float)

@@ -91,6 +91,10 @@ class Session(Protocol):
         """Show ``text`` in the status line (and in ``where``, a markdown handle)."""
         ...
 
+    def select_model(self, name: str) -> None:
+        """Show model ``name`` (its canonical, sliders at the mean, its saved grasps)."""
+        ...
+
     def set_latent(self, latent: Any) -> None:
         """Set every slider (one message burst) and recompute the scene once."""
         ...

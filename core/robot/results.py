@@ -80,6 +80,11 @@ class FrameResult:
     mesh_faces: np.ndarray | None = field(default=None, repr=False)  # (F, 3)
     observed: np.ndarray | None = field(default=None, repr=False)  # (K, 3) base frame
     observed_rgb: np.ndarray | None = field(default=None, repr=False)  # (K, 3) uint8
+    # the fit in the base frame: ``completed = scale R deform(latent) + translation`` with R
+    # of ``rotation`` (what a viewer needs to draw the fit through the model's field)
+    latent: np.ndarray | None = field(default=None, repr=False)  # (q,)
+    translation: np.ndarray | None = None  # (3,) metres, base frame
+    scale: float | None = None
 
     def verdict(self) -> dict:
         """The JSON object of the verdict topic."""

@@ -125,6 +125,12 @@ def _base_rotation(done, res) -> np.ndarray:
     return matrix_to_quaternion(pose[:3, :3] @ quaternion_to_matrix(res.rotation))
 
 
+def _base_translation(done, res) -> np.ndarray:
+    """``(3,)`` metres: the fit's canonical → base translation."""
+    pose = np.asarray(done.observation.camera_pose, dtype=float)
+    return pose[:3, :3] @ np.asarray(res.translation, dtype=float) + pose[:3, 3]
+
+
 def fit_frame(model, frame: RecordedFrame, base_frame: str, params=None, *,
               warm: WarmStart | None = None,
               previous: FrameResult | None = None) -> FrameResult:
@@ -162,7 +168,9 @@ def fit_frame(model, frame: RecordedFrame, base_frame: str, params=None, *,
         fit_quality=float(res.fit_quality), seconds=time.perf_counter() - t,
         notes=tuple(res.notes) + mesh_notes, rotation=_base_rotation(done, res),
         energy=float(res.energy), start=start, ambiguous=bool(res.ambiguous),
-        mesh_vertices=vertices, mesh_faces=faces, observed=observed, observed_rgb=rgb)
+        mesh_vertices=vertices, mesh_faces=faces, observed=observed, observed_rgb=rgb,
+        latent=np.asarray(res.latent, dtype=float), translation=_base_translation(done, res),
+        scale=float(res.scale))
 
 
 def _mesh(model, done) -> tuple[np.ndarray | None, np.ndarray | None, tuple[str, ...]]:
@@ -231,12 +239,14 @@ def _init_worker(model_path: str, params, warm) -> None:
 
 
 def _fit_in_worker(frame: RecordedFrame, base_frame: str, previous) -> FrameResult | str:
-    return _guarded(_WORKER["model"], frame, base_frame, _WORKER["params"], _WORKER["warm"],
-                    previous)
+    return fit_or_reason(_WORKER["model"], frame, base_frame, _WORKER["params"],
+                         _WORKER["warm"], previous)
 
 
-def _guarded(model, frame, base_frame, params, warm=None, previous=None) -> FrameResult | str:
-    """The frame's result, or the reason it could not be fitted."""
+def fit_or_reason(model, frame: RecordedFrame, base_frame: str, params=None, warm=None,
+                  previous=None) -> FrameResult | str:
+    """:func:`fit_frame`'s result, or the reason the frame could not be fitted (what
+    :func:`track` reports as a skip; the live feed of the service calls it too)."""
     try:
         return fit_frame(model, frame, base_frame, params, warm=warm, previous=previous)
     except ShapespaceError as exc:
@@ -344,7 +354,8 @@ def track(model_path: str | Path, frames: Iterable[RecordedFrame | SkippedFrame]
                     done(item, item.reason)
                     continue
                 with threadpool_limits(limits=1, user_api="blas"):  # as in the workers
-                    outcome = _guarded(model, item, base_frame, params, warm, previous())
+                    outcome = fit_or_reason(model, item, base_frame, params, warm,
+                                            previous())
                 done(item, outcome)
         else:
             _track_pool(model_path, stream, base_frame, params, warm, workers, lag, done,

@@ -1,0 +1,173 @@
+"""The service's live feed on a recording replayed as a camera (a ROS 2 bag written with
+rosbags: rendered frames of a held-out mug, the camera moving on a tf tree): every result it
+hands on equals ``shapespace track``'s on the same frame (grasps, completed shape, verdict),
+and its base-frame fit is the completed shape through the model's field (closed form); a
+consumer slower than the camera makes the bounded buffer drop frames, each counted, none
+queued; frames that cannot be fitted are skipped with their reason; a looped recording runs
+until stopped and stop ends the threads; without a source or a camera, clear messages.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from _robot_bags import scene, write_ros2_bag
+from shapespace.app.service import LiveSource, Service
+from shapespace.app.service.live import FrameBuffer
+from shapespace.core.errors import InvalidInputError, NotFoundError
+from shapespace.core.robot import FrameTopics, read_frames, track
+from shapespace.core.space import deform
+from shapespace.core.space.store import SHIPPED_MODELS_DIR
+from shapespace.core.transforms import quaternion_to_matrix
+
+TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
+MODEL = "mug"
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    return write_ros2_bag(tmp_path_factory.mktemp("live") / "bag", scene(4))
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    svc = Service(tmp_path_factory.mktemp("models"), shipped_dir=SHIPPED_MODELS_DIR,
+                  max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60)
+    yield svc
+    svc.close()
+
+
+@pytest.fixture(scope="module")
+def tracked(bag):
+    """``shapespace track``'s results on the same frames, by index."""
+    run = track(SHIPPED_MODELS_DIR / MODEL, read_frames(bag, TOPICS), "base_link", keep=True)
+    assert run.fitted == 4
+    return {r.index: r for r in run.results}
+
+
+def _run(service, source, on_update=None, timeout=120.0, **kw):
+    """A feed run to its end: (updates, feed)."""
+    got: list = []
+
+    def take(update):
+        got.append(update)
+        if on_update is not None:
+            on_update(update)
+
+    service.live_source = source
+    feed = service.live_feed(MODEL, take, **kw)
+    assert feed.join(timeout), "the feed did not end"
+    return got, feed
+
+
+def _poses(result):
+    return [p for g in result.grasps for p in g.poses]
+
+
+def test_every_live_result_equals_tracks(service, bag, tracked):
+    source = LiveSource.recording(bag, TOPICS, speed=0.25)  # 2.5 Hz: the fits keep up
+    got, feed = _run(service, source)
+    results = [u.result for u in got if u.result is not None]
+    assert len(results) >= 2
+    assert got[-1].stats.state == "ended" and got[0].stats.state == "running"
+    model = service.get_model(MODEL)
+    for r in results:
+        want = tracked[r.index]
+        assert (r.suspect, r.reasons, r.camera_frame) == (want.suspect, want.reasons,
+                                                          want.camera_frame)
+        np.testing.assert_allclose(r.camera_pose, want.camera_pose, atol=1e-12)
+        np.testing.assert_allclose(r.completed, want.completed, atol=1e-9)
+        assert len(_poses(r)) == len(_poses(want)) > 0
+        for p, q in zip(_poses(r), _poses(want), strict=True):
+            np.testing.assert_allclose(p.position, q.position, atol=1e-9)
+            np.testing.assert_allclose(p.quaternion, q.quaternion, atol=1e-9)
+        # the base-frame fit: completed = s R deform(latent) + t (closed form)
+        R = quaternion_to_matrix(r.rotation)
+        shape = r.scale * deform(model, r.latent) @ R.T + r.translation
+        np.testing.assert_allclose(shape, r.completed, atol=1e-9)
+    s = feed.stats
+    assert s.received == s.taken == 4
+    assert s.fitted + s.dropped + s.skipped + s.stale == 4
+
+
+def test_a_slow_consumer_drops_frames_and_counts_them(service, bag):
+    source = LiveSource.recording(bag, TOPICS, speed=20.0)  # 200 Hz: far faster than a fit
+    busy = threading.Event()
+
+    def slow(update):  # the viewer drawing for half a second
+        if update.result is not None:
+            busy.set()
+            time.sleep(0.5)
+
+    got, feed = _run(service, source, slow)
+    s = feed.stats
+    assert busy.is_set() and s.state == "ended"
+    assert s.received == s.taken == 4
+    assert s.dropped >= 1  # frames came while the fit (and the consumer) ran
+    assert s.fitted + s.dropped + s.skipped + s.stale == 4  # every frame accounted for
+    assert feed.buffer.most_held == feed.buffer.capacity == 1  # never more waited
+    assert s.fitted == sum(u.result is not None for u in got)
+
+
+def test_the_buffer_keeps_the_newest_frames():
+    buf = FrameBuffer(2)
+    assert [buf.put(k) for k in range(5)] == [False, False, True, True, True]
+    assert (buf.dropped, len(buf), buf.most_held) == (3, 2, 2)
+    assert [buf.get(0.0), buf.get(0.0), buf.get(0.0)] == [3, 4, None]
+    buf.close()
+    assert buf.finished and buf.get(5.0) is None  # closed: no wait
+    with pytest.raises(InvalidInputError):
+        FrameBuffer(0)
+
+
+def test_every_n_takes_every_other_frame(service, bag):
+    source = LiveSource.recording(bag, TOPICS, speed=0.25)
+    got, feed = _run(service, source, every=2)
+    assert feed.stats.received == 4 and feed.stats.taken == 2
+    assert {u.result.index for u in got if u.result is not None} <= {0, 2}
+
+
+def test_frames_without_a_pose_are_skipped_with_their_reason(service, bag):
+    topics = FrameTopics(TOPICS.depth, TOPICS.info, "world")  # not in the tf tree
+    got, feed = _run(service, LiveSource.recording(bag, topics, speed=20.0))
+    s = feed.stats
+    assert s.state == "ended" and s.fitted == 0 and s.skipped + s.dropped == 4
+    assert s.skipped >= 1 and "'world'" in s.last_skip[1]
+
+
+def test_a_looped_recording_runs_until_stopped(service, bag):
+    source = LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)  # 20 Hz, 4 frames
+    service.live_source = source
+    got: list = []
+    feed = service.live_feed(MODEL, got.append)
+    wait = time.monotonic() + 30
+    while feed.stats.received < 10 and time.monotonic() < wait:  # past its end twice
+        time.sleep(0.05)
+    assert feed.running and feed.stats.received >= 10
+    assert feed.stop(timeout=60.0) and not feed.running
+    n, received = len(got), feed.stats.received
+    time.sleep(0.3)
+    assert (len(got), feed.stats.received) == (n, received)  # nothing after stop
+    assert feed.stats.state == "stopped" and feed.stats.fitted >= 1
+    s = feed.stats
+    assert s.taken == received and s.fitted + s.dropped + s.skipped + s.stale <= received
+
+
+def test_without_a_camera_or_a_source_the_messages_say_so(service, bag):
+    got, feed = _run(service, LiveSource.realsense(np.eye(4).tolist()), timeout=30.0)
+    assert feed.stats.state == "failed" and got[-1].stats.state == "failed"
+    assert ("pyrealsense2" in feed.stats.message
+            or "no RealSense camera" in feed.stats.message), feed.stats.message
+    service.live_source = None
+    with pytest.raises(NotFoundError, match="--live-source"):
+        service.live_feed(MODEL, print)
+    with pytest.raises(InvalidInputError, match="its topics"):  # the topics it has
+        LiveSource.recording(bag, FrameTopics("/nope", TOPICS.info, "base_link")).check()
+    service.live_source = LiveSource.recording(bag, TOPICS)
+    with pytest.raises(InvalidInputError, match="every"):
+        service.live_feed(MODEL, print, every=0)
+    with pytest.raises(NotFoundError):
+        service.live_feed("no_such_model", print)

@@ -1,0 +1,152 @@
+"""The viewer's live feed in a real headless Chromium against the real app ``shapespace
+serve`` runs, its live source a ROS 2 bag (written with rosbags: rendered frames of a
+held-out mug, the camera moving on a tf tree) replayed as a camera, looped: Start in the Complete
+tab's Live camera folder draws the newest completed frames in the base frame (observed
+points, completed shape and surface, grasp frames where ``shapespace track`` puts them, the
+camera's frustum at its pose, the verdict label), and Stop ends the feed: no frame is drawn
+after it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from _robot_bags import scene, write_ros2_bag
+from shapespace.core.robot import FrameTopics, read_frames, track
+from shapespace.core.space.store import SHIPPED_MODELS_DIR
+
+from tests.app.viewer.test_viewer_browser import (
+    CHROMIUM,
+    CHROMIUM_FLAGS,
+    SHOTS,
+    _free_port,
+    button,
+    settle,
+    shot,
+    tab,
+    wait_for,
+)
+
+pytestmark = pytest.mark.browser
+
+TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
+MODEL = "mug"
+FRAMES = 4
+SPEED = 0.1  # a frame a second, looped: the feed runs until Stop is pressed
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    return write_ros2_bag(tmp_path_factory.mktemp("live-bag") / "bag", scene(FRAMES))
+
+
+@pytest.fixture(scope="module")
+def tracked(bag):
+    """``shapespace track``'s result of every frame of the bag, by index."""
+    run = track(SHIPPED_MODELS_DIR / MODEL, read_frames(bag, TOPICS), "base_link", keep=True)
+    return {r.index: r for r in run.results}
+
+
+@pytest.fixture(scope="module")
+def live_app(bag, tmp_path_factory):
+    """The app of ``shapespace serve --live-source BAG ...`` (uvicorn in a thread)."""
+    import uvicorn
+    from shapespace.app.cli.serve import create_serving_app
+    from shapespace.app.service import LiveSource
+
+    source = LiveSource.recording(bag, TOPICS, speed=SPEED, loop=True)
+    source.check()
+    app = create_serving_app(tmp_path_factory.mktemp("models"), shipped_dir=SHIPPED_MODELS_DIR,
+                             viewer_port=0, live_source=source, default_model=MODEL)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=_free_port(),
+                                           log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_for(lambda: server.started, 30, "uvicorn to start")
+    app.state.service.warm_up()
+    yield app.state.viewer
+    server.should_exit = True
+    thread.join(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def page_session(live_app):
+    from playwright.sync_api import sync_playwright
+
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                     args=CHROMIUM_FLAGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.route("**/*", lambda r: r.continue_() if r.request.url.startswith(
+            ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")) else r.abort())
+        page.goto(f"http://127.0.0.1:{live_app.port}/?hideViserLogo")
+        session = wait_for(lambda: next(iter(live_app.sessions.values()), None), 30,
+                           "a session")
+        page.get_by_text("Connected").wait_for(timeout=30_000)
+        session.client.get_render(120, 160)  # the scene has rendered
+        close = page.locator(".mantine-Notification-closeButton")
+        if close.count():
+            close.first.click()
+        yield page, session
+        browser.close()
+
+
+def _poses(result):
+    return [p for g in result.grasps for p in g.poses]
+
+
+def test_live_feed_draws_tracks_results_and_stops(page_session, tracked):
+    page, session = page_session
+    live = session.complete.live
+    assert session.model_name == MODEL
+    tab(page, "Complete")
+    page.get_by_text("Live camera", exact=True).first.click()  # open the folder
+    page.get_by_text("replayed at 0.1×, looped").wait_for(timeout=5000)  # the source, named
+    button(page, "Start live feed").click()
+    wait_for(lambda: live.shown >= 2, 60, "two live frames drawn")
+    page.get_by_text("frames/s shown").first.wait_for(timeout=10_000)
+    assert live.running and live.start_button.disabled
+    shot(page, "live_feed_running")
+    button(page, "Stop live feed").click()
+    wait_for(lambda: not live.running, 10, "the feed to stop")
+    assert live.feed.join(60.0), "the feed's threads did not end"
+    settle(session)
+    drawn, result = live.shown, live.last.result
+    stats = live.feed.stats
+    assert stats.state == "stopped" and stats.fitted >= 2
+    want = tracked[result.index]
+
+    # grasp frames where track puts them (base frame), within 1 mm
+    L = session.layers
+    got = np.asarray(L.axes_node.batched_positions, dtype=float)
+    expected = np.array([p.position for p in _poses(want)])
+    assert got.shape == expected.shape and len(expected) > 0
+    assert np.abs(got - expected).max() < 1e-3
+    assert L.axes_node.visible
+    # the completed shape (green points and surface) and the observed points, base frame
+    np.testing.assert_allclose(session.shape_points, want.completed, atol=1e-6)
+    assert L.shape_pc.visible and L.surface.node is not None
+    assert np.abs(L.surface.vertices - want.mesh_vertices).max() < 1e-6
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(want.observed).query(np.asarray(L.observed_pc.points, float))
+    assert len(d) > 100 and d.max() < 1e-5  # every blue point is one track saw
+    assert L.observed_pc.visible
+    # the camera's frustum at its pose, the verdict label over the shape
+    frustum = session.complete.depth.frustum
+    np.testing.assert_allclose(frustum.position, want.camera_pose[:3, 3], atol=1e-6)
+    assert live.label.text.startswith(f"frame {result.index}: ")
+    assert "frames/s" in live.label.text
+    img = session.client.get_render(240, 320)
+    green = (img[..., 1] > 120) & (img[..., 0] < 140) & (img[..., 2] < 140)
+    assert green.sum() > 100, "the completed shape is not in view"
+    page.get_by_text("Stopped.").wait_for(timeout=5000)
+    shot(page, "live_feed_stopped")
+
+    received = stats.received
+    page.wait_for_timeout(1500)  # the source would have sent another frame
+    assert live.shown == drawn and live.feed.stats.received == received
+    assert not live.start_button.disabled and live.stop_button.disabled
