@@ -7,20 +7,20 @@ The source is the operator's choice when the server starts (:class:`LiveSource`:
 --depth-topic ... --info-topic ... --base-frame ...``), never a path from the network; a
 client only starts and stops the feed and picks the model, every-N and the rate.
 
-Flow (:class:`LiveFeed`): a reader thread takes the source's frames at the source's pace
-(a camera's own; a recording's stamps, ``speed`` × real time, looped on request), keeps every ``every``-th and
-at most ``rate_hz`` a second, and puts them into a :class:`FrameBuffer` of ``capacity``
-frames where the newest wins: when the fits are slower than the camera, the oldest waiting
-frame is dropped (counted), never queued without bound. ``workers`` fit threads take
-frames from it and fit each in a fit worker process of the service's pool (under its time
-limit, shared with the REST fits) with :func:`~shapespace.core.robot.track.fit_or_reason`:
-the per-frame fit of ``shapespace track`` (its default parameters), so the results equal
-``track``'s on the same frames. Each result goes to ``on_update`` (never two calls at
-once; a result older than one already handed on is dropped as stale). A frame that cannot
-be fitted is counted and reported with its reason, never the end of the feed; a source
-that fails (no ``pyrealsense2``, no camera, a broken recording) ends the feed with its
-message. :meth:`LiveFeed.stop` ends it: the threads exit after the fit in flight, whose
-result is dropped.
+Flow (:class:`LiveFeed`): a reader thread takes the source's frames at the source's pace (a
+camera's own; a recording's stamps, ``speed`` × real time, looped on request), keeps every
+``every``-th and at most ``rate_hz`` a second, and puts them into a :class:`FrameBuffer` of
+``capacity`` frames where the newest wins: when the fits are slower than the camera, the
+oldest waiting frame is dropped (counted), never queued without bound. ``workers`` fit
+threads take frames from it and fit each in a fit worker process of the service's pool
+(under its time limit, shared with the REST fits) with
+:func:`~shapespace.core.robot.track.fit_or_reason`: the per-frame fit of ``shapespace
+track`` (its default parameters), so the results equal ``track``'s on the same frames. Each
+result goes to ``on_update`` (never two calls at once; a result older than one already
+handed on is dropped as stale). A frame that cannot be fitted is counted and reported with
+its reason, never the end of the feed; a source that fails (no ``pyrealsense2``, no camera,
+a broken recording) ends the feed with its message. :meth:`LiveFeed.stop` ends it: the
+threads exit after the fit in flight, whose result is dropped.
 
 Server side: :class:`LiveSource`, :class:`FrameBuffer`, :class:`LiveFeed`,
 :func:`start_live_feed` (what ``Service.live_feed`` calls). Worker side:

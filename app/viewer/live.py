@@ -73,7 +73,6 @@ class LiveCamera:
         from shapespace.app.service.live import MAX_EVERY, MAX_RATE_HZ
 
         self.s, self.tab = session, tab
-        self.source = session.service.live_source
         self.feed: Any = None
         self.model_name: str | None = None  # the model the feed fits
         self.shown = 0  # frames drawn by this feed (tests read it)
@@ -102,6 +101,11 @@ class LiveCamera:
         self.stop_button.on_click(lambda _: guard(self.on_stop))
         self.every.on_update(lambda _: guard(self._on_pace))
         self.rate.on_update(lambda _: guard(self._on_pace))
+
+    @property
+    def source(self) -> Any:
+        """The server's live source (``service.live.LiveSource``), or ``None``."""
+        return self.s.service.live_source
 
     # ------------------------------------------------------------------ controls
 
@@ -144,7 +148,8 @@ class LiveCamera:
             feed = self.feed
         if feed is not None:
             feed.stop()
-        self._buttons()
+        if not self._closed:  # a closed tab's controls are gone
+            self._buttons()
 
     @property
     def running(self) -> bool:

@@ -317,3 +317,21 @@ def _copy_line_user() -> str:
     from shapespace.app.viewer.explore import _copy_line
 
     return _copy_line({"source": "user", "folder": "/u/mug", "name": "mug"})
+
+
+def test_live_status_text_says_what_the_feed_did():
+    from shapespace.app.service.live import LiveStats
+    from shapespace.app.viewer.live import status_text, verdict_line
+    from shapespace.core.robot import FrameResult
+
+    failed = LiveStats(state="failed", message="live capture needs pyrealsense2")
+    assert status_text(failed).startswith("**Error:** live capture needs pyrealsense2")
+    r = FrameResult(7, 0, "base_link", "cam", np.eye(4), (), np.zeros((3, 3)), True,
+                    ("free space violated",), 0.71, 0.25)
+    running = LiveStats(received=12, taken=12, dropped=5, fitted=6, skipped=1, fps=1.5,
+                        last_skip=(3, "no transform at its stamp"), state="running")
+    text = status_text(running, r)
+    assert "**Frame 7**: **suspect**: free space violated" in text
+    assert "1.5 frames/s" in text and "dropped 5" in text
+    assert "skipped 1 (last: frame 3: no transform at its stamp)" in text
+    assert verdict_line(r) == "frame 7: suspect (free space violated), fit quality 0.71"

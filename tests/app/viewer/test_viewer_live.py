@@ -1,10 +1,11 @@
 """The viewer's live feed in a real headless Chromium against the real app ``shapespace
 serve`` runs, its live source a ROS 2 bag (written with rosbags: rendered frames of a
-held-out mug, the camera moving on a tf tree) replayed as a camera, looped: Start in the Complete
-tab's Live camera folder draws the newest completed frames in the base frame (observed
-points, completed shape and surface, grasp frames where ``shapespace track`` puts them, the
-camera's frustum at its pose, the verdict label), and Stop ends the feed: no frame is drawn
-after it.
+held-out mug, the camera moving on a tf tree) replayed as a camera, looped: Start in the
+Complete tab's Live camera folder draws the newest completed frames in the base frame
+(observed points, completed shape and surface, grasp frames where ``shapespace track`` puts
+them, the camera's frustum at its pose, the verdict label), and Stop ends the feed: no frame
+is drawn after it. A RealSense source without ``pyrealsense2`` (or a camera) is an error in
+the panel; closing the browser tab stops a running feed.
 """
 
 from __future__ import annotations
@@ -50,14 +51,19 @@ def tracked(bag):
 
 
 @pytest.fixture(scope="module")
-def live_app(bag, tmp_path_factory):
+def source(bag):
+    from shapespace.app.service import LiveSource
+
+    out = LiveSource.recording(bag, TOPICS, speed=SPEED, loop=True)
+    out.check()
+    return out
+
+
+@pytest.fixture(scope="module")
+def live_app(source, tmp_path_factory):
     """The app of ``shapespace serve --live-source BAG ...`` (uvicorn in a thread)."""
     import uvicorn
     from shapespace.app.cli.serve import create_serving_app
-    from shapespace.app.service import LiveSource
-
-    source = LiveSource.recording(bag, TOPICS, speed=SPEED, loop=True)
-    source.check()
     app = create_serving_app(tmp_path_factory.mktemp("models"), shipped_dir=SHIPPED_MODELS_DIR,
                              viewer_port=0, live_source=source, default_model=MODEL)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=_free_port(),
@@ -66,7 +72,7 @@ def live_app(bag, tmp_path_factory):
     thread.start()
     wait_for(lambda: server.started, 30, "uvicorn to start")
     app.state.service.warm_up()
-    yield app.state.viewer
+    yield app.state.viewer, app.state.service
     server.should_exit = True
     thread.join(timeout=20)
 
@@ -75,6 +81,7 @@ def live_app(bag, tmp_path_factory):
 def page_session(live_app):
     from playwright.sync_api import sync_playwright
 
+    live_app, _ = live_app
     SHOTS.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
@@ -90,7 +97,7 @@ def page_session(live_app):
         close = page.locator(".mantine-Notification-closeButton")
         if close.count():
             close.first.click()
-        yield page, session
+        yield page, session, live_app
         browser.close()
 
 
@@ -99,7 +106,7 @@ def _poses(result):
 
 
 def test_live_feed_draws_tracks_results_and_stops(page_session, tracked):
-    page, session = page_session
+    page, session, _ = page_session
     live = session.complete.live
     assert session.model_name == MODEL
     tab(page, "Complete")
@@ -150,3 +157,34 @@ def test_live_feed_draws_tracks_results_and_stops(page_session, tracked):
     page.wait_for_timeout(1500)  # the source would have sent another frame
     assert live.shown == drawn and live.feed.stats.received == received
     assert not live.start_button.disabled and live.stop_button.disabled
+
+
+def test_without_a_camera_the_panel_says_so(page_session, live_app, source):
+    from shapespace.app.service import LiveSource
+
+    page, session, _ = page_session
+    live = session.complete.live
+    _, service = live_app
+    service.live_source = LiveSource.realsense(np.eye(4).tolist())  # as --live-source realsense
+    try:
+        button(page, "Start live feed").click()
+        wait_for(lambda: live.feed.stats.state == "failed", 30, "the camera to fail")
+        text = live.feed.stats.message
+        assert "pyrealsense2" in text or "no RealSense camera" in text, text
+        page.get_by_text(text).wait_for(timeout=5000)  # in the panel, as an error
+        wait_for(lambda: not live.start_button.disabled and live.stop_button.disabled, 5,
+                 "Start offered again")
+    finally:
+        service.live_source = source
+
+
+def test_closing_the_tab_stops_the_feed(page_session, live_app):
+    page, session, viewer = page_session
+    live = session.complete.live
+    button(page, "Start live feed").click()
+    wait_for(lambda: live.shown >= 1, 60, "a live frame drawn")
+    feed = live.feed
+    page.close()
+    wait_for(lambda: session.client.client_id not in viewer.sessions, 10, "the disconnect")
+    assert not feed.running and feed.join(60.0), "the feed's threads did not end"
+    assert feed.stats.state == "stopped"
