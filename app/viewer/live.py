@@ -210,9 +210,7 @@ class LiveCamera:
         with s.lock:
             if s.model_name != self.model_name:
                 return
-        observed = np.zeros((0, 3)) if r.observed is None else np.asarray(r.observed, float)
-        if not len(observed):
-            observed = np.asarray(r.completed, dtype=float)
+        observed = np.asarray(r.observed, dtype=float)  # never empty: the fit's points
         if self.shown == 0:  # the live view replaces whatever the tab showed
             t.set_observed(observed, f"live: {self.source.describe()}", kind="live")
         fit = Rigid.from_fit(r.rotation, r.translation, r.scale)
