@@ -2,22 +2,31 @@
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_look_again.py            # ~5 min
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_look_again.py --mugs 2   # quicker
+    flock /tmp/shapespace-heavy.lock python benchmarks/bench_look_again.py --trigger  # ~5 min
 
 Held-out procedural mugs (seed 1000, indices 1..N, never trained on; and the YCB mug scan
 with its hand-annotated handle when ../shared is there) stand on a table; a rendered
 640×480 frame (``core.perception.depth_sim``, each sensor model there) sees each from the side
 away from its handle (azimuth 180° ± 20° from the handle, elevations 25° and 45°, 0.7 m). The
 first frame is completed (``core.perception.frames.complete_frames``, camera pose known); when
-the fit is flagged (ambiguous or suspect), a second frame is rendered from the proposed next
-view (``result.next_view``) and both frames are fitted together. The baseline takes its
-second frame from a random view of the same reachable set (the current distance, 10–70°
-elevation, any azimuth; one per case, seeded). A fit that is not flagged keeps its first
-frame in both arms.
+the fit proposes a next view (``result.next_view``: it is flagged, ambiguous or suspect, or
+its grasps are in doubt, ``core.perception.next_view.grasp_doubt``), a second frame is
+rendered from there and both frames are fitted together. The baseline takes its second frame
+from a random view of the same reachable set (the current distance, 10–70° elevation, any
+azimuth; one per case, seeded). A fit that proposes no view keeps its first frame in both
+arms.
 
 The handle pose is *right* when the warped handle grasp is within 15° and 10 mm of the
 instance's own (``grasp_pose_error``, in the instance's frame). Also reported: the cost of a
 two-frame fit against the one-frame fit of the same case (the ratio of the medians, same
 run) and the proposal's time. Writes ``benchmarks/results/look_again.md``.
+
+``--trigger``: what looking again costs where it is not needed. First frames of held-out mugs
+from all round (azimuths ``ALL_AZIMUTHS`` from the handle, the same elevations), of the
+benchmark's instances (seed 1000) and of others (seed 2000, never used to choose
+``LOOK_DOUBT``): how many first fits are right, how many propose a view, how many of the right
+ones that are not flagged propose one all the same (asked needlessly, for the doubt alone), and
+how many wrong ones propose none (missed). Writes ``benchmarks/results/look_again_trigger.md``.
 """
 
 from __future__ import annotations
@@ -46,6 +55,8 @@ RIGHT_DEG, RIGHT_MM = 15.0, 10.0
 AZIMUTHS = (160.0, 180.0, 200.0)  # from the handle's side: the body hides the handle
 ELEVATIONS = (25.0, 45.0)
 DISTANCE = 0.7
+ALL_AZIMUTHS = (0.0, 45.0, 90.0, 135.0, 160.0, 180.0, 200.0, 225.0, 270.0, 315.0)
+TRIGGER_SEEDS = (1000, 2000)
 
 
 def sensors() -> dict:
@@ -76,18 +87,60 @@ def _frame(f):
     return Frame(f.depth, f.intrinsics, f.camera_pose)
 
 
+def _placed(inst):
+    """The instance on the table: the placed mesh, instance → world, its centre, its handle
+    grasp and the handle's azimuth (degrees) about the centre."""
+    placed, obj_to_world = depth_sim.place_on_table(inst.mesh)
+    center = placed.bounds.mean(axis=0)
+    (truth,) = [g for g in inst.grasps if g.name == "handle"]
+    handle = obj_to_world[:3, :3] @ np.asarray(truth.poses[-1].position) \
+        + obj_to_world[:3, 3] - center
+    return placed, obj_to_world, center, truth, float(np.degrees(np.arctan2(handle[1],
+                                                                           handle[0])))
+
+
+def run_trigger(model, instances, render, seed: int) -> dict:
+    """First frames from all round: counts of right fits, flagged ones, proposed views, views
+    proposed for the doubt alone on right fits (needless), wrong fits with none (missed)."""
+    n = {"views": 0, "right": 0, "flagged": 0, "looked": 0, "right_unflagged": 0,
+         "needless": 0, "wrong": 0, "missed": 0, "doubt_caught": 0}
+    cases = [(i, a, e) for i in range(len(instances)) for a in ALL_AZIMUTHS for e in ELEVATIONS]
+    for k, (i, rel_az, elev) in enumerate(tqdm(cases, desc="views")):
+        placed, obj_to_world, center, truth, handle_az = _placed(instances[i])
+        rng = np.random.default_rng([seed, k, 2])
+        first = render(placed, look_at(_eye(center, handle_az + rel_az, elev), center), rng)
+        one = complete_frames(model, [_frame(first)])
+        right = _right(_error(one, np.linalg.inv(obj_to_world), truth))
+        flagged = bool(one.result.ambiguous or one.assessment.suspect)
+        looked = one.next_view is not None
+        n["views"] += 1
+        n["right"] += right
+        n["flagged"] += flagged
+        n["looked"] += looked
+        n["right_unflagged"] += right and not flagged
+        n["needless"] += right and not flagged and looked
+        n["wrong"] += not right
+        n["missed"] += not right and not looked
+        n["doubt_caught"] += not right and not flagged and looked
+    return n
+
+
+def trigger_rows(sensor: str, seed: int, n_inst: int, n: dict) -> list[list[object]]:
+    def part(a, b):
+        return f"{a}/{b} ({a / b:.0%})" if b else "0/0"
+    return [[sensor, f"{seed}{' + YCB' if seed == 1000 else ''}", n_inst, n["views"],
+             part(n["right"], n["views"]), n["flagged"], n["looked"],
+             part(n["needless"], n["right_unflagged"]), part(n["doubt_caught"], n["wrong"]),
+             part(n["missed"], n["wrong"])]]
+
+
 def run(model, instances, render, seed: int) -> list[dict]:
     rows = []
     cases = [(i, a, e) for i in range(len(instances)) for a in AZIMUTHS for e in ELEVATIONS]
     for n, (i, rel_az, elev) in enumerate(tqdm(cases, desc="cases")):
         inst = instances[i]
-        placed, obj_to_world = depth_sim.place_on_table(inst.mesh)
+        placed, obj_to_world, center, truth, handle_az = _placed(inst)
         world_to_obj = np.linalg.inv(obj_to_world)
-        center = placed.bounds.mean(axis=0)
-        (truth,) = [g for g in inst.grasps if g.name == "handle"]
-        handle = obj_to_world[:3, :3] @ np.asarray(truth.poses[-1].position) \
-            + obj_to_world[:3, 3] - center
-        handle_az = float(np.degrees(np.arctan2(handle[1], handle[0])))
         rng = np.random.default_rng([seed, n])
         first = render(placed, look_at(_eye(center, handle_az + rel_az, elev), center), rng)
         t0 = time.perf_counter()
@@ -95,7 +148,10 @@ def run(model, instances, render, seed: int) -> list[dict]:
         t_one = time.perf_counter() - t0
         e1 = _error(one, world_to_obj, truth)
         row = {"instance": inst.name, "azimuth": rel_az, "elevation": elev,
-               "flagged": one.next_view is not None, "first": e1, "seconds_one": t_one,
+               "flagged": one.next_view is not None,
+               "doubt_only": one.next_view is not None and not (
+                   one.result.ambiguous or one.assessment.suspect),
+               "first": e1, "seconds_one": t_one,
                "proposed": e1, "random": e1, "seconds_two": np.nan, "propose_ms": np.nan,
                "next_azimuth": np.nan}
         if one.next_view is not None:
@@ -134,7 +190,9 @@ def summary_rows(sensor: str, rows: list[dict]) -> list[list[object]]:
     def med(key):
         return (f"{np.median([r[key][0] for r in rows]):.0f} mm / "
                f"{np.median([r[key][1] for r in rows]):.0f}°")
-    return [[sensor, len(rows), f"{len(flagged)}", _rate(rows, "first"), _rate(rows, "proposed"),
+    doubt = sum(r["doubt_only"] for r in rows)
+    return [[sensor, len(rows), f"{len(flagged)} ({doubt} for the doubt alone)",
+             _rate(rows, "first"), _rate(rows, "proposed"),
              _rate(rows, "random"), med("proposed"), med("random"), ratio,
              f"{np.median(prop):.0f} / {np.max(prop):.0f}" if flagged else "–"]]
 
@@ -148,9 +206,15 @@ def main() -> int:
                     help="sensor models to render with (default: all of depth_sim's)")
     ap.add_argument("--ycb-mug", default=str(YCB_MUG),
                     help="the YCB mug scan (mug_025.ply), used when the file is there")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "look_again.md"))
+    ap.add_argument("--trigger", action="store_true",
+                    help="instead: first frames from all round, of seeds 1000 and 2000: how "
+                    "often a view is proposed needlessly (writes look_again_trigger.md)")
+    ap.add_argument("--out", default=None)
     args = ap.parse_args()
     model = load_model(ROOT / "models" / "mug")
+    if args.trigger:
+        return main_trigger(model, args)
+    args.out = args.out or str(ROOT / "benchmarks" / "results" / "look_again.md")
     instances = list(procedural_instances("mug", args.mugs))
     if Path(args.ycb_mug).is_file():
         instances.append(ycb_mug_instance(args.ycb_mug))
@@ -162,6 +226,7 @@ def main() -> int:
             rows = run(model, instances, render, args.seed)
             for r in rows:
                 print(name, r["instance"], r["azimuth"], r["elevation"], r["flagged"],
+                      r["doubt_only"],
                       [f"{v:.0f}" for v in r["first"] + r["proposed"] + r["random"]],
                       f"next az {r['next_azimuth']:.0f}", flush=True)
             table += summary_rows(name, rows)
@@ -172,13 +237,50 @@ def main() -> int:
         f"handle) × {len(ELEVATIONS)} elevations ({', '.join(f'{e:.0f}' for e in ELEVATIONS)}°) "
         f"at {DISTANCE} m, rendered 640×480 frames, camera pose known, one thread. *Right*: "
         f"handle grasp within {RIGHT_DEG:.0f}° and {RIGHT_MM:.0f} mm of the instance's. A fit "
-        "that is not flagged keeps its first frame; a flagged one adds a second frame from "
+        "that proposes no next view keeps its first frame; one that proposes a view (it is "
+        "flagged, ambiguous or suspect, or its grasps are in doubt: *for the doubt alone* "
+        "counts those that are not flagged) adds a second frame from "
         "the proposed view, or (baseline) from a random view of the same reachable set "
         "(current distance, 10–70° elevation, any azimuth). Cost: median two-frame fit over "
-        "median one-frame fit of the flagged cases; proposal time: median / max.",
-        ["sensor", "cases", "flagged", "right, first frame", "right, + proposed view",
+        "median one-frame fit of the cases that looked again; proposal time: median / max.",
+        ["sensor", "cases", "looked again", "right, first frame", "right, + proposed view",
          "right, + random view", "median error, proposed", "median error, random",
          "two-frame / one-frame cost", "proposal ms"], table, "bench_look_again.py")
+    print(text)
+    return 0
+
+
+def main_trigger(model, args) -> int:
+    table = []
+    with threadpool_limits(1):
+        for name, render in sensors().items():
+            if name not in args.sensors:
+                continue
+            for seed in TRIGGER_SEEDS:
+                instances = list(procedural_instances("mug", args.mugs, seed=seed))
+                if seed == 1000 and Path(args.ycb_mug).is_file():
+                    instances.append(ycb_mug_instance(args.ycb_mug))
+                n = run_trigger(model, instances, render, args.seed + seed)
+                print(name, seed, n, flush=True)
+                table += trigger_rows(name, seed, len(instances), n)
+    text = write_table_report(
+        args.out or str(ROOT / "benchmarks" / "results" / "look_again_trigger.md"),
+        "Look again: when the first frame asks for a second",
+        f"First frames of held-out mugs (procedural, seed 1000 — the look-again benchmark's, "
+        f"with the YCB mug scan — and seed 2000, never used to choose the doubt threshold; "
+        f"{args.mugs} each) from {len(ALL_AZIMUTHS)} azimuths all round "
+        f"({', '.join(f'{a:.0f}' for a in ALL_AZIMUTHS)}° from the handle) × "
+        f"{len(ELEVATIONS)} elevations ({', '.join(f'{e:.0f}' for e in ELEVATIONS)}°) at "
+        f"{DISTANCE} m, rendered 640×480 frames, camera pose known. *Right*: handle grasp "
+        f"within {RIGHT_DEG:.0f}° and {RIGHT_MM:.0f} mm. *Looked again*: the fit proposes a "
+        "next view (flagged, or its grasps in doubt: `grasp_doubt` ≥ `LOOK_DOUBT`). "
+        "*Asked needlessly*: right first fits that are not flagged but propose a view for "
+        "the doubt alone. *Caught by the doubt*: wrong first fits that are not flagged but "
+        "propose a view. *Missed*: wrong first fits that propose none.",
+        ["sensor", "instance seed", "instances", "views", "right, first frame", "flagged",
+         "looked again", "asked needlessly (of right, unflagged)",
+         "caught by the doubt (of wrong)", "missed (of wrong)"], table, "bench_look_again.py "
+        "--trigger")
     print(text)
     return 0
 

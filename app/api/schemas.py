@@ -238,7 +238,8 @@ class BaseFrameOut(BaseModel):
 
 
 class NextViewOut(BaseModel):
-    """The view that would best settle a flagged fit."""
+    """The view that would best settle a flagged fit, or one that leaves its grasps in
+    doubt."""
 
     camera_pose: list[list[float]] = Field(description="camera -> base (4x4), optical frame, "
                                            "looking at the object")
@@ -248,6 +249,9 @@ class NextViewOut(BaseModel):
     elevation_deg: float = Field(description="above the base's horizontal")
     distance: float = Field(description="metres from the object's centre")
     hypotheses: int = Field(description="hypotheses compared")
+    grasp_doubt: float | None = Field(
+        None, description="the probability, over the hypotheses, that a grasp lies more than "
+        "10 mm from where the fit puts it (at least 0.15: looked at again though not flagged)")
 
 
 class MeshOut(BaseModel):
@@ -370,7 +374,8 @@ class CompletionOut(BaseModel):
     fused: list[list[int]] | None = Field(None, description="several depth frames: the frames "
                                           "fused into each view, by index")
     next_view: NextViewOut | None = Field(
-        None, description="depth frame: on a flagged fit with a camera pose, where to look next")
+        None, description="depth frame: on a flagged fit with a camera pose, or one whose "
+        "grasps the view leaves in doubt, where to look next")
     mesh: MeshOut | None = Field(None, description="the completed mesh written (`shapespace "
                                  "complete --out x.obj`; a model with a surface)")
     refinement: list[GraspRefinementOut] | None = Field(

@@ -21,9 +21,10 @@ views:
   displacement field (``core.evaluation.fits.fit("cpd")``): the paper's baseline;
 * ``cls-full``: CLS on the full view of the instance under the same condition (same rigid
   map and noise level);
-* ``cls-look-again``: ``cls``, and when its fit is flagged (ambiguous or suspect) a second
-  partial view from the view ``core.perception.next_view`` proposes (the current distance,
-  10–70° elevation, all around), both fitted as one observation with their own viewpoints;
+* ``cls-look-again``: ``cls``, and when its fit is flagged (ambiguous or suspect) or leaves
+  its grasps in doubt (``core.perception.next_view.grasp_doubt``) a second partial view
+  from the view ``core.perception.next_view`` proposes (the current distance, 10–70°
+  elevation, all around), both fitted as one observation with their own viewpoints;
 * ``cls-refined``: ``cls``'s grasps refined on its completed mesh (the model's closed
   canonical surface through the fitted field, ``core.space.surface.warp_surface``) by
   ``core.grasping.refine``: centred on the part between the fingers, opened to its width
@@ -177,7 +178,9 @@ def refine_on_surface(model, grasps: Sequence[Grasp], fit, deformed: bool = True
 
 
 def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams) -> Prediction:
-    """``cls`` on the case's view; when flagged, the proposed next view's cloud too
+    """``cls`` on the case's view; when flagged, or when its grasps are in doubt
+    (``core.perception.next_view.grasp_doubt`` at least ``LOOK_DOUBT``), the proposed next
+    view's cloud too
     (:func:`~shapespace.core.evaluation.grasp_cases.second_view`), fitted with the first as
     one observation (``InferenceParams.viewpoints``)."""
     from shapespace.core.data.sampling import silhouette_violation
@@ -187,25 +190,30 @@ def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams)
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.camera import look_at
     from shapespace.core.perception.depth_sim import KINECT
-    from shapespace.core.perception.next_view import propose_next_view
+    from shapespace.core.perception.next_view import LOOK_DOUBT, propose_next_view
 
     t0 = time.perf_counter()
     params = p.fit.inference or InferenceParams()
     vp = np.asarray(case.viewpoint, dtype=float)
     r = infer(model, case.observed, replace(params, viewpoint=tuple(float(v) for v in vp)))
-    if r.ambiguous or assess(r, case.observed, float(model.scale)).suspect:
-        up = case.to_observation[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the world's, seen
-        nv = propose_next_view(
-            r, look_at(vp, np.asarray(r.completed).mean(0), up), KINECT, up=up,
-            free_space=lambda c: silhouette_violation(c, case.observed, vp))
+    flagged = r.ambiguous or assess(r, case.observed, float(model.scale)).suspect
+    up = case.to_observation[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the world's, seen
+    first = warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
+                       translation=r.translation, scale=r.scale)
+    nv = propose_next_view(
+        r, look_at(vp, np.asarray(r.completed).mean(0), up), KINECT, up=up,
+        free_space=lambda c: silhouette_violation(c, case.observed, vp),
+        observed=case.observed, grasps=first, skip_below=None if flagged else LOOK_DOUBT)
+    if nv is not None:
         cloud, eye = second_view(inst, case, nv.camera_pose[:3, 3], p)
         both = np.vstack([case.observed, cloud])
         views = np.repeat([0, 1], [len(case.observed), len(cloud)])
         r = infer(model, both, replace(params, viewpoints=(tuple(vp), tuple(eye))),
                   point_views=views)
-    warped = tuple(warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
-                              translation=r.translation, scale=r.scale))
-    return Prediction(warped, time.perf_counter() - t0, float(r.fit_quality), bool(r.ambiguous))
+        first = warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
+                           translation=r.translation, scale=r.scale)
+    return Prediction(tuple(first), time.perf_counter() - t0, float(r.fit_quality),
+                      bool(r.ambiguous))
 
 
 def _cpd(model, observed: np.ndarray, fit: EvalParams, canonical_m=None) -> Prediction:

@@ -93,8 +93,8 @@ class FramesCompletion:
     """Several frames completed: the ``observation``, the fit ``result``, ``grasps`` and
     ``completed (M, 3)``, all in the base frame; ``assessment`` whether the fit is probably
     wrong (:mod:`shapespace.core.fit.confidence`); ``next_view`` the view that would best
-    settle a flagged fit (:class:`~shapespace.core.perception.next_view.NextView`), else
-    ``None``."""
+    settle a flagged fit, or one whose grasps the view leaves in doubt
+    (:class:`~shapespace.core.perception.next_view.NextView`), else ``None``."""
 
     observation: FramesObservation
     result: object
@@ -250,7 +250,8 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     up are set here; ``prior_rotation`` is read in the base frame). ``next_view``: propose
     the view that best settles the fit (:func:`~shapespace.core.perception.next_view.
     propose_next_view`, within ``reach``): ``None`` (default) when the fit is flagged
-    (ambiguous or suspect), ``True`` always, ``False`` never.
+    (ambiguous or suspect) or leaves its grasps in doubt (``grasp_doubt`` of the warped
+    grasps at least ``LOOK_DOUBT``), ``True`` always, ``False`` never.
     """
     from shapespace.core.fit.confidence import assess
     from shapespace.core.fit.inference import InferenceParams
@@ -275,10 +276,12 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
                      plane=obs.plane)
     done = FramesCompletion(obs, res, warped, np.asarray(res.completed), verdict)
     flagged = bool(res.ambiguous or verdict.suspect)
-    if next_view or (next_view is None and flagged):
-        from shapespace.core.perception.next_view import propose_next_view
+    if next_view or next_view is None:
+        from shapespace.core.perception.next_view import LOOK_DOUBT, propose_next_view
 
         last = obs.fused[-1].frame
         done = replace(done, next_view=propose_next_view(
-            res, last.camera_pose, last.intrinsics, free_space=free, up=up_base, reach=reach))
+            res, last.camera_pose, last.intrinsics, free_space=free, up=up_base, reach=reach,
+            observed=obs.points, grasps=warped,
+            skip_below=None if (next_view or flagged) else LOOK_DOUBT))
     return done

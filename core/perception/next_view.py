@@ -3,8 +3,10 @@
 A flagged fit (an ambiguous pose, or a suspect verdict) is a set of *hypotheses*: the
 result, its ``alternatives`` (each with its own pose and latent), and the result turned
 about the up axis by ``TURNS_DEG`` (the yaw an ambiguous view leaves open). Each gets a
-probability ∝ ``exp(−energy_gap / GAP_SCALE) · exp(−free_space / FREE_SCALE)``: a pose
-that explains the points worse, or puts its shape where a camera saw through, is less
+probability ∝ ``exp(−energy_gap / GAP_SCALE) · exp(−free_space / FREE_SCALE) ·
+exp(−unexplained / UNEXPLAINED_SCALE)``: a pose that explains the points worse (its fit's
+energy gap; for a turn of the result, the fraction of the observed points farther than the
+fit's quality distance from its shape), or puts its shape where a camera saw through, is less
 likely. Each hypothesis's completed shape is rendered from every candidate view of the
 reachable set (:class:`Reach`: distances, elevations above the horizontal and azimuths
 about the object's centre, all in the base frame) into a coarse depth map (z-buffer
@@ -13,6 +15,14 @@ scored by the expected depth disagreement of two hypotheses drawn by probability
 object's pixels (each pixel's difference capped at ``CAP`` metres; a pixel one hypothesis
 covers and the other does not counts ``CAP``). The best view is returned with its score as
 ``gain`` (metres; 0: the hypotheses would all look alike).
+
+*Grasp doubt* (:func:`grasp_doubt`): the probability, over the same hypotheses, that a grasp
+lies more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis moves the
+result's completed points near the grasp; the points correspond one to one). A fit that is
+neither ambiguous nor suspect can still leave its grasp open — a mug from 45° above and
+behind, its handle's top seen over the rim and the rest hidden, is fitted with a clear energy
+gap yet its handle 11–17 mm off — and there the turns that hide the handle explain the points
+about as well as the result. ``LOOK_DOUBT`` is the doubt at which the loop looks again anyway.
 """
 
 from __future__ import annotations
@@ -26,9 +36,12 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import Intrinsics
 
-__all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextView", "Reach",
-           "candidate_poses", "depth_disagreement", "hypotheses", "propose_next_view",
-           "next_view_of_depth", "propose_view", "render_points", "RENDER_POINTS"]
+__all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE", "GAP_SCALE",
+           "LOOK_DOUBT",
+           "RENDER_WIDTH", "TURNS_DEG", "UNEXPLAINED_SCALE", "NextView", "Reach",
+           "candidate_poses", "depth_disagreement", "grasp_doubt", "grasp_points", "hypotheses",
+           "propose_next_view", "next_view_of_depth", "propose_view", "render_points",
+           "RENDER_POINTS", "unexplained"]
 
 # The result turned about the up axis: the yaw an ambiguous view leaves open. A body hides a
 # handle anywhere in an arc of ~70°, and the result may sit at either end of it, so the turns
@@ -38,6 +51,15 @@ __all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextV
 TURNS_DEG = (-90.0, -60.0, -30.0, 30.0, 60.0, 90.0)
 GAP_SCALE = 0.05  # energy per point: an alternative 0.15 worse (the ambiguity gap) is e^-3
 FREE_SCALE = 0.02  # 2 % of the shape in a frame's free space: e^-1
+EXPLAINED = 0.1  # an observed point within this × the shape's RMS radius is explained by it
+UNEXPLAINED_SCALE = 0.01  # 1 % more of the observed points left unexplained: e^-1
+DOUBT_DISTANCE = 0.01  # metres: a grasp moved farther than this is another grasp
+DOUBT_NEIGHBOURS = 8  # completed points nearest a grasp that stand for it
+# the grasp doubt at which a fit that is not flagged looks again all the same: on rendered
+# first frames of held-out mugs (seed 1000, 10 azimuths x 2 elevations, both sensor models)
+# the unflagged fits whose handle was > 10 mm off had doubts 0.18-0.31, 90 % of the right ones
+# below 0.09 (benchmarks/results/look_again.md has the check on another seed)
+LOOK_DOUBT = 0.15
 RENDER_WIDTH = 80  # pixels across the coarse depth maps (640 → 80: one pixel ≈ 1 cm at 1 m)
 CAP = 0.05  # metres: a pixel's depth disagreement counts at most this
 RENDER_POINTS = 500  # each completed shape is rendered from every k-th point, about this many
@@ -80,7 +102,8 @@ class NextView:
     object's centre); ``gain`` its expected depth disagreement (metres); ``azimuth_deg``,
     ``elevation_deg``, ``distance`` where it stands; ``gains (V,)`` every candidate's score,
     ``poses (V, 4, 4)`` the candidates; ``weights (H,)`` the hypotheses' probabilities;
-    ``seconds`` the proposal's time."""
+    ``seconds`` the proposal's time; ``doubt`` the fit's :func:`grasp_doubt` (``None``: not
+    computed, no grasps given)."""
 
     camera_pose: np.ndarray
     gain: float
@@ -91,13 +114,15 @@ class NextView:
     poses: np.ndarray
     weights: np.ndarray
     seconds: float
+    doubt: float | None = None
 
     def to_dict(self) -> dict:
         """The JSON form: ``{"camera_pose": 4x4 list, "gain": float, ...}``."""
         return {"camera_pose": np.asarray(self.camera_pose).tolist(), "gain": float(self.gain),
                 "azimuth_deg": float(self.azimuth_deg),
                 "elevation_deg": float(self.elevation_deg), "distance": float(self.distance),
-                "hypotheses": len(self.weights)}
+                "hypotheses": len(self.weights),
+                "grasp_doubt": None if self.doubt is None else float(self.doubt)}
 
 
 def candidate_poses(center: np.ndarray, reach: Reach, current_distance: float
@@ -186,10 +211,17 @@ def depth_disagreement(depths: np.ndarray, weights: np.ndarray, cap: float = CAP
 
 def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
                free_space: Callable[[np.ndarray], float] | None = None,
-               turns_deg: tuple[float, ...] = TURNS_DEG) -> tuple[np.ndarray, np.ndarray]:
+               turns_deg: tuple[float, ...] = TURNS_DEG,
+               observed: np.ndarray | None = None,
+               explained: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The completed shapes ``(H, M, 3)`` of a fit's hypotheses (the result, its
     ``alternatives``, the result turned about ``up`` through its centroid by ``turns_deg``)
-    in the result's frame, and their probabilities ``(H,)`` (see the module docstring)."""
+    in the result's frame, and their probabilities ``(H,)`` (see the module docstring).
+    ``observed (N, 3)`` (the fit's points, same frame) with ``explained`` (metres; ``None``:
+    ``EXPLAINED`` × the result's RMS radius, as the fit quality's distance): a turn is less
+    likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the fraction of the points it leaves
+    farther than ``explained`` from its shape beyond the result's own (an alternative's
+    energy gap already says how it explains the points)."""
     from shapespace.core.transforms import axis_angle_to_matrix
 
     base = np.asarray(result.completed, dtype=float)
@@ -197,6 +229,7 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     for alt in getattr(result, "alternatives", ()):
         shapes.append(np.asarray(alt.completed, dtype=float))
         gaps.append(max(float(alt.energy_gap), 0.0))
+    n_fit = len(shapes)
     axis = np.asarray(up, dtype=float).reshape(3)
     axis = axis / np.linalg.norm(axis)
     c = base.mean(0)
@@ -208,8 +241,55 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     logw = -np.asarray(gaps) / GAP_SCALE
     if free_space is not None:
         logw -= np.array([float(free_space(s)) for s in S]) / FREE_SCALE
+    if observed is not None and len(S) > n_fit:
+        if explained is None:  # as the fit quality's: a tenth of the shape's RMS radius
+            explained = EXPLAINED * float(np.sqrt(((base - c) ** 2).sum(1).mean()))
+        if not explained > 0:
+            raise InvalidInputError("the distance that explains a point must be > 0")
+        u = unexplained(S[[0, *range(n_fit, len(S))]], observed, explained)
+        logw[n_fit:] -= np.maximum(u[1:] - u[0], 0.0) / UNEXPLAINED_SCALE
     w = np.exp(logw - logw.max())
     return S, w / w.sum()
+
+
+def unexplained(shapes: np.ndarray, observed: np.ndarray, distance: float) -> np.ndarray:
+    """For each shape of ``shapes (H, M, 3)``, the fraction ``(H,)`` of ``observed (N, 3)``
+    farther than ``distance`` (metres) from every one of its points."""
+    from scipy.spatial import cKDTree
+
+    Y = np.asarray(observed, dtype=float).reshape(-1, 3)
+    if not len(Y):
+        return np.zeros(len(shapes))
+    return np.array([float((cKDTree(s).query(Y, distance_upper_bound=distance)[0]
+                            > distance).mean()) for s in np.asarray(shapes, dtype=float)])
+
+
+def grasp_points(grasps) -> np.ndarray:
+    """Where each grasp closes: the position ``(G, 3)`` of its last pose."""
+    return np.array([np.asarray(g.poses[-1].position, dtype=float) for g in grasps]
+                    ).reshape(-1, 3)
+
+
+def grasp_doubt(shapes: np.ndarray, weights: np.ndarray, points: np.ndarray,
+                distance: float = DOUBT_DISTANCE, neighbours: int = DOUBT_NEIGHBOURS) -> float:
+    """The probability that a grasp at one of ``points (G, 3)`` on the result (``shapes[0]``,
+    of ``shapes (H, M, 3)``, corresponding point for point) lies more than ``distance``
+    metres from where a hypothesis drawn with ``weights (H,)`` puts it: each grasp stands for
+    its ``neighbours`` nearest completed points and moves by their mean displacement; the
+    largest over the grasps (0 without grasps)."""
+    S = np.asarray(shapes, dtype=float)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    p = np.asarray(weights, dtype=float)
+    if not len(P):
+        return 0.0
+    if S.ndim != 3 or len(p) != len(S):
+        raise InvalidInputError("shapes (H, M, 3) and weights (H,) must agree")
+    k = min(int(neighbours), S.shape[1])
+    d2 = ((S[0][None, :, :] - P[:, None, :]) ** 2).sum(-1)  # (G, M)
+    near = np.argpartition(d2, k - 1, axis=1)[:, :k]  # (G, k)
+    moved = np.linalg.norm(S[:, near] - S[0][near][None], axis=-1).mean(-1)  # (H, G)
+    off = moved > distance
+    return float(((p / p.sum())[:, None] * off).sum(0).max())
 
 
 def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarray,
@@ -239,28 +319,38 @@ def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarra
 def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *,
                       to_base: np.ndarray | None = None,
                       free_space: Callable[[np.ndarray], float] | None = None,
-                      up: object = (0.0, 0.0, 1.0), reach: Reach | None = None) -> NextView:
+                      up: object = (0.0, 0.0, 1.0), reach: Reach | None = None,
+                      observed: np.ndarray | None = None, explained: float | None = None,
+                      grasps=None, skip_below: float | None = None) -> NextView | None:
     """The next view for a fit ``result``: its :func:`hypotheses` (in the result's frame,
-    with ``free_space`` there and ``up`` the base's up in that frame) moved to the base frame
-    by ``to_base (4, 4)`` (``None``: the result is in the base frame), then
-    :func:`propose_view` from the current ``camera_pose`` (camera → base)."""
+    with ``free_space``, ``observed`` and ``explained`` there and ``up`` the base's up in
+    that frame) moved to the base frame by ``to_base (4, 4)`` (``None``: the result is in
+    the base frame), then :func:`propose_view` from the current ``camera_pose`` (camera →
+    base). ``grasps`` (the result's, its frame): the :func:`grasp_doubt` of their
+    :func:`grasp_points` is the view's ``doubt``; with ``skip_below``, ``None`` (no view)
+    when the doubt is below it."""
     t0 = time.perf_counter()
-    S, w = hypotheses(result, up=up, free_space=free_space)
+    S, w = hypotheses(result, up=up, free_space=free_space, observed=observed,
+                      explained=explained)
+    doubt = None if grasps is None else grasp_doubt(S, w, grasp_points(grasps))
+    if skip_below is not None and (doubt is None or doubt < skip_below):
+        return None
     if to_base is not None:
         T = np.asarray(to_base, dtype=float)
         S = S @ T[:3, :3].T + T[:3, 3]
     nv = propose_view(S, w, camera_pose, intrinsics, reach)
     from dataclasses import replace
 
-    return replace(nv, seconds=time.perf_counter() - t0)
+    return replace(nv, seconds=time.perf_counter() - t0, doubt=doubt)
 
 
 def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
                        reach: Reach | None = None, always: bool = False) -> NextView | None:
     """The next view for a one-frame :class:`~shapespace.core.perception.depth.DepthCompletion`
     ``done`` of ``depth (H, W)``: ``None`` without a camera pose, or (unless ``always``) when
-    the fit is neither ambiguous nor suspect. The fit is in the camera frame; its hypotheses
-    are judged by that frame's free space and moved to the base frame by the camera pose."""
+    the fit is neither ambiguous nor suspect and its grasps' :func:`grasp_doubt` is below
+    ``LOOK_DOUBT``. The fit is in the camera frame; its hypotheses are judged by that frame's
+    free space and points and moved to the base frame by the camera pose."""
     from shapespace.core.perception.camera import up_in_camera
     from shapespace.core.perception.free_space import free_space_violation
 
@@ -269,10 +359,10 @@ def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
         return None
     flagged = bool(done.result.ambiguous or (done.assessment is not None
                                              and done.assessment.suspect))
-    if not (flagged or always):
-        return None
     h, w = np.asarray(depth).shape
     intr = intrinsics.with_size(w, h)
     return propose_next_view(done.result, pose, intr, to_base=pose,
                              free_space=lambda c: free_space_violation(c, depth, intr),
-                             up=up_in_camera(pose), reach=reach)
+                             up=up_in_camera(pose), reach=reach,
+                             observed=done.observation.points, grasps=done.grasps,
+                             skip_below=None if (flagged or always) else LOOK_DOUBT)

@@ -101,15 +101,15 @@ def test_infer_checks_point_views():
         infer(None, pts, InferenceParams(viewpoint=(0, 0, 1.0), viewpoints=((0, 0, 1.0),)))
 
 
-def _mug_scene():
-    (inst,) = procedural_instances("mug", 1, start=2)  # held out: never trained on
+def _mug_scene(start=2):
+    (inst,) = procedural_instances("mug", 1, start=start)  # held out: never trained on
     placed, obj_to_world = depth_sim.place_on_table(inst.mesh)
     center = placed.bounds.mean(axis=0)
     (truth,) = [g for g in inst.grasps if g.name == "handle"]
     h = obj_to_world[:3, :3] @ np.asarray(truth.poses[-1].position) + obj_to_world[:3, 3]
     handle_az = np.arctan2(h[1] - center[1], h[0] - center[0])
 
-    def frame(rel_az_deg, elev_deg=30.0, seed=0):
+    def frame(rel_az_deg, elev_deg=30.0, seed=0):  # azimuth from the handle's side
         a, e = handle_az + np.radians(rel_az_deg), np.radians(elev_deg)
         eye = center + 0.7 * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
         f = depth_sim.render_frame(placed, look_at(eye, center), rng=np.random.default_rng(seed))
@@ -149,3 +149,23 @@ def test_frames_of_one_pose_are_fused_before_the_fit(mug_model):
     # the median of three frames is less noisy than one: the fused frame's noise is lower
     one = complete_frames(mug_model, side[:1], next_view=False)
     assert done.observation.noise[0] < one.observation.noise[0]
+
+
+def test_a_fit_that_leaves_its_handle_in_doubt_looks_again(mug_model):
+    # a short, tapered mug from 45° above and behind: the handle's top shows over the rim, so
+    # the pose is not ambiguous, but the turns that hide the rest of the handle explain the
+    # points about as well: its grasp is in doubt and the fit proposes a view all the same
+    from shapespace.core.perception.next_view import LOOK_DOUBT
+
+    frame, error = _mug_scene(start=3)
+    above = complete_frames(mug_model, [frame(160.0, 45.0)])
+    assert not (above.result.ambiguous or above.assessment.suspect)
+    assert above.next_view is not None and above.next_view.doubt >= LOOK_DOUBT
+    # from the handle's side the grasp is seen: no doubt, no view proposed
+    side = complete_frames(mug_model, [frame(45.0, 25.0)])
+    assert not (side.result.ambiguous or side.assessment.suspect)
+    assert side.next_view is None
+    assert complete_frames(mug_model, [frame(45.0, 25.0)], next_view=True).next_view.doubt \
+        < LOOK_DOUBT
+    mm, deg = error(side)
+    assert mm <= 10.0 and deg <= 15.0, (mm, deg)

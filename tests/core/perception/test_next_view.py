@@ -10,9 +10,11 @@ from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import look_at, make_intrinsics
 from shapespace.core.perception.next_view import (
     CAP,
+    UNEXPLAINED_SCALE,
     Reach,
     candidate_poses,
     depth_disagreement,
+    grasp_doubt,
     hypotheses,
     propose_view,
     render_points,
@@ -111,3 +113,47 @@ def test_hypotheses_weigh_free_space_and_turn_about_up():
     S, w = hypotheses(R, turns_deg=(90.0,),
                       free_space=lambda s: 0.0 if np.allclose(s, R.completed) else 0.02)
     np.testing.assert_allclose(w, [np.e / (1 + np.e), 1 / (1 + np.e)])
+
+
+def test_hypotheses_weigh_the_points_a_turn_leaves_unexplained():
+    class R:
+        completed = _body_and_bump(True)
+        alternatives = ()
+
+    # the observed points: the bump and the ball's -x half; the result explains them all
+    Y = R.completed[(R.completed[:, 0] > 0.045) | (R.completed[:, 0] < -0.01)][::3]
+    S, w = hypotheses(R, turns_deg=(90.0,), observed=Y, explained=0.004)
+    # brute force: the fraction of Y farther than 4 mm from every point of the turned shape
+    d = np.sqrt(((Y[:, None, :] - S[1][None, :, :]) ** 2).sum(-1)).min(1)
+    delta = float((d > 0.004).mean())
+    assert delta > 0.05  # the bump's points (and the off-centre turn moves the ball too)
+    np.testing.assert_allclose(w, np.array([1.0, np.exp(-delta / UNEXPLAINED_SCALE)])
+                               / (1.0 + np.exp(-delta / UNEXPLAINED_SCALE)))
+    # without the points, or when the turn explains them as well, the weights are even
+    np.testing.assert_allclose(hypotheses(R, turns_deg=(90.0,))[1], [0.5, 0.5])
+    body = _body_and_bump(False)
+    R.completed = body
+    # (a ball turned about its centre is the same ball: points ~2.6 mm apart, 8 mm explains)
+    np.testing.assert_allclose(hypotheses(R, turns_deg=(90.0,), observed=body[::5],
+                                          explained=0.008)[1], [0.5, 0.5], atol=1e-9)
+
+
+def test_grasp_doubt_by_hand():
+    rng = np.random.default_rng(1)
+    base = rng.uniform(-0.05, 0.05, size=(1000, 3))
+    moved = base.copy()
+    far = base[:, 0] > 0.0  # the +x half moves
+    moved[far] += [0.0, 0.02, 0.0]  # 20 mm
+    nudged = base + [0.004, 0.0, 0.0]  # everything 4 mm: within the 10 mm that is one grasp
+    S = np.stack([base, moved, nudged])
+    p = np.array([0.5, 0.3, 0.2])
+    g = base[np.argmin(np.linalg.norm(base - [0.05, 0.0, 0.0], axis=1))]  # on the moved part
+    h = base[np.argmin(np.linalg.norm(base - [-0.05, 0.0, 0.0], axis=1))]  # far from it
+    # the grasp near +x: its 8 nearest points all moved; those of the one near -x did not
+    near8 = np.argsort(np.linalg.norm(base - g, axis=1))[:8]
+    assert far[near8].all() and not far[np.argsort(np.linalg.norm(base - h, axis=1))[:8]].any()
+    assert grasp_doubt(S, p, g[None]) == pytest.approx(0.3)
+    assert grasp_doubt(S, p, h[None]) == pytest.approx(0.0)
+    assert grasp_doubt(S, p, np.stack([h, g])) == pytest.approx(0.3)  # the most doubtful
+    assert grasp_doubt(S, p, np.zeros((0, 3))) == 0.0
+    assert grasp_doubt(S, p, g[None], distance=0.003) == pytest.approx(0.5)  # nudged counts
