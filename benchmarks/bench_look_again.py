@@ -26,7 +26,8 @@ from all round (azimuths ``ALL_AZIMUTHS`` from the handle, the same elevations),
 benchmark's instances (seed 1000) and of others (seed 2000, never used to choose
 ``LOOK_DOUBT``): how many first fits are right, how many propose a view, how many of the right
 ones that are not flagged propose one all the same (asked needlessly, for the doubt alone), and
-how many wrong ones propose none (missed). Writes ``benchmarks/results/look_again_trigger.md``.
+how many wrong ones propose none (missed). Writes ``benchmarks/results/look_again_trigger.md``
+and each view's error, flag and doubt to ``look_again_trigger.csv``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, write_table_report
+from _common import ROOT, write_result, write_table_report
 from shapespace.core.evaluation.grasp_cases import (
     grasp_pose_error,
     procedural_instances,
@@ -46,6 +47,7 @@ from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
 from shapespace.core.perception.depth import grasps_to_frame
 from shapespace.core.perception.frames import Frame, complete_frames
+from shapespace.core.perception.next_view import LOOK_DOUBT
 from shapespace.core.space import load_model
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -99,9 +101,11 @@ def _placed(inst):
                                                                            handle[0])))
 
 
-def run_trigger(model, instances, render, seed: int) -> dict:
+def run_trigger(model, instances, render, seed: int, rows: list) -> dict:
     """First frames from all round: counts of right fits, flagged ones, proposed views, views
-    proposed for the doubt alone on right fits (needless), wrong fits with none (missed)."""
+    proposed for the doubt alone on right fits (needless), wrong fits with none (missed);
+    each view's row (instance, azimuth, elevation, error mm, error °, flagged, doubt, looked)
+    appended to ``rows``."""
     n = {"views": 0, "right": 0, "flagged": 0, "looked": 0, "right_unflagged": 0,
          "needless": 0, "wrong": 0, "missed": 0, "doubt_caught": 0}
     cases = [(i, a, e) for i in range(len(instances)) for a in ALL_AZIMUTHS for e in ELEVATIONS]
@@ -109,10 +113,13 @@ def run_trigger(model, instances, render, seed: int) -> dict:
         placed, obj_to_world, center, truth, handle_az = _placed(instances[i])
         rng = np.random.default_rng([seed, k, 2])
         first = render(placed, look_at(_eye(center, handle_az + rel_az, elev), center), rng)
-        one = complete_frames(model, [_frame(first)])
-        right = _right(_error(one, np.linalg.inv(obj_to_world), truth))
+        one = complete_frames(model, [_frame(first)], next_view=True)  # the doubt, always
+        err = _error(one, np.linalg.inv(obj_to_world), truth)
+        right = _right(err)
         flagged = bool(one.result.ambiguous or one.assessment.suspect)
-        looked = one.next_view is not None
+        looked = flagged or one.next_view.doubt >= LOOK_DOUBT  # what next_view=None does
+        rows.append([instances[i].name, rel_az, elev, f"{err[0]:.2f}", f"{err[1]:.2f}",
+                     int(flagged), f"{one.next_view.doubt:.4f}", int(looked)])
         n["views"] += 1
         n["right"] += right
         n["flagged"] += flagged
@@ -251,7 +258,7 @@ def main() -> int:
 
 
 def main_trigger(model, args) -> int:
-    table = []
+    table, csv_rows = [], []
     with threadpool_limits(1):
         for name, render in sensors().items():
             if name not in args.sensors:
@@ -260,11 +267,18 @@ def main_trigger(model, args) -> int:
                 instances = list(procedural_instances("mug", args.mugs, seed=seed))
                 if seed == 1000 and Path(args.ycb_mug).is_file():
                     instances.append(ycb_mug_instance(args.ycb_mug))
-                n = run_trigger(model, instances, render, args.seed + seed)
+                rows: list = []
+                n = run_trigger(model, instances, render, args.seed + seed, rows)
+                csv_rows += [[name, seed, *r] for r in rows]
                 print(name, seed, n, flush=True)
                 table += trigger_rows(name, seed, len(instances), n)
+    out = Path(args.out or str(ROOT / "benchmarks" / "results" / "look_again_trigger.md"))
+    write_result(out.with_suffix(".csv"), "".join(
+        ",".join(str(v) for v in r) + "\n" for r in [
+            ["sensor", "seed", "instance", "azimuth", "elevation", "error_mm", "error_deg",
+             "flagged", "doubt", "looked"], *csv_rows]))
     text = write_table_report(
-        args.out or str(ROOT / "benchmarks" / "results" / "look_again_trigger.md"),
+        out,
         "Look again: when the first frame asks for a second",
         f"First frames of held-out mugs (procedural, seed 1000 — the look-again benchmark's, "
         f"with the YCB mug scan — and seed 2000, never used to choose the doubt threshold; "

@@ -3,10 +3,8 @@
 A flagged fit (an ambiguous pose, or a suspect verdict) is a set of *hypotheses*: the
 result, its ``alternatives`` (each with its own pose and latent), and the result turned
 about the up axis by ``TURNS_DEG`` (the yaw an ambiguous view leaves open). Each gets a
-probability ∝ ``exp(−energy_gap / GAP_SCALE) · exp(−free_space / FREE_SCALE) ·
-exp(−unexplained / UNEXPLAINED_SCALE)``: a pose that explains the points worse (its fit's
-energy gap; for a turn of the result, the fraction of the observed points farther than the
-fit's quality distance from its shape), or puts its shape where a camera saw through, is less
+probability ∝ ``exp(−energy_gap / GAP_SCALE) · exp(−free_space / FREE_SCALE)``: a pose
+that explains the points worse, or puts its shape where a camera saw through, is less
 likely. Each hypothesis's completed shape is rendered from every candidate view of the
 reachable set (:class:`Reach`: distances, elevations above the horizontal and azimuths
 about the object's centre, all in the base frame) into a coarse depth map (z-buffer
@@ -16,8 +14,10 @@ object's pixels (each pixel's difference capped at ``CAP`` metres; a pixel one h
 covers and the other does not counts ``CAP``). The best view is returned with its score as
 ``gain`` (metres; 0: the hypotheses would all look alike).
 
-*Grasp doubt* (:func:`grasp_doubt`): the probability, over the same hypotheses, that a grasp
-lies more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis moves the
+*Grasp doubt* (:func:`grasp_doubt`): the probability, over the same hypotheses weighed by the
+observed points too (a turn is less likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the
+fraction of the points it leaves unexplained beyond the result's own), that a grasp lies
+more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis moves the
 result's completed points near the grasp; the points correspond one to one). A fit that is
 neither ambiguous nor suspect can still leave its grasp open — a mug from 45° above and
 behind, its handle's top seen over the rim and the rest hidden, is fitted with a clear energy
@@ -222,6 +222,15 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the fraction of the points it leaves
     farther than ``explained`` from its shape beyond the result's own (an alternative's
     energy gap already says how it explains the points)."""
+    S, logw, n_fit = _hypotheses(result, up, free_space, turns_deg)
+    if observed is not None:
+        logw = logw + _points_logw(S, n_fit, observed, explained)
+    return S, _normalised(logw)
+
+
+def _hypotheses(result, up, free_space, turns_deg) -> tuple[np.ndarray, np.ndarray, int]:
+    """The shapes ``(H, M, 3)``, their log-weights by energy gap and free space ``(H,)``,
+    and how many of them come from the fit (the result and its alternatives)."""
     from shapespace.core.transforms import axis_angle_to_matrix
 
     base = np.asarray(result.completed, dtype=float)
@@ -241,15 +250,28 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     logw = -np.asarray(gaps) / GAP_SCALE
     if free_space is not None:
         logw -= np.array([float(free_space(s)) for s in S]) / FREE_SCALE
-    if observed is not None and len(S) > n_fit:
-        if explained is None:  # as the fit quality's: a tenth of the shape's RMS radius
-            explained = EXPLAINED * float(np.sqrt(((base - c) ** 2).sum(1).mean()))
-        if not explained > 0:
-            raise InvalidInputError("the distance that explains a point must be > 0")
-        u = unexplained(S[[0, *range(n_fit, len(S))]], observed, explained)
-        logw[n_fit:] -= np.maximum(u[1:] - u[0], 0.0) / UNEXPLAINED_SCALE
+    return S, logw, n_fit
+
+
+def _points_logw(S: np.ndarray, n_fit: int, observed: np.ndarray,
+                 explained: float | None) -> np.ndarray:
+    """The log-weight ``(H,)`` the observed points give the turns (0 for the fit's own)."""
+    out = np.zeros(len(S))
+    if len(S) <= n_fit:
+        return out
+    if explained is None:  # as the fit quality's: a tenth of the shape's RMS radius
+        base = S[0]
+        explained = EXPLAINED * float(np.sqrt(((base - base.mean(0)) ** 2).sum(1).mean()))
+    if not explained > 0:
+        raise InvalidInputError("the distance that explains a point must be > 0")
+    u = unexplained(S[[0, *range(n_fit, len(S))]], observed, explained)
+    out[n_fit:] = -np.maximum(u[1:] - u[0], 0.0) / UNEXPLAINED_SCALE
+    return out
+
+
+def _normalised(logw: np.ndarray) -> np.ndarray:
     w = np.exp(logw - logw.max())
-    return S, w / w.sum()
+    return w / w.sum()
 
 
 def unexplained(shapes: np.ndarray, observed: np.ndarray, distance: float) -> np.ndarray:
@@ -327,12 +349,20 @@ def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *
     that frame) moved to the base frame by ``to_base (4, 4)`` (``None``: the result is in
     the base frame), then :func:`propose_view` from the current ``camera_pose`` (camera →
     base). ``grasps`` (the result's, its frame): the :func:`grasp_doubt` of their
-    :func:`grasp_points` is the view's ``doubt``; with ``skip_below``, ``None`` (no view)
-    when the doubt is below it."""
+    :func:`grasp_points` under the hypotheses weighed by the ``observed`` points too is the
+    view's ``doubt``; with ``skip_below``, ``None`` (no view) when the doubt is below it. The
+    view itself separates the hypotheses as weighed by energy gap and free space alone: a
+    turn about the centroid shifts the body a little, and weighing that by the points turned
+    the proposal back towards the side already seen (in the look-again benchmark it then
+    chose views within ~30° of the first for some cases, which stayed 20-50 mm off)."""
     t0 = time.perf_counter()
-    S, w = hypotheses(result, up=up, free_space=free_space, observed=observed,
-                      explained=explained)
-    doubt = None if grasps is None else grasp_doubt(S, w, grasp_points(grasps))
+    S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG)
+    w = _normalised(logw)
+    doubt = None
+    if grasps is not None:  # the points' evidence too: does any turn keep the grasp open?
+        w_points = w if observed is None else _normalised(
+            logw + _points_logw(S, n_fit, observed, explained))
+        doubt = grasp_doubt(S, w_points, grasp_points(grasps))
     if skip_below is not None and (doubt is None or doubt < skip_below):
         return None
     if to_base is not None:
