@@ -251,7 +251,7 @@ class NextViewOut(BaseModel):
     hypotheses: int = Field(description="hypotheses compared")
     grasp_doubt: float | None = Field(
         None, description="the probability, over the hypotheses, that a grasp lies more than "
-        "10 mm from where the fit puts it (at least 0.15: looked at again though not flagged)")
+        "10 mm from where the fit puts it (at least 0.13: looked at again though not flagged)")
 
 
 class MeshOut(BaseModel):

@@ -36,7 +36,8 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import Intrinsics
 
-__all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE", "GAP_SCALE",
+__all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE",
+           "GAP_SCALE",
            "LOOK_DOUBT",
            "RENDER_WIDTH", "TURNS_DEG", "UNEXPLAINED_SCALE", "NextView", "Reach",
            "candidate_poses", "depth_disagreement", "grasp_doubt", "grasp_points", "hypotheses",
@@ -55,11 +56,13 @@ EXPLAINED = 0.1  # an observed point within this × the shape's RMS radius is ex
 UNEXPLAINED_SCALE = 0.01  # 1 % more of the observed points left unexplained: e^-1
 DOUBT_DISTANCE = 0.01  # metres: a grasp moved farther than this is another grasp
 DOUBT_NEIGHBOURS = 8  # completed points nearest a grasp that stand for it
-# the grasp doubt at which a fit that is not flagged looks again all the same: on rendered
-# first frames of held-out mugs (seed 1000, 10 azimuths x 2 elevations, both sensor models)
-# the unflagged fits whose handle was > 10 mm off had doubts 0.18-0.31, 90 % of the right ones
-# below 0.09 (benchmarks/results/look_again.md has the check on another seed)
-LOOK_DOUBT = 0.15
+# the grasp doubt at which a fit that is not flagged looks again all the same. Chosen on
+# rendered first frames of the look-again benchmark's held-out mugs from all round (seed
+# 1000, 10 azimuths x 2 elevations, both sensor models; bench_look_again.py --trigger): 90 %
+# of the right unflagged fits have doubts below 0.07-0.08; any threshold in (0.112, 0.147]
+# asks needlessly on 6 of 153 of them and catches the one wrong unflagged fit with a doubt
+# above 0.03 (0.147); 0.13 is the middle. Checked on seed 2000: look_again_trigger.md
+LOOK_DOUBT = 0.13
 RENDER_WIDTH = 80  # pixels across the coarse depth maps (640 → 80: one pixel ≈ 1 cm at 1 m)
 CAP = 0.05  # metres: a pixel's depth disagreement counts at most this
 RENDER_POINTS = 500  # each completed shape is rendered from every k-th point, about this many
