@@ -21,7 +21,7 @@ more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis move
 result's completed points near the grasp; the points correspond one to one). A fit that is
 neither ambiguous nor suspect can still leave its grasp open — a mug from 45° above and
 behind, its handle's top seen over the rim and the rest hidden, is fitted with a clear energy
-gap yet its handle 11–17 mm off — and there the turns that hide the handle explain the points
+gap yet its handle 12–14 mm off — and there the turns that hide the handle explain the points
 about as well as the result. ``LOOK_DOUBT`` is the doubt at which the loop looks again anyway.
 """
 
