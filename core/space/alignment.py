@@ -12,8 +12,11 @@ similarity ``x_aligned = s R x + t`` that puts it in the folder's common frame:
 2. **up** — candidates from the resting poses of the cloud's convex hull (the faces it can
    stand on, weighted by the solid angle they subtend from the centre of mass:
    ``core.data.stable_poses``, shared with the fit) and the ± principal
-   axes; the folder votes: each instance takes the candidate whose upright height/radius
-   profile is nearest the folder's median profile (``up`` given: the same for all);
+   axes; the axis the cloud turns onto itself about; which way up from the closed end
+   (``closed_end``: a container's floor is on its axis, its opening empty) and, less, the
+   steadier side; then the folder votes: each instance takes the sign whose upright
+   height/radius profile is nearest the folder's median profile (``up`` given: the same
+   for all);
 3. **the rest** — each instance registered rigidly to the canonical (the most typical
    instance, or a named one) by rigid CPD from ``yaw_starts`` rotations about up, each also
    upside down; the energy (RMS nearest-neighbour distance both ways, in units of the
@@ -50,8 +53,10 @@ __all__ = [
     "Alignment",
     "MeshAlignment",
     "UNITS",
+    "align_for_training",
     "align_instances",
     "check_overrides",
+    "closed_end",
     "folder_warnings",
     "pose_free_canonical",
     "upright_rotation",
@@ -301,13 +306,39 @@ def _turn_score(points: np.ndarray, up: np.ndarray) -> float:
     return float(np.mean(out))
 
 
+def closed_end(points: np.ndarray, up: np.ndarray, axial: float = 0.35) -> float:
+    """Which end of ``points (N, 3)`` along ``up`` is closed: +1 the lower one, −1 the upper.
+
+    The points near the body axis (the vertical through the median x, y, within ``axial``
+    of the median radius) are a container's floor, inside and out; an open end has none.
+    Returned: (those in the lowest 30 % of the height − those in the highest 30 %) / all of
+    them; +1 for a cup, mug or bowl standing on its base (every YCB cup, the YCB mug and
+    bowl, procedural mugs), −1 upside down, near 0 for a shape closed at both ends (a box,
+    a closed can; the YCB pitcher with its lid: −0.37) or with nothing on its axis (a
+    tube). A stacking cup rests more stably on its wide rim than on its small foot ring:
+    this, not stability, says which way up it belongs.
+    """
+    q = np.asarray(points, dtype=np.float64) @ upright_rotation(up).T
+    xy = q[:, :2] - np.median(q[:, :2], axis=0)
+    rad = np.linalg.norm(xy, axis=1)
+    near = rad < axial * (float(np.median(rad)) or 1.0)
+    if not near.any():
+        return 0.0
+    z = q[:, 2]
+    h = (z[near] - z.min()) / (float(np.ptp(z)) or 1.0)
+    return float((np.sum(h < 0.3) - np.sum(h > 0.7)) / near.sum())
+
+
 def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarray, str]]:
     """Each cloud's up ``(3,)`` and where it came from, voted across the folder.
 
     Candidates: the resting poses and the ± principal axes. The axis: the candidate about
     which most of the cloud turns onto itself (``_turn_score``, the stability weight breaking
-    ties). The sign: the folder votes — each takes the sign whose upright profile is nearer
-    the folder's median profile, starting from the more stable one.
+    ties). The sign: each instance's evidence is its closed end down (``closed_end``, a
+    container's floor) and, half as much, the more stable side; then the folder votes —
+    each takes the sign whose upright profile is nearer the folder's median profile, less
+    its evidence. (Stability alone stood every YCB stacking cup on its rim: a model learnt
+    upside down.)
     """
     picks = []
     for p in clouds:
@@ -323,11 +354,14 @@ def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarra
         stab = [float(w[ups @ sgn_u > math.cos(math.radians(15.0))].sum())
                 for sgn_u in (u, -u)]
         prof = np.array([_profile(p, u), _profile(p, -u)])
-        picks.append((u, src[k], np.array(stab), prof))
-    sign = [0 if st[0] >= st[1] else 1 for _, _, st, _ in picks]
+        closed = closed_end(p, u)  # counted only when one end is clearly open
+        closed = math.copysign(max(0.0, 2.0 * (abs(closed) - 0.5)), closed)
+        evidence = 0.5 * np.array(stab) + np.array([closed, -closed])
+        picks.append((u, src[k], evidence, prof))
+    sign = [0 if ev[0] >= ev[1] else 1 for _, _, ev, _ in picks]
     for _ in range(rounds):
         median = np.median([pk[3][sg] for pk, sg in zip(picks, sign, strict=True)], axis=0)
-        new = [int(np.argmin(np.abs(pk[3] - median).sum(axis=1) - 0.5 * pk[2])) for pk in picks]
+        new = [int(np.argmin(np.abs(pk[3] - median).sum(axis=1) - pk[2])) for pk in picks]
         if new == sign:
             break
         sign = new
@@ -626,6 +660,39 @@ def pose_free_canonical(
     small = {k: _fps(v, n) for k, v in clouds.items()}
     sel = choose_canonical(small, params, progress=progress)
     return sel.winner, dict(sel.energy)
+
+
+def align_for_training(
+    clouds: Mapping[str, Any],
+    params: AlignParams,
+    train_params: TrainParams,
+    overrides: Mapping[str, Any] | None = None,
+    drop_outliers: bool = False,
+    progress: bool = False,
+) -> tuple[Alignment, dict[str, np.ndarray], TrainParams]:
+    """What ``train --align`` learns from (the CLI and the REST service alike):
+    ``(alignment, {name: aligned (N, 3)} of the kept instances, train params)``.
+
+    ``clouds`` ``{name: (N, 3)}`` in their files' units and frames are aligned
+    (``align_instances``; a canonical named in ``train_params`` is the alignment's reference
+    too, ``params.canonical`` is then ignored); outliers are left out with ``drop_outliers``.
+    With ``train_params.canonical == "auto"`` the canonical is chosen after aligning by
+    ``pose_free_canonical`` (the same whatever the files' pose and units) and the returned
+    params name it. A named canonical left out by the alignment is an ``InvalidInputError``.
+    """
+    from dataclasses import replace
+
+    named = train_params.canonical
+    params = replace(params, canonical=None if named == "auto" else named)
+    al = align_instances(clouds, params, overrides=overrides, progress=progress)
+    by = al.by_name()
+    kept = {n: by[n].apply(clouds[n]) for n in al.kept(drop_outliers)}
+    if named != "auto" and named not in kept:
+        raise InvalidInputError(f"canonical {named!r} was left out by the alignment")
+    if named == "auto":
+        chosen, _ = pose_free_canonical(kept, train_params, progress=progress)
+        train_params = replace(train_params, canonical=chosen)
+    return al, kept, train_params
 
 
 def folder_warnings(clouds: Mapping[str, Any], points: int = 200) -> list[str]:
