@@ -179,11 +179,8 @@ def refine_on_surface(model, grasps: Sequence[Grasp], fit, deformed: bool = True
 
 
 def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams) -> Prediction:
-    """``cls`` on the case's view; when flagged, or when its grasps are in doubt
-    (``core.perception.next_view.grasp_doubt`` at least ``LOOK_DOUBT``), the proposed next
-    view's cloud too
-    (:func:`~shapespace.core.evaluation.grasp_cases.second_view`), fitted with the first as
-    one observation (``InferenceParams.viewpoints``)."""
+    """``cls`` on the case's view; when flagged or its grasps in doubt (``grasp_doubt`` ≥
+    ``LOOK_DOUBT``), the proposed next view's cloud too, both fitted as one observation."""
     from shapespace.core.data.sampling import silhouette_violation
     from shapespace.core.fit.confidence import assess
     from shapespace.core.fit.inference import infer
@@ -199,22 +196,22 @@ def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams)
     r = infer(model, case.observed, replace(params, viewpoint=tuple(float(v) for v in vp)))
     flagged = r.ambiguous or assess(r, case.observed, float(model.scale)).suspect
     up = case.to_observation[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the world's, seen
-    first = warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
-                       translation=r.translation, scale=r.scale)
+    def warped(r):
+        return tuple(warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
+                                translation=r.translation, scale=r.scale))
+
+    first = warped(r)
     nv = propose_next_view(
         r, look_at(vp, np.asarray(r.completed).mean(0), up), KINECT, up=up,
         free_space=lambda c: silhouette_violation(c, case.observed, vp),
         observed=case.observed, grasps=first, skip_below=None if flagged else LOOK_DOUBT)
     if nv is not None:
         cloud, eye = second_view(inst, case, nv.camera_pose[:3, 3], p)
-        both = np.vstack([case.observed, cloud])
-        views = np.repeat([0, 1], [len(case.observed), len(cloud)])
-        r = infer(model, both, replace(params, viewpoints=(tuple(vp), tuple(eye))),
-                  point_views=views)
-        first = warp_poses(model, r.latent, tuple(model.grasps or ()), rotation=r.rotation,
-                           translation=r.translation, scale=r.scale)
-    return Prediction(tuple(first), time.perf_counter() - t0, float(r.fit_quality),
-                      bool(r.ambiguous))
+        r = infer(model, np.vstack([case.observed, cloud]), replace(params, viewpoints=(
+            tuple(vp), tuple(eye))), point_views=np.repeat([0, 1], [len(case.observed),
+                                                                     len(cloud)]))
+        first = warped(r)
+    return Prediction(first, time.perf_counter() - t0, float(r.fit_quality), bool(r.ambiguous))
 
 
 def _cpd(model, observed: np.ndarray, fit: EvalParams, canonical_m=None) -> Prediction:
