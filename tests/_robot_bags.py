@@ -166,3 +166,29 @@ def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False,
                 conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
             w.write(conns[topic], stamp, ts.serialize_ros1(msg, msgtype))
     return path
+
+
+def rewrite_with_crcs(src: Path, dst: Path) -> Path:
+    """``src`` (an MCAP file rosbags wrote: its chunks carry no CRC) rewritten by the ``mcap``
+    library's writer, which records each chunk's CRC as rosbag2 and Foxglove do; uncompressed
+    chunks of ~200 kB, so damage can be put inside one."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with src.open("rb") as fi, dst.open("wb") as fo:
+        reader = make_reader(fi)
+        w = Writer(fo, chunk_size=200_000, compression=CompressionType.NONE)
+        w.start(profile="ros2", library="shapespace tests")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id],
+                    channel.metadata)
+            w.add_message(channels[channel.id], message.log_time, message.data,
+                          message.publish_time, message.sequence)
+        w.finish()
+    return dst

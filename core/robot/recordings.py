@@ -156,6 +156,33 @@ def _diagnose_mcap(path: Path) -> str:
     return ""
 
 
+def verify_crcs(path: Path) -> None:
+    """Check an MCAP recording's chunk CRCs in one streaming pass (a chunk at a time in
+    memory); ``UnsupportedFormatError`` naming the record and its byte offset when one fails.
+
+    rosbags does not check them, so a chunk damaged on disk would decode into wrong depth
+    images without an error. rosbag2's and Foxglove's writers record the CRCs; a chunk written
+    without one (CRC 0, as rosbags writes) cannot be checked. Other damage (a truncated file, a
+    record that does not parse) is left to the reader, whose errors say where it is."""
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    for f in (f for f in files if f.suffix == ".mcap"):
+        with f.open("rb") as fh:
+            reader = StreamReader(fh, validate_crcs=True, record_size_limit=MAX_MESSAGE_BYTES)
+            count = 0
+            try:
+                for _ in reader.records:
+                    count += 1
+            except CRCValidationError as exc:
+                raise UnsupportedFormatError(
+                    f"recording {f.name!r} is damaged: the chunk before byte offset "
+                    f"{fh.tell()} (after record {count}) fails its CRC check ({exc})") from None
+            except (McapError, ValueError, KeyError, OSError):
+                pass  # not a CRC: the reader reports it, with where
+
+
 def recording_topics(path: str | Path) -> dict[str, tuple[str, int]]:
     """``{topic: (message type, message count)}`` of a recording."""
     reader = _open(Path(path))
@@ -273,6 +300,7 @@ def read_frames(path: str | Path, topics: FrameTopics, *, every: int = 1,
     reader = _open(path)
     try:
         _check_topics(reader, topics)
+        verify_crcs(path)  # before any frame: damage inside a chunk reads without an error
         t0 = int(reader.start_time)
         start = None if start_s is None else t0 + int(start_s * 1e9)
         end = None if end_s is None else t0 + int(end_s * 1e9)

@@ -8,7 +8,7 @@ import shutil
 
 import numpy as np
 import pytest
-from _robot_bags import scene, write_ros1_bag, write_ros2_bag
+from _robot_bags import rewrite_with_crcs, scene, write_ros1_bag, write_ros2_bag
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 from shapespace.core.robot import recordings
 from shapespace.core.robot.recordings import FrameTopics, SkippedFrame, read_frames
@@ -108,6 +108,29 @@ def test_a_broken_chunk_mid_file_names_the_message_and_offset(bags, tmp_path):
                        match=r"z.bag' is broken after message \d+ \(byte offset \d+\)"):
         got.extend(read_frames(bag, FrameTopics(TOPICS.depth, TOPICS.info, "base_link")))
     assert len(got) < 3
+
+
+def test_damage_inside_an_mcap_chunk_fails_its_crc_before_any_frame(bags, tmp_path):
+    """Zeroed bytes inside a chunk (a disk or copy fault) still parse: without the CRC check
+    they would come out as a wrong depth image. With the CRCs recorded (as rosbag2 and
+    Foxglove write them) the recording is refused before its first frame, naming the offset."""
+    _, paths = bags
+    good = rewrite_with_crcs(paths["bare"], tmp_path / "crc.mcap")
+    frames = list(read_frames(good, TOPICS))  # intact: the same frames as the original
+    assert [f.index for f in frames] == [0, 1, 2]
+    assert all(np.array_equal(np.isnan(a.depth), np.isnan(b.depth))
+               for a, b in zip(frames, read_frames(paths["bare"], TOPICS), strict=True))
+    data = bytearray(good.read_bytes())
+    i = int(len(data) * 0.6)  # inside an image's bytes, well inside a chunk
+    data[i: i + 200] = bytes(200)
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(UnsupportedFormatError,
+                       match=r"damaged.mcap' is damaged: the chunk before byte offset \d+ "
+                       r"\(after record \d+\) fails its CRC check"):
+        got.extend(read_frames(bad, TOPICS))
+    assert got == []
 
 
 def test_enormous_message_is_refused_by_its_size(bags, monkeypatch):
