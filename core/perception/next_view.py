@@ -13,6 +13,16 @@ scored by the expected depth disagreement of two hypotheses drawn by probability
 object's pixels (each pixel's difference capped at ``CAP`` metres; a pixel one hypothesis
 covers and the other does not counts ``CAP``). The best view is returned with its score as
 ``gain`` (metres; 0: the hypotheses would all look alike).
+
+*Grasp doubt* (:func:`grasp_doubt`): the probability, over the same hypotheses weighed by the
+observed points too (a turn is less likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the
+fraction of the points it leaves unexplained beyond the result's own), that a grasp lies
+more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis moves the
+result's completed points near the grasp; the points correspond one to one). A fit that is
+neither ambiguous nor suspect can still leave its grasp open — a mug from 45° above and
+behind, its handle's top seen over the rim and the rest hidden, is fitted with a clear energy
+gap yet its handle 12–14 mm off — and there the turns that hide the handle explain the points
+about as well as the result. ``LOOK_DOUBT`` is the doubt at which the loop looks again anyway.
 """
 
 from __future__ import annotations
@@ -26,9 +36,13 @@ import numpy as np
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import Intrinsics
 
-__all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextView", "Reach",
-           "candidate_poses", "depth_disagreement", "hypotheses", "propose_next_view",
-           "next_view_of_depth", "propose_view", "render_points", "RENDER_POINTS"]
+__all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE",
+           "GAP_SCALE",
+           "LOOK_DOUBT",
+           "RENDER_WIDTH", "TURNS_DEG", "UNEXPLAINED_SCALE", "NextView", "Reach",
+           "candidate_poses", "depth_disagreement", "grasp_doubt", "grasp_points", "hypotheses",
+           "propose_next_view", "next_view_of_depth", "propose_view", "render_points",
+           "RENDER_POINTS", "unexplained"]
 
 # The result turned about the up axis: the yaw an ambiguous view leaves open. A body hides a
 # handle anywhere in an arc of ~70°, and the result may sit at either end of it, so the turns
@@ -38,6 +52,17 @@ __all__ = ["CAP", "FREE_SCALE", "GAP_SCALE", "RENDER_WIDTH", "TURNS_DEG", "NextV
 TURNS_DEG = (-90.0, -60.0, -30.0, 30.0, 60.0, 90.0)
 GAP_SCALE = 0.05  # energy per point: an alternative 0.15 worse (the ambiguity gap) is e^-3
 FREE_SCALE = 0.02  # 2 % of the shape in a frame's free space: e^-1
+EXPLAINED = 0.1  # an observed point within this × the shape's RMS radius is explained by it
+UNEXPLAINED_SCALE = 0.01  # 1 % more of the observed points left unexplained: e^-1
+DOUBT_DISTANCE = 0.01  # metres: a grasp moved farther than this is another grasp
+DOUBT_NEIGHBOURS = 8  # completed points nearest a grasp that stand for it
+# the grasp doubt at which a fit that is not flagged looks again all the same. Chosen on
+# rendered first frames of the look-again benchmark's held-out mugs from all round (seed
+# 1000, 10 azimuths x 2 elevations, both sensor models; bench_look_again.py --trigger): 90 %
+# of the right unflagged fits have doubts below 0.07-0.08; any threshold in (0.112, 0.147]
+# asks needlessly on 6 of 153 of them and catches the one wrong unflagged fit with a doubt
+# above 0.03 (0.147); 0.13 is the middle. Checked on seed 2000: look_again_trigger.md
+LOOK_DOUBT = 0.13
 RENDER_WIDTH = 80  # pixels across the coarse depth maps (640 → 80: one pixel ≈ 1 cm at 1 m)
 CAP = 0.05  # metres: a pixel's depth disagreement counts at most this
 RENDER_POINTS = 500  # each completed shape is rendered from every k-th point, about this many
@@ -80,7 +105,8 @@ class NextView:
     object's centre); ``gain`` its expected depth disagreement (metres); ``azimuth_deg``,
     ``elevation_deg``, ``distance`` where it stands; ``gains (V,)`` every candidate's score,
     ``poses (V, 4, 4)`` the candidates; ``weights (H,)`` the hypotheses' probabilities;
-    ``seconds`` the proposal's time."""
+    ``seconds`` the proposal's time; ``doubt`` the fit's :func:`grasp_doubt` (``None``: not
+    computed, no grasps given)."""
 
     camera_pose: np.ndarray
     gain: float
@@ -91,13 +117,15 @@ class NextView:
     poses: np.ndarray
     weights: np.ndarray
     seconds: float
+    doubt: float | None = None
 
     def to_dict(self) -> dict:
         """The JSON form: ``{"camera_pose": 4x4 list, "gain": float, ...}``."""
         return {"camera_pose": np.asarray(self.camera_pose).tolist(), "gain": float(self.gain),
                 "azimuth_deg": float(self.azimuth_deg),
                 "elevation_deg": float(self.elevation_deg), "distance": float(self.distance),
-                "hypotheses": len(self.weights)}
+                "hypotheses": len(self.weights),
+                "grasp_doubt": None if self.doubt is None else float(self.doubt)}
 
 
 def candidate_poses(center: np.ndarray, reach: Reach, current_distance: float
@@ -186,10 +214,26 @@ def depth_disagreement(depths: np.ndarray, weights: np.ndarray, cap: float = CAP
 
 def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
                free_space: Callable[[np.ndarray], float] | None = None,
-               turns_deg: tuple[float, ...] = TURNS_DEG) -> tuple[np.ndarray, np.ndarray]:
+               turns_deg: tuple[float, ...] = TURNS_DEG,
+               observed: np.ndarray | None = None,
+               explained: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The completed shapes ``(H, M, 3)`` of a fit's hypotheses (the result, its
     ``alternatives``, the result turned about ``up`` through its centroid by ``turns_deg``)
-    in the result's frame, and their probabilities ``(H,)`` (see the module docstring)."""
+    in the result's frame, and their probabilities ``(H,)`` (see the module docstring).
+    ``observed (N, 3)`` (the fit's points, same frame) with ``explained`` (metres; ``None``:
+    ``EXPLAINED`` × the result's RMS radius, as the fit quality's distance): a turn is less
+    likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the fraction of the points it leaves
+    farther than ``explained`` from its shape beyond the result's own (an alternative's
+    energy gap already says how it explains the points)."""
+    S, logw, n_fit = _hypotheses(result, up, free_space, turns_deg)
+    if observed is not None:
+        logw = logw + _points_logw(S, n_fit, observed, explained)
+    return S, _normalised(logw)
+
+
+def _hypotheses(result, up, free_space, turns_deg) -> tuple[np.ndarray, np.ndarray, int]:
+    """The shapes ``(H, M, 3)``, their log-weights by energy gap and free space ``(H,)``,
+    and how many of them come from the fit (the result and its alternatives)."""
     from shapespace.core.transforms import axis_angle_to_matrix
 
     base = np.asarray(result.completed, dtype=float)
@@ -197,6 +241,7 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     for alt in getattr(result, "alternatives", ()):
         shapes.append(np.asarray(alt.completed, dtype=float))
         gaps.append(max(float(alt.energy_gap), 0.0))
+    n_fit = len(shapes)
     axis = np.asarray(up, dtype=float).reshape(3)
     axis = axis / np.linalg.norm(axis)
     c = base.mean(0)
@@ -208,8 +253,68 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     logw = -np.asarray(gaps) / GAP_SCALE
     if free_space is not None:
         logw -= np.array([float(free_space(s)) for s in S]) / FREE_SCALE
+    return S, logw, n_fit
+
+
+def _points_logw(S: np.ndarray, n_fit: int, observed: np.ndarray,
+                 explained: float | None) -> np.ndarray:
+    """The log-weight ``(H,)`` the observed points give the turns (0 for the fit's own)."""
+    out = np.zeros(len(S))
+    if len(S) <= n_fit:
+        return out
+    if explained is None:  # as the fit quality's: a tenth of the shape's RMS radius
+        base = S[0]
+        explained = EXPLAINED * float(np.sqrt(((base - base.mean(0)) ** 2).sum(1).mean()))
+    if not explained > 0:
+        raise InvalidInputError("the distance that explains a point must be > 0")
+    u = unexplained(S[[0, *range(n_fit, len(S))]], observed, explained)
+    out[n_fit:] = -np.maximum(u[1:] - u[0], 0.0) / UNEXPLAINED_SCALE
+    return out
+
+
+def _normalised(logw: np.ndarray) -> np.ndarray:
     w = np.exp(logw - logw.max())
-    return S, w / w.sum()
+    return w / w.sum()
+
+
+def unexplained(shapes: np.ndarray, observed: np.ndarray, distance: float) -> np.ndarray:
+    """For each shape of ``shapes (H, M, 3)``, the fraction ``(H,)`` of ``observed (N, 3)``
+    farther than ``distance`` (metres) from every one of its points."""
+    from scipy.spatial import cKDTree
+
+    Y = np.asarray(observed, dtype=float).reshape(-1, 3)
+    if not len(Y):
+        return np.zeros(len(shapes))
+    return np.array([float((cKDTree(s).query(Y, distance_upper_bound=distance)[0]
+                            > distance).mean()) for s in np.asarray(shapes, dtype=float)])
+
+
+def grasp_points(grasps) -> np.ndarray:
+    """Where each grasp closes: the position ``(G, 3)`` of its last pose."""
+    return np.array([np.asarray(g.poses[-1].position, dtype=float) for g in grasps]
+                    ).reshape(-1, 3)
+
+
+def grasp_doubt(shapes: np.ndarray, weights: np.ndarray, points: np.ndarray,
+                distance: float = DOUBT_DISTANCE, neighbours: int = DOUBT_NEIGHBOURS) -> float:
+    """The probability that a grasp at one of ``points (G, 3)`` on the result (``shapes[0]``,
+    of ``shapes (H, M, 3)``, corresponding point for point) lies more than ``distance``
+    metres from where a hypothesis drawn with ``weights (H,)`` puts it: each grasp stands for
+    its ``neighbours`` nearest completed points and moves by their mean displacement; the
+    largest over the grasps (0 without grasps)."""
+    S = np.asarray(shapes, dtype=float)
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    p = np.asarray(weights, dtype=float)
+    if not len(P):
+        return 0.0
+    if S.ndim != 3 or len(p) != len(S):
+        raise InvalidInputError("shapes (H, M, 3) and weights (H,) must agree")
+    k = min(int(neighbours), S.shape[1])
+    d2 = ((S[0][None, :, :] - P[:, None, :]) ** 2).sum(-1)  # (G, M)
+    near = np.argpartition(d2, k - 1, axis=1)[:, :k]  # (G, k)
+    moved = np.linalg.norm(S[:, near] - S[0][near][None], axis=-1).mean(-1)  # (H, G)
+    off = moved > distance
+    return float(((p / p.sum())[:, None] * off).sum(0).max())
 
 
 def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarray,
@@ -239,28 +344,46 @@ def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarra
 def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *,
                       to_base: np.ndarray | None = None,
                       free_space: Callable[[np.ndarray], float] | None = None,
-                      up: object = (0.0, 0.0, 1.0), reach: Reach | None = None) -> NextView:
+                      up: object = (0.0, 0.0, 1.0), reach: Reach | None = None,
+                      observed: np.ndarray | None = None, explained: float | None = None,
+                      grasps=None, skip_below: float | None = None) -> NextView | None:
     """The next view for a fit ``result``: its :func:`hypotheses` (in the result's frame,
-    with ``free_space`` there and ``up`` the base's up in that frame) moved to the base frame
-    by ``to_base (4, 4)`` (``None``: the result is in the base frame), then
-    :func:`propose_view` from the current ``camera_pose`` (camera → base)."""
+    with ``free_space``, ``observed`` and ``explained`` there and ``up`` the base's up in
+    that frame) moved to the base frame by ``to_base (4, 4)`` (``None``: the result is in
+    the base frame), then :func:`propose_view` from the current ``camera_pose`` (camera →
+    base). ``grasps`` (the result's, its frame): the :func:`grasp_doubt` of their
+    :func:`grasp_points` under the hypotheses weighed by the ``observed`` points too is the
+    view's ``doubt``; with ``skip_below``, ``None`` (no view) when the doubt is below it. The
+    view itself separates the hypotheses as weighed by energy gap and free space alone: a
+    turn about the centroid shifts the body a little, and weighing that by the points turned
+    the proposal back towards the side already seen (in the look-again benchmark it then
+    chose views within ~30° of the first for some cases, which stayed 20-50 mm off)."""
     t0 = time.perf_counter()
-    S, w = hypotheses(result, up=up, free_space=free_space)
+    S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG)
+    w = _normalised(logw)
+    doubt = None
+    if grasps is not None:  # the points' evidence too: does any turn keep the grasp open?
+        w_points = w if observed is None else _normalised(
+            logw + _points_logw(S, n_fit, observed, explained))
+        doubt = grasp_doubt(S, w_points, grasp_points(grasps))
+    if skip_below is not None and (doubt is None or doubt < skip_below):
+        return None
     if to_base is not None:
         T = np.asarray(to_base, dtype=float)
         S = S @ T[:3, :3].T + T[:3, 3]
     nv = propose_view(S, w, camera_pose, intrinsics, reach)
     from dataclasses import replace
 
-    return replace(nv, seconds=time.perf_counter() - t0)
+    return replace(nv, seconds=time.perf_counter() - t0, doubt=doubt)
 
 
 def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
                        reach: Reach | None = None, always: bool = False) -> NextView | None:
     """The next view for a one-frame :class:`~shapespace.core.perception.depth.DepthCompletion`
     ``done`` of ``depth (H, W)``: ``None`` without a camera pose, or (unless ``always``) when
-    the fit is neither ambiguous nor suspect. The fit is in the camera frame; its hypotheses
-    are judged by that frame's free space and moved to the base frame by the camera pose."""
+    the fit is neither ambiguous nor suspect and its grasps' :func:`grasp_doubt` is below
+    ``LOOK_DOUBT``. The fit is in the camera frame; its hypotheses are judged by that frame's
+    free space and points and moved to the base frame by the camera pose."""
     from shapespace.core.perception.camera import up_in_camera
     from shapespace.core.perception.free_space import free_space_violation
 
@@ -269,10 +392,10 @@ def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
         return None
     flagged = bool(done.result.ambiguous or (done.assessment is not None
                                              and done.assessment.suspect))
-    if not (flagged or always):
-        return None
     h, w = np.asarray(depth).shape
     intr = intrinsics.with_size(w, h)
     return propose_next_view(done.result, pose, intr, to_base=pose,
                              free_space=lambda c: free_space_violation(c, depth, intr),
-                             up=up_in_camera(pose), reach=reach)
+                             up=up_in_camera(pose), reach=reach,
+                             observed=done.observation.points, grasps=done.grasps,
+                             skip_below=None if (flagged or always) else LOOK_DOUBT)
