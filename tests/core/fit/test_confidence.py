@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -164,3 +165,37 @@ def test_quality_is_judged_against_the_frames_noise():
     calm = assess(fit, seen, model_scale=0.05, noise=0.005)
     assert not any("observed points" in r for r in calm.reasons)
     assert assess(fit, seen, 0.05, noise=0.005, extra_reasons=("cut",)).reasons[0] == "cut"
+
+
+@dataclass(frozen=True)
+class _LatentFit(_Fit):
+    latent: np.ndarray = field(default_factory=lambda: np.zeros(8))
+
+
+def test_a_latent_beyond_the_training_span_is_flagged():
+    """The shipped drill model: its training instances' latents pass; the mean shape with one
+    coordinate moved to 4.4 of its standard deviations (as a back-to-front drill fit read) is
+    flagged as extrapolation, naming the coordinate; 3 standard deviations (the training
+    instances' reach) are not."""
+    from shapespace.core.fit.confidence import LATENT_SUSPECT
+    from shapespace.core.space import load_model
+
+    model = load_model(Path(__file__).resolve().parents[3] / "models" / "drill")
+    std = np.asarray(model.latent_std, dtype=float)
+    shape = np.random.default_rng(0).normal(size=(500, 3))
+    for z in np.asarray(model.training_latents, dtype=float):
+        assert not assess(_LatentFit(shape, 0.5, 0.95, latent=z), shape, 1.0,
+                          latent_std=std).suspect
+    out = np.zeros_like(std)
+    out[2] = -4.4 * std[2]
+    far = assess(_LatentFit(shape, 0.5, 0.95, latent=out), shape, 1.0, latent_std=std)
+    assert far.suspect and len(far.reasons) == 1
+    assert "outside the shapes the model was trained on" in far.reasons[0]
+    assert "coordinate 3 is 4.4 standard deviations" in far.reasons[0]
+    near = out.copy()
+    near[2] = -3.0 * std[2]
+    assert 3.0 < LATENT_SUSPECT
+    assert not assess(_LatentFit(shape, 0.5, 0.95, latent=near), shape, 1.0,
+                      latent_std=std).suspect
+    # without the model's spread the check does not run (a cloud without its model)
+    assert not assess(_LatentFit(shape, 0.5, 0.95, latent=out), shape, 1.0).suspect
