@@ -2,6 +2,8 @@
 
     python benchmarks/bench_real.py            # writes benchmarks/results/real.md (+ .csv)
     python benchmarks/bench_real.py --quick    # fewer rendered frames
+    python benchmarks/bench_real.py --seed 2000 --drills 8 --out benchmarks/results/real_seed2000.md
+                                               # the flags' calibration frames (other objects)
     python benchmarks/bench_real.py --timing-only  # latency alone: results/real_latency.md
 
 Two sets of frames, each fitted with the shipped models (no camera pose: the up direction
@@ -178,11 +180,11 @@ def run_real(models, frames) -> list[dict]:
 # ----------------------------------------------------------------------------- rendered
 
 
-def _targets(quick: bool, seed: int):
+def _targets(quick: bool, seed: int, drills: int = 3):
     import trimesh
 
     out = []
-    for cat, n in (("mug", 2 if quick else 3), ("drill", 1 if quick else 3)):
+    for cat, n in (("mug", 2 if quick else 3), ("drill", 1 if quick else drills)):
         mod = CATEGORIES[cat]
         for i in range(1, n + 1):
             p = mod.sample_params(np.random.default_rng([seed, i]))
@@ -278,9 +280,9 @@ def _handle_visible(frame, handle_cam: np.ndarray) -> bool:
     return int((own & (np.abs(patch - handle_cam[2]) < 0.02)).sum()) >= HANDLE_VISIBLE_PX
 
 
-def run_rendered(models, quick: bool, seed: int) -> list[dict]:
+def run_rendered(models, quick: bool, seed: int, drills: int = 3) -> list[dict]:
     rows = []
-    targets, distractors = _targets(quick, seed), _distractors(seed)
+    targets, distractors = _targets(quick, seed, drills), _distractors(seed)
     views = _views(quick)
     bar = tqdm(total=len(targets) * 2 * len(views), desc="stereo frames")
     for ti, (cat, name, mesh, handle) in enumerate(targets):
@@ -431,6 +433,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=1000, help="seed of the held-out instances")
+    ap.add_argument("--drills", type=int, default=3,
+                    help="procedural drills rendered (instances 1..N of the seed)")
     ap.add_argument("--real-extra", default=str(SHARED.parent / "real_extra"),
                     help="folder of frames written by scripts/fetch_real_frames.py")
     ap.add_argument("--no-rendered", action="store_true", help="only the real frames")
@@ -460,7 +464,7 @@ def main() -> None:
             return
         rows = run_real(models, frames)
         if not args.no_rendered:
-            rows += run_rendered(models, args.quick, args.seed)
+            rows += run_rendered(models, args.quick, args.seed, max(1, args.drills))
     keys = sorted({k for r in rows for k in r})
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
@@ -469,6 +473,8 @@ def main() -> None:
     out = Path(args.out or results / "real.md")
     write_result(out.with_suffix(".csv"), buf.getvalue())
     command = "python benchmarks/bench_real.py" + (" --quick" if args.quick else "") + \
+        (f" --seed {args.seed}" if args.seed != 1000 else "") + \
+        (f" --drills {args.drills}" if args.drills != 3 else "") + \
         (" --no-rendered" if args.no_rendered else "")
     text = summarise(rows, command)
     write_result(out, text)
