@@ -9,8 +9,11 @@ by least squares, the pixels standing above it are grouped into depth-connected 
 the image grid (two neighbouring pixels join when their 3-D distance is small for their
 depth), and the cluster nearest the image centre (or holding a given seed pixel) is the
 object; with a bounding box, the object lies inside it: the largest cluster in the box that
-stands on the table. A segment that continues through the box's edge is noted
-(``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
+stands on the table. Depth-connected parts whose footprints on the table touch are one
+cluster (a handle seen apart from its body); with a box, a touching neighbour so joined is
+split off again at its depth steps (:func:`split_by_depth`: the parts that run out through
+the box's edge go), or by colour when the colour image is given (:func:`split_by_colour`).
+A segment that still continues through the box's edge is noted (``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
 band; they are taken back when they sit on the object's own footprint. The plane's normal,
 pointing to the camera's side, is the up direction when no camera pose is known.
 
@@ -313,6 +316,15 @@ def segment(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None =
                            tuple(np.asarray(seed_pixel) - origin), (h, w), origin)
         chosen = np.zeros((h, w), bool)
         chosen[win] = picked
+        if rgb is None and bbox is not None:
+            whole = np.full((h, w), -1)
+            whole[win] = parts
+            split = split_by_depth(chosen, whole, bbox, grid, height, lift)
+            if split is not None:
+                notes.append(f"split the cluster at its depth steps: kept {int(split.sum())} of "
+                             f"{int(chosen.sum())} pixels, the parts that stay inside the box "
+                             "(a touching neighbour's footprint had joined them)")
+                chosen = split
         if rgb is not None and bbox is not None:
             split = split_by_colour(chosen, rgb, bbox, grid, height, lift)
             if split is not None:
@@ -582,6 +594,36 @@ def _runs_into_border(chosen: np.ndarray, bbox, grid: np.ndarray,
         if (on & beyond).sum() > on.sum() / 3:
             sides.append(name)
     return tuple(sides)
+
+
+def split_by_depth(chosen: np.ndarray, parts: np.ndarray, bbox, grid: np.ndarray,
+                   height: np.ndarray | None, lift: float) -> np.ndarray | None:
+    """The depth parts of a box's cluster ``chosen (H, W)`` that are the object, or ``None``.
+
+    A touching neighbour seen behind or beside the object is depth-separate from it (a
+    depth step along their image border) but its footprint on the table touches the
+    object's, so :func:`_footprint_groups` joins the two, and the cluster runs through the
+    box's edge (see ``_runs_into_border``). ``parts (H, W)``: the depth-connected parts
+    (−1 none). The parts that run into an edge the cluster ran into are dropped when the
+    largest part does not, and what is left stays off every edge: that is the object. A
+    handle or a battery pack that is a depth part of its own is kept, as the box holds it
+    whole; an object one depth part (a neighbour depth-continuous with it) is not split."""
+    if bbox is None or not chosen.any():
+        return None
+    clipped = set(_runs_into_border(chosen, bbox, grid, height, lift))
+    if not clipped:
+        return None
+    ids, sizes = np.unique(parts[chosen & (parts >= 0)], return_counts=True)
+    if len(ids) < 2:
+        return None
+    runs = [bool(set(_runs_into_border(chosen & (parts == k), bbox, grid, height, lift))
+                 & clipped) for k in ids]
+    if runs[int(np.argmax(sizes))] or not any(runs):
+        return None
+    out = chosen & np.isin(parts, ids[~np.asarray(runs)])
+    if _runs_into_border(out, bbox, grid, height, lift):
+        return None
+    return out
 
 
 COLOUR_SEPARATION = 4.0  # Fisher ratio of two colour clusters that are two objects

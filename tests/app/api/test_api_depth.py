@@ -360,8 +360,10 @@ def test_a_label_image_mask_and_a_colour_image_over_rest(client):
                   rgb=rgb)
     np.testing.assert_array_equal(split, ref.mask)
     assert (split & (f.labels == 1)).sum() < 20
-    merged = used(post({}, bbox=json.dumps(bbox)))
-    assert (merged & (f.labels == 1)).sum() > 200
+    by_depth = used(post({}, bbox=json.dumps(bbox)))  # split at its depth steps, as core does
+    np.testing.assert_array_equal(by_depth, segment(
+        f.depth.astype(np.float32).astype(float), f.intrinsics, bbox=tuple(bbox)).mask)
+    assert (by_depth & (f.labels == 1)).sum() < 60
     for files, data, says in (
             ({"mask": ("l.png", png(labels))}, {"mask_label": "4"}, "mask label 4"),
             ({}, {"mask_label": "5"}, "needs a mask"),

@@ -169,7 +169,8 @@ def _mask_used(out: dict) -> np.ndarray:
 
 def test_depth_with_a_label_image_and_a_colour_image(touching_files, capsys):
     """``--mask L --mask-label 9`` fits the pixels of id 9 (those core keeps of them);
-    ``--bbox --rgb`` splits the touching box off the mug that depth alone merges; a label
+    ``--bbox`` splits the touching box off the mug at its depth steps, ``--bbox --rgb`` by
+    colour; a label
     not in the image, or ``--mask-label`` without ``--mask``, exit 2."""
     tmp, f, bbox = touching_files
     frame = ("--depth", str(tmp / "d.npy"), "--intrinsics", str(tmp / "cam.json"), "--json")
@@ -180,9 +181,9 @@ def test_depth_with_a_label_image_and_a_colour_image(touching_files, capsys):
     box_args = ("--bbox", *(str(int(v)) for v in bbox))
     code, out, _ = _run(capsys, *frame, *box_args)
     assert code == 0
-    merged = json.loads(out)
-    assert (_mask_used(merged) & (f.labels == 1)).sum() > 200
-    assert any("runs into the box" in r for r in merged["reasons"])
+    by_depth = json.loads(out)  # of ~300 box pixels joined by the touching footprints
+    assert (_mask_used(by_depth) & (f.labels == 1)).sum() < 60
+    assert any("split the cluster at its depth steps" in n for n in by_depth["notes"])
     code, out, _ = _run(capsys, *frame, *box_args, "--rgb", str(tmp / "rgb.png"))
     assert code == 0
     split = json.loads(out)

@@ -190,16 +190,27 @@ def _touching_scene(seed: int = 2):
     return frame, rgb, truth, (uu.min() - 4, vv.min() - 4, uu.max() + 5, vv.max() + 5)
 
 
+def test_depth_steps_split_a_touching_neighbour_off_the_boxed_object():
+    """Without colour: the box behind the mug is depth-separate from it but their footprints
+    touch, so the footprint grouping joins them and the segment runs through the box's
+    edges; the depth parts that run out of the box are dropped, the mug's are kept whole."""
+    for seed in (2, 3):
+        frame, _, truth, box = _touching_scene(seed)
+        seg = segment(frame.depth, frame.intrinsics, bbox=box)
+        assert (seg.mask & (frame.labels == 1)).sum() < 60, seed  # of ~300 before the split
+        assert seg.clipped == ()
+        assert _iou(seg.mask, truth, frame.flying) > 0.95
+        assert any("split the cluster at its depth steps" in n for n in seg.notes)
+
+
 def test_the_colour_image_splits_a_touching_neighbour_off_the_boxed_object():
-    """Depth alone merges the box touching the mug (the segment runs through the box's
-    edges); with the colour image the mug alone is kept and nothing runs out of the box."""
+    """Joined by their touching footprints, the box touching the mug runs through the box's
+    edges; with the colour image (which then decides, before the depth parts) the mug alone
+    is kept and nothing runs out of the box."""
     frame, rgb, truth, box = _touching_scene()
-    merged = segment(frame.depth, frame.intrinsics, bbox=box)
-    assert (merged.mask & (frame.labels == 1)).sum() > 200 and merged.clipped
     split = segment(frame.depth, frame.intrinsics, bbox=box, rgb=rgb)
     assert (split.mask & (frame.labels == 1)).sum() < 20
     assert split.clipped == ()
-    assert _iou(split.mask, truth, frame.flying) > _iou(merged.mask, truth, frame.flying)
     assert _iou(split.mask, truth, frame.flying) > 0.9
     assert any("split the cluster by colour" in n for n in split.notes)
 
