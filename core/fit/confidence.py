@@ -19,10 +19,12 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
 - *the model extrapolates* (a drill fitted back to front, its chuck where the battery is):
   a latent coordinate lies further from the training instances' mean than
   ``LATENT_SUSPECT`` (3.5) of its standard deviations, beyond every training instance (the
-  shipped drill and mug models' training instances reach 2.6 and 2.9). On the stereo
-  calibration frames (``benchmarks/bench_real.py --seed 2000`` with eight drills, and drills
-  of ``--seed 3000``) no right fit reached 3.1, while two unflagged back-to-front drill fits
-  (179° off, RMS 9.6-9.9 mm: the RMS alone did not call them wrong) read 4.4 and 4.6.
+  shipped drill and mug models' training instances reach 2.6 and 2.9). Calibrated on the
+  stereo frames of other objects, ``python benchmarks/bench_real.py --seed 2000 --drills 8``
+  (``benchmarks/results/real_seed2000.md``): there it alone flags two back-to-front drill
+  fits (178° off, RMS 9.8 and 10.2 mm: the other reasons missed them) and no right fit; on
+  the same instances in other scene draws no right fit's coordinate exceeded 3.1 (mugs and
+  drills), the back-to-front ones read 4.4 and 4.6.
 
 What the verdict means, with the fit's own ``ambiguous``: ``ambiguous`` (energy gap below the
 fit's ``ambiguity_gap``, 0.15 per point) says the view leaves the pose open, so the fit lists the
