@@ -168,16 +168,17 @@ def write_ros1_bag(path: Path, sc: Scene, with_mask: bool = False,
     return path
 
 
-def rewrite_with_crcs(src: Path, dst: Path) -> Path:
+def rewrite_with_crcs(src: Path, dst: Path, compression: str = "none") -> Path:
     """``src`` (an MCAP file rosbags wrote: its chunks carry no CRC) rewritten by the ``mcap``
     library's writer, which records each chunk's CRC as rosbag2 and Foxglove do; uncompressed
-    chunks of ~200 kB, so damage can be put inside one."""
+    chunks of ~200 kB (``compression`` none or zstd, rosbag2's default), so damage can be put
+    inside one."""
     from mcap.reader import make_reader
     from mcap.writer import CompressionType, Writer
 
     with src.open("rb") as fi, dst.open("wb") as fo:
         reader = make_reader(fi)
-        w = Writer(fo, chunk_size=200_000, compression=CompressionType.NONE)
+        w = Writer(fo, chunk_size=200_000, compression=CompressionType[compression.upper()])
         w.start(profile="ros2", library="shapespace tests")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}

@@ -251,7 +251,8 @@ class NextViewOut(BaseModel):
     hypotheses: int = Field(description="hypotheses compared")
     grasp_doubt: float | None = Field(
         None, description="the probability, over the hypotheses, that a grasp lies more than "
-        "10 mm from where the fit puts it (at least 0.13: looked at again though not flagged)")
+        "10 mm from where the fit puts it; a fit that is not flagged proposes a view when this "
+        "reaches the look-again threshold (core.perception.next_view.LOOK_DOUBT)")
 
 
 class MeshOut(BaseModel):

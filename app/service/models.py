@@ -65,9 +65,10 @@ class ModelRegistry:
         self._models: dict[str, ModelEntry] = {}
         # user folder -> arrays.npz mtime when last loaded (or tried): what refresh() skips
         self._seen: dict[Path, float] = {}
-        # one folder scan at a time: the watch thread and a request scanning at once would
-        # both see a new folder unseen and load (and announce) it twice
-        self._refresh_lock = threading.Lock()
+        # one folder scan or load at a time: the watch thread, a request and a finished
+        # training job seeing a new folder at once would each load (and announce) it.
+        # Re-entrant: a scan loads through add_folder. Listeners are called outside it.
+        self._refresh_lock = threading.RLock()
 
     # ------------------------------------------------------------------ loading
 
@@ -95,22 +96,31 @@ class ModelRegistry:
                 except (ShapespaceError, OSError, ValueError) as exc:
                     log.warning("skipping model folder %s: %s", folder, exc)
 
-    def add_folder(self, folder: Path, *, notify: bool = True, source: str = "user") -> str:
+    def add_folder(self, folder: Path, *, notify: bool = True, source: str = "user",
+                   if_changed: bool = False) -> str:
         """Load the model folder ``folder`` (and its grasps) under its folder name;
-        ``source`` says whose it is (``"shipped"``: read-only)."""
+        ``source`` says whose it is (``"shipped"``: read-only). ``if_changed``: not again
+        when a folder scan has already loaded this version of it (a training job's result the
+        watch found first)."""
         from shapespace.core.data.grasps import read_grasp_file
         from shapespace.core.space import load_model
 
-        if source == "user":
-            self._seen[folder.resolve()] = _arrays_mtime(folder)
-        model = load_model(folder)
-        gpath = folder / GRASPS_FILE
-        version, grasps = read_grasp_file(gpath) if gpath.exists() else (0, ())
         name = folder.name
-        with self._lock:
-            self._models[name] = ModelEntry(
-                model, folder, int(version), tuple(grasps), threading.Lock(), source
-            )
+        with self._refresh_lock:
+            if source == "user":
+                stamp = _arrays_mtime(folder)
+                if if_changed and self._seen.get(folder.resolve()) == stamp:
+                    with self._lock:
+                        if name in self._models and self._models[name].folder == folder:
+                            return name
+                self._seen[folder.resolve()] = stamp
+            model = load_model(folder)
+            gpath = folder / GRASPS_FILE
+            version, grasps = read_grasp_file(gpath) if gpath.exists() else (0, ())
+            with self._lock:
+                self._models[name] = ModelEntry(
+                    model, folder, int(version), tuple(grasps), threading.Lock(), source
+                )
         log.info("loaded %s model %s (%s, q=%d, M=%d) from %s", source, name, model.category,
                  model.q, model.points, folder)
         if notify:
@@ -134,9 +144,11 @@ class ModelRegistry:
                 if stamp == 0.0 or self._seen.get(folder.resolve()) == stamp:
                     continue
                 try:
-                    loaded.append(self.add_folder(folder, source="user"))
+                    loaded.append(self.add_folder(folder, source="user", notify=False))
                 except (ShapespaceError, OSError, ValueError) as exc:
                     log.warning("skipping model folder %s: %s", folder, exc)
+        for name in loaded:  # outside the lock: a listener may ask the registry for more
+            self._events.notify("model_added", name)
         return loaded
 
     # ------------------------------------------------------------------ lookup

@@ -391,7 +391,7 @@ class TrainingJobs:
                 proc.stdout.close()
         if result is not None and target.is_dir():
             self._set(job, stage="loading", progress=0.98)
-            self._registry.add_folder(target)
+            self._registry.add_folder(target, if_changed=True)  # the watch may have been first
             return {"state": "done", "stage": "done", "progress": 1.0, "result": result}
         if error is None:
             error = f"the training process exited unexpectedly (status {proc.returncode})"

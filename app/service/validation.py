@@ -162,8 +162,11 @@ def validate_direction(value: Any, where: str = "up") -> tuple[float, float, flo
             or len(value) != 3 or not all(isinstance(v, (int, float))
                                           and not isinstance(v, bool) for v in value):
         raise InvalidInputError(f"{where} must be 3 numbers [x, y, z]")
-    vec = tuple(float(v) for v in value)
-    norm = math.sqrt(sum(v * v for v in vec))
+    try:
+        vec = tuple(float(v) for v in value)
+    except OverflowError:  # a JSON integer beyond any float
+        raise InvalidInputError(f"{where} must be a finite non-zero vector") from None
+    norm = math.hypot(*vec)  # no overflow of the squares for large finite components
     if not math.isfinite(norm) or norm < 1e-9:
         raise InvalidInputError(f"{where} must be a finite non-zero vector")
     return vec

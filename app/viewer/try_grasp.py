@@ -59,7 +59,7 @@ def view_transform(rotation: np.ndarray, center: np.ndarray, shift: np.ndarray) 
 
 def upright_transform(up: Any) -> np.ndarray:
     """A rigid 4×4 (observation → upright) that turns ``up`` onto +z about the origin."""
-    from shapespace.core.perception.depth import upright_rotation
+    from shapespace.core.transforms import upright_rotation
 
     T = np.eye(4)
     T[:3, :3] = upright_rotation(up)

@@ -107,6 +107,8 @@ def mesh_instance(path: str | os.PathLike) -> Instance:
     from shapespace.core.evaluation.experiments import ground_truth_grasps
 
     p = Path(path)
+    if not p.is_file():
+        raise InvalidInputError(f"real mesh {str(p)!r}: no such file")
     grasps = ground_truth_grasps(p)
     if not grasps:
         raise InvalidInputError(f"{p.name}: no {p.stem}.grasps.json beside it")

@@ -41,8 +41,9 @@ _BINS = 72  # azimuth bins of the handle search
 @dataclass(frozen=True)
 class MugFrame:
     """Where a mug stands: ``transform`` ``(4, 4)`` maps its mesh into the canonical frame;
-    ``body_radius`` (m) the body's outer radius at mid height; ``handle_azimuth`` (radians, in
-    the input frame) where the handle pointed; ``flipped`` whether the mesh stood upside
+    ``body_radius`` (m) the body's outer radius at mid height; ``handle_azimuth`` (radians, about
+    the body's axis in the input frame, measured after the half turn when ``flipped``, so its
+    sign is reversed then) where the handle pointed; ``flipped`` whether the mesh stood upside
     down."""
 
     transform: np.ndarray

@@ -54,6 +54,7 @@ from shapespace.core.transforms import (
 
 ORIENTATIONS = ("local", "jacobian")
 CARRIES = ("anchor", "field")
+WARP_MEMO = 4  # prepared warps kept per model and options (model's grasps + recent requests)
 
 
 @dataclass(frozen=True, eq=False)
@@ -204,18 +205,21 @@ def warp_poses(
 
 def _prepared(model: ShapeModel, grasps: Sequence[Grasp], orientation: str, radius: float,
               carry: str) -> GraspWarp:
-    """:func:`prepare_warp`, kept in the model object's ``memo`` for the grasps tuple it was
-    last prepared for with these options (a depth frame → grasps path warps the model's own
-    grasps on every fit; the preparation is most of a warp's time). The same object, so the
-    same warps, bit for bit; other grasps (or a list) are prepared afresh."""
+    """:func:`prepare_warp`, kept in the model object's ``memo`` for the last
+    ``WARP_MEMO`` grasps tuples it was prepared for with these options (a depth frame → grasps
+    path warps the model's own grasps on every fit; the preparation is most of a warp's time;
+    a request's own grasps, a new tuple each time, do not evict the model's). The same object,
+    so the same warps, bit for bit; a list is prepared afresh."""
     memo = getattr(model, "memo", None)
     if not isinstance(memo, dict) or not isinstance(grasps, tuple):
         return prepare_warp(model, grasps, orientation=orientation, radius=radius, carry=carry)
     key = ("grasp_warp", orientation, radius, carry)
-    hit = memo.get(key)
-    if hit is None or hit.grasps is not grasps:
+    recent: list[GraspWarp] = list(memo.get(key, ()))
+    hit = next((w for w in recent if w.grasps is grasps), None)
+    if hit is None:
         hit = prepare_warp(model, grasps, orientation=orientation, radius=radius, carry=carry)
-        memo[key] = hit
+    # a new list, swapped in whole: another thread reading the old one sees a whole list
+    memo[key] = [hit] + [w for w in recent if w is not hit][: WARP_MEMO - 1]
     return hit
 
 

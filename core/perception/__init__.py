@@ -42,7 +42,6 @@ from shapespace.core.perception.depth import (
     infer_upright,
     observe_depth,
     resting_poses,
-    upright_rotation,
 )
 from shapespace.core.perception.frames import (
     Frame,
@@ -108,5 +107,4 @@ __all__ = [
     "segment",
     "to_frame",
     "up_in_camera",
-    "upright_rotation",
 ]

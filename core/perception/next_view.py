@@ -21,7 +21,7 @@ more than ``DOUBT_DISTANCE`` from where the result puts it (each hypothesis move
 result's completed points near the grasp; the points correspond one to one). A fit that is
 neither ambiguous nor suspect can still leave its grasp open — a mug from 45° above and
 behind, its handle's top seen over the rim and the rest hidden, is fitted with a clear energy
-gap yet its handle 12–14 mm off — and there the turns that hide the handle explain the points
+gap yet its handle 11–15 mm off — and there the turns that hide the handle explain the points
 about as well as the result. ``LOOK_DOUBT`` is the doubt at which the loop looks again anyway.
 """
 
@@ -300,8 +300,8 @@ def grasp_doubt(shapes: np.ndarray, weights: np.ndarray, points: np.ndarray,
     """The probability that a grasp at one of ``points (G, 3)`` on the result (``shapes[0]``,
     of ``shapes (H, M, 3)``, corresponding point for point) lies more than ``distance``
     metres from where a hypothesis drawn with ``weights (H,)`` puts it: each grasp stands for
-    its ``neighbours`` nearest completed points and moves by their mean displacement; the
-    largest over the grasps (0 without grasps)."""
+    its ``neighbours`` nearest completed points and moves by the mean length of their
+    displacements; the largest over the grasps (0 without grasps)."""
     S = np.asarray(shapes, dtype=float)
     P = np.asarray(points, dtype=float).reshape(-1, 3)
     p = np.asarray(weights, dtype=float)

@@ -181,6 +181,11 @@ def verify_crcs(path: Path) -> None:
                     f"{fh.tell()} (after record {count}) fails its CRC check ({exc})") from None
             except (McapError, ValueError, KeyError, OSError):
                 pass  # not a CRC: the reader reports it, with where
+            except Exception as exc:  # zstd / lz4 refuse a damaged compressed chunk
+                raise UnsupportedFormatError(
+                    f"recording {f.name!r} is damaged: the chunk before byte offset "
+                    f"{fh.tell()} (after record {count}) does not decompress "
+                    f"({type(exc).__name__}: {exc})") from None
 
 
 def recording_topics(path: str | Path) -> dict[str, tuple[str, int]]:

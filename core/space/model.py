@@ -89,7 +89,8 @@ class ShapeModel:
     def memo(self) -> dict:
         """Values derived from this model object alone, kept for its lifetime by the layers
         that use it (``core.grasping.warp`` keeps the prepared warp of the grasps it warps):
-        a per-object memo, not global state; empty at load, gone with the object."""
+        a per-object memo, not global state; empty at load, freed with the object (by the
+        garbage collector: what it keeps may refer back to the model)."""
         return {}
 
     @cached_property

@@ -174,3 +174,25 @@ def test_scans_at_once_load_a_new_folder_once(svc, models_dir, tmp_path):
     assert sorted(sum(found, [])) == ["blob4"]  # loaded by exactly one of the four scans
     assert events.get(timeout=1) == ("model_added", "blob4")
     assert events.empty()
+
+
+def test_a_training_job_finding_its_model_loaded_by_the_watch_loads_it_once(svc, models_dir,
+                                                                            tmp_path):
+    """A REST training job's result appears in the folder before the job adds it; when the
+    watch has loaded it first, the job's ``add_folder(..., if_changed=True)`` neither loads
+    nor announces it again."""
+    import queue
+
+    from tests._service_models import train_blob
+
+    events: queue.Queue = queue.Queue()
+    svc.add_listener(lambda event, name: events.put((event, name)))
+    train_blob(tmp_path / "staged", name="blob5")
+    shutil.copytree(tmp_path / "staged" / "blob5", models_dir / "blob5")
+    assert svc.refresh_models() == ["blob5"]
+    registry = svc._registry  # the job calls it there (app.service.training)
+    before = registry.entry("blob5")
+    assert registry.add_folder(models_dir / "blob5", if_changed=True) == "blob5"
+    assert registry.entry("blob5") is before  # not loaded again
+    assert events.get(timeout=1) == ("model_added", "blob5")
+    assert events.empty()

@@ -75,3 +75,20 @@ def test_a_broken_listener_is_logged_and_the_others_still_run(caplog) -> None:
     remove()
     events.notify("grasps", "blob")
     assert seen == [("grasps", "blob")]
+
+
+@pytest.mark.parametrize("bad", [[10**400, 0, 0], [0, 0, 0], [True, 0, 0], "0 0 1", [1, 2],
+                                 [float("nan"), 0, 1], [float("inf"), 0, 0], None])
+def test_direction_refuses_what_is_not_a_direction(bad):
+    from shapespace.app.service.validation import validate_direction
+
+    with pytest.raises(InvalidInputError, match="up must be"):
+        validate_direction(bad, "up")
+
+
+def test_direction_keeps_large_finite_components():
+    from shapespace.app.service.validation import validate_direction
+
+    # squared, 1e200 overflows; its length does not
+    assert validate_direction([1e200, 0, 0]) == (1e200, 0.0, 0.0)
+    assert validate_direction((0, 0, 2)) == (0.0, 0.0, 2.0)

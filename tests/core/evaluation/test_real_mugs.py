@@ -82,6 +82,8 @@ def test_refusals():
 def test_mesh_instance_reads_its_grasp_file(tmp_path):
     mesh, truth = _mug(2)
     path = tmp_path / "scan.ply"
+    with pytest.raises(InvalidInputError, match="scan.ply.*no such file"):
+        mesh_instance(path)  # not "no grasp file" for a path that is not there
     mesh.export(path)
     with pytest.raises(InvalidInputError, match="grasps.json"):
         mesh_instance(path)

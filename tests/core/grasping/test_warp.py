@@ -241,13 +241,21 @@ def test_a_models_own_grasps_are_prepared_once_and_warp_as_prepared_afresh(rng):
 
     fresh = flat(prepare_warp(model, grasps).warp(latent, *pose))
     first = flat(warp_poses(model, latent, grasps, *pose))
-    warp = model.memo[("grasp_warp", "local", 0.5, "anchor")]
+    key = ("grasp_warp", "local", 0.5, "anchor")
+    warp = model.memo[key][0]
     again = flat(warp_poses(model, latent, grasps, *pose))
-    assert model.memo[("grasp_warp", "local", 0.5, "anchor")] is warp
+    assert model.memo[key][0] is warp  # prepared once
     np.testing.assert_array_equal(first, fresh)
     np.testing.assert_array_equal(again, fresh)
     np.testing.assert_array_equal(flat(warp_poses(model, latent, other, *pose)),
                                   flat(prepare_warp(model, other).warp(latent, *pose)))
+    # a request's own grasps (a new tuple each time) do not evict the model's preparation at
+    # once: it stays among the WARP_MEMO most recent (here: it, `other` and two more)
+    for _ in range(2):
+        warp_poses(model, latent, tuple(sample_grasps(rng)), *pose)
+    assert any(w is warp for w in model.memo[key])
+    warp_poses(model, latent, grasps, *pose)
+    assert model.memo[key][0] is warp
     np.testing.assert_array_equal(
         flat(warp_poses(model, latent, grasps, *pose, orientation="jacobian")),
         flat(prepare_warp(model, grasps, orientation="jacobian").warp(latent, *pose)))

@@ -33,17 +33,6 @@ def _scene(eye, seed=1001):
     return frame, np.linalg.inv(pose) @ obj_to_world
 
 
-def test_upright_rotation_takes_up_to_z():
-    rng = np.random.default_rng(0)
-    for up in [*rng.normal(size=(20, 3)), np.array([0, 0, -1.0]), np.array([0, 0, 1.0])]:
-        G = perception.upright_rotation(up)
-        np.testing.assert_allclose(G @ (up / np.linalg.norm(up)), [0, 0, 1], atol=1e-12)
-        np.testing.assert_allclose(G @ G.T, np.eye(3), atol=1e-12)
-        assert np.linalg.det(G) > 0
-    with pytest.raises(InvalidInputError):
-        perception.upright_rotation([0, 0, 0])
-
-
 def test_up_comes_from_the_pose_then_the_plane():
     frame, _ = _scene((0.6, 0.2, 0.35))
     true_up = frame.camera_pose[:3, :3].T @ [0, 0, 1]

@@ -110,16 +110,20 @@ def test_a_broken_chunk_mid_file_names_the_message_and_offset(bags, tmp_path):
     assert len(got) < 3
 
 
-def test_damage_inside_an_mcap_chunk_fails_its_crc_before_any_frame(bags, tmp_path):
-    """Zeroed bytes inside a chunk (a disk or copy fault) still parse: without the CRC check
-    they would come out as a wrong depth image. With the CRCs recorded (as rosbag2 and
-    Foxglove write them) the recording is refused before its first frame, naming the offset."""
+@pytest.mark.parametrize("compression, fault", [("none", "fails its CRC check"),
+                                                 ("zstd", "does not decompress")])
+def test_damage_inside_an_mcap_chunk_is_refused_before_any_frame(bags, tmp_path, compression,
+                                                                 fault):
+    """Zeroed bytes inside a chunk (a disk or copy fault) still parse when the chunk is not
+    compressed: without the CRC check they would come out as a wrong depth image. With the
+    CRCs recorded (as rosbag2 and Foxglove write them) the recording is refused before its
+    first frame, naming the offset; a compressed chunk that no longer decompresses likewise."""
     _, paths = bags
-    good = rewrite_with_crcs(paths["bare"], tmp_path / "crc.mcap")
+    good = rewrite_with_crcs(paths["bare"], tmp_path / "crc.mcap", compression)
     frames = list(read_frames(good, TOPICS))  # intact: the same frames as the original
     assert [f.index for f in frames] == [0, 1, 2]
-    assert all(np.array_equal(np.isnan(a.depth), np.isnan(b.depth))
-               for a, b in zip(frames, read_frames(paths["bare"], TOPICS), strict=True))
+    for a, b in zip(frames, read_frames(paths["bare"], TOPICS), strict=True):
+        np.testing.assert_array_equal(a.depth, b.depth)  # NaN where b is NaN, equal elsewhere
     data = bytearray(good.read_bytes())
     i = int(len(data) * 0.6)  # inside an image's bytes, well inside a chunk
     data[i: i + 200] = bytes(200)
@@ -128,7 +132,7 @@ def test_damage_inside_an_mcap_chunk_fails_its_crc_before_any_frame(bags, tmp_pa
     got = []
     with pytest.raises(UnsupportedFormatError,
                        match=r"damaged.mcap' is damaged: the chunk before byte offset \d+ "
-                       r"\(after record \d+\) fails its CRC check"):
+                       r"\(after record \d+\) " + fault):
         got.extend(read_frames(bad, TOPICS))
     assert got == []
 
