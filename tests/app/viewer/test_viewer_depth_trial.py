@@ -72,11 +72,13 @@ def test_try_grasp_on_a_simulated_view_plays_back(browser_page):
     page.get_by_text("t = ").first.wait_for(timeout=5000)
     # scrubbing pauses; Play plays from there, Pause stops the clock
     pb.time_slider.value = 0.0  # as a client edit would (fires on_update)
-    wait_for(lambda: not pb.playing and pb.shown_index == 0, 5, "the scrub to pause")
+    # (generous waits: a click travels through a browser drawing the playback at 25 frames/s,
+    # which on a loaded 2-core machine can take seconds)
+    wait_for(lambda: not pb.playing and pb.shown_index == 0, 15, "the scrub to pause")
     button(page, "Play").click()
-    wait_for(lambda: pb.playing, 5, "play")
+    wait_for(lambda: pb.playing, 15, "play")
     button(page, "Pause").click()
-    wait_for(lambda: not pb.playing, 5, "the pause")
+    wait_for(lambda: not pb.playing, 15, "the pause")
     k = pb.shown_index
     time.sleep(0.5)
     assert pb.shown_index == k
