@@ -13,9 +13,10 @@ stands on the table. Depth-connected parts whose footprints on the table touch a
 cluster (a handle seen apart from its body); with a box, a touching neighbour so joined is
 split off again at its depth steps (:func:`split_by_depth`: the parts that run out through
 the box's edge go), or by colour when the colour image is given (:func:`split_by_colour`).
-A segment that still continues through the box's edge is noted (``Segmentation.clipped``). The object's lowest few millimetres lie within the table's noise
-band; they are taken back when they sit on the object's own footprint. The plane's normal,
-pointing to the camera's side, is the up direction when no camera pose is known.
+A segment that still continues through the box's edge is noted (``Segmentation.clipped``).
+The object's lowest few millimetres lie within the table's noise band; they are taken back
+when they sit on the object's own footprint. The plane's normal, pointing to the camera's
+side, is the up direction when no camera pose is known.
 
 Why this module is long: the mask, box and plane paths share the point grid, the
 components and the footprints; apart, they would hand those around.
