@@ -57,7 +57,7 @@ from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, Servi
 from .events import Listener, Listeners
 from .grasp_trial import DEFAULT_TRIAL_TIMEOUT_S, TrialInput
 from .grasps import Grasps
-from .live import LiveFeed, LiveSource, LiveUpdate, start_live_feed
+from .live import LiveFeed, LiveFeeds, LiveSource, LiveUpdate
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
 from .training import DEFAULT_TRAIN_MEMORY_MB, DEFAULT_TRAIN_TIMEOUT_S, TrainingJobs
@@ -192,6 +192,7 @@ class Service:
             timeout_s=train_timeout_s,
             memory_mb=train_memory_mb,
         )
+        self._live = LiveFeeds(self._registry, self._pool)
         self._registry.load_all()
 
     # ------------------------------------------------------------------ lifecycle
@@ -205,8 +206,10 @@ class Service:
         self._pool.stop()
 
     def close(self) -> None:
-        """Stop the fit workers and remove the private jobs folder. Idempotent; the service
-        stays usable (workers and the folder are made again when needed)."""
+        """Stop the live feeds (waiting up to ``fit_timeout_s`` for their fits in flight), then
+        the fit workers, and remove the private jobs folder. Idempotent; the service stays
+        usable (workers and the folder are made again when needed)."""
+        self._live.stop_all(self.fit_timeout_s)
         self.stop_workers()
         if self._own_jobs_dir:
             shutil.rmtree(self.jobs_dir, ignore_errors=True)
@@ -440,10 +443,11 @@ class Service:
         """Start fitting model ``name`` to the frames of ``live_source`` in the fit workers,
         as ``shapespace track`` fits them; ``on_update(LiveUpdate)`` gets each newest result,
         skip and end (``live.LiveFeed``: bounded, frames dropped when the fit is slower;
-        ``stop()`` ends it). ``NotFoundError`` without a live source."""
-        return start_live_feed(self._registry, self._pool, self.live_source, name, on_update,
-                               fit_timeout_s=self.fit_timeout_s, every=every, rate_hz=rate_hz,
-                               queue_timeout_s=self.queue_timeout_s)
+        ``stop()`` ends it). ``NotFoundError`` without a live source; ``ServiceBusyError``
+        while ``max(1, max_concurrent_fits - 1)`` feeds run (each holds a fit worker)."""
+        return self._live.start(self.live_source, name, on_update,
+                                fit_timeout_s=self.fit_timeout_s, every=every, rate_hz=rate_hz,
+                                queue_timeout_s=self.queue_timeout_s)
 
     def grasp_trial(self, name: str, trial: TrialInput) -> dict[str, Any]:
         """Try one of model ``name``'s grasps in MuJoCo on an uploaded mesh

@@ -23,8 +23,10 @@ a broken recording) ends the feed with its message. :meth:`LiveFeed.stop` ends i
 threads exit after the fit in flight, whose result is dropped.
 
 Server side: :class:`LiveSource`, :class:`FrameBuffer`, :class:`LiveFeed`,
-:func:`start_live_feed` (what ``Service.live_feed`` calls). Worker side:
-``tasks.fit_live_frame``.
+:func:`start_live_feed`, :class:`LiveFeeds` (the service's feeds, what ``Service.live_feed``
+starts: at most one fewer than the fit workers at once, all stopped on ``Service.close``).
+A feed reads its model's entry per frame (a rewritten folder is fitted from its next frame;
+a removed one ends the feed). Worker side: ``tasks.fit_live_frame``.
 """
 
 from __future__ import annotations
@@ -71,6 +73,8 @@ class LiveSource:
     width: int = 640
     height: int = 480
     fps: int = 30
+    # the recording's checksums were checked (by check() or a first pass): replays skip it
+    _verified: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     @classmethod
     def realsense(cls, camera_pose: Any, base_frame: str = "base_link", **kw: Any
@@ -111,6 +115,7 @@ class LiveSource:
             if next(frames, None) is None:
                 raise InvalidInputError(f"recording {self.path.name}: no depth frames on "
                                         f"{self.topics.depth}")
+        self._verified.append(True)
 
     def frames(self, stop: threading.Event) -> Iterator[Any]:
         """The source's frames (``RecordedFrame`` or ``SkippedFrame``) at its own pace, until
@@ -129,16 +134,20 @@ class LiveSource:
         from shapespace.core.robot.recordings import read_frames
 
         while True:
-            t0, first, n = time.monotonic(), None, 0
+            t0, first, n = None, None, 0
+            # the whole file's checksums once (check() or the first pass), not every replay
             with contextlib.closing(read_frames(self.path, self.topics,
-                                                tolerance_s=self.tolerance_s)) as frames:
+                                                tolerance_s=self.tolerance_s,
+                                                verify=not self._verified)) as frames:
                 for f in frames:
-                    first = f.stamp_ns if first is None else first
+                    if first is None:  # the clock starts at the first frame, not the open
+                        t0, first = time.monotonic(), f.stamp_ns
                     last, n = f.stamp_ns, n + 1
                     due = t0 + (f.stamp_ns - first) / 1e9 / self.speed
                     if stop.wait(max(0.0, due - time.monotonic())):
                         return
                     yield f
+            self._verified.append(True)
             if not self.loop or not n:
                 return
             # looped: the next pass one mean frame period later, as a camera keeps its rate
@@ -356,8 +365,14 @@ class LiveFeed:
                 else:
                     try:
                         outcome = self._fit(frame)
+                    except ModelGoneError as exc:  # deleted while fitting: the feed ends
+                        self._fail(str(exc))
+                        break
                     except ShapespaceError as exc:  # busy, timed out, crashed: a skip
                         outcome = str(exc)
+                    except Exception as exc:  # a bug: said in the panel, the feed goes on
+                        log.exception("a live frame's fit failed")
+                        outcome = f"internal error: {type(exc).__name__}: {exc}"
                 if self._stop.is_set():
                     break
                 self._handle(seq, frame, outcome)
@@ -368,6 +383,15 @@ class LiveFeed:
                 ending = self._ending
             if last and ending is not None and not self._stop.is_set():
                 self._tell(self._set(**ending))
+
+    def _fail(self, message: str) -> None:
+        """End the feed as failed with ``message`` (told once), from a fit thread."""
+        with self._deliver:
+            if self._stop.is_set():
+                return
+            self._tell(self._set(state="failed", message=message))
+            self._stop.set()
+            self.buffer.close()
 
     def _handle(self, seq: int, frame: Any, outcome: Any) -> None:
         with self._deliver:
@@ -413,6 +437,59 @@ def check_pace(every: Any, rate_hz: Any) -> tuple[int, float | None]:
     return int(every), rate_hz
 
 
+class ModelGoneError(NotFoundError):
+    """The feed's model was removed (its folder deleted) while the feed ran: the feed ends."""
+
+
+class LiveFeeds:
+    """The service's live feeds: each started by :meth:`start` (at most ``limit`` running at
+    once: each holds a fit worker, and at least one is left for the REST fits), all stopped
+    by :meth:`stop_all` (before the fit workers stop). Thread-safe."""
+
+    def __init__(self, registry: Any, pool: Any) -> None:
+        import weakref
+
+        self._registry, self._pool = registry, pool
+        self._feeds: weakref.WeakSet[LiveFeed] = weakref.WeakSet()
+        self._lock = threading.Lock()
+
+    @property
+    def limit(self) -> int:
+        """Feeds that may run at once: one fit worker fewer than the pool has (at least 1)."""
+        return max(1, int(self._pool.size) - 1)
+
+    def running(self) -> list[LiveFeed]:
+        with self._lock:
+            return [f for f in self._feeds if f.running]
+
+    def start(self, source: LiveSource | None, name: str,
+              on_update: Callable[[LiveUpdate], None], **kw: Any) -> LiveFeed:
+        """:func:`start_live_feed`, refused (``ServiceBusyError``) while ``limit`` feeds
+        run."""
+        from .errors import ServiceBusyError
+
+        with self._lock:
+            running = sum(f.running for f in self._feeds)
+            if running >= self.limit:
+                raise ServiceBusyError(
+                    f"{running} live feed{'s' if running > 1 else ''} already running (at most "
+                    f"{self.limit} with {self._pool.size} fit workers: one is kept for other "
+                    "fits); stop one first or start the server with more --fits")
+            feed = start_live_feed(self._registry, self._pool, source, name, on_update, **kw)
+            self._feeds.add(feed)
+        return feed
+
+    def stop_all(self, timeout: float) -> bool:
+        """Stop every feed, waiting up to ``timeout`` seconds in all for their fits in
+        flight; whether all ended."""
+        with self._lock:
+            feeds = list(self._feeds)
+        for f in feeds:
+            f.stop()
+        deadline = time.monotonic() + timeout
+        return all([f.join(max(0.0, deadline - time.monotonic())) for f in feeds])
+
+
 def start_live_feed(registry: Any, pool: Any, source: LiveSource | None, name: str,
                     on_update: Callable[[LiveUpdate], None], *, fit_timeout_s: float,
                     queue_timeout_s: float, every: int = 1, rate_hz: float | None = None,
@@ -423,9 +500,17 @@ def start_live_feed(registry: Any, pool: Any, source: LiveSource | None, name: s
 
     if source is None:
         raise NotFoundError(NO_SOURCE)
-    entry = registry.entry(name)
+    registry.entry(name)  # 404 now
 
     def fit(frame: Any) -> Any:
+        # looked up per frame: a refresh replaces the entry (a rewritten folder)
+        try:
+            entry = registry.entry(name)
+        except NotFoundError as exc:
+            raise ModelGoneError(f"the live feed stopped: {exc}") from None
+        if not (entry.folder / "arrays.npz").is_file():
+            raise ModelGoneError(f"the live feed stopped: model {name!r} was removed (its "
+                                 f"folder {entry.folder.name} is gone)")
         with entry.lock:
             grasps, version, folder = entry.grasps, entry.grasps_version, str(entry.folder)
         request = {"kind": "live", "folder": folder, "stamp": entry.stamp(), "frame": frame,

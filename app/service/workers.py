@@ -10,6 +10,7 @@ cloud fit, a depth frame, a live frame or a grasp trial: ``tasks.py``) and recei
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -196,12 +197,15 @@ class FitWorker:
     def run(self, request: tuple, timeout_s: float) -> tuple:
         """Send one request and wait at most ``timeout_s`` for its reply."""
         self.ensure()
+        conn = self._conn  # the pool's stop may kill the process meanwhile: EOF/OSError here
         try:
-            self._conn.send(request)
-            if not self._conn.poll(timeout_s):
+            if conn is None:
+                raise OSError("the fit worker was stopped")
+            conn.send(request)
+            if not conn.poll(timeout_s):
                 self.kill()
                 raise FitTimeoutError(f"the fit took longer than {timeout_s:g} s and was stopped")
-            return self._conn.recv()
+            return conn.recv()
         except (EOFError, OSError) as exc:
             self.kill()
             raise WorkerLostError("the fit worker exited unexpectedly") from exc
@@ -221,6 +225,14 @@ class FitWorker:
             except OSError:
                 pass
         self._proc = self._conn = None
+
+    def interrupt(self) -> None:
+        """Kill the process only (from another thread than its caller's, whose request then
+        fails with ``WorkerLostError``; the caller cleans up)."""
+        proc = self._proc
+        if proc is not None:
+            with contextlib.suppress(OSError):
+                proc.kill()
 
     def stop(self) -> None:
         """Ask the process to exit (2 s), then kill it."""
@@ -250,6 +262,8 @@ class FitPool:
             self._idle.put(w)
         self._lock = threading.Lock()
         self._running = 0
+        self._stops = 0  # stop() calls so far: a request lost to one is not retried
+        self._stopping = False
 
     def run(
         self, request: tuple, *, fit_timeout_s: float, queue_timeout_s: float
@@ -270,11 +284,21 @@ class FitPool:
             ) from None
         waited = time.perf_counter() - t0
         with self._lock:
+            if self._stopping:
+                self._idle.put(worker)
+                raise ServiceBusyError("the fit workers are stopping; try again shortly")
             self._running += 1
+            stops = self._stops
         try:
             try:
                 reply = worker.run(request, fit_timeout_s)
             except WorkerLostError:
+                with self._lock:
+                    stopped = self._stopping or self._stops != stops
+                if stopped:  # stopped by stop(), not died: no fresh worker
+                    raise ServiceBusyError(
+                        "the fit workers were stopped during this request; try again"
+                    ) from None
                 log.warning("a fit worker died during a request; retrying on a fresh worker")
                 try:
                     reply = worker.run(request, fit_timeout_s)
@@ -298,7 +322,31 @@ class FitPool:
         for w in self.workers:
             w.ensure()
 
-    def stop(self) -> None:
-        """Stop every worker process (each restarts on its next fit)."""
-        for w in self.workers:
-            w.stop()
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop every worker process (each restarts on its next fit). Meanwhile no request
+        starts; a worker busy past ``timeout_s`` is killed, its request answered
+        ``ServiceBusyError`` and never retried on a fresh worker (none is started)."""
+        with self._lock:
+            self._stopping = True
+            self._stops += 1
+        held: list[FitWorker] = []
+        try:
+            deadline = time.monotonic() + timeout_s
+            for _ in self.workers:  # each worker once it is idle: no two threads on one
+                try:
+                    held.append(self._idle.get(timeout=max(0.0, deadline - time.monotonic())))
+                except queue.Empty:
+                    break
+            for w in self.workers:
+                if w not in held:
+                    w.interrupt()  # its caller sees the loss, kills and returns it
+            for _ in range(len(self.workers) - len(held)):
+                with contextlib.suppress(queue.Empty):
+                    held.append(self._idle.get(timeout=5.0))
+            for w in held:
+                w.stop()
+        finally:
+            for w in held:
+                self._idle.put(w)
+            with self._lock:
+                self._stopping = False

@@ -283,14 +283,16 @@ class _Pairing:
 
 def read_frames(path: str | Path, topics: FrameTopics, *, every: int = 1,
                 start_s: float | None = None, end_s: float | None = None,
-                tolerance_s: float = 0.02, latency_s: float = 0.5,
+                tolerance_s: float = 0.02, latency_s: float = 0.5, verify: bool = True,
                 ) -> Iterator[RecordedFrame | SkippedFrame]:
     """The recording's depth frames in order (every ``every``-th depth message, between
     ``start_s`` and ``end_s`` seconds after the recording's start), as frames or skips.
 
     ``InvalidInputError`` before anything is read when a topic is missing (the message lists
     the recording's topics); ``UnsupportedFormatError`` naming the message and offset when
-    the file is broken part-way (frames before it have been yielded).
+    the file is broken part-way (frames before it have been yielded). ``verify``: an MCAP's
+    chunk checksums are checked over the whole file first (``verify_crcs``); ``False`` skips
+    that for a file already checked (a replay of the same recording).
     """
     if every < 1:
         raise InvalidInputError("every must be at least 1")
@@ -300,7 +302,8 @@ def read_frames(path: str | Path, topics: FrameTopics, *, every: int = 1,
     reader = _open(path)
     try:
         _check_topics(reader, topics)
-        verify_crcs(path)  # before any frame: damage inside a chunk reads without an error
+        if verify:
+            verify_crcs(path)  # before any frame: damage inside a chunk reads without an error
         t0 = int(reader.start_time)
         start = None if start_s is None else t0 + int(start_s * 1e9)
         end = None if end_s is None else t0 + int(end_s * 1e9)

@@ -9,13 +9,16 @@ until stopped and stop ends the threads; without a source or a camera, clear mes
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 import threading
 import time
 
 import numpy as np
 import pytest
 from _robot_bags import scene, write_ros2_bag
-from shapespace.app.service import LiveSource, Service
+from shapespace.app.service import GRASPS_FILE, LiveFeed, LiveSource, Service, ServiceBusyError
 from shapespace.app.service.live import FrameBuffer
 from shapespace.core.errors import InvalidInputError, NotFoundError
 from shapespace.core.robot import FrameTopics, read_frames, track
@@ -127,7 +130,8 @@ def test_every_n_takes_every_other_frame(service, bag):
     source = LiveSource.recording(bag, TOPICS, speed=0.25)
     got, feed = _run(service, source, every=2)
     assert feed.stats.received == 4 and feed.stats.taken == 2
-    assert {u.result.index for u in got if u.result is not None} <= {0, 2}
+    indices = [u.result.index for u in got if u.result is not None]
+    assert indices and set(indices) <= {0, 2}
 
 
 def test_frames_without_a_pose_are_skipped_with_their_reason(service, bag):
@@ -171,3 +175,142 @@ def test_without_a_camera_or_a_source_the_messages_say_so(service, bag):
         service.live_feed(MODEL, print, every=0)
     with pytest.raises(NotFoundError):
         service.live_feed("no_such_model", print)
+
+
+def _wait(what, timeout=60.0):
+    end = time.monotonic() + timeout
+    while not what():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.02)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie (exited, not yet reaped) is not alive
+        return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def _children():
+    """PIDs of this process's live child processes (the fit workers)."""
+    me, out = str(os.getpid()), set()
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[1] == me and fields[0] != "Z":
+                out.add(int(d))
+    return out
+
+
+def test_close_stops_a_running_feed_before_the_workers(bag, tmp_path, caplog):
+    """A fit in flight when the service closes: the feed stops first, no fit worker is
+    started again after the close (none is alive after it), nothing logs a traceback."""
+    before = _children()
+    svc = Service(tmp_path / "models", shipped_dir=SHIPPED_MODELS_DIR, max_concurrent_fits=1,
+                  fit_timeout_s=60, queue_timeout_s=60,
+                  live_source=LiveSource.recording(bag, TOPICS, speed=20.0, loop=True))
+    feed = svc.live_feed(MODEL, lambda u: None)
+    _wait(lambda: feed.stats.fitted >= 1)
+    _wait(lambda: svc.busy()["running_fits"] == 1)  # the next fit is in flight
+    pids = {w.pid for w in svc._pool.workers} - {None}
+    with caplog.at_level("WARNING", logger="shapespace.service"):
+        svc.close()
+        assert not feed.running and feed.stats.state == "stopped"
+        assert feed.join(5.0)  # its threads ended within the close
+        time.sleep(0.5)
+    assert pids and not any(_alive(p) for p in pids)
+    assert all(w.pid is None for w in svc._pool.workers)
+    assert _children() - before == set(), "a fit worker outlived the close"
+    assert not [r for r in caplog.records if r.exc_info or r.levelname == "ERROR"]
+
+
+def test_a_failing_fit_is_a_skip_said_in_the_panel(bag):
+    """A fit that raises something unexpected (a bug) is counted as a skipped frame with
+    ``internal error: ...``, never a fit thread that ends while the feed says running."""
+    def broken(frame):
+        raise RuntimeError("boom")
+
+    got: list = []
+    feed = LiveFeed(broken, LiveSource.recording(bag, TOPICS, speed=20.0), got.append).start()
+    assert feed.join(60.0)
+    s = feed.stats
+    assert s.state == "ended" and got[-1].stats.state == "ended"
+    assert s.skipped >= 1 and s.last_skip[1] == "internal error: RuntimeError: boom"
+    assert s.skipped + s.dropped == 4
+
+
+def _user_copy(tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copytree(SHIPPED_MODELS_DIR / MODEL, models / MODEL)
+    return models
+
+
+def test_a_rewritten_model_is_fitted_from_the_next_frame(bag, tmp_path):
+    """The model's folder rewritten while the feed runs (refresh loads a new entry): the
+    next results carry the new folder's grasps, not the old entry's."""
+    models = _user_copy(tmp_path)
+    grasps = json.loads((models / MODEL / GRASPS_FILE).read_text())
+    assert len(grasps["grasps"]) >= 2
+    with Service(models, max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60,
+                 live_source=LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)) as svc:
+        got: list = []
+        feed = svc.live_feed(MODEL, got.append)
+        _wait(lambda: feed.stats.fitted >= 1)
+        first = [u.result for u in got if u.result is not None][0]
+        assert len(first.grasps) == len(grasps["grasps"])
+        # the folder rewritten (as a training run rewrites it): one grasp, new arrays
+        one = {**grasps, "grasps": grasps["grasps"][:1]}
+        (models / MODEL / GRASPS_FILE).write_text(json.dumps(one))
+        arrays = models / MODEL / "arrays.npz"
+        os.utime(arrays, (arrays.stat().st_atime, arrays.stat().st_mtime + 5))
+        assert svc.refresh_models() == [MODEL]
+        n = len(got)
+        _wait(lambda: sum(u.result is not None for u in got[n:]) >= 2)
+        feed.stop(timeout=60.0)
+        late = [u.result for u in got[n:] if u.result is not None][-1]
+        assert len(late.grasps) == 1
+
+
+def test_a_removed_model_ends_the_feed_with_a_message(bag, tmp_path):
+    models = _user_copy(tmp_path)
+    with Service(models, max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60,
+                 live_source=LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)) as svc:
+        got: list = []
+        feed = svc.live_feed(MODEL, got.append)
+        _wait(lambda: feed.stats.fitted >= 1)
+        shutil.rmtree(models / MODEL)
+        assert feed.join(60.0), "the feed went on without its model"
+        s = feed.stats
+        assert s.state == "failed" and got[-1].stats.state == "failed"
+        assert f"model {MODEL!r} was removed" in s.message, s.message
+
+
+def test_feeds_are_bounded_to_leave_a_worker_for_other_fits(bag, tmp_path):
+    """With 2 fit workers one feed runs; a second is refused (busy) until the first stops."""
+    with Service(tmp_path / "models", shipped_dir=SHIPPED_MODELS_DIR, max_concurrent_fits=2,
+                 fit_timeout_s=60, queue_timeout_s=60,
+                 live_source=LiveSource.recording(bag, TOPICS, speed=0.5, loop=True)) as svc:
+        feed = svc.live_feed(MODEL, lambda u: None)
+        with pytest.raises(ServiceBusyError, match="1 live feed already running"):
+            svc.live_feed(MODEL, lambda u: None)
+        assert feed.stop(timeout=60.0)
+        svc.live_feed(MODEL, lambda u: None).stop()  # room again
+
+
+def test_a_replay_checks_the_recordings_checksums_once(bag):
+    """``check()`` reads the checksums; the feed's passes after it do not read them again
+    (``read_frames(verify=False)``), a source never checked reads them on its first pass."""
+    checked = LiveSource.recording(bag, TOPICS, speed=100.0)
+    checked.check()
+    assert checked._verified
+    fresh = LiveSource.recording(bag, TOPICS, speed=100.0)
+    assert not fresh._verified
+    assert len(list(fresh.frames(threading.Event()))) == 4
+    assert fresh._verified
