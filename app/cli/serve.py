@@ -105,10 +105,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     v.add_argument("--base-frame", default=None,
                    help="the tf frame results are drawn in (a recording: required; "
                    "realsense: default base_link)")
-    v.add_argument("--tolerance", type=float, default=0.02, metavar="S",
-                   help="how far apart (seconds) a recording's paired stamps may be")
-    v.add_argument("--live-speed", type=float, default=1.0, metavar="X",
-                   help="a recording's replay speed (1: its own rate)")
+    v.add_argument("--tolerance", type=float, default=None, metavar="S",
+                   help="how far apart (seconds) a recording's paired stamps may be "
+                   "(default 0.02)")
+    v.add_argument("--live-speed", type=float, default=None, metavar="X",
+                   help="a recording's replay speed (default 1: its own rate)")
     v.add_argument("--live-loop", action="store_true",
                    help="replay a recording from its start again when it ends")
     p.set_defaults(func=run)
@@ -122,12 +123,21 @@ def live_source(args: argparse.Namespace) -> Any:
     from shapespace.app.service import LiveSource
     from shapespace.core.errors import InvalidInputError
 
+    def given(flag: str) -> bool:
+        return getattr(args, flag, None) not in (None, False)
+
     if args.live_source is None:
-        for flag in ("camera_pose", "depth_topic", "info_topic", "mask_topic", "base_frame"):
-            if getattr(args, flag) is not None:
+        for flag in ("camera_pose", "depth_topic", "info_topic", "mask_topic", "base_frame",
+                     "tolerance", "live_speed", "live_loop"):
+            if given(flag):
                 raise InvalidInputError(f"--{flag.replace('_', '-')} belongs to --live-source")
         return None
     if args.live_source == "realsense":
+        for flag in ("depth_topic", "info_topic", "mask_topic", "tolerance", "live_speed",
+                     "live_loop"):
+            if given(flag):
+                raise InvalidInputError(f"--{flag.replace('_', '-')} belongs to a recording "
+                                        "(--live-source BAG), not to a RealSense camera")
         if not args.camera_pose:
             raise InvalidInputError("--live-source realsense needs --camera-pose FILE (a live "
                                     "camera has no tf)")
@@ -139,6 +149,9 @@ def live_source(args: argparse.Namespace) -> Any:
         return LiveSource.realsense(pose, args.base_frame or "base_link")
     from shapespace.core.robot.recordings import FrameTopics
 
+    if args.camera_pose is not None:
+        raise InvalidInputError("--camera-pose belongs to --live-source realsense (a "
+                                "recording's camera poses come from its tf)")
     missing = [f for f, v in (("--depth-topic", args.depth_topic),
                               ("--info-topic", args.info_topic),
                               ("--base-frame", args.base_frame)) if not v]
@@ -146,8 +159,10 @@ def live_source(args: argparse.Namespace) -> Any:
         raise InvalidInputError(f"--live-source {args.live_source}: a recording needs "
                                 f"{', '.join(missing)}")
     topics = FrameTopics(args.depth_topic, args.info_topic, args.base_frame, args.mask_topic)
-    source = LiveSource.recording(args.live_source, topics, tolerance_s=args.tolerance,
-                                  speed=args.live_speed, loop=args.live_loop)
+    source = LiveSource.recording(
+        args.live_source, topics,
+        tolerance_s=0.02 if args.tolerance is None else args.tolerance,
+        speed=1.0 if args.live_speed is None else args.live_speed, loop=args.live_loop)
     source.check()
     return source
 

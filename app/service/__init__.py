@@ -206,9 +206,8 @@ class Service:
         self._pool.stop()
 
     def close(self) -> None:
-        """Stop the live feeds (waiting up to ``fit_timeout_s`` for their fits in flight), then
-        the fit workers, and remove the private jobs folder. Idempotent; the service stays
-        usable (workers and the folder are made again when needed)."""
+        """Stop the live feeds (up to ``fit_timeout_s``), the fit workers, and remove the jobs
+        folder. Idempotent; the service stays usable (all are made again when needed)."""
         self._live.stop_all(self.fit_timeout_s)
         self.stop_workers()
         if self._own_jobs_dir:
@@ -443,8 +442,8 @@ class Service:
         """Start fitting model ``name`` to the frames of ``live_source`` in the fit workers,
         as ``shapespace track`` fits them; ``on_update(LiveUpdate)`` gets each newest result,
         skip and end (``live.LiveFeed``: bounded, frames dropped when the fit is slower;
-        ``stop()`` ends it). ``NotFoundError`` without a live source; ``ServiceBusyError``
-        while ``max(1, max_concurrent_fits - 1)`` feeds run (each holds a fit worker)."""
+        ``stop()`` ends it). ``NotFoundError`` without a source; ``ServiceBusyError`` while
+        ``max(1, max_concurrent_fits - 1)`` run."""
         return self._live.start(self.live_source, name, on_update,
                                 fit_timeout_s=self.fit_timeout_s, every=every, rate_hz=rate_hz,
                                 queue_timeout_s=self.queue_timeout_s)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from shapespace.app.viewer.frames import Rigid
 from shapespace.app.viewer.tab import NONE, Session
+from shapespace.core.errors import ShapespaceError
 
 LABEL = "/live/verdict"
 NO_SOURCE_NOTE = ("No live source. Start the server with `shapespace serve --live-source "
@@ -131,9 +132,14 @@ class LiveCamera:
             gen = self._gen
             self.model_name, self.shown, self.last = name, 0, None
         self.info.content = f"Starting: {self.source.describe()}…"
-        self.feed = s.service.live_feed(name, lambda u: self._on_update(gen, u),
-                                        every=every, rate_hz=rate)
-        self._buttons()
+        try:
+            self.feed = s.service.live_feed(name, lambda u: self._on_update(gen, u),
+                                            every=every, rate_hz=rate)
+        except ShapespaceError as exc:  # busy (other tabs' feeds), unknown model: said here
+            self.info.content = f"**Error:** {exc}"
+            raise
+        finally:
+            self._buttons()
 
     def on_stop(self) -> None:
         self.stop()
@@ -167,13 +173,19 @@ class LiveCamera:
 
     # ------------------------------------------------------------------ tab hooks
 
-    def on_model(self, name: str) -> None:
-        """The panel shows another model: the list refreshed; a feed of another one stops."""
+    def on_models(self, name: str | None = None) -> None:
+        """The model list refreshed (a model added while serving), showing ``name`` (by
+        default the one chosen)."""
         names = self.s.service.model_names()
+        current = self.model.value if name is None else name
         with self.s.suspend():
             self.model.options = names or [NONE]
-            if name in names:
-                self.model.value = name
+            if current in names:
+                self.model.value = current
+
+    def on_model(self, name: str) -> None:
+        """The panel shows another model: the list refreshed; a feed of another one stops."""
+        self.on_models(name)
         if self.running and name != self.model_name:
             self.stop()
             self.info.content = "Live feed stopped: the panel's model changed."
@@ -193,29 +205,43 @@ class LiveCamera:
 
     def _on_update(self, gen: int, update: Any) -> None:
         """A feed thread's update: the newest result drawn, the text updated."""
-        with self._lock:
+        if not self._current(gen):
+            return
+        if update.result is not None:
+            self.show(update, gen)
+        with self._lock:  # a stop meanwhile wrote its own text: kept
             if self._closed or gen != self._gen:
                 return
-        if update.result is not None:
-            self.show(update)
-        self.info.content = status_text(update.stats, None if self.last is None
-                                        else self.last.result, self.source.describe())
+            self.info.content = status_text(update.stats, None if self.last is None
+                                            else self.last.result, self.source.describe())
         if update.stats.state in ("ended", "failed"):
             self._buttons()
 
-    def show(self, update: Any) -> None:
-        """Draw a completed frame in the base frame (module docstring)."""
+    def _current(self, gen: int) -> bool:
+        """Feed ``gen``'s updates are still drawn (not stopped, the tab open)."""
+        with self._lock:
+            return not self._closed and gen == self._gen
+
+    def _mine(self, gen: int) -> bool:
+        """The panel still shows feed ``gen``'s model and the feed is current (the caller
+        holds ``s.lock``: a model change cannot come between this and its writes)."""
+        return self.s.model_name == self.model_name and self._current(gen)
+
+    def show(self, update: Any, gen: int) -> None:
+        """Draw a completed frame of feed ``gen`` in the base frame (module docstring)."""
         s, t = self.s, self.tab
         r, frame = update.result, update.frame
         with s.lock:
-            if s.model_name != self.model_name:
+            if not self._mine(gen):
                 return
         observed = np.asarray(r.observed, dtype=float)  # never empty: the fit's points
         if self.shown == 0:  # the live view replaces whatever the tab showed
             t.set_observed(observed, f"live: {self.source.describe()}", kind="live")
         fit = Rigid.from_fit(r.rotation, r.translation, r.scale)
         pose = np.asarray(r.camera_pose, dtype=float)
-        with s.lock:
+        with s.lock:  # checked again with the writes: select_model may have run meanwhile
+            if not self._mine(gen):
+                return
             s.frame, s.observed, s.observed_viewpoint = fit, observed, None
             s.result = live_answer(r)
         depth = t.depth
@@ -228,7 +254,10 @@ class LiveCamera:
             self._draw_label(r, update.stats)
         with s.suspend():
             s.set_references({"observed": observed})
-        s.set_latent(r.latent)  # the completed shape, surface and grasps, base frame
+        # the completed shape, surface and grasps, base frame; the latent written only while
+        # the model is still this feed's (checked under the session's lock with the write)
+        if not s.set_latent(r.latent, unless_changed=lambda: not self._mine(gen)):
+            return
         s.apply_visibility()
         if self.shown == 0:
             with s.client.atomic():

@@ -281,14 +281,20 @@ class TabSession:
         self.apply_visibility()
         self.zoom_to_fit()
 
-    def set_latent(self, latent: Sequence[float]) -> None:
-        """Set every slider (one message burst) and recompute the scene once."""
+    def set_latent(self, latent: Sequence[float], *,
+                   unless_changed: Callable[[], bool] | None = None) -> bool:
+        """Set every slider (one message burst) and recompute the scene once; not when
+        ``unless_changed()`` (called under ``self.lock`` with the write) is true. Whether
+        it was set."""
         x = np.asarray(latent, dtype=float).copy()
         with self.lock:
+            if unless_changed is not None and unless_changed():
+                return False
             self.latent = x
         with self.suspend(), self.client.atomic():
             self.explore.show_latent(x)
         self.request_update()
+        return True
 
     # ------------------------------------------------------------------ recompute
 
@@ -366,6 +372,7 @@ class TabSession:
                 self.model_dropdown.options = names
                 if current in names:
                     self.model_dropdown.value = current
+                self.complete.live.on_models()  # the Live camera folder's list too
                 first = self.service.default_model_name()
                 if self.model is None and first is not None:
                     self.select_model(first)

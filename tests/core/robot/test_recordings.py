@@ -131,6 +131,10 @@ def test_damage_inside_an_mcap_chunk_fails_its_crc_before_any_frame(bags, tmp_pa
                        r"\(after record \d+\) fails its CRC check"):
         got.extend(read_frames(bad, TOPICS))
     assert got == []
+    # verify=False (a replay of a recording already checked): no whole-file pass first;
+    # only the reader's own error when it reaches the damaged chunk
+    with pytest.raises(UnsupportedFormatError, match="is broken after message"):
+        list(read_frames(bad, TOPICS, verify=False))
 
 
 def test_enormous_message_is_refused_by_its_size(bags, monkeypatch):
