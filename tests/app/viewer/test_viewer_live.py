@@ -178,6 +178,33 @@ def test_without_a_camera_the_panel_says_so(page_session, live_app, source):
         service.live_source = source
 
 
+def test_a_feed_beyond_the_bound_is_refused_in_the_panel(page_session, live_app):
+    """Another tab's feed holds the one feed 2 fit workers allow: Start says busy."""
+    page, session, _ = page_session
+    live = session.complete.live
+    _, service = live_app
+    other = service.live_feed(MODEL, lambda u: None)  # as another tab's Start
+    try:
+        button(page, "Start live feed").click()
+        wait_for(lambda: "already running" in live.info.content, 10, "the refusal")
+        page.get_by_text("1 live feed already running").first.wait_for(timeout=5000)
+        assert not live.running and not live.start_button.disabled
+    finally:
+        assert other.stop(timeout=60.0)
+
+
+def test_a_model_added_while_serving_joins_the_live_list(page_session, live_app):
+    import shutil
+
+    _, session, _ = page_session
+    _, service = live_app
+    shutil.copytree(SHIPPED_MODELS_DIR / MODEL, service.models_dir / "mug_added")
+    assert service.refresh_models() == ["mug_added"]
+    live = session.complete.live
+    wait_for(lambda: "mug_added" in live.model.options, 10, "the Live model list")
+    assert live.model.value == MODEL and session.model_name == MODEL
+
+
 def test_closing_the_tab_stops_the_feed(page_session, live_app):
     page, session, viewer = page_session
     live = session.complete.live
