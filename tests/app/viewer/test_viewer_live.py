@@ -101,6 +101,14 @@ def page_session(live_app):
         browser.close()
 
 
+def open_live(page) -> None:
+    """The Complete tab with its Live camera folder open (each test can run on its own)."""
+    tab(page, "Complete")
+    if not button(page, "Start live feed").is_visible():
+        page.get_by_text("Live camera", exact=True).first.click()  # open the folder
+    button(page, "Start live feed").wait_for(timeout=5000)
+
+
 def _poses(result):
     return [p for g in result.grasps for p in g.poses]
 
@@ -109,8 +117,7 @@ def test_live_feed_draws_tracks_results_and_stops(page_session, tracked):
     page, session, _ = page_session
     live = session.complete.live
     assert session.model_name == MODEL
-    tab(page, "Complete")
-    page.get_by_text("Live camera", exact=True).first.click()  # open the folder
+    open_live(page)
     page.get_by_text("replayed at 0.1×, looped").wait_for(timeout=5000)  # the source, named
     button(page, "Start live feed").click()
     wait_for(lambda: live.shown >= 2, 60, "two live frames drawn")
@@ -167,6 +174,7 @@ def test_without_a_camera_the_panel_says_so(page_session, live_app, source):
     _, service = live_app
     service.live_source = LiveSource.realsense(np.eye(4).tolist())  # as --live-source realsense
     try:
+        open_live(page)
         button(page, "Start live feed").click()
         wait_for(lambda: live.feed.stats.state == "failed", 30, "the camera to fail")
         text = live.feed.stats.message
@@ -183,6 +191,7 @@ def test_a_feed_beyond_the_bound_is_refused_in_the_panel(page_session, live_app)
     page, session, _ = page_session
     live = session.complete.live
     _, service = live_app
+    open_live(page)
     other = service.live_feed(MODEL, lambda u: None)  # as another tab's Start
     try:
         button(page, "Start live feed").click()
@@ -208,6 +217,7 @@ def test_a_model_added_while_serving_joins_the_live_list(page_session, live_app)
 def test_closing_the_tab_stops_the_feed(page_session, live_app):
     page, session, viewer = page_session
     live = session.complete.live
+    open_live(page)
     button(page, "Start live feed").click()
     wait_for(lambda: live.shown >= 1, 60, "a live frame drawn")
     feed = live.feed
