@@ -24,7 +24,11 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
   (``benchmarks/results/real_seed2000.md``): there it alone flags two back-to-front drill
   fits (178° off, RMS 9.8 and 10.2 mm: the other reasons missed them) and no right fit; on
   the same instances in other scene draws no right fit's coordinate exceeded 3.1 (mugs and
-  drills), the back-to-front ones read 4.4 and 4.6.
+  drills), the back-to-front ones read 4.4 and 4.6. But on Kinect-class frames of the real
+  YCB mug seen from above (``benchmarks/bench_depth.py``) right fits (RMS ~7 mm, 4° off) read
+  4.0–4.3: a real mug outside the procedural family is fitted well by an extreme shape
+  coordinate. So a depth frame's completion says it in a *note* (``extrapolation``), and only
+  ``assess(..., latent_std=...)`` makes it a reason to distrust the fit.
 
 What the verdict means, with the fit's own ``ambiguous``: ``ambiguous`` (energy gap below the
 fit's ``ambiguity_gap``, 0.15 per point) says the view leaves the pose open, so the fit lists the
@@ -155,11 +159,21 @@ def assess(result, observed: np.ndarray, model_scale: float,
                            f"{'above' if contact > 0 else 'into'} the surface it stands on: "
                            "its size along the view is probably wrong")
     if latent_std is not None:
-        z = np.abs(np.asarray(result.latent, dtype=float) / np.asarray(latent_std, dtype=float))
-        k = int(np.argmax(z))
-        if z[k] > max_latent:
-            reasons.append(f"the completed shape lies outside the shapes the model was trained "
-                           f"on (its shape coordinate {k + 1} is {z[k]:.1f} standard deviations "
-                           f"from the mean, beyond {max_latent:g}): the model is extrapolating, "
-                           "so the shape and perhaps the pose are guesses")
+        words = extrapolation(result.latent, latent_std, max_latent)
+        if words is not None:
+            reasons.append(words)
     return Assessment(bool(reasons), tuple(reasons), cov, free, contact)
+
+
+def extrapolation(latent: np.ndarray, latent_std: np.ndarray,
+                  max_latent: float = LATENT_SUSPECT) -> str | None:
+    """Words for a ``latent (q,)`` with a coordinate beyond ``max_latent`` of the model's
+    ``latent_std (q,)`` (the model extrapolates: module docstring); ``None`` within."""
+    z = np.abs(np.asarray(latent, dtype=float) / np.asarray(latent_std, dtype=float))
+    k = int(np.argmax(z)) if z.size else 0
+    if not z.size or not z[k] > max_latent:
+        return None
+    return (f"the completed shape lies outside the shapes the model was trained on (its shape "
+            f"coordinate {k + 1} is {z[k]:.1f} standard deviations from the mean, beyond "
+            f"{max_latent:g}): the model is extrapolating, so the shape and perhaps the pose "
+            "are guesses")

@@ -364,7 +364,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     """
     from dataclasses import replace
 
-    from shapespace.core.fit.confidence import NOISE_SIGMAS, assess
+    from shapespace.core.fit.confidence import NOISE_SIGMAS, assess, extrapolation
     from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.fit.params import prior_matrix
     from shapespace.core.grasping.warp import warp_poses
@@ -394,7 +394,10 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     sigma = frame_noise(obs)  # the frame's own noise: for the resting poses and the verdict
     if resting and obs.up is not None and obs.plane is not None:
         res = _best_resting(model, obs, params, res, free, sigma or 0.0)
-    res = replace_notes(res, obs.notes)
+    # beyond the training span: said, not flagged (core.fit.confidence: right fits of a real
+    # mug can need an extreme shape coordinate)
+    beyond = extrapolation(res.latent, model.latent_std)
+    res = replace_notes(res, (*obs.notes, *((beyond,) if beyond else ())))
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
     clipped = () if not obs.clipped else (
@@ -404,8 +407,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                      free_space=free_space_violation(
                          res.completed, depth, intrinsics,
                          margin=FREE_SPACE_MARGIN + NOISE_SIGMAS * (sigma or 0.0)),
-                     plane=obs.plane, noise=sigma, extra_reasons=clipped,
-                     latent_std=np.asarray(model.latent_std, dtype=float))
+                     plane=obs.plane, noise=sigma, extra_reasons=clipped)
     # the frame's verdict (free space, contact, noise) is the result's: one answer
     res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
                   coverage=verdict.coverage)

@@ -242,7 +242,9 @@ def test_latent_map_marker_follows_slider_and_click_jumps(browser_page):
     want = np.asarray(session.info["training_latents"][name])
     wait_for(lambda: np.allclose(session.latent, want, atol=1e-9), 10, f"a jump to {name}")
     settle(session)
-    got = page.evaluate(MARKER_JS, m.uuid)
+    # the marker's update reaches the browser after the server's state (a loaded machine: late)
+    got = wait_for(lambda: (p := page.evaluate(MARKER_JS, m.uuid)) and
+                   np.allclose(p, inst[k], atol=1e-6) and p, 10, "the marker at the instance")
     np.testing.assert_allclose(got, inst[k], atol=1e-6)
 
 

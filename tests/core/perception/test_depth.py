@@ -209,3 +209,32 @@ def test_a_lying_mug_fitted_tilted_is_checked_against_its_resting_poses(mug_mode
     err = np.degrees(rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth))
     assert any("resting poses:" in n for n in done.result.notes)
     assert err < 15.0, done.result.notes
+
+
+def test_a_real_mug_fitted_by_an_extreme_shape_is_noted_not_flagged():
+    """The YCB mug scan seen from above (Kinect-class): the fit is right (checked here against
+    the scan's own surface) with a shape coordinate beyond the training span; the completion
+    says so in a note and is not made suspect for it (right fits of real mugs need it)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    from shapespace.core.fit.confidence import LATENT_SUSPECT
+    from shapespace.core.space import load_model
+
+    from tests.conftest import shared_path
+
+    mesh = trimesh.load(shared_path("data", "ycb", "mug_025.ply"), force="mesh")
+    model = load_model(Path(__file__).resolve().parents[3] / "models" / "mug")
+    placed, obj_to_world = depth_sim.place_on_table(mesh, np.eye(3))
+    c = placed.bounds.mean(axis=0)
+    a, e = 0.0, np.radians(80.0)  # from straight above, into the opening
+    eye = c + 0.7 * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    frame = depth_sim.render_frame(placed, look_at(eye, c), rng=np.random.default_rng(0))
+    done = perception.complete_depth(model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    z = np.abs(np.asarray(done.result.latent) / np.asarray(model.latent_std))
+    truth = placed.sample(5000)
+    rms = float(np.sqrt(np.mean(cKDTree(done.completed_base).query(truth)[0] ** 2)))
+    assert rms < 0.010  # a right fit
+    assert z.max() > LATENT_SUSPECT  # with the extreme shape this view asks for
+    assert any("outside the shapes the model was trained on" in n for n in done.result.notes)
+    assert not any("outside the shapes" in r for r in done.result.reasons)
