@@ -305,7 +305,13 @@ def voxel_filter(points: np.ndarray, voxel_size: float) -> np.ndarray:
     p = _check_points(points)
     if not np.isfinite(voxel_size) or voxel_size <= 0:
         raise InvalidInputError("voxel_size must be positive")
-    inv, counts = _voxel_ranks(*_voxel_keys(p, voxel_size))
+    return _centroids(p, _voxel_keys(p, voxel_size))
+
+
+def _centroids(p: np.ndarray, keyed: tuple[np.ndarray, int | None]) -> np.ndarray:
+    """The centroid ``(K, 3)`` of the points ``p`` in each voxel of ``keyed``
+    (:func:`_voxel_keys`), ordered by voxel index."""
+    inv, counts = _voxel_ranks(*keyed)
     sums = np.stack([np.bincount(inv, weights=p[:, k]) for k in range(3)], axis=1)
     return sums / counts[:, None]
 
@@ -359,10 +365,7 @@ def voxel_downsample(
             hi = mid
     if best_keys is None:
         return voxel_filter(p, one_voxel)
-    # the closest count's grid, keyed once already: voxel_filter's centroids of it
-    inv, counts = _voxel_ranks(*best_keys)
-    return np.stack([np.bincount(inv, weights=p[:, k]) for k in range(3)], axis=1) / \
-        counts[:, None]
+    return _centroids(p, best_keys)  # the closest count's grid, keyed once already
 
 
 # --------------------------------------------------------------------------------------------
