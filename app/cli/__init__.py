@@ -12,6 +12,7 @@ import importlib
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 from shapespace.core import __version__
 from shapespace.core.errors import NotFoundError, ShapespaceError
@@ -48,6 +49,29 @@ def resolve_model(value: str) -> Path:
             f"(shipped: {', '.join(shipped) or 'none'})"
         )
     raise NotFoundError(f"model folder {value!r} does not exist")
+
+
+def read_camera_pose(path: str) -> Any:
+    """The camera → base transform ``(4, 4)`` in the JSON file at ``path`` (a 4×4, or
+    ``{"position", "quaternion"}``: ``core.perception.camera.parse_camera_pose``);
+    ``InvalidInputError`` naming the file when it cannot be read, is not JSON or not a pose."""
+    import json
+
+    from shapespace.core.errors import InvalidInputError
+    from shapespace.core.perception.camera import parse_camera_pose
+
+    try:
+        text = Path(path).read_bytes()
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read the camera pose {path}: {exc.strerror}") from None
+    try:
+        doc = json.loads(text)
+    except ValueError as exc:
+        raise InvalidInputError(f"the camera pose {path} is not JSON: {exc}") from None
+    try:
+        return parse_camera_pose(doc)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"the camera pose {path}: {exc}") from None
 
 
 class _StrictParser(argparse.ArgumentParser):

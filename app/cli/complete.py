@@ -144,12 +144,11 @@ def _copy_line(out: dict) -> str:
 def _depth_completion(args: argparse.Namespace, model, params):
     """Read the depth-frame files and complete them: one frame (core.perception.depth), or
     several (core.perception.frames). Returns ``(completion, next_view or None)``."""
-    import json
     from pathlib import Path
 
+    from shapespace.app.cli import read_camera_pose
     from shapespace.core.errors import InvalidInputError
     from shapespace.core.perception.camera import (
-        parse_camera_pose,
         parse_intrinsics,
         read_depth,
         read_mask,
@@ -183,11 +182,6 @@ def _depth_completion(args: argparse.Namespace, model, params):
         except OSError as exc:
             raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from exc
 
-    def pose_of(path: str):
-        try:
-            return parse_camera_pose(json.loads(data(path)))
-        except ValueError as exc:
-            raise InvalidInputError(f"{path} is not JSON: {exc}") from exc
 
     depths = [read_depth(data(d), d, args.depth_scale) for d in args.depth]
     intrs = [parse_intrinsics(data(i), i) for i in args.intrinsics]
@@ -196,7 +190,7 @@ def _depth_completion(args: argparse.Namespace, model, params):
         raise InvalidInputError("--mask-label needs --mask (the label image)")
     masks = [read_mask(data(m), m, label=args.mask_label) for m in masks_given] or [None] * n
     rgb = None if args.rgb is None else read_rgb(data(args.rgb), args.rgb)
-    poses = [pose_of(p) for p in poses_given]
+    poses = [read_camera_pose(p) for p in poses_given]
     if n == 1:
         done = complete_depth(model, depths[0], intrs[0], mask=masks[0], bbox=args.bbox,
                               seed_pixel=args.seed_pixel, camera_pose=poses[0] if poses else None,

@@ -118,8 +118,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def live_source(args: argparse.Namespace) -> Any:
     """The ``LiveSource`` of ``--live-source`` (``None`` without), checked now: a
     recording's topics and first frame, a camera pose file (``InvalidInputError``)."""
-    import json
-
+    from shapespace.app.cli import read_camera_pose
     from shapespace.app.service import LiveSource
     from shapespace.core.errors import InvalidInputError
 
@@ -141,12 +140,8 @@ def live_source(args: argparse.Namespace) -> Any:
         if not args.camera_pose:
             raise InvalidInputError("--live-source realsense needs --camera-pose FILE (a live "
                                     "camera has no tf)")
-        try:
-            pose = json.loads(Path(args.camera_pose).read_text())
-        except (OSError, ValueError) as exc:
-            raise InvalidInputError(f"cannot read the camera pose {args.camera_pose}: {exc}"
-                                    ) from None
-        return LiveSource.realsense(pose, args.base_frame or "base_link")
+        return LiveSource.realsense(read_camera_pose(args.camera_pose),
+                                    args.base_frame or "base_link")
     from shapespace.core.robot.recordings import FrameTopics
 
     if args.camera_pose is not None:

@@ -143,11 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _realsense(args: argparse.Namespace):
     """Live frames of a RealSense camera at a fixed pose: (frames, count, source name)."""
-    import json
-    from pathlib import Path
-
+    from shapespace.app.cli import read_camera_pose
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.perception.camera import parse_camera_pose
     from shapespace.core.robot.realsense import realsense_frames
 
     if args.bag:
@@ -156,9 +153,5 @@ def _realsense(args: argparse.Namespace):
         raise InvalidInputError("--realsense needs at least 1 frame")
     if not args.camera_pose:
         raise InvalidInputError("--realsense needs --camera-pose (a live camera has no tf)")
-    try:
-        pose = parse_camera_pose(json.loads(Path(args.camera_pose).read_text()))
-    except (OSError, ValueError) as exc:
-        raise InvalidInputError(f"cannot read the camera pose {args.camera_pose}: {exc}") from None
-    frames = realsense_frames(pose, count=args.realsense)
+    frames = realsense_frames(read_camera_pose(args.camera_pose), count=args.realsense)
     return (f for i, f in enumerate(frames) if i % args.every == 0), args.realsense, "realsense"

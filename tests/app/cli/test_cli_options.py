@@ -88,3 +88,31 @@ def test_the_installed_command_exits_2_on_an_unknown_option(tmp_path):
     )
     assert out.returncode == 2
     assert "unrecognized arguments: --bogus" in out.stderr
+
+
+def test_a_camera_pose_file_is_read_one_way_for_every_command(tmp_path):
+    """``complete --camera-pose``, ``track --realsense --camera-pose`` and ``serve
+    --live-source realsense --camera-pose`` read the file with one function: a 4×4 or
+    position + quaternion; a missing, non-JSON or non-pose file names the file."""
+    import json
+
+    import numpy as np
+    import pytest
+    from shapespace.app.cli import read_camera_pose
+    from shapespace.core.errors import InvalidInputError
+
+    m = np.eye(4)
+    m[:3, 3] = (0.1, -0.2, 0.5)
+    (tmp_path / "m.json").write_text(json.dumps(m.tolist()))
+    np.testing.assert_allclose(read_camera_pose(str(tmp_path / "m.json")), m)
+    (tmp_path / "q.json").write_text(json.dumps({"position": [0.1, -0.2, 0.5],
+                                                 "quaternion": [1, 0, 0, 0]}))
+    np.testing.assert_allclose(read_camera_pose(str(tmp_path / "q.json")), m)
+    with pytest.raises(InvalidInputError, match="cannot read the camera pose .*nope.json"):
+        read_camera_pose(str(tmp_path / "nope.json"))
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(InvalidInputError, match="camera pose .*bad.json is not JSON"):
+        read_camera_pose(str(tmp_path / "bad.json"))
+    (tmp_path / "odd.json").write_text(json.dumps([1, 2, 3]))
+    with pytest.raises(InvalidInputError, match="the camera pose .*odd.json: "):
+        read_camera_pose(str(tmp_path / "odd.json"))
