@@ -74,7 +74,8 @@ class LiveSource:
     height: int = 480
     fps: int = 30
     # the recording's checksums were checked (by check() or a first pass): replays skip it
-    _verified: list = field(default_factory=list, init=False, repr=False, compare=False)
+    _verified: threading.Event = field(default_factory=threading.Event, init=False,
+                                       repr=False, compare=False)
 
     @classmethod
     def realsense(cls, camera_pose: Any, base_frame: str = "base_link", **kw: Any
@@ -115,7 +116,7 @@ class LiveSource:
             if next(frames, None) is None:
                 raise InvalidInputError(f"recording {self.path.name}: no depth frames on "
                                         f"{self.topics.depth}")
-        self._verified.append(True)
+        self._verified.set()
 
     def frames(self, stop: threading.Event) -> Iterator[Any]:
         """The source's frames (``RecordedFrame`` or ``SkippedFrame``) at its own pace, until
@@ -138,7 +139,7 @@ class LiveSource:
             # the whole file's checksums once (check() or the first pass), not every replay
             with contextlib.closing(read_frames(self.path, self.topics,
                                                 tolerance_s=self.tolerance_s,
-                                                verify=not self._verified)) as frames:
+                                                verify=not self._verified.is_set())) as frames:
                 for f in frames:
                     if first is None:  # the clock starts at the first frame, not the open
                         t0, first = time.monotonic(), f.stamp_ns
@@ -147,7 +148,7 @@ class LiveSource:
                     if stop.wait(max(0.0, due - time.monotonic())):
                         return
                     yield f
-            self._verified.append(True)
+            self._verified.set()
             if not self.loop or not n:
                 return
             # looped: the next pass one mean frame period later, as a camera keeps its rate

@@ -309,8 +309,8 @@ def test_a_replay_checks_the_recordings_checksums_once(bag):
     (``read_frames(verify=False)``), a source never checked reads them on its first pass."""
     checked = LiveSource.recording(bag, TOPICS, speed=100.0)
     checked.check()
-    assert checked._verified
+    assert checked._verified.is_set()
     fresh = LiveSource.recording(bag, TOPICS, speed=100.0)
-    assert not fresh._verified
+    assert not fresh._verified.is_set()
     assert len(list(fresh.frames(threading.Event()))) == 4
-    assert fresh._verified
+    assert fresh._verified.is_set()
