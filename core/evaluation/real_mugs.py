@@ -18,7 +18,7 @@ procedural mug (the tests check it against the closed form):
 :func:`canonical_mug_transform` finds the frame: the body axis (a least-squares circle through
 the wall samples between 20 % and 80 % of the height, the handle's azimuths left out), the
 handle's azimuth (where the samples reach farthest beyond the body's radius), the bottom, and
-whether the opening faces +z (a ray down the axis meets the cavity's floor low, not a lid).
+whether the opening faces +z (``core.space.alignment.closed_end``: the floor lies on the axis).
 The input must stand upright along ±z (as scans and asset meshes do); a mug lying on its side
 is refused, not guessed.
 """
@@ -104,9 +104,12 @@ def canonical_mug_transform(mesh) -> MugFrame:
     ext = P.max(axis=0) - P.min(axis=0)
     if ext[2] <= 0 or ext[2] < 0.3 * max(ext[0], ext[1]):
         raise InvalidInputError("mug: it does not stand along z (too flat); stand it upright")
+    from shapespace.core.space.alignment import CLOSED_END_EVIDENCE, closed_end
+
+    # which end is open: the alignment's own test (a container's floor lies on its axis);
+    # turned over only on clear evidence that the top is the closed end
     flipped = False
-    up = _opening_up(mesh, P)
-    if not up:
+    if closed_end(P, np.array([0.0, 0.0, 1.0])) < -CLOSED_END_EVIDENCE:
         flipped = True
         F = np.diag([1.0, -1.0, -1.0])  # half a turn about x
         P = P @ F.T
@@ -136,18 +139,6 @@ def _crossings(mesh, origin, direction) -> np.ndarray:
     if len(t) > 1:
         t = t[np.concatenate([[True], np.diff(t) > 2e-4])]
     return t
-
-
-def _opening_up(mesh, P: np.ndarray) -> bool:
-    """Whether the cavity opens at +z: a ray down the axis from above meets the cavity's
-    floor in the lower half (a mug upside down shows its foot first, at the top)."""
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    c = 0.5 * (lo + hi)
-    t = _crossings(mesh, (c[0], c[1], hi[2] + 0.05), (0.0, 0.0, -1.0))
-    if not len(t):
-        raise InvalidInputError("mug: a ray down its middle meets nothing")
-    first_z = hi[2] + 0.05 - t[0]
-    return bool(first_z < lo[2] + 0.5 * (hi[2] - lo[2]))
 
 
 def to_canonical_mug(mesh):

@@ -292,6 +292,9 @@ def _turn_score(points: np.ndarray, up: np.ndarray) -> float:
     return float(np.mean(out))
 
 
+CLOSED_END_EVIDENCE = 0.5  # |closed_end| at or below this says nothing of which end is open
+
+
 def closed_end(points: np.ndarray, up: np.ndarray, axial: float = 0.35) -> float:
     """Which end of ``points (N, 3)`` along ``up`` is closed: +1 the lower one, −1 the upper.
 
@@ -341,7 +344,7 @@ def _vote_ups(clouds: list[np.ndarray], rounds: int = 3) -> list[tuple[np.ndarra
                 for sgn_u in (u, -u)]
         prof = np.array([_profile(p, u), _profile(p, -u)])
         closed = closed_end(p, u)  # counted only when one end is clearly open
-        closed = math.copysign(max(0.0, 2.0 * (abs(closed) - 0.5)), closed)
+        closed = math.copysign(max(0.0, 2.0 * (abs(closed) - CLOSED_END_EVIDENCE)), closed)
         evidence = 0.5 * np.array(stab) + np.array([closed, -closed])
         picks.append((u, src[k], evidence, prof))
     sign = [0 if ev[0] >= ev[1] else 1 for _, _, ev, _ in picks]
