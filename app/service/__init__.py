@@ -30,22 +30,18 @@ that changing them on a running service takes effect at once:
 - ``validation``: checks of client input (names, numbers, clouds, latents, poses, sizes) and
   the limits constants; ``output``: JSON-ready results; ``errors``: the service's error types;
 - ``options``: ``CompleteOptions``, ``TrainingOptions``; ``events``: the listeners;
-- ``models``: the registry of loaded models and the queries on them; ``grasps``: read, save,
-  warp; ``workers``: the fit worker processes and their pool; ``completion``: cloud parsing
-  and fits; ``training``: training jobs; ``live``: the live feed of a camera or a
-  recording (``live_feed``).
+- ``models``: the registry of loaded models and the queries on them (and the watch of the
+  user's folder); ``grasps``: read, save, warp; ``workers``: the fit worker processes and
+  their pool; ``uploads``: the folder uploads are staged in, their names and decoding;
+  ``completion``: cloud parsing and fits; ``training``: training jobs; ``job_folders``: the
+  private jobs folder and the removal of those left by killed services; ``live``: the live
+  feed (``live_feed``) of a ``live_source.LiveSource``, a camera or a recording.
 """
 
 from __future__ import annotations
 
-import contextlib
-import logging
-import os
 import shutil
-import tempfile
-import threading
-import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,12 +53,20 @@ from .errors import FitFailedError, FitTimeoutError, PayloadTooLargeError, Servi
 from .events import Listener, Listeners
 from .grasp_trial import DEFAULT_TRIAL_TIMEOUT_S, TrialInput
 from .grasps import Grasps
-from .live import LiveFeed, LiveFeeds, LiveSource, LiveUpdate
+from .job_folders import (
+    JOBS_PREFIX,
+    OWNER_FILE,
+    STALE_UNOWNED_S,
+    new_private_jobs_dir,
+    remove_stale_job_folders,
+)
+from .live import LiveFeed, LiveFeeds, LiveUpdate
+from .live_source import LiveSource
 from .models import GRASPS_FILE, ModelRegistry
 from .options import CompleteOptions, TrainingOptions
 from .training import DEFAULT_TRAIN_MEMORY_MB, DEFAULT_TRAIN_TIMEOUT_S, TrainingJobs
 from .trial_pool import run_trial_in_pool
-from .uploads import safe_upload_name
+from .uploads import UploadsFolder
 from .validation import (
     JOB_ID,
     MAX_ALPHA_ABS,
@@ -73,19 +77,14 @@ from .validation import (
     MAX_TRAINING_FILES,
     MESH_EXTENSIONS,
     MODEL_NAME,
-    check_upload_size,
     validate_model_name,
     validate_points,
 )
 from .workers import DEFAULT_FIT_MEMORY_MB, FitPool
 
-log = logging.getLogger("shapespace.service")
-JOBS_PREFIX = "shapespace-jobs-"
-OWNER_FILE = "owner.pid"
-STALE_UNOWNED_S = 3600.0  # a private jobs folder without an owner file, older than this
-
 __all__ = [
     "GRASPS_FILE",
+    "JOBS_PREFIX",
     "JOB_ID",
     "MAX_ALPHA_ABS",
     "MAX_COORD_ABS",
@@ -95,6 +94,8 @@ __all__ = [
     "MAX_TRAINING_FILES",
     "MESH_EXTENSIONS",
     "MODEL_NAME",
+    "OWNER_FILE",
+    "STALE_UNOWNED_S",
     "CompleteOptions",
     "DepthInput",
     "FitFailedError",
@@ -108,6 +109,7 @@ __all__ = [
     "ServiceBusyError",
     "TrainingOptions",
     "TrialInput",
+    "remove_stale_job_folders",
     "validate_model_name",
     "validate_points",
 ]
@@ -133,7 +135,7 @@ class Service:
     ``train_memory_mb``: time limit and address-space bound of each training process.
     ``trial_timeout_s``: time limit of a grasp trial (in a fit worker); ``hulls_cache_dir``:
     where trial meshes' convex decompositions are cached (default: the user cache folder).
-    ``live_source``: the camera or recording ``live_feed`` fits (``live.LiveSource``).
+    ``live_source``: the camera or recording ``live_feed`` fits (``live_source.LiveSource``).
     """
 
     def __init__(
@@ -167,18 +169,13 @@ class Service:
         self.trial_timeout_s = float(trial_timeout_s)
         # convex decompositions of trial meshes, by content hash (None: the user cache folder)
         self.hulls_cache_dir = None if hulls_cache_dir is None else str(hulls_cache_dir)
-        self.live_source = live_source  # the operator's live camera / recording (live.py)
+        self.live_source = live_source  # the operator's live camera / recording (live_source.py)
         self._own_jobs_dir = jobs_dir is None
-        if jobs_dir is None:
-            remove_stale_job_folders()
-            self.jobs_dir = Path(tempfile.mkdtemp(prefix=JOBS_PREFIX))
-            (self.jobs_dir / OWNER_FILE).write_text(str(os.getpid()))
-        else:
-            self.jobs_dir = Path(jobs_dir)
+        # job_folders.py: a private one is removed on close, or by the next service if killed
+        self.jobs_dir = new_private_jobs_dir() if jobs_dir is None else Path(jobs_dir)
         self.jobs_dir.mkdir(parents=True, exist_ok=True)
         self.uploads_dir = self.jobs_dir / "uploads"  # uploads streamed to disk
-        shutil.rmtree(self.uploads_dir, ignore_errors=True)  # left by a killed server
-        self.uploads_dir.mkdir(exist_ok=True)
+        self._uploads = UploadsFolder(self.uploads_dir)
 
         self._events = Listeners()
         self._registry = ModelRegistry(self.models_dir, self._events, self.shipped_dir)
@@ -260,17 +257,7 @@ class Service:
         """Call ``refresh_models`` every ``interval_s`` in a daemon thread (a model trained
         by the CLI shows in the viewer without a restart); returns the function that stops
         it."""
-        stop = threading.Event()
-
-        def loop() -> None:
-            while not stop.wait(interval_s):
-                try:
-                    self._registry.refresh()
-                except Exception:  # a watcher never takes the service down
-                    log.exception("model folder watch failed")
-
-        threading.Thread(target=loop, name="shapespace-model-watch", daemon=True).start()
-        return stop.set
+        return self._registry.watch(interval_s)
 
     def model_info(self, name: str) -> dict[str, Any]:
         """Card, latent spreads, explained variance and the training instances' latents;
@@ -343,7 +330,7 @@ class Service:
         worker (under its time and memory limits, as the API's uploads are).
 
         Returns ``(points (N, 3), notes)``; notes say e.g. how many NaN rows were dropped."""
-        with self._staged(data, filename, fmt) as path:
+        with self._uploads.staged(data, filename, fmt, self.max_upload_bytes) as path:
             return self._completion.decode_file(
                 path, filename, fmt, max_upload_bytes=self.max_upload_bytes,
                 fit_timeout_s=self.fit_timeout_s, queue_timeout_s=self.queue_timeout_s,
@@ -377,28 +364,12 @@ class Service:
         """``complete`` on an uploaded file's bytes (format from ``fmt``, name or content);
         decoded in the fit worker, under its time and memory limits."""
         self._registry.entry(name)  # 404 before anything else
-        with self._staged(data, filename, fmt) as path:
+        with self._uploads.staged(data, filename, fmt, self.max_upload_bytes) as path:
             return self.complete_file(name, path, filename, fmt, options)
-
-    @contextlib.contextmanager
-    def _staged(self, data: bytes, filename: str | None, fmt: str | None) -> Iterator[Path]:
-        """``data`` checked (413 by size, 415 by name) and written to a fresh file in the
-        uploads folder for a worker to read; removed afterwards."""
-        check_upload_size(len(data), self.max_upload_bytes, f"the upload has {len(data)} bytes")
-        safe_upload_name(filename, fmt)  # 415 before staging
-        path = self.new_upload_path()
-        try:
-            path.write_bytes(data)
-            yield path
-        finally:
-            path.unlink(missing_ok=True)
 
     def new_upload_path(self) -> Path:
         """A fresh file name in the uploads folder (the caller writes and removes it)."""
-        self.uploads_dir.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(prefix="upload-", suffix=".tmp", dir=self.uploads_dir)
-        os.close(fd)
-        return Path(name)
+        return self._uploads.new_path()
 
     def complete_file(
         self,
@@ -509,42 +480,3 @@ class Service:
         finished job's record; returns the record."""
         return self._training.cancel(job_id)
 
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
-        return True
-    return True
-
-
-def remove_stale_job_folders(root: Path | str | None = None) -> list[Path]:
-    """Remove private jobs folders (``shapespace-jobs-*`` in ``root``, default the temp
-    folder) left by services that died without closing (killed with -9): those whose owner
-    process is gone, or, without an owner file, untouched for an hour. Returns them."""
-    root = Path(root if root is not None else tempfile.gettempdir())
-    removed = []
-    try:
-        candidates = list(root.glob(JOBS_PREFIX + "*"))
-    except OSError:
-        return removed
-    for d in candidates:
-        try:
-            if not d.is_dir() or d.is_symlink() or d.stat().st_uid != os.getuid():
-                continue
-            owner = d / OWNER_FILE
-            if owner.is_file():
-                try:
-                    stale = not _pid_alive(int(owner.read_text().strip()))
-                except ValueError:
-                    stale = True
-            else:
-                stale = time.time() - d.stat().st_mtime > STALE_UNOWNED_S
-        except OSError:
-            continue
-        if stale:
-            shutil.rmtree(d, ignore_errors=True)
-            removed.append(d)
-    return removed

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -150,6 +151,21 @@ class ModelRegistry:
         for name in loaded:  # outside the lock: a listener may ask the registry for more
             self._events.notify("model_added", name)
         return loaded
+
+    def watch(self, interval_s: float) -> Callable[[], None]:
+        """Call ``refresh`` every ``interval_s`` in a daemon thread (a model trained by the
+        CLI shows without a restart); returns the function that stops it."""
+        stop = threading.Event()
+
+        def loop() -> None:
+            while not stop.wait(interval_s):
+                try:
+                    self.refresh()
+                except Exception:  # a watcher never takes the service down
+                    log.exception("model folder watch failed")
+
+        threading.Thread(target=loop, name="shapespace-model-watch", daemon=True).start()
+        return stop.set
 
     # ------------------------------------------------------------------ lookup
 

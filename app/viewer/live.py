@@ -105,7 +105,7 @@ class LiveCamera:
 
     @property
     def source(self) -> Any:
-        """The server's live source (``service.live.LiveSource``), or ``None``."""
+        """The server's live source (``service.live_source.LiveSource``), or ``None``."""
         return self.s.service.live_source
 
     # ------------------------------------------------------------------ controls

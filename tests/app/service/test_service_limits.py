@@ -2,8 +2,9 @@
 
 Uploads decoded in the fit worker under its memory and time limits; grasp sets bounded and
 warped in the worker; names full-matched; training in a separate process with a time limit,
-a memory bound, cancellation and records that survive a restart; stale private job folders
-removed; a killed worker retried once, then 503; clouds of an impossible scale refused.
+a memory bound, cancellation and records that survive a restart; a killed worker retried
+once, then 503; clouds of an impossible scale refused (stale private job folders:
+``test_service_job_folders.py``).
 """
 
 from __future__ import annotations
@@ -12,9 +13,6 @@ import json
 import os
 import signal
 import struct
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -29,7 +27,6 @@ from shapespace.app.service import (
     Service,
     ServiceBusyError,
     TrainingOptions,
-    remove_stale_job_folders,
 )
 from shapespace.app.service.training_worker import MAX_SAMPLING_FACES, decimated
 from shapespace.app.service.validation import (
@@ -266,33 +263,6 @@ def test_huge_meshes_are_decimated_before_sampling() -> None:
     np.testing.assert_allclose(np.linalg.norm(small.vertices, axis=1), 1.0, atol=0.02)
     same, changed = decimated(trimesh.creation.icosphere(subdivisions=2))
     assert not changed and len(same.faces) == 320
-
-
-# ----------------------------------------------------------------------------- 8: stale folders
-
-
-def test_stale_private_job_folders_are_removed_on_start(models_dir: Path) -> None:
-    dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
-    stale = Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))
-    (stale / "owner.pid").write_text(str(dead.pid))
-    (stale / "mesh_000.ply").write_bytes(b"x" * 100)
-    old = Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))  # no owner file, 2 h old
-    os.utime(old, (time.time() - 7200, time.time() - 7200))
-    alive = Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))  # a running service's
-    (alive / "owner.pid").write_text(str(os.getpid()))
-    try:
-        with Service(models_dir) as svc:
-            assert not stale.exists() and not old.exists()
-            assert alive.exists() and svc.jobs_dir.exists()
-            assert (svc.jobs_dir / "owner.pid").read_text() == str(os.getpid())
-        assert remove_stale_job_folders() == []  # nothing else stale left to find
-    finally:
-        for d in (stale, old, alive):
-            if d.exists():
-                import shutil
-
-                shutil.rmtree(d)
 
 
 # ----------------------------------------------------------------------------- 9: dead workers

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 from _robot_bags import scene, write_ros2_bag
 from shapespace.app.service import GRASPS_FILE, LiveFeed, LiveSource, Service, ServiceBusyError
-from shapespace.app.service.live import FrameBuffer
 from shapespace.core.errors import InvalidInputError, NotFoundError
 from shapespace.core.robot import FrameTopics, read_frames, track
 from shapespace.core.space import deform
@@ -113,17 +112,6 @@ def test_a_slow_consumer_drops_frames_and_counts_them(service, bag):
     assert s.fitted + s.dropped + s.skipped + s.stale == 4  # every frame accounted for
     assert feed.buffer.most_held == feed.buffer.capacity == 1  # never more waited
     assert s.fitted == sum(u.result is not None for u in got)
-
-
-def test_the_buffer_keeps_the_newest_frames():
-    buf = FrameBuffer(2)
-    assert [buf.put(k) for k in range(5)] == [False, False, True, True, True]
-    assert (buf.dropped, len(buf), buf.most_held) == (3, 2, 2)
-    assert [buf.get(0.0), buf.get(0.0), buf.get(0.0)] == [3, 4, None]
-    buf.close()
-    assert buf.finished and buf.get(5.0) is None  # closed: no wait
-    with pytest.raises(InvalidInputError):
-        FrameBuffer(0)
 
 
 def test_every_n_takes_every_other_frame(service, bag):
@@ -302,15 +290,3 @@ def test_feeds_are_bounded_to_leave_a_worker_for_other_fits(bag, tmp_path):
             svc.live_feed(MODEL, lambda u: None)
         assert feed.stop(timeout=60.0)
         svc.live_feed(MODEL, lambda u: None).stop()  # room again
-
-
-def test_a_replay_checks_the_recordings_checksums_once(bag):
-    """``check()`` reads the checksums; the feed's passes after it do not read them again
-    (``read_frames(verify=False)``), a source never checked reads them on its first pass."""
-    checked = LiveSource.recording(bag, TOPICS, speed=100.0)
-    checked.check()
-    assert checked._verified.is_set()
-    fresh = LiveSource.recording(bag, TOPICS, speed=100.0)
-    assert not fresh._verified.is_set()
-    assert len(list(fresh.frames(threading.Event()))) == 4
-    assert fresh._verified.is_set()
