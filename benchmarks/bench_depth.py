@@ -22,13 +22,13 @@ import argparse
 import csv
 import io
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
 from shapespace.core.data.categories import CATEGORIES
-from shapespace.core.fit.inference import InferenceParams
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
@@ -98,7 +98,7 @@ def _bare(model, frame, known) -> float:
     try:
         perception.complete_depth(model, frame.depth, frame.intrinsics,
                                   camera_pose=frame.camera_pose if known == "pose" else None,
-                                  params=InferenceParams(free_space=False))
+                                  params=replace(perception.DEPTH_PARAMS, free_space=False))
     except Exception:  # noqa: BLE001 - the main call records failures
         pass
     return time.perf_counter() - t

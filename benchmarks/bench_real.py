@@ -36,7 +36,10 @@ latency depth frame in memory → grasps (one thread).
 box and grown box), ``--rounds`` times each, round-robin, one thread: per fit the median
 and the fastest run, and over the fits the median of their medians and of their fastest
 runs (a shared machine's load only ever adds time: the fastest run is the code's own cost,
-the median what a busy machine gives).
+the median what a busy machine gives). Each run is timed twice in a row, once with a depth
+frame's parameters (``DEPTH_PARAMS``, what the product uses) and once with a cloud's
+(``InferenceParams()``: 400 points a level, the tighter stop), which go first in turn:
+the baseline measured on the same machine state, and the ratio of each fit's medians.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
 from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.fit.params import InferenceParams
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import intrinsics_from_dict, look_at, project
@@ -396,36 +400,55 @@ def summarise(rows: list[dict], command: str) -> str:
 
 
 def run_timing(models, frames, rounds: int) -> list[dict]:
-    """Seconds of every real fit, ``rounds`` times round-robin: ``{object, mode, runs}``."""
+    """Seconds of every real fit, ``rounds`` times round-robin, with a depth frame's
+    parameters and with a cloud's (alternating which goes first): ``{object, mode, runs,
+    cloud_runs}``."""
     jobs = _real_jobs(frames)
-    runs: list[list[float]] = [[] for _ in jobs]
-    for _ in tqdm(range(rounds), desc="timing rounds"):
+    configs = {"depth": perception.DEPTH_PARAMS, "cloud": InferenceParams()}
+    runs: dict[str, list[list[float]]] = {c: [[] for _ in jobs] for c in configs}
+    for r in tqdm(range(rounds), desc="timing rounds"):
         for k, (_, _, fr, kw) in enumerate(jobs):
-            t0 = time.perf_counter()
-            perception.complete_depth(models[fr["category"]], fr["depth"], fr["intrinsics"],
-                                      **kw)
-            runs[k].append(time.perf_counter() - t0)
-    return [{"object": name, "mode": mode, "runs": r}
-            for (name, mode, _, _), r in zip(jobs, runs, strict=True)]
+            order = list(configs) if (r + k) % 2 == 0 else list(configs)[::-1]
+            for c in order:
+                t0 = time.perf_counter()
+                perception.complete_depth(models[fr["category"]], fr["depth"],
+                                          fr["intrinsics"], params=configs[c], **kw)
+                runs[c][k].append(time.perf_counter() - t0)
+    return [{"object": name, "mode": mode, "runs": d, "cloud_runs": c}
+            for (name, mode, _, _), d, c in zip(jobs, runs["depth"], runs["cloud"],
+                                                 strict=True)]
 
 
 def summarise_timing(rows: list[dict], command: str) -> str:
-    """The latency page: per fit the median and fastest run, over the fits the medians."""
-    med = [1000 * float(np.median(r["runs"])) for r in rows]
-    best = [1000 * float(np.min(r["runs"])) for r in rows]
+    """The latency page: per fit the median and fastest run, over the fits the medians;
+    beside them the same fits with a cloud's parameters, timed in the same rounds."""
+    def ms(key: str, f) -> list[float]:
+        return [1000 * float(f(r[key])) for r in rows]
+
+    med, best = ms("runs", np.median), ms("runs", np.min)
+    cmed, cbest = ms("cloud_runs", np.median), ms("cloud_runs", np.min)
+    ratio = [m / c for m, c in zip(med, cmed, strict=True)]
     out = ["# Real depth frames → grasps: latency\n",
            f"Command: `{command}` (one thread, in process, depth frame in memory → grasps; "
-           f"{len(rows[0]['runs']) if rows else 0} runs of each fit, round-robin).\n"]
+           f"{len(rows[0]['runs']) if rows else 0} runs of each fit, round-robin; each run "
+           "timed with a depth frame's parameters, `DEPTH_PARAMS`, and right before or after "
+           "it, in turn, with a cloud's, `InferenceParams()`).\n"]
     out.append(markdown_table(
-        ["fits", "median over fits of each fit's median ms", "median over fits of each "
-         "fit's fastest ms", "fastest ms (range over fits)", "goal"],
-        [[len(rows), f"{np.median(med):.0f}" if rows else "–",
-          f"{np.median(best):.0f}" if rows else "–",
-          f"{min(best):.0f}–{max(best):.0f}" if rows else "–", "p50 ≤ 100 ms"]]))
+        ["parameters", "fits", "median over fits of each fit's median ms", "median over fits "
+         "of each fit's fastest ms", "fastest ms (range over fits)", "goal"],
+        [[name, len(rows), f"{np.median(m):.0f}" if rows else "–",
+          f"{np.median(b):.0f}" if rows else "–",
+          f"{min(b):.0f}–{max(b):.0f}" if rows else "–", goal]
+         for name, m, b, goal in (("depth frame (DEPTH_PARAMS)", med, best, "p50 ≤ 100 ms"),
+                                  ("cloud (InferenceParams())", cmed, cbest, "–"))]))
+    if rows:
+        out.append(f"\nDepth over cloud parameters, per fit (ratio of medians): median "
+                   f"{np.median(ratio):.3f}, range {min(ratio):.3f}–{max(ratio):.3f}.\n")
     out.append("\nFit by fit:\n")
-    out.append(markdown_table(["frame", "mode", "median ms", "fastest ms"],
-                              [[r["object"], r["mode"], f"{m:.0f}", f"{b:.0f}"]
-                               for r, m, b in zip(rows, med, best, strict=True)]))
+    out.append(markdown_table(
+        ["frame", "mode", "median ms", "fastest ms", "cloud params median ms", "ratio"],
+        [[r["object"], r["mode"], f"{m:.0f}", f"{b:.0f}", f"{c:.0f}", f"{q:.3f}"]
+         for r, m, b, c, q in zip(rows, med, best, cmed, ratio, strict=True)]))
     return "\n".join(out)
 
 

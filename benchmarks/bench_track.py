@@ -28,7 +28,6 @@ from _common import ROOT, markdown_table, write_result
 sys.path.insert(0, str(ROOT / "tests"))
 
 from _robot_bags import scene, write_ros2_bag  # noqa: E402
-from shapespace.core.fit.inference import InferenceParams  # noqa: E402
 from shapespace.core.robot import FrameTopics, ResultWriter, read_frames, track  # noqa: E402
 from shapespace.core.robot.track import WarmStart  # noqa: E402
 
@@ -55,7 +54,7 @@ def main() -> None:
         for workers in (1, 2):
             with ResultWriter(tmp / f"out{workers}.mcap") as writer:
                 s = track(MODEL, read_frames(bag, TOPICS), "base_link", sink=writer.write,
-                          params=InferenceParams(), workers=workers, keep=True, warm=warm)
+                          params=None, workers=workers, keep=True, warm=warm)
             key = ("warm" if warm else "cold", workers)
             fps[key] = s.frames / s.seconds
             fit_ms = 1000 * float(np.median([r.seconds for r in s.results]))

@@ -227,10 +227,12 @@ def _write_out(args: argparse.Namespace, model, result):
 
 def run(args: argparse.Namespace) -> int:
     import json
+    from dataclasses import replace
 
     from shapespace.core.data.io import read_cloud
     from shapespace.core.errors import InvalidInputError
     from shapespace.core.fit.inference import InferenceParams, infer
+    from shapespace.core.perception.depth import DEPTH_PARAMS
     from shapespace.core.space import load_model
 
     if args.starts < 1 or args.max_iterations < 1:
@@ -246,7 +248,10 @@ def run(args: argparse.Namespace) -> int:
         from shapespace.core.space.surface import require_surface
 
         require_surface(model)
-    params = InferenceParams(
+    # a depth frame's fit starts from DEPTH_PARAMS (fewer points, looser stop), a cloud's from
+    # the plain defaults: the same figures as the Python and REST calls of each
+    params = replace(
+        DEPTH_PARAMS if args.depth else InferenceParams(),
         energy=args.energy,
         starts=args.starts,
         estimate_scale=not args.no_scale,

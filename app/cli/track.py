@@ -64,11 +64,12 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import os
     import sys
+    from dataclasses import replace
     from pathlib import Path
 
     from shapespace.app.cli import resolve_model
     from shapespace.core.errors import InvalidInputError
-    from shapespace.core.fit.inference import InferenceParams
+    from shapespace.core.perception.depth import DEPTH_PARAMS
     from shapespace.core.robot.recordings import FrameTopics, read_frames, recording_topics
     from shapespace.core.robot.results import ResultWriter
     from shapespace.core.robot.track import WarmStart, track
@@ -98,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         source = Path(args.bag).name
     # the topics (or the camera) are checked, with a clear error, before the output exists
     first = next(frames, None)
-    params = InferenceParams(starts=args.starts)
+    params = replace(DEPTH_PARAMS, starts=args.starts)
     live = None
     if args.live is not None:
         from shapespace.app.live.server import LiveResults

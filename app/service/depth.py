@@ -159,7 +159,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         read_mask,
         read_rgb,
     )
-    from shapespace.core.perception.depth import complete_depth
+    from shapespace.core.perception.depth import DEPTH_PARAMS, complete_depth
 
     from .tasks import cached_model, inference_params
 
@@ -178,7 +178,7 @@ def fit_depth(request: dict[str, Any], cache: dict, known: set[str]) -> dict[str
         rgb = read_rgb(Path(f["rgb"][0]).read_bytes(), f["rgb"][1])
     pose = None if f["camera_pose"] is None else np.asarray(f["camera_pose"], dtype=float)
     grasps = tuple(request.get("grasps") or ())
-    params = inference_params(request["overrides"], known)
+    params = inference_params(request["overrides"], known, DEPTH_PARAMS)
     if "frames" in request:
         return fit_frames(request, model, params, grasps)
     done = complete_depth(

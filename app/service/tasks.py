@@ -38,11 +38,13 @@ def cached_model(request: dict[str, Any], cache: dict[str, tuple[float, Any]]) -
     return cache[folder][1]
 
 
-def inference_params(overrides: dict[str, Any], known: set[str]) -> Any:
-    """``InferenceParams`` with the request's overrides (unknown keys ignored)."""
+def inference_params(overrides: dict[str, Any], known: set[str], base: Any = None) -> Any:
+    """``base`` (default ``InferenceParams()``, a cloud's) with the request's overrides
+    (unknown keys ignored)."""
     from shapespace.core.fit.inference import InferenceParams
 
-    return replace(InferenceParams(), **{k: v for k, v in overrides.items() if k in known})
+    base = InferenceParams() if base is None else base
+    return replace(base, **{k: v for k, v in overrides.items() if k in known})
 
 
 def in_units(result: Any, k: float) -> Any:

@@ -34,6 +34,7 @@ from shapespace.core.perception.camera import (
     up_in_camera,
 )
 from shapespace.core.perception.depth import (
+    DEPTH_PARAMS,
     DepthCompletion,
     DepthObservation,
     complete_depth,
@@ -68,6 +69,7 @@ from shapespace.core.perception.segmentation import (
 )
 
 __all__ = [
+    "DEPTH_PARAMS",
     "DepthCompletion",
     "DepthObservation",
     "Frame",

@@ -18,11 +18,19 @@ from typing import Any
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
+from shapespace.core.fit.params import InferenceParams
 from shapespace.core.perception.camera import Intrinsics, to_frame, up_in_camera
 from shapespace.core.perception.segmentation import Plane, SegmentParams, segment
 from shapespace.core.transforms import upright_rotation
 
 UP_SOURCES = ("given", "camera pose", "support plane")
+# A depth frame's fit: 350 points on the fine level (a cloud's default: 400) and a looser stop
+# (energy change 5e-4, not 2e-4): against a frame's millimetres of sensor noise the last
+# points and iterations bought nothing on the real and rendered frames (bench_real,
+# bench_look_again, bench_depth: level or better), and a real frame's fit takes less time
+# (real_latency.md times both in one run). 300 points lost a lying mug's resting pose
+# (tests/core/perception/test_depth.py) and fewer coarse points raised false alarms.
+DEPTH_PARAMS = InferenceParams(model_points=350, fit_points=350, tolerance=5e-4)
 
 
 @dataclass(frozen=True)
@@ -126,7 +134,7 @@ def infer_upright(model, points: np.ndarray, up: object | None, params=None,
     """
     from dataclasses import replace
 
-    from shapespace.core.fit.inference import InferenceParams, infer
+    from shapespace.core.fit.inference import infer
     from shapespace.core.transforms import matrix_to_quaternion, quaternion_to_matrix
 
     params = InferenceParams() if params is None else params
@@ -351,7 +359,8 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     """Depth frame → object → upright fit → warped grasps, in the camera (and base) frame.
 
     ``grasps`` defaults to the model's own; ``params`` are the
-    :class:`~shapespace.core.fit.inference.InferenceParams` (its viewpoint and up are set here).
+    :class:`~shapespace.core.fit.inference.InferenceParams` (its viewpoint and up are set
+    here; default :data:`DEPTH_PARAMS`).
     A ``rotation_prior`` prefers the canonical orientation in the robot's base frame
     (``params.prior_rotation`` is read there, default identity), so it needs the
     ``camera_pose``: the camera's own frame says nothing of how the object stands.
@@ -365,7 +374,6 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     from dataclasses import replace
 
     from shapespace.core.fit.confidence import NOISE_SIGMAS, assess, extrapolation
-    from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.fit.params import prior_matrix
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.free_space import FREE_SPACE_MARGIN, free_space_violation
@@ -374,7 +382,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     obs = observe_depth(depth, intrinsics, mask=mask, bbox=bbox, seed_pixel=seed_pixel,
                         camera_pose=camera_pose, up=up, params=segment_params,
                         mask_label=mask_label, rgb=rgb)
-    params = InferenceParams() if params is None else params
+    params = DEPTH_PARAMS if params is None else params
     if params.rotation_prior > 0:
         if obs.camera_pose is None:
             raise InvalidInputError("rotation_prior on a depth frame needs its camera_pose: "

@@ -247,18 +247,18 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     """Frames → one observation → upright fit → warped grasps, all in the base frame.
 
     ``params``: :class:`~shapespace.core.fit.inference.InferenceParams` (its viewpoints and
-    up are set here; ``prior_rotation`` is read in the base frame). ``next_view``: propose
+    up are set here; ``prior_rotation`` is read in the base frame; default a depth frame's,
+    :data:`~shapespace.core.perception.depth.DEPTH_PARAMS`). ``next_view``: propose
     the view that best settles the fit (:func:`~shapespace.core.perception.next_view.
     propose_next_view`, within ``reach``): ``None`` (default) when the fit is flagged
     (ambiguous or suspect) or leaves its grasps in doubt (``grasp_doubt`` of the warped
     grasps at least ``LOOK_DOUBT``), ``True`` always, ``False`` never.
     """
     from shapespace.core.fit.confidence import assess
-    from shapespace.core.fit.inference import InferenceParams
     from shapespace.core.grasping.warp import warp_poses
-    from shapespace.core.perception.depth import infer_upright
+    from shapespace.core.perception.depth import DEPTH_PARAMS, infer_upright
 
-    params = InferenceParams() if params is None else params
+    params = DEPTH_PARAMS if params is None else params
     if params.viewpoint is not None or params.viewpoints is not None:
         raise InvalidInputError("the frames' camera poses are their viewpoints: give none")
     obs = observe_frames(frames, up_base=up_base, segment_params=segment_params,

@@ -136,11 +136,11 @@ def fit_frame(model, frame: RecordedFrame, base_frame: str, params=None, *,
               previous: FrameResult | None = None) -> FrameResult:
     """One recorded frame completed in ``base_frame`` (needs its camera pose); with ``warm``
     and a ``previous`` result (its ``rotation``), a warm fit checked against it first."""
-    from shapespace.core.fit.inference import InferenceParams
+    from shapespace.core.perception.depth import DEPTH_PARAMS
 
     if frame.camera_pose is None:
         raise InvalidInputError("the frame has no camera pose in the base frame")
-    params = InferenceParams() if params is None else params
+    params = DEPTH_PARAMS if params is None else params
     t = time.perf_counter()
     start = "cold"
     if warm is not None and previous is not None and previous.rotation is not None:

@@ -110,6 +110,23 @@ def test_a_clear_view_is_not_suspect(mug_model):
     assert done.result.alternatives == ()
 
 
+def test_a_depth_frame_is_fitted_with_depth_params_unless_told_otherwise(mug_model):
+    """The default of a depth frame's fit is ``DEPTH_PARAMS`` (350 points on the fine
+    level), a cloud's is ``InferenceParams()`` (400); the fit says which subsets it used."""
+    from shapespace.core.fit.params import InferenceParams
+
+    frame, _ = _scene((0.6, 0.2, 0.35))
+
+    def subsets(**kw) -> str:
+        done = perception.complete_depth(mug_model, frame.depth, frame.intrinsics,
+                                         camera_pose=frame.camera_pose, **kw)
+        return next(n for n in done.result.notes if n.startswith("EM on farthest-point"))
+
+    assert perception.DEPTH_PARAMS.fit_points == perception.DEPTH_PARAMS.model_points == 350
+    assert "350 of 1000 canonical" in subsets()
+    assert "400 of 1000 canonical" in subsets(params=InferenceParams())
+
+
 def test_a_rotation_prior_on_a_depth_frame_prefers_the_base_frames_orientation(mug_model):
     """A held-out mug on the table, its handle along the base's +x, seen from 154° round
     (the body hides the handle). With the camera pose and ``rotation_prior``, the fit
