@@ -16,7 +16,7 @@ from shapespace.app.api import create_app
 from shapespace.core.data.categories import CATEGORIES, instance_params
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at, read_depth, to_frame
-from shapespace.core.perception.depth import observe_depth
+from shapespace.core.perception.depth import DEPTH_PARAMS, infer_upright, observe_depth
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
 from shapespace.core.transforms import quaternion_to_matrix
 
@@ -70,13 +70,20 @@ def with_pose(client, frame):
 
 
 def test_a_depth_frame_and_the_equivalent_cloud_give_the_same_fit(client, frame, with_pose):
-    # the segmented points, computed independently by core from the same PNG
+    # the segmented points, computed independently by core from the same PNG, and fitted by
+    # core as a cloud seen from the origin, with a depth frame's parameters (DEPTH_PARAMS)
+    from shapespace.core.space import load_model
+
     depth = read_depth(frame["png"], "d.png")
     obs = observe_depth(depth, INTR, camera_pose=frame["pose"])
+    model = load_model(SHIPPED_MODELS_DIR / "mug")
+    cloud = infer_upright(model, obs.points, obs.up, DEPTH_PARAMS,
+                          viewpoint=np.zeros(3)).to_dict(model)
+    # the cloud endpoint fits with a cloud's parameters (more points): not the same fit
     r = client.post("/models/mug/complete", json={
         "points": obs.points.tolist(), "viewpoint": [0.0, 0.0, 0.0], "up": obs.up.tolist()})
     assert r.status_code == 200, r.text
-    cloud = r.json()
+    assert not np.allclose(r.json()["latent"], cloud["latent"], atol=1e-6)
     d = with_pose
     assert d["frame"] == "camera" and d["observed_points"] == len(obs.points)
     np.testing.assert_allclose(d["latent"], cloud["latent"], atol=1e-6)
