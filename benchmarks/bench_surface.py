@@ -1,9 +1,11 @@
 """Completed surfaces: accuracy to the true surface, and what warping a mesh adds to a fit.
 
     flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py   # ~5 min
+    ... bench_surface.py --model models/mug --model data/models/my_mug --no-speed --out x.md
 
-Accuracy: the shipped mug model on partial views (``view_directions(6)[:3]``) of held-out
-procedural mugs (seed 1000, indices 1..``--mugs``) and of the real YCB mug scan
+Accuracy: the shipped mug model (or each ``--model`` folder, side by side in one run) on
+partial views (``view_directions(6)[:3]``) of held-out procedural mugs (seed 1000, indices
+1..``--mugs``) and of the real YCB mug scan
 (``../shared/data/ycb/mug_025.ply``, when present) and of the real mug scans of ``--real DIR``
 (default ``../shared_extra/mugs``, written by ``scripts/extract_real_mugs.py``; skipped when
 absent), default ``InferenceParams``. For each fit,
@@ -30,7 +32,7 @@ from _common import ROOT, markdown_table, write_result
 from shapespace.core.data.categories import CATEGORIES, instance_params
 from shapespace.core.data.sampling import full_view, partial_view, view_directions
 from shapespace.core.fit.inference import infer
-from shapespace.core.metrics import sample_surface, surface_distances
+from shapespace.core.metrics import point_to_mesh, sample_surface, surface_distances
 from shapespace.core.space import displacement, load_model
 from shapespace.core.space.surface import (
     CanonicalSurface,
@@ -45,6 +47,13 @@ if not YCB.exists():
 
 
 REAL = ROOT.parent / "shared_extra" / "mugs"
+
+# The YCB mug scan's lower cavity is not a mug's inner wall: below ~40 mm its one surface inside
+# the outer wall bulges 15-20 mm into the cavity (r 20-26 mm at z 20-30 mm) with no inner wall
+# behind it, over a 1.3 mm floor (above 40 mm the wall is 1.3 mm thick): the reconstruction
+# filled the corner a scanner cannot see. Besides the plain figure, the YCB rows give the
+# surface RMS with both surfaces' samples in this cylinder left out: r below, z between (m).
+YCB_FILLED = (0.0385, 0.0045, 0.043)
 
 
 def _real_scans(folder) -> list[tuple[str, str, trimesh.Trimesh]]:
@@ -70,7 +79,24 @@ def _cases(mugs: int, real=None) -> list[tuple[str, str, trimesh.Trimesh]]:
     return out + (_real_scans(real) if real is not None else [])
 
 
-def _measure(model, mesh, observed) -> dict:
+def _outside(points: np.ndarray, box) -> np.ndarray:
+    """``(N,)`` True where ``points`` ``(N, 3)`` lie outside the cylinder ``box``."""
+    r_max, z_lo, z_hi = box
+    r = np.hypot(points[:, 0], points[:, 1])
+    return ~((r < r_max) & (points[:, 2] > z_lo) & (points[:, 2] < z_hi))
+
+
+def masked_rms(true_mesh, completed, box, samples: int = 4000, seed: int = 0) -> float:
+    """Surface RMS both ways (the samples of ``surface_distances``) without the samples of
+    either surface inside the cylinder ``box`` (``YCB_FILLED``)."""
+    a_pts = sample_surface(true_mesh, samples, seed)
+    b_pts = sample_surface(completed, samples, seed + 1)
+    a = point_to_mesh(a_pts, completed)[_outside(a_pts, box)]
+    b = point_to_mesh(b_pts, true_mesh)[_outside(b_pts, box)]
+    return float(np.sqrt(0.5 * (np.mean(a * a) + np.mean(b * b))))
+
+
+def _measure(model, mesh, observed, mask=None) -> dict:
     t0 = time.perf_counter()
     r = infer(model, observed)
     fit_s = time.perf_counter() - t0
@@ -80,7 +106,9 @@ def _measure(model, mesh, observed) -> dict:
     from scipy.spatial import cKDTree
 
     pts_rms = float(np.sqrt(np.mean(cKDTree(r.completed).query(truth)[0] ** 2)))
-    return {"d": d, "points_rms": pts_rms, "fit_s": fit_s, "folded": cm.folded}
+    masked = None if mask is None else masked_rms(mesh, cm.to_trimesh(), mask)
+    return {"d": d, "points_rms": pts_rms, "fit_s": fit_s, "folded": cm.folded,
+            "masked": masked}
 
 
 def accuracy(model, mugs: int, real=None) -> tuple[str, dict]:
@@ -89,22 +117,28 @@ def accuracy(model, mugs: int, real=None) -> tuple[str, dict]:
         views = [("full (floor)", full_view(mesh, n_points=3000))]
         views += [(f"partial {k}", partial_view(mesh, d))
                   for k, d in enumerate(view_directions(6)[:3])]
+        mask = YCB_FILLED if kind == "real: YCB scan" else None
         for label, obs in views:
-            m = _measure(model, mesh, obs)
+            m = _measure(model, mesh, obs, mask)
             d = m["d"]
             rows.append([name, label, f"{1000 * d.rms:.2f}",
                          f"{1000 * d.true_to_completed_rms:.2f}",
                          f"{1000 * d.true_to_completed_p95:.2f}",
                          f"{1000 * d.completed_to_true_rms:.2f}",
                          f"{1000 * d.completed_to_true_p95:.2f}", f"{1000 * m['points_rms']:.2f}",
-                         "yes" if m["folded"] else "no"])
-            key = (kind, "full" if label.startswith("full") else "partial")
-            per_kind.setdefault(key, []).append((d.rms, m["points_rms"]))
+                         "yes" if m["folded"] else "no",
+                         "—" if m["masked"] is None else f"{1000 * m['masked']:.2f}"])
+            view = "full" if label.startswith("full") else "partial"
+            per_kind.setdefault((kind, view), []).append((d.rms, m["points_rms"]))
+            if m["masked"] is not None:
+                per_kind.setdefault((f"{kind}, filled cavity left out", view), []).append(
+                    (m["masked"], m["points_rms"]))
             print(rows[-1], flush=True)
     table = markdown_table(
         ["instance", "view", "surface RMS mm (both ways)", "true→completed RMS",
          "true→completed p95", "completed→true RMS", "completed→true p95",
-         "points RMS mm (true→M points)", "folded"], rows)
+         "points RMS mm (true→M points)", "folded", "surface RMS mm, filled cavity left out"],
+        rows)
     return table, per_kind
 
 
@@ -149,6 +183,17 @@ def speed(model, repeats: int) -> str:
          "prepare once ms"], rows)
 
 
+def _model_label(folder) -> str:
+    """The model folder as the page names it: relative to the checkout where it lies inside."""
+    from pathlib import Path
+
+    path = Path(folder).resolve()
+    try:
+        return str(path.relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -157,28 +202,46 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "surface.md"))
     ap.add_argument("--real", default=str(REAL),
                     help="folder of real mug scans in the canonical frame (skipped if absent)")
+    ap.add_argument("--model", action="append", default=None,
+                    help="mug model folder to measure (repeatable: side by side in one run; "
+                    "default: the shipped models/mug)")
+    ap.add_argument("--no-speed", action="store_true", help="accuracy only")
     args = ap.parse_args()
-    model = load_model(ROOT / "models" / "mug")
-    speed_table = speed(model, args.repeats)
-    print(speed_table, flush=True)
-    table, per_kind = accuracy(model, args.mugs, args.real)
-    med = [[kind, view, f"{len(v)}", f"{1000 * np.median([a for a, _ in v]):.2f}",
-            f"{1000 * np.max([a for a, _ in v]):.2f}", f"{1000 * np.median([b for _, b in v]):.2f}"]
-           for (kind, view), v in sorted(per_kind.items())]
+    folders = args.model or [str(ROOT / "models" / "mug")]
+    models = [(f, load_model(f)) for f in folders]
+    speed_table = None if args.no_speed else speed(models[0][1], args.repeats)
+    if speed_table:
+        print(speed_table, flush=True)
+    med, tables = [], []
+    for folder, model in models:
+        table, per_kind = accuracy(model, args.mugs, args.real)
+        label = _model_label(folder)
+        tables += [f"### {label}", "", table, ""] if len(models) > 1 else [table, ""]
+        med += [[label, kind, view, f"{len(v)}", f"{1000 * np.median([a for a, _ in v]):.2f}",
+                 f"{1000 * np.max([a for a, _ in v]):.2f}",
+                 f"{1000 * np.median([b for _, b in v]):.2f}"]
+                for (kind, view), v in sorted(per_kind.items())]
+    which = ("The shipped mug model's" if folders == [str(ROOT / "models" / "mug")]
+             else "Each mug model's")
     text = "\n".join([
         "# Completed surfaces", "",
-        "The shipped mug model's completed *mesh* (the closed canonical surface through the "
+        f"{which} completed *mesh* (the closed canonical surface through the "
         "fitted field) against the true mesh, beside the point metric on its M = "
-        f"{model.points} points; held-out procedural mugs (seed 1000), the real YCB mug "
+        f"{models[0][1].points} points; held-out procedural mugs (seed 1000), the real YCB mug "
         "scan and real Google Scanned Objects mug scans (when `--real` has them: "
         "`scripts/extract_real_mugs.py`, sources in its manifest). Surface RMS = sqrt of the "
-        "mean of the two directions' squared RMS.", "",
-        markdown_table(["instances", "view", "fits", "median surface RMS mm", "max mm",
-                        "median points RMS mm"], med), "",
-        "## Every fit", "", table, "",
-        "## Warping the surface (per fit)", "", speed_table, "",
-        "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py` (this "
-        "machine: 2 shared cores).", ""])
+        "mean of the two directions' squared RMS. The YCB scan's lower cavity is a "
+        "reconstruction's fill, not a mug's wall (`YCB_FILLED` in the script says why); its "
+        "'filled cavity left out' rows leave that cylinder's samples of both surfaces out.", "",
+        markdown_table((["model"] if len(models) > 1 else [])
+                       + ["instances", "view", "fits", "median surface RMS mm", "max mm",
+                          "median points RMS mm"],
+                       [row if len(models) > 1 else row[1:] for row in med]), "",
+        "## Every fit", "", *tables,
+        *(["## Warping the surface (per fit)", "", speed_table, ""] if speed_table else []),
+        "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py"
+        + "".join(f" --model {f}" for f in (args.model or []))
+        + (" --no-speed" if args.no_speed else "") + "` (this machine: 2 shared cores).", ""])
     write_result(args.out, text)
     print(text)
     return 0

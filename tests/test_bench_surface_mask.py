@@ -1,0 +1,54 @@
+"""benchmarks/bench_surface.py's masked surface RMS (the YCB scan's filled cavity left out):
+closed forms on parallel plates, and the mask drops both surfaces' samples in the cylinder."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location("bench_surface",
+                                                      ROOT / "benchmarks" / "bench_surface.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
+def _plate(x0, x1, y0, y1, z):
+    v = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], float)
+    return trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+
+
+def test_masked_rms_leaves_out_the_cylinder_on_both_sides():
+    b = _bench()
+    box = (0.02, 0.01, 0.03)  # r < 20 mm, 10 < z < 30 mm
+    inside, far = _plate(-0.01, 0.01, -0.01, 0.01, 0.02), _plate(0.1, 0.12, 0.1, 0.12, 0.0)
+    true = trimesh.util.concatenate([inside, far])
+    # far plate 1 mm off; the plate inside the cylinder 5 mm off (and still inside it)
+    moved = trimesh.util.concatenate([_plate(-0.01, 0.01, -0.01, 0.01, 0.025),
+                                      _plate(0.1, 0.12, 0.1, 0.12, 0.001)])
+    assert b.masked_rms(true, moved, box) == pytest.approx(0.001, rel=1e-4)
+    # without the mask (a cylinder that holds nothing) the inner plate's 5 mm count
+    plain = b.masked_rms(true, moved, (0.0, 1.0, 2.0))
+    assert plain > 0.003  # about sqrt((5² + 1²) / 2) mm: half the area is inside
+    d = b.surface_distances(true, moved, samples=4000)
+    assert plain == pytest.approx(d.rms, rel=1e-9)  # the same samples as surface_distances
+
+
+def test_the_ycb_mask_is_inside_the_scan_wall():
+    b = _bench()
+    r_max, z_lo, z_hi = b.YCB_FILLED
+    # the cylinder keeps inside the YCB mug's body (outer wall ~40.5 mm, 81 mm high)
+    assert r_max < 0.0405 and 0 < z_lo < z_hi < 0.081
