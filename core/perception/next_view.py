@@ -203,10 +203,16 @@ def depth_disagreement(depths: np.ndarray, weights: np.ndarray, cap: float = CAP
     view = np.nonzero(any_cov)[0]
     z, c = Z[any_cov], C[any_cov]  # (K, H) over the covered pixels only
     zz = np.where(c, z, 0.0)
-    both = c[:, :, None] & c[:, None, :]
-    d = np.where(both, np.minimum(np.abs(zz[:, :, None] - zz[:, None, :]), cap),
-                 np.where(c[:, :, None] ^ c[:, None, :], cap, 0.0))  # (K, H, H)
-    per_pixel = np.einsum("kij,i,j->k", d, p, p)
+    # Σ_ij p_i p_j d_ij = 2 Σ_{i<j} p_i p_j d_ij (d symmetric, d_ii = 0): one (K,) pass per
+    # pair instead of (K, H, H) arrays, the proposal's largest cost (~1/3 of the time, the
+    # same values to rounding)
+    per_pixel = np.zeros(len(z))
+    for i in range(H):
+        for j in range(i + 1, H):
+            ci, cj = c[:, i], c[:, j]
+            d = np.where(ci & cj, np.minimum(np.abs(zz[:, i] - zz[:, j]), cap),
+                         np.where(ci ^ cj, cap, 0.0))
+            per_pixel += (2.0 * p[i] * p[j]) * d
     total = np.bincount(view, weights=per_pixel, minlength=V)
     n_pix = np.maximum(any_cov.sum(1), 1)
     return total / n_pix

@@ -68,6 +68,28 @@ def test_depth_disagreement_by_hand():
     assert depth_disagreement(D, np.array([1.0, 0.0]))[0] == 0.0  # one sure hypothesis
 
 
+def test_depth_disagreement_of_several_hypotheses_is_the_expectation_over_all_pairs():
+    # against the definition summed pixel by pixel over every ordered pair (i, j)
+    rng = np.random.default_rng(1)
+    V, H = 3, 4
+    D = rng.uniform(0.5, 0.6, size=(V, H, 5, 6))
+    D[rng.random(D.shape) < 0.5] = np.inf
+    p = rng.random(H)
+    q = p / p.sum()
+    expect = np.zeros(V)
+    for v in range(V):
+        pix = [k for k in range(30) if np.isfinite(D[v, :, :, :].reshape(H, -1)[:, k]).any()]
+        for k in pix:
+            z = D[v].reshape(H, -1)[:, k]
+            for i in range(H):
+                for j in range(H):
+                    both, one = np.isfinite(z[i]) and np.isfinite(z[j]), \
+                        np.isfinite(z[i]) != np.isfinite(z[j])
+                    d = min(abs(z[i] - z[j]), CAP) if both else (CAP if one else 0.0)
+                    expect[v] += q[i] * q[j] * d / len(pix)
+    np.testing.assert_allclose(depth_disagreement(D, p), expect, rtol=1e-12)
+
+
 def _body_and_bump(bump: bool):
     rng = np.random.default_rng(0)
     u = rng.normal(size=(3000, 3))
