@@ -38,7 +38,7 @@ and the fastest run, and over the fits the median of their medians and of their 
 runs (a shared machine's load only ever adds time: the fastest run is the code's own cost,
 the median what a busy machine gives). Each run is timed twice in a row, once with a depth
 frame's parameters (``DEPTH_PARAMS``, what the product uses) and once with a cloud's
-(``InferenceParams()``: 400 points a level, the tighter stop), which go first in turn:
+(``InferenceParams()``: 400 points on the fine level, the tighter stop), which go first in turn:
 the baseline measured on the same machine state, and the ratio of each fit's medians.
 """
 
@@ -463,7 +463,9 @@ def main() -> None:
     ap.add_argument("--no-rendered", action="store_true", help="only the real frames")
     ap.add_argument("--timing-only", action="store_true",
                     help="only the latency of the real frames' fits (writes real_latency.md)")
-    ap.add_argument("--rounds", type=int, default=5, help="runs of each fit (--timing-only)")
+    ap.add_argument("--rounds", type=int, default=10,
+                    help="runs of each fit (--timing-only; even, so that each parameter set "
+                         "goes first equally often)")
     ap.add_argument("--out", default=None,
                     help="results page (default benchmarks/results/real.md, or "
                          "real_latency.md with --timing-only)")
@@ -479,9 +481,10 @@ def main() -> None:
         if args.timing_only:
             if not frames:
                 raise SystemExit(f"no real frames under {REAL} or {extra}: nothing to time")
-            text = summarise_timing(run_timing(models, frames, max(1, args.rounds)),
+            rounds = max(2, args.rounds + args.rounds % 2)  # even: both orders equally often
+            text = summarise_timing(run_timing(models, frames, rounds),
                                     f"python benchmarks/bench_real.py --timing-only "
-                                    f"--rounds {max(1, args.rounds)}")
+                                    f"--rounds {rounds}")
             write_result(args.out or results / "real_latency.md", text)
             print(text)
             return

@@ -257,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
         estimate_scale=not args.no_scale,
         max_iterations=args.max_iterations,
         rotations="full" if args.full_rotations else "yaw",
-        retry_quality=None if args.no_retry else InferenceParams.retry_quality,
+        retry_quality=None if args.no_retry else InferenceParams().retry_quality,
         occlusion=not args.no_occlusion,
         free_space=not args.no_free_space,
         rotation_prior=args.rotation_prior,

@@ -20,7 +20,8 @@ from .validation import (
 
 @dataclass(frozen=True)
 class CompleteOptions:
-    """Per-request options of ``complete``; ``None`` keeps the ``InferenceParams`` default.
+    """Per-request options of ``complete``; ``None`` keeps the default: ``InferenceParams()``'s
+    for a cloud, ``core.perception.DEPTH_PARAMS``'s for a depth frame.
 
     ``estimate_scale``: fit a uniform scale too; ``starts``: number of starting rotations;
     ``max_iterations``: per start; ``energy``: ``"cpd"`` or ``"paper"``; ``rotations``:

@@ -26,10 +26,11 @@ from shapespace.core.transforms import upright_rotation
 UP_SOURCES = ("given", "camera pose", "support plane")
 # A depth frame's fit: 350 points on the fine level (a cloud's default: 400) and a looser stop
 # (energy change 5e-4, not 2e-4): against a frame's millimetres of sensor noise the last
-# points and iterations bought nothing on the real and rendered frames (bench_real,
-# bench_look_again, bench_depth: level or better), and a real frame's fit takes less time
-# (real_latency.md times both in one run). 300 points lost a lying mug's resting pose
-# (tests/core/perception/test_depth.py) and fewer coarse points raised false alarms.
+# points bought little: fewer wrong fits on bench_depth and the stereo calibration frames, more
+# look-again cases right, a few more stereo false alarms (README, depth section), and a real
+# frame's fit takes less time (real_latency.md times both in one run). 300 points lost a lying
+# mug's resting pose (tests/core/perception/test_depth.py); fewer coarse points raised false
+# alarms.
 DEPTH_PARAMS = InferenceParams(model_points=350, fit_points=350, tolerance=5e-4)
 
 

@@ -68,10 +68,11 @@ def test_depth_disagreement_by_hand():
     assert depth_disagreement(D, np.array([1.0, 0.0]))[0] == 0.0  # one sure hypothesis
 
 
-def test_depth_disagreement_of_several_hypotheses_is_the_expectation_over_all_pairs():
+@pytest.mark.parametrize("H", [1, 2, 4])
+def test_depth_disagreement_of_several_hypotheses_is_the_expectation_over_all_pairs(H):
     # against the definition summed pixel by pixel over every ordered pair (i, j)
-    rng = np.random.default_rng(1)
-    V, H = 3, 4
+    rng = np.random.default_rng(H)
+    V = 3
     D = rng.uniform(0.5, 0.6, size=(V, H, 5, 6))
     D[rng.random(D.shape) < 0.5] = np.inf
     p = rng.random(H)
