@@ -47,8 +47,20 @@ def test_masked_rms_leaves_out_the_cylinder_on_both_sides():
     assert plain == pytest.approx(d.rms, rel=1e-9)  # the same samples as surface_distances
 
 
-def test_the_ycb_mask_is_inside_the_scan_wall():
+def test_the_ycb_mask_holds_the_scans_fill_where_it_has_no_inner_wall():
+    """The premise of ``YCB_FILLED``, read off the scan: above 45 mm it has its inner wall
+    (r 38-40 mm), below 35 mm none, only a surface 19-33 mm from the axis (the fill); the
+    cylinder holds all of that fill and none of the wall."""
     b = _bench()
-    r_max, z_lo, z_hi = b.YCB_FILLED
-    # the cylinder keeps inside the YCB mug's body (outer wall ~40.5 mm, 81 mm high)
-    assert r_max < 0.0405 and 0 < z_lo < z_hi < 0.081
+    if not b.YCB.exists():
+        pytest.skip("no ../shared/data/ycb/mug_025.ply")
+    mesh = trimesh.load(b.YCB, process=False)
+    pts, _ = trimesh.sample.sample_surface(mesh, 40000, seed=0)
+    r, z = np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2]
+    inside = ~b._outside(pts, b.YCB_FILLED)
+    low, high = (z > 0.010) & (z < 0.035), (z > 0.045) & (z < 0.075)
+    wall = (r >= 0.038) & (r < 0.040)
+    assert (high & wall).sum() > 1000 and not (high & inside).any()
+    assert not (low & wall).any()
+    fill = low & (r < 0.033)
+    assert fill.sum() > 0.05 * len(pts) and inside[fill].all()
