@@ -250,14 +250,15 @@ def run(args: argparse.Namespace) -> int:
         require_surface(model)
     # a depth frame's fit starts from DEPTH_PARAMS (fewer points, looser stop), a cloud's from
     # the plain defaults: the same figures as the Python and REST calls of each
+    base = DEPTH_PARAMS if args.depth else InferenceParams()
     params = replace(
-        DEPTH_PARAMS if args.depth else InferenceParams(),
+        base,
         energy=args.energy,
         starts=args.starts,
         estimate_scale=not args.no_scale,
         max_iterations=args.max_iterations,
         rotations="full" if args.full_rotations else "yaw",
-        retry_quality=None if args.no_retry else InferenceParams().retry_quality,
+        retry_quality=None if args.no_retry else base.retry_quality,
         occlusion=not args.no_occlusion,
         free_space=not args.no_free_space,
         rotation_prior=args.rotation_prior,

@@ -304,10 +304,6 @@ class LiveFeeds:
         """Feeds that may run at once: one fit worker fewer than the pool has (at least 1)."""
         return max(1, int(self._pool.size) - 1)
 
-    def running(self) -> list[LiveFeed]:
-        with self._lock:
-            return [f for f in self._feeds if f.running]
-
     def start(self, source: LiveSource | None, name: str,
               on_update: Callable[[LiveUpdate], None], **kw: Any) -> LiveFeed:
         """:func:`start_live_feed`, refused (``ServiceBusyError``) while ``limit`` feeds
@@ -338,8 +334,8 @@ class LiveFeeds:
 
 def start_live_feed(registry: Any, pool: Any, source: LiveSource | None, name: str,
                     on_update: Callable[[LiveUpdate], None], *, fit_timeout_s: float,
-                    queue_timeout_s: float, every: int = 1, rate_hz: float | None = None,
-                    workers: int = 1, capacity: int = 1) -> LiveFeed:
+                    queue_timeout_s: float, every: int = 1, rate_hz: float | None = None
+                    ) -> LiveFeed:
     """A started :class:`LiveFeed` of ``source`` fitting model ``name`` (404 when unknown;
     ``NotFoundError`` without a source) in ``pool``'s fit workers."""
     from .workers import fit_result
@@ -354,12 +350,13 @@ def start_live_feed(registry: Any, pool: Any, source: LiveSource | None, name: s
             entry = registry.entry(name)
         except NotFoundError as exc:
             raise ModelGoneError(f"the live feed stopped: {exc}") from None
-        if not (entry.folder / "arrays.npz").is_file():
+        stamp = entry.stamp()  # 0.0: the arrays are gone (one stat for the check and the key)
+        if stamp == 0.0:
             raise ModelGoneError(f"the live feed stopped: model {name!r} was removed (its "
                                  f"folder {entry.folder.name} is gone)")
         with entry.lock:
             grasps, version, folder = entry.grasps, entry.grasps_version, str(entry.folder)
-        request = {"kind": "live", "folder": folder, "stamp": entry.stamp(), "frame": frame,
+        request = {"kind": "live", "folder": folder, "stamp": stamp, "frame": frame,
                    "base_frame": source.base_frame, "grasps": grasps,
                    "grasps_key": (folder, version)}
         reply, _ = pool.run(request, fit_timeout_s=fit_timeout_s,
@@ -367,5 +364,4 @@ def start_live_feed(registry: Any, pool: Any, source: LiveSource | None, name: s
         out = fit_result(reply, name)
         return out["result"] if "result" in out else out["skipped"]
 
-    return LiveFeed(fit, source, on_update, every=every, rate_hz=rate_hz, workers=workers,
-                    capacity=capacity).start()
+    return LiveFeed(fit, source, on_update, every=every, rate_hz=rate_hz).start()

@@ -95,8 +95,9 @@ class Session(Protocol):
         """Show model ``name`` (its canonical, sliders at the mean, its saved grasps)."""
         ...
 
-    def set_latent(self, latent: Any) -> None:
-        """Set every slider (one message burst) and recompute the scene once."""
+    def set_latent(self, latent: Any, *, unless_changed: Any = None) -> bool:
+        """Set every slider (one message burst) and recompute the scene once; not when
+        ``unless_changed()`` is true (checked under the session's lock). Whether it was set."""
         ...
 
     def request_update(self) -> None:
