@@ -188,7 +188,7 @@ def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams)
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.camera import look_at
     from shapespace.core.perception.depth_sim import KINECT
-    from shapespace.core.perception.next_view import LOOK_DOUBT, propose_next_view
+    from shapespace.core.perception.next_view import propose_next_view
 
     t0 = time.perf_counter()
     params = p.fit.inference or InferenceParams()
@@ -204,7 +204,7 @@ def _cls_look_again(model, inst: Instance, case: GraspCase, p: GraspTrialParams)
     nv = propose_next_view(
         r, look_at(vp, np.asarray(r.completed).mean(0), up), KINECT, up=up,
         free_space=lambda c: silhouette_violation(c, case.observed, vp),
-        observed=case.observed, grasps=first, skip_below=None if flagged else LOOK_DOUBT)
+        observed=case.observed, grasps=first, always=bool(flagged))
     if nv is not None:
         cloud, eye = second_view(inst, case, nv.camera_pose[:3, 3], p)
         r = infer(model, np.vstack([case.observed, cloud]), replace(params, viewpoints=(

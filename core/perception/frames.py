@@ -272,16 +272,17 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
                                                enumerate(obs.observations) for n in o.notes))
     chosen = model.grasps if grasps is None else grasps
     warped = warp_poses(model, res.latent, chosen, res.rotation, res.translation, res.scale)
-    verdict = assess(res, obs.points, float(model.scale), free_space=free(res.completed),
+    free_of_result = free(res.completed)  # the verdict's, and the next view's for the result
+    verdict = assess(res, obs.points, float(model.scale), free_space=free_of_result,
                      plane=obs.plane)
     done = FramesCompletion(obs, res, warped, np.asarray(res.completed), verdict)
     flagged = bool(res.ambiguous or verdict.suspect)
-    if next_view or next_view is None:
-        from shapespace.core.perception.next_view import LOOK_DOUBT, propose_next_view
+    if next_view is not False:
+        from shapespace.core.perception.next_view import propose_next_view
 
         last = obs.fused[-1].frame
         done = replace(done, next_view=propose_next_view(
             res, last.camera_pose, last.intrinsics, free_space=free, up=up_base, reach=reach,
-            observed=obs.points, grasps=warped,
-            skip_below=None if (next_view or flagged) else LOOK_DOUBT))
+            observed=obs.points, grasps=warped, always=bool(next_view or flagged),
+            result_free_space=free_of_result))
     return done

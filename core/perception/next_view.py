@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from shapespace.core.errors import InvalidInputError
+from shapespace.core.metrics import rms_radius
 from shapespace.core.perception.camera import Intrinsics
 
 __all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE",
@@ -231,15 +232,17 @@ def hypotheses(result, *, up: object = (0.0, 0.0, 1.0),
     likely by ``exp(−Δ / UNEXPLAINED_SCALE)``, Δ the fraction of the points it leaves
     farther than ``explained`` from its shape beyond the result's own (an alternative's
     energy gap already says how it explains the points)."""
-    S, logw, n_fit = _hypotheses(result, up, free_space, turns_deg)
+    S, logw, n_fit = _hypotheses(result, up, free_space, turns_deg, None)
     if observed is not None:
         logw = logw + _points_logw(S, n_fit, observed, explained)
     return S, _normalised(logw)
 
 
-def _hypotheses(result, up, free_space, turns_deg) -> tuple[np.ndarray, np.ndarray, int]:
-    """The shapes ``(H, M, 3)``, their log-weights by energy gap and free space ``(H,)``,
-    and how many of them come from the fit (the result and its alternatives)."""
+def _hypotheses(result, up, free_space, turns_deg, result_free: float | None
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The shapes ``(H, M, 3)``, their log-weights by energy gap and free space ``(H,)``
+    (``result_free``: the result's own free space, if known), and how many of them come from
+    the fit (the result and its alternatives)."""
     from shapespace.core.transforms import axis_angle_to_matrix
 
     base = np.asarray(result.completed, dtype=float)
@@ -258,7 +261,8 @@ def _hypotheses(result, up, free_space, turns_deg) -> tuple[np.ndarray, np.ndarr
     S = np.stack(shapes)
     logw = -np.asarray(gaps) / GAP_SCALE
     if free_space is not None:
-        logw -= np.array([float(free_space(s)) for s in S]) / FREE_SCALE
+        logw -= np.array([float(result_free) if k == 0 and result_free is not None
+                          else float(free_space(s)) for k, s in enumerate(S)]) / FREE_SCALE
     return S, logw, n_fit
 
 
@@ -269,8 +273,7 @@ def _points_logw(S: np.ndarray, n_fit: int, observed: np.ndarray,
     if len(S) <= n_fit:
         return out
     if explained is None:  # as the fit quality's: a tenth of the shape's RMS radius
-        base = S[0]
-        explained = EXPLAINED * float(np.sqrt(((base - base.mean(0)) ** 2).sum(1).mean()))
+        explained = EXPLAINED * rms_radius(S[0])
     if not explained > 0:
         raise InvalidInputError("the distance that explains a point must be > 0")
     u = unexplained(S[[0, *range(n_fit, len(S))]], observed, explained)
@@ -352,27 +355,30 @@ def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *
                       free_space: Callable[[np.ndarray], float] | None = None,
                       up: object = (0.0, 0.0, 1.0), reach: Reach | None = None,
                       observed: np.ndarray | None = None, explained: float | None = None,
-                      grasps=None, skip_below: float | None = None) -> NextView | None:
+                      grasps=None, always: bool = True,
+                      result_free_space: float | None = None) -> NextView | None:
     """The next view for a fit ``result``: its :func:`hypotheses` (in the result's frame,
     with ``free_space``, ``observed`` and ``explained`` there and ``up`` the base's up in
     that frame) moved to the base frame by ``to_base (4, 4)`` (``None``: the result is in
     the base frame), then :func:`propose_view` from the current ``camera_pose`` (camera →
     base). ``grasps`` (the result's, its frame): the :func:`grasp_doubt` of their
     :func:`grasp_points` under the hypotheses weighed by the ``observed`` points too is the
-    view's ``doubt``; with ``skip_below``, ``None`` (no view) when the doubt is below it. The
+    view's ``doubt``. ``always=False`` (a fit that is not flagged): ``None`` (no view) unless
+    that doubt reaches ``LOOK_DOUBT``. ``result_free_space``: ``free_space`` of the result's own
+    completed shape when the caller has it already (the verdict's), not computed again. The
     view itself separates the hypotheses as weighed by energy gap and free space alone: a
     turn about the centroid shifts the body a little, and weighing that by the points turned
     the proposal back towards the side already seen (in the look-again benchmark it then
     chose views within ~30° of the first for some cases, which stayed 20-50 mm off)."""
     t0 = time.perf_counter()
-    S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG)
+    S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG, result_free_space)
     w = _normalised(logw)
     doubt = None
     if grasps is not None:  # the points' evidence too: does any turn keep the grasp open?
         w_points = w if observed is None else _normalised(
             logw + _points_logw(S, n_fit, observed, explained))
         doubt = grasp_doubt(S, w_points, grasp_points(grasps))
-    if skip_below is not None and (doubt is None or doubt < skip_below):
+    if not always and (doubt is None or doubt < LOOK_DOUBT):
         return None
     if to_base is not None:
         T = np.asarray(to_base, dtype=float)
@@ -404,4 +410,4 @@ def next_view_of_depth(done, depth: np.ndarray, intrinsics: Intrinsics, *,
                              free_space=lambda c: free_space_violation(c, depth, intr),
                              up=up_in_camera(pose), reach=reach,
                              observed=done.observation.points, grasps=done.grasps,
-                             skip_below=None if (flagged or always) else LOOK_DOUBT)
+                             always=flagged or always)
