@@ -27,11 +27,10 @@ from _common import ROOT, markdown_table, write_result
 
 sys.path.insert(0, str(ROOT / "tests"))
 
-from _robot_bags import scene, write_ros2_bag  # noqa: E402
-from shapespace.core.robot import FrameTopics, ResultWriter, read_frames, track  # noqa: E402
+from _robot_bags import TOPICS, scene, write_ros2_bag  # noqa: E402
+from shapespace.core.robot import ResultWriter, read_frames, track  # noqa: E402
 from shapespace.core.robot.track import WarmStart  # noqa: E402
 
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
 MODEL = ROOT / "models" / "mug"
 
 

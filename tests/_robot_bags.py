@@ -5,7 +5,8 @@ mug (procedural, seed 1000, never trained on) seen by a camera that moves on a t
               --(static)--> camera_depth_optical_frame
 
 with CameraInfo on every frame and the dynamic transform sampled at each frame's stamp and
-half-way between frames. Shared by the robot tests and the track benchmark.
+half-way between frames. Shared by the robot tests and the track benchmark; conftest.py
+writes the live-feed tests' bag (``live_bag``) and tracks it (``live_track``) once a session.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 from shapespace.core.data.categories import CATEGORIES, instance_params
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
+from shapespace.core.robot.recordings import FrameTopics
 from shapespace.core.robot.tf_tree import interpolate, transform_matrix
 from shapespace.core.transforms import axis_angle_to_matrix, matrix_to_quaternion
 
@@ -25,6 +27,9 @@ PERIOD = 100_000_000  # 10 Hz
 MOUNT = transform_matrix((0.1, -0.05, 0.2), matrix_to_quaternion(axis_angle_to_matrix(
     np.array([0.0, 0.0, 1.0]), 0.3)))  # base_link -> arm_mount
 OPTICAL = transform_matrix((0.0, 0.02, 0.0), (0.5, -0.5, 0.5, -0.5))  # link -> optical
+TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
+"""The bags' depth and CameraInfo topics, the camera pose asked for in ``base_link``."""
+LIVE_FRAMES = 4  # the frames of the session's live-feed bag (``live_bag`` in conftest.py)
 
 
 @dataclass(frozen=True)
@@ -101,13 +106,13 @@ def _messages(ts, sc: Scene, ros1: bool, with_mask: bool, with_color: bool = Fal
         out.append(("/tf", TFM, stamp, T[TFM](transforms=[
             tfs(stamp, "arm_mount", "camera_link", _moving(pose))])))
         if ros1:
-            out.append(("/camera/depth/image_rect", "sensor_msgs/msg/Image", stamp + 1,
+            out.append((TOPICS.depth, "sensor_msgs/msg/Image", stamp + 1,
                         image(stamp, np.nan_to_num(depth).astype("<f4"), "32FC1", 4)))
         else:
             mm = np.where(np.isfinite(depth), np.round(depth * 1000), 0).astype("<u2")
-            out.append(("/camera/depth/image_rect", "sensor_msgs/msg/Image", stamp + 1,
+            out.append((TOPICS.depth, "sensor_msgs/msg/Image", stamp + 1,
                         image(stamp, mm, "16UC1", 2)))
-        out.append(("/camera/depth/camera_info", "sensor_msgs/msg/CameraInfo", stamp + 2,
+        out.append((TOPICS.info, "sensor_msgs/msg/CameraInfo", stamp + 2,
                     T["sensor_msgs/msg/CameraInfo"](
                         header=header(stamp, "camera_depth_optical_frame"),
                         height=intr.height, width=intr.width, distortion_model="plumb_bob",

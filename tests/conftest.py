@@ -52,3 +52,25 @@ def svc(models_dir: Path):
     s = Service(models_dir, fit_timeout_s=60, queue_timeout_s=30)
     yield s
     s.close()
+
+
+@pytest.fixture(scope="session")
+def live_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A ROS 2 bag of ``LIVE_FRAMES`` rendered frames of the held-out mug, the camera moving
+    on a tf tree (``tests/_robot_bags.py``, topics ``TOPICS``), written once per session.
+    Read only."""
+    from _robot_bags import LIVE_FRAMES, scene, write_ros2_bag
+
+    return write_ros2_bag(tmp_path_factory.mktemp("live-bag") / "bag", scene(LIVE_FRAMES))
+
+
+@pytest.fixture(scope="session")
+def live_track(live_bag: Path):
+    """``shapespace track``'s run of the shipped mug model on every frame of ``live_bag``
+    (``keep=True``: the results in the summary), once per session."""
+    from _robot_bags import TOPICS
+    from shapespace.core.robot import read_frames, track
+    from shapespace.core.space.store import SHIPPED_MODELS_DIR
+
+    return track(SHIPPED_MODELS_DIR / "mug", read_frames(live_bag, TOPICS), "base_link",
+                 keep=True)

@@ -17,21 +17,15 @@ import time
 
 import numpy as np
 import pytest
-from _robot_bags import scene, write_ros2_bag
+from _robot_bags import TOPICS
 from shapespace.app.service import GRASPS_FILE, LiveFeed, LiveSource, Service, ServiceBusyError
 from shapespace.core.errors import InvalidInputError, NotFoundError
-from shapespace.core.robot import FrameTopics, read_frames, track
+from shapespace.core.robot import FrameTopics
 from shapespace.core.space import deform
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
 from shapespace.core.transforms import quaternion_to_matrix
 
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
-MODEL = "mug"
-
-
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    return write_ros2_bag(tmp_path_factory.mktemp("live") / "bag", scene(4))
+MODEL = "mug"  # the model live_track (conftest.py) tracks with
 
 
 @pytest.fixture(scope="module")
@@ -40,14 +34,6 @@ def service(tmp_path_factory):
                   max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60)
     yield svc
     svc.close()
-
-
-@pytest.fixture(scope="module")
-def tracked(bag):
-    """``shapespace track``'s results on the same frames, by index."""
-    run = track(SHIPPED_MODELS_DIR / MODEL, read_frames(bag, TOPICS), "base_link", keep=True)
-    assert run.fitted == 4
-    return {r.index: r for r in run.results}
 
 
 def _run(service, source, on_update=None, timeout=120.0, **kw):
@@ -69,8 +55,10 @@ def _poses(result):
     return [p for g in result.grasps for p in g.poses]
 
 
-def test_every_live_result_equals_tracks(service, bag, tracked):
-    source = LiveSource.recording(bag, TOPICS, speed=0.25)  # 2.5 Hz: the fits keep up
+def test_every_live_result_equals_tracks(service, live_bag, live_track):
+    assert live_track.fitted == 4
+    tracked = {r.index: r for r in live_track.results}  # ``shapespace track``'s, by index
+    source = LiveSource.recording(live_bag, TOPICS, speed=0.25)  # 2.5 Hz: the fits keep up
     got, feed = _run(service, source)
     results = [u.result for u in got if u.result is not None]
     assert len(results) >= 2
@@ -95,8 +83,8 @@ def test_every_live_result_equals_tracks(service, bag, tracked):
     assert s.fitted + s.dropped + s.skipped + s.stale == 4
 
 
-def test_a_slow_consumer_drops_frames_and_counts_them(service, bag):
-    source = LiveSource.recording(bag, TOPICS, speed=20.0)  # 200 Hz: far faster than a fit
+def test_a_slow_consumer_drops_frames_and_counts_them(service, live_bag):
+    source = LiveSource.recording(live_bag, TOPICS, speed=20.0)  # 200 Hz: far faster than a fit
     busy = threading.Event()
 
     def slow(update):  # the viewer drawing for half a second
@@ -114,24 +102,24 @@ def test_a_slow_consumer_drops_frames_and_counts_them(service, bag):
     assert s.fitted == sum(u.result is not None for u in got)
 
 
-def test_every_n_takes_every_other_frame(service, bag):
-    source = LiveSource.recording(bag, TOPICS, speed=0.25)
+def test_every_n_takes_every_other_frame(service, live_bag):
+    source = LiveSource.recording(live_bag, TOPICS, speed=0.25)
     got, feed = _run(service, source, every=2)
     assert feed.stats.received == 4 and feed.stats.taken == 2
     indices = [u.result.index for u in got if u.result is not None]
     assert indices and set(indices) <= {0, 2}
 
 
-def test_frames_without_a_pose_are_skipped_with_their_reason(service, bag):
+def test_frames_without_a_pose_are_skipped_with_their_reason(service, live_bag):
     topics = FrameTopics(TOPICS.depth, TOPICS.info, "world")  # not in the tf tree
-    got, feed = _run(service, LiveSource.recording(bag, topics, speed=20.0))
+    got, feed = _run(service, LiveSource.recording(live_bag, topics, speed=20.0))
     s = feed.stats
     assert s.state == "ended" and s.fitted == 0 and s.skipped + s.dropped == 4
     assert s.skipped >= 1 and "'world'" in s.last_skip[1]
 
 
-def test_a_looped_recording_runs_until_stopped(service, bag):
-    source = LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)  # 20 Hz, 4 frames
+def test_a_looped_recording_runs_until_stopped(service, live_bag):
+    source = LiveSource.recording(live_bag, TOPICS, speed=2.0, loop=True)  # 20 Hz, 4 frames
     service.live_source = source
     got: list = []
     feed = service.live_feed(MODEL, got.append)
@@ -148,7 +136,7 @@ def test_a_looped_recording_runs_until_stopped(service, bag):
     assert s.taken == received and s.fitted + s.dropped + s.skipped + s.stale <= received
 
 
-def test_without_a_camera_or_a_source_the_messages_say_so(service, bag):
+def test_without_a_camera_or_a_source_the_messages_say_so(service, live_bag):
     got, feed = _run(service, LiveSource.realsense(np.eye(4).tolist()), timeout=30.0)
     assert feed.stats.state == "failed" and got[-1].stats.state == "failed"
     assert ("pyrealsense2" in feed.stats.message
@@ -157,8 +145,8 @@ def test_without_a_camera_or_a_source_the_messages_say_so(service, bag):
     with pytest.raises(NotFoundError, match="--live-source"):
         service.live_feed(MODEL, print)
     with pytest.raises(InvalidInputError, match="its topics"):  # the topics it has
-        LiveSource.recording(bag, FrameTopics("/nope", TOPICS.info, "base_link")).check()
-    service.live_source = LiveSource.recording(bag, TOPICS)
+        LiveSource.recording(live_bag, FrameTopics("/nope", TOPICS.info, "base_link")).check()
+    service.live_source = LiveSource.recording(live_bag, TOPICS)
     with pytest.raises(InvalidInputError, match="every"):
         service.live_feed(MODEL, print, every=0)
     with pytest.raises(NotFoundError):
@@ -196,13 +184,13 @@ def _children():
     return out
 
 
-def test_close_stops_a_running_feed_before_the_workers(bag, tmp_path, caplog):
+def test_close_stops_a_running_feed_before_the_workers(live_bag, tmp_path, caplog):
     """A fit in flight when the service closes: the feed stops first, no fit worker is
     started again after the close (none is alive after it), nothing logs a traceback."""
     before = _children()
     svc = Service(tmp_path / "models", shipped_dir=SHIPPED_MODELS_DIR, max_concurrent_fits=1,
                   fit_timeout_s=60, queue_timeout_s=60,
-                  live_source=LiveSource.recording(bag, TOPICS, speed=20.0, loop=True))
+                  live_source=LiveSource.recording(live_bag, TOPICS, speed=20.0, loop=True))
     feed = svc.live_feed(MODEL, lambda u: None)
     _wait(lambda: feed.stats.fitted >= 1)
     _wait(lambda: svc.busy()["running_fits"] == 1)  # the next fit is in flight
@@ -218,14 +206,14 @@ def test_close_stops_a_running_feed_before_the_workers(bag, tmp_path, caplog):
     assert not [r for r in caplog.records if r.exc_info or r.levelname == "ERROR"]
 
 
-def test_a_failing_fit_is_a_skip_said_in_the_panel(bag):
+def test_a_failing_fit_is_a_skip_said_in_the_panel(live_bag):
     """A fit that raises something unexpected (a bug) is counted as a skipped frame with
     ``internal error: ...``, never a fit thread that ends while the feed says running."""
     def broken(frame):
         raise RuntimeError("boom")
 
     got: list = []
-    feed = LiveFeed(broken, LiveSource.recording(bag, TOPICS, speed=20.0), got.append).start()
+    feed = LiveFeed(broken, LiveSource.recording(live_bag, TOPICS, speed=20.0), got.append).start()
     assert feed.join(60.0)
     s = feed.stats
     assert s.state == "ended" and got[-1].stats.state == "ended"
@@ -240,14 +228,14 @@ def _user_copy(tmp_path):
     return models
 
 
-def test_a_rewritten_model_is_fitted_from_the_next_frame(bag, tmp_path):
+def test_a_rewritten_model_is_fitted_from_the_next_frame(live_bag, tmp_path):
     """The model's folder rewritten while the feed runs (refresh loads a new entry): the
     next results carry the new folder's grasps, not the old entry's."""
     models = _user_copy(tmp_path)
     grasps = json.loads((models / MODEL / GRASPS_FILE).read_text())
     assert len(grasps["grasps"]) >= 2
     with Service(models, max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60,
-                 live_source=LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)) as svc:
+                 live_source=LiveSource.recording(live_bag, TOPICS, speed=2.0, loop=True)) as svc:
         got: list = []
         feed = svc.live_feed(MODEL, got.append)
         _wait(lambda: feed.stats.fitted >= 1)
@@ -266,10 +254,10 @@ def test_a_rewritten_model_is_fitted_from_the_next_frame(bag, tmp_path):
         assert len(late.grasps) == 1
 
 
-def test_a_removed_model_ends_the_feed_with_a_message(bag, tmp_path):
+def test_a_removed_model_ends_the_feed_with_a_message(live_bag, tmp_path):
     models = _user_copy(tmp_path)
     with Service(models, max_concurrent_fits=1, fit_timeout_s=60, queue_timeout_s=60,
-                 live_source=LiveSource.recording(bag, TOPICS, speed=2.0, loop=True)) as svc:
+                 live_source=LiveSource.recording(live_bag, TOPICS, speed=2.0, loop=True)) as svc:
         got: list = []
         feed = svc.live_feed(MODEL, got.append)
         _wait(lambda: feed.stats.fitted >= 1)
@@ -280,11 +268,11 @@ def test_a_removed_model_ends_the_feed_with_a_message(bag, tmp_path):
         assert f"model {MODEL!r} was removed" in s.message, s.message
 
 
-def test_feeds_are_bounded_to_leave_a_worker_for_other_fits(bag, tmp_path):
+def test_feeds_are_bounded_to_leave_a_worker_for_other_fits(live_bag, tmp_path):
     """With 2 fit workers one feed runs; a second is refused (busy) until the first stops."""
     with Service(tmp_path / "models", shipped_dir=SHIPPED_MODELS_DIR, max_concurrent_fits=2,
                  fit_timeout_s=60, queue_timeout_s=60,
-                 live_source=LiveSource.recording(bag, TOPICS, speed=0.5, loop=True)) as svc:
+                 live_source=LiveSource.recording(live_bag, TOPICS, speed=0.5, loop=True)) as svc:
         feed = svc.live_feed(MODEL, lambda u: None)
         with pytest.raises(ServiceBusyError, match="1 live feed already running"):
             svc.live_feed(MODEL, lambda u: None)

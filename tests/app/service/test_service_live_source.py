@@ -9,17 +9,9 @@ from __future__ import annotations
 import threading
 
 import pytest
-from _robot_bags import scene, write_ros2_bag
+from _robot_bags import TOPICS
 from shapespace.app.service.live_source import FrameBuffer, LiveSource
 from shapespace.core.errors import InvalidInputError
-from shapespace.core.robot import FrameTopics
-
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
-
-
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    return write_ros2_bag(tmp_path_factory.mktemp("live_source") / "bag", scene(4))
 
 
 def test_the_buffer_keeps_the_newest_frames():
@@ -34,18 +26,18 @@ def test_the_buffer_keeps_the_newest_frames():
 
 
 @pytest.mark.parametrize("speed", [0.0, 0.005, 101.0])
-def test_a_replay_speed_out_of_bounds_is_refused(bag, speed):
+def test_a_replay_speed_out_of_bounds_is_refused(live_bag, speed):
     with pytest.raises(InvalidInputError, match="replay speed"):
-        LiveSource.recording(bag, TOPICS, speed=speed)
+        LiveSource.recording(live_bag, TOPICS, speed=speed)
 
 
-def test_a_replay_checks_the_recordings_checksums_once(bag):
+def test_a_replay_checks_the_recordings_checksums_once(live_bag):
     """``check()`` reads the checksums; the feed's passes after it do not read them again
     (``read_frames(verify=False)``), a source never checked reads them on its first pass."""
-    checked = LiveSource.recording(bag, TOPICS, speed=100.0)
+    checked = LiveSource.recording(live_bag, TOPICS, speed=100.0)
     checked.check()
     assert checked._verified.is_set()
-    fresh = LiveSource.recording(bag, TOPICS, speed=100.0)
+    fresh = LiveSource.recording(live_bag, TOPICS, speed=100.0)
     assert not fresh._verified.is_set()
     assert len(list(fresh.frames(threading.Event()))) == 4
     assert fresh._verified.is_set()

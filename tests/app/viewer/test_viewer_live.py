@@ -14,8 +14,7 @@ import threading
 
 import numpy as np
 import pytest
-from _robot_bags import scene, write_ros2_bag
-from shapespace.core.robot import FrameTopics, read_frames, track
+from _robot_bags import TOPICS
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
 
 from tests.app.viewer.test_viewer_browser import (
@@ -32,29 +31,15 @@ from tests.app.viewer.test_viewer_browser import (
 
 pytestmark = pytest.mark.browser
 
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
-MODEL = "mug"
-FRAMES = 4
+MODEL = "mug"  # the model live_track (conftest.py) tracks with
 SPEED = 0.1  # a frame a second, looped: the feed runs until Stop is pressed
 
 
 @pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    return write_ros2_bag(tmp_path_factory.mktemp("live-bag") / "bag", scene(FRAMES))
-
-
-@pytest.fixture(scope="module")
-def tracked(bag):
-    """``shapespace track``'s result of every frame of the bag, by index."""
-    run = track(SHIPPED_MODELS_DIR / MODEL, read_frames(bag, TOPICS), "base_link", keep=True)
-    return {r.index: r for r in run.results}
-
-
-@pytest.fixture(scope="module")
-def source(bag):
+def source(live_bag):
     from shapespace.app.service import LiveSource
 
-    out = LiveSource.recording(bag, TOPICS, speed=SPEED, loop=True)
+    out = LiveSource.recording(live_bag, TOPICS, speed=SPEED, loop=True)
     out.check()
     return out
 
@@ -113,8 +98,9 @@ def _poses(result):
     return [p for g in result.grasps for p in g.poses]
 
 
-def test_live_feed_draws_tracks_results_and_stops(page_session, tracked):
+def test_live_feed_draws_tracks_results_and_stops(page_session, live_track):
     page, session, _ = page_session
+    tracked = {r.index: r for r in live_track.results}  # ``shapespace track``'s, by index
     live = session.complete.live
     assert session.model_name == MODEL
     open_live(page)

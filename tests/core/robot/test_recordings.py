@@ -4,17 +4,18 @@ tree with a moving edge), masks paired by stamp; broken files get clear errors."
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import numpy as np
 import pytest
+from _robot_bags import TOPICS as POSED
 from _robot_bags import rewrite_with_crcs, scene, write_ros1_bag, write_ros2_bag
 from shapespace.core.errors import InvalidInputError, UnsupportedFormatError
 from shapespace.core.robot import recordings
 from shapespace.core.robot.recordings import FrameTopics, SkippedFrame, read_frames
 
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link",
-                     mask="/camera/mask")
+TOPICS = dataclasses.replace(POSED, mask="/camera/mask")
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +107,7 @@ def test_a_broken_chunk_mid_file_names_the_message_and_offset(bags, tmp_path):
     got = []
     with pytest.raises(UnsupportedFormatError,
                        match=r"z.bag' is broken after message \d+ \(byte offset \d+\)"):
-        got.extend(read_frames(bag, FrameTopics(TOPICS.depth, TOPICS.info, "base_link")))
+        got.extend(read_frames(bag, POSED))
     assert len(got) < 3
 
 
@@ -179,7 +180,6 @@ def test_broken_image_is_a_skipped_frame(tmp_path):
 
 def test_memory_stays_bounded_however_long_the_recording(tmp_path):
     """Reading 60 frames needs no more memory than reading 12 (frames leave as they come)."""
-    import dataclasses
     import tracemalloc
 
     from _robot_bags import PERIOD, T0
@@ -193,8 +193,7 @@ def test_memory_stays_bounded_however_long_the_recording(tmp_path):
                                  masks=base.masks * n)
         bag = write_ros2_bag(tmp_path / f"b{n}", sc)
         tracemalloc.start()
-        topics = FrameTopics(TOPICS.depth, TOPICS.info, "base_link")
-        count = sum(1 for _ in read_frames(bag, topics))
+        count = sum(1 for _ in read_frames(bag, POSED))
         peaks.append(tracemalloc.get_traced_memory()[1])
         tracemalloc.stop()
         assert count == n
@@ -209,7 +208,7 @@ def test_colour_is_paired_within_the_tolerance(tmp_path):
 
     sc = scene(1, intrinsics=make_intrinsics(60, 60, 39.5, 29.5, 80, 60))
     bag = write_ros2_bag(tmp_path / "c", sc, with_color=True)
-    topics = FrameTopics(TOPICS.depth, TOPICS.info, "base_link", color="/camera/color")
+    topics = dataclasses.replace(POSED, color="/camera/color")
     (f,) = read_frames(bag, topics)
     assert f.color.shape == (60, 80, 3)
     assert (f.color[sc.masks[0]] == [0, 0, 200]).all()

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _robot_bags import scene, write_ros2_bag
+from _robot_bags import TOPICS
 from shapespace.core.errors import UnsupportedFormatError
 from shapespace.core.fit.inference import InferenceParams
 from shapespace.core.perception.camera import make_intrinsics
-from shapespace.core.robot import FrameTopics, read_frames
+from shapespace.core.robot import read_frames
 from shapespace.core.robot.track import WarmStart, fit_frame, point_colors, prefetch, track
 from shapespace.core.space import load_model
 from shapespace.core.space.store import SHIPPED_MODELS_DIR
@@ -23,13 +23,7 @@ from shapespace.core.transforms import (
     quaternion_to_matrix,
 )
 
-TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
 MODEL = SHIPPED_MODELS_DIR / "mug"
-
-
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    return write_ros2_bag(tmp_path_factory.mktemp("warm") / "bag", scene(4))
 
 
 def _poses(result):
@@ -37,10 +31,10 @@ def _poses(result):
 
 
 @pytest.fixture(scope="module")
-def runs(bag):
-    cold = track(MODEL, read_frames(bag, TOPICS), "base_link", params=InferenceParams(),
+def runs(live_bag):
+    cold = track(MODEL, read_frames(live_bag, TOPICS), "base_link", params=InferenceParams(),
                  keep=True)
-    warm = track(MODEL, read_frames(bag, TOPICS), "base_link", params=InferenceParams(),
+    warm = track(MODEL, read_frames(live_bag, TOPICS), "base_link", params=InferenceParams(),
                  keep=True, warm=WarmStart())
     return cold, warm
 
@@ -63,10 +57,10 @@ def test_warm_fits_agree_with_cold_ones(runs):
 
 
 @pytest.mark.slow
-def test_a_warm_fit_worse_than_its_source_is_redone_cold(bag, runs):
+def test_a_warm_fit_worse_than_its_source_is_redone_cold(live_bag, runs):
     cold, _ = runs
     model = load_model(MODEL)
-    frame = list(read_frames(bag, TOPICS))[2]
+    frame = list(read_frames(live_bag, TOPICS))[2]
     source = cold.results[1]
     # a source that explained its frame far better than any fit can: the warm fit is worse
     better = type(source)(**{**source.__dict__, "energy": -1e9})
@@ -86,9 +80,9 @@ def test_a_warm_fit_worse_than_its_source_is_redone_cold(bag, runs):
 
 
 @pytest.mark.slow
-def test_two_workers_repeat_exactly(bag, runs):
+def test_two_workers_repeat_exactly(live_bag, runs):
     _, warm = runs
-    again = track(MODEL, read_frames(bag, TOPICS), "base_link", params=InferenceParams(),
+    again = track(MODEL, read_frames(live_bag, TOPICS), "base_link", params=InferenceParams(),
                   keep=True, warm=WarmStart(), workers=2)
     # lag 3 with two workers: frames 0-2 cold, frame 3 from frame 0, whatever the timing
     assert [r.start.split(" (")[0] for r in again.results[:3]] == ["cold"] * 3
