@@ -32,7 +32,10 @@ from _common import ROOT, markdown_table, write_result
 from shapespace.core.data.categories import CATEGORIES, instance_params
 from shapespace.core.data.sampling import full_view, partial_view, view_directions
 from shapespace.core.fit.inference import infer
-from shapespace.core.metrics import point_to_mesh, sample_surface, surface_distances
+from shapespace.core.metrics import (
+    SurfaceSamples,
+    surface_samples,
+)
 from shapespace.core.space import displacement, load_model
 from shapespace.core.space.surface import (
     CanonicalSurface,
@@ -89,10 +92,13 @@ def _outside(points: np.ndarray, box) -> np.ndarray:
 def masked_rms(true_mesh, completed, box, samples: int = 4000, seed: int = 0) -> float:
     """Surface RMS both ways (the samples of ``surface_distances``) without the samples of
     either surface inside the cylinder ``box`` (``YCB_FILLED``)."""
-    a_pts = sample_surface(true_mesh, samples, seed)
-    b_pts = sample_surface(completed, samples, seed + 1)
-    a = point_to_mesh(a_pts, completed)[_outside(a_pts, box)]
-    b = point_to_mesh(b_pts, true_mesh)[_outside(b_pts, box)]
+    return _masked_rms(surface_samples(true_mesh, completed, samples, seed), box)
+
+
+def _masked_rms(s: SurfaceSamples, box) -> float:
+    """:func:`masked_rms` of samples already taken."""
+    a = s.true_to_completed[_outside(s.true_points, box)]
+    b = s.completed_to_true[_outside(s.completed_points, box)]
     return float(np.sqrt(0.5 * (np.mean(a * a) + np.mean(b * b))))
 
 
@@ -101,12 +107,13 @@ def _measure(model, mesh, observed, mask=None) -> dict:
     r = infer(model, observed)
     fit_s = time.perf_counter() - t0
     cm = completed_mesh(model, r)
-    d = surface_distances(mesh, cm.to_trimesh(), samples=4000)
-    truth = sample_surface(mesh, 4000, seed=0)
+    samples = surface_samples(mesh, cm.to_trimesh(), samples=4000)
+    d = samples.summary()
+    truth = samples.true_points  # 4,000 area samples of the true surface, seed 0
     from scipy.spatial import cKDTree
 
     pts_rms = float(np.sqrt(np.mean(cKDTree(r.completed).query(truth)[0] ** 2)))
-    masked = None if mask is None else masked_rms(mesh, cm.to_trimesh(), mask)
+    masked = None if mask is None else _masked_rms(samples, mask)
     return {"d": d, "points_rms": pts_rms, "fit_s": fit_s, "folded": cm.folded,
             "masked": masked}
 

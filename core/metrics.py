@@ -9,6 +9,7 @@ RMS and 95th percentile, metres. Each surface is sampled uniformly by area (seed
 sample's exact distance to the other surface's triangles is taken (``trimesh.proximity``
 point-to-triangle, not to the other's vertices): what a point metric on M = 1,000 dots
 cannot see, since even a perfect 1,000-point sample of a mug lies mm from its own surface.
+:func:`surface_samples` keeps the per-sample distances (with the points) that it summarises.
 """
 
 from __future__ import annotations
@@ -151,16 +152,43 @@ def sample_surface(mesh: Any, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(pts, dtype=float)
 
 
+@dataclass(frozen=True)
+class SurfaceSamples:
+    """The per-sample distances :class:`SurfaceDistances` summarises, metres: ``true_points
+    (N, 3)`` area-uniform on the true surface and ``true_to_completed (N,)`` their distances to
+    the completed one; ``completed_points (N, 3)`` and ``completed_to_true (N,)`` back."""
+
+    true_points: np.ndarray
+    true_to_completed: np.ndarray
+    completed_points: np.ndarray
+    completed_to_true: np.ndarray
+
+    def summary(self) -> SurfaceDistances:
+        """RMS and 95th percentile of each direction."""
+        a, b = self.true_to_completed, self.completed_to_true
+        return SurfaceDistances(
+            float(np.sqrt(np.mean(a * a))), float(np.percentile(a, 95)),
+            float(np.sqrt(np.mean(b * b))), float(np.percentile(b, 95)),
+        )
+
+
+def surface_samples(
+    true_mesh: Any, completed: Any, samples: int = 4000, seed: int = 0
+) -> SurfaceSamples:
+    """``samples`` area-uniform points of each surface (``trimesh.Trimesh`` each; the true
+    one seeded ``seed``, the completed one ``seed + 1``) and each point's exact distance to
+    the other surface (module docstring)."""
+    if not isinstance(samples, int) or samples < 10:
+        raise InvalidInputError("samples must be an integer >= 10")
+    a_pts = sample_surface(true_mesh, samples, seed)
+    b_pts = sample_surface(completed, samples, seed + 1)
+    return SurfaceSamples(a_pts, point_to_mesh(a_pts, completed),
+                          b_pts, point_to_mesh(b_pts, true_mesh))
+
+
 def surface_distances(
     true_mesh: Any, completed: Any, samples: int = 4000, seed: int = 0
 ) -> SurfaceDistances:
     """True ↔ completed surface distances (``trimesh.Trimesh`` each, metres), from
-    ``samples`` area-uniform points of each surface (module docstring)."""
-    if not isinstance(samples, int) or samples < 10:
-        raise InvalidInputError("samples must be an integer >= 10")
-    a = point_to_mesh(sample_surface(true_mesh, samples, seed), completed)
-    b = point_to_mesh(sample_surface(completed, samples, seed + 1), true_mesh)
-    return SurfaceDistances(
-        float(np.sqrt(np.mean(a * a))), float(np.percentile(a, 95)),
-        float(np.sqrt(np.mean(b * b))), float(np.percentile(b, 95)),
-    )
+    ``samples`` area-uniform points of each surface (:func:`surface_samples`)."""
+    return surface_samples(true_mesh, completed, samples, seed).summary()

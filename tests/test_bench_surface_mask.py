@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from shapespace.core.metrics import surface_distances
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,7 +44,7 @@ def test_masked_rms_leaves_out_the_cylinder_on_both_sides():
     # without the mask (a cylinder that holds nothing) the inner plate's 5 mm count
     plain = b.masked_rms(true, moved, (0.0, 1.0, 2.0))
     assert plain > 0.003  # about sqrt((5² + 1²) / 2) mm: half the area is inside
-    d = b.surface_distances(true, moved, samples=4000)
+    d = surface_distances(true, moved, samples=4000)
     assert plain == pytest.approx(d.rms, rel=1e-9)  # the same samples as surface_distances
 
 

@@ -141,6 +141,26 @@ def test_surface_distances_are_one_sided_where_a_part_is_missing():
     assert d.true_to_completed_p95 > 0.3  # the missing box is missed
 
 
+def test_surface_samples_are_each_points_distance_to_the_other_box():
+    """Every sample's distance to an axis-aligned box is ``|max(|p| - h, 0)|`` (closed form)."""
+    import trimesh
+    from shapespace.core.metrics import surface_samples
+
+    two = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.1, 0.1)),
+                                    trimesh.creation.box((0.1, 0.1, 0.1)).apply_translation(
+                                        (0.5, 0, 0))])
+    one = trimesh.creation.box((0.1, 0.1, 0.1))
+    s = surface_samples(two, one, samples=500)
+    assert s.true_points.shape == s.completed_points.shape == (500, 3)
+
+    def to_box(p):
+        return np.linalg.norm(np.maximum(np.abs(p) - 0.05, 0.0), axis=1)
+
+    np.testing.assert_allclose(s.true_to_completed, to_box(s.true_points), atol=1e-12)
+    np.testing.assert_allclose(s.completed_to_true, 0.0, atol=1e-12)  # all on ``one``
+    assert (s.true_points[:, 0] > 0.4).sum() > 100  # the missing box was sampled
+
+
 def test_surface_distances_refuse_bad_input():
     import trimesh
     from shapespace.core.metrics import surface_distances
