@@ -263,7 +263,7 @@ class FitPool:
         self._lock = threading.Lock()
         self._running = 0
         self._stops = 0  # stop() calls so far: a request lost to one is not retried
-        self._stopping = False
+        self._stopping = False  # set only by stop(), with its _stops increment
 
     def run(
         self, request: tuple, *, fit_timeout_s: float, queue_timeout_s: float
@@ -294,7 +294,7 @@ class FitPool:
                 reply = worker.run(request, fit_timeout_s)
             except WorkerLostError:
                 with self._lock:
-                    stopped = self._stopping or self._stops != stops
+                    stopped = self._stops != stops  # a stop() since this request started
                 if stopped:  # stopped by stop(), not died: no fresh worker
                     raise ServiceBusyError(
                         "the fit workers were stopped during this request; try again"
