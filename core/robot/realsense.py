@@ -32,14 +32,14 @@ def frames_from_units(units: Iterable[np.ndarray], depth_scale: float,
                       intrinsics: Intrinsics, camera_pose: np.ndarray | None,
                       camera_frame: str = CAMERA_FRAME,
                       clock=time.time_ns) -> Iterator[RecordedFrame]:
-    """Frames of raw ``(H, W)`` uint16 depth units (``depth_scale`` metres each, 0 = none)."""
+    """Frames of raw ``(H, W)`` uint16 depth units (``depth_scale`` metres each, 0 = none),
+    each at the fixed ``camera_pose (4, 4)`` (read once: every frame holds the same array)."""
+    pose = None if camera_pose is None else np.asarray(camera_pose, float)
     for index, raw in enumerate(units):
         depth = np.asarray(raw, dtype=np.float64) * float(depth_scale)
         depth[~(depth > 0)] = np.nan
         intr = intrinsics.with_size(depth.shape[1], depth.shape[0])
-        yield RecordedFrame(index, int(clock()), depth, intr,
-                            None if camera_pose is None else np.asarray(camera_pose, float),
-                            camera_frame)
+        yield RecordedFrame(index, int(clock()), depth, intr, pose, camera_frame)
 
 
 def realsense_frames(camera_pose: np.ndarray | None, *, width: int = 640, height: int = 480,
