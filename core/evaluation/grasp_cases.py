@@ -103,7 +103,6 @@ def mesh_instance(path: str | os.PathLike) -> Instance:
     ``<name>.grasps.json`` beside it (e.g. the scans ``scripts/extract_real_mugs.py`` writes,
     grasps annotated from the geometry by ``core.evaluation.real_mugs``), made solid like the
     others; ``InvalidInputError`` when it has no grasp file."""
-    from shapespace.core.data.io import load_mesh
     from shapespace.core.evaluation.experiments import ground_truth_grasps
 
     p = Path(path)
@@ -112,20 +111,29 @@ def mesh_instance(path: str | os.PathLike) -> Instance:
     grasps = ground_truth_grasps(p)
     if not grasps:
         raise InvalidInputError(f"{p.name}: no {p.stem}.grasps.json beside it")
-    return _solid(Instance(p.stem, load_mesh(p), grasps, f"real mesh {p.name}"))
+    return _file_instance(p, f"real mesh {p.name}", grasps)
 
 
 def folder_instances(folder: str | os.PathLike) -> tuple[Instance, ...]:
     """The meshes of ``folder`` with their ``<name>.grasps.json``; canonical instances
     (``"index": 0`` in ``<name>.params.json``) are left out."""
-    from shapespace.core.data.io import load_mesh
-    from shapespace.core.evaluation.experiments import ground_truth_grasps, held_out, mesh_files_in
+    from shapespace.core.evaluation.experiments import held_out, mesh_files_in
 
     kept, _ = held_out(mesh_files_in(folder))
     if not kept:
         raise InvalidInputError(f"{folder}: no held-out meshes (only canonical instances)")
-    return tuple(_solid(Instance(p.stem, load_mesh(p), ground_truth_grasps(p), f"file {p.name}"))
-                 for p in kept)
+    return tuple(_file_instance(p, f"file {p.name}") for p in kept)
+
+
+def _file_instance(p: Path, source: str, grasps: tuple[Grasp, ...] | None = None) -> Instance:
+    """The mesh file ``p`` as a solid instance named by its stem, with ``grasps`` (``None``:
+    its ``<name>.grasps.json``, read after the mesh)."""
+    from shapespace.core.data.io import load_mesh
+    from shapespace.core.evaluation.experiments import ground_truth_grasps
+
+    mesh = load_mesh(p)
+    return _solid(Instance(p.stem, mesh, ground_truth_grasps(p) if grasps is None else grasps,
+                           source))
 
 
 def _solid(inst: Instance) -> Instance:
