@@ -13,6 +13,8 @@ the completed *mesh* (``core.space.surface.completed_mesh``) against the true me
 (``core.metrics.surface_distances``: RMS and 95th percentile both ways, 4,000 area samples
 each), beside the point metric (RMS of the true surface's samples to the nearest of the
 M completed points). The model's floor: the same on a clean full view (``full_view``).
+The bar the YCB scan's fill sets: the scan without its faces in ``YCB_FILLED``
+(``scan_without_fill``) scored against the raw scan by the same metric (``reference``).
 
 Speed: the canonical surface subdivided to ≥ 5,000 vertices; the per-fit cost of
 ``warp_surface`` (latent-linear maps, prepared once per model) against evaluating the field
@@ -100,6 +102,32 @@ def _masked_rms(s: SurfaceSamples, box) -> float:
     a = s.true_to_completed[_outside(s.true_points, box)]
     b = s.completed_to_true[_outside(s.completed_points, box)]
     return float(np.sqrt(0.5 * (np.mean(a * a) + np.mean(b * b))))
+
+
+def scan_without_fill(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The scan ``mesh`` without its faces whose centres lie in the cylinder ``YCB_FILLED``
+    (its unreferenced vertices dropped; every other face kept, in order)."""
+    out = mesh.copy()
+    out.update_faces(_outside(mesh.triangles_center, YCB_FILLED))
+    out.remove_unreferenced_vertices()
+    return out
+
+
+def reference(mesh: trimesh.Trimesh) -> str:
+    """The bar the YCB scan's fill sets: :func:`scan_without_fill` scored as a completion
+    against the raw scan ``mesh`` by the accuracy rows' metric, plain and with the filled
+    cavity left out (``masked_rms``: about 0 when the mask and the removal agree)."""
+    samples = surface_samples(mesh, scan_without_fill(mesh), samples=4000)
+    d = samples.summary()
+    row = ["YCB mug_025: the scan without its filled cavity",
+           *(f"{1000 * v:.2f}" for v in (d.rms, d.true_to_completed_rms,
+                                          d.true_to_completed_p95, d.completed_to_true_rms,
+                                          d.completed_to_true_p95,
+                                          _masked_rms(samples, YCB_FILLED)))]
+    return markdown_table(
+        ["completion (against the raw scan)", "surface RMS mm (both ways)",
+         "true→completed RMS", "true→completed p95", "completed→true RMS",
+         "completed→true p95", "surface RMS mm, filled cavity left out"], [row])
 
 
 def _measure(model, mesh, observed, mask=None) -> dict:
@@ -219,6 +247,7 @@ def main() -> int:
     speed_table = None if args.no_speed else speed(models[0][1], args.repeats)
     if speed_table:
         print(speed_table, flush=True)
+    ref_table = reference(trimesh.load(YCB, process=False)) if YCB.exists() else None
     med, tables = [], []
     for folder, model in models:
         table, per_kind = accuracy(model, args.mugs, args.real)
@@ -244,6 +273,16 @@ def main() -> int:
                        + ["instances", "view", "fits", "median surface RMS mm", "max mm",
                           "median points RMS mm"],
                        [row if len(models) > 1 else row[1:] for row in med]), "",
+        *(["## The bar the scan's fill sets", "",
+           "A completion that equals the YCB scan wherever the scan has a real surface and "
+           "has nothing in its filled cavity: the scan with its faces whose centres lie in "
+           "`YCB_FILLED` removed (`scan_without_fill`), scored against the raw scan like "
+           "the fits above. What it misses is the fill alone. It is the bar for the raw "
+           "'real: YCB scan' rows: a completion gets below it only with surface inside the "
+           "filled cavity (a mug's own inner wall and floor there lie a little nearer the "
+           "fill than what the scan keeps, so a mug shape can come slightly below it). With "
+           "the cavity left out it reads about 0: the mask and the removal agree.", "",
+           ref_table, ""] if ref_table else []),
         "## Every fit", "", *tables,
         *(["## Warping the surface (per fit)", "", speed_table, ""] if speed_table else []),
         "Command: `flock /tmp/shapespace-heavy.lock python benchmarks/bench_surface.py"

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from shapespace.core.metrics import surface_distances
+from shapespace.core.metrics import point_to_mesh, surface_distances
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,3 +65,47 @@ def test_the_ycb_mask_holds_the_scans_fill_where_it_has_no_inner_wall():
     assert not (low & wall).any()
     fill = low & (r < 0.033)
     assert fill.sum() > 0.05 * len(pts) and inside[fill].all()
+
+
+def test_scan_without_fill_drops_the_faces_centred_in_the_cylinder_alone():
+    """Closed form: a plate inside ``YCB_FILLED`` goes, a plate outside stays, and a face that
+    reaches into the cylinder with its centre outside it stays whole."""
+    b = _bench()
+    r_max, z_lo, z_hi = b.YCB_FILLED
+    z = 0.5 * (z_lo + z_hi)
+    inside = _plate(-0.01, 0.01, -0.01, 0.01, z)  # r <= 14 mm, mid-height
+    outside = _plate(0.1, 0.12, 0.1, 0.12, z)
+    reach = trimesh.Trimesh([[r_max - 0.002, 0, z], [r_max + 0.02, -0.01, z],
+                             [r_max + 0.02, 0.01, z]], [[0, 1, 2]], process=False)
+    mesh = trimesh.util.concatenate([inside, outside, reach])
+    kept = b.scan_without_fill(mesh)
+    assert np.array_equal(kept.triangles, np.concatenate([outside.triangles, reach.triangles]))
+    assert len(kept.vertices) == 7  # the inside plate's 4 vertices dropped with its faces
+
+
+def test_scan_without_fill_removes_the_scans_fill_and_keeps_its_walls():
+    """On the scan: the faces kept are exactly those centred outside the cylinder (by the
+    cylinder's own closed form), in order; the area removed is the scan's area inside it;
+    the fill (below 35 mm, 19-33 mm from the axis) is gone and the inner wall above 45 mm
+    stays (samples of the scan: off / on the kept surface)."""
+    b = _bench()
+    if not b.YCB.exists():
+        pytest.skip("no ../shared/data/ycb/mug_025.ply")
+    mesh = trimesh.load(b.YCB, process=False)
+    kept = b.scan_without_fill(mesh)
+    c = mesh.triangles_center
+    r_max, z_lo, z_hi = b.YCB_FILLED
+    centred_in = (np.hypot(c[:, 0], c[:, 1]) < r_max) & (c[:, 2] > z_lo) & (c[:, 2] < z_hi)
+    assert 0 < centred_in.sum() < len(c)
+    assert np.array_equal(kept.triangles, mesh.triangles[~centred_in])
+    pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=0)
+    r, z = np.hypot(pts[:, 0], pts[:, 1]), pts[:, 2]
+    in_cyl = (r < r_max) & (z > z_lo) & (z < z_hi)
+    removed = mesh.area - kept.area
+    assert removed == pytest.approx(mesh.area * in_cyl.mean(), rel=0.05)
+    assert removed > 0.1 * mesh.area  # the fill is a large part of the scan
+    fill = (z > 0.010) & (z < 0.035) & (r < 0.033)
+    wall = (z > 0.045) & (z < 0.075) & (r >= 0.038) & (r < 0.040)
+    assert fill.sum() > 1000 and wall.sum() > 500
+    assert np.all(point_to_mesh(pts[fill], kept) > 1e-4)
+    assert np.all(point_to_mesh(pts[wall], kept) < 1e-9)
