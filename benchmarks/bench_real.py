@@ -49,12 +49,14 @@ import csv
 import io
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from scipy.spatial import cKDTree
 from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.fit.em_steps import augment_right, e_step_stats
 from shapespace.core.fit.params import InferenceParams
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
@@ -399,13 +401,35 @@ def summarise(rows: list[dict], command: str) -> str:
     return "\n".join(out)
 
 
+REFERENCE_ESTEPS = 30  # the reference workload: this many fixed 350 x 350 E-steps
+
+
+def _reference_workload() -> Callable[[], float]:
+    """A fixed piece of the fit's own inner loop (``REFERENCE_ESTEPS`` E-steps of 350 model
+    against 350 observed points, the fine level's size): a function that runs it and returns
+    its seconds. Timed beside every fit, it shows how much this machine's state alone moves a
+    timing over the same rounds (its work never changes)."""
+    rng = np.random.default_rng(0)
+    T = rng.normal(size=(350, 3))
+    Y = T + rng.normal(scale=0.05, size=T.shape)
+    Y_aug = augment_right(Y)
+
+    def run() -> float:
+        t0 = time.perf_counter()
+        for _ in range(REFERENCE_ESTEPS):
+            e_step_stats(T, Y, 0.01, 0.1, "cpd", Y_aug)
+        return time.perf_counter() - t0
+    return run
+
+
 def run_timing(models, frames, rounds: int) -> list[dict]:
     """Seconds of every real fit, ``rounds`` times round-robin, with a depth frame's
-    parameters and with a cloud's (alternating which goes first): ``{object, mode, runs,
-    cloud_runs}``."""
+    parameters and with a cloud's (alternating which goes first), and of the reference
+    workload right after each pair: ``{object, mode, runs, cloud_runs, reference_runs}``."""
     jobs = _real_jobs(frames)
     configs = {"depth": perception.DEPTH_PARAMS, "cloud": InferenceParams()}
     runs: dict[str, list[list[float]]] = {c: [[] for _ in jobs] for c in configs}
+    reference, ref_runs = _reference_workload(), [[] for _ in jobs]
     for r in tqdm(range(rounds), desc="timing rounds"):
         for k, (_, _, fr, kw) in enumerate(jobs):
             order = list(configs) if (r + k) % 2 == 0 else list(configs)[::-1]
@@ -414,9 +438,10 @@ def run_timing(models, frames, rounds: int) -> list[dict]:
                 perception.complete_depth(models[fr["category"]], fr["depth"],
                                           fr["intrinsics"], params=configs[c], **kw)
                 runs[c][k].append(time.perf_counter() - t0)
-    return [{"object": name, "mode": mode, "runs": d, "cloud_runs": c}
-            for (name, mode, _, _), d, c in zip(jobs, runs["depth"], runs["cloud"],
-                                                 strict=True)]
+            ref_runs[k].append(reference())
+    return [{"object": name, "mode": mode, "runs": d, "cloud_runs": c, "reference_runs": ref}
+            for (name, mode, _, _), d, c, ref in zip(jobs, runs["depth"], runs["cloud"],
+                                                      ref_runs, strict=True)]
 
 
 def summarise_timing(rows: list[dict], command: str) -> str:
@@ -444,6 +469,15 @@ def summarise_timing(rows: list[dict], command: str) -> str:
     if rows:
         out.append(f"\nDepth over cloud parameters, per fit (ratio of medians): median "
                    f"{np.median(ratio):.3f}, range {min(ratio):.3f}–{max(ratio):.3f}.\n")
+        ref = 1000 * np.concatenate([r["reference_runs"] for r in rows])
+        spread = [float(np.median(r["runs"]) / np.min(r["runs"])) for r in rows]
+        out.append(
+            f"\nThe machine's own spread over the same rounds: a fixed workload "
+            f"({REFERENCE_ESTEPS} E-steps of 350 × 350 points, the fine level's inner loop; its "
+            f"work never changes) timed after every pair of fits took median "
+            f"{np.median(ref):.1f} ms, fastest {ref.min():.1f} ms, slowest {ref.max():.1f} ms "
+            f"(median / fastest {np.median(ref) / ref.min():.2f}); each fit's median / fastest "
+            f"run (depth-frame parameters): median {np.median(spread):.2f} over the fits.\n")
     out.append("\nFit by fit:\n")
     out.append(markdown_table(
         ["frame", "mode", "median ms", "fastest ms", "cloud params median ms", "ratio"],
