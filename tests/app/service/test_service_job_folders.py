@@ -7,7 +7,6 @@ own; the removal looks only at real folders of this user, never through a link.
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -24,7 +23,11 @@ def _dead_pid() -> int:
     return dead.pid
 
 
-def test_stale_private_job_folders_are_removed_on_start(models_dir: Path) -> None:
+def test_stale_private_job_folders_are_removed_on_start(models_dir: Path, tmp_path: Path,
+                                                        monkeypatch) -> None:
+    # the temp folder is this test's own: another service killed meanwhile (another test
+    # run on the machine) cannot leave a stale folder where the last check looks
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     stale = Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))
     (stale / "owner.pid").write_text(str(_dead_pid()))
     (stale / "mesh_000.ply").write_bytes(b"x" * 100)
@@ -32,16 +35,14 @@ def test_stale_private_job_folders_are_removed_on_start(models_dir: Path) -> Non
     os.utime(old, (time.time() - 7200, time.time() - 7200))
     alive = Path(tempfile.mkdtemp(prefix="shapespace-jobs-"))  # a running service's
     (alive / "owner.pid").write_text(str(os.getpid()))
-    try:
-        with Service(models_dir) as svc:
-            assert not stale.exists() and not old.exists()
-            assert alive.exists() and svc.jobs_dir.exists()
-            assert (svc.jobs_dir / "owner.pid").read_text() == str(os.getpid())
-        assert remove_stale_job_folders() == []  # nothing else stale left to find
-    finally:
-        for d in (stale, old, alive):
-            if d.exists():
-                shutil.rmtree(d)
+    with Service(models_dir) as svc:
+        assert svc.jobs_dir.parent == tmp_path  # the service's own folder is there too
+        assert not stale.exists() and not old.exists()
+        assert alive.exists() and svc.jobs_dir.exists()
+        assert (svc.jobs_dir / "owner.pid").read_text() == str(os.getpid())
+    assert not svc.jobs_dir.exists()  # removed on close
+    assert remove_stale_job_folders() == []  # nothing else stale left to find
+    assert sorted(tmp_path.glob("shapespace-jobs-*")) == [alive]
 
 
 def test_only_real_folders_of_the_prefix_are_judged(tmp_path: Path) -> None:
