@@ -10,6 +10,7 @@ replayed as one), which the viewer's Complete tab fits frame after frame (Live c
 from __future__ import annotations
 
 import argparse
+import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -209,16 +210,38 @@ def create_serving_app(
     return app
 
 
+
+def listen_socket(host: str, port: int) -> socket.socket:
+    """The API's listening socket on ``host:port`` (``0``: any free port), bound, with
+    ``TCP_NODELAY``, which the connections it accepts inherit.
+
+    Without it, every request after the first on a kept-alive connection (a robot's
+    ``requests.Session`` or ``httpx.Client``) waited ~40 ms: the response went out in two
+    writes, Nagle's algorithm held the second until the client acknowledged the first, and
+    the client delays its acknowledgements by 40 ms. uvicorn sets the option only on sockets
+    it opens itself; this one is opened here to print the real port."""
+    from shapespace.core.errors import InvalidInputError
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise InvalidInputError(f"cannot listen on {host}:{port}: {exc}") from None
+    return sock
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
     import os
-    import socket
 
     import uvicorn
     from shapespace.app.api.guard import LOOPBACK_HOSTS, is_loopback
     from shapespace.app.api.transport import uvicorn_config_kwargs
     from shapespace.app.service.user_data import shipped_models_dir, user_models_dir
-    from shapespace.core.errors import InvalidInputError
 
     # the service's own log lines (refusals, disconnects, timeouts) beside uvicorn's
     handler = logging.StreamHandler()
@@ -255,14 +278,7 @@ def run(args: argparse.Namespace) -> int:
             print("note: the live feed needs pyrealsense2 (pip install 'shapespace[realsense]');"
                   " the viewer says so when it is started", flush=True)
     # bind first so that the printed URL has the real port (also for --port 0)
-    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((args.host, args.port))
-    except OSError as exc:
-        sock.close()
-        raise InvalidInputError(f"cannot listen on {args.host}:{args.port}: {exc}") from None
+    sock = listen_socket(args.host, args.port)
     port = sock.getsockname()[1]
     shown = f"[{args.host}]" if ":" in args.host else args.host
 

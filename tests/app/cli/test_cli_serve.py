@@ -1,15 +1,17 @@
-"""``shapespace serve``'s live-feed flags: each belongs to a kind of source, and a flag the
-chosen source (or no source) would ignore is refused with a clear error, never dropped."""
+"""``shapespace serve``: its live-feed flags (each belongs to a kind of source, and a flag the
+chosen source, or no source, would ignore is refused with a clear error, never dropped), and
+the API's listening socket."""
 
 from __future__ import annotations
 
 import json
+import socket
 
 import numpy as np
 import pytest
 from _robot_bags import scene, write_ros2_bag
 from shapespace.app.cli import build_parser
-from shapespace.app.cli.serve import live_source
+from shapespace.app.cli.serve import listen_socket, live_source
 from shapespace.core.errors import InvalidInputError
 
 RECORDING = ["--depth-topic", "/camera/depth/image_rect", "--info-topic",
@@ -63,3 +65,24 @@ def test_the_flags_a_source_takes_reach_it(bag, pose):
     assert (src.tolerance_s, src.speed, src.loop) == (0.02, 1.0, False)
     cam = _source("--live-source", "realsense", "--camera-pose", pose)
     assert cam.kind == "realsense" and cam.base_frame == "base_link"
+
+
+def test_the_api_socket_answers_a_kept_alive_connection_without_nagles_wait():
+    # the accepted connection inherits TCP_NODELAY: a response's two writes leave at once
+    # instead of the second waiting for the client's (40 ms delayed) acknowledgement
+    server = listen_socket("127.0.0.1", 0)
+    server.listen(1)
+    with server, socket.create_connection(server.getsockname()) as client:
+        conn, _ = server.accept()
+        with conn:
+            assert conn.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+            client.sendall(b"ping")
+            assert conn.recv(4) == b"ping"
+
+
+def test_a_port_in_use_is_a_clear_error():
+    with listen_socket("127.0.0.1", 0) as taken:
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        with pytest.raises(InvalidInputError, match=f"cannot listen on 127.0.0.1:{port}"):
+            listen_socket("127.0.0.1", port)

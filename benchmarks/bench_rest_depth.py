@@ -1,0 +1,171 @@
+"""Real depth frames over REST: what ``POST /models/{name}/complete-depth`` adds to a fit.
+
+    python benchmarks/bench_rest_depth.py             # writes benchmarks/results/rest_depth.md
+    python benchmarks/bench_rest_depth.py --rounds 4  # fewer runs of each fit
+
+A robot pipeline sends its camera's frame to the service and waits for the grasps. This
+starts a real server (``shapespace serve --fits 1 --no-viewer``, the shipped models) and, for
+every real frame of ``benchmarks/bench_real.py`` (its mask, its box, its box grown by 15 %),
+``--rounds`` times round-robin, times one client's request — the depth as float32 ``.npy``
+metres, the intrinsics as JSON, the mask as PNG or the box as text, answered as JSON — and
+right before or after it, in turn, the same fit in this process (``complete_depth`` on the
+same float32 depth: the peer measured on the same machine state). Per fit: the request's
+median at the client, the server's own fit time (the answer's ``seconds``), the in-process
+median, and what the request adds (client median minus in-process median). Every answer's
+handle grasp is checked against the in-process one (the service fits with the same code and
+parameters: the same grasp to rounding).
+
+Needs the real frames (``../shared/data/real``, and ``../shared/real_extra`` when
+``scripts/fetch_real_frames.py`` wrote it); exits with a message when there are none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import time
+
+import numpy as np
+from _common import ROOT, markdown_table, write_result
+from bench_load import start_server
+from bench_real import SHARED, _handle_point, _real_jobs, real_frames
+from shapespace.core.perception import depth as perception
+from shapespace.core.space import load_model
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+AGREE_M = 1e-6  # REST and in-process handle grasps agree within this (metres)
+
+
+def _parts(fr: dict, kw: dict) -> tuple[dict, dict]:
+    """The multipart ``files`` and ``data`` of one fit's request."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    np.save(buf, fr["depth32"], allow_pickle=False)
+    files = {"depth": ("depth.npy", buf.getvalue(), "application/octet-stream")}
+    k = fr["intrinsics"]
+    data = {"intrinsics": json.dumps({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy})}
+    if "mask" in kw:
+        png = io.BytesIO()
+        Image.fromarray(kw["mask"].astype(np.uint8) * 255).save(png, format="PNG")
+        files["mask"] = ("mask.png", png.getvalue(), "image/png")
+    else:
+        data["bbox"] = json.dumps([int(v) for v in kw["bbox"]])
+    return files, data
+
+
+def _handle_of(answer: dict) -> np.ndarray:
+    g = next(g for g in answer["grasps"] if g["name"] == "handle")
+    return np.asarray(next(p for p in g["poses"] if p["name"] == "grasp")["position"])
+
+
+def run(rounds: int) -> list[dict]:
+    """Per real fit: ``{object, mode, rest, server, local, agree_m}`` (seconds lists)."""
+    import httpx
+
+    frames = real_frames((SHARED.parent / "real_extra") if (SHARED.parent / "real_extra")
+                         .is_dir() else None)
+    if not frames:
+        raise SystemExit(f"no real frames under {SHARED / 'real'}: nothing to time")
+    for fr in frames:  # what the request carries, and the in-process peer fits on the same
+        fr["depth32"] = np.nan_to_num(fr["depth"], nan=0.0).astype(np.float32)
+        fr["depth_in"] = np.where(fr["depth32"] > 0, fr["depth32"], np.nan).astype(float)
+    jobs = _real_jobs(frames)
+    models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
+    bodies = [_parts(fr, kw) for _, _, fr, kw in jobs]
+    proc, port = start_server(ROOT / "models", fits=1)
+    rows = [{"object": n, "mode": m, "rest": [], "server": [], "local": [], "agree_m": 0.0}
+            for n, m, _, _ in jobs]
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120.0) as client, \
+                threadpool_limits(1):
+
+            def rest(k: int) -> dict:
+                _, _, fr, _ = jobs[k]
+                files, data = bodies[k]
+                t0 = time.perf_counter()
+                r = client.post(f"/models/{fr['category']}/complete-depth", files=files,
+                                data=data)
+                seconds = time.perf_counter() - t0
+                if r.status_code != 200:
+                    raise SystemExit(f"{jobs[k][0]} {jobs[k][1]}: HTTP {r.status_code} "
+                                     f"{r.text[:300]}")
+                answer = r.json()
+                rows[k]["rest"].append(seconds)
+                rows[k]["server"].append(float(answer["seconds"]))
+                return answer
+
+            def local(k: int):
+                _, _, fr, kw = jobs[k]
+                t0 = time.perf_counter()
+                done = perception.complete_depth(models[fr["category"]], fr["depth_in"],
+                                                 fr["intrinsics"], **kw)
+                rows[k]["local"].append(time.perf_counter() - t0)
+                return done
+
+            for k in range(len(jobs)):  # warm up both (imports, caches, the worker's model)
+                rest(k), local(k)
+                rows[k].update(rest=[], server=[], local=[])
+            for r in tqdm(range(rounds), desc="rounds"):
+                for k in range(len(jobs)):
+                    if (r + k) % 2 == 0:
+                        answer, done = rest(k), local(k)
+                    else:
+                        done, answer = local(k), rest(k)
+                    rows[k]["agree_m"] = max(rows[k]["agree_m"], float(np.linalg.norm(
+                        _handle_of(answer) - _handle_point(done))))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    return rows
+
+
+def summarise(rows: list[dict], command: str) -> str:
+    def med(r: dict, key: str) -> float:
+        return 1000 * float(np.median(r[key]))
+
+    body = [[r["object"], r["mode"], f"{med(r, 'rest'):.0f}", f"{med(r, 'server'):.0f}",
+             f"{med(r, 'local'):.0f}", f"{med(r, 'rest') - med(r, 'local'):.0f}",
+             f"{med(r, 'rest') / med(r, 'local'):.2f}",
+             "yes" if r["agree_m"] <= AGREE_M else f"no ({1000 * r['agree_m']:.2f} mm)"]
+            for r in rows]
+    rest = [med(r, "rest") for r in rows]
+    local = [med(r, "local") for r in rows]
+    added = [a - b for a, b in zip(rest, local, strict=True)]
+    out = ["# Real depth frames over REST: what `complete-depth` adds\n",
+           f"Command: `{command}` — a real server (`shapespace serve --fits 1 --no-viewer`, "
+           "shipped models, 127.0.0.1) and one client (httpx); every real fit "
+           f"{len(rows[0]['rest'])} times round-robin, each request timed at the client "
+           "(float32 `.npy` depth, JSON intrinsics, PNG mask or text box; JSON answer) and "
+           "right before or after it, in turn, the same fit in this process on the same "
+           "depth (one thread).\n",
+           markdown_table(
+               ["", "fits", "median over fits of each fit's median ms", "range ms"],
+               [["request at the client", len(rows), f"{np.median(rest):.0f}",
+                 f"{min(rest):.0f}–{max(rest):.0f}"],
+                ["in process (peer, same rounds)", len(rows), f"{np.median(local):.0f}",
+                 f"{min(local):.0f}–{max(local):.0f}"],
+                ["added by the request", len(rows), f"{np.median(added):.0f}",
+                 f"{min(added):.0f}–{max(added):.0f}"]]),
+           "\nFit by fit (the server's fit time is the answer's `seconds`):\n",
+           markdown_table(["frame", "mode", "request ms", "server fit ms", "in process ms",
+                           "added ms", "request / in process", "same handle grasp"], body)]
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=10, help="runs of each fit")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "rest_depth.md"))
+    args = ap.parse_args()
+    rounds = max(1, args.rounds)
+    text = summarise(run(rounds), "python benchmarks/bench_rest_depth.py"
+                     + ("" if rounds == 10 else f" --rounds {rounds}"))
+    write_result(args.out, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
