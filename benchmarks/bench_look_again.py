@@ -46,8 +46,8 @@ from shapespace.core.evaluation.grasp_cases import (
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
 from shapespace.core.perception.depth import grasps_to_frame
-from shapespace.core.perception.frames import Frame, complete_frames
-from shapespace.core.perception.next_view import LOOK_DOUBT
+from shapespace.core.perception.frames import Frame, complete_frames, frames_free_space
+from shapespace.core.perception.next_view import LOOK_DOUBT, fit_grasp_doubt
 from shapespace.core.space import load_model
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -101,6 +101,15 @@ def _placed(inst):
                                                                            handle[0])))
 
 
+def _doubt(done) -> float:
+    """The grasp doubt ``complete_frames`` compares with ``LOOK_DOUBT`` for the completion
+    ``done`` (base frame, up +z), without the next view's search: the same hypotheses, the
+    frames' free space and points."""
+    obs = done.observation
+    return fit_grasp_doubt(done.result, done.grasps, free_space=frames_free_space(
+        obs.fused, obs.noise), observed=obs.points)
+
+
 def run_trigger(model, instances, render, seed: int, rows: list) -> dict:
     """First frames from all round: counts of right fits, flagged ones, proposed views, views
     proposed for the doubt alone on right fits (needless), wrong fits with none (missed);
@@ -113,13 +122,14 @@ def run_trigger(model, instances, render, seed: int, rows: list) -> dict:
         placed, obj_to_world, center, truth, handle_az = _placed(instances[i])
         rng = np.random.default_rng([seed, k, 2])
         first = render(placed, look_at(_eye(center, handle_az + rel_az, elev), center), rng)
-        one = complete_frames(model, [_frame(first)], next_view=True)  # the doubt, always
+        one = complete_frames(model, [_frame(first)], next_view=False)
+        doubt = _doubt(one)
         err = _error(one, np.linalg.inv(obj_to_world), truth)
         right = _right(err)
         flagged = bool(one.result.ambiguous or one.assessment.suspect)
-        looked = flagged or one.next_view.doubt >= LOOK_DOUBT  # what next_view=None does
+        looked = flagged or doubt >= LOOK_DOUBT  # what next_view=None does
         rows.append([instances[i].name, rel_az, elev, f"{err[0]:.2f}", f"{err[1]:.2f}",
-                     int(flagged), f"{one.next_view.doubt:.4f}", int(looked)])
+                     int(flagged), f"{doubt:.4f}", int(looked)])
         n["views"] += 1
         n["right"] += right
         n["flagged"] += flagged

@@ -11,7 +11,8 @@ free-space check, the fit in the robot's frames, and a simulator of depth sensor
   benchmarks;
 - ``frames``: several frames with their camera poses fitted as one observation in the base
   frame (``complete_frames``);
-- ``next_view``: the view that would best settle a flagged fit (``propose_next_view``).
+- ``next_view``: the view that would best settle a flagged fit (``propose_next_view``), and
+  a fit's grasp doubt alone (``fit_grasp_doubt``).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from shapespace.core.perception.free_space import free_space_violation
 from shapespace.core.perception.next_view import (
     NextView,
     Reach,
+    fit_grasp_doubt,
     next_view_of_depth,
     propose_next_view,
     propose_view,
@@ -84,6 +86,7 @@ __all__ = [
     "back_project",
     "complete_depth",
     "complete_frames",
+    "fit_grasp_doubt",
     "fit_plane",
     "frame_noise",
     "free_space_violation",

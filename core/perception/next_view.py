@@ -41,7 +41,8 @@ __all__ = ["CAP", "DOUBT_DISTANCE", "DOUBT_NEIGHBOURS", "EXPLAINED", "FREE_SCALE
            "GAP_SCALE",
            "LOOK_DOUBT",
            "RENDER_WIDTH", "TURNS_DEG", "UNEXPLAINED_SCALE", "NextView", "Reach",
-           "candidate_poses", "depth_disagreement", "grasp_doubt", "grasp_points", "hypotheses",
+           "candidate_poses", "depth_disagreement", "fit_grasp_doubt", "grasp_doubt",
+           "grasp_points", "hypotheses",
            "propose_next_view", "next_view_of_depth", "propose_view", "render_points",
            "RENDER_POINTS", "unexplained"]
 
@@ -350,6 +351,32 @@ def propose_view(shapes: np.ndarray, weights: np.ndarray, camera_pose: np.ndarra
                     np.asarray(weights, dtype=float), time.perf_counter() - t0)
 
 
+def _doubt(S: np.ndarray, logw: np.ndarray, n_fit: int, grasps, observed: np.ndarray | None,
+           explained: float | None) -> float:
+    """The rule of a fit's grasp doubt, for :func:`fit_grasp_doubt` and
+    :func:`propose_next_view` alike: :func:`grasp_doubt` of the ``grasps``' points under the
+    hypotheses ``S (H, M, 3)`` with log-weights ``logw (H,)``, weighed by the ``observed``
+    points too (does any turn that explains them keep the grasp open?)."""
+    w = _normalised(logw) if observed is None else _normalised(
+        logw + _points_logw(S, n_fit, observed, explained))
+    return grasp_doubt(S, w, grasp_points(grasps))
+
+
+def fit_grasp_doubt(result, grasps, *, up: object = (0.0, 0.0, 1.0),
+                    free_space: Callable[[np.ndarray], float] | None = None,
+                    observed: np.ndarray | None = None, explained: float | None = None,
+                    result_free_space: float | None = None) -> float:
+    """The grasp doubt of a fit ``result`` alone, without the view search: the ``doubt``
+    :func:`propose_next_view` gives its view for the same arguments (the one compared with
+    ``LOOK_DOUBT``), i.e. the :func:`grasp_doubt` of the :func:`grasp_points` of ``grasps``
+    (the result's, its frame) under the result's hypotheses (``TURNS_DEG`` about ``up``,
+    weighed by energy gap, ``free_space`` and the ``observed`` points, see
+    :func:`hypotheses`). ``result_free_space``: ``free_space`` of the result's own completed
+    shape when the caller has it already."""
+    S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG, result_free_space)
+    return _doubt(S, logw, n_fit, grasps, observed, explained)
+
+
 def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *,
                       to_base: np.ndarray | None = None,
                       free_space: Callable[[np.ndarray], float] | None = None,
@@ -373,11 +400,7 @@ def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *
     t0 = time.perf_counter()
     S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG, result_free_space)
     w = _normalised(logw)
-    doubt = None
-    if grasps is not None:  # the points' evidence too: does any turn keep the grasp open?
-        w_points = w if observed is None else _normalised(
-            logw + _points_logw(S, n_fit, observed, explained))
-        doubt = grasp_doubt(S, w_points, grasp_points(grasps))
+    doubt = None if grasps is None else _doubt(S, logw, n_fit, grasps, observed, explained)
     if not always and (doubt is None or doubt < LOOK_DOUBT):
         return None
     if to_base is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shapespace.core.data.grasps import Grasp, Pose
 from shapespace.core.errors import InvalidInputError
 from shapespace.core.perception.camera import look_at, make_intrinsics
 from shapespace.core.perception.next_view import (
@@ -14,8 +15,10 @@ from shapespace.core.perception.next_view import (
     Reach,
     candidate_poses,
     depth_disagreement,
+    fit_grasp_doubt,
     grasp_doubt,
     hypotheses,
+    propose_next_view,
     propose_view,
     render_points,
 )
@@ -180,3 +183,45 @@ def test_grasp_doubt_by_hand():
     assert grasp_doubt(S, p, np.stack([h, g])) == pytest.approx(0.3)  # the most doubtful
     assert grasp_doubt(S, p, np.zeros((0, 3))) == 0.0
     assert grasp_doubt(S, p, g[None], distance=0.003) == pytest.approx(0.5)  # nudged counts
+
+
+def test_fit_grasp_doubt_by_hand_and_as_the_proposal_reports_it():
+    # a ring of radius 15 mm about the up axis through its centre, and a column on the axis:
+    # turned about up by θ every ring point moves 2 r sin(θ/2) (7.8 mm for 30°, 15 mm for
+    # 60°, 21 mm for 90°), every column point not at all
+    a = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    ring = np.stack([0.015 * np.cos(a), 0.015 * np.sin(a), np.full_like(a, 0.05)], axis=1)
+    column = np.stack([np.zeros(40), np.zeros(40), np.linspace(0.0, 0.1, 40)], axis=1)
+
+    class R:  # a result without alternatives: itself and its six turns, even weights
+        completed = np.vstack([ring, column])
+        alternatives = ()
+
+    def grasp(p):
+        return Grasp("g", (Pose("close", np.asarray(p, dtype=float), np.array([1.0, 0, 0, 0])),))
+
+    on_ring, on_axis = grasp(ring[0]), grasp(column[20])
+    # 4 of the 7 hypotheses (the ±60° and ±90° turns) move the ring's grasp beyond 10 mm
+    assert fit_grasp_doubt(R, [on_ring]) == pytest.approx(4 / 7)
+    assert fit_grasp_doubt(R, [on_axis]) == pytest.approx(0.0)
+    assert fit_grasp_doubt(R, [on_axis, on_ring]) == pytest.approx(4 / 7)  # the most doubtful
+    # a free space that sees through every turn (2 %: e^-1 each), not through the result
+    free = lambda s: 0.0 if np.allclose(s, R.completed) else 0.02  # noqa: E731
+    expect = 4 * np.exp(-1) / (1 + 6 * np.exp(-1))
+    assert fit_grasp_doubt(R, [on_ring], free_space=free) == pytest.approx(expect)
+    # the result's own free space given: not computed again
+    assert fit_grasp_doubt(R, [on_ring], free_space=free, result_free_space=0.02) \
+        == pytest.approx(4 / 7)
+    # a ball with a bump (the grasp on it), the bump seen: the turns leave it unexplained,
+    # so the points make them less likely and the doubt smaller
+    R.completed = _body_and_bump(True)
+    on_bump = grasp(R.completed[-1])
+    seen = R.completed[(R.completed[:, 0] > 0.045) | (R.completed[:, 0] < -0.01)][::3]
+    blind = fit_grasp_doubt(R, [on_bump])
+    with_points = fit_grasp_doubt(R, [on_bump], observed=seen, explained=0.004)
+    assert blind > 0.5 and with_points < blind / 10
+    # the doubt the proposal gives its view is this one, for the same arguments (one rule)
+    cam = look_at([-0.7, 0.0, 0.3], [0.0, 0.0, 0.05])
+    for kw in ({}, {"free_space": free}, {"observed": seen, "explained": 0.004}):
+        nv = propose_next_view(R, cam, INTR, grasps=[on_bump], **kw)
+        assert nv.doubt == fit_grasp_doubt(R, [on_bump], **kw)
