@@ -3,7 +3,8 @@ folder trained as it was made (aligned).
 
 For each set (procedural mugs; the YCB stacking cups of ../shared/data when present) the
 training meshes are each turned by a random rotation, moved, and every second one scaled to
-millimetres; ``align_instances`` brings them back and a model is trained on the result.
+millimetres; ``align_for_training`` (what ``train --align`` runs) brings them back and a model
+is trained on the result.
 Measured: the alignment error (original → aligned rotation against the canonical's, degrees,
 for instances not symmetric about up; the up against the files' own +z, the category's up)
 and the completion error (RMS mm, ground truth → completion) on the same partial views of
@@ -34,7 +35,7 @@ from shapespace.core.data.io import load_mesh
 from shapespace.core.data.sampling import full_view, partial_view, view_directions
 from shapespace.core.fit import InferenceParams, infer
 from shapespace.core.metrics import completion_error
-from shapespace.core.space import AlignParams, TrainParams, align_instances, train
+from shapespace.core.space import AlignParams, TrainParams, align_for_training, train
 from shapespace.core.space.alignment import pose_free_canonical
 from shapespace.core.transforms import random_rotation, rotation_angle
 
@@ -56,25 +57,35 @@ def scramble(meshes: dict, rng: np.random.Generator):
     return out, truth
 
 
-def completion_rms(model, held: dict, views: int, rng) -> float:
-    errs = []
+def held_views(held: dict, views: int, rng) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """The held-out instances' ground truth ``(≈2000, 3)`` and ``views`` partial views each
+    (directions jittered by ``rng``): built once, the same for every model."""
+    out = []
     for m in held.values():
         gt = full_view(m, n_points=2000)
-        for d in view_directions(views):
-            view = partial_view(m, d + rng.normal(0, 0.05, 3))
-            fit = infer(model, view, InferenceParams(starts=8))
-            errs.append(completion_error(gt, fit.completed))
+        out.append((gt, [partial_view(m, d + rng.normal(0, 0.05, 3))
+                         for d in view_directions(views)]))
+    return out
+
+
+def completion_rms(model, cases: list[tuple[np.ndarray, list[np.ndarray]]]) -> float:
+    """RMS mm from each ground truth to the completions of its views (``held_views``)."""
+    errs = [completion_error(gt, infer(model, view, InferenceParams(starts=8)).completed)
+            for gt, views in cases for view in views]
     return 1000.0 * math.sqrt(float(np.mean(errs)))
 
 
-def align_set(train_meshes, args, rng):
-    """One scramble of the training meshes, aligned: the table rows, the aligned clouds and
-    the alignment. The rotation error is against the canonical's (its yaw is arbitrary); the
-    up error against the files' own +z (the up of the category's frame)."""
+def align_set(train_meshes, args, params: TrainParams, rng):
+    """One scramble of the training meshes, aligned as ``train --align`` does
+    (``align_for_training``): the table rows, the aligned clouds, the alignment and the train
+    params naming its pose-free canonical. The rotation error is against the canonical's (its
+    yaw is arbitrary); the up error against the files' own +z (the up of the category's
+    frame)."""
     scrambled, truth = scramble(train_meshes, rng)
     n = int(args.points * 2.5)
     messy = {k: full_view(m, n_points=max(n, 1500)) for k, m in scrambled.items()}
-    al = align_instances(messy, AlignParams(symmetric_yaw=args.symmetric_yaw))
+    al, aligned, chosen = align_for_training(
+        messy, AlignParams(symmetric_yaw=args.symmetric_yaw), params)
     by = al.by_name()
     ref = by[al.canonical].rotation @ truth[al.canonical]
     rows = []
@@ -83,7 +94,7 @@ def align_set(train_meshes, args, rng):
         full = math.degrees(rotation_angle(comp @ ref.T))
         up = math.degrees(math.acos(np.clip((comp @ [0, 0, 1])[2], -1, 1)))
         rows.append((k, by[k].unit, by[k].symmetric, by[k].outlier, full, up))
-    return rows, {k: by[k].apply(messy[k]) for k in al.kept()}, al
+    return rows, aligned, al, chosen
 
 
 def run_set(label, train_meshes, held, args, seeds):
@@ -91,6 +102,7 @@ def run_set(label, train_meshes, held, args, seeds):
     t0 = time.perf_counter()
     n = int(args.points * 2.5)
     clean = {k: full_view(m, n_points=n) for k, m in train_meshes.items()}
+    cases = held_views(held, args.views, np.random.default_rng(1))
     params = TrainParams(points=args.points, workers=args.workers)
     # the folder as made, with train's own canonical search (its voxel grid is fixed to the
     # axes: the pick depends on the folder's frame) and with the pose-free choice
@@ -99,18 +111,17 @@ def run_set(label, train_meshes, held, args, seeds):
     m_clean = (m_auto if c_clean == m_auto.card["canonical_instance"] else
                train(clean, replace(params, canonical=c_clean), name="clean", category=label,
                      progress=False))
-    e_auto = completion_rms(m_auto, held, args.views, np.random.default_rng(1))
-    e_clean = (e_auto if m_clean is m_auto else
-               completion_rms(m_clean, held, args.views, np.random.default_rng(1)))
+    e_auto = completion_rms(m_auto, cases)
+    e_clean = e_auto if m_clean is m_auto else completion_rms(m_clean, cases)
     runs = []
     for seed in seeds:
-        rows, aligned, al = align_set(train_meshes, args, np.random.default_rng(seed))
-        c_align, _ = pose_free_canonical(aligned, params)
+        rows, aligned, al, chosen = align_set(train_meshes, args, params,
+                                              np.random.default_rng(seed))
         if args.same_canonical:  # the canonical the folder as made chose: alignment alone
-            c_align = m_auto.card["canonical_instance"]
-        m_align = train(aligned, replace(params, canonical=c_align), name="aligned",
-                        category=label, progress=False)
-        e_align = completion_rms(m_align, held, args.views, np.random.default_rng(1))
+            chosen = replace(chosen, canonical=m_auto.card["canonical_instance"])
+        c_align = chosen.canonical
+        m_align = train(aligned, chosen, name="aligned", category=label, progress=False)
+        e_align = completion_rms(m_align, cases)
         print(f"{label}, scramble {seed}: canonical {c_align}, {e_align:.2f} mm "
               f"({e_align / e_clean:.3f}×)", flush=True)
         runs.append((seed, rows, al, c_align, e_align))
