@@ -390,9 +390,10 @@ def propose_next_view(result, camera_pose: np.ndarray, intrinsics: Intrinsics, *
     the base frame), then :func:`propose_view` from the current ``camera_pose`` (camera →
     base). ``grasps`` (the result's, its frame): the :func:`grasp_doubt` of their
     :func:`grasp_points` under the hypotheses weighed by the ``observed`` points too is the
-    view's ``doubt``. ``always=False`` (a fit that is not flagged): ``None`` (no view) unless
-    that doubt reaches ``LOOK_DOUBT``. ``result_free_space``: ``free_space`` of the result's own
-    completed shape when the caller has it already (the verdict's), not computed again. The
+    view's ``doubt`` (:func:`fit_grasp_doubt` gives it alone). ``always=False`` (a fit that
+    is not flagged): ``None`` (no view) unless that doubt reaches ``LOOK_DOUBT``.
+    ``result_free_space``: ``free_space`` of the result's own completed shape when the caller
+    has it already (the verdict's), not computed again. The
     view itself separates the hypotheses as weighed by energy gap and free space alone: a
     turn about the centroid shifts the body a little, and weighing that by the points turned
     the proposal back towards the side already seen (in the look-again benchmark it then
