@@ -25,6 +25,7 @@ import argparse
 import io
 import json
 import time
+from collections.abc import Callable
 
 import numpy as np
 from _common import ROOT, markdown_table, write_result
@@ -38,19 +39,23 @@ from tqdm import tqdm
 AGREE_M = 1e-6  # REST and in-process handle grasps agree within this (metres)
 
 
-def _parts(fr: dict, kw: dict) -> tuple[dict, dict]:
-    """The multipart ``files`` and ``data`` of one fit's request."""
+def _png(mask: np.ndarray) -> bytes:
     from PIL import Image
 
+    png = io.BytesIO()
+    Image.fromarray(mask.astype(np.uint8) * 255).save(png, format="PNG")
+    return png.getvalue()
+
+
+def _parts(fr: dict, kw: dict) -> tuple[dict, dict]:
+    """The multipart ``files`` and ``data`` of one fit's request."""
     buf = io.BytesIO()
     np.save(buf, fr["depth32"], allow_pickle=False)
     files = {"depth": ("depth.npy", buf.getvalue(), "application/octet-stream")}
     k = fr["intrinsics"]
     data = {"intrinsics": json.dumps({"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy})}
     if "mask" in kw:
-        png = io.BytesIO()
-        Image.fromarray(kw["mask"].astype(np.uint8) * 255).save(png, format="PNG")
-        files["mask"] = ("mask.png", png.getvalue(), "image/png")
+        files["mask"] = ("mask.png", _png(kw["mask"]), "image/png")
     else:
         data["bbox"] = json.dumps([int(v) for v in kw["bbox"]])
     return files, data
@@ -61,8 +66,9 @@ def _handle_of(answer: dict) -> np.ndarray:
     return np.asarray(next(p for p in g["poses"] if p["name"] == "grasp")["position"])
 
 
-def run(rounds: int) -> list[dict]:
-    """Per real fit: ``{object, mode, rest, server, local, agree_m}`` (seconds lists)."""
+def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
+    """Per real fit ``{object, mode, rest, server, local, agree_m}`` (seconds lists), and the
+    seconds of the small requests timed once a fit: ``{"health", "refused"}``."""
     import httpx
 
     frames = real_frames((SHARED.parent / "real_extra") if (SHARED.parent / "real_extra")
@@ -78,6 +84,10 @@ def run(rounds: int) -> list[dict]:
     proc, port = start_server(ROOT / "models", fits=1)
     rows = [{"object": n, "mode": m, "rest": [], "server": [], "local": [], "agree_m": 0.0}
             for n, m, _, _ in jobs]
+    # the same upload with an empty mask: refused in the worker before any fit
+    refused = {**bodies[0][0], "mask": ("mask.png", _png(np.zeros(jobs[0][2]["depth"].shape,
+                                                                   bool)), "image/png")}
+    overheads: dict[str, list[float]] = {"health": [], "refused": []}
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120.0) as client, \
                 threadpool_limits(1):
@@ -116,13 +126,27 @@ def run(rounds: int) -> list[dict]:
                         done, answer = local(k), rest(k)
                     rows[k]["agree_m"] = max(rows[k]["agree_m"], float(np.linalg.norm(
                         _handle_of(answer) - _handle_point(done))))
+                    overheads["health"].append(_timed(client.get, "/health"))
+                    overheads["refused"].append(_timed(
+                        client.post, f"/models/{jobs[0][2]['category']}/complete-depth",
+                        expect=422, files=refused, data=bodies[0][1]))
     finally:
         proc.terminate()
         proc.wait(timeout=30)
-    return rows
+    return rows, overheads
 
 
-def summarise(rows: list[dict], command: str) -> str:
+def _timed(call: Callable, url: str, expect: int = 200, **kw) -> float:
+    """Seconds of one request ``call(url, **kw)`` answered with status ``expect``."""
+    t0 = time.perf_counter()
+    r = call(url, **kw)
+    seconds = time.perf_counter() - t0
+    if r.status_code != expect:
+        raise SystemExit(f"{url}: HTTP {r.status_code} (expected {expect}) {r.text[:300]}")
+    return seconds
+
+
+def summarise(rows: list[dict], overheads: dict[str, list[float]], command: str) -> str:
     def med(r: dict, key: str) -> float:
         return 1000 * float(np.median(r[key]))
 
@@ -149,6 +173,11 @@ def summarise(rows: list[dict], command: str) -> str:
                  f"{min(local):.0f}–{max(local):.0f}"],
                 ["added by the request", len(rows), f"{np.median(added):.0f}",
                  f"{min(added):.0f}–{max(added):.0f}"]]),
+           f"\nOn the same kept-alive connection, once after every fit: `GET /health` median "
+           f"{1000 * np.median(overheads['health']):.1f} ms; the first frame's upload with an "
+           f"empty mask, refused inside the fit worker (422), median "
+           f"{1000 * np.median(overheads['refused']):.1f} ms (upload, staging and the worker's "
+           "hand-off without a fit).\n",
            "\nFit by fit (the server's fit time is the answer's `seconds`):\n",
            markdown_table(["frame", "mode", "request ms", "server fit ms", "in process ms",
                            "added ms", "request / in process", "same handle grasp"], body)]
@@ -161,7 +190,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "rest_depth.md"))
     args = ap.parse_args()
     rounds = max(1, args.rounds)
-    text = summarise(run(rounds), "python benchmarks/bench_rest_depth.py"
+    text = summarise(*run(rounds), "python benchmarks/bench_rest_depth.py"
                      + ("" if rounds == 10 else f" --rounds {rounds}"))
     write_result(args.out, text)
     print(text)

@@ -332,19 +332,21 @@ def mask_json(mask: np.ndarray) -> dict[str, Any]:
 
     m = np.asarray(mask, dtype=bool)
     h, w = m.shape
-    flat = m.ravel(order="F").astype(np.int8)  # COCO runs are column-major
-    change = np.flatnonzero(np.diff(flat)) + 1
+    flat = m.T.ravel()  # COCO runs are column-major
+    change = np.flatnonzero(flat[1:] != flat[:-1]) + 1
     counts = np.diff(np.concatenate([[0], change, [flat.size]]))
     if flat.size and flat[0]:
         counts = np.concatenate([[0], counts])  # runs start with background
-    vs, us = np.nonzero(m)
-    bbox = [int(us.min()), int(vs.min()), int(us.max()), int(vs.max())] if len(us) else None
+    # the box from the rows and columns that hold any pixel (a whole frame's pixel
+    # coordinates would cost more than the rest of this answer)
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    bbox = [int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])] if len(rows) else None
     return {
         "width": int(w),
         "height": int(h),
-        "pixels": int(m.sum()),
+        "pixels": int(np.count_nonzero(m)),
         "bbox": bbox,
-        "rle": {"size": [int(h), int(w)], "counts": [int(c) for c in counts]},
+        "rle": {"size": [int(h), int(w)], "counts": counts.astype(int).tolist()},
         "png": base64.b64encode(mask_png(m)).decode("ascii"),
     }
 
