@@ -128,14 +128,18 @@ def test_point_to_mesh_is_exact_to_triangles_not_vertices():
     np.testing.assert_allclose(point_to_mesh(pts, box), expected, atol=1e-12)
 
 
-def test_surface_distances_are_one_sided_where_a_part_is_missing():
+def _two_boxes_and_one():
+    """Two 10 cm boxes 0.5 m apart, and the first of them alone."""
     import trimesh
+
+    one = trimesh.creation.box((0.1, 0.1, 0.1))
+    return trimesh.util.concatenate([one, one.copy().apply_translation((0.5, 0, 0))]), one
+
+
+def test_surface_distances_are_one_sided_where_a_part_is_missing():
     from shapespace.core.metrics import surface_distances
 
-    two = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.1, 0.1)),
-                                    trimesh.creation.box((0.1, 0.1, 0.1)).apply_translation(
-                                        (0.5, 0, 0))])
-    one = trimesh.creation.box((0.1, 0.1, 0.1))
+    two, one = _two_boxes_and_one()
     d = surface_distances(two, one, samples=1000)
     assert d.completed_to_true_rms == pytest.approx(0.0, abs=1e-12)  # nothing invented
     assert d.true_to_completed_p95 > 0.3  # the missing box is missed
@@ -143,13 +147,9 @@ def test_surface_distances_are_one_sided_where_a_part_is_missing():
 
 def test_surface_samples_are_each_points_distance_to_the_other_box():
     """Every sample's distance to an axis-aligned box is ``|max(|p| - h, 0)|`` (closed form)."""
-    import trimesh
     from shapespace.core.metrics import surface_samples
 
-    two = trimesh.util.concatenate([trimesh.creation.box((0.1, 0.1, 0.1)),
-                                    trimesh.creation.box((0.1, 0.1, 0.1)).apply_translation(
-                                        (0.5, 0, 0))])
-    one = trimesh.creation.box((0.1, 0.1, 0.1))
+    two, one = _two_boxes_and_one()
     s = surface_samples(two, one, samples=500)
     assert s.true_points.shape == s.completed_points.shape == (500, 3)
 
