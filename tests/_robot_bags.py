@@ -29,7 +29,8 @@ MOUNT = transform_matrix((0.1, -0.05, 0.2), matrix_to_quaternion(axis_angle_to_m
 OPTICAL = transform_matrix((0.0, 0.02, 0.0), (0.5, -0.5, 0.5, -0.5))  # link -> optical
 TOPICS = FrameTopics("/camera/depth/image_rect", "/camera/depth/camera_info", "base_link")
 """The bags' depth and CameraInfo topics, the camera pose asked for in ``base_link``."""
-LIVE_FRAMES = 4  # the frames of the session's live-feed bag (``live_bag`` in conftest.py)
+LIVE_FRAMES = 4  # the frames of the session's live-feed bag (``live_bag`` in conftest.py); the live
+# tests spell out what happens at each of these four frames (cold fits, then a warm one)
 
 
 @dataclass(frozen=True)

@@ -210,27 +210,29 @@ def create_serving_app(
     return app
 
 
-
 def listen_socket(host: str, port: int) -> socket.socket:
     """The API's listening socket on ``host:port`` (``0``: any free port), bound, with
-    ``TCP_NODELAY``, which the connections it accepts inherit.
+    ``TCP_NODELAY`` on every connection it accepts.
 
     Without it, every request after the first on a kept-alive connection (a robot's
     ``requests.Session`` or ``httpx.Client``) waited ~40 ms: the response went out in two
     writes, Nagle's algorithm held the second until the client acknowledged the first, and
-    the client delays its acknowledgements by 40 ms. uvicorn sets the option only on sockets
-    it opens itself; this one is opened here to print the real port."""
+    the client delays its acknowledgements by 40 ms. asyncio sets the option on a connection
+    only when its socket says protocol ``IPPROTO_TCP``, and a socket opened as
+    ``socket(family, SOCK_STREAM)`` (and what it accepts) says 0: so the protocol is given,
+    and the option is set here too, which accepted connections inherit on Linux."""
     from shapespace.core.errors import InvalidInputError
 
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise InvalidInputError(f"cannot listen on {host}:{port}: {exc}") from None
+        shown = f"[{host}]" if ":" in host else host
+        raise InvalidInputError(f"cannot listen on {shown}:{port}: {exc}") from None
     return sock
 
 
@@ -279,56 +281,59 @@ def run(args: argparse.Namespace) -> int:
                   " the viewer says so when it is started", flush=True)
     # bind first so that the printed URL has the real port (also for --port 0)
     sock = listen_socket(args.host, args.port)
-    port = sock.getsockname()[1]
-    shown = f"[{args.host}]" if ":" in args.host else args.host
+    try:  # closed however the service ends (a bad option below, Ctrl-C)
+        port = sock.getsockname()[1]
+        shown = f"[{args.host}]" if ":" in args.host else args.host
 
-    def announce(app: object) -> None:
-        print(
-            f"shapespace API:    http://{shown}:{port}/  (docs: http://{shown}:{port}/docs)",
-            flush=True,
+        def announce(app: object) -> None:
+            print(
+                f"shapespace API:    http://{shown}:{port}/  (docs: http://{shown}:{port}/docs)",
+                flush=True,
+            )
+            vport = app.state.viewer_port  # type: ignore[attr-defined]
+            if vport is not None:
+                vshown = f"[{viewer_host}]" if ":" in viewer_host else viewer_host
+                print(f"shapespace viewer: http://{vshown}:{vport}/", flush=True)
+                if live is not None:
+                    print(f"live feed (Complete tab, Live camera): {live.describe()}", flush=True)
+            else:
+                print("shapespace viewer: not running", flush=True)
+
+        app = create_serving_app(
+            models,
+            shipped_dir=None if args.no_shipped else shipped_models_dir(),
+            viewer_port=None if args.no_viewer else args.viewer_port,
+            viewer_host=viewer_host,
+            max_body_bytes=int(args.max_body_mb * 1024 * 1024),
+            body_timeout_s=args.body_timeout,
+            # on loopback only loopback names (DNS rebinding); beyond it the token guards
+            allowed_hosts=[*LOOPBACK_HOSTS, *args.allowed_host] if loopback else (
+                args.allowed_host or None
+            ),
+            allowed_origins=args.allowed_origin,
+            cors_origins=args.cors_origin,
+            token=token,
+            jobs_dir=args.jobs,
+            fit_memory_mb=args.fit_memory_mb,
+            train_timeout_s=args.train_timeout,
+            train_memory_mb=args.train_memory_mb,
+            max_concurrent_fits=args.fits,
+            fit_timeout_s=args.fit_timeout,
+            trial_timeout_s=args.trial_timeout,
+            queue_timeout_s=args.queue_timeout,
+            default_model=args.default_model,
+            live_source=live,
+            on_started=announce,
         )
-        vport = app.state.viewer_port  # type: ignore[attr-defined]
-        if vport is not None:
-            vshown = f"[{viewer_host}]" if ":" in viewer_host else viewer_host
-            print(f"shapespace viewer: http://{vshown}:{vport}/", flush=True)
-            if live is not None:
-                print(f"live feed (Complete tab, Live camera): {live.describe()}", flush=True)
-        else:
-            print("shapespace viewer: not running", flush=True)
-
-    app = create_serving_app(
-        models,
-        shipped_dir=None if args.no_shipped else shipped_models_dir(),
-        viewer_port=None if args.no_viewer else args.viewer_port,
-        viewer_host=viewer_host,
-        max_body_bytes=int(args.max_body_mb * 1024 * 1024),
-        body_timeout_s=args.body_timeout,
-        # on loopback only loopback names (DNS rebinding); beyond it the token guards
-        allowed_hosts=[*LOOPBACK_HOSTS, *args.allowed_host] if loopback else (
-            args.allowed_host or None
-        ),
-        allowed_origins=args.allowed_origin,
-        cors_origins=args.cors_origin,
-        token=token,
-        jobs_dir=args.jobs,
-        fit_memory_mb=args.fit_memory_mb,
-        train_timeout_s=args.train_timeout,
-        train_memory_mb=args.train_memory_mb,
-        max_concurrent_fits=args.fits,
-        fit_timeout_s=args.fit_timeout,
-        trial_timeout_s=args.trial_timeout,
-        queue_timeout_s=args.queue_timeout,
-        default_model=args.default_model,
-        live_source=live,
-        on_started=announce,
-    )
-    config = uvicorn.Config(
-        app,
-        log_level=args.log_level,
-        ws_max_size=64 * 1024 * 1024,
-        timeout_graceful_shutdown=5,
-        **uvicorn_config_kwargs(args.head_timeout),
-    )
-    server = uvicorn.Server(config)
-    server.run(sockets=[sock])
+        config = uvicorn.Config(
+            app,
+            log_level=args.log_level,
+            ws_max_size=64 * 1024 * 1024,
+            timeout_graceful_shutdown=5,
+            **uvicorn_config_kwargs(args.head_timeout),
+        )
+        server = uvicorn.Server(config)
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
     return 0
