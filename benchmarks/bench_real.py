@@ -470,14 +470,17 @@ def summarise_timing(rows: list[dict], command: str) -> str:
         out.append(f"\nDepth over cloud parameters, per fit (ratio of medians): median "
                    f"{np.median(ratio):.3f}, range {min(ratio):.3f}–{max(ratio):.3f}.\n")
         ref = 1000 * np.concatenate([r["reference_runs"] for r in rows])
-        spread = [float(np.median(r["runs"]) / np.min(r["runs"])) for r in rows]
+
+        def spread(key: str) -> float:  # median over the fits of each one's median / fastest
+            return float(np.median([np.median(r[key]) / np.min(r[key]) for r in rows]))
         out.append(
             f"\nThe machine's own spread over the same rounds: a fixed workload "
             f"({REFERENCE_ESTEPS} E-steps of 350 × 350 points, the fine level's inner loop; its "
             f"work never changes) timed after every pair of fits took median "
-            f"{np.median(ref):.1f} ms, fastest {ref.min():.1f} ms, slowest {ref.max():.1f} ms "
-            f"(median / fastest {np.median(ref) / ref.min():.2f}); each fit's median / fastest "
-            f"run (depth-frame parameters): median {np.median(spread):.2f} over the fits.\n")
+            f"{np.median(ref):.1f} ms, fastest {ref.min():.1f} ms, slowest {ref.max():.1f} ms. "
+            f"Median / fastest of the runs beside each fit, median over the fits: the workload "
+            f"{spread('reference_runs'):.2f}, the fits themselves (depth-frame parameters) "
+            f"{spread('runs'):.2f}.\n")
     out.append("\nFit by fit:\n")
     out.append(markdown_table(
         ["frame", "mode", "median ms", "fastest ms", "cloud params median ms", "ratio"],

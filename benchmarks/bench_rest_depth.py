@@ -10,8 +10,10 @@ every real frame of ``benchmarks/bench_real.py`` (its mask, its box, its box gro
 metres, the intrinsics as JSON, the mask as PNG or the box as text, answered as JSON — and
 right before or after it, in turn, the same fit in this process (``complete_depth`` on the
 same float32 depth: the peer measured on the same machine state). Per fit: the request's
-median at the client, the server's own fit time (the answer's ``seconds``), the in-process
-median, and what the request adds (client median minus in-process median). Every answer's
+median at the client, the server's point fit (the answer's ``seconds``: ``infer`` alone), the
+in-process median, and what the request adds (client median minus in-process median), and,
+once after every fit, ``GET /health``, an upload the worker refuses and bench_real's fixed
+workload (the machine's state over the same rounds). Every answer's
 handle grasp is checked against the in-process one (the service fits with the same code and
 parameters: the same grasp to rounding).
 
@@ -24,13 +26,14 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import subprocess
 import time
 from collections.abc import Callable
 
 import numpy as np
 from _common import ROOT, markdown_table, write_result
 from bench_load import start_server
-from bench_real import SHARED, _handle_point, _real_jobs, real_frames
+from bench_real import SHARED, _handle_point, _real_jobs, _reference_workload, real_frames
 from shapespace.core.perception import depth as perception
 from shapespace.core.space import load_model
 from threadpoolctl import threadpool_limits
@@ -68,7 +71,8 @@ def _handle_of(answer: dict) -> np.ndarray:
 
 def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
     """Per real fit ``{object, mode, rest, server, local, agree_m}`` (seconds lists), and the
-    seconds of the small requests timed once a fit: ``{"health", "refused"}``."""
+    seconds of what is timed once a fit: ``{"health", "refused", "reference"}`` (two small
+    requests, bench_real's fixed workload)."""
     import httpx
 
     frames = real_frames((SHARED.parent / "real_extra") if (SHARED.parent / "real_extra")
@@ -81,13 +85,14 @@ def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
     jobs = _real_jobs(frames)
     models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
     bodies = [_parts(fr, kw) for _, _, fr, kw in jobs]
-    proc, port = start_server(ROOT / "models", fits=1)
     rows = [{"object": n, "mode": m, "rest": [], "server": [], "local": [], "agree_m": 0.0}
             for n, m, _, _ in jobs]
     # the same upload with an empty mask: refused in the worker before any fit
     refused = {**bodies[0][0], "mask": ("mask.png", _png(np.zeros(jobs[0][2]["depth"].shape,
                                                                    bool)), "image/png")}
-    overheads: dict[str, list[float]] = {"health": [], "refused": []}
+    overheads: dict[str, list[float]] = {"health": [], "refused": [], "reference": []}
+    reference = _reference_workload()
+    proc, port = start_server(ROOT / "models", fits=1)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=120.0) as client, \
                 threadpool_limits(1):
@@ -129,20 +134,28 @@ def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
                     overheads["health"].append(_timed(client.get, "/health"))
                     overheads["refused"].append(_timed(
                         client.post, f"/models/{jobs[0][2]['category']}/complete-depth",
-                        expect=422, files=refused, data=bodies[0][1]))
+                        expect=422, detail="mask selects no pixel", files=refused,
+                        data=bodies[0][1]))
+                    overheads["reference"].append(reference())
     finally:
         proc.terminate()
-        proc.wait(timeout=30)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
     return rows, overheads
 
 
-def _timed(call: Callable, url: str, expect: int = 200, **kw) -> float:
-    """Seconds of one request ``call(url, **kw)`` answered with status ``expect``."""
+def _timed(call: Callable, url: str, expect: int = 200, detail: str = "", **kw) -> float:
+    """Seconds of one request ``call(url, **kw)`` answered with status ``expect`` (and, when
+    given, ``detail`` in its answer)."""
     t0 = time.perf_counter()
     r = call(url, **kw)
     seconds = time.perf_counter() - t0
-    if r.status_code != expect:
-        raise SystemExit(f"{url}: HTTP {r.status_code} (expected {expect}) {r.text[:300]}")
+    if r.status_code != expect or detail not in r.text:
+        raise SystemExit(f"{url}: HTTP {r.status_code} (expected {expect} {detail!r}) "
+                         f"{r.text[:300]}")
     return seconds
 
 
@@ -176,10 +189,15 @@ def summarise(rows: list[dict], overheads: dict[str, list[float]], command: str)
            f"\nOn the same kept-alive connection, once after every fit: `GET /health` median "
            f"{1000 * np.median(overheads['health']):.1f} ms; the first frame's upload with an "
            f"empty mask, refused inside the fit worker (422), median "
-           f"{1000 * np.median(overheads['refused']):.1f} ms (upload, staging and the worker's "
-           "hand-off without a fit).\n",
-           "\nFit by fit (the server's fit time is the answer's `seconds`):\n",
-           markdown_table(["frame", "mode", "request ms", "server fit ms", "in process ms",
+           f"{1000 * np.median(overheads['refused']):.1f} ms (upload, staging, the worker's "
+           "hand-off, its model and depth read, without a fit). The machine's state over the "
+           f"same rounds: bench_real's fixed workload (30 E-steps of 350 × 350 points) took "
+           f"median {1000 * np.median(overheads['reference']):.1f} ms, fastest "
+           f"{1000 * np.min(overheads['reference']):.1f} ms.\n",
+           "\nFit by fit (the server's point fit is the answer's `seconds`: the fit of the "
+           "segmented points alone — no segmentation, verdict or answer; the in-process column "
+           "is the whole `complete_depth`):\n",
+           markdown_table(["frame", "mode", "request ms", "server's point fit ms", "in process ms",
                            "added ms", "request / in process", "same handle grasp"], body)]
     return "\n".join(out)
 

@@ -13,7 +13,7 @@ the completed *mesh* (``core.space.surface.completed_mesh``) against the true me
 (``core.metrics.surface_distances``: RMS and 95th percentile both ways, 4,000 area samples
 each), beside the point metric (RMS of the true surface's samples to the nearest of the
 M completed points). The model's floor: the same on a clean full view (``full_view``).
-The bar the YCB scan's fill sets: the scan without its faces in ``YCB_FILLED``
+What the YCB scan's fill costs on the raw rows: the scan without its faces in ``YCB_FILLED``
 (``scan_without_fill``) scored against the raw scan by the same metric (``reference``).
 
 Speed: the canonical surface subdivided to ≥ 5,000 vertices; the per-fit cost of
@@ -114,7 +114,7 @@ def scan_without_fill(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def reference(mesh: trimesh.Trimesh) -> str:
-    """The bar the YCB scan's fill sets: :func:`scan_without_fill` scored as a completion
+    """What the YCB scan's fill costs: :func:`scan_without_fill` scored as a completion
     against the raw scan ``mesh`` by the accuracy rows' metric, plain and with the filled
     cavity left out (``masked_rms``: about 0 when the mask and the removal agree)."""
     samples = surface_samples(mesh, scan_without_fill(mesh), samples=4000)
@@ -273,15 +273,16 @@ def main() -> int:
                        + ["instances", "view", "fits", "median surface RMS mm", "max mm",
                           "median points RMS mm"],
                        [row if len(models) > 1 else row[1:] for row in med]), "",
-        *(["## The bar the scan's fill sets", "",
+        *(["## What the scan's fill costs on the raw rows", "",
            "A completion that equals the YCB scan wherever the scan has a real surface and "
            "has nothing in its filled cavity: the scan with its faces whose centres lie in "
            "`YCB_FILLED` removed (`scan_without_fill`), scored against the raw scan like "
-           "the fits above. What it misses is the fill alone. It is the bar for the raw "
-           "'real: YCB scan' rows: a completion gets below it only with surface inside the "
-           "filled cavity (a mug's own inner wall and floor there lie a little nearer the "
-           "fill than what the scan keeps, so a mug shape can come slightly below it). With "
-           "the cavity left out it reads about 0: the mask and the removal agree.", "",
+           "the fits above. What it misses is the fill alone, and that costs it this much on "
+           "the raw 'real: YCB scan' rows. A completion with surface in or next to the cavity "
+           "(a mug's own inner wall and floor lie a little nearer the fill than what the scan "
+           "keeps) reads a little less: the fits above read 3.19 mm (full view) and 3.25 mm "
+           "(partial, median), above the 2.5 mm a mug's surface reaches elsewhere. With the "
+           "cavity left out it reads about 0: the mask and the removal agree.", "",
            ref_table, ""] if ref_table else []),
         "## Every fit", "", *tables,
         *(["## Warping the surface (per fit)", "", speed_table, ""] if speed_table else []),

@@ -27,8 +27,8 @@ UP_SOURCES = ("given", "camera pose", "support plane")
 # A depth frame's fit: 350 points on the fine level (a cloud's default: 400) and a looser stop
 # (energy change 5e-4, not 2e-4): against a frame's millimetres of sensor noise the last
 # points bought little: fewer wrong fits on bench_depth and the stereo calibration frames, more
-# look-again cases right, a few more stereo false alarms (README, depth section), and a real
-# frame's fit takes less time (real_latency.md times both in one run). 300 points lost a lying
+# look-again cases right, a few more stereo false alarms (README, depth section), and about as
+# fast (real_latency.md times both in one run: 0.95-1.00 per fit). 300 points lost a lying
 # mug's resting pose (tests/core/perception/test_depth.py); fewer coarse points raised false
 # alarms.
 DEPTH_PARAMS = InferenceParams(model_points=350, fit_points=350, tolerance=5e-4)
