@@ -144,6 +144,17 @@ def start_server(models: Path, fits: int) -> tuple[subprocess.Popen, int]:
     raise SystemExit("the server did not start")
 
 
+def stop_server(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Stop a :func:`start_server` process as Ctrl-C would (its graceful shutdown stops the
+    fit workers too); killed when it has not ended within ``timeout_s``."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def rss_kib(pid: int) -> int:
     try:
         with open(f"/proc/{pid}/status") as f:
@@ -338,12 +349,7 @@ def main() -> int:
         res = asyncio.run(run_load(base, args.model, bodies, args.clients, args.calls, args.budget))
     finally:
         sampler.stop_flag.set()
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_server(proc)
         sampler.join(2)
 
     lat, ok = res["latencies"], len(res["latencies"])

@@ -26,13 +26,12 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import subprocess
 import time
 from collections.abc import Callable
 
 import numpy as np
 from _common import ROOT, markdown_table, write_result
-from bench_load import start_server
+from bench_load import start_server, stop_server
 from bench_real import SHARED, _handle_point, _real_jobs, _reference_workload, real_frames
 from shapespace.core.perception import depth as perception
 from shapespace.core.space import load_model
@@ -75,8 +74,7 @@ def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
     requests, bench_real's fixed workload)."""
     import httpx
 
-    frames = real_frames((SHARED.parent / "real_extra") if (SHARED.parent / "real_extra")
-                         .is_dir() else None)
+    frames = real_frames(SHARED.parent / "real_extra")  # a folder that is absent is skipped
     if not frames:
         raise SystemExit(f"no real frames under {SHARED / 'real'}: nothing to time")
     for fr in frames:  # what the request carries, and the in-process peer fits on the same
@@ -138,12 +136,7 @@ def run(rounds: int) -> tuple[list[dict], dict[str, list[float]]]:
                         data=bodies[0][1]))
                     overheads["reference"].append(reference())
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_server(proc)
     return rows, overheads
 
 

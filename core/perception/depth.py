@@ -346,7 +346,7 @@ def mask_json(mask: np.ndarray) -> dict[str, Any]:
         "height": int(h),
         "pixels": int(np.count_nonzero(m)),
         "bbox": bbox,
-        "rle": {"size": [int(h), int(w)], "counts": counts.astype(int).tolist()},
+        "rle": {"size": [int(h), int(w)], "counts": counts.tolist()},
         "png": base64.b64encode(mask_png(m)).decode("ascii"),
     }
 
