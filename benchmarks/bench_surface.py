@@ -248,15 +248,22 @@ def main() -> int:
     if speed_table:
         print(speed_table, flush=True)
     ref_table = reference(trimesh.load(YCB, process=False)) if YCB.exists() else None
-    med, tables = [], []
+    med, tables, ycb_raw = [], [], {}
     for folder, model in models:
         table, per_kind = accuracy(model, args.mugs, args.real)
+        if not ycb_raw:  # the first model's raw YCB medians, for the reference's prose
+            ycb_raw = {view: float(np.median([a for a, _ in v]))
+                       for (kind, view), v in per_kind.items() if kind == "real: YCB scan"}
         label = _model_label(folder)
         tables += [f"### {label}", "", table, ""] if len(models) > 1 else [table, ""]
         med += [[label, kind, view, f"{len(v)}", f"{1000 * np.median([a for a, _ in v]):.2f}",
                  f"{1000 * np.max([a for a, _ in v]):.2f}",
                  f"{1000 * np.median([b for _, b in v]):.2f}"]
                 for (kind, view), v in sorted(per_kind.items())]
+    fits_read = (f"; the {_model_label(folders[0])} fits above read "
+                 f"{1000 * ycb_raw['full']:.2f} mm (full view) and "
+                 f"{1000 * ycb_raw['partial']:.2f} mm (partial, median)"
+                 if {"full", "partial"} <= ycb_raw.keys() else "")
     which = ("The shipped mug model's" if folders == [str(ROOT / "models" / "mug")]
              else "Each mug model's")
     text = "\n".join([
@@ -280,9 +287,8 @@ def main() -> int:
            "the fits above. What it misses is the fill alone, and that costs it this much on "
            "the raw 'real: YCB scan' rows. A completion with surface in or next to the cavity "
            "(a mug's own inner wall and floor lie a little nearer the fill than what the scan "
-           "keeps) reads a little less: the fits above read 3.19 mm (full view) and 3.25 mm "
-           "(partial, median), above the 2.5 mm a mug's surface reaches elsewhere. With the "
-           "cavity left out it reads about 0: the mask and the removal agree.", "",
+           f"keeps) can read a little less{fits_read}. With the cavity left out it reads "
+           "about 0: the mask and the removal agree.", "",
            ref_table, ""] if ref_table else []),
         "## Every fit", "", *tables,
         *(["## Warping the surface (per fit)", "", speed_table, ""] if speed_table else []),
