@@ -9,6 +9,8 @@
   ``machine_note()``: that MACHINE text;
   ``write_table_report(path, title, intro, header, rows, script)``: a one-table report.
 - ``fmt_seconds``, ``fmt_ratio``: consistent number formatting.
+- ``true_surface(mesh)``: the outer surface a completion is scored against (a procedural
+  object's overlapping parts unioned; a scan as it is).
 """
 
 from __future__ import annotations
@@ -136,3 +138,19 @@ def write_table_report(path: str | Path, title: str, intro: str, header: Sequenc
         "machine: 2 shared cores).", ""])
     write_result(path, text)
     return text
+
+
+def true_surface(mesh: Any) -> Any:
+    """The object's outer surface (a ``trimesh.Trimesh``), what a completion is scored
+    against: a procedural object's closed parts unioned into one solid (exact:
+    ``repair_mesh``'s ``union``; a drill's parts overlap, and about a fifth of their area
+    lies inside the drill, where no completion and no camera reaches); a scan's single sheet,
+    which a repair would remesh and move, as it is."""
+    from shapespace.core.data.repair import repair_mesh
+    from shapespace.core.errors import InvalidInputError
+
+    try:
+        repaired = repair_mesh(mesh)
+    except InvalidInputError:  # not a solid at all: score against it as it is
+        return mesh
+    return repaired.mesh if repaired.method in ("none", "union") else mesh

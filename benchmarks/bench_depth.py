@@ -10,10 +10,15 @@ azimuths × 3 elevations (top-down into the opening, high, side), upright and ti
 Each frame goes through ``core.perception.depth.complete_depth`` (segmentation, upright fit,
 warped grasps) with the camera pose known, and a subset with only the support plane.
 
-A fit is *wrong* when its rotation is > 15° off the true pose or the completed shape's RMS
-distance to the true surface is > 10 mm. The table reports how often the result's
-``suspect`` flag (see ``core.perception.depth``) is raised on wrong fits (hit rate) and on right
-ones (false alarms). Latency is depth image in memory → grasps, one thread.
+A fit is *wrong* when its rotation is > 15° off the true pose or the completed surface is
+> 10 mm RMS from the object's outer surface (both ways: the completed mesh against
+``_common.true_surface``, a procedural object's overlapping parts unioned, by
+``core.metrics.surface_distances``; as ``bench_real.py``). The former point metric (samples
+of the raw parts → the nearest of the completed points, which counted a drill's inner faces
+and the dots' spacing) is in the CSV beside it (``points_rms_mm``). The table reports how
+often the result's ``suspect`` flag (see ``core.perception.depth``) is raised on wrong fits
+(hit rate) and on right ones (false alarms). Latency is depth image in memory → grasps, one
+thread.
 """
 
 from __future__ import annotations
@@ -26,13 +31,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, markdown_table, write_result
+from _common import ROOT, markdown_table, true_surface, write_result
 from scipy.spatial import cKDTree
 from shapespace.core.data.categories import CATEGORIES
+from shapespace.core.metrics import surface_distances
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
 from shapespace.core.space import load_model
+from shapespace.core.space.surface import completed_mesh
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -72,6 +79,7 @@ def run(quick: bool, seed: int = 1000) -> list[dict]:
     for cat, name, mesh in objects:
         samples = mesh.sample(5000, seed=0) if "seed" in mesh.sample.__code__.co_varnames \
             else mesh.sample(5000)
+        solid = true_surface(mesh)
         for tilted in (False, True):
             R = axis_angle_to_matrix(np.array([1.0, 0.3, 0.0]), np.radians(20)) if tilted \
                 else np.eye(3)
@@ -84,7 +92,7 @@ def run(quick: bool, seed: int = 1000) -> list[dict]:
                     frame = depth_sim.render_frame(placed, pose, rng=rng)
                     for known in ("pose", "plane") if az % 90 == 0 else ("pose",):
                         rows.append(_one(models[cat], cat, name, frame, obj_to_world,
-                                         samples, known, az, elev_name, tilted,
+                                         (samples, solid), known, az, elev_name, tilted,
                                          bare_first=len(rows) % 2 == 1))
                     bar.update(1)
     bar.close()
@@ -104,8 +112,11 @@ def _bare(model, frame, known) -> float:
     return time.perf_counter() - t
 
 
-def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, tilted,
+def _one(model, cat, name, frame, obj_to_world, truth, known, az, elev_name, tilted,
          bare_first=False):
+    """One frame's fit and its row; ``truth``: the raw parts' samples ``(N, 3)`` (the former
+    point metric) and the outer surface (:func:`_common.true_surface`), object frame."""
+    samples, solid = truth
     obj_to_cam = np.linalg.inv(frame.camera_pose) @ obj_to_world
     bare = _bare(model, frame, known) if bare_first else None  # alternate: no order bias
     t0 = time.perf_counter()
@@ -123,17 +134,20 @@ def _one(model, cat, name, frame, obj_to_world, samples, known, az, elev_name, t
            "tilted": tilted, "up_from": known, "seconds": seconds,
            "seconds_no_sweep": bare, "error": error}
     if done is None:
-        row.update(rot_deg=np.nan, rms_mm=np.nan, fit_quality=np.nan, ambiguous=True, sweep=False,
-                   energy_gap=np.nan, suspect=True, coverage=np.nan, free_space=np.nan,
-                   contact_mm=np.nan, points=0)
+        row.update(rot_deg=np.nan, rms_mm=np.nan, points_rms_mm=np.nan, fit_quality=np.nan,
+                   ambiguous=True, sweep=False, energy_gap=np.nan, suspect=True,
+                   coverage=np.nan, free_space=np.nan, contact_mm=np.nan, points=0)
         return row
     res = done.result
     R = quaternion_to_matrix(res.rotation)
     true_cam = samples @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
     d = cKDTree(res.completed).query(true_cam)[0]
+    surface = surface_distances(solid.copy().apply_transform(obj_to_cam),
+                                completed_mesh(model, res).to_trimesh())
     row.update(
         rot_deg=float(np.degrees(rotation_angle(R.T @ obj_to_cam[:3, :3]))),
-        rms_mm=float(1000 * np.sqrt(np.mean(d**2))),
+        rms_mm=1000 * surface.rms,
+        points_rms_mm=float(1000 * np.sqrt(np.mean(d**2))),
         fit_quality=float(res.fit_quality), ambiguous=bool(res.ambiguous),
         energy_gap=np.nan if res.energy_gap is None else float(res.energy_gap),
         suspect=bool(done.assessment.suspect), coverage=float(done.assessment.coverage),
@@ -156,7 +170,8 @@ def summarise(rows: list[dict], seed: int = 1000) -> str:
     out = ["# Depth frame → grasps (rendered Kinect-class frames)\n",
            f"Command: `python benchmarks/bench_depth.py --seed {seed}` (one thread). "
            f"{len(rows)} fits on {len({(r['object'], r['tilted']) for r in rows})} "
-           "object placements; a fit is wrong when > 15° or RMS > 10 mm off.\n"]
+           "object placements; a fit is wrong when > 15° or its completed surface > 10 mm RMS "
+           "(both ways) from the object's outer surface.\n"]
     bare = np.array([r["seconds_no_sweep"] for r in ok]) * 1000
     swept = [r for r in ok if r["sweep"]]
     out.append(f"Latency depth image → grasps: p50 {np.median(lat):.0f} ms, p95 "
@@ -165,8 +180,8 @@ def summarise(rows: list[dict], seed: int = 1000) -> str:
                f"{np.median(bare):.0f} ms, p95 {np.percentile(bare, 95):.0f} ms (the two alternate "
                f"which goes first); the sweep changed the pose on {len(swept)} of {len(ok)} "
                "frames.\n")
-    header = ["subset", "fits", "wrong", "median rot °", "median RMS mm", "flag hits (wrong)",
-              "false alarms (right)", "p50 ms"]
+    header = ["subset", "fits", "wrong", "median rot °", "median surface RMS mm",
+              "flag hits (wrong)", "false alarms (right)", "p50 ms"]
     table = []
 
     def line(label, sel):

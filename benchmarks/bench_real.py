@@ -24,9 +24,15 @@ comes from the support plane, as on a robot that does not know where its camera 
   their side as they would come to rest (a mug tipped over and rolled onto its handle, a
   drill on a flank: the lowest centre of mass), seen from 0.4–0.9 m. Fitted with the true
   mask and with the mask's box grown by 8 px. A fit is *wrong* when its rotation is > 15°
-  off or the completed shape's RMS distance to the true surface is > 10 mm; the handle
-  grasp is right within 2 cm of the true one (views whose handle is visible: ≥ 40 px of it
-  measured).
+  off or the completed surface is > 10 mm RMS from the true one (both ways: the completed
+  mesh, ``core.space.surface.completed_mesh``, against the object's outer surface,
+  ``core.metrics.surface_distances`` with 4,000 area samples each); the handle grasp is
+  right within 2 cm of the true one (views whose handle is visible: ≥ 40 px of it
+  measured). The true surface is the object's outer surface (``_common.true_surface``: a
+  drill's parts overlap, and a fifth of their area lies inside it). The former point
+  metric (samples of the raw parts → the nearest of the 1,000 completed points) is in the
+  CSV beside it (``points_rms_mm``): it had two floors of its own, the interior faces and
+  the dots' spacing (a perfect 1,000-point sample of a drill's solid reads ~5 mm from it).
 
 The table reports handle-on-handle rates, how often the ``suspect`` flag is raised on wrong
 fits (every one should be) and on right ones (false alarms), lying objects right, and the
@@ -53,15 +59,17 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, markdown_table, write_result
+from _common import ROOT, markdown_table, true_surface, write_result
 from scipy.spatial import cKDTree
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.fit.em_steps import augment_right, e_step_stats
 from shapespace.core.fit.params import InferenceParams
+from shapespace.core.metrics import surface_distances
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import intrinsics_from_dict, look_at, project
 from shapespace.core.space import load_model
+from shapespace.core.space.surface import completed_mesh
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -294,6 +302,7 @@ def run_rendered(models, quick: bool, seed: int, drills: int = 3) -> list[dict]:
     for ti, (cat, name, mesh, handle) in enumerate(targets):
         samples = mesh.sample(4000, seed=0) if "seed" in mesh.sample.__code__.co_varnames \
             else mesh.sample(4000)
+        solid = true_surface(mesh)
         for lying in (False, True):
             rng = np.random.default_rng([seed, ti, lying])
             meshes, surfaces, obj_to_world = _scene(mesh, distractors, rng, lying, cat)
@@ -332,8 +341,13 @@ def run_rendered(models, quick: bool, seed: int, drills: int = 3) -> list[dict]:
                     d = cKDTree(res.completed).query(true_cam)[0]
                     rot = float(np.degrees(rotation_angle(
                         quaternion_to_matrix(res.rotation).T @ obj_to_cam[:3, :3])))
-                    rms = float(np.sqrt(np.mean(d**2)))
+                    surface = surface_distances(solid.copy().apply_transform(obj_to_cam),
+                                                completed_mesh(models[cat], res).to_trimesh())
+                    rms = surface.rms
                     row.update(rot_deg=rot, rms_mm=1000 * rms,
+                               missed_rms_mm=1000 * surface.true_to_completed_rms,
+                               invented_rms_mm=1000 * surface.completed_to_true_rms,
+                               points_rms_mm=1000 * float(np.sqrt(np.mean(d**2))),
                                wrong=not (rot <= WRONG_DEG and rms <= WRONG_RMS),
                                handle_right=bool(np.linalg.norm(_handle_point(done) - handle_cam)
                                                  <= HANDLE_RIGHT))
@@ -352,7 +366,8 @@ def _rate(k: int, n: int) -> str:
 def summarise(rows: list[dict], command: str) -> str:
     out = ["# Real and real-like depth frames → grasps\n",
            f"Command: `{command}` (one thread, no camera pose: up from the support plane). "
-           "Wrong: rotation > 15° or RMS > 10 mm off (rendered), the handle grasp outside the "
+           "Wrong: rotation > 15° or the completed surface > 10 mm RMS (both ways) from the "
+           "object's outer surface (rendered), the handle grasp outside the "
            "hand-drawn handle box (real). Handle right: inside the handle box (real), within "
            "2 cm of the true handle grasp (rendered), on views whose handle is visible.\n"]
     header = ["subset", "fits", "handle right (visible)", "wrong", "flagged wrong",
@@ -383,7 +398,7 @@ def summarise(rows: list[dict], command: str) -> str:
     out.append(markdown_table(header, table))
     lying_drills = [r for r in st if r["category"] == "drill" and r["pose"] == "lying"]
     if lying_drills:
-        out.append(f"\nLying drills right (rotation ≤ 15° and RMS ≤ 10 mm): "
+        out.append(f"\nLying drills right (rotation ≤ 15° and surface RMS ≤ 10 mm): "
                    f"{_rate(sum(not r['wrong'] for r in lying_drills), len(lying_drills))}.\n")
     real = [r for r in rows if r["set"] == "real"]
     if real:

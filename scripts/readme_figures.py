@@ -206,7 +206,7 @@ def _depth_rows(name: str) -> list[dict[str, str]]:
 
 
 def _wrong(r: dict[str, str]) -> bool:
-    """The benchmark's definition: a failed fit, or > 15° or RMS > 10 mm off."""
+    """The benchmark's definition: a failed fit, or > 15° or surface RMS > 10 mm off."""
     return bool(r["error"]) or float(r["rot_deg"] or "inf") > 15 or float(r["rms_mm"] or "inf") > 10
 
 

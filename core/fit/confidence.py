@@ -16,19 +16,20 @@ Three things make a completion untrustworthy, and each has a measurable symptom:
 - *the completion does not stand where the object stands* (a drill seen from straight above,
   completed too short or too tall): with the support plane the frame was segmented on, the
   completed shape's lowest point floats above it or sinks into it;
-- *the model extrapolates* (a drill fitted back to front, its chuck where the battery is):
-  a latent coordinate lies further from the training instances' mean than
-  ``LATENT_SUSPECT`` (3.5) of its standard deviations, beyond every training instance (the
-  shipped drill and mug models' training instances reach 2.6 and 2.9). Calibrated on the
-  stereo frames of other objects, ``python benchmarks/bench_real.py --seed 2000 --drills 8``
+- *the model extrapolates* (a drill fitted back to front, its chuck where the battery is): a
+  latent coordinate lies further from the training instances' mean than ``LATENT_SUSPECT``
+  (3.5) of its standard deviations, beyond every training instance (the shipped drill and
+  mug models' training instances reach 2.6 and 2.9). Calibrated on the stereo frames of
+  other objects, ``python benchmarks/bench_real.py --seed 2000 --drills 8``
   (``benchmarks/results/real_seed2000.md``): there it alone flags two back-to-front drill
-  fits (178° off, RMS 9.8 and 10.2 mm: the other reasons missed them) and no right fit; on
-  the same instances in other scene draws no right fit's coordinate exceeded 3.1 (mugs and
-  drills), the back-to-front ones read 4.4 and 4.6. But on Kinect-class frames of the real
-  YCB mug seen from above (``benchmarks/bench_depth.py``) right fits (RMS ~7 mm, 4° off) read
-  4.0–4.3: a real mug outside the procedural family is fitted well by an extreme shape
-  coordinate. So a depth frame's completion says it in a *note* (``extrapolation``), and only
-  ``assess(..., latent_std=...)`` makes it a reason to distrust the fit.
+  fits (178° off, 9.8 and 10.2 mm by the point metric of then: the other reasons missed
+  them) and no right fit; on the same instances in other scene draws no right fit's
+  coordinate exceeded 3.1 (mugs and drills), the back-to-front ones read 4.4 and 4.6. But on
+  Kinect-class frames of the real YCB mug seen from above (``benchmarks/bench_depth.py``)
+  right fits (RMS ~7 mm, 4° off) read 4.0–4.3: a real mug outside the procedural family is
+  fitted well by an extreme shape coordinate. So a depth frame's completion says it in a
+  *note* (``extrapolation``), and only ``assess(..., latent_std=...)`` makes it a reason to
+  distrust the fit.
 
 What the verdict means, with the fit's own ``ambiguous``: ``ambiguous`` (energy gap below the
 fit's ``ambiguity_gap``, 0.15 per point) says the view leaves the pose open, so the fit lists the
@@ -47,9 +48,9 @@ and free-space tolerances widen by the same multiple. So a fit on a noisy stereo
 0.9 m is not flagged for noise the camera made, while the fixed thresholds still hold on
 clean frames. The thresholds were chosen on rendered depth frames of held-out instances
 (objects of seed
-1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
-10 mm) are flagged while right ones mostly are not, and checked on frames of other objects
-(``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
+1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or the
+completed surface > 10 mm RMS) are flagged while right ones mostly are not, and checked on
+frames of other objects (``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
 """
 
 from __future__ import annotations

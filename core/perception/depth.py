@@ -403,8 +403,13 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     res = infer_upright(model, obs.points, obs.up, params, viewpoint=obs.viewpoint,
                         free_space=free, judge=False)
     sigma = frame_noise(obs)  # the frame's own noise: for the resting poses and the verdict
+    stood = ()  # what choosing a pose that stands cost in how well it explains the view
     if resting and obs.up is not None and obs.plane is not None:
-        res = _best_resting(model, obs, params, res, free, sigma or 0.0)
+        res, cost = _best_resting(model, obs, params, res, free, sigma or 0.0)
+        if cost > STANDING_COST_SUSPECT:
+            stood = (f"the pose that explains the view best does not stand on the surface, and "
+                     f"the one that stands explains it clearly worse (energy {cost:.2f} per "
+                     "point higher): the pose is probably wrong",)
     # beyond the training span: said, not flagged (core.fit.confidence: right fits of a real
     # mug can need an extreme shape coordinate)
     beyond = extrapolation(res.latent, model.latent_std)
@@ -418,7 +423,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                      free_space=free_space_violation(
                          res.completed, depth, intrinsics,
                          margin=FREE_SPACE_MARGIN + NOISE_SIGMAS * (sigma or 0.0)),
-                     plane=obs.plane, noise=sigma, extra_reasons=clipped)
+                     plane=obs.plane, noise=sigma, extra_reasons=clipped + stood)
     # the frame's verdict (free space, contact, noise) is the result's: one answer
     res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
                   coverage=verdict.coverage)
@@ -431,10 +436,18 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
 RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame's noise), standing
 # on the table, with its axis within RESTING_TILT degrees of the table's normal, is kept
 RESTING_TILT = 30.0
+# the resting pose kept for standing on the table explains the view this much worse (energy
+# per point) than the best fit tried, which does not stand: suspect. On the stereo
+# calibration frames (bench_real.py --seed 2000 --drills 8) the two such fits above 0.14
+# were back-to-front drills (1.0 and 1.1; one otherwise unflagged), every right fit 0.13 or
+# less; checked on seed 1000: two wrong (0.49, 2.0), every right fit 0.06 or less
+STANDING_COST_SUSPECT = 0.3
 
 
 def _best_resting(model, obs: DepthObservation, params, upright, free, sigma: float):
-    """The fit among the model's resting poses that stands on the support plane (lowest
+    """``(fit, cost)``: the fit among the model's resting poses that stands on the support
+    plane, and how much higher its energy is than the lowest of every pose tried (0 when
+    the best one stands). The fit: the one that stands (lowest
     point within the contact tolerance + 3 σ of the frame's noise ``sigma``, metres, from
     :func:`frame_noise`, 0 when unknown) with the lowest energy;
     ``upright`` when it explains the view well, stands and is upright (its axis within
@@ -463,7 +476,7 @@ def _best_resting(model, obs: DepthObservation, params, upright, free, sigma: fl
     axis = quaternion_to_matrix(upright.rotation)[:, 2]
     tilt = float(np.degrees(np.arccos(np.clip(axis @ np.asarray(obs.up, float), -1.0, 1.0))))
     if abs(contact(upright)) <= tol and tilt <= RESTING_TILT and explains():
-        return upright
+        return upright, 0.0
     quick = replace(params, retry_quality=None)
     tried = [("upright", upright)]
     for share, R in resting_poses(model)[1:]:
@@ -487,8 +500,10 @@ def _best_resting(model, obs: DepthObservation, params, upright, free, sigma: fl
         gap = float(min(rivals))
         notes += (f"another resting pose explains the view almost as well (energy gap "
                   f"{gap:.3g})",)
+    cost = float(best.energy - min(r.energy for _, r in tried))
     return replace(best, notes=notes, energy_gap=gap,
-                   ambiguous=best.ambiguous or (gap is not None and gap < params.ambiguity_gap))
+                   ambiguous=best.ambiguous or (gap is not None and gap < params.ambiguity_gap)
+                   ), cost
 
 
 def frame_noise(obs: DepthObservation) -> float | None:

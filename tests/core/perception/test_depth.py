@@ -200,6 +200,37 @@ def test_a_drill_lying_on_its_side_is_found():
     assert np.degrees(err) < 15.0, done.result.notes
 
 
+@pytest.mark.parametrize("yaw", [1.0, 0.0])
+def test_a_pose_kept_only_because_it_stands_is_flagged(yaw):
+    """A held-out upright drill (seed 2000, no clutter, stereo frame, its mask). At yaw 1.0
+    the best fit is back to front and sinks into the table, and the resting pose kept for
+    standing explains the view more than 1 per point worse: suspect, saying so (this fit
+    had no other reason before). At yaw 0.0 the fit is right and nothing is said."""
+    from shapespace.core.space import load_model
+    from shapespace.core.transforms import axis_angle_to_matrix
+
+    drill = CATEGORIES["drill"]
+    mesh = drill.make_mesh(drill.sample_params(np.random.default_rng([2000, 5])))
+    placed, obj_to_world = depth_sim.place_on_table(
+        mesh, axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), yaw))
+    c = placed.bounds.mean(axis=0)
+    az, el = np.radians(20.0), np.radians(35.0)
+    eye = c + 0.45 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    frame = depth_sim.render_stereo_frame([placed], look_at(eye, c),
+                                          rng=np.random.default_rng(1))
+    seen = frame.object_mask & np.isfinite(frame.depth)
+    done = perception.complete_depth(load_model(MODELS / "drill"), frame.depth,
+                                     frame.intrinsics, mask=seen)
+    truth = (np.linalg.inv(frame.camera_pose) @ obj_to_world)[:3, :3]
+    err = np.degrees(rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth))
+    stood = [r for r in done.assessment.reasons if "does not stand on the surface" in r]
+    if yaw == 1.0:
+        assert err > 90.0, done.result.notes  # the case: a wrong fit
+        assert done.assessment.suspect and stood, done.assessment.reasons
+    else:
+        assert err < 15.0 and not stood, done.assessment.reasons
+
+
 @pytest.mark.parametrize("view", [(20, 35, 0.45)])
 def test_a_lying_mug_fitted_tilted_is_checked_against_its_resting_poses(mug_model, view):
     """A held-out mug tipped over and rolled to rest (stereo frame, its mask, no camera
