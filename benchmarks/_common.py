@@ -150,7 +150,7 @@ def true_surface(mesh: Any) -> Any:
     from shapespace.core.errors import InvalidInputError
 
     try:
-        repaired = repair_mesh(mesh)
+        repaired = repair_mesh(mesh, max_faces=10**7)  # never simplified: exact
     except InvalidInputError:  # not a solid at all: score against it as it is
         return mesh
     return repaired.mesh if repaired.method in ("none", "union") else mesh

@@ -46,3 +46,16 @@ def test_a_single_sheet_scan_is_kept_as_it_is():
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     sheet = trimesh.Trimesh(ball.vertices, ball.faces[ball.triangles_center[:, 2] > 0])
     assert _bench().true_surface(sheet) is sheet
+
+
+def test_a_procedural_drill_is_scored_without_its_inner_faces():
+    """A held-out procedural drill (seed 1000): its closed parts overlap, and the outer
+    surface is one closed solid with a fifth of the parts' area (their faces inside the
+    drill) gone — what the benchmarks' pages say."""
+    from shapespace.core.data.categories import CATEGORIES
+
+    drill = CATEGORIES["drill"]
+    raw = drill.make_mesh(drill.sample_params(np.random.default_rng([1000, 1])))
+    truth = _bench().true_surface(raw)
+    assert truth.is_watertight and len(truth.split(only_watertight=False)) == 1
+    assert 0.7 < truth.area / raw.area < 0.85

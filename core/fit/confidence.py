@@ -1,6 +1,6 @@
 """Is a fit probably wrong? A calibrated flag from what the fit itself can see.
 
-Three things make a completion untrustworthy, and each has a measurable symptom:
+What makes a completion untrustworthy, each with a measurable symptom:
 
 - *the pose is not determined by the view* (a mug seen from the side away from its handle):
   a clearly different pose explains the points almost as well — the energy gap to the best
@@ -47,10 +47,11 @@ scaled to the object's depth): an observed point counts as explained within
 and free-space tolerances widen by the same multiple. So a fit on a noisy stereo frame at
 0.9 m is not flagged for noise the camera made, while the fixed thresholds still hold on
 clean frames. The thresholds were chosen on rendered depth frames of held-out instances
-(objects of seed
-1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or the
-completed surface > 10 mm RMS) are flagged while right ones mostly are not, and checked on
-frames of other objects (``--seed 3000``); both results are in ``benchmarks/results/depth*.md``.
+(objects of
+seed 1000: ``python benchmarks/bench_depth.py``) so that wrong fits (rotation > 15° or RMS >
+10 mm, by the point metric of then) are flagged while right ones mostly are not, and checked
+on frames of other objects (``--seed 3000``); both pages, rerun since with the completed
+surface's RMS as the measure, are ``benchmarks/results/depth*.md``.
 """
 
 from __future__ import annotations
@@ -122,9 +123,11 @@ def assess(result, observed: np.ndarray, model_scale: float,
     depth noise σ (metres) at the object, as the frame shows it (module docstring); the
     ``free_space`` fraction should have been measured with the same widened margin.
     ``extra_reasons``: what the caller saw that makes the fit suspect (a segment cut by its
-    box), reported first. ``latent_std (q,)``: the model's latent standard deviations
-    (``model.latent_std``); with it a ``result.latent`` coordinate beyond ``max_latent`` of
-    them is flagged (the model extrapolates: module docstring).
+    box; a resting pose kept for standing that explains the view clearly worse than
+    another: ``core.perception.depth``), reported first. ``latent_std (q,)``: the model's
+    latent standard deviations (``model.latent_std``); with it a ``result.latent``
+    coordinate beyond ``max_latent`` of them is flagged (the model extrapolates: module
+    docstring).
     """
     reasons = list(extra_reasons)
     sigma = 0.0 if noise is None or not np.isfinite(noise) else max(float(noise), 0.0)

@@ -370,7 +370,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     ``resting``: when the upright fit does not explain the view well or does not stand on
     the support plane, the model's other resting poses (:func:`resting_poses`: a drill or a
     mug on its side) are fitted too, each with its yaw starts, and the table contact and
-    the energy decide (noted). ``rgb (H, W, 3)`` uint8: the colour image registered to the
+    the energy decide (noted); a pose kept for standing that explains the view more than
+    :data:`STANDING_COST_SUSPECT` per point worse than another tried is suspect.
+    ``rgb (H, W, 3)`` uint8: the colour image registered to the
     depth, used with a ``bbox`` to split a touching neighbour off the object
     (:func:`observe_depth`).
     """
@@ -407,9 +409,9 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     if resting and obs.up is not None and obs.plane is not None:
         res, cost = _best_resting(model, obs, params, res, free, sigma or 0.0)
         if cost > STANDING_COST_SUSPECT:
-            stood = (f"the pose that explains the view best does not stand on the surface, and "
-                     f"the one that stands explains it clearly worse (energy {cost:.2f} per "
-                     "point higher): the pose is probably wrong",)
+            stood = (f"another pose explains the view clearly better (energy {cost:.2f} per "
+                     "point lower) but does not stand on the surface or needs a size at the "
+                     "model's bounds: the pose is probably wrong",)
     # beyond the training span: said, not flagged (core.fit.confidence: right fits of a real
     # mug can need an extreme shape coordinate)
     beyond = extrapolation(res.latent, model.latent_std)
@@ -440,7 +442,7 @@ RESTING_TILT = 30.0
 # per point) than the best fit tried, which does not stand: suspect. On the stereo
 # calibration frames (bench_real.py --seed 2000 --drills 8) the two such fits above 0.14
 # were back-to-front drills (1.0 and 1.1; one otherwise unflagged), every right fit 0.13 or
-# less; checked on seed 1000: two wrong (0.49, 2.0), every right fit 0.06 or less
+# less; seen on seed 1000 too (not held out): two wrong (0.49, 2.0), every right 0.06 or less
 STANDING_COST_SUSPECT = 0.3
 
 

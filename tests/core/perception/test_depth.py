@@ -203,9 +203,9 @@ def test_a_drill_lying_on_its_side_is_found():
 @pytest.mark.parametrize("yaw", [1.0, 0.0])
 def test_a_pose_kept_only_because_it_stands_is_flagged(yaw):
     """A held-out upright drill (seed 2000, no clutter, stereo frame, its mask). At yaw 1.0
-    the best fit is back to front and sinks into the table, and the resting pose kept for
-    standing explains the view more than 1 per point worse: suspect, saying so (this fit
-    had no other reason before). At yaw 0.0 the fit is right and nothing is said."""
+    the fit kept is back to front: the best fit tried sinks into the table, and the resting
+    pose kept for standing explains the view more than 1 per point worse: suspect, saying
+    so (and for nothing else). At yaw 0.0 the fit is right and nothing is said."""
     from shapespace.core.space import load_model
     from shapespace.core.transforms import axis_angle_to_matrix
 
@@ -223,10 +223,11 @@ def test_a_pose_kept_only_because_it_stands_is_flagged(yaw):
                                      frame.intrinsics, mask=seen)
     truth = (np.linalg.inv(frame.camera_pose) @ obj_to_world)[:3, :3]
     err = np.degrees(rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth))
-    stood = [r for r in done.assessment.reasons if "does not stand on the surface" in r]
+    stood = [r for r in done.assessment.reasons if "explains the view clearly better" in r]
     if yaw == 1.0:
         assert err > 90.0, done.result.notes  # the case: a wrong fit
         assert done.assessment.suspect and stood, done.assessment.reasons
+        assert done.assessment.reasons == tuple(stood)  # nothing else flags it
     else:
         assert err < 15.0 and not stood, done.assessment.reasons
 
