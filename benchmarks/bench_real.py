@@ -32,7 +32,7 @@ comes from the support plane, as on a robot that does not know where its camera 
   drill's parts overlap, and a fifth of their area lies inside it). The former point
   metric (samples of the raw parts → the nearest of the 1,000 completed points) is in the
   CSV beside it (``points_rms_mm``): it had two floors of its own, the interior faces and
-  the dots' spacing (a perfect 1,000-point sample of a drill's solid reads ~5 mm from it).
+  the dots' spacing (a random 1,000-point sample of a drill's solid reads ~5 mm from it).
 
 The table reports handle-on-handle rates, how often the ``suspect`` flag is raised on wrong
 fits (every one should be) and on right ones (false alarms), lying objects right, and the

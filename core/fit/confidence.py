@@ -38,7 +38,8 @@ other poses (``alternatives``) and chooses among them by free space or the orien
 ``GAP_SUSPECT`` (0.10) or another reason holds. Between 0.10 and 0.15 it is not: on the
 calibration frames none of those fits was wrong (``scripts/readme_figures.py``, region
 ``verdict``, counts them from ``benchmarks/results/depth*.csv``), and flagging them would raise
-the false alarms from 10 % to 14-15 % of the right fits without catching a wrong one.
+the false alarms by a quarter or more (15 → 21 % and 16 → 21 % of the right fits on the
+pages of 12-21) without catching a wrong one.
 
 The thresholds are judged against the noise the frame itself shows at the object's
 distance when the caller knows it (``noise``: a depth frame's support-plane residuals,
