@@ -39,7 +39,7 @@ other poses (``alternatives``) and chooses among them by free space or the orien
 calibration frames none of those fits was wrong (``scripts/readme_figures.py``, region
 ``verdict``, counts them from ``benchmarks/results/depth*.csv``), and flagging them would raise
 the false alarms by a quarter or more (15 → 21 % and 16 → 21 % of the right fits on the
-pages of 12-21) without catching a wrong one.
+pages of 2026-12-21) without catching a wrong one.
 
 The thresholds are judged against the noise the frame itself shows at the object's
 distance when the caller knows it (``noise``: a depth frame's support-plane residuals,

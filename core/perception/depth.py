@@ -439,10 +439,11 @@ RESTING_QUALITY = 0.85  # an upright fit explaining this much (within the frame'
 # on the table, with its axis within RESTING_TILT degrees of the table's normal, is kept
 RESTING_TILT = 30.0
 # the resting pose kept for standing on the table explains the view this much worse (energy
-# per point) than the best fit tried, which does not stand: suspect. On the stereo
-# calibration frames (bench_real.py --seed 2000 --drills 8) the two such fits above 0.14
-# were back-to-front drills (1.0 and 1.1; one otherwise unflagged), every right fit 0.13 or
-# less; seen on seed 1000 too (not held out): two wrong (0.49, 2.0), every right 0.06 or less
+# per point) than the best fit tried (which does not stand, or needs a size at the model's
+# bounds): suspect. On the stereo calibration frames (bench_real.py --seed 2000 --drills 8)
+# the two such fits above 0.14 were back-to-front drills (1.0 and 1.1; one otherwise
+# unflagged), every right fit 0.13 or less; seen on seed 1000 too (not held out): two wrong
+# (0.49, 2.0), every right 0.06 or less
 STANDING_COST_SUSPECT = 0.3
 
 
