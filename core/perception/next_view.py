@@ -372,7 +372,11 @@ def fit_grasp_doubt(result, grasps, *, up: object = (0.0, 0.0, 1.0),
     (the result's, its frame) under the result's hypotheses (``TURNS_DEG`` about ``up``,
     weighed by energy gap, ``free_space`` and the ``observed`` points, see
     :func:`hypotheses`). ``result_free_space``: ``free_space`` of the result's own completed
-    shape when the caller has it already."""
+    shape when the caller has it already. No grasps (``[]``): 0; ``None`` is refused (the doubt
+    is of grasps: pass the result's, e.g. ``DepthCompletion.grasps``)."""
+    if grasps is None:
+        raise InvalidInputError("fit_grasp_doubt needs the grasps whose doubt it measures (the "
+                                "result's warped grasps, e.g. DepthCompletion.grasps)")
     S, logw, n_fit = _hypotheses(result, up, free_space, TURNS_DEG, result_free_space)
     return _doubt(S, logw, n_fit, grasps, observed, explained)
 

@@ -225,3 +225,16 @@ def test_fit_grasp_doubt_by_hand_and_as_the_proposal_reports_it():
     for kw in ({}, {"free_space": free}, {"observed": seen, "explained": 0.004}):
         nv = propose_next_view(R, cam, INTR, grasps=[on_bump], **kw)
         assert nv.doubt == fit_grasp_doubt(R, [on_bump], **kw)
+
+
+def test_fit_grasp_doubt_refuses_no_grasps_and_reads_zero_for_an_empty_list():
+    """``None`` for the grasps is a clear error, not a TypeError from inside; an empty list
+    has nothing in doubt."""
+    class R:
+        completed = np.random.default_rng(0).normal(size=(50, 3)) * 0.03
+        alternatives = ()
+        energy_gap = None
+
+    with pytest.raises(InvalidInputError, match="needs the grasps"):
+        fit_grasp_doubt(R, None)
+    assert fit_grasp_doubt(R, []) == 0.0
