@@ -10,7 +10,9 @@
   ``write_table_report(path, title, intro, header, rows, script)``: a one-table report.
 - ``fmt_seconds``, ``fmt_ratio``: consistent number formatting.
 - ``true_surface(mesh)``: the outer surface a completion is scored against (a procedural
-  object's overlapping parts unioned; a scan as it is).
+  object's overlapping parts unioned; a scan as it is); ``completion_errors(model, result,
+  samples, solid, obj_to_cam)``: a fit's completed mesh against it, and the former point
+  metric.
 """
 
 from __future__ import annotations
@@ -154,3 +156,22 @@ def true_surface(mesh: Any) -> Any:
     except InvalidInputError:  # not a solid at all: score against it as it is
         return mesh
     return repaired.mesh if repaired.method in ("none", "union") else mesh
+
+
+def completion_errors(model: Any, result: Any, samples: Any, solid: Any,
+                      obj_to_cam: Any) -> tuple[Any, float]:
+    """How far a fit's completion is from the object, with the object placed in the fit's
+    frame by ``obj_to_cam (4, 4)``: the completed mesh (``completed_mesh(model, result)``)
+    against the outer surface ``solid`` (:func:`true_surface`, object frame), both ways
+    (``core.metrics.surface_distances``), and the former point metric, metres: RMS of the raw
+    parts' ``samples (N, 3)`` (object frame) to the nearest of ``result.completed``."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+    from shapespace.core.metrics import surface_distances
+    from shapespace.core.space.surface import completed_mesh
+
+    surface = surface_distances(solid.copy().apply_transform(obj_to_cam),
+                                completed_mesh(model, result).to_trimesh())
+    true_cam = np.asarray(samples) @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
+    d = cKDTree(result.completed).query(true_cam)[0]
+    return surface, float(np.sqrt(np.mean(d**2)))

@@ -31,15 +31,12 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, markdown_table, true_surface, write_result
-from scipy.spatial import cKDTree
+from _common import ROOT, completion_errors, markdown_table, true_surface, write_result
 from shapespace.core.data.categories import CATEGORIES
-from shapespace.core.metrics import surface_distances
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import look_at
 from shapespace.core.space import load_model
-from shapespace.core.space.surface import completed_mesh
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -140,14 +137,11 @@ def _one(model, cat, name, frame, obj_to_world, truth, known, az, elev_name, til
         return row
     res = done.result
     R = quaternion_to_matrix(res.rotation)
-    true_cam = samples @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
-    d = cKDTree(res.completed).query(true_cam)[0]
-    surface = surface_distances(solid.copy().apply_transform(obj_to_cam),
-                                completed_mesh(model, res).to_trimesh())
+    surface, points_rms = completion_errors(model, res, samples, solid, obj_to_cam)
     row.update(
         rot_deg=float(np.degrees(rotation_angle(R.T @ obj_to_cam[:3, :3]))),
         rms_mm=1000 * surface.rms,
-        points_rms_mm=float(1000 * np.sqrt(np.mean(d**2))),
+        points_rms_mm=1000 * points_rms,
         fit_quality=float(res.fit_quality), ambiguous=bool(res.ambiguous),
         energy_gap=np.nan if res.energy_gap is None else float(res.energy_gap),
         suspect=bool(done.assessment.suspect), coverage=float(done.assessment.coverage),

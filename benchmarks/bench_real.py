@@ -59,17 +59,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, markdown_table, true_surface, write_result
-from scipy.spatial import cKDTree
+from _common import ROOT, completion_errors, markdown_table, true_surface, write_result
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.fit.em_steps import augment_right, e_step_stats
 from shapespace.core.fit.params import InferenceParams
-from shapespace.core.metrics import surface_distances
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
 from shapespace.core.perception.camera import intrinsics_from_dict, look_at, project
 from shapespace.core.space import load_model
-from shapespace.core.space.surface import completed_mesh
 from shapespace.core.transforms import axis_angle_to_matrix, quaternion_to_matrix, rotation_angle
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -337,17 +334,15 @@ def run_rendered(models, quick: bool, seed: int, drills: int = 3) -> list[dict]:
                         continue
                     row.update(_flag_fields(done))
                     res = done.result
-                    true_cam = samples @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
-                    d = cKDTree(res.completed).query(true_cam)[0]
                     rot = float(np.degrees(rotation_angle(
                         quaternion_to_matrix(res.rotation).T @ obj_to_cam[:3, :3])))
-                    surface = surface_distances(solid.copy().apply_transform(obj_to_cam),
-                                                completed_mesh(models[cat], res).to_trimesh())
+                    surface, points_rms = completion_errors(models[cat], res, samples, solid,
+                                                            obj_to_cam)
                     rms = surface.rms
                     row.update(rot_deg=rot, rms_mm=1000 * rms,
                                missed_rms_mm=1000 * surface.true_to_completed_rms,
                                invented_rms_mm=1000 * surface.completed_to_true_rms,
-                               points_rms_mm=1000 * float(np.sqrt(np.mean(d**2))),
+                               points_rms_mm=1000 * points_rms,
                                wrong=not (rot <= WRONG_DEG and rms <= WRONG_RMS),
                                handle_right=bool(np.linalg.norm(_handle_point(done) - handle_cam)
                                                  <= HANDLE_RIGHT))
