@@ -224,11 +224,13 @@ class DepthUpload:
 
     def _on_rgb(self) -> None:
         f = self.rgb_button.value
-        self.rgb = read_rgb(f.content, f.name)
-        self.rgb_image.image = shrink(self.rgb)
+        rgb = read_rgb(f.content, f.name)
+        self.rgb_image.image = shrink(rgb)
         self.rgb_image.visible = True
-        self.info.content = f"Got colour image {f.name} ({self.rgb.shape[1]}×" \
-            f"{self.rgb.shape[0]}, shown only)."
+        # Set last: whoever sees the colour image held sees it shown too.
+        self.rgb = rgb
+        self.info.content = f"Got colour image {f.name} ({rgb.shape[1]}×" \
+            f"{rgb.shape[0]}, shown only)."
         self._on_picture()
 
     def _on_picture(self) -> None:

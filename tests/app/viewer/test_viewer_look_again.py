@@ -186,8 +186,8 @@ def test_a_real_frame_is_shown_table_down_and_framed_on_the_object(browser_page)
     tab(page, "Complete")
     page.get_by_text("Depth frame", exact=True).first.click()  # open the folder
     upload_file(page, REAL / "blue_mug_rgb.png", "Upload colour image (optional)")
-    wait_for(lambda: depth.rgb is not None, 10, "the colour image")
-    assert depth.rgb_image.visible and depth.rgb.shape[:2] == (480, 640)
+    wait_for(lambda: depth.rgb is not None and depth.rgb_image.visible, 10, "the colour image")
+    assert depth.rgb.shape[:2] == (480, 640)
     upload_file(page, REAL / "blue_mug_mask.png", "Upload mask (optional)")
     wait_for(lambda: depth.frame.mask is not None, 10, "the mask")
     depth.frame = depth.frame.__class__(mask=depth.frame.mask,
