@@ -9,7 +9,14 @@ What makes a completion untrustworthy, each with a measurable symptom:
   observed points lie near the completed surface — low ``fit_quality``;
 - *the view shows too little of the shape* (a tall drill seen from straight above): the
   completed shape is mostly far from any observed point, so its unseen part is the prior's
-  guess — low coverage;
+  guess — low coverage (below ``COVERAGE_SUSPECT``, a third). With a depth frame and its
+  support plane the unseen part is checked as well — it must not lie where the camera saw
+  through, and must stand on the table — so there low coverage alone flags only below
+  ``DEPTH_COVERAGE_SUSPECT`` (a fifth) and is said in a note between the two
+  (:func:`coverage_note`). Chosen on the calibration pages (``bench_depth.py`` seed 1000,
+  ``bench_real.py --seed 2000 --drills 8``), where a third flagged 29 right fits (top-down
+  drill views the prior completes well, 27 for no other reason) and caught no wrong fit the
+  other reasons missed; the lowest right fit there read 0.25;
 - *the completion sits where the camera saw through* (a mug's handle put to the side the
   camera could see, where it saw the table behind): with a depth frame, part of the completed
   shape lies in front of the measured depth at its pixel — a free-space violation;
@@ -66,6 +73,9 @@ from scipy.spatial import cKDTree
 GAP_SUSPECT = 0.10  # energy per point; the fit's own ``ambiguity_gap`` (0.15) warns earlier
 QUALITY_SUSPECT = 0.7
 COVERAGE_SUSPECT = 0.33
+# with a depth frame and its support plane the unseen part is checked too (free space, contact),
+# so a low coverage alone flags only below this (calibration: module docstring)
+DEPTH_COVERAGE_SUSPECT = 0.2
 COVERAGE_DISTANCE = 0.1  # of the model's RMS radius (as the fit quality's distance)
 FREE_SPACE_SUSPECT = 0.15  # fraction of the completed points (calibrated: see the module docstring)
 CONTACT_SUSPECT = 0.015  # metres between the completed shape's lowest point and the support
@@ -109,7 +119,7 @@ def explained(completed: np.ndarray, observed: np.ndarray, distance: float,
 
 def assess(result, observed: np.ndarray, model_scale: float,
            gap: float = GAP_SUSPECT, quality: float = QUALITY_SUSPECT,
-           min_coverage: float = COVERAGE_SUSPECT, *, free_space: float | None = None,
+           min_coverage: float | None = None, *, free_space: float | None = None,
            max_free_space: float = FREE_SPACE_SUSPECT, plane=None,
            max_contact: float = CONTACT_SUSPECT, noise: float | None = None,
            extra_reasons: tuple[str, ...] = (), latent_std: np.ndarray | None = None,
@@ -128,8 +138,13 @@ def assess(result, observed: np.ndarray, model_scale: float,
     another: ``core.perception.depth``), reported first. ``latent_std (q,)``: the model's
     latent standard deviations (``model.latent_std``); with it a ``result.latent``
     coordinate beyond ``max_latent`` of them is flagged (the model extrapolates: module
-    docstring).
+    docstring). ``min_coverage``: default ``COVERAGE_SUSPECT``, or
+    ``DEPTH_COVERAGE_SUSPECT`` with both ``free_space`` and ``plane`` (they check the unseen
+    part: :func:`coverage_note` then says a coverage between the two).
     """
+    if min_coverage is None:
+        checked = free_space is not None and plane is not None
+        min_coverage = DEPTH_COVERAGE_SUSPECT if checked else COVERAGE_SUSPECT
     reasons = list(extra_reasons)
     sigma = 0.0 if noise is None or not np.isfinite(noise) else max(float(noise), 0.0)
     if result.energy_gap is not None and result.energy_gap < gap:
@@ -168,6 +183,16 @@ def assess(result, observed: np.ndarray, model_scale: float,
         if words is not None:
             reasons.append(words)
     return Assessment(bool(reasons), tuple(reasons), cov, free, contact)
+
+
+def coverage_note(verdict: Assessment) -> str | None:
+    """Words for a low coverage that :func:`assess` did not flag because the frame's free
+    space and support plane checked the unseen part; ``None`` otherwise."""
+    checked = verdict.free_space is not None and verdict.contact is not None
+    if not (checked and DEPTH_COVERAGE_SUSPECT <= verdict.coverage < COVERAGE_SUSPECT):
+        return None
+    return (f"the view shows only {verdict.coverage:.0%} of the shape: the rest is the "
+            "model's guess, checked against the free space and the support")
 
 
 def extrapolation(latent: np.ndarray, latent_std: np.ndarray,

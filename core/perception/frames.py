@@ -254,7 +254,7 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     (ambiguous or suspect) or leaves its grasps in doubt (``grasp_doubt`` of the warped
     grasps at least ``LOOK_DOUBT``), ``True`` always, ``False`` never.
     """
-    from shapespace.core.fit.confidence import assess
+    from shapespace.core.fit.confidence import assess, coverage_note
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.depth import DEPTH_PARAMS, infer_upright
 
@@ -275,6 +275,8 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     free_of_result = free(res.completed)  # the verdict's, and the next view's for the result
     verdict = assess(res, obs.points, float(model.scale), free_space=free_of_result,
                      plane=obs.plane)
+    said = coverage_note(verdict)
+    res = replace_notes(res, (said,) if said else ())
     done = FramesCompletion(obs, res, warped, np.asarray(res.completed), verdict)
     flagged = bool(res.ambiguous or verdict.suspect)
     if next_view is not False:

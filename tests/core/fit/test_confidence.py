@@ -114,6 +114,37 @@ def test_contact_with_the_support_plane():
     assert assess(_Fit(shape, 0.5, 0.95), shape, 1.0).contact is None
 
 
+def test_a_depth_frame_flags_low_coverage_only_below_its_own_threshold():
+    """A view of 28 % of the shape (points on the shape, so the fit explains them): flagged
+    from a cloud alone, or with only one of the frame's checks; with a depth frame's free space
+    and support plane both checked, said in a note and not flagged; a view of 10 % is flagged
+    either way."""
+    from shapespace.core.fit.confidence import (
+        COVERAGE_SUSPECT,
+        DEPTH_COVERAGE_SUSPECT,
+        coverage_note,
+    )
+    from shapespace.core.perception.segmentation import Plane
+
+    table = Plane(np.array([0.0, 0.0, 1.0]), 0.0, 0.001)
+    x = np.arange(100) * 0.01  # a row of points 1 cm apart standing on the table
+    shape = np.stack([x, np.zeros_like(x), np.zeros_like(x)], axis=1)
+    fit = _Fit(shape, 0.5, 0.95)
+    seen = shape[:28]  # coverage 0.28 at the 0.1 distance: nearest unseen point is 1 cm off
+    assert DEPTH_COVERAGE_SUSPECT < 0.28 < COVERAGE_SUSPECT
+    alone = assess(fit, seen, 0.05)  # distance 0.1 × 0.05 = 5 mm
+    assert alone.suspect and "shows only 28%" in alone.reasons[0]
+    assert coverage_note(alone) is None
+    assert assess(fit, seen, 0.05, plane=table).suspect  # no free space: still flagged
+    assert assess(fit, seen, 0.05, free_space=0.0).suspect  # no plane: still flagged
+    checked = assess(fit, seen, 0.05, free_space=0.0, plane=table)
+    assert not checked.suspect and checked.coverage == pytest.approx(0.28)
+    assert "shows only 28%" in coverage_note(checked)
+    tenth = assess(fit, shape[:10], 0.05, free_space=0.0, plane=table)
+    assert tenth.suspect and "shows only 10%" in tenth.reasons[0]
+    assert coverage_note(tenth) is None  # said as a reason, not a note
+
+
 def test_the_verdict_meaning_ambiguous_is_suspect_below_the_calibrated_gap():
     """``ambiguous`` is decided at an energy gap < 0.15 (the fit's ``ambiguity_gap``), the
     flag at < 0.10 (``GAP_SUSPECT``, calibrated): between them an ambiguous fit is not suspect
