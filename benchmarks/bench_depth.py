@@ -2,6 +2,7 @@
 
     python benchmarks/bench_depth.py            # writes benchmarks/results/depth.md (+ .csv)
     python benchmarks/bench_depth.py --quick    # fewer frames
+    python benchmarks/bench_depth.py --seed 3000   # held-out objects: results/depth_seed3000.md
 
 Rendered Kinect-class frames (core.perception.depth_sim: 640×480, depth noise, flying and missing
 pixels, 1 mm quantisation) of held-out instances (procedural mugs and drills at seed 1000,
@@ -216,8 +217,13 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=1000,
                     help="seed of the procedural objects (1000: calibration set)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "depth.md"))
+    ap.add_argument("--out", default=None,
+                    help="results page (default benchmarks/results/depth.md, or "
+                         "depth_seed<SEED>.md for another --seed)")
     args = ap.parse_args()
+    if args.out is None:  # another seed's page never overwrites the calibration page
+        name = "depth.md" if args.seed == 1000 else f"depth_seed{args.seed}.md"
+        args.out = str(ROOT / "benchmarks" / "results" / name)
     with threadpool_limits(1):
         rows = run(args.quick, args.seed)
     buf = io.StringIO()

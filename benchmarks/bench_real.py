@@ -2,8 +2,8 @@
 
     python benchmarks/bench_real.py            # writes benchmarks/results/real.md (+ .csv)
     python benchmarks/bench_real.py --quick    # fewer rendered frames
-    python benchmarks/bench_real.py --seed 2000 --drills 8 --out benchmarks/results/real_seed2000.md
-                                               # the flags' calibration frames (other objects)
+    python benchmarks/bench_real.py --seed 2000 --drills 8
+                          # the flags' calibration frames (other objects): results/real_seed2000.md
     python benchmarks/bench_real.py --timing-only  # latency alone: results/real_latency.md
 
 Two sets of frames, each fitted with the shipped models (no camera pose: the up direction
@@ -514,8 +514,9 @@ def main() -> None:
                     help="runs of each fit (--timing-only; even, so that each parameter set "
                          "goes first equally often)")
     ap.add_argument("--out", default=None,
-                    help="results page (default benchmarks/results/real.md, or "
-                         "real_latency.md with --timing-only)")
+                    help="results page (default benchmarks/results/real.md, "
+                         "real_seed<SEED>.md for another --seed, or real_latency.md with "
+                         "--timing-only)")
     args = ap.parse_args()
     results = ROOT / "benchmarks" / "results"
     models = {c: load_model(ROOT / "models" / c) for c in ("mug", "drill")}
@@ -543,7 +544,9 @@ def main() -> None:
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
     w.writerows(rows)
-    out = Path(args.out or results / "real.md")
+    # another seed's page never overwrites the main one
+    out = Path(args.out or results / ("real.md" if args.seed == 1000
+                                      else f"real_seed{args.seed}.md"))
     write_result(out.with_suffix(".csv"), buf.getvalue())
     command = "python benchmarks/bench_real.py" + (" --quick" if args.quick else "") + \
         (f" --seed {args.seed}" if args.seed != 1000 else "") + \
