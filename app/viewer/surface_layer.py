@@ -76,11 +76,12 @@ class SurfaceLayer:
             self.light = self.client.scene.add_light_hemisphere(  # too dim for a mesh
                 "/surface_light", sky_color=(255, 255, 255), ground_color=(150, 150, 150),
                 intensity=1.6)
-        self.node = self.client.scene.add_glb(
-            "/surface", colored_glb(vertices, faces, colors))
+        node = self.client.scene.add_glb("/surface", colored_glb(vertices, faces, colors))
         self.vertices = np.asarray(vertices, dtype=float)
         self.faces = np.asarray(faces)
         self.colors = None if colors is None else np.asarray(colors, dtype=np.uint8)
+        # Set last: whoever sees the node drawn sees the vertices, faces and colours it has.
+        self.node = node
 
     def clear(self) -> None:
         """No surface (nothing completed, a points-only model, or the checkbox off)."""
