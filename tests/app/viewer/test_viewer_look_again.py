@@ -152,8 +152,11 @@ def test_the_completed_shape_is_a_surface_with_error_colours(browser_page):
     set_checkbox(page, L.show_shape, "Shape / completed (green)", False)
     wait_for(lambda: not L.shape_pc.visible, 5, "the points hidden")
     assert surface.node is not None
+    n = session.recomputes
     set_checkbox(page, L.show_error, "Error colours", True)
-    wait_for(lambda: surface.colors is not None, 10, "the surface's error colours")
+    # the recompute draws the surface's colours first, the points' after: wait for its end
+    wait_for(lambda: surface.colors is not None and session.recomputes > n, 10,
+             "the error colours on the surface and the points")
     ref = session.references[L.error_against.value]
     d, _ = cKDTree(ref.points).query(surface.vertices)
     want = distance_colors(d, scale_max_mm(L.radius))
