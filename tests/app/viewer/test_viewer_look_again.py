@@ -191,10 +191,11 @@ def test_a_real_frame_is_shown_table_down_and_framed_on_the_object(browser_page)
     upload_file(page, REAL / "blue_mug_rgb.png", "Upload colour image (optional)")
     wait_for(lambda: depth.rgb is not None and depth.rgb_image.visible, 10, "the colour image")
     assert depth.rgb.shape[:2] == (480, 640)
+    # a fresh frame (no old pose) before the mask: a mask upload shows the frame it joins, so
+    # the earlier test's simulated frame would be shown with it meanwhile (a stray observation)
+    depth.frame = depth.frame.__class__()
     upload_file(page, REAL / "blue_mug_mask.png", "Upload mask (optional)")
     wait_for(lambda: depth.frame.mask is not None, 10, "the mask")
-    depth.frame = depth.frame.__class__(mask=depth.frame.mask,
-                                        mask_name=depth.frame.mask_name)  # no old pose
     upload_file(page, REAL / "blue_mug_depth.npy", "Upload depth image")
     wait_for(lambda: depth.frame.depth is not None, 10, "the depth")
     old = session.observed
