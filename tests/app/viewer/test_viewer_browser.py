@@ -501,7 +501,9 @@ def test_clouds_toggle_together_or_separately(browser_page):
     set_checkbox(page, session.layers.show_observed, "Observed (blue)", True)
     set_checkbox(page, session.layers.show_shape, "Shape / completed (green)", True)
     set_checkbox(page, session.layers.show_canonical, "Canonical (red)", False)
-    wait_for(lambda: not session.layers.canonical_pc.visible, 5, "the canonical to hide")
+    # each box's callback sets every layer (the canonical first): wait for the end state
+    wait_for(lambda: not session.layers.canonical_pc.visible and session.layers.observed_pc.visible
+             and session.layers.shape_pc.visible, 5, "the canonical to hide, the others shown")
     assert session.layers.observed_pc.visible and session.layers.shape_pc.visible
     shot(page, "03b_complete_observed_and_completed")
     set_checkbox(page, session.layers.show_canonical, "Canonical (red)", True)
