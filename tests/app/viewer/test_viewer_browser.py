@@ -549,8 +549,11 @@ def _project(session, point: np.ndarray, width: int, height: int) -> np.ndarray:
 def open_annotate(page, session) -> None:
     """The Annotate tab, with the saved grasps freshly loaded (no edits left from a test)."""
     tab(page, "Annotate")
+    n = len(session.messages)
     button(page, "Reload grasps").click()
-    wait_for(lambda: not session.grasps_dirty, 5, "reload")
+    # not dirty holds before the reload too; its message comes after the editor is refreshed
+    wait_for(lambda: not session.grasps_dirty
+             and any(m.startswith("Reloaded version") for m in session.messages[n:]), 5, "reload")
 
 
 def test_grasp_pose_dragged_with_gizmo_is_saved(browser_page, app_server):
