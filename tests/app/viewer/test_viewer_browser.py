@@ -662,7 +662,9 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     name_box = text_box(page, "Grasp name")
     name_box.fill("lift")
     name_box.press("Enter")
-    wait_for(lambda: session.grasps_json[-1]["name"] == "lift", 5, "the rename")
+    # the rename's refresh selects the new name after the document has it; Add pose reads it
+    wait_for(lambda: session.grasps_json[-1]["name"] == "lift"
+             and session.annotate.grasp_dropdown.value == "lift", 5, "the rename")
     button(page, "Add pose").click()  # after the selected (only) pose
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "a second pose")
     second = session.grasps_json[-1]["poses"][1]["name"]
@@ -673,16 +675,21 @@ def test_add_rename_reorder_remove_poses_and_save(browser_page, app_server):
     pose_box = text_box(page, "Pose name")
     pose_box.fill("approach")
     pose_box.press("Enter")
-    wait_for(lambda: session.grasps_json[-1]["poses"][1]["name"] == "approach", 5, "pose name")
+    wait_for(lambda: session.grasps_json[-1]["poses"][1]["name"] == "approach"
+             and session.annotate.pose_dropdown.value == "approach", 5, "pose name")
     button(page, "Move pose up").click()
     wait_for(lambda: session.grasps_json[-1]["poses"][0]["name"] == "approach", 5, "the move")
     button(page, "Add pose").click()
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 3, 5, "a third pose")
+    third = session.grasps_json[-1]["poses"][1]["name"]  # after the selected one
+    wait_for(lambda: session.annotate.pose_dropdown.value == third, 5, "the third pose selected")
     button(page, "Remove pose").click()
     wait_for(lambda: len(session.grasps_json[-1]["poses"]) == 2, 5, "the removal")
-    # the removal re-syncs the name box; typing before that lands would race with it
+    # the removal re-syncs the name box; typing before that lands would race with it (the
+    # box showed the removed pose, selected until the removal's refresh)
     wait_for(
-        lambda: text_box(page, "Pose name").input_value() == session.annotate.pose_dropdown.value,
+        lambda: session.annotate.pose_dropdown.value != third
+        and text_box(page, "Pose name").input_value() == session.annotate.pose_dropdown.value,
         5,
         "the pose editor to show the selected pose",
     )
