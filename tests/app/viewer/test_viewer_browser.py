@@ -842,8 +842,11 @@ def test_a_model_trained_into_the_folder_joins_the_list_without_a_restart(
     assert "new_cups" in [m["name"] for m in api.get("/models").json()]
     tab(page, "Explore")
     choose(page, "Model", "new_cups")
-    wait_for(lambda: session.model_name == "new_cups", 10, "the new model shown")
     canonical = np.asarray(api.get("/models/new_cups/canonical").json()["points"])
+    # select_model names the model first and draws its canonical after: wait for the drawing
+    wait_for(lambda: session.model_name == "new_cups"
+             and (pts := displayed(session.layers.canonical_pc)).shape == canonical.shape
+             and np.allclose(pts, canonical, atol=1e-6), 10, "the new model shown")
     np.testing.assert_allclose(displayed(session.layers.canonical_pc), canonical, atol=1e-6)
     choose(page, "Model", MODEL)
     wait_for(lambda: session.model_name == MODEL, 10, "the mug again")
