@@ -208,6 +208,8 @@ def test_closing_the_tab_stops_the_feed(page_session, live_app):
     wait_for(lambda: live.shown >= 1, 60, "a live frame drawn")
     feed = live.feed
     page.close()
-    wait_for(lambda: session.client.client_id not in viewer.sessions, 10, "the disconnect")
+    # the disconnect drops the session from the list first and closes it (the feed) after
+    wait_for(lambda: session.client.client_id not in viewer.sessions and not feed.running, 10,
+             "the disconnect to stop the feed")
     assert not feed.running and feed.join(60.0), "the feed's threads did not end"
     assert feed.stats.state == "stopped"
