@@ -238,7 +238,8 @@ def test_a_rewritten_model_is_fitted_from_the_next_frame(live_bag, tmp_path):
                  live_source=LiveSource.recording(live_bag, TOPICS, speed=2.0, loop=True)) as svc:
         got: list = []
         feed = svc.live_feed(MODEL, got.append)
-        _wait(lambda: feed.stats.fitted >= 1)
+        # a fit is counted before its result is handed on: wait for the result itself
+        _wait(lambda: any(u.result is not None for u in got))
         first = [u.result for u in got if u.result is not None][0]
         assert len(first.grasps) == len(grasps["grasps"])
         # the folder rewritten (as a training run rewrites it): one grasp, new arrays
