@@ -16,7 +16,8 @@ What makes a completion untrustworthy, each with a measurable symptom:
   (:func:`coverage_note`). Chosen on the calibration pages (``bench_depth.py`` seed 1000,
   ``bench_real.py --seed 2000 --drills 8``), where a third flagged 29 right fits (top-down
   drill views the prior completes well, 27 for no other reason) and caught no wrong fit the
-  other reasons missed; the lowest right fit there read 0.25;
+  other reasons missed; the lowest right fit there read 0.25 (seed 3000's coverages were
+  seen too before choosing: not a clean held-out check of this rule);
 - *the completion sits where the camera saw through* (a mug's handle put to the side the
   camera could see, where it saw the table behind): with a depth frame, part of the completed
   shape lies in front of the measured depth at its pixel — a free-space violation;
@@ -45,7 +46,7 @@ other poses (``alternatives``) and chooses among them by free space or the orien
 ``GAP_SUSPECT`` (0.10) or another reason holds. Between 0.10 and 0.15 it is not: on the
 calibration frames none of those fits was wrong (``scripts/readme_figures.py``, region
 ``verdict``, counts them from ``benchmarks/results/depth*.csv``), and flagging them would raise
-the false alarms by a quarter or more (15 → 21 % and 16 → 21 % of the right fits on the
+the false alarms by half or more (9 → 16 % and 10 → 15 % of the right fits on the
 pages of 2026-12-21) without catching a wrong one.
 
 The thresholds are judged against the noise the frame itself shows at the object's
