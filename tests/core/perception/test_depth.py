@@ -287,3 +287,38 @@ def test_a_real_mug_fitted_by_an_extreme_shape_is_noted_not_flagged():
     assert z.max() > LATENT_SUSPECT  # with the extreme shape this view asks for
     assert any("outside the shapes the model was trained on" in n for n in done.result.notes)
     assert not any("outside the shapes" in r for r in done.result.reasons)
+
+
+def test_a_right_top_down_drill_view_is_not_flagged_for_its_coverage_alone():
+    """A held-out drill (seed 1000) seen from 80° above (Kinect-class frame, camera pose):
+    the view shows under a third of the shape, yet the fit is right (within 15°), stands on
+    the table and keeps out of the free space. The frame checked the unseen part, so the low
+    coverage is a note, not a reason; the cloud's threshold alone would have flagged it."""
+    from shapespace.core.fit.confidence import (
+        COVERAGE_SUSPECT,
+        DEPTH_COVERAGE_SUSPECT,
+        assess,
+    )
+    from shapespace.core.space import load_model
+
+    drill = CATEGORIES["drill"]
+    mesh = drill.make_mesh(drill.sample_params(np.random.default_rng([1000, 2])))
+    placed, obj_to_world = depth_sim.place_on_table(mesh)
+    c = placed.bounds.mean(axis=0)
+    el = np.radians(80.0)
+    eye = c + 0.7 * np.array([0.0, np.cos(el), np.sin(el)])  # azimuth 90°
+    frame = depth_sim.render_frame(placed, look_at(eye, c), rng=np.random.default_rng(90))
+    model = load_model(MODELS / "drill")
+    done = perception.complete_depth(model, frame.depth, frame.intrinsics,
+                                     camera_pose=frame.camera_pose)
+    truth = (np.linalg.inv(frame.camera_pose) @ obj_to_world)[:3, :3]
+    err = np.degrees(rotation_angle(quaternion_to_matrix(done.result.rotation).T @ truth))
+    a = done.assessment
+    assert err < 15.0, done.result.notes
+    assert DEPTH_COVERAGE_SUSPECT <= a.coverage < COVERAGE_SUSPECT
+    assert not a.suspect and not done.result.suspect, a.reasons
+    assert any("shows only" in n and "checked against" in n for n in done.result.notes)
+    old = assess(done.result, done.observation.points, float(model.scale),
+                 min_coverage=COVERAGE_SUSPECT)
+    assert old.suspect and old.reasons == (
+        f"the view shows only {a.coverage:.0%} of the shape: the rest is the model's guess",)
