@@ -13,6 +13,8 @@
   object's overlapping parts unioned; a scan as it is); ``completion_errors(model, result,
   samples, solid, obj_to_cam)``: a fit's completed mesh against it, and the former point
   metric.
+- ``reason_table(rows, wrong)``: which verdict reasons flag which fits (each reason's false
+  alarms and catches, and those it alone raised), from rows with a ``reasons`` text.
 """
 
 from __future__ import annotations
@@ -175,3 +177,41 @@ def completion_errors(model: Any, result: Any, samples: Any, solid: Any,
     true_cam = np.asarray(samples) @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
     d = cKDTree(result.completed).query(true_cam)[0]
     return surface, float(np.sqrt(np.mean(d**2)))
+
+
+# the verdict's reasons (core.fit.confidence, core.perception.depth), told apart by their words
+REASON_KINDS = (
+    ("energy gap", "explains the view almost as well"),
+    ("fit quality", "observed points lie on the completed shape"),
+    ("coverage", "the view shows only"),
+    ("free space", "saw through"),
+    ("contact", "the surface it stands on"),
+    ("kept for standing", "explains the view clearly better"),
+    ("box edge", "runs into the box"),
+    ("extrapolation", "outside the shapes the model was trained on"),
+)
+
+
+def reason_kinds(reasons: str) -> set[str]:
+    """The kinds (``REASON_KINDS``) of a fit's ``reasons`` joined by `` | ``; ``other`` for
+    words none matches."""
+    kinds = set()
+    for text in filter(None, (x.strip() for x in str(reasons or "").split(" | "))):
+        kinds |= {k for k, words in REASON_KINDS if words in text} or {"other"}
+    return kinds
+
+
+def reason_table(rows: Sequence[dict], wrong: Callable[[dict], bool]) -> str:
+    """A Markdown table: for each reason kind, the right fits it flags (false alarms; of
+    them, with no other reason) and the wrong fits it flags (of them, by it alone). ``rows``
+    of fits that ran, each with ``suspect`` and ``reasons`` (`` | ``-joined)."""
+    kinds = [(r, reason_kinds(r.get("reasons", ""))) for r in rows if r.get("suspect")]
+    table = []
+    for name in [k for k, _ in REASON_KINDS] + ["other"]:
+        right = [ks for r, ks in kinds if name in ks and not wrong(r)]
+        bad = [ks for r, ks in kinds if name in ks and wrong(r)]
+        if right or bad:
+            table.append([name, len(right), sum(len(ks) == 1 for ks in right),
+                          len(bad), sum(len(ks) == 1 for ks in bad)])
+    return markdown_table(["reason", "right fits flagged", "… by it alone",
+                           "wrong fits flagged", "… by it alone"], table)

@@ -32,7 +32,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, completion_errors, markdown_table, true_surface, write_result
+from _common import (
+    ROOT,
+    completion_errors,
+    markdown_table,
+    reason_table,
+    true_surface,
+    write_result,
+)
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.perception import depth as perception
 from shapespace.core.perception import depth_sim
@@ -134,7 +141,8 @@ def _one(model, cat, name, frame, obj_to_world, truth, known, az, elev_name, til
     if done is None:
         row.update(rot_deg=np.nan, rms_mm=np.nan, points_rms_mm=np.nan, fit_quality=np.nan,
                    ambiguous=True, sweep=False, energy_gap=np.nan, suspect=True,
-                   coverage=np.nan, free_space=np.nan, contact_mm=np.nan, points=0)
+                   coverage=np.nan, free_space=np.nan, contact_mm=np.nan, points=0,
+                   reasons="")
         return row
     res = done.result
     R = quaternion_to_matrix(res.rotation)
@@ -151,6 +159,7 @@ def _one(model, cat, name, frame, obj_to_world, truth, known, az, elev_name, til
         else float(1000 * done.assessment.contact),
         points=len(done.observation.points),
         sweep=any(n.startswith("free space:") for n in res.notes),
+        reasons=" | ".join(done.assessment.reasons),
     )
     return row
 
@@ -205,6 +214,8 @@ def summarise(rows: list[dict], seed: int = 1000) -> str:
     for obj in sorted({r["object"] for r in rows}):
         line(obj, [r for r in rows if r["object"] == obj])
     out.append(markdown_table(header, table))
+    out.append("\nWhich reasons flag which fits (a fit may give several):\n")
+    out.append(reason_table(ok, _wrong))
     errors = [r for r in rows if r["error"]]
     if errors:
         out.append(f"\n{len(errors)} frames failed: " + "; ".join(

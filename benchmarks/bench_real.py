@@ -59,7 +59,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, completion_errors, markdown_table, true_surface, write_result
+from _common import (
+    ROOT,
+    completion_errors,
+    markdown_table,
+    reason_table,
+    true_surface,
+    write_result,
+)
 from shapespace.core.data.categories import CATEGORIES
 from shapespace.core.fit.em_steps import augment_right, e_step_stats
 from shapespace.core.fit.params import InferenceParams
@@ -395,6 +402,8 @@ def summarise(rows: list[dict], command: str) -> str:
     if lying_drills:
         out.append(f"\nLying drills right (rotation ≤ 15° and surface RMS ≤ 10 mm): "
                    f"{_rate(sum(not r['wrong'] for r in lying_drills), len(lying_drills))}.\n")
+    out.append("\nWhich reasons flag which fits (a fit may give several):\n")
+    out.append(reason_table([r for r in rows if not r["error"]], lambda r: r["wrong"]))
     real = [r for r in rows if r["set"] == "real"]
     if real:
         out.append("\nReal frames one by one:\n")
