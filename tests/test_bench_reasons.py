@@ -4,23 +4,15 @@ catches, alone and shared, by hand-counted rows."""
 
 from __future__ import annotations
 
-import importlib
-import sys
 from pathlib import Path
 
 import numpy as np
 from shapespace.core.fit.confidence import assess
 from shapespace.core.perception.segmentation import Plane
 
+from tests._benchmarks import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _common():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        return importlib.import_module("_common")
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
 
 
 class _Fit:
@@ -32,7 +24,7 @@ class _Fit:
 def test_every_reason_the_verdict_gives_has_its_kind():
     """A fit failing every check of ``assess`` at once gives one reason per check, each of
     its own kind (none ``other``); the two the depth path adds are matched by its words."""
-    c = _common()
+    c = load_benchmark("_common")
     shape = np.random.default_rng(0).uniform(-0.05, 0.05, (400, 3)) + [0, 0, 0.2]
     table = Plane(np.array([0.0, 0.0, 1.0]), 0.0, 0.001)
     bad = assess(_Fit(shape, 0.01, 0.3, latent=(9.0,)), shape[:20], 0.05, free_space=0.5,
@@ -49,7 +41,7 @@ def test_every_reason_the_verdict_gives_has_its_kind():
 
 
 def test_reason_table_counts_by_hand():
-    c = _common()
+    c = load_benchmark("_common")
     gap = "another pose explains the view almost as well (energy gap 0.01 < 0.1)"
     cov = "the view shows only 12% of the shape: the rest is the model's guess"
     rows = [

@@ -3,28 +3,12 @@ closed forms on parallel plates, and the mask drops both surfaces' samples in th
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import trimesh
 from shapespace.core.metrics import point_to_mesh, surface_distances
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        spec = importlib.util.spec_from_file_location("bench_surface",
-                                                      ROOT / "benchmarks" / "bench_surface.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-        return mod
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+from tests._benchmarks import load_benchmark
 
 
 def _plate(x0, x1, y0, y1, z):
@@ -33,7 +17,7 @@ def _plate(x0, x1, y0, y1, z):
 
 
 def test_masked_rms_leaves_out_the_cylinder_on_both_sides():
-    b = _bench()
+    b = load_benchmark("bench_surface")
     box = (0.02, 0.01, 0.03)  # r < 20 mm, 10 < z < 30 mm
     inside, far = _plate(-0.01, 0.01, -0.01, 0.01, 0.02), _plate(0.1, 0.12, 0.1, 0.12, 0.0)
     true = trimesh.util.concatenate([inside, far])
@@ -52,7 +36,7 @@ def test_the_ycb_mask_holds_the_scans_fill_where_it_has_no_inner_wall():
     """The premise of ``YCB_FILLED``, read off the scan: above 45 mm it has its inner wall
     (r 38-40 mm), below 35 mm none, only a surface 19-33 mm from the axis (the fill); the
     cylinder holds all of that fill and none of the wall."""
-    b = _bench()
+    b = load_benchmark("bench_surface")
     if not b.YCB.exists():
         pytest.skip("no ../shared/data/ycb/mug_025.ply")
     mesh = trimesh.load(b.YCB, process=False)
@@ -70,7 +54,7 @@ def test_the_ycb_mask_holds_the_scans_fill_where_it_has_no_inner_wall():
 def test_scan_without_fill_drops_the_faces_centred_in_the_cylinder_alone():
     """Closed form: a plate inside ``YCB_FILLED`` goes, a plate outside stays, and a face that
     reaches into the cylinder with its centre outside it stays whole."""
-    b = _bench()
+    b = load_benchmark("bench_surface")
     r_max, z_lo, z_hi = b.YCB_FILLED
     z = 0.5 * (z_lo + z_hi)
     inside = _plate(-0.01, 0.01, -0.01, 0.01, z)  # r <= 14 mm, mid-height
@@ -88,7 +72,7 @@ def test_scan_without_fill_removes_the_scans_fill_and_keeps_its_walls():
     cylinder's own closed form), in order; the area removed is the scan's area inside it;
     the fill (below 35 mm, 19-33 mm from the axis) is gone and the inner wall above 45 mm
     stays (samples of the scan: off / on the kept surface)."""
-    b = _bench()
+    b = load_benchmark("bench_surface")
     if not b.YCB.exists():
         pytest.skip("no ../shared/data/ycb/mug_025.ply")
     mesh = trimesh.load(b.YCB, process=False)

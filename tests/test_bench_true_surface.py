@@ -4,23 +4,11 @@ surface (closed forms on two boxes), a scan's single sheet kept as it is."""
 
 from __future__ import annotations
 
-import importlib
-import sys
-from pathlib import Path
-
 import numpy as np
 import trimesh
 from shapespace.core.metrics import surface_distances
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _bench():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        return importlib.import_module("_common")
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+from tests._benchmarks import load_benchmark
 
 
 def test_overlapping_parts_are_scored_by_their_outer_surface():
@@ -33,7 +21,7 @@ def test_overlapping_parts_are_scored_by_their_outer_surface():
     raw = trimesh.util.concatenate([a, b])
     outer = trimesh.creation.box((0.15, 0.1, 0.1))
     outer.apply_translation((0.025, 0.0, 0.0))
-    truth = _bench().true_surface(raw)
+    truth = load_benchmark("_common").true_surface(raw)
     assert truth.is_watertight
     np.testing.assert_allclose(truth.area, 0.08, rtol=1e-6)  # manifold3d works in float32
     assert surface_distances(truth, outer).rms < 1e-6
@@ -45,7 +33,7 @@ def test_a_single_sheet_scan_is_kept_as_it_is():
     move it, so it is the truth as it is."""
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     sheet = trimesh.Trimesh(ball.vertices, ball.faces[ball.triangles_center[:, 2] > 0])
-    assert _bench().true_surface(sheet) is sheet
+    assert load_benchmark("_common").true_surface(sheet) is sheet
 
 
 def test_a_procedural_drill_is_scored_without_its_inner_faces():
@@ -56,6 +44,6 @@ def test_a_procedural_drill_is_scored_without_its_inner_faces():
 
     drill = CATEGORIES["drill"]
     raw = drill.make_mesh(drill.sample_params(np.random.default_rng([1000, 1])))
-    truth = _bench().true_surface(raw)
+    truth = load_benchmark("_common").true_surface(raw)
     assert truth.is_watertight and len(truth.split(only_watertight=False)) == 1
     assert 0.7 < truth.area / raw.area < 0.85

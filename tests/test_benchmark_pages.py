@@ -6,36 +6,26 @@ from __future__ import annotations
 import datetime as dt
 import importlib.util
 import re
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests._benchmarks import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def _common():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        spec = importlib.util.spec_from_file_location("_common", ROOT / "benchmarks" / "_common.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules["_common"] = mod  # its dataclasses look their module up
-        spec.loader.exec_module(mod)
-        return mod
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
-
-
 def test_every_results_page_says_when_and_where():
     pages = sorted(RESULTS.glob("*.md"))
     assert pages
-    lacking = [p.name for p in pages if not _common().RECORDED.search(p.read_text())]
+    recorded = load_benchmark("_common").RECORDED
+    lacking = [p.name for p in pages if not recorded.search(p.read_text())]
     assert not lacking, f"results pages without a 'Recorded: DATE on MACHINE' line: {lacking}"
 
 
 def test_write_result_adds_the_recorded_line_once(tmp_path):
-    common = _common()
+    common = load_benchmark("_common")
     page = tmp_path / "x.md"
     common.write_result(page, "# Title\n\n| a |\n|---|\n| 1 |\n")
     text = page.read_text()
@@ -54,7 +44,7 @@ def test_write_result_adds_the_recorded_line_once(tmp_path):
 
 
 def test_with_recorded_uses_the_given_day():
-    text = _common().with_recorded("# T\nbody\n", today=dt.date(2026, 1, 2))
+    text = load_benchmark("_common").with_recorded("# T\nbody\n", today=dt.date(2026, 1, 2))
     assert text.startswith("# T\n\nRecorded: 2026-01-02 on ")
     assert text.endswith("\nbody\n")
 
