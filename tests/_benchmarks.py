@@ -21,7 +21,11 @@ def load_benchmark(name: str) -> ModuleType:
         spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
         mod = importlib.util.module_from_spec(spec)
         sys.modules[name] = mod
-        spec.loader.exec_module(mod)
+        try:
+            spec.loader.exec_module(mod)
+        except BaseException:
+            sys.modules.pop(name, None)  # never hand a half-loaded module to a later test
+            raise
         return mod
     finally:
         sys.path.remove(str(BENCHMARKS))

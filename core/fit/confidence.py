@@ -11,9 +11,9 @@ What makes a completion untrustworthy, each with a measurable symptom:
   completed shape is mostly far from any observed point, so its unseen part is the prior's
   guess — low coverage (below ``COVERAGE_SUSPECT``, a third). With a depth frame and its
   support plane the unseen part is checked as well — it must not lie where the camera saw
-  through, and must stand on the table — so there low coverage alone flags only below
-  ``DEPTH_COVERAGE_SUSPECT`` (a fifth) and is said in a note between the two
-  (:func:`coverage_note`). Chosen on the calibration pages (``bench_depth.py`` seed 1000,
+  through, and must stand on the table — so when both checks pass low coverage alone flags
+  only below ``DEPTH_COVERAGE_SUSPECT`` (a fifth) and is said in a note between the two
+  (``Assessment.notes``). Chosen on the calibration pages (``bench_depth.py`` seed 1000,
   ``bench_real.py --seed 2000 --drills 8``), where a third flagged 29 right fits (top-down
   drill views the prior completes well, 27 for no other reason) and caught no wrong fit the
   other reasons missed; the lowest right fit there read 0.25 (seed 3000's coverages were
@@ -90,13 +90,15 @@ class Assessment:
     ``coverage`` the fraction of the completed shape near an observed point;
     ``free_space`` the fraction in front of a depth frame's measurement (``None`` without
     a frame); ``contact`` the height (metres) of the completed shape's lowest point above
-    the support plane (``None`` without one; < 0: it sinks into it)."""
+    the support plane (``None`` without one; < 0: it sinks into it); ``notes`` what was
+    seen but does not make the fit suspect (a low coverage the frame's checks vouch for)."""
 
     suspect: bool
     reasons: tuple[str, ...]
     coverage: float
     free_space: float | None = None
     contact: float | None = None
+    notes: tuple[str, ...] = ()
 
 
 def coverage(completed: np.ndarray, observed: np.ndarray, distance: float) -> float:
@@ -140,12 +142,10 @@ def assess(result, observed: np.ndarray, model_scale: float,
     latent standard deviations (``model.latent_std``); with it a ``result.latent``
     coordinate beyond ``max_latent`` of them is flagged (the model extrapolates: module
     docstring). ``min_coverage``: default ``COVERAGE_SUSPECT``, or
-    ``DEPTH_COVERAGE_SUSPECT`` with both ``free_space`` and ``plane`` (they check the unseen
-    part: :func:`coverage_note` then says a coverage between the two).
+    ``DEPTH_COVERAGE_SUSPECT`` when ``free_space`` and ``plane`` were both given and both
+    checks passed (they vouch for the unseen part); a coverage between the two is then said
+    in ``notes``.
     """
-    if min_coverage is None:
-        checked = free_space is not None and plane is not None
-        min_coverage = DEPTH_COVERAGE_SUSPECT if checked else COVERAGE_SUSPECT
     reasons = list(extra_reasons)
     sigma = 0.0 if noise is None or not np.isfinite(noise) else max(float(noise), 0.0)
     if result.energy_gap is not None and result.energy_gap < gap:
@@ -163,37 +163,37 @@ def assess(result, observed: np.ndarray, model_scale: float,
                        f"completed shape{within}")
     cov = coverage(result.completed, observed,
                    COVERAGE_DISTANCE * model_scale * float(result.scale))
-    if cov < min_coverage:
-        reasons.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
-                       "guess")
     free = None if free_space is None else float(free_space)
-    if free is not None:
-        if free > max_free_space:
-            reasons.append(f"{free:.0%} of the completed shape lies where the camera saw "
-                           "through to something behind it")
+    seen_through = free is not None and free > max_free_space
     contact = None
     if plane is not None:
         contact = float(np.min(plane.height(np.asarray(result.completed, dtype=float))))
-        if abs(contact) > max_contact + NOISE_SIGMAS * sigma:
-            where = "floats" if contact > 0 else "sinks"
-            reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
-                           f"{'above' if contact > 0 else 'into'} the surface it stands on: "
-                           "its size along the view is probably wrong")
+    off_support = contact is not None and abs(contact) > max_contact + NOISE_SIGMAS * sigma
+    # the unseen part is vouched for only when the frame checked it and it passed both checks
+    vouched = free is not None and contact is not None and not (seen_through or off_support)
+    if min_coverage is None:
+        min_coverage = DEPTH_COVERAGE_SUSPECT if vouched else COVERAGE_SUSPECT
+    notes = []
+    if cov < min_coverage:
+        reasons.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
+                       "guess")
+    elif vouched and cov < COVERAGE_SUSPECT:
+        notes.append(f"the view shows only {cov:.0%} of the shape: the rest is the model's "
+                     "guess, and it keeps out of where the camera saw through and stands on "
+                     "the support")
+    if seen_through:
+        reasons.append(f"{free:.0%} of the completed shape lies where the camera saw "
+                       "through to something behind it")
+    if off_support:
+        where = "floats" if contact > 0 else "sinks"
+        reasons.append(f"the completed shape {where} {abs(contact) * 1000:.0f} mm "
+                       f"{'above' if contact > 0 else 'into'} the surface it stands on: "
+                       "its size along the view is probably wrong")
     if latent_std is not None:
         words = extrapolation(result.latent, latent_std, max_latent)
         if words is not None:
             reasons.append(words)
-    return Assessment(bool(reasons), tuple(reasons), cov, free, contact)
-
-
-def coverage_note(verdict: Assessment) -> str | None:
-    """Words for a low coverage that :func:`assess` did not flag because the frame's free
-    space and support plane checked the unseen part; ``None`` otherwise."""
-    checked = verdict.free_space is not None and verdict.contact is not None
-    if not (checked and DEPTH_COVERAGE_SUSPECT <= verdict.coverage < COVERAGE_SUSPECT):
-        return None
-    return (f"the view shows only {verdict.coverage:.0%} of the shape: the rest is the "
-            "model's guess, checked against the free space and the support")
+    return Assessment(bool(reasons), tuple(reasons), cov, free, contact, tuple(notes))
 
 
 def extrapolation(latent: np.ndarray, latent_std: np.ndarray,

@@ -378,7 +378,7 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
     """
     from dataclasses import replace
 
-    from shapespace.core.fit.confidence import NOISE_SIGMAS, assess, coverage_note, extrapolation
+    from shapespace.core.fit.confidence import NOISE_SIGMAS, assess, extrapolation
     from shapespace.core.fit.params import prior_matrix
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.free_space import FREE_SPACE_MARGIN, free_space_violation
@@ -426,11 +426,10 @@ def complete_depth(model, depth: np.ndarray, intrinsics: Intrinsics, *,
                          res.completed, depth, intrinsics,
                          margin=FREE_SPACE_MARGIN + NOISE_SIGMAS * (sigma or 0.0)),
                      plane=obs.plane, noise=sigma, extra_reasons=clipped + stood)
-    said = coverage_note(verdict)
-    res = replace_notes(res, (said,) if said else ())
     # the frame's verdict (free space, contact, noise) is the result's: one answer
     res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
-                  coverage=verdict.coverage)
+                  coverage=verdict.coverage,
+                  notes=tuple(dict.fromkeys(res.notes + verdict.notes)))
     if obs.camera_pose is None:
         return DepthCompletion(obs, res, warped, None, None, verdict)
     return DepthCompletion(obs, res, warped, grasps_to_frame(warped, obs.camera_pose),

@@ -254,7 +254,7 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     (ambiguous or suspect) or leaves its grasps in doubt (``grasp_doubt`` of the warped
     grasps at least ``LOOK_DOUBT``), ``True`` always, ``False`` never.
     """
-    from shapespace.core.fit.confidence import assess, coverage_note
+    from shapespace.core.fit.confidence import assess
     from shapespace.core.grasping.warp import warp_poses
     from shapespace.core.perception.depth import DEPTH_PARAMS, infer_upright
 
@@ -267,7 +267,7 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     params = replace(params, viewpoints=tuple(tuple(float(v) for v in vp)
                                               for vp in obs.viewpoints))
     res = infer_upright(model, obs.points, up_base, params, free_space=free,
-                        point_views=obs.point_views)
+                        point_views=obs.point_views, judge=False)
     res = replace_notes(res, obs.notes + tuple(f"frame {k + 1}: {n}" for k, o in
                                                enumerate(obs.observations) for n in o.notes))
     chosen = model.grasps if grasps is None else grasps
@@ -275,8 +275,10 @@ def complete_frames(model, frames: Sequence[Frame], *, up_base: object = (0.0, 0
     free_of_result = free(res.completed)  # the verdict's, and the next view's for the result
     verdict = assess(res, obs.points, float(model.scale), free_space=free_of_result,
                      plane=obs.plane)
-    said = coverage_note(verdict)
-    res = replace_notes(res, (said,) if said else ())
+    # the frames' verdict (free space, contact) is the result's: one answer
+    res = replace(res, suspect=verdict.suspect, reasons=verdict.reasons,
+                  coverage=verdict.coverage,
+                  notes=tuple(dict.fromkeys(res.notes + verdict.notes)))
     done = FramesCompletion(obs, res, warped, np.asarray(res.completed), verdict)
     flagged = bool(res.ambiguous or verdict.suspect)
     if next_view is not False:

@@ -116,14 +116,10 @@ def test_contact_with_the_support_plane():
 
 def test_a_depth_frame_flags_low_coverage_only_below_its_own_threshold():
     """A view of 28 % of the shape (points on the shape, so the fit explains them): flagged
-    from a cloud alone, or with only one of the frame's checks; with a depth frame's free space
-    and support plane both checked, said in a note and not flagged; a view of 10 % is flagged
-    either way."""
-    from shapespace.core.fit.confidence import (
-        COVERAGE_SUSPECT,
-        DEPTH_COVERAGE_SUSPECT,
-        coverage_note,
-    )
+    from a cloud alone, or with only one of the frame's checks, or when a check fails; with a
+    depth frame's free space and support plane both checked and passed, said in a note and
+    not flagged; a view of 10 % is flagged either way."""
+    from shapespace.core.fit.confidence import COVERAGE_SUSPECT, DEPTH_COVERAGE_SUSPECT
     from shapespace.core.perception.segmentation import Plane
 
     table = Plane(np.array([0.0, 0.0, 1.0]), 0.0, 0.001)
@@ -133,16 +129,25 @@ def test_a_depth_frame_flags_low_coverage_only_below_its_own_threshold():
     seen = shape[:28]  # coverage 0.28 at the 0.1 distance: nearest unseen point is 1 cm off
     assert DEPTH_COVERAGE_SUSPECT < 0.28 < COVERAGE_SUSPECT
     alone = assess(fit, seen, 0.05)  # distance 0.1 × 0.05 = 5 mm
-    assert alone.suspect and "shows only 28%" in alone.reasons[0]
-    assert coverage_note(alone) is None
+    assert alone.suspect and "shows only 28%" in alone.reasons[0] and not alone.notes
     assert assess(fit, seen, 0.05, plane=table).suspect  # no free space: still flagged
     assert assess(fit, seen, 0.05, free_space=0.0).suspect  # no plane: still flagged
     checked = assess(fit, seen, 0.05, free_space=0.0, plane=table)
     assert not checked.suspect and checked.coverage == pytest.approx(0.28)
-    assert "shows only 28%" in coverage_note(checked)
+    assert len(checked.notes) == 1 and "shows only 28%" in checked.notes[0]
+    # a failed check vouches for nothing: the low coverage is a reason beside it
+    seen_through = assess(fit, seen, 0.05, free_space=0.5, plane=table)
+    assert "shows only 28%" in seen_through.reasons[0]
+    assert "saw through" in seen_through.reasons[1]
+    assert not seen_through.notes
+    floating = assess(_Fit(shape + [0, 0, 0.05], 0.5, 0.95), seen + [0, 0, 0.05], 0.05,
+                      free_space=0.0, plane=table)
+    assert "shows only 28%" in floating.reasons[0] and "floats" in floating.reasons[1]
+    # an explicit threshold is the caller's: a reason, never a note beside it
+    strict = assess(fit, seen, 0.05, free_space=0.0, plane=table, min_coverage=COVERAGE_SUSPECT)
+    assert strict.suspect and not strict.notes
     tenth = assess(fit, shape[:10], 0.05, free_space=0.0, plane=table)
-    assert tenth.suspect and "shows only 10%" in tenth.reasons[0]
-    assert coverage_note(tenth) is None  # said as a reason, not a note
+    assert tenth.suspect and "shows only 10%" in tenth.reasons[0] and not tenth.notes
 
 
 def test_the_verdict_meaning_ambiguous_is_suspect_below_the_calibrated_gap():

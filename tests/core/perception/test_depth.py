@@ -293,10 +293,14 @@ def test_a_right_top_down_drill_view_is_not_flagged_for_its_coverage_alone():
     """A held-out drill (seed 1000) seen from 80° above (Kinect-class frame, camera pose):
     the view shows under a third of the shape, yet the fit is right (within 15°), stands on
     the table and keeps out of the free space. The frame checked the unseen part, so the low
-    coverage is a note, not a reason; the cloud's threshold alone would have flagged it."""
+    coverage is a note, not a reason; the cloud's threshold alone would have flagged it. The
+    same frame through ``complete_frames`` follows the same rule, and its result carries the
+    frames' verdict."""
     from shapespace.core.fit.confidence import (
+        CONTACT_SUSPECT,
         COVERAGE_SUSPECT,
         DEPTH_COVERAGE_SUSPECT,
+        FREE_SPACE_SUSPECT,
         assess,
     )
     from shapespace.core.space import load_model
@@ -317,7 +321,23 @@ def test_a_right_top_down_drill_view_is_not_flagged_for_its_coverage_alone():
     assert err < 15.0, done.result.notes
     assert DEPTH_COVERAGE_SUSPECT <= a.coverage < COVERAGE_SUSPECT
     assert not a.suspect and not done.result.suspect, a.reasons
-    assert any("shows only" in n and "checked against" in n for n in done.result.notes)
+    said = [n for n in done.result.notes if "shows only" in n]
+    assert said == list(a.notes) and "stands on the support" in said[0]
+    # the same frame as a one-frame sequence (the look-again path): the same rule, and its
+    # result carries the frames' verdict, not a cloud's
+    from shapespace.core.perception.frames import Frame, complete_frames
+
+    seq = complete_frames(model, [Frame(frame.depth, frame.intrinsics, frame.camera_pose)],
+                          next_view=False)
+    v = seq.assessment
+    assert (seq.result.suspect, seq.result.reasons, seq.result.coverage) == (
+        v.suspect, v.reasons, v.coverage)
+    assert DEPTH_COVERAGE_SUSPECT <= v.coverage < COVERAGE_SUSPECT
+    # said once: as a note when both checks passed, else as a reason beside the failed one
+    told = [r for r in v.reasons if "shows only" in r] + list(v.notes)
+    assert len(told) == 1 and told[0] in seq.result.notes + seq.result.reasons
+    passed = v.free_space <= FREE_SPACE_SUSPECT and abs(v.contact) <= CONTACT_SUSPECT
+    assert bool(v.notes) == passed  # the frames' path gives no noise: the fixed tolerances
     old = assess(done.result, done.observation.points, float(model.scale),
                  min_coverage=COVERAGE_SUSPECT)
     assert old.suspect and old.reasons == (
