@@ -44,15 +44,18 @@ SHOTS = ARTIFACTS / "screenshots"
 MODEL = "mug"
 
 
-def wait_for(cond: Callable[[], object], timeout: float = 10.0, what: str = "condition"):
-    """Poll ``cond`` until it is truthy; fail the test after ``timeout`` seconds."""
+def wait_for(cond: Callable[[], object], timeout: float = 10.0,
+             what: str | Callable[[], str] = "condition"):
+    """Poll ``cond`` until it is truthy; fail the test after ``timeout`` seconds (``what``:
+    the words, or a callable giving them then, to say the state at the timeout)."""
     deadline = time.monotonic() + timeout
     while True:
         value = cond()
         if value:
             return value
         if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+            pytest.fail(f"timed out after {timeout} s waiting for "
+                        f"{what() if callable(what) else what}")
         time.sleep(0.05)
 
 

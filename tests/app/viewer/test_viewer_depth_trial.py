@@ -130,10 +130,15 @@ def test_stands_as_canonical_puts_a_hidden_handle_on_its_true_side(browser_page)
         old = session.observed
         button(page, "Make view").click()
         wait_for(lambda: session.observed is not old, 30, "the view")
+        # the view's callback ends with its "ready" message; a click before it, or while an
+        # earlier fit still runs, may be taken for the earlier observation or ignored
+        wait_for(lambda: any("Observed cloud ready" in m for m in session.messages[-3:])
+                 and not c._fitting and not c.complete_button.disabled, 30, "the view shown")
         old_result = session.result
         button(page, "Complete shape").click()
         wait_for(lambda: session.result is not None and session.result is not old_result, 90,
-                 "the completion")
+                 lambda: f"the completion (the panel says {c.fit_info.content!r}; the last "
+                 f"messages: {session.messages[-3:]!r})")
         notes = " ".join(session.result["notes"])
         assert "nearest to the canonical orientation" in notes, notes
         vertices = np.asarray(c.true_object.vertices, dtype=float)
